@@ -1,0 +1,9 @@
+"""nbf: 3D-aware Neural Body Fitting (3DNBF, ICCV 2023) on a fast Gaussian-volume renderer.
+
+Subpackages (each depends only on those before it and on ``nbf_ext``'s public functions):
+``body`` (SMPL-layout body model, the shipped Anny-derived template), ``nbv`` (Neural Body
+Volume: Gaussian kernels, limbs and orientation weights), ``data`` (synthetic engine, real
+loaders, crop/augmentation/occlusion).
+"""
+
+__version__ = "0.1.0"
