@@ -1,0 +1,52 @@
+// Input checks shared by the CPU and CUDA launchers. The public Python wrappers validate first
+// and raise ValueError with the offending shape; these guard direct torch.ops.nbf.* calls, so
+// that no kernel ever reads or writes out of bounds. TORCH_CHECK_VALUE raises ValueError.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#define NBF_CHECK_FLOAT(x) \
+  TORCH_CHECK_VALUE((x).scalar_type() == at::kFloat || (x).scalar_type() == at::kDouble, #x " must be float32 or float64, got ", (x).scalar_type())
+#define NBF_CHECK_CONTIGUOUS(x) TORCH_CHECK_VALUE((x).is_contiguous(), #x " must be contiguous")
+#define NBF_CHECK_DIM(x, d) TORCH_CHECK_VALUE((x).dim() == (d), #x " must have ", d, " dims, got shape ", (x).sizes())
+
+namespace nbf {
+
+// Shapes and dtypes of the render op's tensor inputs; returns D (feature dimension).
+inline int64_t check_render_inputs(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features,
+                                   const at::Tensor& intrinsics) {
+  NBF_CHECK_DIM(means, 3);
+  NBF_CHECK_FLOAT(means);
+  const int64_t b = means.size(0), n = means.size(1);
+  TORCH_CHECK_VALUE(means.size(2) == 3, "means must be [B, N, 3], got ", means.sizes());
+  TORCH_CHECK_VALUE(precisions.dim() == 4 && precisions.size(0) == b && precisions.size(1) == n &&
+                        precisions.size(2) == 3 && precisions.size(3) == 3,
+                    "precisions must be [B, N, 3, 3], got ", precisions.sizes());
+  TORCH_CHECK_VALUE((features.dim() == 2 && features.size(0) == n) ||
+                        (features.dim() == 3 && features.size(0) == b && features.size(1) == n),
+                    "features must be [N, D] or [B, N, D], got ", features.sizes());
+  TORCH_CHECK_VALUE(intrinsics.dim() == 2 && intrinsics.size(0) == b && intrinsics.size(1) == 4,
+                    "intrinsics must be [B, 4], got ", intrinsics.sizes());
+  for (const at::Tensor* t : {&precisions, &features, &intrinsics}) {
+    TORCH_CHECK_VALUE(t->scalar_type() == means.scalar_type(), "all render inputs must share the dtype of means");
+    TORCH_CHECK_VALUE(t->device() == means.device(), "all render inputs must be on the device of means");
+    NBF_CHECK_CONTIGUOUS(*t);
+  }
+  NBF_CHECK_CONTIGUOUS(means);
+  return features.size(-1);
+}
+
+inline void check_render_sizes(int64_t height, int64_t width, int64_t k, double cutoff) {
+  TORCH_CHECK_VALUE(height > 0 && width > 0, "image size must be positive, got ", height, "x", width);
+  TORCH_CHECK_VALUE(k >= 1 && k <= 32, "max_kernels_per_pixel must be in 1..32, got ", k);
+  TORCH_CHECK_VALUE(cutoff > 0, "cutoff must be > 0, got ", cutoff);
+}
+
+inline void check_slots(const at::Tensor& indices, int64_t b, int64_t h, int64_t w) {
+  TORCH_CHECK_VALUE(indices.dim() == 4 && indices.size(0) == b && indices.size(1) == h && indices.size(2) == w,
+                    "indices must be [B, H, W, K] matching the image, got ", indices.sizes());
+  TORCH_CHECK_VALUE(indices.scalar_type() == at::kInt, "indices must be int32");
+  NBF_CHECK_CONTIGUOUS(indices);
+}
+
+}  // namespace nbf

@@ -1,0 +1,29 @@
+// Schemas of the nbf ops. Implementations register per backend (render_cpu.cpp, render_cuda.cu);
+// fake (meta) implementations for torch.compile live in nbf_ext/_fake.py.
+#include <torch/library.h>
+
+namespace nbf {
+namespace {
+bool built_with_cuda() {
+#ifdef NBF_WITH_CUDA
+  return true;
+#else
+  return false;
+#endif
+}
+}  // namespace
+
+TORCH_LIBRARY(nbf, m) {
+  m.def(
+      "render_forward(Tensor means, Tensor precisions, Tensor features, Tensor intrinsics, int height, int width, "
+      "int max_kernels, float cutoff, float near, float absorptivity, int tile_size, bool binning) "
+      "-> (Tensor, Tensor, Tensor)");
+  m.def(
+      "render_backward(Tensor means, Tensor precisions, Tensor features, Tensor intrinsics, Tensor indices, "
+      "Tensor? grad_features_out, Tensor? grad_weights, float absorptivity, bool features_grad, bool geometry_grad, "
+      "bool deterministic) -> (Tensor, Tensor, Tensor)");
+  m.def("splat_forward(Tensor indices, Tensor weights, Tensor image_features, int num_kernels) -> (Tensor, Tensor)");
+  m.def("built_with_cuda() -> bool", &built_with_cuda);
+}
+
+}  // namespace nbf

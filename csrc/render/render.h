@@ -1,0 +1,33 @@
+// Declarations of the renderer ops (RENDERER.md). The CPU and CUDA implementations register
+// under TORCH_LIBRARY_IMPL(nbf, CPU|CUDA); schemas are in csrc/registration.cpp.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <optional>
+#include <tuple>
+
+namespace nbf {
+
+// means [B, N, 3], precisions [B, N, 3, 3], features [N, D] or [B, N, D], intrinsics [B, 4]
+// -> features_out [B, H, W, D], weights [B, H, W, K], indices [B, H, W, K] int32 (-1 empty)
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
+    const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
+    int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
+    int64_t tile_size, bool binning);
+
+// indices [B, H, W, K] from the forward; grad_features_out [B, H, W, D] and grad_weights
+// [B, H, W, K] (either may be absent) -> grad_means [B, N, 3], grad_precisions [B, N, 3, 3]
+// (symmetric), grad_features (shape of features). A gradient not asked for is an empty tensor.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
+    const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
+    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
+    bool deterministic);
+
+// indices [B, H, W, K] int32, weights [B, H, W, K], image_features [B, H, W, D]
+// -> sums [B, N, D], weight_sums [B, N]
+std::tuple<at::Tensor, at::Tensor> splat_forward_cpu(const at::Tensor& indices, const at::Tensor& weights,
+                                                     const at::Tensor& image_features, int64_t num_kernels);
+
+}  // namespace nbf

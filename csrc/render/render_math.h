@@ -1,0 +1,284 @@
+// The per-(ray, kernel) maths of the renderer contract (shared/design/RENDERER.md) and its
+// vector-Jacobian products, written once for the CPU (g++) and CUDA (nvcc) backends.
+//
+// Notation (RENDERER.md): ray direction d (unit), kernel centre mu, symmetric precision A.
+//   s = d^T A d,  l = mu^T A d / s,  r = mu - l d,  q = r^T A r
+// q is evaluated at the closest point r rather than as mu^T A mu - m^2/s: the two are equal, but
+// the second cancels catastrophically in float32 for far kernels (mu^T A mu ~ 5e6 for a kernel
+// at 35 m with A = 4000 I, against q ~ 1..23). The same choice makes the gradients short:
+//   dl/dmu = A d / s            dl/dA = sym(r d^T) / s      (sym(X) = (X + X^T) / 2)
+//   dq/dmu = 2 A r              dq/dA = r r^T               (envelope theorem: dq/dl = 0)
+//   ds/dA  = d d^T
+// so the VJP of one (ray, kernel) pair is  g_mu = A v  with  v = (g_l / s) d + 2 g_q r,  and
+//   g_A = g_s d d^T + (g_l / s) sym(r d^T) + g_q r r^T.
+// Because A is constant per kernel, backends accumulate v (3) and g_A (6) per kernel over all
+// its pixels and apply A once at the end.
+#pragma once
+
+#include <math.h>
+
+#include "../common/macros.h"
+
+namespace nbf {
+
+template <typename T>
+struct Vec3 {
+  T x, y, z;
+};
+
+// Symmetric 3x3 matrix, upper triangle.
+template <typename T>
+struct Sym3 {
+  T xx, xy, xz, yy, yz, zz;
+};
+
+NBF_HD float nbf_exp(float x) { return expf(x); }
+NBF_HD double nbf_exp(double x) { return exp(x); }
+NBF_HD float nbf_erf(float x) { return erff(x); }
+NBF_HD double nbf_erf(double x) { return erf(x); }
+NBF_HD float nbf_sqrt(float x) { return sqrtf(x); }
+NBF_HD double nbf_sqrt(double x) { return sqrt(x); }
+
+// exp(0.5): a single kernel hit through its centre weighs exactly 1.
+constexpr double kSqrtE = 1.6487212707001282;
+// 1 / sqrt(pi): d/dx (1 + erf(x)) / 2 = exp(-x^2) / sqrt(pi).
+constexpr double kInvSqrtPi = 0.5641895835477563;
+
+template <typename T>
+NBF_HD bool is_finite(T v) {
+  return (v - v) == T(0);  // false for NaN and +-Inf
+}
+
+template <typename T>
+NBF_HD Vec3<T> mul(const Sym3<T>& a, const Vec3<T>& v) {
+  return {a.xx * v.x + a.xy * v.y + a.xz * v.z, a.xy * v.x + a.yy * v.y + a.yz * v.z,
+          a.xz * v.x + a.yz * v.y + a.zz * v.z};
+}
+
+template <typename T>
+NBF_HD T dot(const Vec3<T>& a, const Vec3<T>& b) {
+  return a.x * b.x + a.y * b.y + a.z * b.z;
+}
+
+// A_sym = (P + P^T) / 2 from a row-major 3x3 P.
+template <typename T>
+NBF_HD Sym3<T> symmetric_part(const T* p) {
+  const T h = T(0.5);
+  return {p[0], h * (p[1] + p[3]), h * (p[2] + p[6]), p[4], h * (p[5] + p[7]), p[8]};
+}
+
+// A kernel may be a candidate anywhere only if mu and A are finite and A is positive definite
+// (all leading principal minors > 0).
+template <typename T>
+NBF_HD bool kernel_valid(const Vec3<T>& mu, const Sym3<T>& a) {
+  const bool finite = is_finite(mu.x) && is_finite(mu.y) && is_finite(mu.z) && is_finite(a.xx) &&
+                      is_finite(a.xy) && is_finite(a.xz) && is_finite(a.yy) && is_finite(a.yz) &&
+                      is_finite(a.zz);
+  if (!finite) return false;
+  const T m2 = a.xx * a.yy - a.xy * a.xy;
+  const T m3 = a.xx * (a.yy * a.zz - a.yz * a.yz) - a.xy * (a.xy * a.zz - a.yz * a.xz) +
+               a.xz * (a.xy * a.yz - a.yy * a.xz);
+  return a.xx > T(0) && m2 > T(0) && m3 > T(0);
+}
+
+// Unit ray direction of pixel (row, col); pixel centres at integer coordinates.
+template <typename T>
+NBF_HD Vec3<T> pixel_ray(int row, int col, T fx, T fy, T cx, T cy) {
+  const T x = (T(col) - cx) / fx, y = (T(row) - cy) / fy;
+  const T inv = T(1) / nbf_sqrt(x * x + y * y + T(1));
+  return {x * inv, y * inv, inv};
+}
+
+template <typename T>
+struct RayKernel {
+  T s, l, q;
+  Vec3<T> r;
+};
+
+template <typename T>
+NBF_HD RayKernel<T> eval_ray_kernel(const Vec3<T>& d, const Vec3<T>& mu, const Sym3<T>& a) {
+  const Vec3<T> ad = mul(a, d);
+  const T s = dot(d, ad);
+  const T l = dot(mu, ad) / s;
+  const Vec3<T> r = {mu.x - l * d.x, mu.y - l * d.y, mu.z - l * d.z};
+  const T q = dot(r, mul(a, r));
+  return {s, l, q, r};
+}
+
+// Candidate test of a valid kernel; NaN anywhere makes it false.
+template <typename T>
+NBF_HD bool is_candidate(const RayKernel<T>& rk, T cutoff, T near) {
+  return rk.s > T(0) && rk.q < cutoff && rk.l > near;
+}
+
+// (l, index) lexicographic order of the slot selection: nearer first, ties by smaller index.
+template <typename T>
+NBF_HD bool slot_less(T la, int ia, T lb, int ib) {
+  return la < lb || (la == lb && ia < ib);
+}
+
+// Insert (l, id) into the ascending list keys/ids[CAP]; empty entries hold (+inf, INT_MAX-like).
+// Loops are over the compile-time CAP so that nvcc keeps the arrays in registers.
+template <typename T, int CAP>
+NBF_HD void insert_slot(T (&keys)[CAP], int (&ids)[CAP], T l, int id) {
+#pragma unroll
+  for (int j = CAP - 1; j > 0; --j) {
+    if (slot_less(l, id, keys[j - 1], ids[j - 1])) {
+      keys[j] = keys[j - 1];
+      ids[j] = ids[j - 1];
+    } else if (slot_less(l, id, keys[j], ids[j])) {
+      keys[j] = l;
+      ids[j] = id;
+    }
+  }
+  if (slot_less(l, id, keys[0], ids[0])) {
+    keys[0] = l;
+    ids[0] = id;
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Compositing of the n occupied slots (ascending l):
+//   D[m, j] = e^{-q_j} (1 + erf((l_m - l_j) sqrt(s_j))) / 2
+//   w_m     = exp(-a sum_j D[m, j]) e^{-q_m} e^{0.5}
+// ---------------------------------------------------------------------------------------------
+template <typename T, int CAP>
+NBF_HD void composite(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], T absorptivity,
+                      T (&w)[CAP]) {
+  T peak[CAP], root_s[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
+    root_s[j] = j < n ? nbf_sqrt(s[j]) : T(0);
+  }
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) {
+    if (m < n) {
+      T depth = T(0);
+#pragma unroll
+      for (int j = 0; j < CAP; ++j) {
+        if (j < n) depth += peak[j] * T(0.5) * (T(1) + nbf_erf((l[m] - l[j]) * root_s[j]));
+      }
+      w[m] = nbf_exp(-absorptivity * depth) * peak[m] * T(kSqrtE);
+    } else {
+      w[m] = T(0);
+    }
+  }
+}
+
+// VJP of composite: from g_w (the total cotangent of each slot weight) and the forward's w to
+// the cotangents of s, l, q per slot. With h_m = dL/d(sum_j D[m,j]) = -a g_w[m] w_m and
+// x = (l_m - l_j) sqrt(s_j), e = h_m e^{-q_j} e^{-x^2} / sqrt(pi):
+//   g_q[m] -= g_w[m] w_m;   g_q[j] -= h_m D[m, j]
+//   g_l[m] += e sqrt(s_j);  g_l[j] -= e sqrt(s_j);   g_s[j] += e (l_m - l_j) / (2 sqrt(s_j))
+template <typename T, int CAP>
+NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], const T (&w)[CAP],
+                          const T (&g_w)[CAP], T absorptivity, T (&g_s)[CAP], T (&g_l)[CAP], T (&g_q)[CAP]) {
+  T peak[CAP], root_s[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
+    root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
+    g_s[j] = T(0);
+    g_l[j] = T(0);
+    g_q[j] = j < n ? -g_w[j] * w[j] : T(0);
+  }
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) {
+    if (m < n) {
+      const T h = -absorptivity * g_w[m] * w[m];
+#pragma unroll
+      for (int j = 0; j < CAP; ++j) {
+        if (j < n) {
+          const T dl = l[m] - l[j];
+          const T x = dl * root_s[j];
+          const T dmj = peak[j] * T(0.5) * (T(1) + nbf_erf(x));
+          const T e = h * peak[j] * nbf_exp(-x * x) * T(kInvSqrtPi);
+          g_q[j] -= h * dmj;
+          g_l[m] += e * root_s[j];
+          g_l[j] -= e * root_s[j];
+          g_s[j] += e * dl / (T(2) * root_s[j]);
+        }
+      }
+    }
+  }
+}
+
+// Per-kernel gradient accumulator of one (ray, kernel) pair (see the header comment):
+// v += (g_l / s) d + 2 g_q r;  g_a += g_s d d^T + (g_l / s) sym(r d^T) + g_q r r^T.
+template <typename T>
+struct KernelGrad {
+  Vec3<T> v;
+  Sym3<T> a;
+};
+
+template <typename T>
+NBF_HD KernelGrad<T> ray_kernel_vjp(const Vec3<T>& d, const RayKernel<T>& rk, T g_s, T g_l, T g_q) {
+  const T gl = g_l / rk.s, gq2 = T(2) * g_q, hl = T(0.5) * gl;
+  const Vec3<T>& r = rk.r;
+  KernelGrad<T> g;
+  g.v = {gl * d.x + gq2 * r.x, gl * d.y + gq2 * r.y, gl * d.z + gq2 * r.z};
+  g.a.xx = g_s * d.x * d.x + gl * r.x * d.x + g_q * r.x * r.x;
+  g.a.yy = g_s * d.y * d.y + gl * r.y * d.y + g_q * r.y * r.y;
+  g.a.zz = g_s * d.z * d.z + gl * r.z * d.z + g_q * r.z * r.z;
+  g.a.xy = g_s * d.x * d.y + hl * (r.x * d.y + d.x * r.y) + g_q * r.x * r.y;
+  g.a.xz = g_s * d.x * d.z + hl * (r.x * d.z + d.x * r.z) + g_q * r.x * r.z;
+  g.a.yz = g_s * d.y * d.z + hl * (r.y * d.z + d.y * r.z) + g_q * r.y * r.z;
+  return g;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Screen-space bound of the truncated ellipsoid E = {x : (x-mu)^T A (x-mu) <= tau}: a ray has
+// q < tau iff it meets E. With M = tau A^{-1} the image dual conic is C* = K (M - mu mu^T) K^T and
+// the u-range of the outline solves C*33 u^2 - 2 C*13 u + C*11 = 0 (v likewise). Computed in
+// double whatever the input dtype. Returns false when E is not wholly in front of the camera
+// (mu_z <= sqrt(M33)) or the conic is degenerate: the caller must then treat the kernel as
+// covering every pixel.
+// ---------------------------------------------------------------------------------------------
+NBF_HD bool screen_bounds(const Vec3<double>& mu, const Sym3<double>& a, double tau, double fx, double fy, double cx,
+                          double cy, double* u_lo, double* u_hi, double* v_lo, double* v_hi) {
+  // Adjugate / determinant inverse of the symmetric A.
+  const double c_xx = a.yy * a.zz - a.yz * a.yz, c_xy = a.xz * a.yz - a.xy * a.zz, c_xz = a.xy * a.yz - a.xz * a.yy;
+  const double c_yy = a.xx * a.zz - a.xz * a.xz, c_yz = a.xy * a.xz - a.xx * a.yz, c_zz = a.xx * a.yy - a.xy * a.xy;
+  const double det = a.xx * c_xx + a.xy * c_xy + a.xz * c_xz;
+  if (!(det > 0.0)) return false;
+  const double k = tau / det;
+  const double m_xx = k * c_xx - mu.x * mu.x, m_xy = k * c_xy - mu.x * mu.y, m_xz = k * c_xz - mu.x * mu.z;
+  const double m_yy = k * c_yy - mu.y * mu.y, m_yz = k * c_yz - mu.y * mu.z, m_zz = k * c_zz - mu.z * mu.z;
+  (void)m_xy;
+  if (!(mu.z > 0.0) || !(m_zz < 0.0)) return false;  // m_zz = M33 - mu_z^2
+  const double c33 = m_zz;
+  const double c13 = fx * m_xz + cx * m_zz, c11 = fx * fx * m_xx + 2.0 * fx * cx * m_xz + cx * cx * m_zz;
+  const double c23 = fy * m_yz + cy * m_zz, c22 = fy * fy * m_yy + 2.0 * fy * cy * m_yz + cy * cy * m_zz;
+  const double disc_u = c13 * c13 - c11 * c33, disc_v = c23 * c23 - c22 * c33;
+  if (!(disc_u >= 0.0) || !(disc_v >= 0.0)) return false;
+  const double ru = sqrt(disc_u), rv = sqrt(disc_v);
+  const double u1 = (c13 + ru) / c33, u2 = (c13 - ru) / c33;
+  const double v1 = (c23 + rv) / c33, v2 = (c23 - rv) / c33;
+  *u_lo = u1 < u2 ? u1 : u2;
+  *u_hi = u1 < u2 ? u2 : u1;
+  *v_lo = v1 < v2 ? v1 : v2;
+  *v_hi = v1 < v2 ? v2 : v1;
+  return is_finite(*u_lo) && is_finite(*u_hi) && is_finite(*v_lo) && is_finite(*v_hi);
+}
+
+// Inclusive pixel rectangle [x0, x1] x [y0, y1] a kernel can touch, clamped to the image; empty
+// when x0 > x1. One pixel of padding covers the rounding of the float evaluation of q.
+struct PixelRect {
+  int x0, y0, x1, y1;
+};
+
+NBF_HD PixelRect kernel_pixel_rect(const Vec3<double>& mu, const Sym3<double>& a, double tau, double fx, double fy,
+                                   double cx, double cy, int height, int width) {
+  double u_lo, u_hi, v_lo, v_hi;
+  if (!screen_bounds(mu, a, tau, fx, fy, cx, cy, &u_lo, &u_hi, &v_lo, &v_hi)) return {0, 0, width - 1, height - 1};
+  const double pad = 1.0;
+  const double lo_x = u_lo - pad, hi_x = u_hi + pad, lo_y = v_lo - pad, hi_y = v_hi + pad;
+  if (hi_x < 0.0 || hi_y < 0.0 || lo_x > double(width - 1) || lo_y > double(height - 1)) return {0, 0, -1, -1};
+  const int x0 = lo_x < 0.0 ? 0 : int(ceil(lo_x)), y0 = lo_y < 0.0 ? 0 : int(ceil(lo_y));
+  const int x1 = hi_x > double(width - 1) ? width - 1 : int(floor(hi_x));
+  const int y1 = hi_y > double(height - 1) ? height - 1 : int(floor(hi_y));
+  return {x0, y0, x1, y1};
+}
+
+}  // namespace nbf

@@ -1,0 +1,31 @@
+"""Fake (meta) implementations of the nbf ops: output shapes and dtypes without computing, so
+that torch.compile can trace and torch.library.opcheck can check functions that call them."""
+
+import torch
+
+
+@torch.library.register_fake("nbf::render_forward")
+def _render_forward_fake(means, precisions, features, intrinsics, height, width, max_kernels, cutoff, near,
+                         absorptivity, tile_size, binning):
+    b = means.shape[0]
+    dim = features.shape[-1]
+    out_f = means.new_empty((b, height, width, dim))
+    out_w = means.new_empty((b, height, width, max_kernels))
+    out_i = means.new_empty((b, height, width, max_kernels), dtype=torch.int32)
+    return out_f, out_w, out_i
+
+
+@torch.library.register_fake("nbf::render_backward")
+def _render_backward_fake(means, precisions, features, intrinsics, indices, grad_features_out, grad_weights,
+                          absorptivity, features_grad, geometry_grad, deterministic):
+    g_means = torch.empty_like(means) if geometry_grad else means.new_empty((0,))
+    g_prec = torch.empty_like(precisions) if geometry_grad else means.new_empty((0,))
+    g_feat = torch.empty_like(features) if features_grad else means.new_empty((0,))
+    return g_means, g_prec, g_feat
+
+
+@torch.library.register_fake("nbf::splat_forward")
+def _splat_forward_fake(indices, weights, image_features, num_kernels):
+    b = indices.shape[0]
+    dim = image_features.shape[-1]
+    return weights.new_empty((b, num_kernels, dim)), weights.new_empty((b, num_kernels))
