@@ -1,0 +1,98 @@
+"""Linear blend skinning, stateless (the modules in ``model.py`` hold the buffers).
+
+Shapes: B batch, V vertices (or any skinned points), J joints, L shape components.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+
+def blend_shapes(betas: torch.Tensor, shapedirs: torch.Tensor) -> torch.Tensor:
+    """Shape displacements. betas [B, L'], shapedirs [V, 3, L] with L' ≤ L → [B, V, 3].
+
+    Fewer betas than components uses the leading components (they are PCA-ordered).
+    """
+    n = betas.shape[-1]
+    if n > shapedirs.shape[-1]:
+        raise ValueError(
+            f"betas has {n} components but the model has {shapedirs.shape[-1]}")
+    return torch.einsum("bl,vcl->bvc", betas, shapedirs[..., :n])
+
+
+def vertices_to_joints(regressor: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+    """regressor [J, V], vertices [B, V, 3] → [B, J, 3]."""
+    return torch.einsum("jv,bvc->bjc", regressor, vertices)
+
+
+def rigid_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """R [..., 3, 3], t [..., 3] → homogeneous [..., 4, 4]."""
+    top = torch.cat([R, t[..., None]], dim=-1)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], dim=-2)
+
+
+def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
+                       parents: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pose the kinematic tree.
+
+    Args:
+        rot_mats: local joint rotations (joint 0 is the global orientation) [B, J, 3, 3]
+        rest_joints: joint locations of the shaped rest body [B, J, 3]
+        parents: parent index of each joint, -1 for the root; parents precede children
+    Returns:
+        posed joint locations [B, J, 3] and the skinning transforms [B, J, 4, 4], i.e. the maps
+        from rest-pose space to posed space of each joint's rigid part (G_j · G_j,rest⁻¹).
+    """
+    B, J = rot_mats.shape[:2]
+    rel = rest_joints.clone()
+    par = torch.as_tensor([max(p, 0) for p in parents], device=rest_joints.device)
+    rel[:, 1:] = rest_joints[:, 1:] - rest_joints[:, par[1:]]
+    local = rigid_transform(rot_mats, rel)  # B x J x 4 x 4
+    chain = [local[:, 0]]
+    for j in range(1, J):
+        chain.append(chain[parents[j]] @ local[:, j])
+    world = torch.stack(chain, dim=1)  # B x J x 4 x 4: joint frames in posed space
+    posed_joints = world[..., :3, 3]
+    # G_j · G_j,rest⁻¹ with G_j,rest a pure translation by the rest joint: t' = t − R j_rest
+    t = posed_joints - (world[..., :3, :3] @ rest_joints[..., None])[..., 0]
+    return posed_joints, rigid_transform(world[..., :3, :3], t)
+
+
+def skin_points(points: torch.Tensor, weights: torch.Tensor,
+                transforms: torch.Tensor) -> torch.Tensor:
+    """LBS of rest-pose points. points [B, P, 3], weights [P, J], transforms [B, J, 4, 4] → [B, P, 3]."""
+    T = torch.einsum("pj,bjmn->bpmn", weights, transforms)  # B x P x 4 x 4
+    return (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]
+
+
+def pose_features(rot_mats: torch.Tensor) -> torch.Tensor:
+    """SMPL's pose-corrective features: (R_j − I) of the 23 non-root joints flattened. [B, J, 3, 3] → [B, (J−1)·9]."""
+    eye = torch.eye(3, dtype=rot_mats.dtype, device=rot_mats.device)
+    return (rot_mats[:, 1:] - eye).flatten(1)
+
+
+def lbs(betas: torch.Tensor, rot_mats: torch.Tensor, v_template: torch.Tensor,
+        shapedirs: torch.Tensor, J_regressor: torch.Tensor, parents: Sequence[int],
+        weights: torch.Tensor, posedirs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The SMPL function.
+
+    Args:
+        betas [B, L'], rot_mats [B, J, 3, 3], v_template [V, 3], shapedirs [V, 3, L],
+        J_regressor [J, V], weights [V, J], posedirs [(J−1)·9, V·3] or None
+    Returns:
+        dict with v_shaped [B, V, 3], rest_joints [B, J, 3], vertices [B, V, 3],
+        joints [B, J, 3] and transforms [B, J, 4, 4] (no global translation applied)
+    """
+    v_shaped = v_template[None] + blend_shapes(betas, shapedirs)  # B x V x 3
+    rest_joints = vertices_to_joints(J_regressor, v_shaped)  # B x J x 3
+    v_posed = v_shaped
+    if posedirs is not None:
+        v_posed = v_shaped + (pose_features(rot_mats) @ posedirs).reshape(v_shaped.shape)
+    joints, transforms = forward_kinematics(rot_mats, rest_joints, parents)
+    vertices = skin_points(v_posed, weights, transforms)
+    return dict(v_shaped=v_shaped, rest_joints=rest_joints, vertices=vertices,
+                joints=joints, transforms=transforms)
