@@ -1,0 +1,112 @@
+"""The occlusion patch of METHOD.md §7 and the AdvOcc sliding-window grid.
+
+A square textured patch is pasted on the crop; joints under it (or outside the crop) lose
+their visibility flag, which is what the evaluation masks by.
+
+AdvOcc grid. The protocol is defined on a 224-pixel reference crop: patch size ``a`` (40 or
+80) slides with stride ``s`` (10) and takes ``n = ceil((224 − a) / s + 1)`` positions per axis,
+so the last row/column hangs over the border: n = 20 for a = 40 and 16 for a = 80, giving the
+paper's 400 / 256 positions. At another crop size c every length scales by c / 224 (at 320: 57
+/ 114 px patches, top-left corners every 10·320/224 ≈ 14.3 px, rounded to whole pixels).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+
+ADVOCC_REFERENCE_SIZE = 224
+ADVOCC_STRIDE_REF = 10
+
+
+def advocc_grid_size(patch_ref: int, stride_ref: int = ADVOCC_STRIDE_REF,
+                     reference: int = ADVOCC_REFERENCE_SIZE) -> int:
+    """Positions per axis: ceil((reference − patch) / stride + 1)."""
+    if not 0 < patch_ref <= reference or stride_ref <= 0:
+        raise ValueError(f"need 0 < patch ({patch_ref}) <= reference ({reference}), stride > 0")
+    return int(math.ceil((reference - patch_ref) / stride_ref + 1))
+
+
+def advocc_patch_size(patch_ref: int, crop_size: int,
+                      reference: int = ADVOCC_REFERENCE_SIZE) -> int:
+    """The patch side at ``crop_size``: 40 → 57 and 80 → 114 at 320."""
+    return int(round(patch_ref * crop_size / reference))
+
+
+def advocc_positions(patch_ref: int, crop_size: int, stride_ref: int = ADVOCC_STRIDE_REF,
+                     reference: int = ADVOCC_REFERENCE_SIZE) -> np.ndarray:
+    """Top-left corners (x, y) in crop pixels of every AdvOcc position, row-major
+    (index = row · n + column, row = y). [n², 2] int64."""
+    n = advocc_grid_size(patch_ref, stride_ref, reference)
+    steps = np.round(np.arange(n) * stride_ref * crop_size / reference).astype(np.int64)
+    ys, xs = np.meshgrid(steps, steps, indexing="ij")
+    return np.stack([xs.reshape(-1), ys.reshape(-1)], axis=1)
+
+
+@dataclass(frozen=True)
+class Patch:
+    """A square occluder: top-left (x, y) and side, in crop pixels (may overhang the crop)."""
+
+    x: int
+    y: int
+    size: int
+
+    def mask(self, height: int, width: int) -> np.ndarray:
+        m = np.zeros((height, width), dtype=bool)
+        x0, y0 = max(self.x, 0), max(self.y, 0)
+        x1, y1 = min(self.x + self.size, width), min(self.y + self.size, height)
+        if x1 > x0 and y1 > y0:
+            m[y0:y1, x0:x1] = True
+        return m
+
+    def covers(self, xy: np.ndarray) -> np.ndarray:
+        """[J] bool: points (x, y) [J, >=2] inside the patch (pixel-centre convention: pixel
+        column j covers [j − 0.5, j + 0.5))."""
+        x, y = xy[:, 0], xy[:, 1]
+        return ((x >= self.x - 0.5) & (x < self.x + self.size - 0.5) &
+                (y >= self.y - 0.5) & (y < self.y + self.size - 0.5))
+
+
+def paste_patch(image: np.ndarray, patch: Patch, texture: np.ndarray) -> np.ndarray:
+    """Paste ``texture`` [size, size, 3] into ``image`` [H, W, 3] at ``patch`` (clipped)."""
+    h, w = image.shape[:2]
+    if texture.shape[:2] != (patch.size, patch.size):
+        raise ValueError(f"texture is {texture.shape[:2]}, patch needs {patch.size}²")
+    out = image.copy()
+    x0, y0 = max(patch.x, 0), max(patch.y, 0)
+    x1, y1 = min(patch.x + patch.size, w), min(patch.y + patch.size, h)
+    if x1 > x0 and y1 > y0:
+        out[y0:y1, x0:x1] = texture[y0 - patch.y:y1 - patch.y, x0 - patch.x:x1 - patch.x]
+    return out
+
+
+def visibility_after_occlusion(keypoints: np.ndarray, width: int, height: int,
+                               patch: Optional[Patch] = None) -> np.ndarray:
+    """Keypoints [J, 3] with the visibility column zeroed for joints outside the crop or under
+    ``patch``. The input is not modified."""
+    out = keypoints.copy()
+    x, y = out[:, 0], out[:, 1]
+    outside = (x < -0.5) | (x >= width - 0.5) | (y < -0.5) | (y >= height - 0.5)
+    hidden = outside if patch is None else outside | patch.covers(out)
+    out[hidden, 2] = 0.0
+    return out
+
+
+@dataclass(frozen=True)
+class OcclusionConfig:
+    """Random occlusion during training / synthetic data: with probability ``prob`` a square
+    patch of side uniform in ``size_range`` (crop pixels) at a uniform position (its centre
+    anywhere in the crop)."""
+
+    prob: float = 0.0
+    size_range: Tuple[int, int] = (40, 120)
+
+
+def random_patch(rng: np.random.Generator, crop_size: int,
+                 size_range: Tuple[int, int]) -> Patch:
+    size = int(rng.integers(size_range[0], size_range[1] + 1))
+    cx, cy = rng.uniform(0, crop_size, size=2)
+    return Patch(int(round(cx - size / 2)), int(round(cy - size / 2)), size)

@@ -1,0 +1,128 @@
+"""A z-buffer triangle rasterizer in vectorized PyTorch (CPU), for the synthetic engine.
+
+Every (triangle, pixel-centre-in-its-bounding-box) pair becomes one candidate; candidates
+inside the triangle are kept, and per pixel the one with the largest interpolated inverse
+depth (the nearest surface) wins, via ``scatter_reduce(amax)``. Inverse depth interpolates
+linearly in screen space, so the depth test and the perspective-correct barycentrics are exact
+for a pinhole camera. Pixel centres sit at integer coordinates (OpenCV's convention), matching
+``K @ X`` projections of the ground-truth joints.
+
+The cost is linear in the total bounding-box area, which suits body meshes whose triangles
+cover a few pixels each; a single huge triangle costs its full box (fine for tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+_NEAR = 1e-6  # smallest depth kept; anything at or behind the camera is dropped
+
+
+@dataclass(frozen=True)
+class Fragments:
+    """Per-pixel rasterization result.
+
+    face: [H, W] int64 index of the visible face, −1 on background.
+    bary: [H, W, 3] perspective-correct barycentric weights of that face's vertices.
+    depth: [H, W] camera-space depth of the visible surface, +inf on background.
+    """
+
+    face: torch.Tensor
+    bary: torch.Tensor
+    depth: torch.Tensor
+
+    @property
+    def mask(self) -> torch.Tensor:
+        return self.face >= 0
+
+
+def project(verts_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Pinhole projection. verts_cam [V, 3] (camera frame, +z forward), K [3, 3] →
+    [V, 3] with (x_px, y_px, z)."""
+    z = verts_cam[:, 2:3]
+    uv = (verts_cam @ K.T)[:, :2] / z.clamp_min(_NEAR)
+    return torch.cat([uv, z], dim=1)
+
+
+def front_facing(verts_cam: torch.Tensor, faces: torch.Tensor,
+                 outward_ccw: bool = True) -> torch.Tensor:
+    """[F] bool: faces whose outward normal points towards the camera at the origin."""
+    v0, v1, v2 = (verts_cam[faces[:, i]] for i in range(3))
+    n = torch.linalg.cross(v1 - v0, v2 - v0)
+    facing = (n * v0).sum(-1) < 0
+    return facing if outward_ccw else ~facing
+
+
+def rasterize(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: int,
+              face_mask: torch.Tensor | None = None) -> Fragments:
+    """Rasterize triangles with a z-buffer.
+
+    Args:
+        verts_px: projected vertices (x_px, y_px, depth) [V, 3].
+        faces: vertex indices [F, 3] (int64).
+        height, width: output size in pixels.
+        face_mask: optional [F] bool, faces to consider (e.g. back-face culling).
+    """
+    verts_px = verts_px.to(torch.float32)
+    tri = verts_px[faces]  # F x 3 x 3
+    keep = (tri[:, :, 2] > _NEAR).all(dim=1)
+    if face_mask is not None:
+        keep &= face_mask
+    fids = torch.nonzero(keep).squeeze(1)
+    tri = tri[fids]
+    xs, ys, zs = tri[:, :, 0], tri[:, :, 1], tri[:, :, 2]
+    x0 = torch.ceil(xs.min(1).values).clamp(0, width - 1).long()
+    x1 = torch.floor(xs.max(1).values).clamp(-1, width - 1).long()
+    y0 = torch.ceil(ys.min(1).values).clamp(0, height - 1).long()
+    y1 = torch.floor(ys.max(1).values).clamp(-1, height - 1).long()
+    bw = (x1 - x0 + 1).clamp_min(0)
+    bh = (y1 - y0 + 1).clamp_min(0)
+    # Twice the signed area; degenerate (edge-on) triangles cover no pixel centre.
+    area = (xs[:, 1] - xs[:, 0]) * (ys[:, 2] - ys[:, 0]) - (xs[:, 2] - xs[:, 0]) * (ys[:, 1] - ys[:, 0])
+    counts = torch.where(area.abs() > 1e-12, bw * bh, torch.zeros_like(bw))
+
+    face_buf = torch.full((height * width,), -1, dtype=torch.int64)
+    bary_buf = torch.zeros((height * width, 3), dtype=torch.float32)
+    depth_buf = torch.full((height * width,), float("inf"), dtype=torch.float32)
+    total = int(counts.sum())
+    if total == 0:
+        return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
+                         depth_buf.view(height, width))
+
+    # One candidate per (face, pixel of its box): c ↦ face t, offset o inside the box.
+    t = torch.repeat_interleave(torch.arange(len(fids)), counts)
+    start = torch.cumsum(counts, 0) - counts
+    o = torch.arange(total) - start[t]
+    px = x0[t] + o % bw[t]
+    py = y0[t] + torch.div(o, bw[t], rounding_mode="floor")
+
+    # Edge functions → screen-space barycentrics (l0, l1, l2).
+    inv_area = 1.0 / area
+    ax, ay = xs[t], ys[t]  # C x 3
+    pxf, pyf = px.to(torch.float32), py.to(torch.float32)
+    l0 = ((ax[:, 1] - pxf) * (ay[:, 2] - pyf) - (ax[:, 2] - pxf) * (ay[:, 1] - pyf)) * inv_area[t]
+    l1 = ((ax[:, 2] - pxf) * (ay[:, 0] - pyf) - (ax[:, 0] - pxf) * (ay[:, 2] - pyf)) * inv_area[t]
+    l2 = 1.0 - l0 - l1
+    inside = (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
+    t, px, py = t[inside], px[inside], py[inside]
+    lam = torch.stack([l0[inside], l1[inside], l2[inside]], dim=1)
+    inv_z = 1.0 / zs[t]  # C x 3
+    w = lam * inv_z
+    iz = w.sum(1)  # inverse depth at the pixel, linear in screen space
+
+    pix = py * width + px
+    best = torch.zeros(height * width, dtype=torch.float32).scatter_reduce(
+        0, pix, iz, reduce="amax", include_self=True)
+    win = iz >= best[pix]
+    # Ties (shared edges at equal depth): keep the highest face index, deterministically.
+    tie = torch.full((height * width,), -1, dtype=torch.int64).scatter_reduce(
+        0, pix[win], t[win], reduce="amax", include_self=True)
+    win &= t == tie[pix]
+    pw = pix[win]
+    face_buf[pw] = fids[t[win]]
+    bary_buf[pw] = w[win] / iz[win, None]
+    depth_buf[pw] = 1.0 / iz[win]
+    return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
+                     depth_buf.view(height, width))

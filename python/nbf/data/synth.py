@@ -1,0 +1,266 @@
+"""The synthetic people engine: random bodies rendered with a z-buffer, with full labels.
+
+Per sample i (generator ``np.random.default_rng([seed, i])``, so any worker reproduces it):
+
+1. pose from :class:`~nbf.data.pose_sampler.PoseSampler`, β ~ N(0, σ²) clipped, global
+   rotation: yaw uniform over the full circle (front, side and back views) and a small tilt;
+2. the body model poses the mesh; the camera is METHOD.md §4's: f = 5000 px at a 320 px crop
+   (f scales with the crop), principal point at the crop centre, and the body placed at
+   t_z = 2 f / (S · s) for a weak-perspective scale s chosen so the body fills a random
+   fraction of the crop;
+3. z-buffer rasterization (``raster.py``), Lambertian shading of clothing / skin / hair
+   (``appearance.py``) over a random background texture, optional textured occluders;
+4. labels: pose, β, translation, K, 24 SMPL and 14 LSP joints in 3D (camera frame) and 2D
+   (visibility 0 when outside the crop or under an occluder), silhouette, part map (SMPL joint
+   index + 1, 0 = background), box.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+from typing import Dict, Iterator, Optional, Tuple
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .appearance import LightConfig, region_variants, sample_outfit, shade, vertex_normals
+from .dataset import to_tensors
+from .geometry import matrix_to_axis_angle, rot_x, rot_y, rot_z
+from .pipeline import REFERENCE_CROP, REFERENCE_FOCAL, PipelineConfig, make_raw_sample, process
+from .pose_sampler import PoseSampler, PoseSamplerConfig
+from .raster import front_facing, project, rasterize
+from .skeleton import LSP_JOINTS, SMPL_INDEX
+from .textures import ImageFolderTextures, ProceduralTextureConfig, ProceduralTextures
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    num_samples: int = 10000
+    seed: int = 0
+    crop_size: int = REFERENCE_CROP
+    focal_at_reference: float = REFERENCE_FOCAL  # px at a 320-px crop; scaled with crop_size
+    fill_range: Tuple[float, float] = (0.6, 0.92)  # body's larger side / crop side
+    center_jitter: float = 0.06  # body centre offset, fraction of the crop
+    betas_std: float = 1.0
+    betas_clip: float = 2.5
+    tilt_deg: float = 12.0  # pitch / roll of the whole body ~ N(0, σ)
+    occluder_prob: float = 0.25
+    occluder_size: Tuple[float, float] = (0.12, 0.4)  # fraction of the crop
+    background_dir: Optional[str] = None  # folder of images; None: procedural textures
+    pose: PoseSamplerConfig = field(default_factory=PoseSamplerConfig)
+    light: LightConfig = field(default_factory=LightConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+
+
+def lsp_from_smpl(joints: np.ndarray, vertices: np.ndarray, parts: np.ndarray) -> np.ndarray:
+    """LSP-14 [14, 3] for a body model without an evaluation regressor: SMPL joints where
+    LSP has the same joint; the head top as the highest head vertex along the neck→head
+    direction. Used only when ``BodyOutput.joints_lsp`` is None."""
+    out = np.zeros((len(LSP_JOINTS), 3), np.float32)
+    for i, name in enumerate(LSP_JOINTS):
+        if name in SMPL_INDEX:
+            out[i] = joints[SMPL_INDEX[name]]
+    up = joints[SMPL_INDEX["head"]] - joints[SMPL_INDEX["neck"]]
+    up /= max(np.linalg.norm(up), 1e-8)
+    head = vertices[parts == SMPL_INDEX["head"]]
+    if len(head):
+        out[LSP_JOINTS.index("head_top")] = head[np.argmax(head @ up)]
+    return out
+
+
+def global_rotation(rng: np.random.Generator, tilt_deg: float) -> Tuple[np.ndarray, float]:
+    """Root rotation taking SMPL's rest frame (y up, facing +z) to the OpenCV camera frame
+    (y down, looking along +z): Rx(π) turns the body upright and towards the camera, then
+    yaw (full circle) about its vertical axis and a small tilt. Returns (matrix, yaw°)."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    pitch, roll = np.deg2rad(np.clip(rng.normal(0, tilt_deg, 2), -2 * tilt_deg, 2 * tilt_deg))
+    R = rot_x(np.pi) @ rot_x(pitch) @ rot_z(roll) @ rot_y(yaw)
+    return R, float(np.rad2deg(yaw))
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[None]:
+    """Run torch ops on one thread, then restore the setting. The renderer's tensors are
+    ~10⁵ elements: intra-op threads buy little and, on a busy 2-core machine, contend so
+    badly that a 0.04 ms op takes 7 ms (measured). DataLoader workers are single-threaded
+    already; this makes the main process match."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+class SynthPeople(Dataset):
+    """Synthetic people, rendered on the fly. ``__getitem__`` returns the same dict as
+    :class:`~nbf.data.dataset.BodyDataset` (plus ``family``); :meth:`render` returns the raw
+    sample (uint8 image and labels at crop resolution) used by the writer and the tests."""
+
+    def __init__(self, config: SynthConfig = SynthConfig(), body_model=None):
+        if body_model is None:
+            from nbf.body import load_template
+            body_model = load_template()
+        self.config = config
+        self.body = body_model.eval()
+        self.sampler = PoseSampler(config.pose)
+        self.faces = self.body.faces.to(torch.int64)
+        self.parts = self.body.vertex_parts.cpu().numpy()
+        self.face_parts = torch.from_numpy(self.parts)[self.faces[:, 0]]
+        rest = self.body.v_template.detach().cpu().numpy()
+        with torch.no_grad():
+            rest_joints = self.body().joints[0].cpu().numpy()
+        self.rest_verts = torch.from_numpy(rest).float()
+        self.regions = {k: torch.from_numpy(v)[self.faces[:, 0]]
+                        for k, v in region_variants(self.parts, rest, rest_joints).items()}
+        self.outward_ccw = _outward_ccw(self.rest_verts, self.faces)
+        tex_seed = int(np.random.default_rng([config.seed, 7]).integers(2**31))
+        self.textures = (ImageFolderTextures(config.background_dir) if config.background_dir
+                         else ProceduralTextures(ProceduralTextureConfig(seed=tex_seed)))
+
+    def __len__(self) -> int:
+        return self.config.num_samples
+
+    @property
+    def focal(self) -> float:
+        return self.config.focal_at_reference * self.config.crop_size / REFERENCE_CROP
+
+    def camera_matrix(self) -> np.ndarray:
+        S, f = self.config.crop_size, self.focal
+        c = (S - 1) / 2.0
+        return np.array([[f, 0, c], [0, f, c], [0, 0, 1]], np.float32)
+
+    def _sample_body(self, rng: np.random.Generator):
+        cfg = self.config
+        family, body_pose = self.sampler.sample(rng)
+        betas = np.clip(rng.normal(0, cfg.betas_std, self.body.num_betas), -cfg.betas_clip,
+                        cfg.betas_clip).astype(np.float32)
+        R, yaw = global_rotation(rng, cfg.tilt_deg)
+        orient = matrix_to_axis_angle(R).astype(np.float32)
+        with torch.no_grad():
+            out = self.body(betas=torch.from_numpy(betas)[None],
+                            global_orient=torch.from_numpy(orient)[None],
+                            body_pose=torch.from_numpy(body_pose)[None])
+        verts = out.vertices[0].numpy()
+        joints = out.joints[0].numpy()
+        lsp = (out.joints_lsp[0].numpy() if out.joints_lsp is not None
+               else lsp_from_smpl(joints, verts, self.parts))
+        # weak-perspective framing → perspective translation (METHOD.md §4)
+        lo, hi = verts[:, :2].min(0), verts[:, :2].max(0)
+        s = 2.0 * rng.uniform(*cfg.fill_range) / float((hi - lo).max())
+        offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0
+        txy = -(lo + hi) / 2.0 + offset / s
+        tz = 2.0 * self.focal / (cfg.crop_size * s)
+        transl = np.array([txy[0], txy[1], tz], np.float32)
+        pose = np.concatenate([orient, body_pose]).astype(np.float32)
+        return dict(family=family, yaw=yaw, pose=pose, betas=betas, transl=transl,
+                    verts=verts + transl, joints=joints + transl, lsp=lsp + transl)
+
+    def _occluders(self, rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
+        """Paste 1–2 textured shapes with probability ``occluder_prob``; returns the mask."""
+        S = self.config.crop_size
+        mask = np.zeros((S, S), np.uint8)
+        if rng.uniform() >= self.config.occluder_prob:
+            return mask
+        for _ in range(int(rng.integers(1, 3))):
+            w, h = (rng.uniform(*self.config.occluder_size, 2) * S).astype(int)
+            cx, cy = rng.uniform(0, S, 2)
+            shape = np.zeros_like(mask)
+            if rng.uniform() < 0.5:
+                box = ((float(cx), float(cy)), (float(w), float(h)), float(rng.uniform(0, 180)))
+                cv2.fillPoly(shape, [cv2.boxPoints(box).astype(np.int32)], 1)
+            else:
+                cv2.ellipse(shape, (int(cx), int(cy)), (int(w // 2), int(h // 2)),
+                            float(rng.uniform(0, 180)), 0, 360, 1, -1)
+            tex = self.textures.sample(rng, S, S)
+            image[shape > 0] = tex[shape > 0]
+            mask |= shape
+        return mask
+
+    def render(self, index: int) -> Dict[str, np.ndarray]:
+        """Raw sample ``index``: image uint8 [S, S, 3] BGR and its labels (crop frame)."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        with single_threaded(), torch.no_grad():
+            return self._render(index)
+
+    def _render(self, index: int) -> Dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.config.seed, index])
+        S = self.config.crop_size
+        body = self._sample_body(rng)
+        K = self.camera_matrix()
+        verts = torch.from_numpy(body["verts"])
+        vpx = project(verts, torch.from_numpy(K))
+        frag = rasterize(vpx, self.faces, S, S,
+                         front_facing(verts, self.faces, self.outward_ccw))
+        outfit = sample_outfit(rng, self.config.light)
+        image = self.textures.sample(rng, S, S)
+        if rng.uniform() < 0.3:  # some backgrounds out of focus, as behind a real person
+            image = cv2.GaussianBlur(image, (0, 0), rng.uniform(1.0, 3.0))
+        m = frag.mask
+        f = frag.face[m]
+        tri = self.faces[f]  # P x 3
+        bary = frag.bary[m]
+        normals = vertex_normals(verts, self.faces) * (1.0 if self.outward_ccw else -1.0)
+        n_px = torch.nn.functional.normalize((normals[tri] * bary[..., None]).sum(1), dim=1)
+        rest_px = (self.rest_verts[tri] * bary[..., None]).sum(1)
+        color = shade(self.regions[outfit.variant][f], rest_px, n_px, outfit)
+        mnp = m.numpy()
+        image[mnp] = color.round().to(torch.uint8).numpy()
+        occ = self._occluders(rng, image)
+        part_map = np.zeros((S, S), np.uint8)
+        part_map[mnp] = (self.face_parts[f] + 1).numpy().astype(np.uint8)
+        return self._labels(body, K, image, mnp.astype(np.uint8), part_map, occ)
+
+    def _labels(self, body, K, image, silhouette, part_map, occ) -> Dict[str, np.ndarray]:
+        S = self.config.crop_size
+
+        def to2d(pts: np.ndarray) -> np.ndarray:
+            uv = pts @ K.T
+            xy = uv[:, :2] / uv[:, 2:3]
+            kp = np.concatenate([xy, np.ones((len(xy), 1))], 1).astype(np.float32)
+            ix = np.clip(np.round(xy).astype(int), 0, S - 1)
+            inside = (xy[:, 0] >= -0.5) & (xy[:, 0] < S - 0.5) & (xy[:, 1] >= -0.5) & \
+                (xy[:, 1] < S - 0.5)
+            kp[~inside | (occ[ix[:, 1], ix[:, 0]] > 0), 2] = 0.0
+            return kp
+
+        ys, xs = np.nonzero(silhouette)
+        bbox = (np.array([xs.min(), ys.min(), xs.max(), ys.max()], np.float32) if len(xs)
+                else np.zeros(4, np.float32))
+        homog = lambda p: np.concatenate([p, np.ones((len(p), 1))], 1).astype(np.float32)  # noqa
+        return dict(image=image, silhouette=silhouette, part_map=part_map, occluder_mask=occ,
+                    pose=body["pose"], betas=body["betas"], transl=body["transl"], K=K,
+                    keypoints2d=to2d(body["lsp"]), smpl_joints2d=to2d(body["joints"]),
+                    keypoints3d=homog(body["lsp"]), smpl_joints3d=homog(body["joints"]),
+                    bbox=bbox, family=body["family"], yaw=np.float32(body["yaw"]))
+
+    def raw_sample(self, index: int) -> Dict[str, np.ndarray]:
+        r = self.render(index)
+        S = self.config.crop_size
+        K = r["K"]
+        return make_raw_sample(
+            r["image"], ((S - 1) / 2.0, (S - 1) / 2.0), float(S), keypoints2d=r["keypoints2d"],
+            pose=r["pose"], betas=r["betas"], keypoints3d=r["keypoints3d"],
+            smpl_joints2d=r["smpl_joints2d"], smpl_joints3d=r["smpl_joints3d"],
+            transl=r["transl"], focal=np.array([K[0, 0], K[1, 1]]),
+            principal_point=K[:2, 2], silhouette=r["silhouette"], part_map=r["part_map"])
+
+    def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
+        cfg = self.config
+        raw = self.raw_sample(index)
+        rng = np.random.default_rng([cfg.seed, index, 1])  # augmentation stream
+        out = process(raw, cfg.pipeline, rng, self.textures)
+        out["index"] = np.int64(index)
+        return to_tensors(out)
+
+
+def _outward_ccw(verts: torch.Tensor, faces: torch.Tensor) -> bool:
+    """Whether counter-clockwise faces point out of the (closed-ish) mesh: the signed volume
+    of a consistently outward-wound mesh is positive."""
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    vol = (v0 * torch.linalg.cross(v1, v2)).sum()
+    return bool(vol > 0)
