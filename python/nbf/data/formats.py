@@ -24,9 +24,7 @@ Formats
 
 from __future__ import annotations
 
-import json
 import os
-import pickle
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional
@@ -34,10 +32,9 @@ from typing import Any, Dict, List, Mapping, Optional
 import numpy as np
 
 from .errors import DataFormatError
-from .geometry import axis_angle_to_matrix, matrix_to_axis_angle
-from .skeleton import (COCO18_JOINTS, HUMAN_DATA_INDEX, HUMAN_DATA_LSP_NAMES,
-                       HUMAN_DATA_NUM_KEYPOINTS, HUMAN_DATA_SMPL_NAMES, LSP_JOINTS,
-                       NUM_LSP_JOINTS, NUM_SMPL_JOINTS, SPIN_NUM_JOINTS, select_joints)
+from .skeleton import (HUMAN_DATA_INDEX, HUMAN_DATA_LSP_NAMES, HUMAN_DATA_NUM_KEYPOINTS,
+                       HUMAN_DATA_SMPL_NAMES, NUM_LSP_JOINTS, NUM_SMPL_JOINTS, SPIN_NUM_JOINTS,
+                       select_joints)
 
 SPIN_SCALE_UNIT = 200.0  # SPIN's "scale" is the box side in units of 200 px
 BOX_EXPAND = 1.2  # readers that build a box from keypoints pad it by 20 % (as the release)
@@ -210,9 +207,10 @@ def load_spin_npz(path: str | os.PathLike, image_root: str | os.PathLike | None 
 
 
 def write_spin_npz(path: str | os.PathLike, table: AnnotationTable,
-                   image_root: str | os.PathLike) -> None:
+                   image_root: str | os.PathLike,
+                   extra: Optional[Mapping[str, np.ndarray]] = None) -> None:
     """Write ``table`` as a SPIN-style npz that :func:`load_spin_npz` reads back; image paths
-    are stored relative to ``image_root``."""
+    are stored relative to ``image_root``. ``extra``: more per-row arrays to store."""
     table.validate()
     root = Path(image_root)
     rel = lambda paths: np.array([os.path.relpath(p, root) for p in paths])  # noqa: E731
@@ -240,6 +238,11 @@ def write_spin_npz(path: str | os.PathLike, table: AnnotationTable,
         out["partname"] = rel(table.part_paths)
     if table.gender is not None:
         out["gender"] = np.array(table.gender)
+    for key, value in (extra or {}).items():
+        if key in out or len(value) != n:
+            raise ValueError(f"extra array '{key}' clashes with a SPIN key or has "
+                             f"{len(value)} rows, expected {n}")
+        out[key] = np.asarray(value)
     np.savez(path, **out)
 
 

@@ -1,0 +1,111 @@
+"""The ``nbf`` command line.
+
+Each command group registers itself with one ``add_<group>_parser(subparsers)`` function and
+stores its handler in ``func``; adding ``nbf demo`` / ``nbf fit`` / ``nbf train`` means adding
+such a function and one line in :func:`build_parser`. Heavy imports happen inside handlers
+so that ``nbf --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import List, Optional
+
+
+def _cmd_data_synth(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from nbf.data.export import PREVIEW_FILE, write_synthetic_dataset
+    from nbf.data.synth import SynthConfig
+
+    cfg = replace(SynthConfig(), crop_size=args.crop_size, occluder_prob=args.occluder_prob,
+                  background_dir=args.background_dir)
+    ann = write_synthetic_dataset(args.out, args.num, args.seed, cfg, workers=args.workers,
+                                  preview_count=args.preview, show_progress=not args.quiet)
+    print(f"wrote {args.num} samples: {ann}")
+    if args.preview:
+        print(f"preview: {ann.parent / PREVIEW_FILE}")
+    return 0
+
+
+def _cmd_data_preview(args: argparse.Namespace) -> int:
+    import cv2
+
+    from nbf.data import BodyDataset, PipelineConfig, denormalize_image
+    from nbf.data.preview import contact_sheet
+
+    loader = _LOADERS[args.format]
+    table = loader(args.annotations)
+    ds = BodyDataset(table, PipelineConfig(crop_size=args.crop_size))
+    n = min(args.count, len(ds))
+    samples = [ds[i] for i in range(n)]
+    sheet = contact_sheet([denormalize_image(s["image"].numpy()) for s in samples],
+                          [s["keypoints2d"].numpy() for s in samples])
+    cv2.imwrite(args.out, sheet)
+    print(f"{len(table)} samples in {args.annotations}; preview of {n}: {args.out}")
+    return 0
+
+
+def _load(name: str):
+    def call(path):
+        import nbf.data as d
+        return getattr(d, name)(path)
+    return call
+
+
+_LOADERS = {"spin": _load("load_spin_npz"), "humandata": _load("load_humandata_npz"),
+            "3dpw": _load("load_3dpw_pkl"), "3doh50k": _load("load_3doh50k_json")}
+
+
+def add_data_parser(subparsers) -> None:
+    data = subparsers.add_parser("data", help="datasets: synthesize, inspect")
+    sub = data.add_subparsers(dest="data_command", required=True)
+
+    synth = sub.add_parser("synth", help="render a synthetic people dataset (SPIN-style npz)")
+    synth.add_argument("--out", required=True, help="output folder")
+    synth.add_argument("--num", type=int, required=True, help="number of samples")
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--crop-size", type=int, default=320, help="image side (default 320)")
+    synth.add_argument("--occluder-prob", type=float, default=0.25,
+                       help="probability of random occluders per image (default 0.25)")
+    synth.add_argument("--background-dir", default=None,
+                       help="folder of background images (e.g. DTD's images/); default: "
+                            "procedural textures")
+    synth.add_argument("--workers", type=int, default=0, help="worker processes (default 0)")
+    synth.add_argument("--preview", type=int, default=16,
+                       help="samples in preview.png (0: none; default 16)")
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    synth.set_defaults(func=_cmd_data_synth)
+
+    prev = sub.add_parser("preview", help="contact sheet of an annotation file's crops")
+    prev.add_argument("annotations", help="annotation file")
+    prev.add_argument("--format", choices=sorted(_LOADERS), default="spin")
+    prev.add_argument("--out", default="preview.png")
+    prev.add_argument("--count", type=int, default=16)
+    prev.add_argument("--crop-size", type=int, default=320)
+    prev.set_defaults(func=_cmd_data_preview)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_data_parser(sub)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except Exception as err:  # a clean one-line message for expected input errors
+        from nbf.data.errors import DataFormatError
+        if isinstance(err, (DataFormatError, FileNotFoundError)):
+            print(f"nbf: error: {err}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())
