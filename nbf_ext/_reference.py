@@ -131,8 +131,10 @@ def render_reference(
             occupied = idx >= 0
             safe = idx.clamp(min=0)
             if n == 0:
-                wts = torch.zeros(idx.shape, dtype=means.dtype, device=means.device)
-                f = torch.zeros((d.shape[0], dim), dtype=feats.dtype, device=means.device)
+                # Zeros still connected to the (empty) inputs, so that backward() works as it does
+                # for the compiled kernels.
+                wts = torch.zeros(idx.shape, dtype=means.dtype, device=means.device) + means.sum() + precisions.sum()
+                f = torch.zeros((d.shape[0], dim), dtype=feats.dtype, device=means.device) + feats.sum()
             else:
                 # Empty slots get a harmless stand-in kernel, so that a non-finite kernel 0
                 # cannot leak NaN into gradients through torch.where.

@@ -260,8 +260,10 @@ void backward_pixel(const PackedKernel<T>* kernels, const int32_t* ids_in, const
 }
 
 // grad_means = A v, grad_precisions = g_A (already symmetric) from the summed contributions.
+// An invalid kernel is never selected: its gradient is zero (A v would be 0 * inf there).
 template <typename T>
 void finalize_geometry(const PackedKernel<T>& kn, const double* acc, T* g_mu, T* g_a) {
+  if (!kn.valid) return;  // outputs are zero-initialized
   const Vec3<T> v = {T(acc[0]), T(acc[1]), T(acc[2])};
   const Vec3<T> gm = mul(kn.a, v);
   g_mu[0] = gm.x, g_mu[1] = gm.y, g_mu[2] = gm.z;
