@@ -14,8 +14,9 @@ What it does, in order (every random draw comes from one seeded generator):
    per group; each SMPL joint sits at the head of its group's first bone (``SMPL_JOINT_SOURCE``).
 4. The arms are posed into SMPL's T-pose (upper arm and forearm along ±x) by LBS with the grouped
    weights, so that the zero pose means what it means for SMPL.
-5. The neutral T-posed mesh is decimated (quadric, fast-simplification) and each kept vertex
-   snapped to its nearest original vertex, so the template is a vertex subset of Anny's mesh.
+5. The neutral T-posed mesh is decimated mirror-symmetrically (its left half by quadric
+   decimation, the right half mirrored) and each kept vertex snapped to an original vertex, so
+   the template is an exactly symmetric vertex subset of Anny's mesh (``decimate_symmetric``).
 6. shapedirs: PCA of the T-posed rest shapes of the samples about the neutral body, scaled so that
    β has unit second moment over the samples; the explained variance is recorded.
 7. J_regressor: per joint, weights summing to one over nearby vertices, fitted by constrained
@@ -38,6 +39,7 @@ import torch
 
 from . import constants as C
 from .lbs import forward_kinematics, skin_points
+from .regress import fit_joint_regressor
 from .rotations import axis_angle_to_matrix
 
 ASSET_NAME = "nbf_template.npz"
@@ -50,6 +52,8 @@ NUM_HELDOUT = 50           # phenotypes for the recorded regressor error
 NUM_COMPONENTS = 16        # stored shape components (forward uses the first 10 by default)
 TARGET_VERTICES = 5000     # decimation target, about SMPL's density (6890)
 REGRESSOR_CANDIDATES = 600  # nearby vertices each joint's regressor may use
+MID_PLANE_TOL = 1e-6       # m: Anny's mid-plane vertices have x = 0 exactly
+SEAM_WIDTH = 0.01          # m: half-mesh boundary vertices this close to x = 0 join the seam
 LANDMARK_PATCH = 0.005      # m: nose / head-top landmarks average the vertices this close
 RIDGE_PER_SAMPLE = 5e-6     # ridge weight (m²) per sample; held-out error ~1 mm, Σ|w| ~ 15
 ADULT_AGE = (0.55, 0.95)   # Anny's age scale: 1/3 child, 2/3 young adult (25 y), 1 old (90 y)
@@ -161,24 +165,53 @@ def to_tpose(verts: np.ndarray, joints: np.ndarray, weights: np.ndarray):
     return v.numpy(), posed_j.numpy()
 
 
-def decimate(verts: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric decimation, then snap to original vertices. → kept vertex indices [V'], faces [F', 3]
-    indexing into the kept set."""
+def _drop_degenerate(tris: np.ndarray) -> np.ndarray:
+    ok = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
+    return np.unique(tris[ok], axis=0)
+
+
+def _boundary_vertices(tris: np.ndarray) -> np.ndarray:
+    e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(e, axis=0, return_counts=True)
+    return np.unique(uniq[count == 1])
+
+
+def decimate_symmetric(verts: np.ndarray, faces: np.ndarray,
+                       target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror-symmetric decimation of a mirror-symmetric mesh (Anny's is, exactly, with a loop
+    of vertices on x = 0 and no face across it).
+
+    The left half is decimated (quadric, fast-simplification), every new vertex snapped to its
+    nearest original left/mid-plane vertex and the seam vertices (half-mesh boundary within
+    SEAM_WIDTH of x = 0) to their nearest mid-plane vertex; the right half is the mirror image.
+    → kept original vertex indices [V'] (sorted) and faces [F', 3] indexing into them.
+    """
     import fast_simplification
     from scipy.spatial import cKDTree
 
-    reduction = 1.0 - target / verts.shape[0]
-    pts, tris = fast_simplification.simplify(verts.astype(np.float32), faces.astype(np.int32),
-                                             target_reduction=reduction)
-    _, nearest = cKDTree(verts).query(pts)
-    keep, remap = np.unique(nearest, return_inverse=True)
-    tris = remap[tris]
-    ok = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
-    tris = np.unique(tris[ok], axis=0)
-    used = np.unique(tris)  # drop vertices that lost all their faces in the snap
-    remap = np.full(keep.shape[0], -1)
-    remap[used] = np.arange(used.shape[0])
-    return keep[used], remap[tris]
+    x = verts[:, 0]
+    mid = np.abs(x) <= MID_PLANE_TOL
+    half = (x > MID_PLANE_TOL) | mid
+    mirror = cKDTree(verts).query(verts * np.array([-1.0, 1.0, 1.0]))[1]
+    if not np.array_equal(mirror[mirror], np.arange(verts.shape[0])):
+        raise ValueError("the mesh is not mirror-symmetric about x = 0")
+    half_faces = faces[half[faces].all(1)]
+    used = np.unique(half_faces)
+    local = np.searchsorted(used, half_faces)
+    reduction = 1.0 - 0.5 * target / used.shape[0]
+    pts, tris = fast_simplification.simplify(verts[used].astype(np.float32),
+                                             local.astype(np.int32), target_reduction=reduction)
+    tris = used[cKDTree(verts[used]).query(pts)[1]][tris]  # original vertex indices
+    seam = _boundary_vertices(tris)
+    seam = seam[np.abs(x[seam]) < SEAM_WIDTH]
+    mids = np.flatnonzero(mid)
+    snap = np.arange(verts.shape[0])
+    snap[seam] = mids[cKDTree(verts[mids]).query(verts[seam])[1]]
+    tris = _drop_degenerate(snap[tris])
+    mirrored = mirror[tris][:, [0, 2, 1]]  # a reflection flips winding: swap two corners back
+    tris = _drop_degenerate(np.concatenate([tris, mirrored]))
+    keep = np.unique(tris)
+    return keep, np.searchsorted(keep, tris)
 
 
 def shape_pca(shapes: np.ndarray, neutral: np.ndarray, k: int):
@@ -194,29 +227,15 @@ def shape_pca(shapes: np.ndarray, neutral: np.ndarray, k: int):
 
 def fit_regressor(verts: np.ndarray, joints: np.ndarray, neutral_verts: np.ndarray,
                   neutral_joints: np.ndarray) -> np.ndarray:
-    """Per joint: ridge least squares over the REGRESSOR_CANDIDATES vertices nearest to it, with
-    the weights constrained to sum to one (so the regressor commutes with translation).
+    """J_regressor [24, V] by ``regress.fit_joint_regressor`` (constrained ridge, signed).
 
-    Signed weights are needed: a non-negative (convex) fit of Anny's joints missed the knees by
-    18 mm on average and 45 mm at worst, the signed one by about 1 mm. The regressor is applied
-    to shaped REST vertices only (the pose never sees it), so the sign does no harm there.
-    verts [S, V, 3], joints [S, 24, 3], neutral_verts [V, 3], neutral_joints [24, 3] → [24, V].
+    Signed weights are needed: a non-negative (convex) NNLS fit of Anny's joints missed the
+    knees by 18 mm on average and 45 mm at worst, the signed one by about 1 mm. The regressor
+    is applied to shaped REST vertices only (the pose never sees it), so the sign does no harm.
+    verts [S, V, 3], joints [S, 24, 3], neutral_verts [V, 3], neutral_joints [24, 3].
     """
-    S, V = verts.shape[:2]
-    lam = RIDGE_PER_SAMPLE * S
-    reg = np.zeros((C.NUM_JOINTS, V))
-    for j in range(C.NUM_JOINTS):
-        dist = np.linalg.norm(neutral_verts - neutral_joints[j], axis=1)
-        cand = np.argsort(dist)[:REGRESSOR_CANDIDATES]
-        A = verts[:, cand].transpose(0, 2, 1).reshape(S * 3, -1)  # (sample, xyz) x candidates
-        b = joints[:, j].reshape(S * 3)
-        K = cand.shape[0]
-        # KKT system of  min |A r − b|² + λ|r|²  s.t.  Σ r = 1
-        M = np.zeros((K + 1, K + 1))
-        M[:K, :K] = A.T @ A + lam * np.eye(K)
-        M[:K, K] = M[K, :K] = 1.0
-        reg[j, cand] = np.linalg.solve(M, np.append(A.T @ b, 1.0))[:K]
-    return reg
+    return fit_joint_regressor(verts, joints, neutral_verts, neutral_joints,
+                               REGRESSOR_CANDIDATES, RIDGE_PER_SAMPLE)
 
 
 def eval_joint_maps(verts: np.ndarray, parts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -270,7 +289,7 @@ def build(out_path: str = DEFAULT_OUT) -> dict:
     verts, joints = to_tpose(verts, joints, weights)
 
     faces_full = model.get_triangular_faces().numpy()
-    keep, faces = decimate(verts[0], faces_full, TARGET_VERTICES)
+    keep, faces = decimate_symmetric(verts[0], faces_full, TARGET_VERTICES)
     verts, weights = verts[:, keep], weights[keep]
     neutral, train, held = verts[0], verts[1:NUM_SAMPLES + 1], verts[NUM_SAMPLES + 1:]
     shapedirs, explained = shape_pca(train, neutral, NUM_COMPONENTS)

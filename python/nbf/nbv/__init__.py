@@ -1,0 +1,16 @@
+"""Neural Body Volume: Gaussian kernels on a body model, posed by LBS, with limbs and
+pose-dependent orientation weights (METHOD.md sections 2 and 3).
+
+Layering: ``limbs`` and ``orientation`` are stateless maths on joints and directions;
+``kernels`` builds a volume from a mesh in numpy (placement, adjacency, precisions);
+``volume.NeuralBodyVolume`` holds the result in buffers and poses it in torch; ``export``
+writes glyph meshes and renders previews through ``nbf_ext.render``. Depends on ``nbf.body``
+and on ``nbf_ext``'s public functions only.
+"""
+
+from .limbs import LIMB_NAMES, NUM_LIMBS, limb_directions
+from .orientation import OrientationConfig
+from .volume import NBVOutput, NeuralBodyVolume, posed_precisions
+
+__all__ = ["NeuralBodyVolume", "NBVOutput", "OrientationConfig", "LIMB_NAMES", "NUM_LIMBS",
+           "limb_directions", "posed_precisions"]

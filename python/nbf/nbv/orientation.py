@@ -1,0 +1,95 @@
+"""Orientation bins of the limbs (METHOD.md section 3): soft weights for fitting, hard labels
+for training. Both schemes are differentiable in the limb directions, hence in the pose.
+
+* ``paper`` (default): O directions evenly spaced on the unit circle of the camera's y–z plane,
+  l̂_o = (0, cos 2πo/O, sin 2πo/O); p(o | l) ∝ exp(κ l̂_o · l) (von Mises–Fisher), normalised
+  over o. Default κ = 2 / (1 − cos(2π/O)): on a bin direction, each neighbouring bin gets e⁻²
+  (≈ 0.14) of its weight, so neighbours overlap smoothly and the argmax is unambiguous
+  (κ = 2 for O = 4). A limb along the camera x axis has no y–z component: all bins tie.
+* ``release`` (O = 3): by the depth component p = l_z of the direction: bin 0 |p| ≤ 0.3
+  (across the image), bin 1 p > 0.3 (pointing away), bin 2 p < −0.3 (pointing at the camera);
+  soft version w1 = σ((p − 0.3)/τ), w2 = σ((−p − 0.3)/τ), w0 = 1 − w1 − w2 (≥ 0 always).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+RELEASE_THRESHOLD = 0.3  # |l_z| limit of the "across the image" bin
+RELEASE_NUM_BINS = 3
+DEFAULT_RELEASE_TEMPERATURE = 0.05  # sigmoid width in units of l_z
+NEIGHBOUR_LOG_RATIO = 2.0  # paper scheme: a neighbouring bin gets exp(-2) of the own bin's weight
+
+
+@dataclass(frozen=True)
+class OrientationConfig:
+    """Which scheme, how many bins and how soft. ``kappa=None`` takes the default rule above."""
+
+    scheme: str = "paper"
+    num_bins: int = 4
+    kappa: float | None = None
+    temperature: float = DEFAULT_RELEASE_TEMPERATURE
+
+    def __post_init__(self):
+        if self.scheme not in ("paper", "release"):
+            raise ValueError(f"scheme must be 'paper' or 'release', got {self.scheme!r}")
+        if self.scheme == "release" and self.num_bins != RELEASE_NUM_BINS:
+            raise ValueError(f"the release scheme has {RELEASE_NUM_BINS} bins, got {self.num_bins}")
+        if self.num_bins < 1:
+            raise ValueError(f"num_bins must be >= 1, got {self.num_bins}")
+
+    @property
+    def resolved_kappa(self) -> float:
+        if self.kappa is not None:
+            return float(self.kappa)
+        if self.num_bins <= 2:
+            return NEIGHBOUR_LOG_RATIO / 2.0  # bins opposite each other: 1 − cos π = 2
+        return NEIGHBOUR_LOG_RATIO / (1.0 - math.cos(2.0 * math.pi / self.num_bins))
+
+
+def paper_bin_directions(num_bins: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """The O bin directions on the camera y–z circle [O, 3]."""
+    t = torch.arange(num_bins, dtype=dtype, device=device) * (2.0 * math.pi / num_bins)
+    return torch.stack([torch.zeros_like(t), torch.cos(t), torch.sin(t)], dim=-1)
+
+
+def paper_weights(directions: torch.Tensor, num_bins: int, kappa: float) -> torch.Tensor:
+    """vMF bin weights. directions [..., 3] (unit) → [..., O], summing to 1."""
+    bins = paper_bin_directions(num_bins, directions.dtype, directions.device)
+    return torch.softmax(kappa * directions @ bins.T, dim=-1)
+
+
+def release_weights(directions: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Sigmoid-soft depth bins. directions [..., 3] (unit) → [..., 3], summing to 1."""
+    p = directions[..., 2]
+    away = torch.sigmoid((p - RELEASE_THRESHOLD) / temperature)
+    toward = torch.sigmoid((-p - RELEASE_THRESHOLD) / temperature)
+    return torch.stack([1.0 - away - toward, away, toward], dim=-1)
+
+
+def release_labels(directions: torch.Tensor) -> torch.Tensor:
+    """Hard depth bins of the release [...] (int64)."""
+    p = directions[..., 2]
+    labels = torch.zeros(p.shape, dtype=torch.int64, device=p.device)
+    labels[p > RELEASE_THRESHOLD] = 1
+    labels[p < -RELEASE_THRESHOLD] = 2
+    return labels
+
+
+def limb_orientation_weights(directions: torch.Tensor, config: OrientationConfig) -> torch.Tensor:
+    """Soft bin weights per limb. directions [B, 9, 3] → [B, 9, O]."""
+    if config.scheme == "paper":
+        return paper_weights(directions, config.num_bins, config.resolved_kappa)
+    return release_weights(directions, config.temperature)
+
+
+def limb_orientation_labels(directions: torch.Tensor, config: OrientationConfig) -> torch.Tensor:
+    """Hard bins per limb (training labels). directions [B, 9, 3] → [B, 9] int64."""
+    if config.scheme == "paper":
+        # argmax of the vMF weights = the bin direction with the largest dot product
+        bins = paper_bin_directions(config.num_bins, directions.dtype, directions.device)
+        return (directions @ bins.T).argmax(-1)
+    return release_labels(directions)
