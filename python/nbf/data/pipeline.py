@@ -11,7 +11,8 @@ moves every label with it:
   the optical axis commutes with the pinhole projection) and, on flip, the mirror x ↦ −x
   (pose mirrored with :func:`skeleton.flip_smpl_pose`);
 * the camera: a crop scales the focal length by k = crop / box and moves the principal point,
-  so the returned ``K`` projects the returned 3D joints onto the returned 2D joints.
+  so the returned ``K`` projects the returned 3D joints onto the returned 2D joints (exactly,
+  see :func:`_camera`).
 
 Rotation convention: ``rotation`` degrees turn the image content counter-clockwise on screen.
 """
@@ -136,14 +137,14 @@ def transform_body(raw: Dict[str, np.ndarray], params: CropParams) -> Dict[str, 
     return out
 
 
-def _camera(raw: Dict[str, np.ndarray], params: CropParams, crop_size: int) -> np.ndarray:
-    k = crop_size / params.box_size
-    m = crop_matrix(CropParams(params.center, params.box_size, params.rotation, False), crop_size)
-    pp = m[:, :2] @ raw["principal_point"].astype(np.float64) + m[:, 2]
-    if params.flip:
-        pp[0] = crop_size - 1 - pp[0]
-    f = raw["focal"].astype(np.float64) * k
-    return np.array([[f[0], 0, pp[0]], [0, f[1], pp[1]], [0, 0, 1]], np.float32)
+def _camera(raw: Dict[str, np.ndarray], m: np.ndarray, params: CropParams) -> np.ndarray:
+    """Crop camera K' = [m; 0 0 1] · K · Lᵀ (L the 3D map of :func:`_rot3`), so that
+    K' X' ~ m (K X) for X' = L X. With fx = fy it is again a plain pinhole matrix (focal
+    scaled by crop / box, principal point moved); otherwise the rotation adds skew terms."""
+    f, pp = raw["focal"].astype(np.float64), raw["principal_point"].astype(np.float64)
+    K = np.array([[f[0], 0, pp[0]], [0, f[1], pp[1]], [0, 0, 1]])
+    A = np.vstack([m, [0.0, 0.0, 1.0]])
+    return (A @ K @ _rot3(params.rotation, params.flip).T).astype(np.float32)
 
 
 def _color_and_fill(img: np.ndarray, inside: Optional[np.ndarray], rng, aug: AugmentConfig,
@@ -218,7 +219,7 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
             kp = kp[perm]
         out[key] = visibility_after_occlusion(kp, S, S, patch)
     out.update(transform_body(raw, params))
-    out["K"] = _camera(raw, params, S)
+    out["K"] = _camera(raw, m, params)
     out["image"] = normalize_image(crop) if config.normalize else np.ascontiguousarray(crop)
     for key in ("betas", "has_smpl", "has_keypoints3d", "has_smpl_joints", "has_transl",
                 "has_camera", "has_silhouette"):

@@ -1,0 +1,179 @@
+"""Crop / flip / rotation / occlusion invariants of the pipeline, and the AdvOcc grid."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from nbf.data import (AugmentConfig, OcclusionConfig, Patch, PipelineConfig, ProceduralTextures,
+                      advocc_grid_size, advocc_patch_size, advocc_positions)
+from nbf.data.occlusion import visibility_after_occlusion
+from nbf.data.pipeline import CropParams, crop_matrix, make_raw_sample, process, transform_body
+from nbf.data.skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, flip_keypoints_2d
+from nbf.data.textures import DTD_CATEGORIES, DTD_TEST_CATEGORIES, DTD_TRAIN_CATEGORIES
+
+
+@pytest.fixture(scope="module")
+def body():
+    return pytest.importorskip("nbf.body").load_template()
+
+
+def _raw(body, seed=0, size=(240, 320)):
+    """A raw sample with consistent 3D/2D labels: the template posed in front of a camera."""
+    from nbf.data.pose_sampler import PoseSampler
+    rng = np.random.default_rng(seed)
+    _, bp = PoseSampler().sample(rng)
+    go = np.array([np.pi, 0, 0], np.float32) + rng.normal(0, 0.3, 3).astype(np.float32)
+    betas = rng.normal(0, 1, 10).astype(np.float32)
+    transl = np.array([0.1, -0.05, 6.0], np.float32)
+    with torch.no_grad():
+        out = body(betas=torch.from_numpy(betas)[None], global_orient=torch.from_numpy(go)[None],
+                   body_pose=torch.from_numpy(bp)[None], transl=torch.from_numpy(transl)[None])
+    j3 = out.joints[0].numpy()
+    K = np.array([[500.0, 0, 150], [0, 520.0, 110], [0, 0, 1]])
+    uv = j3 @ K.T
+    j2 = np.concatenate([uv[:, :2] / uv[:, 2:], np.ones((24, 1))], 1)
+    img = rng.integers(0, 255, size + (3,), dtype=np.uint8)
+    lo, hi = j2[:, :2].min(0), j2[:, :2].max(0)
+    return make_raw_sample(
+        img, (lo + hi) / 2, float((hi - lo).max() * 1.2), keypoints2d=j2[:14].astype(np.float32),
+        pose=np.concatenate([go, bp]), betas=betas, smpl_joints2d=j2.astype(np.float32),
+        smpl_joints3d=np.concatenate([j3, np.ones((24, 1))], 1).astype(np.float32),
+        transl=transl, focal=K[[0, 1], [0, 1]], principal_point=K[:2, 2])
+
+
+def _forced(raw, rotation, flip, scale=1.0, size=64):
+    """Process with fixed crop parameters by overriding the sampler."""
+    import nbf.data.pipeline as P
+    params = CropParams(tuple(raw["center"]), raw["box_size"] * scale, rotation, flip)
+    orig = P.sample_crop_params
+    P.sample_crop_params = lambda *a, **k: params
+    try:
+        return process(raw, PipelineConfig(crop_size=size, normalize=False))
+    finally:
+        P.sample_crop_params = orig
+
+
+def test_flip_mirrors_the_crop_exactly(body):
+    raw = _raw(body)
+    a = _forced(raw, 17.0, False)
+    b = _forced(raw, 17.0, True)
+    assert np.array_equal(b["image"], a["image"][:, ::-1])
+    assert np.allclose(b["smpl_joints2d"], flip_keypoints_2d(a["smpl_joints2d"], 64,
+                                                             SMPL_FLIP_PERM), atol=1e-4)
+    assert np.allclose(b["keypoints2d"], flip_keypoints_2d(a["keypoints2d"], 64, LSP_FLIP_PERM),
+                       atol=1e-4)
+
+
+@pytest.mark.parametrize("rotation,flip,scale", [(0, False, 1), (25, False, 1.3), (-40, True, 0.8)])
+def test_labels_stay_consistent_through_the_crop(body, rotation, flip, scale):
+    raw = _raw(body, seed=3)
+    s = _forced(raw, rotation, flip, scale, size=128)
+    # (a) the crop camera projects the crop's 3D joints onto its 2D joints (float32 + float64
+    # mixed: 1e-3 px)
+    j3 = s["smpl_joints3d"][:, :3].astype(np.float64)
+    uv = j3 @ s["K"].astype(np.float64).T
+    assert np.allclose(uv[:, :2] / uv[:, 2:], s["smpl_joints2d"][:, :2], atol=1e-3)
+    # (b) the crop's pose, betas and translation re-create its 3D joints with the body model;
+    # a flip relies on the template's left/right symmetry (≈1 cm), rotations are exact (float32)
+    with torch.no_grad():
+        out = body(betas=torch.from_numpy(s["betas"])[None],
+                   global_orient=torch.from_numpy(s["pose"][:3])[None],
+                   body_pose=torch.from_numpy(s["pose"][3:])[None],
+                   transl=torch.from_numpy(s["transl"])[None])
+    err = np.abs(out.joints[0].numpy() - s["smpl_joints3d"][:, :3]).max()
+    assert err < (0.02 if flip else 1e-4)
+
+
+def test_joints_outside_the_crop_or_under_the_patch_are_invisible():
+    kp = np.array([[10, 10, 1], [-3, 5, 1], [30, 30, 1], [63.4, 2, 1], [63.6, 2, 1]], np.float32)
+    out = visibility_after_occlusion(kp, 64, 64, Patch(25, 25, 10))
+    assert list(out[:, 2]) == [1, 0, 0, 1, 0]
+    assert kp[2, 2] == 1  # input untouched
+
+
+def test_occlusion_patch_in_the_pipeline(body):
+    raw = _raw(body, seed=4)
+    tex = ProceduralTextures()
+    plain = process(raw, PipelineConfig(crop_size=96, normalize=False))
+    j = plain["smpl_joints2d"][0, :2]
+    patch = Patch(int(j[0]) - 10, int(j[1]) - 10, 20)
+    occ = process(raw, PipelineConfig(crop_size=96, normalize=False), np.random.default_rng(0),
+                  tex, patch)
+    assert occ["smpl_joints2d"][0, 2] == 0 and plain["smpl_joints2d"][0, 2] == 1
+    m = occ["occlusion_mask"].astype(bool)
+    assert m.sum() == 400 and np.array_equal(occ["image"][~m], plain["image"][~m])
+    assert not np.array_equal(occ["image"][m], plain["image"][m])
+    with pytest.raises(ValueError, match="texture"):
+        process(raw, PipelineConfig(crop_size=96), None, None, patch)
+    # random patches, with probability 1
+    cfg = PipelineConfig(crop_size=96, occlusion=OcclusionConfig(prob=1.0, size_range=(30, 30)))
+    r = process(raw, cfg, np.random.default_rng(1), tex)
+    assert r["occlusion_mask"].sum() > 0
+
+
+def test_background_fill_and_determinism(body):
+    raw = _raw(body, seed=5)
+    aug = AugmentConfig(flip_prob=0.0, rotation_prob=0.0, scale_jitter=0.0, color_noise=0.0)
+    cfg = PipelineConfig(crop_size=64, augment=aug, normalize=False)
+    # a box far bigger than the image: most of the crop lies outside it
+    raw = dict(raw, box_size=4 * raw["box_size"])
+    black = process(raw, cfg, np.random.default_rng(0), None)
+    filled = process(raw, cfg, np.random.default_rng(0), ProceduralTextures())
+    outside = (black["image"] == 0).all(-1)
+    assert outside.mean() > 0.3
+    assert (filled["image"][outside] != 0).any(-1).mean() > 0.9
+    full = PipelineConfig(crop_size=64, augment=AugmentConfig())
+    a = process(raw, full, np.random.default_rng(7), ProceduralTextures())
+    b = process(raw, full, np.random.default_rng(7), ProceduralTextures())
+    c = process(raw, full, np.random.default_rng(8), ProceduralTextures())
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(a["image"], c["image"])
+
+
+def test_crop_matrix_maps_the_box_onto_the_crop():
+    m = crop_matrix(CropParams((100.0, 50.0), 40.0), 320)
+    corners = np.array([[80 - 0.0, 30.0], [120.0, 70.0], [100.0, 50.0]])
+    got = corners @ m[:, :2].T + m[:, 2]
+    assert np.allclose(got, [[-0.5, -0.5], [319.5, 319.5], [159.5, 159.5]])
+    mf = crop_matrix(CropParams((100.0, 50.0), 40.0, 0.0, True), 320)
+    assert np.allclose(corners @ mf[:, :2].T + mf[:, 2], [[319.5, -0.5], [-0.5, 319.5],
+                                                          [159.5, 159.5]])
+
+
+def test_advocc_grid_counts():
+    # n = ceil((224 - a) / 10 + 1): 20 x 20 for a = 40, 16 x 16 for a = 80 (METHOD.md §7)
+    assert advocc_grid_size(40) == 20 and advocc_grid_size(80) == 16
+    assert len(advocc_positions(40, 320)) == 400 and len(advocc_positions(80, 320)) == 256
+    assert advocc_patch_size(40, 320) == 57 and advocc_patch_size(80, 320) == 114
+    p = advocc_positions(40, 224)
+    assert p[:, 0].max() == 190 and p[1, 0] == 10 and p[20, 1] == 10  # row-major, x fastest
+    p320 = advocc_positions(80, 320)
+    assert p320[:, 0].max() == round(150 * 320 / 224)
+    # every position's patch overlaps the crop
+    assert (p320 < 320).all() and (p320 >= 0).all()
+
+
+def test_dtd_split():
+    assert len(DTD_CATEGORIES) == 47 and len(set(DTD_CATEGORIES)) == 47
+    assert len(DTD_TEST_CATEGORIES) == 20 and len(DTD_TRAIN_CATEGORIES) == 27
+    assert not set(DTD_TEST_CATEGORIES) & set(DTD_TRAIN_CATEGORIES)
+    assert set(DTD_TEST_CATEGORIES) | set(DTD_TRAIN_CATEGORIES) == set(DTD_CATEGORIES)
+
+
+def test_dtd_folder_source(tmp_path):
+    import cv2
+    from nbf.data import DataFormatError, dtd_textures
+    for c in DTD_CATEGORIES:
+        (tmp_path / "images" / c).mkdir(parents=True)
+    for c in DTD_TEST_CATEGORIES[:2]:
+        cv2.imwrite(str(tmp_path / "images" / c / f"{c}_0001.jpg"),
+                    np.full((50, 60, 3), 200, np.uint8))
+    src = dtd_textures(tmp_path, "test")
+    assert len(src) == 2
+    assert src.sample(np.random.default_rng(0), 20, 30).shape == (20, 30, 3)
+    with pytest.raises(DataFormatError, match="no images"):
+        dtd_textures(tmp_path, "train")
+    with pytest.raises(ValueError):
+        dtd_textures(tmp_path, "val")
