@@ -23,6 +23,12 @@ from .orientation import OrientationConfig, limb_orientation_labels, limb_orient
 DEFAULT_NUM_KERNELS = 858  # paper and release
 RELEASE_PRECISION = 4000.0  # the release's isotropic A = 4000·I (σ ≈ 1.1 cm)
 DEFAULT_SPACING_SCALE = 0.5  # σ = 0.5 × mean 1-ring spacing (kernels.spacing_precisions)
+# Renderer cutoff to use with these kernels: a kernel is a candidate at a pixel while its peak
+# density on the ray exceeds 1 %. With nbf_ext's default (1e-10, VoGE's), a kernel reaches
+# 6.8 σ sideways, so with spacing-sized kernels dozens of candidates of negligible density
+# compete for the K = 10 depth-sorted slots and push out the ones that matter (measured on the
+# template: only 28 % of the silhouette got alpha > 0.05 at 1e-10, 94 % at 1e-2).
+RENDER_CUTOFF = 4.605  # −ln(0.01)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +59,12 @@ class NeuralBodyVolume(nn.Module):
     users who move kernels themselves), kernel_vertex [N] (mesh vertex of each kernel),
     kernel_limb [N] (index into ``limbs.LIMB_NAMES``), adjacency [E, 2] (1-ring kernel pairs,
     i < j), flip_permutation [N] (the mirror kernel of each kernel, for left/right flips).
+
+    ``render_cutoff`` is the ``cutoff`` to pass to ``nbf_ext.render`` for these kernels (see
+    RENDER_CUTOFF).
     """
+
+    render_cutoff: float = RENDER_CUTOFF
 
     def __init__(self, arrays: dict[str, np.ndarray], parents, orientation: OrientationConfig,
                  num_betas: int = 10):
