@@ -100,7 +100,7 @@ def load_model_dict(path: str | os.PathLike) -> dict[str, Any]:
 def check_layout(data: dict[str, Any], where: str = "model") -> None:
     """Raise ValueError naming the key whose shape does not fit the SMPL layout."""
     V = np.shape(data["v_template"])[0]
-    J = np.shape(data["weights"])[1]
+    J = np.shape(data["kintree_table"])[-1]
     expect = {
         "v_template": (V, 3), "weights": (V, J), "J_regressor": (J, V), "kintree_table": (2, J),
     }

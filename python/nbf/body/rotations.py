@@ -30,9 +30,10 @@ def axis_angle_to_matrix(axis_angle: torch.Tensor) -> torch.Tensor:
     theta2 = (axis_angle * axis_angle).sum(-1, keepdim=True)  # ... x 1
     small = theta2 < _SMALL_ANGLE**2
     # a safe θ keeps sqrt and its gradient finite in the branch that torch.where discards
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta2), theta2))
+    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = torch.sqrt(safe2)
     sin_over = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
-    cos_over = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2)
+    cos_over = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / safe2)
     K = skew(axis_angle)  # ... x 3 x 3
     eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
     return eye + sin_over[..., None] * K + cos_over[..., None] * (K @ K)
