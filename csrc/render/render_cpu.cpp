@@ -50,6 +50,7 @@ std::vector<PackedKernel<T>> pack_kernels(const T* means, const T* precisions, i
 // Kernel lists per tile of one image, in ascending kernel index (CSR).
 struct TileBins {
   int tiles_x = 0, tiles_y = 0;
+  std::vector<PixelRect> pixel_rects;  // [N] per kernel; every pixel when binning is off
   std::vector<int64_t> offsets;  // [tiles + 1]
   std::vector<int32_t> kernels;
 };
@@ -62,6 +63,7 @@ TileBins bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, int
   bins.tiles_y = (height + tile - 1) / tile;
   const int num_tiles = bins.tiles_x * bins.tiles_y;
   std::vector<PixelRect> tiles_of(n);
+  bins.pixel_rects.assign(n, PixelRect{0, 0, width - 1, height - 1});
   for (int64_t i = 0; i < n; ++i) {
     if (!kernels[i].valid) {
       tiles_of[i] = {0, 0, -1, -1};
@@ -75,6 +77,7 @@ TileBins bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, int
     const Vec3<double> mu = {double(k.mu.x), double(k.mu.y), double(k.mu.z)};
     const Sym3<double> a = {double(k.a.xx), double(k.a.xy), double(k.a.xz), double(k.a.yy), double(k.a.yz), double(k.a.zz)};
     const PixelRect px = kernel_pixel_rect(mu, a, cutoff, intr[0], intr[1], intr[2], intr[3], height, width);
+    bins.pixel_rects[i] = px;
     tiles_of[i] = px.x0 > px.x1 || px.y0 > px.y1 ? PixelRect{0, 0, -1, -1}
                                                  : PixelRect{px.x0 / tile, px.y0 / tile, px.x1 / tile, px.y1 / tile};
   }
@@ -103,14 +106,16 @@ using ConstRowMap = Eigen::Map<const Eigen::Matrix<T, 1, Eigen::Dynamic>>;
 
 // Keep the K nearest candidates of one ray among a tile's kernels; returns how many.
 template <typename T, int CAP>
-int select_slots(const Vec3<T>& d, const PackedKernel<T>* kernels, const int32_t* list, int64_t count, int k,
-                 T cutoff, T near, T (&l)[CAP], int (&ids)[CAP]) {
+int select_slots(const Vec3<T>& d, int row, int col, const PackedKernel<T>* kernels, const PixelRect* rects,
+                 const int32_t* list, int64_t count, int k, T cutoff, T near, T (&l)[CAP], int (&ids)[CAP]) {
   for (int j = 0; j < CAP; ++j) {
     l[j] = std::numeric_limits<T>::infinity();
     ids[j] = std::numeric_limits<int>::max();
   }
   for (int64_t c = 0; c < count; ++c) {
     const int id = list[c];
+    const PixelRect& r = rects[id];
+    if (col < r.x0 || col > r.x1 || row < r.y0 || row > r.y1) continue;  // outside its bound: q >= tau
     const PackedKernel<T>& kn = kernels[id];
     const RayKernel<T> rk = eval_ray_kernel(d, kn.mu, kn.a);
     if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, l[k - 1], ids[k - 1])) insert_slot(l, ids, rk.l, id);
@@ -133,7 +138,7 @@ void forward_tile(const PackedKernel<T>* kernels, const TileBins& bins, int tile
       const Vec3<T> d = pixel_ray(row, col, intr[0], intr[1], intr[2], intr[3]);
       T l[CAP], s[CAP], q[CAP], w[CAP];
       int ids[CAP];
-      const int n = select_slots<T, CAP>(d, kernels, list, count, k, cutoff, near, l, ids);
+      const int n = select_slots<T, CAP>(d, row, col, kernels, bins.pixel_rects.data(), list, count, k, cutoff, near, l, ids);
       for (int j = 0; j < n; ++j) {
         const RayKernel<T> rk = eval_ray_kernel(d, kernels[ids[j]].mu, kernels[ids[j]].a);
         s[j] = rk.s;

@@ -1,0 +1,266 @@
+"""Renderer benchmark: compiled kernels against the pure-PyTorch reference.
+
+    python bench/bench_render.py --device cpu            # W-fit (B=2) and W-scale on the CPU
+    python bench/bench_render.py --device cuda           # W-fit (B=32, D=128/64), W-train, W-scale
+
+Prints a table and writes JSON (device, torch, commit, median / quartiles / min over repeats,
+peak memory) to bench/results/render_<device>.json. Timings on CUDA use events after warm-up;
+on the CPU, perf_counter. Inputs are rotated among several sets so repeated runs do not
+measure one cached buffer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+import nbf_ext
+
+# ---------------------------------------------------------------------------- workloads
+
+# A 1.7 m stick-figure body: (start, end, radius) capsules in metres, y down, feet at +0.85.
+_BODY = [
+    ((0.0, -0.25, 0.0), (0.0, 0.05, 0.0), 0.14),  # torso
+    ((0.0, -0.55, 0.0), (0.0, -0.40, 0.0), 0.10),  # head
+    ((-0.18, -0.25, 0.0), (-0.45, -0.05, 0.0), 0.05),  # arms
+    ((-0.45, -0.05, 0.0), (-0.62, 0.15, 0.0), 0.04),
+    ((0.18, -0.25, 0.0), (0.45, -0.05, 0.0), 0.05),
+    ((0.45, -0.05, 0.0), (0.62, 0.15, 0.0), 0.04),
+    ((-0.09, 0.08, 0.0), (-0.12, 0.45, 0.0), 0.07),  # legs
+    ((-0.12, 0.45, 0.0), (-0.13, 0.85, 0.0), 0.05),
+    ((0.09, 0.08, 0.0), (0.12, 0.45, 0.0), 0.07),
+    ((0.12, 0.45, 0.0), (0.13, 0.85, 0.0), 0.05),
+]
+
+
+def body_kernels(n: int, gen: torch.Generator) -> torch.Tensor:
+    """n points on the surfaces of the capsules, in proportion to their areas. [n, 3]"""
+    segs = torch.tensor([[*a, *b, r] for a, b, r in _BODY])
+    length = (segs[:, 3:6] - segs[:, :3]).norm(dim=1)
+    area = 2 * math.pi * segs[:, 6] * length
+    which = torch.multinomial(area / area.sum(), n, replacement=True, generator=gen)
+    s = segs[which]
+    t = torch.rand(n, 1, generator=gen)
+    axis = s[:, 3:6] - s[:, :3]
+    centre = s[:, :3] + t * axis
+    u = torch.randn(n, 3, generator=gen)
+    axis_n = axis / axis.norm(dim=1, keepdim=True)
+    u = u - (u * axis_n).sum(1, keepdim=True) * axis_n
+    return centre + s[:, 6:7] * u / u.norm(dim=1, keepdim=True)
+
+
+@dataclass
+class Workload:
+    name: str
+    b: int
+    n: int
+    size: int
+    k: int
+    d: int
+    grads: tuple = ("means",)
+    splat: bool = False
+    note: str = ""
+    inputs: list = field(default_factory=list)
+
+
+def make_inputs(w: Workload, device, seed: int):
+    gen = torch.Generator().manual_seed(seed)
+    if w.name.startswith("W-scale"):
+        z = 2 + 8 * torch.rand(w.b, w.n, 1, generator=gen)
+        xy = (torch.rand(w.b, w.n, 2, generator=gen) * 2 - 1) * 0.5 * z
+        means = torch.cat([xy, z], -1)
+        sig = 0.004 + 0.02 * torch.rand(w.b, w.n, 1, 1, generator=gen)
+        prec = torch.eye(3).expand(w.b, w.n, 3, 3) / (2 * sig**2)
+        f = float(w.size)
+        intr = torch.tensor([[f, f, w.size / 2, w.size / 2]]).repeat(w.b, 1)
+    else:
+        # 3DNBF fitting scene: A = 4000 I, a 1.7 m body 35 m away, f = 1250, c = (40, 40).
+        means = torch.stack([body_kernels(w.n, gen) for _ in range(w.b)])
+        yaw = torch.rand(w.b, generator=gen) * 2 * math.pi
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        rot = torch.zeros(w.b, 3, 3)
+        rot[:, 0, 0], rot[:, 0, 2], rot[:, 1, 1], rot[:, 2, 0], rot[:, 2, 2] = c, s, 1, -s, c
+        means = means @ rot.transpose(1, 2) + torch.tensor([0.0, 0.0, 35.0])
+        prec = 4000.0 * torch.eye(3).expand(w.b, w.n, 3, 3)
+        intr = torch.tensor([[1250.0, 1250.0, 40.0, 40.0]]).repeat(w.b, 1)
+    feats = torch.nn.functional.normalize(torch.randn(w.n, w.d, generator=gen), dim=1)
+    cot = torch.randn(w.b, w.size, w.size, w.d, generator=gen)
+    to = lambda t: t.to(device).contiguous()  # noqa: E731
+    return dict(means=to(means), precisions=to(prec), features=to(feats), intrinsics=to(intr), cot=to(cot))
+
+
+# ---------------------------------------------------------------------------- timing
+
+
+class Timer:
+    def __init__(self, device):
+        self.cuda = device.type == "cuda"
+
+    def __call__(self, fn, repeats, warmup):
+        for _ in range(warmup):
+            fn()
+        times = []
+        for _ in range(repeats):
+            if self.cuda:
+                start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                start.record()
+                fn()
+                end.record()
+                end.synchronize()
+                times.append(start.elapsed_time(end))
+            else:
+                t0 = time.perf_counter()
+                fn()
+                times.append((time.perf_counter() - t0) * 1e3)
+        times.sort()
+        q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
+        return {"median_ms": statistics.median(times), "p25_ms": q[0], "p75_ms": q[2], "min_ms": times[0], "repeats": repeats}
+
+
+def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
+    sets = inputs
+    state = {"i": 0}
+
+    def pick():
+        state["i"] = (state["i"] + 1) % len(sets)
+        return sets[state["i"]]
+
+    def forward(requires_grad=False):
+        x = pick()
+        m = x["means"].requires_grad_(requires_grad and "means" in w.grads)
+        out = fn_render(m, x["precisions"], x["features"], x["intrinsics"], (w.size, w.size), w.k)
+        if w.splat:
+            nbf_ext.splat(out.indices, out.weights, x["cot"], w.n)
+        return out, x, m
+
+    def fwd():
+        with torch.no_grad():
+            forward()
+
+    def fwd_bwd():
+        out, x, m = forward(True)
+        (out.features * x["cot"]).sum().backward()
+        m.grad = None
+
+    results = {}
+    for label, fn in (("forward", fwd), ("forward_backward", fwd_bwd)):
+        if label == "forward_backward" and w.splat:
+            continue
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        results[label] = timer(fn, repeats, warmup)
+        if device.type == "cuda":
+            results[label]["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    if "forward_backward" in results:
+        # Backward alone: the difference of medians (autograd cannot run it without a forward).
+        results["backward_est"] = {"median_ms": results["forward_backward"]["median_ms"] - results["forward"]["median_ms"]}
+    return results
+
+
+def metadata(device):
+    commit = os.environ.get("NBF_COMMIT")
+    if not commit:
+        try:
+            commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL).strip()
+        except Exception:
+            commit = "unknown"
+    info = {
+        "commit": commit,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "device": device.type,
+        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "threads": torch.get_num_threads(),
+        "extension": nbf_ext.has_extension(),
+    }
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+        info["cuda"] = torch.version.cuda
+    else:
+        info["cpu"] = platform.processor() or platform.machine()
+        info["cores"] = os.cpu_count()
+    return info
+
+
+def workloads(device, quick):
+    if device.type == "cuda":
+        ws = [
+            Workload("W-fit D=128", 32, 858, 80, 10, 128),
+            Workload("W-fit D=64", 32, 858, 80, 10, 64),
+            Workload("W-train", 64, 858, 80, 1, 128, grads=(), splat=True, note="render + splat, no grad"),
+            Workload("W-scale", 4, 100_000, 512, 16, 32),
+        ]
+    else:
+        ws = [Workload("W-fit D=64", 2, 858, 80, 10, 64), Workload("W-scale", 1 if quick else 2, 100_000, 256, 16, 32)]
+    return ws
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--repeats", type=int, default=None, help="repeats of the extension (default 100 CUDA, 20 CPU)")
+    ap.add_argument("--ref-repeats", type=int, default=None, help="repeats of the reference (default 10 CUDA, 3 CPU)")
+    ap.add_argument("--reference-scale", choices=["auto", "yes", "no"], default="auto",
+                    help="time the reference at W-scale too (auto: on CUDA only, once; on 2 CPU cores it takes minutes a call)")
+    ap.add_argument("--quick", action="store_true", help="smaller CPU W-scale batch")
+    ap.add_argument("--out", default=None, help="JSON path (default bench/results/render_<device>.json)")
+    args = ap.parse_args(argv)
+    device = torch.device(args.device)
+    if not nbf_ext.has_extension():
+        sys.exit("the compiled extension is not built: pip install --no-build-isolation .")
+    timer = Timer(device)
+    cuda = device.type == "cuda"
+    reps = args.repeats or (100 if cuda else 20)
+    ref_reps = args.ref_repeats or (10 if cuda else 3)
+    report = {"meta": metadata(device), "workloads": []}
+    rows = []
+    for w in workloads(device, args.quick):
+        inputs = [make_inputs(w, device, seed) for seed in range(3 if w.n < 10_000 else 1)]
+        entry = {"name": w.name, "B": w.b, "N": w.n, "H": w.size, "W": w.size, "K": w.k, "D": w.d,
+                 "grads": list(w.grads), "note": w.note}
+        entry["extension"] = run_case(nbf_ext.render, w, inputs, timer, reps, 5, device)
+        scale = w.name.startswith("W-scale")
+        if not scale:
+            entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, ref_reps, 1, device)
+        elif args.reference_scale == "yes" or (args.reference_scale == "auto" and cuda):
+            entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, 1, 0, device)
+        else:
+            entry["reference"] = "skipped (--reference-scale yes to time it)"
+        report["workloads"].append(entry)
+        for label in ("forward", "forward_backward"):
+            if label not in entry["extension"]:
+                continue
+            ext = entry["extension"][label]["median_ms"]
+            ref_entry = entry["reference"] if isinstance(entry["reference"], dict) else {}
+            ref = ref_entry.get(label, {}).get("median_ms")
+            rows.append((w.name, label, ext, ref, ref / ext if ref else None))
+        print(f"done {w.name}", file=sys.stderr, flush=True)
+    report["meta"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"render_{device.type}.json")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as fh:
+        json.dump(report, fh, indent=2)
+    name = report["meta"].get("gpu", report["meta"].get("cpu"))
+    print(f"\n{name}, torch {torch.__version__}, commit {report['meta']['commit'][:10]}")
+    print(f"{'workload':<14}{'pass':<18}{'extension ms':>14}{'reference ms':>14}{'speed-up':>10}")
+    for name, label, ext, ref, sp in rows:
+        ref_s = f"{ref:14.3f}" if ref else f"{'-':>14}"
+        sp_s = f"{sp:9.0f}x" if sp else f"{'-':>10}"
+        print(f"{name:<14}{label:<18}{ext:14.3f}{ref_s}{sp_s}")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,190 @@
+"""The CUDA kernels against the CPU kernels, the reference and the contract. Skipped without a
+CUDA device (CI has none); run on the GPU machine, see bench/device_run.sh."""
+
+import math
+import os
+
+import pytest
+import torch
+
+import nbf_ext
+from scenes import FAMILIES, Scene, make_scene
+from test_render_cpu import adversarial_scene, cotangents
+
+pytestmark = pytest.mark.skipif(
+    not (torch.cuda.is_available() and nbf_ext.has_cuda_kernels()), reason="needs CUDA and the CUDA kernels"
+)
+
+# float32 on both devices; the GPU contracts a*b+c into FMAs where the CPU build may not, so
+# values differ by a few ulp of the O(1) weights. 1e-4 relative is the CPU float32 table's value.
+RTOL32 = 1e-4
+
+
+def render_grads(scene, k, device, grads=("means", "precisions", "features"), **kw):
+    sc = scene.to(device=device, dtype=torch.float32)
+    ts = [t.clone().requires_grad_(nm in grads) for t, nm in zip(sc.args()[:3], ("means", "precisions", "features"))]
+    out = nbf_ext.render(*ts, sc.intrinsics, sc.image_size, k, **kw)
+    cf, cw = cotangents(out)
+    loss = (out.features * cf.to(device, torch.float32)).sum() + (out.weights * cw.to(device, torch.float32)).sum()
+    loss.backward()
+    return [o.cpu() for o in out], [t.grad.cpu() if t.grad is not None else None for t in ts]
+
+
+def assert_parity(a_out, b_out, a_grads=None, b_grads=None, agree=0.999):
+    same = (a_out[2] == b_out[2]).all(-1)
+    assert same.float().mean() >= agree, f"slot selections agree on {same.float().mean():.5f} of pixels"
+    for x, y in zip(a_out[:2], b_out[:2]):
+        scale = float(y.abs().max()) + 1e-30
+        assert float((x[same] - y[same]).abs().max(initial=0)) <= RTOL32 * scale
+    if a_grads is not None and same.all():
+        for name, g, r in zip(("means", "precisions", "features"), a_grads, b_grads):
+            if r is None:
+                assert g is None
+                continue
+            rel = float((g - r).norm() / (r.norm() + 1e-30))
+            # Whole-gradient relative error; float32 sums over thousands of pixels in a
+            # different order (atomics) on the GPU. Measured on the CPU side at <= 2e-4.
+            assert rel < 1e-3, f"{name}: {rel:.2e}"
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("shared", [True, False])
+@pytest.mark.parametrize("k", [1, 5, 10, 32])
+def test_cuda_matches_cpu(family, shared, k):
+    scene = make_scene(family, b=3, n=120, d=9 if k == 5 else 16, h=37, w=45, seed=k, shared=shared)
+    cpu = render_grads(scene, k, "cpu")
+    gpu = render_grads(scene, k, "cuda")
+    assert_parity(gpu[0], cpu[0], gpu[1], cpu[1])
+
+
+@pytest.mark.parametrize("family", ["anisotropic", "body", "degenerate"])
+def test_cuda_matches_float64_reference(family):
+    scene = make_scene(family, seed=2)
+    ref = nbf_ext.render_reference(*scene.args(), 6)
+    out = nbf_ext.render(*scene.to(device="cuda", dtype=torch.float32).args(), 6)
+    assert_parity([o.cpu() for o in out], list(ref))
+
+
+def big_scene(n=100_000, b=2, size=256, seed=0):
+    """N = 1e5 kernels spread in a frustum (the W-scale workload's family)."""
+    gen = torch.Generator().manual_seed(seed)
+    z = 2 + 8 * torch.rand(b, n, 1, generator=gen)
+    xy = (torch.rand(b, n, 2, generator=gen) * 2 - 1) * 0.5 * z
+    from scenes import anisotropic_precisions
+
+    prec = anisotropic_precisions(b, n, gen, torch.float32, 0.005, 0.03)
+    feats = torch.randn(n, 32, generator=gen)
+    intr = torch.tensor([[size, size, size / 2, size / 2]], dtype=torch.float32).repeat(b, 1)
+    return Scene(torch.cat([xy, z], -1), prec, feats, intr, (size, size))
+
+
+def test_cuda_matches_cpu_on_1e5_kernels():
+    scene = big_scene()
+    cpu = render_grads(scene, 16, "cpu", grads=("means",))
+    gpu = render_grads(scene, 16, "cuda", grads=("means",))
+    assert (cpu[0][2][..., 0] >= 0).float().mean() > 0.5
+    assert_parity(gpu[0], cpu[0], agree=0.999)
+    same = (gpu[0][2] == cpu[0][2]).all(-1).all()
+    if same:
+        rel = float((gpu[1][0] - cpu[1][0]).norm() / cpu[1][0].norm())
+        assert rel < 1e-3
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cuda_binning_equals_brute_force(seed):
+    scene = adversarial_scene(seed).to(device="cuda", dtype=torch.float32)
+    for kw in (dict(), dict(near=-2.0), dict(cutoff=2.0)):
+        a = nbf_ext.render(*scene.args(), 7, **kw)
+        b = nbf_ext.render(*scene.args(), 7, binning=False, **kw)
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_cuda_list_overflow_falls_back_not_truncates(monkeypatch):
+    scene = big_scene(n=20_000, b=2, size=128)
+    sc = scene.to(device="cuda")
+    full = nbf_ext.render(*sc.args(), 8)
+    monkeypatch.setenv("NBF_CUDA_LIST_CAPACITY", "1000")  # far fewer than the ~40k (tile, kernel) pairs
+    small = nbf_ext.render(*sc.args(), 8)
+    assert all(torch.equal(x, y) for x, y in zip(full, small))
+
+
+def test_cuda_bad_kernels_and_empty_inputs():
+    scene = make_scene("degenerate", n=50, seed=3).to(device="cuda", dtype=torch.float32)
+    scene.means[:, 10] = torch.tensor([0.0, 0.0, 0.01], device="cuda")  # straddles the camera
+    scene.precisions[:, 10] = torch.eye(3, device="cuda")
+    scene.means[:, 11] = torch.tensor([0.0, 0.0, -3.0], device="cuda")  # behind it
+    scene.precisions[:, 12] = torch.eye(3, device="cuda") * 1e-4  # covers every tile
+    out = nbf_ext.render(*scene.args(), 8)
+    torch.cuda.synchronize()
+    for bad in range(5):
+        assert not (out.indices == bad).any()
+    ref = nbf_ext.render(*scene.to(device="cpu").args(), 8)
+    assert_parity([o.cpu() for o in out], list(ref))
+    empty = make_scene("anisotropic", n=0).to(device="cuda", dtype=torch.float32)
+    m = empty.means.requires_grad_()
+    out = nbf_ext.render(m, empty.precisions, empty.features, empty.intrinsics, (17, 18), 3)
+    out.features.sum().backward()
+    assert (out.indices == -1).all() and (out.features == 0).all()
+
+
+def test_cuda_rejects_float64_with_a_clear_error():
+    scene = make_scene("anisotropic").to(device="cuda")
+    with pytest.raises(ValueError, match="float32"):
+        nbf_ext.render(*scene.args(), 4)
+
+
+def test_cuda_splat_matches_cpu():
+    scene = make_scene("overlapping", b=3, n=80, h=40, w=50, seed=1, dtype=torch.float32)
+    out = nbf_ext.render(*scene.args(), 6)
+    img = torch.randn(3, 40, 50, 33)
+    cpu = nbf_ext.splat(out.indices, out.weights, img, 80)
+    gpu = nbf_ext.splat(out.indices.cuda(), out.weights.cuda(), img.cuda(), 80)
+    for a, b in zip(gpu, cpu):
+        assert torch.allclose(a.cpu(), b, rtol=1e-5, atol=1e-5)
+
+
+def test_cuda_deterministic_mode_is_bitwise_repeatable():
+    scene = big_scene(n=5000, b=2, size=96)
+    torch.use_deterministic_algorithms(True)
+    try:
+        runs = [render_grads(scene, 10, "cuda") for _ in range(3)]
+    finally:
+        torch.use_deterministic_algorithms(False)
+    for out, grads in runs[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(out, runs[0][0]))
+        assert all(torch.equal(a, b) for a, b in zip(grads, runs[0][1]))
+    nondet = render_grads(scene, 10, "cuda")
+    assert_parity(nondet[0], runs[0][0], nondet[1], runs[0][1], agree=1.0)
+
+
+def test_cuda_graph_capture_of_forward_and_backward_replays_to_eager():
+    scene = make_scene("body", b=4, n=858, d=64, h=80, w=80, seed=0, dtype=torch.float32).to(device="cuda")
+    means = scene.means.clone().requires_grad_()
+    static_cot = torch.randn(4, 80, 80, 64, device="cuda")
+
+    def step():
+        means.grad = None
+        out = nbf_ext.render(means, scene.precisions, scene.features, scene.intrinsics, (80, 80), 10)
+        (out.features * static_cot).sum().backward()
+        return out.features
+
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(3):  # warm up the allocator and autograd outside the capture
+            step()
+    torch.cuda.current_stream().wait_stream(s)
+    graph = torch.cuda.CUDAGraph()
+    means.grad = None
+    with torch.cuda.graph(graph):
+        static_out = nbf_ext.render(means, scene.precisions, scene.features, scene.intrinsics, (80, 80), 10).features
+        (static_out * static_cot).sum().backward()
+    with torch.no_grad():
+        means.add_(0.01 * torch.randn_like(means))
+    graph.replay()
+    torch.cuda.synchronize()
+    graph_out, graph_grad = static_out.clone(), means.grad.clone()
+    eager_out = step()
+    assert torch.equal(graph_out, eager_out)
+    # Atomic accumulation order differs between runs: float32 rounding only.
+    assert torch.allclose(graph_grad, means.grad, rtol=1e-4, atol=1e-4 * float(means.grad.abs().max()))
