@@ -76,14 +76,15 @@ def test_labels_stay_consistent_through_the_crop(body, rotation, flip, scale):
     uv = j3 @ s["K"].astype(np.float64).T
     assert np.allclose(uv[:, :2] / uv[:, 2:], s["smpl_joints2d"][:, :2], atol=1e-3)
     # (b) the crop's pose, betas and translation re-create its 3D joints with the body model;
-    # a flip relies on the template's left/right symmetry (≈1 cm), rotations are exact (float32)
+    # a flip relies on the template's left/right symmetry (measured 0.3 mm), rotations are
+    # exact up to float32 LBS round-off
     with torch.no_grad():
         out = body(betas=torch.from_numpy(s["betas"])[None],
                    global_orient=torch.from_numpy(s["pose"][:3])[None],
                    body_pose=torch.from_numpy(s["pose"][3:])[None],
                    transl=torch.from_numpy(s["transl"])[None])
     err = np.abs(out.joints[0].numpy() - s["smpl_joints3d"][:, :3]).max()
-    assert err < (0.02 if flip else 1e-4)
+    assert err < (2e-3 if flip else 1e-4)
 
 
 def test_joints_outside_the_crop_or_under_the_patch_are_invisible():
@@ -177,3 +178,15 @@ def test_dtd_folder_source(tmp_path):
         dtd_textures(tmp_path, "train")
     with pytest.raises(ValueError):
         dtd_textures(tmp_path, "val")
+
+
+def test_normalization_round_trip():
+    from nbf.data.pipeline import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, denormalize_image, \
+        normalize_image
+    img = np.random.default_rng(0).integers(0, 256, (8, 9, 3), dtype=np.uint8)
+    chw = normalize_image(img)
+    assert chw.shape == (3, 8, 9) and chw.dtype == np.float32
+    # channel 0 is red = BGR's last channel (float32: 1e-6)
+    assert np.allclose(chw[0], (img[..., 2] / 255.0 - IMAGENET_MEAN_RGB[0]) / IMAGENET_STD_RGB[0],
+                       atol=1e-6)
+    assert np.array_equal(denormalize_image(chw), img)

@@ -62,8 +62,9 @@ def test_flipped_pose_mirrors_the_posed_body():
         jf = body(global_orient=torch.from_numpy(fp[None, :3]),
                   body_pose=torch.from_numpy(fp[None, 3:])).joints[0].numpy()
     mirrored = S.flip_points_3d(j, S.SMPL_FLIP_PERM)
-    # the template is symmetric up to its mesh decimation: ~1 cm after a posed chain
-    assert np.abs(mirrored - jf).max() < 0.02
+    # the template is mirror-symmetric (exact left/right vertex pairs), so only float32 LBS
+    # round-off and the fitted regressor's symmetry residual remain: measured 0.3 mm
+    assert np.abs(mirrored - jf).max() < 2e-3
     # and a wrong flip (no axis negation) is far off
     wrong = pose.reshape(24, 3)[S.SMPL_FLIP_PERM].reshape(-1).astype(np.float32)
     with torch.no_grad():

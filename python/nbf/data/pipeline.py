@@ -159,11 +159,16 @@ def _color_and_fill(img: np.ndarray, inside: Optional[np.ndarray], rng, aug: Aug
     return out
 
 
+# uint8 → normalized float per RGB channel, as lookup tables: three gathers instead of a
+# float conversion, a channel flip and two broadcasts over the whole image.
+_NORM_LUT = ((np.arange(256, dtype=np.float32)[None] / 255.0
+              - np.array(IMAGENET_MEAN_RGB, np.float32)[:, None])
+             / np.array(IMAGENET_STD_RGB, np.float32)[:, None])
+
+
 def normalize_image(img_bgr: np.ndarray) -> np.ndarray:
     """uint8 [H, W, 3] BGR → float32 [3, H, W] RGB, ImageNet mean/std."""
-    rgb = img_bgr[..., ::-1].astype(np.float32) / 255.0
-    rgb = (rgb - np.array(IMAGENET_MEAN_RGB, np.float32)) / np.array(IMAGENET_STD_RGB, np.float32)
-    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+    return np.stack([_NORM_LUT[c][img_bgr[..., 2 - c]] for c in range(3)])
 
 
 def denormalize_image(chw: np.ndarray) -> np.ndarray:

@@ -91,38 +91,48 @@ def rasterize(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: i
         return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
                          depth_buf.view(height, width))
 
+    # Per face, the screen-space barycentrics as affine functions of the pixel centre:
+    # l_i(x, y) = a_i x + b_i y + c_i (edge functions over twice the area), and 1 / z_i.
+    # Gathering one [F, 9] table per candidate is much cheaper than gathering vertices.
+    inv_area = 1.0 / torch.where(counts > 0, area, torch.ones_like(area))
+    coef = torch.stack([
+        (ys[:, 1] - ys[:, 2]) * inv_area, (xs[:, 2] - xs[:, 1]) * inv_area,
+        (xs[:, 1] * ys[:, 2] - xs[:, 2] * ys[:, 1]) * inv_area,
+        (ys[:, 2] - ys[:, 0]) * inv_area, (xs[:, 0] - xs[:, 2]) * inv_area,
+        (xs[:, 2] * ys[:, 0] - xs[:, 0] * ys[:, 2]) * inv_area,
+        1.0 / zs[:, 0], 1.0 / zs[:, 1], 1.0 / zs[:, 2]], dim=1)
+    box = torch.stack([x0, y0, bw.clamp_min(1)], dim=1)
+
     # One candidate per (face, pixel of its box): c ↦ face t, offset o inside the box.
     t = torch.repeat_interleave(torch.arange(len(fids)), counts)
     start = torch.cumsum(counts, 0) - counts
-    o = torch.arange(total) - start[t]
-    px = x0[t] + o % bw[t]
-    py = y0[t] + torch.div(o, bw[t], rounding_mode="floor")
-
-    # Edge functions → screen-space barycentrics (l0, l1, l2).
-    inv_area = 1.0 / area
-    ax, ay = xs[t], ys[t]  # C x 3
+    o = torch.arange(total) - start.index_select(0, t)
+    b = box.index_select(0, t)
+    row = torch.div(o, b[:, 2], rounding_mode="floor")
+    px = b[:, 0] + (o - row * b[:, 2])
+    py = b[:, 1] + row
+    c = coef.index_select(0, t)
     pxf, pyf = px.to(torch.float32), py.to(torch.float32)
-    l0 = ((ax[:, 1] - pxf) * (ay[:, 2] - pyf) - (ax[:, 2] - pxf) * (ay[:, 1] - pyf)) * inv_area[t]
-    l1 = ((ax[:, 2] - pxf) * (ay[:, 0] - pyf) - (ax[:, 0] - pxf) * (ay[:, 2] - pyf)) * inv_area[t]
+    l0 = c[:, 0] * pxf + c[:, 1] * pyf + c[:, 2]
+    l1 = c[:, 3] * pxf + c[:, 4] * pyf + c[:, 5]
     l2 = 1.0 - l0 - l1
-    inside = (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
-    t, px, py = t[inside], px[inside], py[inside]
-    lam = torch.stack([l0[inside], l1[inside], l2[inside]], dim=1)
-    inv_z = 1.0 / zs[t]  # C x 3
-    w = lam * inv_z
+    keep_c = torch.nonzero((l0 >= 0) & (l1 >= 0) & (l2 >= 0)).squeeze(1)
+    t = t.index_select(0, keep_c)
+    pix = (py * width + px).index_select(0, keep_c)
+    w = torch.stack([l0, l1, l2], dim=1).index_select(0, keep_c) * c[:, 6:].index_select(0, keep_c)
     iz = w.sum(1)  # inverse depth at the pixel, linear in screen space
 
-    pix = py * width + px
     best = torch.zeros(height * width, dtype=torch.float32).scatter_reduce(
         0, pix, iz, reduce="amax", include_self=True)
-    win = iz >= best[pix]
+    win = iz >= best.index_select(0, pix)
     # Ties (shared edges at equal depth): keep the highest face index, deterministically.
     tie = torch.full((height * width,), -1, dtype=torch.int64).scatter_reduce(
         0, pix[win], t[win], reduce="amax", include_self=True)
-    win &= t == tie[pix]
-    pw = pix[win]
-    face_buf[pw] = fids[t[win]]
-    bary_buf[pw] = w[win] / iz[win, None]
-    depth_buf[pw] = 1.0 / iz[win]
+    win = torch.nonzero(win & (t == tie.index_select(0, pix))).squeeze(1)
+    pw = pix.index_select(0, win)
+    izw = iz.index_select(0, win)
+    face_buf[pw] = fids.index_select(0, t.index_select(0, win))
+    bary_buf[pw] = w.index_select(0, win) / izw[:, None]
+    depth_buf[pw] = 1.0 / izw
     return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
                      depth_buf.view(height, width))
