@@ -162,3 +162,19 @@ def test_camera_rotation_is_applied_to_the_limb_directions(nbv):
     cam_joints = torch.einsum("bij,bkj->bki", R, world.joints)
     assert torch.allclose(nbv.orientation_weights(cam_joints), out.orientation_weights, atol=1e-5)
     assert torch.equal(nbv.orientation_labels(world.joints, R), out.orientation_labels)
+
+
+def test_an_asymmetric_user_mesh_gets_plain_fps(tmp_path):
+    """A body file whose mesh is not mirror-symmetric still converts (partners are selves)."""
+    from test_body_io import _toy_model
+
+    data = _toy_model(5)
+    data["v_template"][:, 0] += 0.3  # far from any mirror symmetry
+    np.savez(tmp_path / "toy.npz", **data)
+    from nbf.body import BodyModel
+
+    bm = BodyModel.from_file(tmp_path / "toy.npz", num_betas=4)
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=9)
+    assert torch.equal(nbv.flip_permutation, torch.arange(9))
+    out = nbv(betas=torch.zeros(2, 4), body_pose=0.1 * torch.ones(2, 69))
+    assert out.means.shape == (2, 9, 3) and torch.isfinite(out.precisions).all()

@@ -100,3 +100,33 @@ def save_preview(path: str | os.PathLike, nbv, output=None,
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f"cv2 could not write {path}")
     return rgb
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m nbf.nbv.export --out DIR``: the template's NBV at rest as preview.png,
+    kernels.ply (glyphs) and body.obj."""
+    import argparse
+
+    from ..body import load_template
+    from ..body.export import export_mesh
+    from .volume import NeuralBodyVolume
+
+    p = argparse.ArgumentParser(description=main.__doc__.split("\n")[0])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--num-kernels", type=int, default=858)
+    p.add_argument("--size", type=int, default=320, help="preview height and width in pixels")
+    args = p.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    bm = load_template()
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=args.num_kernels)
+    with torch.no_grad():
+        out, body = nbv(), bm()
+    save_preview(os.path.join(args.out, "preview.png"), nbv, out, (args.size, args.size))
+    export_kernels(os.path.join(args.out, "kernels.ply"), out.means[0], out.precisions[0],
+                   limb_colors(nbv.kernel_limb))
+    export_mesh(os.path.join(args.out, "body.obj"), body.vertices[0], bm.faces)
+    print(f"wrote preview.png, kernels.ply and body.obj to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -18,6 +18,7 @@ from ..body.regress import fit_joint_regressor
 
 
 MID_PLANE_TOL = 1e-4  # m: vertices this close to x = 0 count as on the mirror plane
+SYMMETRY_TOL = 5e-3  # m: median mirror mismatch below which a mesh counts as symmetric
 
 
 def symmetric_fps(verts: np.ndarray, num: int) -> tuple[np.ndarray, np.ndarray]:
@@ -44,11 +45,12 @@ def symmetric_fps(verts: np.ndarray, num: int) -> tuple[np.ndarray, np.ndarray]:
     partner: list[int] = []
     nxt = int(np.argmax(np.where(candidate, verts[:, 1], -np.inf)))
     while len(chosen) < num:
-        if not mid[nxt] and len(chosen) + 2 > num:
+        last = not mid[nxt] and len(chosen) + 2 > num
+        if last and (mid & ~taken).any():
             # one slot left: a mid-plane vertex keeps the set symmetric
             nxt = int(np.argmax(np.where(mid & ~taken, dist, -1.0)))
         picks = [nxt]
-        if not mid[nxt]:
+        if not mid[nxt] and not last:
             _, near = tree.query(verts[nxt] * mirror, k=min(16, right.shape[0]))
             free = [right[i] for i in np.atleast_1d(near) if not taken[right[i]]]
             if not free:
@@ -62,6 +64,36 @@ def symmetric_fps(verts: np.ndarray, num: int) -> tuple[np.ndarray, np.ndarray]:
         partner.extend([base + 1, base] if len(picks) == 2 else [base])
         nxt = int(np.argmax(np.where(candidate & ~taken, dist, -1.0)))
     return np.asarray(chosen), np.asarray(partner)
+
+
+def mirror_asymmetry(verts: np.ndarray) -> float:
+    """Median distance (m) from a vertex's mirror image (x → −x) to the nearest vertex."""
+    d, _ = cKDTree(verts).query(verts * np.array([-1.0, 1.0, 1.0]))
+    return float(np.median(d))
+
+
+def fps(verts: np.ndarray, num: int) -> np.ndarray:
+    """Plain farthest-point sampling from the highest vertex (for meshes that are not
+    mirror-symmetric). verts [V, 3] → indices [num]."""
+    if not 0 < num <= verts.shape[0]:
+        raise ValueError(f"num_kernels must be in 1..{verts.shape[0]}, got {num}")
+    chosen = [int(np.argmax(verts[:, 1]))]
+    dist = np.linalg.norm(verts - verts[chosen[0]], axis=1)
+    while len(chosen) < num:
+        chosen.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(verts - verts[chosen[-1]], axis=1))
+    return np.asarray(chosen)
+
+
+def place_kernels(verts: np.ndarray, num: int, symmetric: bool | None = None):
+    """Kernel vertices [num] and mirror partners [num] (see ``symmetric_fps``). ``symmetric``
+    None decides by the mesh: symmetric FPS when mirror images land within SYMMETRY_TOL of a
+    vertex (median), plain FPS (every kernel its own partner) otherwise."""
+    if symmetric is None:
+        symmetric = mirror_asymmetry(verts) < SYMMETRY_TOL
+    if symmetric:
+        return symmetric_fps(verts, num)
+    return fps(verts, num), np.arange(num)
 
 
 def mesh_graph(verts: np.ndarray, faces: np.ndarray):

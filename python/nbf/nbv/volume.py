@@ -80,17 +80,19 @@ class NeuralBodyVolume(nn.Module):
     def from_body_model(cls, bm: BodyModel, num_kernels: int = DEFAULT_NUM_KERNELS,
                         precision: str = "spacing", spacing_scale: float = DEFAULT_SPACING_SCALE,
                         flatten: float = 1.0, constant_precision: float = RELEASE_PRECISION,
-                        orientation: OrientationConfig | None = None) -> "NeuralBodyVolume":
+                        orientation: OrientationConfig | None = None,
+                        symmetric: bool | None = None) -> "NeuralBodyVolume":
         """Place ``num_kernels`` kernels on the rest mesh of ``bm`` (see ``kernels.py``).
 
         precision: ``"spacing"`` (per-kernel, ``kernels.spacing_precisions`` with
         ``spacing_scale`` and ``flatten`` along the normal) or ``"constant"``
         (``constant_precision``·I for every kernel, the release's choice).
         orientation: the bin scheme (default: paper, O = 4).
+        symmetric: mirror-symmetric placement (None: if the mesh is, ``kernels.place_kernels``).
         """
         verts = bm.v_template.double().cpu().numpy()
         faces = bm.faces.cpu().numpy()
-        idx, partner = K.symmetric_fps(verts, num_kernels)
+        idx, partner = K.place_kernels(verts, num_kernels, symmetric)
         cell = K.kernel_cells(verts, faces, idx)
         edges = K.kernel_adjacency(faces, cell, num_kernels)
         means = verts[idx]
