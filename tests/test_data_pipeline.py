@@ -190,3 +190,26 @@ def test_normalization_round_trip():
     assert np.allclose(chw[0], (img[..., 2] / 255.0 - IMAGENET_MEAN_RGB[0]) / IMAGENET_STD_RGB[0],
                        atol=1e-6)
     assert np.array_equal(denormalize_image(chw), img)
+
+
+def test_advocc_patches_share_one_texture_per_image(tmp_path):
+    import cv2
+    from nbf.data import BodyDataset, advocc_patches, load_spin_npz
+    img = np.random.default_rng(0).integers(0, 255, (200, 200, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    part = np.zeros((1, 24, 3), np.float32)
+    part[0, :14] = [100, 100, 1]
+    np.savez(tmp_path / "a.npz", imgname=np.array(["a.png"]), center=np.array([[100.0, 100.0]]),
+             scale=np.array([1.0]), part=part)
+    patches = advocc_patches(40, 320)
+    assert len(patches) == 400 and patches[0].size == 57
+    ds = BodyDataset(load_spin_npz(tmp_path / "a.npz"), PipelineConfig(normalize=False),
+                     textures=ProceduralTextures(), seed=3)
+    a, b = ds.get(0, patches[21]), ds.get(0, patches[42])
+    pa, pb = patches[21], patches[42]
+    crop_a = a["image"].numpy()[pa.y:pa.y + 57, pa.x:pa.x + 57]
+    crop_b = b["image"].numpy()[pb.y:pb.y + 57, pb.x:pb.x + 57]
+    assert np.array_equal(crop_a, crop_b)
+    # the centre patch (over the joints at (160, 160) in the crop) hides all 14 joints
+    centre = min(patches, key=lambda p: abs(p.x + 28 - 160) + abs(p.y + 28 - 160))
+    assert ds.get(0, centre)["keypoints2d"][:, 2].sum() == 0

@@ -125,3 +125,17 @@ def test_cli_writes_a_dataset_the_spin_loader_reads(tmp_path, body, monkeypatch)
     bad = cli.main(["data", "preview", str(tmp_path / "missing.npz"), "--out",
                     str(tmp_path / "p.png")])
     assert bad == 2
+
+
+def test_background_folder(tmp_path, body):
+    for cat in ("banded", "dotted"):
+        (tmp_path / cat).mkdir()
+        img = np.zeros((64, 64, 3), np.uint8)
+        img[:, :, 1] = 255  # pure green backgrounds
+        cv2.imwrite(str(tmp_path / cat / "x.jpg"), img)
+    ds = SynthPeople(SynthConfig(num_samples=2, seed=0, occluder_prob=0.0,
+                                 background_dir=str(tmp_path)), body)
+    r = ds.render(0)
+    bg = r["image"][r["silhouette"] == 0].astype(int)
+    # colour cast and desaturation keep green dominant; JPEG noise is small
+    assert (bg[:, 1] > bg[:, 0] + 20).mean() > 0.95 and (bg[:, 1] > bg[:, 2] + 20).mean() > 0.95

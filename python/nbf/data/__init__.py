@@ -18,7 +18,7 @@ from .export import write_synthetic_dataset
 from .formats import AnnotationTable, load_humandata_npz, load_spin_npz, write_spin_npz
 from .formats_wild import load_3doh50k_json, load_3dpw_pkl
 from .occlusion import (OcclusionConfig, Patch, advocc_grid_size, advocc_patch_size,
-                        advocc_positions)
+                        advocc_patches, advocc_positions)
 from .pipeline import AugmentConfig, PipelineConfig, denormalize_image, process
 from .pose_sampler import ANGLE_LIMITS_DEG, PoseSampler, PoseSamplerConfig
 from .raster import Fragments, rasterize
@@ -31,7 +31,7 @@ __all__ = [
     "DTD_TEST_CATEGORIES", "DTD_TRAIN_CATEGORIES", "DataFormatError", "Fragments",
     "ImageFolderTextures", "OcclusionConfig", "Patch", "PipelineConfig", "PoseSampler",
     "PoseSamplerConfig", "ProceduralTextures", "SynthConfig", "SynthPeople",
-    "advocc_grid_size", "advocc_patch_size", "advocc_positions", "denormalize_image",
+    "advocc_grid_size", "advocc_patch_size", "advocc_patches", "advocc_positions", "denormalize_image",
     "dtd_textures", "load_3doh50k_json", "load_3dpw_pkl", "load_humandata_npz",
     "load_spin_npz", "process", "rasterize", "read_image", "write_spin_npz",
     "write_synthetic_dataset",

@@ -1,7 +1,7 @@
 """Appearance of synthetic people: clothing regions, colours, patterns, skin, hair, light.
 
-Each vertex gets a *region* (skin, top, bottom, shoes, hair) from its body part (the SMPL
-joint with the largest skinning weight) and its rest-pose position; per sample the engine
+Each visible surface point gets a *region* (skin, top, bottom, shoes, hair) from its body part
+(the SMPL joint with the largest skinning weight) and its rest-pose position; per sample the engine
 draws sleeve and leg lengths, a colour per region, a pattern per garment and a light, then
 shades every pixel by Lambert's law on interpolated vertex normals.
 
@@ -31,39 +31,45 @@ SKIN_TONES_RGB = np.array([
 HAIR_RGB = np.array([(25, 20, 18), (55, 38, 28), (95, 65, 40), (190, 160, 110),
                      (130, 60, 35), (140, 140, 140)], np.float32)
 
+_HEAD = {"neck", "head"}
 _TORSO = {"pelvis", "spine1", "spine2", "spine3", "left_collar", "right_collar"}
-_THIGH = {"left_hip", "right_hip"}
-_CALF = {"left_knee", "right_knee"}
-_FEET = {"left_ankle", "right_ankle", "left_foot", "right_foot"}
-_UPPER_ARM = {"left_shoulder", "right_shoulder"}
-_FOREARM = {"left_elbow", "right_elbow"}
+_LEG = {"left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+        "left_foot", "right_foot"}
+_ARM = {"left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist",
+        "right_wrist", "left_hand", "right_hand"}
 
 
 def _part_mask(parts: np.ndarray, names) -> np.ndarray:
     return np.isin(parts, [SMPL_INDEX[n] for n in names])
 
 
-def vertex_regions(parts: np.ndarray, rest_verts: np.ndarray, rest_joints: np.ndarray,
-                   long_sleeves: bool, long_legs: bool) -> np.ndarray:
-    """[V] region id per vertex for one outfit variant."""
-    y = rest_verts[:, 1]
+def surface_regions(parts: np.ndarray, rest_points: np.ndarray, rest_joints: np.ndarray,
+                    sleeve: float, leg: float) -> np.ndarray:
+    """[P] region id of P surface points given their body part [P] and rest-pose position
+    [P, 3] (vertices, or per-pixel interpolated points).
+
+    Garment edges are straight cuts in the T-pose rest frame, so hems look sewn, not like
+    the jagged border of the skinning parts: sleeves end at ``sleeve`` ∈ [0, 1] of the way
+    shoulder → wrist (along x, the arms lie along ±x), trousers at ``leg`` ∈ [0, 1] of the way
+    hip → ankle (along y), the waist at spine1's height, the neckline just under the neck
+    joint, shoes below the ankle. Hair: the crown and the back of the head down to the nape.
+    """
+    J = lambda name: rest_joints[SMPL_INDEX[name]]  # noqa: E731
+    x, y, z = np.abs(rest_points[:, 0]), rest_points[:, 1], rest_points[:, 2]
     region = np.full(len(parts), SKIN, np.int64)
-    waist = rest_joints[SMPL_INDEX["spine1"], 1]
-    torso = _part_mask(parts, _TORSO)
-    region[torso & (y >= waist)] = TOP
-    region[torso & (y < waist)] = BOTTOM
-    region[_part_mask(parts, _THIGH)] = BOTTOM
-    region[_part_mask(parts, _UPPER_ARM)] = TOP
-    if long_sleeves:
-        region[_part_mask(parts, _FOREARM)] = TOP
-    if long_legs:
-        region[_part_mask(parts, _CALF)] = BOTTOM
-    region[_part_mask(parts, _FEET)] = SHOES
+    torso = _part_mask(parts, _TORSO | _HEAD)
+    arm, leg_v = _part_mask(parts, _ARM), _part_mask(parts, _LEG)
+    neck_cut = J("neck")[1] - 0.03
+    region[torso & (y < neck_cut)] = TOP
+    region[torso & (y < J("spine1")[1])] = BOTTOM
+    sh, wr = abs(J("left_shoulder")[0]), abs(J("left_wrist")[0])
+    region[arm & (x < sh + sleeve * (wr - sh))] = TOP
+    hip, ankle = J("left_hip")[1], J("left_ankle")[1]
+    region[leg_v & (y > hip - leg * (hip - ankle))] = BOTTOM
+    region[leg_v & (y < ankle + 0.03)] = SHOES
     head = parts == SMPL_INDEX["head"]
-    hj = rest_joints[SMPL_INDEX["head"]]
-    z = rest_verts[:, 2]
-    # hair: the crown and the back of the head (face is +z in SMPL's rest frame)
-    region[head & ((y > hj[1] + 0.07) | ((z < hj[2] - 0.02) & (y > hj[1] - 0.04)))] = HAIR
+    hj = J("head")
+    region[head & ((y > hj[1] + 0.08) | ((z < hj[2]) & (y > hj[1] - 0.04)))] = HAIR
     return region
 
 
@@ -78,7 +84,8 @@ class LightConfig:
 class Outfit:
     """One sample's appearance draw."""
 
-    variant: int  # index into the 4 (sleeves × legs) region variants
+    sleeve: float  # sleeve length, fraction shoulder → wrist
+    leg: float  # trouser length, fraction hip → ankle
     colors: np.ndarray  # [NUM_REGIONS, 3] BGR float 0..255
     second: np.ndarray  # [NUM_REGIONS, 3] pattern colour
     pattern: np.ndarray  # [NUM_REGIONS] pattern id (0 solid, 1 h-stripes, 2 v-stripes, 3 checks)
@@ -104,7 +111,9 @@ def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig()) 
     pattern[[SKIN, HAIR, SHOES]] = 0
     lx, ly = rng.uniform(-light.spread, light.spread, 2)
     d = np.array([lx, ly - 0.5, -1.0])  # from above on average; camera looks along +z
-    return Outfit(variant=int(rng.integers(4)), colors=colors, second=second,
+    sleeve = rng.uniform(0.85, 1.0) if rng.uniform() < 0.5 else rng.uniform(0.1, 0.45)
+    leg = rng.uniform(0.85, 1.02) if rng.uniform() < 0.6 else rng.uniform(0.2, 0.55)
+    return Outfit(sleeve=float(sleeve), leg=float(leg), colors=colors, second=second,
                   pattern=pattern, period=rng.uniform(0.03, 0.12, NUM_REGIONS),
                   light_dir=d / np.linalg.norm(d), ambient=float(rng.uniform(*light.ambient)),
                   diffuse=float(rng.uniform(*light.diffuse)))
@@ -138,10 +147,3 @@ def shade(region: torch.Tensor, rest_xyz: torch.Tensor, normal: torch.Tensor,
     light = torch.from_numpy(outfit.light_dir.astype(np.float32))
     lambert = (normal @ light).clamp_min(0.0)
     return (albedo * (outfit.ambient + outfit.diffuse * lambert)[:, None]).clamp(0, 255)
-
-
-def region_variants(parts: np.ndarray, rest_verts: np.ndarray,
-                    rest_joints: np.ndarray) -> Dict[int, np.ndarray]:
-    """The 4 outfit variants' vertex regions, keyed 0..3 = (long sleeves, long legs) bits."""
-    return {k: vertex_regions(parts, rest_verts, rest_joints, bool(k & 1), bool(k & 2))
-            for k in range(4)}

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
@@ -93,6 +93,16 @@ def visibility_after_occlusion(keypoints: np.ndarray, width: int, height: int,
     hidden = outside if patch is None else outside | patch.covers(out)
     out[hidden, 2] = 0.0
     return out
+
+
+def advocc_patches(patch_ref: int, crop_size: int, stride_ref: int = ADVOCC_STRIDE_REF,
+                   reference: int = ADVOCC_REFERENCE_SIZE) -> List["Patch"]:
+    """Every AdvOcc patch at ``crop_size`` (e.g. 400 patches of 57 px for 40 at 320), in the
+    order of :func:`advocc_positions`. Feed one to ``BodyDataset.get(i, patch)``; a dataset
+    without augmentation draws the same texture crop for every position of one image."""
+    size = advocc_patch_size(patch_ref, crop_size, reference)
+    return [Patch(int(x), int(y), size)
+            for x, y in advocc_positions(patch_ref, crop_size, stride_ref, reference)]
 
 
 @dataclass(frozen=True)

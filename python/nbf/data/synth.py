@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .appearance import LightConfig, region_variants, sample_outfit, shade, vertex_normals
+from .appearance import LightConfig, sample_outfit, shade, surface_regions, vertex_normals
 from .dataset import to_tensors
 from .geometry import matrix_to_axis_angle, rot_x, rot_y, rot_z
 from .pipeline import REFERENCE_CROP, REFERENCE_FOCAL, PipelineConfig, make_raw_sample, process
@@ -46,7 +46,7 @@ class SynthConfig:
     center_jitter: float = 0.06  # body centre offset, fraction of the crop
     betas_std: float = 1.0
     betas_clip: float = 2.5
-    tilt_deg: float = 12.0  # pitch / roll of the whole body ~ N(0, σ)
+    tilt_deg: float = 7.0  # pitch / roll of the whole body ~ N(0, σ), clipped at 2σ
     occluder_prob: float = 0.25
     occluder_size: Tuple[float, float] = (0.12, 0.4)  # fraction of the crop
     background_dir: Optional[str] = None  # folder of images; None: procedural textures
@@ -109,13 +109,11 @@ class SynthPeople(Dataset):
         self.sampler = PoseSampler(config.pose)
         self.faces = self.body.faces.to(torch.int64)
         self.parts = self.body.vertex_parts.cpu().numpy()
-        self.face_parts = torch.from_numpy(self.parts)[self.faces[:, 0]]
+        self.vertex_parts = torch.from_numpy(self.parts)
         rest = self.body.v_template.detach().cpu().numpy()
         with torch.no_grad():
-            rest_joints = self.body().joints[0].cpu().numpy()
+            self.rest_joints = self.body().joints[0].cpu().numpy()
         self.rest_verts = torch.from_numpy(rest).float()
-        self.regions = {k: torch.from_numpy(v)[self.faces[:, 0]]
-                        for k, v in region_variants(self.parts, rest, rest_joints).items()}
         self.outward_ccw = _outward_ccw(self.rest_verts, self.faces)
         tex_seed = int(np.random.default_rng([config.seed, 7]).integers(2**31))
         self.textures = (ImageFolderTextures(config.background_dir) if config.background_dir
@@ -159,6 +157,19 @@ class SynthPeople(Dataset):
         return dict(family=family, yaw=yaw, pose=pose, betas=betas, transl=transl,
                     verts=verts + transl, joints=joints + transl, lsp=lsp + transl)
 
+    def _background(self, rng: np.random.Generator) -> np.ndarray:
+        """A texture with a random colour cast, partial desaturation and, sometimes, blur (out
+        of focus behind the person): the bank's textures look different on every draw."""
+        S = self.config.crop_size
+        tex = self.textures.sample(rng, S, S).astype(np.float32)
+        gray = tex.mean(axis=2, keepdims=True)
+        keep = rng.uniform(0.3, 1.0)  # saturation kept
+        tex = (gray + keep * (tex - gray)) * rng.uniform(0.7, 1.3, 3).astype(np.float32)
+        image = np.clip(tex, 0, 255).astype(np.uint8)
+        if rng.uniform() < 0.3:
+            image = cv2.GaussianBlur(image, (0, 0), rng.uniform(1.0, 3.0))
+        return image
+
     def _occluders(self, rng: np.random.Generator, image: np.ndarray) -> np.ndarray:
         """Paste 1–2 textured shapes with probability ``occluder_prob``; returns the mask."""
         S = self.config.crop_size
@@ -197,9 +208,7 @@ class SynthPeople(Dataset):
         frag = rasterize(vpx, self.faces, S, S,
                          front_facing(verts, self.faces, self.outward_ccw))
         outfit = sample_outfit(rng, self.config.light)
-        image = self.textures.sample(rng, S, S)
-        if rng.uniform() < 0.3:  # some backgrounds out of focus, as behind a real person
-            image = cv2.GaussianBlur(image, (0, 0), rng.uniform(1.0, 3.0))
+        image = self._background(rng)
         m = frag.mask
         f = frag.face[m]
         tri = self.faces[f]  # P x 3
@@ -207,12 +216,19 @@ class SynthPeople(Dataset):
         normals = vertex_normals(verts, self.faces) * (1.0 if self.outward_ccw else -1.0)
         n_px = torch.nn.functional.normalize((normals[tri] * bary[..., None]).sum(1), dim=1)
         rest_px = (self.rest_verts[tri] * bary[..., None]).sum(1)
-        color = shade(self.regions[outfit.variant][f], rest_px, n_px, outfit)
+        # labels per pixel from the face's vertex nearest to it (largest weight): region and
+        # part borders then follow the mesh's edges midway, not a sawtooth of whole faces
+        near = tri.gather(1, bary.argmax(1, keepdim=True)).squeeze(1)
+        # garment edges cut the interpolated rest-pose point, so hems are smooth within faces
+        part_px = self.vertex_parts[near]
+        regions = torch.from_numpy(surface_regions(part_px.numpy(), rest_px.numpy(),
+                                                   self.rest_joints, outfit.sleeve, outfit.leg))
+        color = shade(regions, rest_px, n_px, outfit)
         mnp = m.numpy()
         image[mnp] = color.round().to(torch.uint8).numpy()
         occ = self._occluders(rng, image)
         part_map = np.zeros((S, S), np.uint8)
-        part_map[mnp] = (self.face_parts[f] + 1).numpy().astype(np.uint8)
+        part_map[mnp] = (part_px + 1).numpy().astype(np.uint8)
         return self._labels(body, K, image, mnp.astype(np.uint8), part_map, occ)
 
     def _labels(self, body, K, image, silhouette, part_map, occ) -> Dict[str, np.ndarray]:
