@@ -2,11 +2,10 @@
 
 import os
 
-import numpy as np
 import pytest
 import torch
 
-from nbf.body import TEMPLATE_PATH, BodyModel, constants as C, load_template
+from nbf.body import TEMPLATE_PATH, constants as C, load_template
 from nbf.body.lbs import forward_kinematics
 from nbf.body.rotations import axis_angle_to_matrix
 
@@ -84,7 +83,8 @@ def test_batch_of_one_broadcasts_and_bad_pose_raises(bm):
 
 def test_forward_kinematics_chain_composes(bm):
     # joint 4 (left knee) world rotation = R0 R1 R4 along its chain
-    rot = axis_angle_to_matrix(0.5 * torch.randn(1, 24, 3, generator=torch.Generator().manual_seed(3)))
+    g = torch.Generator().manual_seed(3)
+    rot = axis_angle_to_matrix(0.5 * torch.randn(1, 24, 3, generator=g))
     rest = (bm.J_regressor @ bm.v_template)[None]
     _, T = forward_kinematics(rot, rest, bm.parents)
     assert torch.allclose(T[0, 4, :3, :3], rot[0, 0] @ rot[0, 1] @ rot[0, 4], atol=1e-6)

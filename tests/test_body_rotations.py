@@ -13,7 +13,8 @@ TOL = 1e-10
 
 def _random_axis_angle(n, max_angle=math.pi * 0.95, seed=0):
     g = torch.Generator().manual_seed(seed)
-    axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
+    axis = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
     angle = torch.rand(n, 1, generator=g, dtype=torch.float64) * max_angle
     return axis * angle
 

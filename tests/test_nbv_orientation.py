@@ -45,7 +45,8 @@ def test_canonical_directions_pick_their_bin():
     for direction, expected in CANONICAL_PAPER.items():
         d = torch.tensor(direction).expand(1, 9, 3)
         w = O.limb_orientation_weights(d, cfg)
-        assert (w.argmax(-1) == expected).all() and (O.limb_orientation_labels(d, cfg) == expected).all()
+        assert (w.argmax(-1) == expected).all()
+        assert (O.limb_orientation_labels(d, cfg) == expected).all()
         # the default kappa: on a bin, each neighbour gets e^-2 of the own bin's weight
         neighbour = (expected + 1) % 4
         assert torch.allclose(w[0, 0, neighbour] / w[0, 0, expected], torch.tensor(math.exp(-2.0)))

@@ -75,7 +75,8 @@ def test_preview_png_and_exports(tmp_path, nbv):
     assert back.shape == (40, 32, 3) and np.array_equal(back[..., ::-1], rgb)
     assert rgb.std() > 5  # something was drawn
     out = nbv(body_pose=torch.full((1, 69), 0.1))
-    export_kernels(tmp_path / "k.ply", out.means[0], out.precisions[0], limb_colors(nbv.kernel_limb))
+    export_kernels(tmp_path / "k.ply", out.means[0], out.precisions[0],
+                   limb_colors(nbv.kernel_limb))
     glyphs = trimesh.load(tmp_path / "k.ply", process=False)
     assert glyphs.vertices.shape[0] == 120 * 42  # an icosphere of subdivision 1 has 42 vertices
     bm = load_template()

@@ -86,8 +86,8 @@ def test_rest_precisions(bm, nbv):
     flat = NeuralBodyVolume.from_body_model(bm, flatten=3.0)
     ev_flat = torch.linalg.eigvalsh(flat.rest_precisions.double())
     # flattening scales the normal direction's precision by 9 and leaves the other two alone
-    assert torch.allclose(ev_flat[:, 2] / ev_flat[:, 0], torch.full((858,), 9.0, dtype=torch.float64),
-                          rtol=1e-4)
+    ratio = ev_flat[:, 2] / ev_flat[:, 0]
+    assert torch.allclose(ratio, torch.full_like(ratio, 9.0), rtol=1e-4)
     with pytest.raises(ValueError, match="precision"):
         NeuralBodyVolume.from_body_model(bm, precision="bogus")
 
@@ -166,15 +166,16 @@ def test_camera_rotation_is_applied_to_the_limb_directions(nbv):
 
 def test_an_asymmetric_user_mesh_gets_plain_fps(tmp_path):
     """A body file whose mesh is not mirror-symmetric still converts (partners are selves)."""
-    from test_body_io import _toy_model
+    from nbf.body import TEMPLATE_PATH, BodyModel
+    from nbf.body.io import load_npz
 
-    data = _toy_model(5)
-    data["v_template"][:, 0] += 0.3  # far from any mirror symmetry
-    np.savez(tmp_path / "toy.npz", **data)
-    from nbf.body import BodyModel
-
-    bm = BodyModel.from_file(tmp_path / "toy.npz", num_betas=4)
-    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=9)
-    assert torch.equal(nbv.flip_permutation, torch.arange(9))
-    out = nbv(betas=torch.zeros(2, 4), body_pose=0.1 * torch.ones(2, 69))
-    assert out.means.shape == (2, 9, 3) and torch.isfinite(out.precisions).all()
+    data = load_npz(TEMPLATE_PATH)
+    v = data["v_template"].copy()
+    v[v[:, 0] > 0, 0] *= 1.3  # widen the left half only: no mirror symmetry left
+    data["v_template"] = v
+    np.savez(tmp_path / "lopsided.npz", **data)
+    bm = BodyModel.from_file(tmp_path / "lopsided.npz")
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=50)
+    assert torch.equal(nbv.flip_permutation, torch.arange(50))
+    out = nbv(betas=torch.zeros(2, 10), body_pose=0.1 * torch.ones(2, 69))
+    assert out.means.shape == (2, 50, 3) and torch.isfinite(out.precisions).all()

@@ -243,7 +243,8 @@ def eval_joint_maps(verts: np.ndarray, parts: np.ndarray) -> tuple[np.ndarray, n
 
     Kinematic joints are exact under pose (a vertex regressor is not); two landmarks come from
     the neutral mesh verts [V, 3]: nose = mean of the head vertices within LANDMARK_PATCH of the
-    most forward (+z) one, head_top = the same about the highest one. spine = midpoint of pelvis and neck; thorax = SMPL neck.
+    most forward (+z) one, head_top = the same about the highest one. spine = midpoint of
+    pelvis and neck; thorax = SMPL neck.
     → Wj [17, 24], Wv [17, V].
     """
     V = verts.shape[0]

@@ -64,13 +64,19 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
 
 def skin_points(points: torch.Tensor, weights: torch.Tensor,
                 transforms: torch.Tensor) -> torch.Tensor:
-    """LBS of rest-pose points. points [B, P, 3], weights [P, J], transforms [B, J, 4, 4] → [B, P, 3]."""
+    """LBS of rest-pose points.
+
+    points [B, P, 3], weights [P, J], transforms [B, J, 4, 4] → [B, P, 3].
+    """
     T = torch.einsum("pj,bjmn->bpmn", weights, transforms)  # B x P x 4 x 4
     return (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]
 
 
 def pose_features(rot_mats: torch.Tensor) -> torch.Tensor:
-    """SMPL's pose-corrective features: (R_j − I) of the 23 non-root joints flattened. [B, J, 3, 3] → [B, (J−1)·9]."""
+    """SMPL's pose-corrective features: (R_j − I) of the non-root joints, flattened.
+
+    rot_mats [B, J, 3, 3] → [B, (J−1)·9].
+    """
     eye = torch.eye(3, dtype=rot_mats.dtype, device=rot_mats.device)
     return (rot_mats[:, 1:] - eye).flatten(1)
 
