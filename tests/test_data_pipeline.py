@@ -1,6 +1,5 @@
 """Crop / flip / rotation / occlusion invariants of the pipeline, and the AdvOcc grid."""
 
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +8,7 @@ import torch
 from nbf.data import (AugmentConfig, OcclusionConfig, Patch, PipelineConfig, ProceduralTextures,
                       advocc_grid_size, advocc_patch_size, advocc_positions)
 from nbf.data.occlusion import visibility_after_occlusion
-from nbf.data.pipeline import CropParams, crop_matrix, make_raw_sample, process, transform_body
+from nbf.data.pipeline import CropParams, crop_matrix, make_raw_sample, process
 from nbf.data.skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, flip_keypoints_2d
 from nbf.data.textures import DTD_CATEGORIES, DTD_TEST_CATEGORIES, DTD_TRAIN_CATEGORIES
 

@@ -1,6 +1,5 @@
 """The synthetic people engine: determinism, label consistency, workers, and the CLI."""
 
-from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -8,7 +7,6 @@ import pytest
 import torch
 
 from nbf.data import BodyDataset, PipelineConfig, SynthConfig, SynthPeople, load_spin_npz
-from nbf.data.pose_sampler import limits_array
 from nbf.data.skeleton import SMPL_INDEX
 
 body_pkg = pytest.importorskip("nbf.body")

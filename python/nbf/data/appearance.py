@@ -12,7 +12,7 @@ to the body when it moves (stripes follow the torso, checks bend with the legs).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Tuple
 
 import cv2
 import numpy as np

@@ -58,6 +58,39 @@ def _actor_array(data: Mapping[str, Any], key: str, path: Path, actor: int, fram
     return arr
 
 
+def _pw3d_actor_rows(data: Mapping[str, Any], path: Path, a: int, cam: np.ndarray,
+                     K: np.ndarray, images: List[str], drop_invalid: bool,
+                     rows: Dict[str, List[Any]]) -> int:
+    """Append actor ``a``'s frames to ``rows``; returns how many were dropped."""
+    n_frames = len(images)
+    poses = _actor_array(data, "poses", path, a, n_frames, (72,))
+    trans = _actor_array(data, "trans", path, a, n_frames, (3,))
+    joints = _actor_array(data, "jointPositions", path, a, n_frames, (NUM_SMPL_JOINTS * 3,))
+    kp2d = _actor_array(data, "poses2d", path, a, n_frames, (3, len(COCO18_JOINTS)))
+    valid = _actor_array(data, "campose_valid", path, a, n_frames, ())
+    betas = np.asarray(data["betas"][a], dtype=np.float64).reshape(-1)
+    if betas.size < 10:
+        raise DataFormatError(f"{path}: key 'betas'[{a}] has {betas.size} values, need 10")
+    dropped = 0
+    for f in range(n_frames):
+        if drop_invalid and valid[f] <= 0:
+            dropped += 1
+            continue
+        pose_c, j3d, t_c = _to_camera(poses[f], joints[f].reshape(-1, 3), trans[f], cam[f])
+        j2d = _project(K, j3d)
+        coco = kp2d[f].T  # 18 x 3
+        pts = coco if np.any(coco[:, 2] > 0) else j2d  # box from the SMPL joints if none
+        center, box = _box_from_points(pts, path, len(rows["img"]))
+        for key, value in (("img", images[f]), ("center", center), ("box", box),
+                           ("kp2d", select_joints(coco, COCO18_JOINTS, LSP_JOINTS)),
+                           ("pose", pose_c), ("betas", betas[:10]),
+                           ("valid", float(valid[f] > 0)), ("j2d", j2d),
+                           ("j3d", _homog(j3d)), ("transl", t_c),
+                           ("gender", str(data["genders"][a]))):
+            rows[key].append(value)
+    return dropped
+
+
 def load_3dpw_pkl(path: str | os.PathLike, dataset_root: str | os.PathLike | None = None,
                   drop_invalid: bool = False) -> AnnotationTable:
     """Read one 3DPW ``sequenceFiles/<split>/<sequence>.pkl``: one row per (actor, frame).
@@ -95,33 +128,9 @@ def load_3dpw_pkl(path: str | os.PathLike, dataset_root: str | os.PathLike | Non
     rows: Dict[str, List[Any]] = {k: [] for k in (
         "img", "center", "box", "kp2d", "pose", "betas", "valid", "j2d", "j3d", "transl",
         "gender")}
-    dropped = 0
-    for a in range(actors):
-        poses = _actor_array(data, "poses", path, a, n_frames, (72,))
-        trans = _actor_array(data, "trans", path, a, n_frames, (3,))
-        joints = _actor_array(data, "jointPositions", path, a, n_frames, (NUM_SMPL_JOINTS * 3,))
-        kp2d = _actor_array(data, "poses2d", path, a, n_frames, (3, len(COCO18_JOINTS)))
-        valid = _actor_array(data, "campose_valid", path, a, n_frames, ())
-        betas = np.asarray(data["betas"][a], dtype=np.float64).reshape(-1)
-        if betas.size < 10:
-            raise DataFormatError(f"{path}: key 'betas'[{a}] has {betas.size} values, need 10")
-        for f in range(n_frames):
-            if drop_invalid and valid[f] <= 0:
-                dropped += 1
-                continue
-            pose_c, j3d, t_c = _to_camera(poses[f], joints[f].reshape(-1, 3), trans[f], cam[f])
-            j2d = _project(K, j3d)
-            coco = kp2d[f].T  # 18 x 3
-            lsp = select_joints(coco, COCO18_JOINTS, LSP_JOINTS)
-            pts = coco if np.any(coco[:, 2] > 0) else j2d
-            center, box = _box_from_points(pts, path, len(rows["img"]))
-            rows["img"].append(str(root / "imageFiles" / seq / f"image_{frame_ids[f]:05d}.jpg"))
-            for key, value in (("center", center), ("box", box), ("kp2d", lsp),
-                               ("pose", pose_c), ("betas", betas[:10]),
-                               ("valid", float(valid[f] > 0)), ("j2d", j2d),
-                               ("j3d", _homog(j3d)), ("transl", t_c),
-                               ("gender", str(data["genders"][a]))):
-                rows[key].append(value)
+    images = [str(root / "imageFiles" / seq / f"image_{i:05d}.jpg") for i in frame_ids]
+    dropped = sum(_pw3d_actor_rows(data, path, a, cam, K, images, drop_invalid, rows)
+                  for a in range(actors))
     f32 = lambda k: np.asarray(rows[k], dtype=np.float32)  # noqa: E731
     n = len(rows["img"])
     focal = np.tile([K[0, 0], K[1, 1]], (n, 1)).astype(np.float32)

@@ -55,6 +55,54 @@ def front_facing(verts_cam: torch.Tensor, faces: torch.Tensor,
     return facing if outward_ccw else ~facing
 
 
+def _face_table(tri: torch.Tensor, height: int, width: int):
+    """Per face: the barycentric table, its clipped pixel box and its candidate count.
+
+    The screen-space barycentrics are affine in the pixel centre, l_i(x, y) = a_i x + b_i y
+    + c_i (edge functions over twice the signed area); the table holds (a0, b0, c0, a1, b1,
+    c1, 1/z0, 1/z1, 1/z2) [F, 9]. Gathering it once per candidate is much cheaper than
+    gathering the vertices. box [F, 3] = (x0, y0, box width); count [F] = box area (0 for
+    faces that are degenerate or off-screen).
+    """
+    xs, ys, zs = tri[:, :, 0], tri[:, :, 1], tri[:, :, 2]
+    x0 = torch.ceil(xs.min(1).values).clamp(0, width - 1).long()
+    x1 = torch.floor(xs.max(1).values).clamp(-1, width - 1).long()
+    y0 = torch.ceil(ys.min(1).values).clamp(0, height - 1).long()
+    y1 = torch.floor(ys.max(1).values).clamp(-1, height - 1).long()
+    bw = (x1 - x0 + 1).clamp_min(0)
+    bh = (y1 - y0 + 1).clamp_min(0)
+    area = (xs[:, 1] - xs[:, 0]) * (ys[:, 2] - ys[:, 0]) - (xs[:, 2] - xs[:, 0]) * (ys[:, 1] - ys[:, 0])
+    count = torch.where(area.abs() > 1e-12, bw * bh, torch.zeros_like(bw))
+    inv_area = 1.0 / torch.where(count > 0, area, torch.ones_like(area))
+    coef = torch.stack([
+        (ys[:, 1] - ys[:, 2]) * inv_area, (xs[:, 2] - xs[:, 1]) * inv_area,
+        (xs[:, 1] * ys[:, 2] - xs[:, 2] * ys[:, 1]) * inv_area,
+        (ys[:, 2] - ys[:, 0]) * inv_area, (xs[:, 0] - xs[:, 2]) * inv_area,
+        (xs[:, 2] * ys[:, 0] - xs[:, 0] * ys[:, 2]) * inv_area,
+        1.0 / zs[:, 0], 1.0 / zs[:, 1], 1.0 / zs[:, 2]], dim=1)
+    return coef, torch.stack([x0, y0, bw.clamp_min(1)], dim=1), count
+
+
+def _covered(coef: torch.Tensor, box: torch.Tensor, count: torch.Tensor, width: int):
+    """All (face, pixel) pairs with the pixel centre inside the face: face t [C], flat pixel
+    [C] and the barycentrics over depth, w_i = l_i / z_i [C, 3]."""
+    t = torch.repeat_interleave(torch.arange(len(count)), count)
+    start = torch.cumsum(count, 0) - count
+    o = torch.arange(len(t)) - start.index_select(0, t)  # offset inside the face's box
+    b = box.index_select(0, t)
+    row = torch.div(o, b[:, 2], rounding_mode="floor")
+    px = b[:, 0] + (o - row * b[:, 2])
+    py = b[:, 1] + row
+    c = coef.index_select(0, t)
+    pxf, pyf = px.to(torch.float32), py.to(torch.float32)
+    l0 = c[:, 0] * pxf + c[:, 1] * pyf + c[:, 2]
+    l1 = c[:, 3] * pxf + c[:, 4] * pyf + c[:, 5]
+    l2 = 1.0 - l0 - l1
+    keep = torch.nonzero((l0 >= 0) & (l1 >= 0) & (l2 >= 0)).squeeze(1)
+    w = torch.stack([l0, l1, l2], dim=1).index_select(0, keep) * c[:, 6:].index_select(0, keep)
+    return t.index_select(0, keep), (py * width + px).index_select(0, keep), w
+
+
 def rasterize(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: int,
               face_mask: torch.Tensor | None = None) -> Fragments:
     """Rasterize triangles with a z-buffer.
@@ -65,74 +113,29 @@ def rasterize(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: i
         height, width: output size in pixels.
         face_mask: optional [F] bool, faces to consider (e.g. back-face culling).
     """
-    verts_px = verts_px.to(torch.float32)
-    tri = verts_px[faces]  # F x 3 x 3
+    tri = verts_px.to(torch.float32)[faces]  # F x 3 x 3
     keep = (tri[:, :, 2] > _NEAR).all(dim=1)
     if face_mask is not None:
         keep &= face_mask
     fids = torch.nonzero(keep).squeeze(1)
-    tri = tri[fids]
-    xs, ys, zs = tri[:, :, 0], tri[:, :, 1], tri[:, :, 2]
-    x0 = torch.ceil(xs.min(1).values).clamp(0, width - 1).long()
-    x1 = torch.floor(xs.max(1).values).clamp(-1, width - 1).long()
-    y0 = torch.ceil(ys.min(1).values).clamp(0, height - 1).long()
-    y1 = torch.floor(ys.max(1).values).clamp(-1, height - 1).long()
-    bw = (x1 - x0 + 1).clamp_min(0)
-    bh = (y1 - y0 + 1).clamp_min(0)
-    # Twice the signed area; degenerate (edge-on) triangles cover no pixel centre.
-    area = (xs[:, 1] - xs[:, 0]) * (ys[:, 2] - ys[:, 0]) - (xs[:, 2] - xs[:, 0]) * (ys[:, 1] - ys[:, 0])
-    counts = torch.where(area.abs() > 1e-12, bw * bh, torch.zeros_like(bw))
+    coef, box, count = _face_table(tri[fids], height, width)
 
     face_buf = torch.full((height * width,), -1, dtype=torch.int64)
     bary_buf = torch.zeros((height * width, 3), dtype=torch.float32)
     depth_buf = torch.full((height * width,), float("inf"), dtype=torch.float32)
-    total = int(counts.sum())
-    if total == 0:
-        return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
-                         depth_buf.view(height, width))
-
-    # Per face, the screen-space barycentrics as affine functions of the pixel centre:
-    # l_i(x, y) = a_i x + b_i y + c_i (edge functions over twice the area), and 1 / z_i.
-    # Gathering one [F, 9] table per candidate is much cheaper than gathering vertices.
-    inv_area = 1.0 / torch.where(counts > 0, area, torch.ones_like(area))
-    coef = torch.stack([
-        (ys[:, 1] - ys[:, 2]) * inv_area, (xs[:, 2] - xs[:, 1]) * inv_area,
-        (xs[:, 1] * ys[:, 2] - xs[:, 2] * ys[:, 1]) * inv_area,
-        (ys[:, 2] - ys[:, 0]) * inv_area, (xs[:, 0] - xs[:, 2]) * inv_area,
-        (xs[:, 2] * ys[:, 0] - xs[:, 0] * ys[:, 2]) * inv_area,
-        1.0 / zs[:, 0], 1.0 / zs[:, 1], 1.0 / zs[:, 2]], dim=1)
-    box = torch.stack([x0, y0, bw.clamp_min(1)], dim=1)
-
-    # One candidate per (face, pixel of its box): c ↦ face t, offset o inside the box.
-    t = torch.repeat_interleave(torch.arange(len(fids)), counts)
-    start = torch.cumsum(counts, 0) - counts
-    o = torch.arange(total) - start.index_select(0, t)
-    b = box.index_select(0, t)
-    row = torch.div(o, b[:, 2], rounding_mode="floor")
-    px = b[:, 0] + (o - row * b[:, 2])
-    py = b[:, 1] + row
-    c = coef.index_select(0, t)
-    pxf, pyf = px.to(torch.float32), py.to(torch.float32)
-    l0 = c[:, 0] * pxf + c[:, 1] * pyf + c[:, 2]
-    l1 = c[:, 3] * pxf + c[:, 4] * pyf + c[:, 5]
-    l2 = 1.0 - l0 - l1
-    keep_c = torch.nonzero((l0 >= 0) & (l1 >= 0) & (l2 >= 0)).squeeze(1)
-    t = t.index_select(0, keep_c)
-    pix = (py * width + px).index_select(0, keep_c)
-    w = torch.stack([l0, l1, l2], dim=1).index_select(0, keep_c) * c[:, 6:].index_select(0, keep_c)
-    iz = w.sum(1)  # inverse depth at the pixel, linear in screen space
-
-    best = torch.zeros(height * width, dtype=torch.float32).scatter_reduce(
-        0, pix, iz, reduce="amax", include_self=True)
-    win = iz >= best.index_select(0, pix)
-    # Ties (shared edges at equal depth): keep the highest face index, deterministically.
-    tie = torch.full((height * width,), -1, dtype=torch.int64).scatter_reduce(
-        0, pix[win], t[win], reduce="amax", include_self=True)
-    win = torch.nonzero(win & (t == tie.index_select(0, pix))).squeeze(1)
-    pw = pix.index_select(0, win)
-    izw = iz.index_select(0, win)
-    face_buf[pw] = fids.index_select(0, t.index_select(0, win))
-    bary_buf[pw] = w.index_select(0, win) / izw[:, None]
-    depth_buf[pw] = 1.0 / izw
+    if int(count.sum()) > 0:
+        t, pix, w = _covered(coef, box, count, width)
+        iz = w.sum(1)  # inverse depth at the pixel, linear in screen space
+        best = torch.zeros(height * width, dtype=torch.float32).scatter_reduce(
+            0, pix, iz, reduce="amax", include_self=True)
+        win = iz >= best.index_select(0, pix)
+        # Ties (shared edges at equal depth): keep the highest face index, deterministically.
+        tie = torch.full((height * width,), -1, dtype=torch.int64).scatter_reduce(
+            0, pix[win], t[win], reduce="amax", include_self=True)
+        win = torch.nonzero(win & (t == tie.index_select(0, pix))).squeeze(1)
+        pw, izw = pix.index_select(0, win), iz.index_select(0, win)
+        face_buf[pw] = fids.index_select(0, t.index_select(0, win))
+        bary_buf[pw] = w.index_select(0, win) / izw[:, None]
+        depth_buf[pw] = 1.0 / izw
     return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
                      depth_buf.view(height, width))
