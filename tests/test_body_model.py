@@ -7,7 +7,7 @@ import torch
 
 from nbf.body import TEMPLATE_PATH, constants as C, load_template
 from nbf.body.lbs import forward_kinematics
-from nbf.body.rotations import axis_angle_to_matrix
+from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
 # float32 positions of order 1 m: a handful of 3x3 products and 24-term blends keep the rounding
 # error well under 1e-5 m (10 micrometres), far below any effect the tests look for (>= 1 mm).
@@ -46,6 +46,11 @@ def test_global_rotation_is_rigid_about_the_root(bm):
     c = bm(betas=betas, body_pose=pose.reshape(2, 23, 3), global_orient=torch.tensor(
         [[0.3, -1.1, 0.5], [2.0, 0.1, -0.4]]))
     assert torch.allclose(c.vertices, b.vertices, atol=POS_TOL)
+    # ... and so do 6D inputs (first two columns of each matrix)
+    body_R = axis_angle_to_matrix(pose.reshape(2, 23, 3))
+    d = bm(betas=betas, body_pose=matrix_to_rot6d(body_R).reshape(2, 138),
+           global_orient=matrix_to_rot6d(R))
+    assert torch.allclose(d.vertices, b.vertices, atol=POS_TOL)
 
 
 def test_translation_moves_everything_by_the_same_vector(bm):

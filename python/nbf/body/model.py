@@ -18,7 +18,7 @@ from torch import nn
 from . import constants as C
 from .io import load_model_dict
 from .lbs import lbs, skin_points
-from .rotations import axis_angle_to_matrix
+from .rotations import axis_angle_to_matrix, rot6d_to_matrix
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,16 +44,22 @@ class BodyOutput:
 
 
 def pose_to_rotmats(pose: torch.Tensor, num_joints: int, name: str) -> torch.Tensor:
-    """Axis-angle [B, n·3] / [B, n, 3] or rotation matrices [B, n, 3, 3] / [B, 3, 3] (n = 1)
-    → [B, n, 3, 3]. Matrices are recognised by trailing dims (3, 3) on a tensor of ndim ≥ 3."""
+    """Joint rotations of n = num_joints joints → matrices [B, n, 3, 3], from
+
+    * rotation matrices [B, n, 3, 3] (or [B, 3, 3] for n = 1): trailing dims (3, 3), ndim ≥ 3;
+    * axis-angle [B, n·3] or [B, n, 3];
+    * 6D [B, n·6] or [B, n, 6] (``rotations`` module: first two columns, column-major).
+    The sizes never collide: 3n, 6n and 9n numbers per sample."""
     B = pose.shape[0]
     if pose.ndim >= 3 and pose.shape[-2:] == (3, 3) and pose.numel() == B * num_joints * 9:
         return pose.reshape(B, num_joints, 3, 3)
     if pose.numel() == B * num_joints * 3:
         return axis_angle_to_matrix(pose.reshape(B, num_joints, 3))
+    if pose.numel() == B * num_joints * 6:
+        return rot6d_to_matrix(pose.reshape(B, num_joints, 6))
     raise ValueError(
-        f"{name} must be axis-angle ({B}, {num_joints * 3}) or rotation matrices "
-        f"({B}, {num_joints}, 3, 3), got shape {tuple(pose.shape)}")
+        f"{name} must be axis-angle ({B}, {num_joints * 3}), 6D ({B}, {num_joints * 6}) or "
+        f"rotation matrices ({B}, {num_joints}, 3, 3), got shape {tuple(pose.shape)}")
 
 
 class BodyModel(nn.Module):
@@ -127,8 +133,10 @@ class BodyModel(nn.Module):
 
         Args:
             betas: shape coefficients [B, L'] (L' ≤ L; default zeros of num_betas)
-            global_orient: root rotation, axis-angle [B, 3] or matrix [B, 3, 3] (default identity)
-            body_pose: 23 joint rotations, axis-angle [B, 69] / [B, 23, 3] or [B, 23, 3, 3]
+            global_orient: root rotation, axis-angle [B, 3], 6D [B, 6] or matrix [B, 3, 3]
+                (default identity)
+            body_pose: 23 joint rotations, axis-angle [B, 69] / [B, 23, 3], 6D [B, 138] /
+                [B, 23, 6] or matrices [B, 23, 3, 3] (see ``pose_to_rotmats``)
             transl: world translation [B, 3] (default zero)
         """
         B = _batch_size(betas, global_orient, body_pose, transl)
