@@ -101,6 +101,7 @@ def test_occluders_hide_joints(body):
         assert (r["smpl_joints2d"][under, 2] == 0).all()
         hidden += int(under.sum())
     assert hidden > 0
+    assert np.array_equal(ds[3]["occlusion_mask"].numpy(), ds.render(3)["occluder_mask"])
 
 
 def test_cli_writes_a_dataset_the_spin_loader_reads(tmp_path, body, monkeypatch):
@@ -118,6 +119,8 @@ def test_cli_writes_a_dataset_the_spin_loader_reads(tmp_path, body, monkeypatch)
     s = BodyDataset(t, PipelineConfig())[2]
     assert np.allclose(s["keypoints2d"].numpy(), ref["keypoints2d"], atol=1e-3)
     assert np.array_equal(s["silhouette"].numpy(), ref["silhouette"])
+    assert np.array_equal(s["occlusion_mask"].numpy(), ref["occluder_mask"])
+    assert np.array_equal(s["part_map"].numpy(), ref["part_map"])
     sheet = cv2.imread(str(out / "preview.png"))
     assert sheet is not None and sheet.shape[0] >= 256
     bad = cli.main(["data", "preview", str(tmp_path / "missing.npz"), "--out",

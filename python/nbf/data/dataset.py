@@ -5,7 +5,8 @@ and the synthetic engine), so datasets can be concatenated and batched together:
 
 image [3, S, S] (normalized RGB) · keypoints2d [14, 3] / smpl_joints2d [24, 3] (crop pixels,
 visibility) · keypoints3d [14, 4] / smpl_joints3d [24, 4] (camera frame, metres) · pose [72] ·
-betas [10] · transl [3] · K [3, 3] (crop camera) · silhouette / part_map / occlusion_mask
+betas [10] · transl [3] · K [3, 3] (crop camera) · silhouette (the whole body, occluded
+parts included) / part_map / occlusion_mask (occluders in the source and the pipeline's patch)
 [S, S] uint8 · has_smpl, has_keypoints3d, has_smpl_joints, has_transl, has_camera,
 has_silhouette · center [2], box_size, rotation, flipped · index.
 
@@ -73,13 +74,18 @@ class BodyDataset(Dataset):
                    ).astype(np.uint8)
         if t.part_paths is not None:
             part = read_image(t.part_paths[index], t.source, index, cv2.IMREAD_GRAYSCALE)
+        occ = None
+        if t.occluder_paths is not None:
+            occ = (read_image(t.occluder_paths[index], t.source, index, cv2.IMREAD_GRAYSCALE)
+                   > 0).astype(np.uint8)
         opt = lambda a: None if a is None else a[index]  # noqa: E731
         return make_raw_sample(
             img, t.center[index], float(t.box_size[index]), keypoints2d=t.keypoints2d[index],
             pose=t.pose[index] if t.has_smpl[index] > 0 else None, betas=t.betas[index],
             keypoints3d=opt(t.keypoints3d), smpl_joints2d=opt(t.smpl_joints2d),
             smpl_joints3d=opt(t.smpl_joints3d), transl=opt(t.transl), focal=opt(t.focal),
-            principal_point=opt(t.principal_point), silhouette=sil, part_map=part)
+            principal_point=opt(t.principal_point), silhouette=sil, part_map=part,
+            occlusion_mask=occ)
 
     def get(self, index: int, patch: Optional[Patch] = None) -> Dict[str, torch.Tensor]:
         """Sample ``index``, optionally with a forced occlusion patch (AdvOcc)."""

@@ -3,10 +3,11 @@
 
     DIR/images/000000.jpg      DIR/masks/000000.png (silhouette 0/255)
     DIR/parts/000000.png       (SMPL joint index + 1 per pixel, 0 = background)
+    DIR/occluders/000000.png   (random occluders 0/255; the silhouette includes what they hide)
     DIR/annotations.npz        DIR/preview.png (first samples with their joints)
 
 Besides SPIN's keys the npz holds ``smpl_joints2d, smpl_joints3d, trans, focal_length,
-principal_point, maskname, partname`` and the synthetic extras ``bbox`` (x0, y0, x1, y1),
+principal_point, maskname, partname, occname`` and the synthetic extras ``bbox`` (x0, y0, x1, y1),
 ``family`` (pose family) and ``yaw`` (degrees).
 """
 
@@ -48,6 +49,7 @@ class _WriteJob(Dataset):
                     [cv2.IMWRITE_JPEG_QUALITY, 95])
         cv2.imwrite(str(self.out / "masks" / f"{name}.png"), r["silhouette"] * 255)
         cv2.imwrite(str(self.out / "parts" / f"{name}.png"), r["part_map"])
+        cv2.imwrite(str(self.out / "occluders" / f"{name}.png"), r["occluder_mask"] * 255)
         rec = {k: r[k] for k in _LABEL_KEYS}
         rec["index"] = i
         rec["image"] = r["image"] if i < self.keep else None
@@ -62,7 +64,7 @@ def write_synthetic_dataset(out_dir: str | os.PathLike, num: int, seed: int = 0,
     if num <= 0:
         raise ValueError(f"num must be positive, got {num}")
     out = Path(out_dir)
-    for sub in ("images", "masks", "parts"):
+    for sub in ("images", "masks", "parts", "occluders"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     cfg = replace(config or SynthConfig(), num_samples=num, seed=seed)
     synth = SynthPeople(cfg, body_model)
@@ -101,7 +103,8 @@ def _table(records: List[Dict[str, object]], out: Path, crop: int) -> Annotation
         has_smpl=np.ones(n, np.float32), transl=st("transl"),
         focal=np.stack([K[:, 0, 0], K[:, 1, 1]], 1), principal_point=K[:, :2, 2].copy(),
         mask_paths=[str(out / "masks" / f"{s}.png") for s in names],
-        part_paths=[str(out / "parts" / f"{s}.png") for s in names])
+        part_paths=[str(out / "parts" / f"{s}.png") for s in names],
+        occluder_paths=[str(out / "occluders" / f"{s}.png") for s in names])
 
 
 __all__ = ["write_synthetic_dataset", "ANNOTATION_FILE", "PREVIEW_FILE"]

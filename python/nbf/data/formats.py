@@ -12,7 +12,7 @@ Formats
 * SPIN / PARE ``.npz``: ``imgname, center, scale`` (box side = 200·scale px), optional ``part``
   [N, 24, 3] and ``S`` [N, 24, 4] (first 14 = LSP), ``pose`` [N, 72], ``shape`` [N, 10],
   ``has_smpl``; the synthetic writer adds ``smpl_joints2d, smpl_joints3d, trans, focal_length,
-  principal_point, maskname, partname``.
+  principal_point, maskname, partname, occname``.
 * mmhuman3d HumanData ``.npz``: ``image_path, bbox_xywh, keypoints2d(+_mask), keypoints3d,
   smpl{global_orient, body_pose, betas, transl}, meta{gender}``, 190-keypoint 'human_data'
   convention, optionally compressed (``__keypoints_compressed__``).
@@ -49,7 +49,8 @@ class AnnotationTable:
     keypoints2d [N, 14, 3] LSP (x, y, visibility); pose [N, 72]; betas [N, 10]; has_smpl [N];
     keypoints3d [N, 14, 4]; smpl_joints2d [N, 24, 3]; smpl_joints3d [N, 24, 4] (x, y, z,
     conf, camera frame, metres); transl [N, 3]; focal [N, 2]; principal_point [N, 2];
-    mask_paths / part_paths [N]; gender [N] ('m', 'f' or 'n').
+    mask_paths / part_paths / occluder_paths [N] (silhouette, part map, occluder mask
+    images); gender [N] ('m', 'f' or 'n').
     """
 
     source: str
@@ -68,6 +69,7 @@ class AnnotationTable:
     principal_point: Optional[np.ndarray] = None
     mask_paths: Optional[List[str]] = None
     part_paths: Optional[List[str]] = None
+    occluder_paths: Optional[List[str]] = None
     gender: Optional[List[str]] = None
     extra: Dict[str, Any] = field(default_factory=dict)
 
@@ -187,6 +189,7 @@ def load_spin_npz(path: str | os.PathLike, image_root: str | os.PathLike | None 
         ("trans", (3,)), ("focal_length", (2,)), ("principal_point", (2,)))}
     masks = _get(data, "maskname", path, n, optional=True)
     parts = _get(data, "partname", path, n, optional=True)
+    occs = _get(data, "occname", path, n, optional=True)
     gender = _get(data, "gender", path, n, optional=True)
     table = AnnotationTable(
         source=str(path), image_paths=_resolve(root, names), center=center,
@@ -201,6 +204,7 @@ def load_spin_npz(path: str | os.PathLike, image_root: str | os.PathLike | None 
         transl=opt["trans"], focal=opt["focal_length"], principal_point=opt["principal_point"],
         mask_paths=None if masks is None else _resolve(root, masks),
         part_paths=None if parts is None else _resolve(root, parts),
+        occluder_paths=None if occs is None else _resolve(root, occs),
         gender=None if gender is None else [str(g) for g in gender],
     )
     return table.validate()
@@ -236,6 +240,8 @@ def write_spin_npz(path: str | os.PathLike, table: AnnotationTable,
         out["maskname"] = rel(table.mask_paths)
     if table.part_paths is not None:
         out["partname"] = rel(table.part_paths)
+    if table.occluder_paths is not None:
+        out["occname"] = rel(table.occluder_paths)
     if table.gender is not None:
         out["gender"] = np.array(table.gender)
     for key, value in (extra or {}).items():

@@ -197,7 +197,7 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
     inside = None
     if not identity and aug is not None and textures is not None:
         inside = _warp(np.ones(img.shape[:2], np.uint8), m, S, nearest=True)
-    for key in ("silhouette", "part_map"):  # always present, zeros when not annotated
+    for key in ("silhouette", "part_map", "occlusion_mask"):  # always present, zeros if absent
         src = raw.get(key)
         if src is None:
             out[key] = np.zeros((S, S), np.uint8)
@@ -209,13 +209,13 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
     if patch is None and rng is not None and config.occlusion.prob > 0 \
             and rng.uniform() < config.occlusion.prob:
         patch = random_patch(rng, S, config.occlusion.size_range)
-    occ = np.zeros((S, S), np.uint8)
+    occ = out["occlusion_mask"]
     if patch is not None:
         if textures is None:
             raise ValueError("an occlusion patch needs a texture source")
         crop = paste_patch(crop, patch, textures.sample(rng or np.random.default_rng(0),
                                                         patch.size, patch.size))
-        occ = patch.mask(S, S).astype(np.uint8)
+        occ = occ | patch.mask(S, S).astype(np.uint8)
     out["occlusion_mask"] = occ
 
     for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
@@ -239,7 +239,8 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
 def make_raw_sample(image: np.ndarray, center, box_size: float, *,
                     keypoints2d: np.ndarray, pose=None, betas=None, keypoints3d=None,
                     smpl_joints2d=None, smpl_joints3d=None, transl=None, focal=None,
-                    principal_point=None, silhouette=None, part_map=None) -> Dict[str, np.ndarray]:
+                    principal_point=None, silhouette=None, part_map=None,
+                    occlusion_mask=None) -> Dict[str, np.ndarray]:
     """Assemble a raw sample, filling absent labels with zeros and ``has_*`` flags of 0 so
     that every processed sample has the same keys and shapes (batchable)."""
     z = lambda *s: np.zeros(s, np.float32)  # noqa: E731
@@ -262,7 +263,7 @@ def make_raw_sample(image: np.ndarray, center, box_size: float, *,
         principal_point=(np.asarray(center, np.float64) if principal_point is None
                          else np.asarray(principal_point, np.float64)),
         has_camera=np.float32(focal is not None),
-        silhouette=silhouette, part_map=part_map,
+        silhouette=silhouette, part_map=part_map, occlusion_mask=occlusion_mask,
         has_silhouette=np.float32(silhouette is not None),
     )
     return raw

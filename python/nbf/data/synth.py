@@ -263,7 +263,8 @@ class SynthPeople(Dataset):
             pose=r["pose"], betas=r["betas"], keypoints3d=r["keypoints3d"],
             smpl_joints2d=r["smpl_joints2d"], smpl_joints3d=r["smpl_joints3d"],
             transl=r["transl"], focal=np.array([K[0, 0], K[1, 1]]),
-            principal_point=K[:2, 2], silhouette=r["silhouette"], part_map=r["part_map"])
+            principal_point=K[:2, 2], silhouette=r["silhouette"], part_map=r["part_map"],
+            occlusion_mask=r["occluder_mask"])
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
         cfg = self.config
