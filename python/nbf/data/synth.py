@@ -161,11 +161,11 @@ class SynthPeople(Dataset):
         """A texture with a random colour cast, partial desaturation and, sometimes, blur (out
         of focus behind the person): the bank's textures look different on every draw."""
         S = self.config.crop_size
-        tex = self.textures.sample(rng, S, S).astype(np.float32)
-        gray = tex.mean(axis=2, keepdims=True)
         keep = rng.uniform(0.3, 1.0)  # saturation kept
-        tex = (gray + keep * (tex - gray)) * rng.uniform(0.7, 1.3, 3).astype(np.float32)
-        image = np.clip(tex, 0, 255).astype(np.uint8)
+        # one 3 x 3 colour matrix: per-channel gain ∘ (keep · I + (1 − keep) · grey average)
+        mix = keep * np.eye(3) + (1.0 - keep) / 3.0
+        image = cv2.transform(self.textures.sample(rng, S, S),
+                              rng.uniform(0.7, 1.3, 3)[:, None] * mix)
         if rng.uniform() < 0.3:
             image = cv2.GaussianBlur(image, (0, 0), rng.uniform(1.0, 3.0))
         return image
