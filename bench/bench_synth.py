@@ -40,12 +40,17 @@ def _cpu_model() -> str:
 
 
 def _commit() -> str:
+    """HEAD, with "+dirty" when the package or bench sources differ from it."""
+    root = Path(__file__).resolve().parent.parent
     try:
-        root = Path(__file__).resolve().parent.parent
-        return subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
+        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
                                        text=True).strip()
+        dirty = subprocess.check_output(
+            ["git", "-C", str(root), "status", "--porcelain", "--", "python", "bench/*.py"],
+            text=True).strip()
     except Exception:
         return "unknown"
+    return head + ("+dirty" if dirty else "")
 
 
 def _time(fn, n: int, repeats: int) -> dict:
