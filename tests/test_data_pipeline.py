@@ -4,6 +4,8 @@
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nbf.data import (AugmentConfig, OcclusionConfig, Patch, PipelineConfig, ProceduralTextures,
                       advocc_grid_size, advocc_patch_size, advocc_positions)
@@ -212,3 +214,26 @@ def test_advocc_patches_share_one_texture_per_image(tmp_path):
     # the centre patch (over the joints at (160, 160) in the crop) hides all 14 joints
     centre = min(patches, key=lambda p: abs(p.x + 28 - 160) + abs(p.y + 28 - 160))
     assert ds.get(0, centre)["keypoints2d"][:, 2].sum() == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(rotation=st.floats(-60, 60), flip=st.booleans(), box=st.floats(40, 400),
+       cx=st.floats(0, 640), cy=st.floats(0, 480), fx=st.floats(300, 3000),
+       aspect=st.floats(0.9, 1.1), seed=st.integers(0, 2**16))
+def test_crop_camera_property(rotation, flip, box, cx, cy, fx, aspect, seed):
+    """For any crop, K' (L X) projects to m (K X): the crop camera is exact, even with
+    fx ≠ fy (then K' carries skew terms)."""
+    from nbf.data.pipeline import _camera, _rot3
+    rng = np.random.default_rng(seed)
+    X = rng.normal(0, 0.5, (10, 3)) + [0, 0, 5]
+    raw = {"focal": np.array([fx, fx * aspect]), "principal_point": np.array([320.0, 240.0])}
+    params = CropParams((cx, cy), box, rotation, flip)
+    m = crop_matrix(params, 128)
+    K = np.array([[fx, 0, 320.0], [0, fx * aspect, 240.0], [0, 0, 1]])
+    uv = X @ K.T
+    want = (uv[:, :2] / uv[:, 2:]) @ m[:, :2].T + m[:, 2]
+    Xc = X @ _rot3(rotation, flip).T
+    uvc = Xc @ _camera(raw, m, params).astype(np.float64).T
+    # K' is stored in float32: relative 1e-7 of coordinates up to ~1e4 px → 1e-2 px worst case
+    assert np.allclose(uvc[:, :2] / uvc[:, 2:], want, atol=2e-2)
+    assert np.allclose(Xc[:, 2], X[:, 2])  # depth is untouched by in-plane rotation and flip

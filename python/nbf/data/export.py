@@ -56,6 +56,11 @@ class _WriteJob(Dataset):
         return rec
 
 
+def _as_is(record):
+    """Collate function that leaves a record alone (module-level: picklable for spawn)."""
+    return record
+
+
 def write_synthetic_dataset(out_dir: str | os.PathLike, num: int, seed: int = 0,
                             config: Optional[SynthConfig] = None, body_model=None,
                             workers: int = 0, preview_count: int = 16,
@@ -70,7 +75,7 @@ def write_synthetic_dataset(out_dir: str | os.PathLike, num: int, seed: int = 0,
     synth = SynthPeople(cfg, body_model)
     job = _WriteJob(synth, out, preview_count)
     loader = DataLoader(job, batch_size=None, shuffle=False, num_workers=workers,
-                        collate_fn=lambda x: x)
+                        collate_fn=_as_is)
     records: List[Dict[str, object]] = []
     for rec in progress(loader, total=num, desc="nbf data synth", enabled=show_progress):
         records.append(rec)
