@@ -1,6 +1,5 @@
 """Crop / flip / rotation / occlusion invariants of the pipeline, and the AdvOcc grid."""
 
-
 import numpy as np
 import pytest
 import torch

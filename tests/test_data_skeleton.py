@@ -107,3 +107,24 @@ def test_limit_table_signs_mean_what_the_docstring_says():
     ls, le = S.SMPL_INDEX["left_shoulder"], S.SMPL_INDEX["left_elbow"]
     assert joints("left_shoulder", [0, 0, -70])[le, 1] < rest[le, 1] - 0.15  # arm lowered
     assert joints("left_shoulder", [0, -70, 0])[le, 2] > rest[le, 2] + 0.15  # arm forward
+
+
+def test_select_joints_zero_fills_missing_names():
+    src = np.arange(2 * 3 * 3, dtype=np.float32).reshape(2, 3, 3) + 1
+    out = S.select_joints(src, ["neck", "left_hip", "nose"], S.LSP_JOINTS)
+    assert out.shape == (2, 14, 3)
+    assert np.array_equal(out[:, S.LSP_INDEX["left_hip"]], src[:, 1])
+    assert np.array_equal(out[:, S.LSP_INDEX["neck"]], src[:, 0])
+    assert (out[:, S.LSP_INDEX["head_top"]] == 0).all()  # absent: zero, i.e. not visible
+
+
+def test_lsp_fallback_without_an_evaluation_regressor():
+    from nbf.data.synth import lsp_from_smpl
+    body = pytest.importorskip("nbf.body").load_template()
+    with torch.no_grad():
+        out = body()
+    j, v = out.joints[0].numpy(), out.vertices[0].numpy()
+    lsp = lsp_from_smpl(j, v, body.vertex_parts.numpy())
+    assert np.allclose(lsp[S.LSP_INDEX["left_knee"]], j[S.SMPL_INDEX["left_knee"]])
+    top = lsp[S.LSP_INDEX["head_top"]]
+    assert top[1] == pytest.approx(v[:, 1].max(), abs=0.02)  # T-pose: the crown is highest
