@@ -117,6 +117,11 @@ def test_cli_writes_a_dataset_the_spin_loader_reads(tmp_path, body, monkeypatch)
     img = cv2.imread(t.image_paths[2])
     assert np.abs(img.astype(int) - ref["image"]).mean() < 3  # JPEG quality 95
     s = BodyDataset(t, PipelineConfig())[2]
+    # real-format and on-the-fly samples share one layout: they batch together
+    live = SynthPeople(SynthConfig(num_samples=6, seed=4), body)[2]
+    assert set(s) == set(live)
+    batch = torch.utils.data.default_collate([s, live])
+    assert batch["image"].shape == (2, 3, 320, 320)
     assert np.allclose(s["keypoints2d"].numpy(), ref["keypoints2d"], atol=1e-3)
     assert np.array_equal(s["silhouette"].numpy(), ref["silhouette"])
     assert np.array_equal(s["occlusion_mask"].numpy(), ref["occluder_mask"])
