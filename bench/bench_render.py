@@ -207,13 +207,23 @@ def workloads(device, quick):
     return ws
 
 
+def write_report(report, path, device):
+    """Written after every workload, so a run cut short keeps what it measured."""
+    report["meta"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out = path or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"render_{device.type}.json")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    with open(out, "w") as fh:
+        json.dump(report, fh, indent=2)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--repeats", type=int, default=None, help="repeats of the extension (default 100 CUDA, 20 CPU)")
     ap.add_argument("--ref-repeats", type=int, default=None, help="repeats of the reference (default 10 CUDA, 3 CPU)")
     ap.add_argument("--reference-scale", choices=["auto", "yes", "no"], default="auto",
-                    help="time the reference at W-scale too (auto: on CUDA only, once; on 2 CPU cores it takes minutes a call)")
+                    help="time the reference at W-scale too (auto: no; it takes minutes a call)")
     ap.add_argument("--quick", action="store_true", help="smaller CPU W-scale batch")
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/render_<device>.json)")
     args = ap.parse_args(argv)
@@ -234,7 +244,7 @@ def main(argv=None):
         scale = w.name.startswith("W-scale")
         if not scale:
             entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, ref_reps, 1, device)
-        elif args.reference_scale == "yes" or (args.reference_scale == "auto" and cuda):
+        elif args.reference_scale == "yes":
             entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, 1, 0, device)
         else:
             entry["reference"] = "skipped (--reference-scale yes to time it)"
@@ -246,12 +256,9 @@ def main(argv=None):
             ref_entry = entry["reference"] if isinstance(entry["reference"], dict) else {}
             ref = ref_entry.get(label, {}).get("median_ms")
             rows.append((w.name, label, ext, ref, ref / ext if ref else None))
-        print(f"done {w.name}", file=sys.stderr, flush=True)
-    report["meta"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"render_{device.type}.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as fh:
-        json.dump(report, fh, indent=2)
+        print(f"done {w.name}: {json.dumps(entry['extension'])}", file=sys.stderr, flush=True)
+        write_report(report, args.out, device)
+    out = write_report(report, args.out, device)
     name = report["meta"].get("gpu", report["meta"].get("cpu"))
     print(f"\n{name}, torch {torch.__version__}, commit {report['meta']['commit'][:10]}")
     print(f"{'workload':<14}{'pass':<18}{'extension ms':>14}{'reference ms':>14}{'speed-up':>10}")

@@ -34,8 +34,10 @@ def assert_parity(a_out, b_out, a_grads=None, b_grads=None, agree=0.999):
     same = (a_out[2] == b_out[2]).all(-1)
     assert same.float().mean() >= agree, f"slot selections agree on {same.float().mean():.5f} of pixels"
     for x, y in zip(a_out[:2], b_out[:2]):
-        scale = float(y.abs().max()) + 1e-30
-        assert float((x[same] - y[same]).abs().max(initial=0)) <= RTOL32 * scale
+        x, y = x.detach(), y.detach()
+        scale = float(y.abs().max()) + 1e-30 if y.numel() else 1.0
+        err = float((x[same] - y[same]).abs().max()) if same.any() else 0.0
+        assert err <= RTOL32 * scale, f"max abs err {err:.3e} vs scale {scale:.3e}"
     if a_grads is not None and same.all():
         for name, g, r in zip(("means", "precisions", "features"), a_grads, b_grads):
             if r is None:

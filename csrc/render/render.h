@@ -30,4 +30,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
 std::tuple<at::Tensor, at::Tensor> splat_forward_cpu(const at::Tensor& indices, const at::Tensor& weights,
                                                      const at::Tensor& image_features, int64_t num_kernels);
 
+// The CUDA twins (float32), same shapes: csrc/render/render_cuda_*.cu.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
+    const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
+    int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
+    int64_t tile_size, bool binning);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
+    const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
+    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
+    bool deterministic);
+std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,
+                                                      const at::Tensor& image_features, int64_t num_kernels);
+
 }  // namespace nbf

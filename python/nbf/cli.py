@@ -87,11 +87,27 @@ def add_data_parser(subparsers) -> None:
     prev.set_defaults(func=_cmd_data_preview)
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from nbf.demo import run_demo
+
+    run_demo(args.out, num=args.num, seed=args.seed)
+    return 0
+
+
+def add_demo_parser(subparsers) -> None:
+    demo = subparsers.add_parser("demo", help="synthetic people with their Neural Body Volumes drawn over them")
+    demo.add_argument("--out", default="nbf_demo", help="output folder (default nbf_demo)")
+    demo.add_argument("--num", type=int, default=4, help="number of people (default 4)")
+    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    demo.set_defaults(func=_cmd_demo)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
     sub = parser.add_subparsers(dest="command", required=True)
     add_data_parser(sub)
+    add_demo_parser(sub)
     return parser
 
 

@@ -1,0 +1,108 @@
+// Shared pieces of the CUDA backend (render_cuda_forward.cu, render_cuda_backward.cu,
+// render_cuda_sort.cu): the packed kernel record, launch helpers and cross-file declarations.
+#pragma once
+
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+
+#include <algorithm>
+#include <climits>
+#include <cstdlib>
+#include <type_traits>
+
+#include "../common/checks.h"
+#include "render.h"
+#include "render_math.h"
+
+namespace nbf {
+namespace cuda_detail {
+
+constexpr int kTile = 16;
+constexpr int kThreads = kTile * kTile;
+constexpr int kWarps = kThreads / 32;
+constexpr int kHashSize = 512;  // per-tile table of distinct kernels in the geometry backward
+constexpr int kHashProbes = 32;
+constexpr int kGeo = 9;  // v (3) and g_A (6) per kernel
+
+struct alignas(16) GpuKernel {
+  float mx, my, mz, valid;
+  float axx, axy, axz, ayy;
+  float ayz, azz, pad0, pad1;
+};
+
+__device__ __forceinline__ Vec3<float> kernel_mu(const GpuKernel& k) { return {k.mx, k.my, k.mz}; }
+__device__ __forceinline__ Sym3<float> kernel_a(const GpuKernel& k) { return {k.axx, k.axy, k.axz, k.ayy, k.ayz, k.azz}; }
+
+// Lanes of a warp split into groups of `lpp` lanes, one pixel per group; each lane owns
+// channels [4 * (lane % lpp) + 4 * lpp * t] (float4 when D % 4 == 0, else scalar channels).
+struct GatherLayout {
+  int lpp;  // lanes per pixel: power of two in 1..32
+  bool vec4;
+};
+
+// Smallest compiled slot capacity CAP >= k.
+template <typename F>
+inline void dispatch_cap(int k, F&& f) {
+  if (k <= 1) f(std::integral_constant<int, 1>{});
+  else if (k <= 4) f(std::integral_constant<int, 4>{});
+  else if (k <= 10) f(std::integral_constant<int, 10>{});
+  else if (k <= 16) f(std::integral_constant<int, 16>{});
+  else f(std::integral_constant<int, 32>{});
+}
+
+inline GatherLayout gather_layout(int64_t d) {
+  const bool vec4 = d % 4 == 0;
+  const int64_t units = vec4 ? d / 4 : d;
+  int lpp = 1;
+  while (lpp < 32 && lpp < units) lpp *= 2;
+  return {lpp, vec4};
+}
+
+inline void check_cuda_inputs(const at::Tensor& means) {
+  TORCH_CHECK_VALUE(means.is_cuda(), "expected CUDA tensors");
+  TORCH_CHECK_VALUE(means.scalar_type() == at::kFloat,
+                    "the CUDA kernels take float32 (got ", means.scalar_type(), "); use render_reference for float64");
+}
+
+struct Packed {
+  at::Tensor kernels, rects;
+};
+
+// Pack mu / A_sym / validity and the tile rectangle of every (image, kernel); with tile_counts,
+// also count the kernels of each tile (atomics). In render_cuda_forward.cu.
+Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
+                 int tiles_x, int tiles_y, float cutoff, bool binning, unsigned long long* tile_counts,
+                 cudaStream_t stream);
+
+template <typename Kernel>
+void allow_smem(Kernel kernel, size_t bytes) {
+  if (bytes > 48 * 1024) C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(bytes)));
+}
+
+struct Segments {
+  at::Tensor values;   // [slots] int32 slot ids grouped by row, ascending within a row
+  at::Tensor offsets;  // [rows + 1] int32
+};
+
+// Slot ids grouped by row (image * N + kernel, or kernel alone when by_kernel) in slot order,
+// through a stable radix sort. In render_cuda_sort.cu.
+Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, cudaStream_t stream);
+
+// sums [rows, D] (and wsums [rows] unless null) of w * img[pixel] over each row's slots.
+void launch_reduce_features(const Segments& seg, int rows, int K, const float* weights, const float* img, int D,
+                            float* sums, float* wsums, cudaStream_t stream);
+
+// grad_means = A_sym v and grad_precisions = g_A from the 9 sums of each kernel. An invalid
+// kernel is never selected: its gradient stays zero (A v would be 0 * inf there).
+__device__ __forceinline__ void write_geometry(const GpuKernel& kn, const float (&acc)[kGeo], float* g_mu, float* g_a) {
+  if (kn.valid == 0.f) return;  // outputs are zero-initialized
+  const Vec3<float> gm = mul(kernel_a(kn), Vec3<float>{acc[0], acc[1], acc[2]});
+  g_mu[0] = gm.x, g_mu[1] = gm.y, g_mu[2] = gm.z;
+  const float full[9] = {acc[3], acc[4], acc[5], acc[4], acc[6], acc[7], acc[5], acc[7], acc[8]};
+#pragma unroll
+  for (int e = 0; e < 9; ++e) g_a[e] = full[e];
+}
+
+}  // namespace cuda_detail
+}  // namespace nbf

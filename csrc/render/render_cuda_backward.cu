@@ -1,0 +1,273 @@
+// CUDA backward of the renderer (float32): per-pixel VJP of the compositing and of each
+// (ray, kernel) pair (render_math.h), reduced per tile in a shared-memory hash table and
+// flushed with one global atomic per (tile, kernel, component); in deterministic mode one
+// contribution per slot, summed in slot order through the kernel-major sort.
+#include "cuda_common.cuh"
+
+namespace nbf {
+namespace cuda_detail {
+// ------------------------------------------------------------------------------ backward kernels
+
+struct BackwardArgs {
+  const GpuKernel* packed;
+  const float* intr;
+  const float* feats;
+  bool shared_feats;
+  const int* indices;
+  const float* g_f;     // [B, H, W, D] or null
+  const float* g_w_in;  // [B, H, W, K] or null
+  int N, H, W, D, K, tiles_x;
+  float absorptivity;
+  bool geometry;
+  GatherLayout gl;
+  float* acc;      // [B * N, 9] (atomic mode) or null
+  float* contrib;  // [B * H * W * K, 9] (deterministic mode) or null
+  float* wbuf;     // [B * H * W * K] slot weights for the feature gradient, or null
+};
+
+// Adds one kernel's 9 sums to the tile's shared table, or straight to global memory when the
+// table has no room for it.
+__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo]) {
+  unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
+  for (int probe = 0; probe < kHashProbes; ++probe) {
+    const int prev = atomicCAS(hkeys + h, -1, id);
+    if (prev == -1 || prev == id) {
+#pragma unroll
+      for (int t = 0; t < kGeo; ++t) atomicAdd(hvals + t * kHashSize + h, g[t]);
+      return;
+    }
+    h = (h + 1) & (kHashSize - 1);
+  }
+#pragma unroll
+  for (int t = 0; t < kGeo; ++t) atomicAdd(global_acc + (long long)id * kGeo + t, g[t]);
+}
+
+template <int CAP>
+__global__ void __launch_bounds__(kThreads) render_backward_tiles(BackwardArgs a) {
+  extern __shared__ unsigned char smem[];
+  int* hkeys = reinterpret_cast<int*>(smem);                  // [kHashSize]
+  float* hvals = reinterpret_cast<float*>(hkeys + kHashSize);  // [9, kHashSize]
+  float* gdot = hvals + kGeo * kHashSize;                      // [kThreads * K]
+  int* sid = reinterpret_cast<int*>(gdot + kThreads * a.K);    // [kThreads * K]
+  int* sn = sid + kThreads * a.K;                              // [kThreads]
+  const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y;
+  const int row = ty * kTile + threadIdx.x / kTile, col = tx * kTile + threadIdx.x % kTile;
+  const bool inside = row < a.H && col < a.W;
+  const long long pix = ((long long)b * a.H + row) * a.W + col;
+  const float* in = a.intr + 4 * b;
+  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  const GpuKernel* img = a.packed + (long long)b * a.N;
+  const bool atomic_mode = a.acc != nullptr;
+  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
+    hkeys[e] = -1;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t) hvals[t * kHashSize + e] = 0.f;
+  }
+  int ids[CAP];
+  int n = 0;
+  float s[CAP], l[CAP], q[CAP], w[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
+    if (ids[j] >= 0 && ids[j] < a.N && n == j) {
+      const GpuKernel kn = img[ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
+      n = j + 1;
+    } else {
+      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
+    }
+  }
+  composite<float, CAP>(n, s, l, q, a.absorptivity, w);
+  if (a.wbuf && inside) {
+#pragma unroll
+    for (int j = 0; j < CAP; ++j)
+      if (j < a.K) a.wbuf[pix * a.K + j] = j < n ? w[j] : 0.f;
+  }
+  if (!a.geometry) return;  // uniform across the block: no barrier below is skipped by some threads only
+#pragma unroll
+  for (int j = 0; j < CAP; ++j)
+    if (j < a.K) sid[threadIdx.x * a.K + j] = j < n ? ids[j] : 0;
+  sn[threadIdx.x] = n;
+  __syncthreads();
+  // <dL/dF(pixel), phi[id]> per slot, channel-parallel with a reduction over the pixel's lanes.
+  if (a.g_f) {
+    const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
+    const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
+    for (int p0 = warp * ppw; p0 < kThreads; p0 += kWarps * ppw) {
+      const int p = p0 + lane / a.gl.lpp;
+      const int prow = ty * kTile + p / kTile, pcol = tx * kTile + p % kTile;
+      const bool pin = prow < a.H && pcol < a.W;
+      const int np = pin ? sn[p] : 0;
+      const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
+      int np_max = np;  // the lanes of a warp iterate together for the shuffles
+      for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(0xffffffffu, np_max, o));
+      for (int m = 0; m < np_max; ++m) {
+        float part = 0.f;
+        if (m < np) {
+          const float* phi = fb + (long long)sid[p * a.K + m] * a.D;
+          if (a.gl.vec4) {
+            for (int c = 4 * sub; c < a.D; c += 4 * a.gl.lpp) {
+              const float4 u = __ldg(reinterpret_cast<const float4*>(gf + c));
+              const float4 v = __ldg(reinterpret_cast<const float4*>(phi + c));
+              part += u.x * v.x + u.y * v.y + u.z * v.z + u.w * v.w;
+            }
+          } else {
+            for (int c = sub; c < a.D; c += a.gl.lpp) part += __ldg(gf + c) * __ldg(phi + c);
+          }
+        }
+        for (int o = a.gl.lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(0xffffffffu, part, o);
+        if (m < np && sub == 0) gdot[p * a.K + m] = part;
+      }
+    }
+  }
+  __syncthreads();
+  if (inside && n > 0) {
+    float g_w[CAP], g_s[CAP], g_l[CAP], g_q[CAP];
+#pragma unroll
+    for (int j = 0; j < CAP; ++j) {
+      float g = 0.f;
+      if (j < n) {
+        if (a.g_w_in) g += a.g_w_in[pix * a.K + j];
+        if (a.g_f) g += gdot[threadIdx.x * a.K + j];
+      }
+      g_w[j] = g;
+    }
+    composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+#pragma unroll
+    for (int j = 0; j < CAP; ++j) {
+      if (j < n) {
+        const GpuKernel kn = img[ids[j]];
+        const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+        const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s[j], g_l[j], g_q[j]);
+        const float g[kGeo] = {kg.v.x, kg.v.y, kg.v.z, kg.a.xx, kg.a.xy, kg.a.xz, kg.a.yy, kg.a.yz, kg.a.zz};
+        if (atomic_mode) {
+          hash_add(hkeys, hvals, a.acc + (long long)b * a.N * kGeo, ids[j], g);
+        } else {
+          float* c = a.contrib + (pix * a.K + j) * kGeo;
+#pragma unroll
+          for (int t = 0; t < kGeo; ++t) c[t] = g[t];
+        }
+      }
+    }
+  }
+  if (!atomic_mode) return;
+  __syncthreads();
+  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
+    const int id = hkeys[e];
+    if (id < 0) continue;
+    float* dst = a.acc + ((long long)b * a.N + id) * kGeo;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t) atomicAdd(dst + t, hvals[t * kHashSize + e]);
+  }
+}
+
+__global__ void finalize_geometry(const GpuKernel* __restrict__ packed, const float* __restrict__ acc, long long rows,
+                                  float* __restrict__ g_mu, float* __restrict__ g_a) {
+  const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
+  if (i >= rows) return;
+  float v[kGeo];
+#pragma unroll
+  for (int t = 0; t < kGeo; ++t) v[t] = acc[i * kGeo + t];
+  write_geometry(packed[i], v, g_mu + 3 * i, g_a + 9 * i);
+}
+
+// Deterministic geometry reduction: one thread per (image, kernel) sums its slots in order.
+__global__ void reduce_geometry(const int* __restrict__ values, const int* __restrict__ offsets, long long rows,
+                                const float* __restrict__ contrib, const GpuKernel* __restrict__ packed,
+                                float* __restrict__ g_mu, float* __restrict__ g_a) {
+  const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
+  if (i >= rows) return;
+  float acc[kGeo] = {0.f};
+  for (int e = offsets[i]; e < offsets[i + 1]; ++e) {
+    const float* c = contrib + (long long)values[e] * kGeo;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t) acc[t] += c[t];
+  }
+  write_geometry(packed[i], acc, g_mu + 3 * i, g_a + 9 * i);
+}
+}  // namespace cuda_detail
+
+using namespace cuda_detail;
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
+    const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
+    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
+    bool deterministic) {
+  const int64_t dim = check_render_inputs(means, precisions, features, intrinsics);
+  check_cuda_inputs(means);
+  const int64_t b = means.size(0), n = means.size(1);
+  check_slots(indices, b, indices.size(1), indices.size(2));
+  const c10::cuda::CUDAGuard guard(means.device());
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  const bool has_gf = grad_features_out.has_value() && grad_features_out->defined();
+  const bool has_gw = grad_weights.has_value() && grad_weights->defined();
+  const int H = int(indices.size(1)), W = int(indices.size(2)), K = int(indices.size(3));
+  if (has_gf) {
+    TORCH_CHECK_VALUE(grad_features_out->sizes() == at::IntArrayRef({b, H, W, dim}), "grad_features_out must be [B, H, W, D]");
+    NBF_CHECK_CONTIGUOUS(*grad_features_out);
+  }
+  if (has_gw) {
+    TORCH_CHECK_VALUE(grad_weights->sizes() == indices.sizes(), "grad_weights must be [B, H, W, K]");
+    NBF_CHECK_CONTIGUOUS(*grad_weights);
+  }
+  auto opts = means.options();
+  at::Tensor g_means = geometry_grad ? at::zeros_like(means) : at::empty({0}, opts);
+  at::Tensor g_prec = geometry_grad ? at::zeros_like(precisions) : at::empty({0}, opts);
+  at::Tensor g_feats = features_grad ? at::zeros_like(features) : at::empty({0}, opts);
+  if (b == 0 || n == 0 || (!has_gf && !has_gw) || (!geometry_grad && !(features_grad && has_gf)))
+    return {g_means, g_prec, g_feats};
+  const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
+  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, nullptr, stream);
+  const int64_t slots = b * H * W * K;
+  const bool want_w = features_grad && has_gf;
+  at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, kGeo}, opts) : at::Tensor();
+  at::Tensor contrib = geometry_grad && deterministic ? at::empty({slots, kGeo}, opts) : at::Tensor();
+  at::Tensor wbuf = want_w ? at::empty({slots}, opts) : at::Tensor();
+  BackwardArgs args;
+  args.packed = reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>());
+  args.intr = intrinsics.data_ptr<float>();
+  args.feats = features.data_ptr<float>();
+  args.shared_feats = features.dim() == 2;
+  args.indices = indices.data_ptr<int>();
+  args.g_f = has_gf ? grad_features_out->data_ptr<float>() : nullptr;
+  args.g_w_in = has_gw ? grad_weights->data_ptr<float>() : nullptr;
+  args.N = int(n), args.H = H, args.W = W, args.D = int(dim), args.K = K, args.tiles_x = tiles_x;
+  args.absorptivity = float(absorptivity);
+  args.geometry = geometry_grad;
+  args.gl = gather_layout(dim);
+  args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
+  args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
+  args.wbuf = want_w ? wbuf.data_ptr<float>() : nullptr;
+  const size_t smem = size_t(kHashSize) * (sizeof(int) + kGeo * sizeof(float)) +
+                      size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
+  const dim3 grid(tiles_x, tiles_y, int(b));
+  dispatch_cap(K, [&](auto cap) {
+    constexpr int CAP = decltype(cap)::value;
+    allow_smem(render_backward_tiles<CAP>, smem);
+    render_backward_tiles<CAP><<<grid, kThreads, smem, stream>>>(args);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  const int threads = 256;
+  if (geometry_grad && !deterministic) {
+    finalize_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
+        args.packed, acc.data_ptr<float>(), b * n, g_means.data_ptr<float>(), g_prec.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  } else if (geometry_grad) {
+    const Segments seg = kernel_major_cuda(indices, int(n), false, stream);
+    reduce_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
+        seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n, contrib.data_ptr<float>(), args.packed,
+        g_means.data_ptr<float>(), g_prec.data_ptr<float>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (want_w) {
+    const bool shared = features.dim() == 2;
+    const Segments seg = kernel_major_cuda(indices, int(n), shared, stream);
+    const int rows = shared ? int(n) : int(b * n);
+    launch_reduce_features(seg, rows, K, wbuf.data_ptr<float>(), grad_features_out->data_ptr<float>(), int(dim),
+                           g_feats.data_ptr<float>(), nullptr, stream);
+  }
+  return {g_means, g_prec, g_feats};
+}
+}  // namespace nbf

@@ -1,0 +1,299 @@
+// CUDA backend of the renderer (RENDERER.md), float32. The per-(ray, kernel) maths and the
+// compositing come from render_math.h, shared with the CPU backend.
+//
+// Forward, one stream, no host synchronization (so a fitting step can be captured in a graph):
+//   1. prepare_kernels   one thread per (image, kernel): pack mu / A_sym / validity, the
+//                        dual-conic screen rectangle in 16x16 tiles, per-tile counts (atomics).
+//   2. cub scan          per-tile offsets into one fixed-capacity list buffer.
+//   3. fill_tile_lists   kernel ids into their tiles' segments (order is irrelevant: the slot
+//                        selection is by (depth, index), a total order).
+//   4. render_tiles      one CTA per (image, tile), one thread per pixel: the tile's kernels
+//                        stream through shared memory in chunks; each pixel keeps its K nearest
+//                        candidates in registers, composites (K x K erf) and stages its slots in
+//                        shared memory; then warps gather features channel-parallel (float4).
+//   If the lists overflow their capacity (detected on the device), every tile falls back to
+//   scanning all kernels of its image against their rectangles: slower, never truncated.
+// Backward:
+//   render_backward_tiles recomputes each pixel's slots from the saved indices, the dot products
+//   <dL/dF, phi> channel-parallel, the compositing VJP and the per-(ray, kernel) VJP; the 9
+//   per-kernel sums (render_math.h) are reduced in a shared-memory hash table per tile and
+//   flushed with one global atomic per (tile, kernel, component). Deterministic mode instead
+//   writes one contribution per slot and reduces them in slot order through a kernel-major sort.
+//   Feature gradients and splat use that kernel-major sort as well (warp per kernel).
+#include <cub/cub.cuh>
+
+#include "cuda_common.cuh"
+
+namespace nbf {
+namespace cuda_detail {
+// ------------------------------------------------------------------------------ forward kernels
+
+__global__ void prepare_kernels(const float* __restrict__ means, const float* __restrict__ prec,
+                                const float* __restrict__ intr, int B, int N, int H, int W, int tiles_x, int tiles_y,
+                                float cutoff, bool binning, GpuKernel* __restrict__ packed, int4* __restrict__ rects,
+                                unsigned long long* __restrict__ tile_counts) {
+  const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
+  if (i >= (long long)B * N) return;
+  const int b = int(i / N);
+  const Vec3<float> mu = {means[3 * i], means[3 * i + 1], means[3 * i + 2]};
+  const Sym3<float> a = symmetric_part(prec + 9 * i);
+  const bool valid = kernel_valid(mu, a);
+  packed[i] = {mu.x, mu.y, mu.z, valid ? 1.f : 0.f, a.xx, a.xy, a.xz, a.yy, a.yz, a.zz, 0.f, 0.f};
+  int4 r = make_int4(0, 0, -1, -1);
+  if (valid) {
+    if (!binning) {
+      r = make_int4(0, 0, tiles_x - 1, tiles_y - 1);
+    } else {
+      const float* in = intr + 4 * b;
+      const PixelRect px = kernel_pixel_rect({double(mu.x), double(mu.y), double(mu.z)},
+                                             {double(a.xx), double(a.xy), double(a.xz), double(a.yy), double(a.yz), double(a.zz)},
+                                             double(cutoff), in[0], in[1], in[2], in[3], H, W);
+      if (px.x0 <= px.x1 && px.y0 <= px.y1) r = make_int4(px.x0 / kTile, px.y0 / kTile, px.x1 / kTile, px.y1 / kTile);
+    }
+  }
+  rects[i] = r;
+  if (tile_counts) {
+    const long long base = (long long)b * tiles_x * tiles_y;
+    for (int ty = r.y; ty <= r.w; ++ty)
+      for (int tx = r.x; tx <= r.z; ++tx) atomicAdd(tile_counts + base + ty * tiles_x + tx, 1ull);
+  }
+}
+
+__global__ void fill_tile_lists(const int4* __restrict__ rects, int B, int N, int tiles_x, int tiles_y,
+                                const unsigned long long* __restrict__ offsets, unsigned long long* __restrict__ cursor,
+                                int* __restrict__ lists, long long capacity) {
+  const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
+  if (i >= (long long)B * N) return;
+  const int4 r = rects[i];
+  const long long base = (i / N) * (long long)tiles_x * tiles_y;
+  for (int ty = r.y; ty <= r.w; ++ty)
+    for (int tx = r.x; tx <= r.z; ++tx) {
+      const long long t = base + ty * tiles_x + tx;
+      const unsigned long long pos = offsets[t] + atomicAdd(cursor + t, 1ull);
+      if (pos < (unsigned long long)capacity) lists[pos] = int(i % N);
+    }
+}
+
+struct TileLists {
+  const unsigned long long* offsets;  // [B * T] exclusive scan of counts
+  const unsigned long long* counts;   // [B * T]
+  const int* lists;
+  long long capacity;
+  bool enabled;
+};
+
+// Keep, per pixel, the nearest candidates among the tile's kernels (streamed through shared
+// memory in chunks of kThreads); returns the number of occupied slots among the first K.
+template <int CAP>
+__device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const TileLists& tl,
+                           int b, int N, int T, int tile, int tx, int ty, bool inside, const Vec3<float>& d, int K,
+                           float cutoff, float near, float (&keys)[CAP], int (&ids)[CAP]) {
+  __shared__ GpuKernel chunk[kThreads];
+  __shared__ int chunk_ids[kThreads];
+  __shared__ int chunk_n;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    keys[j] = INFINITY;
+    ids[j] = INT_MAX;
+  }
+  const long long last = (long long)gridDim.z * T - 1;
+  const bool use_lists = tl.enabled && tl.offsets[last] + tl.counts[last] <= (unsigned long long)tl.capacity;
+  const long long begin = use_lists ? (long long)tl.offsets[(long long)b * T + tile] : 0;
+  const long long count = use_lists ? (long long)tl.counts[(long long)b * T + tile] : N;
+  const GpuKernel* img = packed + (long long)b * N;
+  for (long long c0 = 0; c0 < count; c0 += kThreads) {
+    if (threadIdx.x == 0) chunk_n = 0;
+    __syncthreads();
+    const long long c = c0 + threadIdx.x;
+    if (c < count) {
+      const int id = use_lists ? tl.lists[begin + c] : int(c);
+      bool take = true;
+      if (!use_lists) {
+        const int4 r = rects[(long long)b * N + id];
+        take = tx >= r.x && tx <= r.z && ty >= r.y && ty <= r.w;
+      }
+      if (take) {
+        const int slot = atomicAdd(&chunk_n, 1);
+        chunk[slot] = img[id];
+        chunk_ids[slot] = id;
+      }
+    }
+    __syncthreads();
+    const int m = chunk_n;
+    if (inside) {
+      for (int j = 0; j < m; ++j) {
+        const GpuKernel kn = chunk[j];
+        const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+        const int id = chunk_ids[j];
+        if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1]))
+          insert_slot(keys, ids, rk.l, id);
+      }
+    }
+    __syncthreads();
+  }
+  int n = 0;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j)
+    if (j < K && ids[j] != INT_MAX) n = j + 1;
+  return n;
+}
+
+__device__ __forceinline__ void gather_pixel_features(const float* __restrict__ feats, int D, int np,
+                                                      const float* sw, const int* sid, float* __restrict__ dst,
+                                                      int sub, const GatherLayout& g) {
+  if (g.vec4) {
+    for (int c = 4 * sub; c < D; c += 4 * g.lpp) {
+      float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
+      for (int m = 0; m < np; ++m) {
+        const float wt = sw[m];
+        const float4 v = __ldg(reinterpret_cast<const float4*>(feats + (long long)sid[m] * D + c));
+        acc.x += wt * v.x, acc.y += wt * v.y, acc.z += wt * v.z, acc.w += wt * v.w;
+      }
+      *reinterpret_cast<float4*>(dst + c) = acc;
+    }
+  } else {
+    for (int c = sub; c < D; c += g.lpp) {
+      float acc = 0.f;
+      for (int m = 0; m < np; ++m) acc += sw[m] * __ldg(feats + (long long)sid[m] * D + c);
+      dst[c] = acc;
+    }
+  }
+}
+
+template <int CAP>
+__global__ void __launch_bounds__(kThreads) render_tiles(
+    const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
+    const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
+    float near, float absorptivity, GatherLayout gl, float* __restrict__ out_f, float* __restrict__ out_w,
+    int* __restrict__ out_i) {
+  extern __shared__ unsigned char smem[];
+  float* sw = reinterpret_cast<float*>(smem);       // [kThreads * K]
+  int* sid = reinterpret_cast<int*>(sw + kThreads * K);  // [kThreads * K]
+  int* sn = sid + kThreads * K;                      // [kThreads]
+  const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y, T = tiles_x * gridDim.y;
+  const int row = ty * kTile + threadIdx.x / kTile, col = tx * kTile + threadIdx.x % kTile;
+  const bool inside = row < H && col < W;
+  const float* in = intr + 4 * b;
+  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  float keys[CAP];
+  int ids[CAP];
+  const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, inside, d, K, cutoff, near,
+                                 keys, ids);
+  float s[CAP], l[CAP], q[CAP], w[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < n) {
+      const GpuKernel kn = packed[(long long)b * N + ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
+    } else {
+      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
+    }
+  }
+  composite<float, CAP>(n, s, l, q, absorptivity, w);
+  const long long pix = ((long long)b * H + row) * W + col;
+  if (inside) {
+#pragma unroll
+    for (int j = 0; j < CAP; ++j) {
+      if (j < K) {
+        out_w[pix * K + j] = j < n ? w[j] : 0.f;
+        out_i[pix * K + j] = j < n ? ids[j] : -1;
+        sw[threadIdx.x * K + j] = j < n ? w[j] : 0.f;
+        sid[threadIdx.x * K + j] = j < n ? ids[j] : 0;
+      }
+    }
+  }
+  sn[threadIdx.x] = inside ? n : -1;
+  __syncthreads();
+  // Channel-parallel feature gather: coalesced reads of feature rows and writes of pixels.
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, ppw = 32 / gl.lpp;
+  const float* fb = feats + (shared_feats ? 0 : (long long)b * N * D);
+  for (int p = warp * ppw + lane / gl.lpp; p < kThreads; p += kWarps * ppw) {
+    const int np = sn[p];
+    if (np < 0) continue;
+    const int prow = ty * kTile + p / kTile, pcol = tx * kTile + p % kTile;
+    float* dst = out_f + (((long long)b * H + prow) * W + pcol) * D;
+    gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, dst, lane % gl.lpp, gl);
+  }
+}
+
+long long list_capacity(long long b, long long n, long long tiles) {
+  if (const char* env = std::getenv("NBF_CUDA_LIST_CAPACITY")) return std::max(1ll, std::atoll(env));
+  return std::min<long long>(std::max<long long>(1ll << 20, 8 * b * n + 2 * b * tiles), 1ll << 28);
+}
+
+Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
+                 int tiles_x, int tiles_y, float cutoff, bool binning, unsigned long long* tile_counts,
+                 cudaStream_t stream) {
+  const int64_t b = means.size(0), n = means.size(1);
+  Packed p;
+  p.kernels = at::empty({b * n * int64_t(sizeof(GpuKernel) / sizeof(float))}, means.options());
+  p.rects = at::empty({b * n * 4}, means.options().dtype(at::kInt));
+  if (b * n == 0) return p;
+  const int threads = 256;
+  prepare_kernels<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
+      means.data_ptr<float>(), precisions.data_ptr<float>(), intrinsics.data_ptr<float>(), int(b), int(n), H, W,
+      tiles_x, tiles_y, cutoff, binning, reinterpret_cast<GpuKernel*>(p.kernels.data_ptr<float>()),
+      reinterpret_cast<int4*>(p.rects.data_ptr<int>()), tile_counts);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  return p;
+}
+
+}  // namespace cuda_detail
+
+using namespace cuda_detail;
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
+    const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
+    int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
+    int64_t /*tile_size: fixed at 16 on CUDA*/, bool binning) {
+  const int64_t dim = check_render_inputs(means, precisions, features, intrinsics);
+  check_render_sizes(height, width, max_kernels, cutoff);
+  check_cuda_inputs(means);
+  const c10::cuda::CUDAGuard guard(means.device());
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  const int64_t b = means.size(0), n = means.size(1);
+  const int H = int(height), W = int(width), K = int(max_kernels), D = int(dim);
+  auto opts = means.options();
+  at::Tensor out_f = at::empty({b, H, W, dim}, opts);
+  at::Tensor out_w = at::empty({b, H, W, K}, opts);
+  at::Tensor out_i = at::empty({b, H, W, K}, opts.dtype(at::kInt));
+  if (b == 0) return {out_f, out_w, out_i};
+  const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
+  const int64_t tiles = b * tiles_x * tiles_y;
+  auto lopts = opts.dtype(at::kLong);
+  at::Tensor counts = at::zeros({tiles}, lopts), offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
+  auto* counts_p = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
+  auto* offsets_p = reinterpret_cast<unsigned long long*>(offsets.data_ptr<int64_t>());
+  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning,
+                             binning ? counts_p : nullptr, stream);
+  const long long capacity = binning ? list_capacity(b, n, tiles) : 1;
+  at::Tensor lists = at::empty({capacity}, opts.dtype(at::kInt));
+  if (binning && n > 0) {
+    size_t bytes = 0;
+    cub::DeviceScan::ExclusiveSum(nullptr, bytes, counts_p, offsets_p, int(tiles), stream);
+    at::Tensor temp = at::empty({int64_t(bytes) + 1}, opts.dtype(at::kByte));
+    C10_CUDA_CHECK(cub::DeviceScan::ExclusiveSum(temp.data_ptr(), bytes, counts_p, offsets_p, int(tiles), stream));
+    const int threads = 256;
+    fill_tile_lists<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
+        reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), int(b), int(n), tiles_x, tiles_y, offsets_p,
+        reinterpret_cast<unsigned long long*>(cursor.data_ptr<int64_t>()), lists.data_ptr<int>(), capacity);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  const TileLists tl = {offsets_p, counts_p, lists.data_ptr<int>(), capacity, binning && n > 0};
+  const GatherLayout gl = gather_layout(dim);
+  const size_t smem = size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
+  const dim3 grid(tiles_x, tiles_y, int(b));
+  dispatch_cap(K, [&](auto cap) {
+    constexpr int CAP = decltype(cap)::value;
+    allow_smem(render_tiles<CAP>, smem);
+    render_tiles<CAP><<<grid, kThreads, smem, stream>>>(
+        reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
+        reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
+        features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
+        float(absorptivity), gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(), out_i.data_ptr<int>());
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+  return {out_f, out_w, out_i};
+}
+}  // namespace nbf

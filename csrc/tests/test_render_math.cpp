@@ -1,0 +1,219 @@
+// Torch-free checks of csrc/render/render_math.h (run by ctest): the closed forms against
+// brute-force minimisation, every VJP against central finite differences, the screen bound
+// against a brute-force pixel scan, the slot insertion against a sort. Exits non-zero on failure.
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <limits>
+#include <random>
+#include <vector>
+
+#include "render/render_math.h"
+
+using namespace nbf;
+
+static int failures = 0;
+
+#define EXPECT(cond, ...)                   \
+  do {                                      \
+    if (!(cond)) {                          \
+      std::printf("FAIL %s:%d: ", __FILE__, __LINE__); \
+      std::printf(__VA_ARGS__);             \
+      std::printf("\n");                    \
+      ++failures;                           \
+    }                                       \
+  } while (0)
+
+static std::mt19937 rng(1234);
+static double uni(double a, double b) { return std::uniform_real_distribution<double>(a, b)(rng); }
+
+static Sym3<double> random_pd() {
+  // L L^T + 0.5 I with a random lower-triangular L: positive definite.
+  double l[6];
+  for (double& v : l) v = uni(-2, 2);
+  const double a00 = l[0] * l[0], a01 = l[0] * l[1], a02 = l[0] * l[3];
+  const double a11 = l[1] * l[1] + l[2] * l[2], a12 = l[1] * l[3] + l[2] * l[4];
+  const double a22 = l[3] * l[3] + l[4] * l[4] + l[5] * l[5];
+  return {a00 + 0.5, a01, a02, a11 + 0.5, a12, a22 + 0.5};
+}
+
+static Vec3<double> unit(Vec3<double> v) {
+  const double n = std::sqrt(dot(v, v));
+  return {v.x / n, v.y / n, v.z / n};
+}
+
+static double quad_at(const Vec3<double>& mu, const Sym3<double>& a, const Vec3<double>& d, double t) {
+  const Vec3<double> r = {mu.x - t * d.x, mu.y - t * d.y, mu.z - t * d.z};
+  return dot(r, mul(a, r));
+}
+
+static void test_closed_form_is_the_minimum() {
+  for (int it = 0; it < 200; ++it) {
+    const Sym3<double> a = random_pd();
+    const Vec3<double> mu = {uni(-1, 1), uni(-1, 1), uni(1, 4)};
+    const Vec3<double> d = unit({uni(-0.5, 0.5), uni(-0.5, 0.5), 1.0});
+    const RayKernel<double> rk = eval_ray_kernel(d, mu, a);
+    // Golden-section search of the quadratic along the ray.
+    double lo = -20, hi = 20;
+    for (int k = 0; k < 200; ++k) {
+      const double m1 = lo + (hi - lo) * 0.381966, m2 = hi - (hi - lo) * 0.381966;
+      if (quad_at(mu, a, d, m1) < quad_at(mu, a, d, m2)) {
+        hi = m2;
+      } else {
+        lo = m1;
+      }
+    }
+    const double t = 0.5 * (lo + hi);
+    EXPECT(std::fabs(rk.l - t) < 1e-6, "l %.9f vs argmin %.9f", rk.l, t);
+    EXPECT(std::fabs(rk.q - quad_at(mu, a, d, t)) < 1e-9, "q %.12f vs min %.12f", rk.q, quad_at(mu, a, d, t));
+    EXPECT(std::fabs(rk.s - dot(d, mul(a, d))) < 1e-12, "s");
+  }
+}
+
+// L = cs s + cl l + cq q of one (ray, kernel) pair; its gradient from ray_kernel_vjp (g_mu = A v).
+static double pair_loss(const Vec3<double>& d, const Vec3<double>& mu, const Sym3<double>& a, double cs, double cl, double cq) {
+  const RayKernel<double> rk = eval_ray_kernel(d, mu, a);
+  return cs * rk.s + cl * rk.l + cq * rk.q;
+}
+
+static void test_pair_vjp_matches_finite_differences() {
+  const double h = 1e-6;
+  for (int it = 0; it < 100; ++it) {
+    const Sym3<double> a = random_pd();
+    const Vec3<double> mu = {uni(-1, 1), uni(-1, 1), uni(1, 4)};
+    const Vec3<double> d = unit({uni(-0.5, 0.5), uni(-0.5, 0.5), 1.0});
+    const double cs = uni(-1, 1), cl = uni(-1, 1), cq = uni(-1, 1);
+    const KernelGrad<double> g = ray_kernel_vjp(d, eval_ray_kernel(d, mu, a), cs, cl, cq);
+    const Vec3<double> g_mu = mul(a, g.v);
+    const double analytic_mu[3] = {g_mu.x, g_mu.y, g_mu.z};
+    for (int c = 0; c < 3; ++c) {
+      Vec3<double> p = mu, m = mu;
+      (&p.x)[c] += h;
+      (&m.x)[c] -= h;
+      const double fd = (pair_loss(d, p, a, cs, cl, cq) - pair_loss(d, m, a, cs, cl, cq)) / (2 * h);
+      EXPECT(std::fabs(fd - analytic_mu[c]) < 1e-6 * (1 + std::fabs(fd)), "d/dmu[%d]: fd %.9f vs %.9f", c, fd, analytic_mu[c]);
+    }
+    // A symmetric perturbation E of entry (i, j) changes both (i, j) and (j, i): dL = g_A : E.
+    const double analytic_a[6] = {g.a.xx, 2 * g.a.xy, 2 * g.a.xz, g.a.yy, 2 * g.a.yz, g.a.zz};
+    for (int e = 0; e < 6; ++e) {
+      Sym3<double> p = a, m = a;
+      (&p.xx)[e] += h;
+      (&m.xx)[e] -= h;
+      const double fd = (pair_loss(d, mu, p, cs, cl, cq) - pair_loss(d, mu, m, cs, cl, cq)) / (2 * h);
+      EXPECT(std::fabs(fd - analytic_a[e]) < 1e-6 * (1 + std::fabs(fd)), "d/dA[%d]: fd %.9f vs %.9f", e, fd, analytic_a[e]);
+    }
+  }
+}
+
+static void test_composite_and_its_vjp() {
+  // One kernel hit through its centre (q = 0) weighs exactly 1 with absorptivity 1.
+  {
+    double s[4] = {3.0}, l[4] = {2.0}, q[4] = {0.0}, w[4];
+    composite<double, 4>(1, s, l, q, 1.0, w);
+    EXPECT(std::fabs(w[0] - 1.0) < 1e-15 && w[1] == 0.0, "centre hit weighs %.17f", w[0]);
+  }
+  const double h = 1e-6;
+  for (int it = 0; it < 50; ++it) {
+    constexpr int CAP = 10;
+    const int n = 1 + it % CAP;
+    double s[CAP], l[CAP], q[CAP], w[CAP], c[CAP], gs[CAP], gl[CAP], gq[CAP];
+    for (int j = 0; j < CAP; ++j) {
+      s[j] = uni(0.5, 30), l[j] = uni(1, 3), q[j] = uni(0, 5), c[j] = j < n ? uni(-1, 1) : 0.0;
+    }
+    std::sort(l, l + n);
+    const double absorb = uni(0.2, 2.0);
+    composite<double, CAP>(n, s, l, q, absorb, w);
+    composite_vjp<double, CAP>(n, s, l, q, w, c, absorb, gs, gl, gq);
+    auto loss = [&](const double (&ss)[CAP], const double (&ll)[CAP], const double (&qq)[CAP]) {
+      double ww[CAP], out = 0;
+      composite<double, CAP>(n, ss, ll, qq, absorb, ww);
+      for (int j = 0; j < n; ++j) out += c[j] * ww[j];
+      return out;
+    };
+    double* arrays[3] = {s, l, q};
+    double* grads[3] = {gs, gl, gq};
+    for (int which = 0; which < 3; ++which) {
+      for (int j = 0; j < n; ++j) {
+        double* v = arrays[which];
+        const double keep = v[j];
+        v[j] = keep + h;
+        const double up = loss(s, l, q);
+        v[j] = keep - h;
+        const double down = loss(s, l, q);
+        v[j] = keep;
+        const double fd = (up - down) / (2 * h);
+        EXPECT(std::fabs(fd - grads[which][j]) < 1e-6 * (1 + std::fabs(fd)), "composite vjp %d[%d]: fd %.9f vs %.9f",
+               which, j, fd, grads[which][j]);
+      }
+    }
+  }
+}
+
+static void test_screen_bound_contains_every_candidate_pixel() {
+  const int H = 48, W = 64;
+  const double fx = 50, fy = 55, cx = 31.3, cy = 23.8, tau = 23.03;
+  int checked = 0;
+  for (int it = 0; it < 300; ++it) {
+    Sym3<double> a = random_pd();
+    const double scale = std::pow(10.0, uni(-1, 3));
+    a = {a.xx * scale, a.xy * scale, a.xz * scale, a.yy * scale, a.yz * scale, a.zz * scale};
+    const Vec3<double> mu = {uni(-3, 3), uni(-3, 3), uni(0.2, 6)};
+    const PixelRect r = kernel_pixel_rect(mu, a, tau, fx, fy, cx, cy, H, W);
+    for (int row = 0; row < H; ++row)
+      for (int col = 0; col < W; ++col) {
+        const RayKernel<double> rk = eval_ray_kernel(pixel_ray<double>(row, col, fx, fy, cx, cy), mu, a);
+        if (rk.q < tau && rk.l > -1e9) {
+          ++checked;
+          EXPECT(col >= r.x0 && col <= r.x1 && row >= r.y0 && row <= r.y1,
+                 "pixel (%d, %d) with q = %.3f lies outside the bound [%d..%d] x [%d..%d]", row, col, rk.q, r.x0,
+                 r.x1, r.y0, r.y1);
+        }
+      }
+  }
+  EXPECT(checked > 1000, "too few candidate pixels (%d) for the bound test to mean anything", checked);
+}
+
+static void test_insert_slot_keeps_the_k_nearest_in_order() {
+  constexpr int CAP = 8;
+  for (int it = 0; it < 200; ++it) {
+    double keys[CAP];
+    int ids[CAP];
+    for (int j = 0; j < CAP; ++j) keys[j] = std::numeric_limits<double>::infinity(), ids[j] = INT32_MAX;
+    std::vector<std::pair<double, int>> all;
+    const int count = 1 + it % 30;
+    for (int i = 0; i < count; ++i) {
+      const double l = std::floor(uni(0, 6));  // many ties, broken by the index
+      all.push_back({l, i});
+      if (slot_less(l, i, keys[CAP - 1], ids[CAP - 1])) insert_slot(keys, ids, l, i);
+    }
+    std::sort(all.begin(), all.end());
+    for (int j = 0; j < std::min(CAP, count); ++j)
+      EXPECT(keys[j] == all[j].first && ids[j] == all[j].second, "slot %d holds (%g, %d), want (%g, %d)", j, keys[j],
+             ids[j], all[j].first, all[j].second);
+  }
+}
+
+static void test_validity() {
+  const Vec3<double> mu = {0, 0, 1};
+  EXPECT(kernel_valid(mu, Sym3<double>{1, 0, 0, 1, 0, 1}), "identity is valid");
+  EXPECT(!kernel_valid(mu, Sym3<double>{1, 2, 0, 1, 0, 1}), "indefinite is invalid");
+  EXPECT(!kernel_valid(mu, Sym3<double>{-1, 0, 0, -1, 0, -1}), "negative definite is invalid");
+  EXPECT(!kernel_valid(mu, Sym3<double>{0, 0, 0, 0, 0, 0}), "zero is invalid");
+  EXPECT(!kernel_valid(Vec3<double>{NAN, 0, 1}, Sym3<double>{1, 0, 0, 1, 0, 1}), "NaN centre is invalid");
+  EXPECT(!kernel_valid(mu, Sym3<double>{INFINITY, 0, 0, 1, 0, 1}), "inf precision is invalid");
+}
+
+int main() {
+  test_closed_form_is_the_minimum();
+  test_pair_vjp_matches_finite_differences();
+  test_composite_and_its_vjp();
+  test_screen_bound_contains_every_candidate_pixel();
+  test_insert_slot_keeps_the_k_nearest_in_order();
+  test_validity();
+  if (failures) {
+    std::printf("%d checks failed\n", failures);
+    return 1;
+  }
+  std::printf("render_math: all checks passed\n");
+  return 0;
+}
