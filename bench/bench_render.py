@@ -128,6 +128,20 @@ class Timer:
         return {"median_ms": statistics.median(times), "p25_ms": q[0], "p75_ms": q[2], "min_ms": times[0], "repeats": repeats}
 
 
+def capture(fn):
+    """A CUDA graph of fn (warmed up on a side stream first); returns its replay."""
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        fn()
+    return graph.replay
+
+
 def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
     sets = inputs
     state = {"i": 0}
@@ -163,6 +177,13 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
         results[label] = timer(fn, repeats, warmup)
         if device.type == "cuda":
             results[label]["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    if device.type == "cuda" and fn_render is nbf_ext.render:
+        # The same passes captured in a CUDA graph and replayed: the GPU's time without the
+        # Python/launch overhead (a fitting loop can be captured this way).
+        for label, fn in (("graph_forward", fwd), ("graph_forward_backward", fwd_bwd)):
+            if label == "graph_forward_backward" and w.splat:
+                continue
+            results[label] = timer(capture(fn), repeats, warmup)
     if "forward_backward" in results:
         # Backward alone: the difference of medians (autograd cannot run it without a forward).
         results["backward_est"] = {"median_ms": results["forward_backward"]["median_ms"] - results["forward"]["median_ms"]}
@@ -249,7 +270,7 @@ def main(argv=None):
         else:
             entry["reference"] = "skipped (--reference-scale yes to time it)"
         report["workloads"].append(entry)
-        for label in ("forward", "forward_backward"):
+        for label in ("forward", "forward_backward", "graph_forward", "graph_forward_backward"):
             if label not in entry["extension"]:
                 continue
             ext = entry["extension"][label]["median_ms"]
@@ -261,11 +282,11 @@ def main(argv=None):
     out = write_report(report, args.out, device)
     name = report["meta"].get("gpu", report["meta"].get("cpu"))
     print(f"\n{name}, torch {torch.__version__}, commit {report['meta']['commit'][:10]}")
-    print(f"{'workload':<14}{'pass':<18}{'extension ms':>14}{'reference ms':>14}{'speed-up':>10}")
+    print(f"{'workload':<14}{'pass':<24}{'extension ms':>14}{'reference ms':>14}{'speed-up':>10}")
     for name, label, ext, ref, sp in rows:
         ref_s = f"{ref:14.3f}" if ref else f"{'-':>14}"
         sp_s = f"{sp:9.0f}x" if sp else f"{'-':>10}"
-        print(f"{name:<14}{label:<18}{ext:14.3f}{ref_s}{sp_s}")
+        print(f"{name:<14}{label:<24}{ext:14.3f}{ref_s}{sp_s}")
     print(f"wrote {out}")
 
 

@@ -104,56 +104,70 @@ using RowMap = Eigen::Map<Eigen::Matrix<T, 1, Eigen::Dynamic>>;
 template <typename T>
 using ConstRowMap = Eigen::Map<const Eigen::Matrix<T, 1, Eigen::Dynamic>>;
 
-// Keep the K nearest candidates of one ray among a tile's kernels; returns how many.
+// Per-pixel selection state of one tile: the nearest candidates so far, ascending (l, index).
 template <typename T, int CAP>
-int select_slots(const Vec3<T>& d, int row, int col, const PackedKernel<T>* kernels, const PixelRect* rects,
-                 const int32_t* list, int64_t count, int k, T cutoff, T near, T (&l)[CAP], int (&ids)[CAP]) {
-  for (int j = 0; j < CAP; ++j) {
-    l[j] = std::numeric_limits<T>::infinity();
-    ids[j] = std::numeric_limits<int>::max();
-  }
-  for (int64_t c = 0; c < count; ++c) {
-    const int id = list[c];
-    const PixelRect& r = rects[id];
-    if (col < r.x0 || col > r.x1 || row < r.y0 || row > r.y1) continue;  // outside its bound: q >= tau
-    const PackedKernel<T>& kn = kernels[id];
-    const RayKernel<T> rk = eval_ray_kernel(d, kn.mu, kn.a);
-    if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, l[k - 1], ids[k - 1])) insert_slot(l, ids, rk.l, id);
-  }
-  int n = 0;
-  while (n < k && ids[n] != std::numeric_limits<int>::max()) ++n;
-  return n;
-}
+struct SlotList {
+  T l[CAP];
+  int ids[CAP];
+};
 
+// Kernel-major selection over one tile: each kernel of the tile's list visits only the pixels
+// of its screen rectangle, so the work is the sum of the kernels' footprints rather than
+// (pixels x list length). The result is the same as testing every pixel against every kernel:
+// the selection order (l, index) is total, and pixels outside a rectangle have q >= tau.
 template <typename T, int CAP>
 void forward_tile(const PackedKernel<T>* kernels, const TileBins& bins, int tile_id, int tile, const T* intr,
                   const T* feats, int64_t dim, int height, int width, int k, T cutoff, T near, T absorptivity,
                   T* out_f, T* out_w, int32_t* out_i) {
   const int tx = tile_id % bins.tiles_x, ty = tile_id / bins.tiles_x;
-  const int32_t* list = bins.kernels.data() + bins.offsets[tile_id];
-  const int64_t count = bins.offsets[tile_id + 1] - bins.offsets[tile_id];
-  for (int row = ty * tile; row < std::min(height, (ty + 1) * tile); ++row) {
-    for (int col = tx * tile; col < std::min(width, (tx + 1) * tile); ++col) {
+  const int r0 = ty * tile, c0 = tx * tile, r1 = std::min(height, r0 + tile) - 1, c1 = std::min(width, c0 + tile) - 1;
+  const int tw = c1 - c0 + 1, th = r1 - r0 + 1;
+  std::vector<Vec3<T>> rays(size_t(tw) * th);
+  std::vector<SlotList<T, CAP>> slots(rays.size());
+  for (int row = r0; row <= r1; ++row)
+    for (int col = c0; col <= c1; ++col) {
+      const size_t p = size_t(row - r0) * tw + (col - c0);
+      rays[p] = pixel_ray(row, col, intr[0], intr[1], intr[2], intr[3]);
+      for (int j = 0; j < CAP; ++j) {
+        slots[p].l[j] = std::numeric_limits<T>::infinity();
+        slots[p].ids[j] = std::numeric_limits<int>::max();
+      }
+    }
+  for (int64_t c = bins.offsets[tile_id]; c < bins.offsets[tile_id + 1]; ++c) {
+    const int id = bins.kernels[c];
+    const PixelRect& r = bins.pixel_rects[id];
+    const PackedKernel<T>& kn = kernels[id];
+    for (int row = std::max(r.y0, r0); row <= std::min(r.y1, r1); ++row)
+      for (int col = std::max(r.x0, c0); col <= std::min(r.x1, c1); ++col) {
+        const size_t p = size_t(row - r0) * tw + (col - c0);
+        SlotList<T, CAP>& sl = slots[p];
+        const RayKernel<T> rk = eval_ray_kernel(rays[p], kn.mu, kn.a);
+        if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, sl.l[k - 1], sl.ids[k - 1]))
+          insert_slot(sl.l, sl.ids, rk.l, id);
+      }
+  }
+  for (int row = r0; row <= r1; ++row)
+    for (int col = c0; col <= c1; ++col) {
+      const size_t p = size_t(row - r0) * tw + (col - c0);
+      const SlotList<T, CAP>& sl = slots[p];
       const int64_t pix = int64_t(row) * width + col;
-      const Vec3<T> d = pixel_ray(row, col, intr[0], intr[1], intr[2], intr[3]);
-      T l[CAP], s[CAP], q[CAP], w[CAP];
-      int ids[CAP];
-      const int n = select_slots<T, CAP>(d, row, col, kernels, bins.pixel_rects.data(), list, count, k, cutoff, near, l, ids);
+      int n = 0;
+      while (n < k && sl.ids[n] != std::numeric_limits<int>::max()) ++n;
+      T s[CAP], q[CAP], w[CAP];
       for (int j = 0; j < n; ++j) {
-        const RayKernel<T> rk = eval_ray_kernel(d, kernels[ids[j]].mu, kernels[ids[j]].a);
+        const RayKernel<T> rk = eval_ray_kernel(rays[p], kernels[sl.ids[j]].mu, kernels[sl.ids[j]].a);
         s[j] = rk.s;
         q[j] = rk.q;
       }
-      composite<T, CAP>(n, s, l, q, absorptivity, w);
+      composite<T, CAP>(n, s, sl.l, q, absorptivity, w);
       RowMap<T> f(out_f + pix * dim, dim);
       f.setZero();
       for (int j = 0; j < k; ++j) {
         out_w[pix * k + j] = j < n ? w[j] : T(0);
-        out_i[pix * k + j] = j < n ? ids[j] : -1;
-        if (j < n) f.noalias() += w[j] * ConstRowMap<T>(feats + int64_t(ids[j]) * dim, dim);
+        out_i[pix * k + j] = j < n ? sl.ids[j] : -1;
+        if (j < n) f.noalias() += w[j] * ConstRowMap<T>(feats + int64_t(sl.ids[j]) * dim, dim);
       }
     }
-  }
 }
 
 template <typename F>

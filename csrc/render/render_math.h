@@ -44,6 +44,22 @@ constexpr double kSqrtE = 1.6487212707001282;
 // 1 / sqrt(pi): d/dx (1 + erf(x)) / 2 = exp(-x^2) / sqrt(pi).
 constexpr double kInvSqrtPi = 0.5641895835477563;
 
+// erf(x), skipping the special function where it rounds to +-1 in T anyway (erfc(4) = 1.5e-8 is
+// under half a float32 ulp of 1, erfc(6) = 2e-17 under half a float64 ulp). Slot pairs of a
+// body are mostly many standard deviations apart along the ray, so this is the common case.
+template <typename T>
+NBF_HD T erf_saturating(T x) {
+  const T lim = sizeof(T) == 4 ? T(4) : T(6);
+  return x >= lim ? T(1) : (x <= -lim ? T(-1) : nbf_erf(x));
+}
+
+// exp(-x^2) / sqrt(pi), zero where it is below 1e-15 (|x| >= 6): negligible next to the
+// O(1) terms it is added to, in either precision.
+template <typename T>
+NBF_HD T gauss_density(T x) {
+  return (x >= T(6) || x <= T(-6)) ? T(0) : nbf_exp(-x * x) * T(kInvSqrtPi);
+}
+
 template <typename T>
 NBF_HD bool is_finite(T v) {
   return (v - v) == T(0);  // false for NaN and +-Inf
@@ -157,7 +173,7 @@ NBF_HD void composite(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[
       T depth = T(0);
 #pragma unroll
       for (int j = 0; j < CAP; ++j) {
-        if (j < n) depth += peak[j] * T(0.5) * (T(1) + nbf_erf((l[m] - l[j]) * root_s[j]));
+        if (j < n) depth += peak[j] * T(0.5) * (T(1) + erf_saturating((l[m] - l[j]) * root_s[j]));
       }
       w[m] = nbf_exp(-absorptivity * depth) * peak[m] * T(kSqrtE);
     } else {
@@ -192,8 +208,8 @@ NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (
         if (j < n) {
           const T dl = l[m] - l[j];
           const T x = dl * root_s[j];
-          const T dmj = peak[j] * T(0.5) * (T(1) + nbf_erf(x));
-          const T e = h * peak[j] * nbf_exp(-x * x) * T(kInvSqrtPi);
+          const T dmj = peak[j] * T(0.5) * (T(1) + erf_saturating(x));
+          const T e = h * peak[j] * gauss_density(x);
           g_q[j] -= h * dmj;
           g_l[m] += e * root_s[j];
           g_l[j] -= e * root_s[j];
