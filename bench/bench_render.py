@@ -190,11 +190,25 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
     return results
 
 
+def _cpu_name():
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def metadata(device):
     commit = os.environ.get("NBF_COMMIT")
     if not commit:
         try:
             commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL).strip()
+            dirty = subprocess.check_output(["git", "status", "--porcelain", "--untracked-files=no"], text=True,
+                                            stderr=subprocess.DEVNULL).strip()
+            commit += "+dirty" if dirty else ""
         except Exception:
             commit = "unknown"
     info = {
@@ -210,7 +224,7 @@ def metadata(device):
         info["gpu"] = torch.cuda.get_device_name(device)
         info["cuda"] = torch.version.cuda
     else:
-        info["cpu"] = platform.processor() or platform.machine()
+        info["cpu"] = _cpu_name()
         info["cores"] = os.cpu_count()
     return info
 
