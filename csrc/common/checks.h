@@ -5,6 +5,9 @@
 
 #include <ATen/ATen.h>
 
+#include <optional>
+#include <utility>
+
 #define NBF_CHECK_FLOAT(x) \
   TORCH_CHECK_VALUE((x).scalar_type() == at::kFloat || (x).scalar_type() == at::kDouble, #x " must be float32 or float64, got ", (x).scalar_type())
 #define NBF_CHECK_CONTIGUOUS(x) TORCH_CHECK_VALUE((x).is_contiguous(), #x " must be contiguous")
@@ -47,6 +50,40 @@ inline void check_slots(const at::Tensor& indices, int64_t b, int64_t h, int64_t
                     "indices must be [B, H, W, K] matching the image, got ", indices.sizes());
   TORCH_CHECK_VALUE(indices.scalar_type() == at::kInt, "indices must be int32");
   NBF_CHECK_CONTIGUOUS(indices);
+}
+
+// The render backward's optional cotangents [B, H, W, D] and [B, H, W, K]; returns which are given.
+inline std::pair<bool, bool> check_render_cotangents(const std::optional<at::Tensor>& grad_features_out,
+                                                     const std::optional<at::Tensor>& grad_weights,
+                                                     const at::Tensor& indices, int64_t dim) {
+  const bool has_gf = grad_features_out.has_value() && grad_features_out->defined();
+  const bool has_gw = grad_weights.has_value() && grad_weights->defined();
+  if (has_gf) {
+    TORCH_CHECK_VALUE(grad_features_out->sizes() == at::IntArrayRef({indices.size(0), indices.size(1), indices.size(2), dim}),
+                      "grad_features_out must be [B, H, W, D], got ", grad_features_out->sizes());
+    NBF_CHECK_CONTIGUOUS(*grad_features_out);
+  }
+  if (has_gw) {
+    TORCH_CHECK_VALUE(grad_weights->sizes() == indices.sizes(), "grad_weights must be [B, H, W, K], got ",
+                      grad_weights->sizes());
+    NBF_CHECK_CONTIGUOUS(*grad_weights);
+  }
+  return {has_gf, has_gw};
+}
+
+// splat's inputs: indices [B, H, W, K] int32, weights [B, H, W, K], image_features [B, H, W, D].
+inline void check_splat_inputs(const at::Tensor& indices, const at::Tensor& weights, const at::Tensor& image_features,
+                               int64_t num_kernels) {
+  check_slots(indices, indices.size(0), indices.size(1), indices.size(2));
+  NBF_CHECK_FLOAT(weights);
+  TORCH_CHECK_VALUE(weights.sizes() == indices.sizes(), "weights must have the shape of indices");
+  TORCH_CHECK_VALUE(image_features.dim() == 4 && image_features.size(0) == indices.size(0) &&
+                        image_features.size(1) == indices.size(1) && image_features.size(2) == indices.size(2),
+                    "image_features must be [B, H, W, D]");
+  TORCH_CHECK_VALUE(image_features.scalar_type() == weights.scalar_type(), "image_features must share weights' dtype");
+  NBF_CHECK_CONTIGUOUS(weights);
+  NBF_CHECK_CONTIGUOUS(image_features);
+  TORCH_CHECK_VALUE(num_kernels >= 0, "num_kernels must be >= 0");
 }
 
 }  // namespace nbf

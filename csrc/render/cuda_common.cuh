@@ -41,15 +41,6 @@ struct GatherLayout {
   bool vec4;
 };
 
-// Smallest compiled slot capacity CAP >= k.
-template <typename F>
-inline void dispatch_cap(int k, F&& f) {
-  if (k <= 1) f(std::integral_constant<int, 1>{});
-  else if (k <= 4) f(std::integral_constant<int, 4>{});
-  else if (k <= 10) f(std::integral_constant<int, 10>{});
-  else if (k <= 16) f(std::integral_constant<int, 16>{});
-  else f(std::integral_constant<int, 32>{});
-}
 
 inline GatherLayout gather_layout(int64_t d) {
   const bool vec4 = d % 4 == 0;

@@ -170,14 +170,6 @@ void forward_tile(const PackedKernel<T>* kernels, const TileBins& bins, int tile
     }
 }
 
-template <typename F>
-void dispatch_cap(int k, F&& f) {
-  if (k <= 1) f(std::integral_constant<int, 1>{});
-  else if (k <= 4) f(std::integral_constant<int, 4>{});
-  else if (k <= 10) f(std::integral_constant<int, 10>{});
-  else if (k <= 16) f(std::integral_constant<int, 16>{});
-  else f(std::integral_constant<int, 32>{});
-}
 
 // Kernel-major index of the occupied slots of one image: entries (pixel * K + slot) grouped by
 // kernel, each group in ascending pixel order. Shared by splat and the render backward.
@@ -415,17 +407,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
   const int64_t b = means.size(0);
   check_slots(indices, b, indices.size(1), indices.size(2));
   const int64_t dim = features.size(-1);
-  const bool has_gf = grad_features_out.has_value() && grad_features_out->defined();
-  const bool has_gw = grad_weights.has_value() && grad_weights->defined();
-  if (has_gf) {
-    TORCH_CHECK_VALUE(grad_features_out->sizes() == at::IntArrayRef({b, indices.size(1), indices.size(2), dim}),
-                      "grad_features_out must be [B, H, W, D], got ", grad_features_out->sizes());
-    NBF_CHECK_CONTIGUOUS(*grad_features_out);
-  }
-  if (has_gw) {
-    TORCH_CHECK_VALUE(grad_weights->sizes() == indices.sizes(), "grad_weights must be [B, H, W, K]");
-    NBF_CHECK_CONTIGUOUS(*grad_weights);
-  }
+  const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim);
+  const bool has_gf = given.first, has_gw = given.second;
   auto opts = means.options();
   at::Tensor g_means = geometry_grad ? at::zeros_like(means) : at::empty({0}, opts);
   at::Tensor g_prec = geometry_grad ? at::zeros_like(precisions) : at::empty({0}, opts);
@@ -442,16 +425,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
 
 std::tuple<at::Tensor, at::Tensor> splat_forward_cpu(const at::Tensor& indices, const at::Tensor& weights,
                                                      const at::Tensor& image_features, int64_t num_kernels) {
-  check_slots(indices, indices.size(0), indices.size(1), indices.size(2));
-  NBF_CHECK_FLOAT(weights);
-  TORCH_CHECK_VALUE(weights.sizes() == indices.sizes(), "weights must have the shape of indices");
-  TORCH_CHECK_VALUE(image_features.dim() == 4 && image_features.size(0) == indices.size(0) &&
-                        image_features.size(1) == indices.size(1) && image_features.size(2) == indices.size(2),
-                    "image_features must be [B, H, W, D]");
-  TORCH_CHECK_VALUE(image_features.scalar_type() == weights.scalar_type(), "image_features must share weights' dtype");
-  NBF_CHECK_CONTIGUOUS(weights);
-  NBF_CHECK_CONTIGUOUS(image_features);
-  TORCH_CHECK_VALUE(num_kernels >= 0, "num_kernels must be >= 0");
+  check_splat_inputs(indices, weights, image_features, num_kernels);
   const int64_t b = indices.size(0), dim = image_features.size(3);
   at::Tensor sums = at::zeros({b, num_kernels, dim}, weights.options());
   at::Tensor wsums = at::zeros({b, num_kernels}, weights.options());

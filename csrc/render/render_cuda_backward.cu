@@ -201,17 +201,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   check_slots(indices, b, indices.size(1), indices.size(2));
   const c10::cuda::CUDAGuard guard(means.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  const bool has_gf = grad_features_out.has_value() && grad_features_out->defined();
-  const bool has_gw = grad_weights.has_value() && grad_weights->defined();
+  const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim);
+  const bool has_gf = given.first, has_gw = given.second;
   const int H = int(indices.size(1)), W = int(indices.size(2)), K = int(indices.size(3));
-  if (has_gf) {
-    TORCH_CHECK_VALUE(grad_features_out->sizes() == at::IntArrayRef({b, H, W, dim}), "grad_features_out must be [B, H, W, D]");
-    NBF_CHECK_CONTIGUOUS(*grad_features_out);
-  }
-  if (has_gw) {
-    TORCH_CHECK_VALUE(grad_weights->sizes() == indices.sizes(), "grad_weights must be [B, H, W, K]");
-    NBF_CHECK_CONTIGUOUS(*grad_weights);
-  }
   auto opts = means.options();
   at::Tensor g_means = geometry_grad ? at::zeros_like(means) : at::empty({0}, opts);
   at::Tensor g_prec = geometry_grad ? at::zeros_like(precisions) : at::empty({0}, opts);

@@ -105,15 +105,8 @@ using namespace cuda_detail;
 
 std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,
                                                       const at::Tensor& image_features, int64_t num_kernels) {
-  check_slots(indices, indices.size(0), indices.size(1), indices.size(2));
+  check_splat_inputs(indices, weights, image_features, num_kernels);
   check_cuda_inputs(weights);
-  TORCH_CHECK_VALUE(weights.sizes() == indices.sizes(), "weights must have the shape of indices");
-  TORCH_CHECK_VALUE(image_features.dim() == 4 && image_features.size(0) == indices.size(0) &&
-                        image_features.size(1) == indices.size(1) && image_features.size(2) == indices.size(2),
-                    "image_features must be [B, H, W, D]");
-  TORCH_CHECK_VALUE(image_features.scalar_type() == at::kFloat, "image_features must be float32");
-  NBF_CHECK_CONTIGUOUS(weights);
-  NBF_CHECK_CONTIGUOUS(image_features);
   const c10::cuda::CUDAGuard guard(weights.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   const int64_t b = indices.size(0), dim = image_features.size(3);
