@@ -64,9 +64,11 @@ def extensions():
             sources + cfg["cuda_sources"],
             include_dirs=include_dirs,
             extra_compile_args={"cxx": cxx + [define], "nvcc": list(cfg["nvcc_flags"]) + [define]},
+            extra_link_args=list(cfg["link_flags"]),
         )
     else:
-        ext = CppExtension("nbf_ext._C", sources, include_dirs=include_dirs, extra_compile_args={"cxx": cxx})
+        ext = CppExtension("nbf_ext._C", sources, include_dirs=include_dirs, extra_compile_args={"cxx": cxx},
+                           extra_link_args=list(cfg["link_flags"]))
     return [ext], {"build_ext": BuildExtension.with_options(use_ninja=True)}
 
 
