@@ -260,6 +260,7 @@ def main(argv=None):
     ap.add_argument("--reference-scale", choices=["auto", "yes", "no"], default="auto",
                     help="time the reference at W-scale too (auto: no; it takes minutes a call)")
     ap.add_argument("--quick", action="store_true", help="smaller CPU W-scale batch")
+    ap.add_argument("--no-reference", action="store_true", help="time the extension only")
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/render_<device>.json)")
     args = ap.parse_args(argv)
     device = torch.device(args.device)
@@ -277,7 +278,9 @@ def main(argv=None):
                  "grads": list(w.grads), "note": w.note}
         entry["extension"] = run_case(nbf_ext.render, w, inputs, timer, reps, 5, device)
         scale = w.name.startswith("W-scale")
-        if not scale:
+        if args.no_reference:
+            entry["reference"] = "skipped (--no-reference)"
+        elif not scale:
             entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, ref_reps, 1, device)
         elif args.reference_scale == "yes":
             entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, 1, 0, device)
