@@ -301,9 +301,13 @@ def test_direct_op_calls_are_checked_too():
     with pytest.raises(ValueError, match="max_kernels_per_pixel"):
         torch.ops.nbf.render_forward(torch.zeros(1, 2, 3), torch.zeros(1, 2, 3, 3), torch.zeros(2, 4),
                                      torch.ones(1, 4), 4, 4, 40, 23.0, 0.0, 1.0, 16, True)
+    idx = torch.full((1, 2, 2, 1), 5, dtype=torch.int32)
     with pytest.raises(ValueError, match="num_kernels"):
-        idx = torch.full((1, 2, 2, 1), 5, dtype=torch.int32)
         torch.ops.nbf.splat_forward(idx, torch.ones(1, 2, 2, 1), torch.ones(1, 2, 2, 3), 3)
+    with pytest.raises(ValueError, match="kernel index >= N"):
+        torch.ops.nbf.render_backward(torch.zeros(1, 3, 3), torch.eye(3).expand(1, 3, 3, 3).contiguous(),
+                                      torch.zeros(3, 2), torch.ones(1, 4), idx, None, torch.ones(1, 2, 2, 1),
+                                      1.0, False, True, False)
 
 
 def test_bad_splat_inputs():

@@ -5,10 +5,10 @@
 //
 // Forward:  (1) pack each kernel (mu, A_sym, validity) and its screen rectangle (dual-conic
 //           bound, render_math.h); (2) bin kernels into square tiles per image (kernel lists in
-//           ascending index); (3) per tile and pixel, keep the K nearest candidates, composite,
-//           gather features.
+//           ascending index); (3) per tile, each listed kernel visits the pixels of its
+//           rectangle and enters their K-nearest lists; then per pixel composite and gather.
 // Backward: (1) per pixel, recompute the slots' s, l, q, weights and their VJP; write one
-//           10-float contribution per (pixel, slot); (2) per kernel, sum its contributions in
+//           9-float contribution per (pixel, slot); (2) per kernel, sum its contributions in
 //           pixel order through a kernel-major index of the slots (the same index splat uses).
 #include <ATen/Parallel.h>
 #include <torch/library.h>
@@ -98,7 +98,6 @@ TileBins bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, int
   return bins;
 }
 
-
 template <typename T>
 using RowMap = Eigen::Map<Eigen::Matrix<T, 1, Eigen::Dynamic>>;
 template <typename T>
@@ -169,7 +168,6 @@ void forward_tile(const PackedKernel<T>* kernels, const TileBins& bins, int tile
       }
     }
 }
-
 
 // Kernel-major index of the occupied slots of one image: entries (pixel * K + slot) grouped by
 // kernel, each group in ascending pixel order. Shared by splat and the render backward.
@@ -414,6 +412,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
   at::Tensor g_prec = geometry_grad ? at::zeros_like(precisions) : at::empty({0}, opts);
   at::Tensor g_feats = features_grad ? at::zeros_like(features) : at::empty({0}, opts);
   if (b == 0 || means.size(1) == 0 || (!has_gf && !has_gw)) return {g_means, g_prec, g_feats};
+  // indices come from the caller when the op is used directly: never read past the kernels.
+  TORCH_CHECK_VALUE(indices.numel() == 0 || indices.max().item<int32_t>() < means.size(1),
+                    "indices hold a kernel index >= N = ", means.size(1));
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "render_backward_cpu", [&] {
     backward_impl<scalar_t>(means, precisions, features, intrinsics, indices,
                             has_gf ? grad_features_out->data_ptr<scalar_t>() : nullptr,
