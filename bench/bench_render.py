@@ -186,7 +186,10 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
             results[label] = timer(capture(fn), repeats, warmup)
     if "forward_backward" in results:
         # Backward alone: the difference of medians (autograd cannot run it without a forward).
-        results["backward_est"] = {"median_ms": results["forward_backward"]["median_ms"] - results["forward"]["median_ms"]}
+        # Omitted when noise makes it meaningless (the reference's forward alone can time slower).
+        est = results["forward_backward"]["median_ms"] - results["forward"]["median_ms"]
+        if est > 0:
+            results["backward_est"] = {"median_ms": est}
     return results
 
 

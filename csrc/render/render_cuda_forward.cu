@@ -20,6 +20,8 @@
 //   flushed with one global atomic per (tile, kernel, component). Deterministic mode instead
 //   writes one contribution per slot and reduces them in slot order through a kernel-major sort.
 //   Feature gradients and splat use that kernel-major sort as well (warp per kernel).
+// This file: steps 1-4. render_cuda_backward.cu: the backward. render_cuda_sort.cu: the sort,
+// the per-kernel reductions, splat and the CUDA op registration.
 #include <cub/cub.cuh>
 
 #include "cuda_common.cuh"
