@@ -1,8 +1,8 @@
 """Build of nbf: the Python packages nbf_ext and nbf, and the compiled ops nbf_ext._C.
 
-The extension is built against the torch already installed (use
-``pip install --no-build-isolation .``): CPU kernels always, CUDA kernels too when torch has
-CUDA and nvcc is found. NBF_BUILD_CUDA=1 forces the CUDA kernels, NBF_BUILD_CUDA=0 skips them.
+The extension is built against the torch already installed in the target environment (also
+under pip's build isolation, see import_installed_torch): CPU kernels always, CUDA kernels too
+when torch has CUDA and nvcc is found. NBF_BUILD_CUDA=1 forces the CUDA kernels, NBF_BUILD_CUDA=0 skips them.
 Sources and flags come from csrc/build.json, which CMakeLists.txt reads as well.
 """
 
@@ -44,8 +44,25 @@ def want_cuda(cuda_home):
     return torch.version.cuda is not None and cuda_home is not None
 
 
+def import_installed_torch():
+    """torch of the environment being installed into. Under pip's build isolation (plain
+    `pip install .`) sys.path hides that environment's site-packages; sysconfig still names
+    them, so the extension is built against the torch the package will run with."""
+    try:
+        import torch  # noqa: F401
+        return
+    except ImportError:
+        pass
+    for key in ("purelib", "platlib"):
+        path = sysconfig.get_paths()[key]
+        if path not in sys.path:
+            sys.path.append(path)
+    import torch  # noqa: F401
+
+
 def extensions():
     try:
+        import_installed_torch()
         from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
     except ImportError:
         sys.exit(
