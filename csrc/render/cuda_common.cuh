@@ -41,7 +41,6 @@ struct GatherLayout {
   bool vec4;
 };
 
-
 inline GatherLayout gather_layout(int64_t d) {
   const bool vec4 = d % 4 == 0;
   const int64_t units = vec4 ? d / 4 : d;
