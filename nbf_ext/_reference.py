@@ -126,23 +126,20 @@ def render_reference(
             d = rays[bi, p0 : p0 + pixel_chunk]  # P x 3
             if n == 0:
                 idx = torch.full((d.shape[0], k), -1, dtype=torch.long, device=d.device)
-            else:
-                idx = _select(d, means[bi], a_sym[bi], valid[bi], k, cutoff, near)
-            occupied = idx >= 0
-            safe = idx.clamp(min=0)
-            if n == 0:
                 # Zeros still connected to the (empty) inputs, so that backward() works as it does
                 # for the compiled kernels.
                 wts = torch.zeros(idx.shape, dtype=means.dtype, device=means.device) + means.sum() + precisions.sum()
                 f = torch.zeros((d.shape[0], dim), dtype=feats.dtype, device=means.device) + feats.sum()
             else:
+                idx = _select(d, means[bi], a_sym[bi], valid[bi], k, cutoff, near)
+                occ3 = (idx >= 0)[..., None]
+                safe = idx.clamp(min=0)
                 # Empty slots get a harmless stand-in kernel, so that a non-finite kernel 0
                 # cannot leak NaN into gradients through torch.where.
-                occ3 = occupied[..., None]
                 mu = torch.where(occ3, means[bi][safe], torch.ones_like(means[bi][safe]))
                 a = torch.where(occ3[..., None], a_sym[bi][safe], torch.eye(3, dtype=a_sym.dtype, device=a_sym.device))
                 s, l, q = ray_kernel(d[:, None, :], mu, a)
-                wts = composite(s, l, q, occupied, absorptivity)
+                wts = composite(s, l, q, idx >= 0, absorptivity)
                 # Empty slots contribute exact zeros even where the clamped row is non-finite.
                 phi = torch.where(occ3, feats[bi][safe], torch.zeros_like(feats[bi][safe]))  # P x K x D
                 f = (wts[..., None].to(phi.dtype) * phi).sum(1)
