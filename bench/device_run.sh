@@ -1,6 +1,11 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build with CUDA, run the CUDA tests, compute-sanitizer, bench.
 # Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|all]
+# pytest is not on the GPU image and it has no network: beforehand, on the development machine,
+#   echo /.whl/ >> .git/info/exclude
+#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+#     --platform manylinux2014_x86_64 -d .whl pytest pluggy iniconfig pygments
+# and name .whl in the device call's carry list. Results land in $OUT (bench JSON, logs).
 set -u -o pipefail
 what=${1:-all}
 OUT=${OUT:-/tmp/nbf_out}
