@@ -278,6 +278,8 @@ BAD = [
     (dict(cutoff=0.0), "cutoff"),
     (dict(cutoff=math.nan), "cutoff"),
     (dict(means="nope"), "means must be a torch.Tensor"),
+    # Mixed devices; the meta device stands in for a second device on a machine without a GPU.
+    (dict(intrinsics=torch.ones(2, 4, dtype=torch.float64, device="meta")), "must be on one device"),
 ]
 
 
