@@ -73,7 +73,10 @@ def extensions():
         cfg = json.load(fh)
     sources = cfg["cpu_sources"] + cfg["python_sources"]
     include_dirs = [os.path.join(ROOT, "csrc"), eigen_include_dir()]
-    cxx = list(cfg["cxx_flags"])
+    cxx, link = list(cfg["cxx_flags"]), list(cfg["link_flags"])
+    if not sys.platform.startswith("linux"):
+        # Apple clang / MSVC spell OpenMP differently; without it the CPU kernels run serially.
+        cxx, link = [f for f in cxx if f != "-fopenmp"], [f for f in link if f != "-fopenmp"]
     if want_cuda(CUDA_HOME):
         define = "-D" + cfg["cuda_define"]
         ext = CUDAExtension(
@@ -81,11 +84,11 @@ def extensions():
             sources + cfg["cuda_sources"],
             include_dirs=include_dirs,
             extra_compile_args={"cxx": cxx + [define], "nvcc": list(cfg["nvcc_flags"]) + [define]},
-            extra_link_args=list(cfg["link_flags"]),
+            extra_link_args=link,
         )
     else:
         ext = CppExtension("nbf_ext._C", sources, include_dirs=include_dirs, extra_compile_args={"cxx": cxx},
-                           extra_link_args=list(cfg["link_flags"]))
+                           extra_link_args=link)
     return [ext], {"build_ext": BuildExtension.with_options(use_ninja=True)}
 
 
