@@ -18,22 +18,15 @@ from typing import Dict, List, Sequence
 
 import numpy as np
 
-SMPL_JOINTS: List[str] = [
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
-    "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-    "left_wrist", "right_wrist", "left_hand", "right_hand",
-]
+from nbf.body.constants import LSP_JOINT_NAMES, SMPL_JOINT_NAMES, SMPL_PARENTS as _PARENTS
+
+# The joint layout is defined once, in nbf.body.constants; these are list views of it.
+SMPL_JOINTS: List[str] = list(SMPL_JOINT_NAMES)
 NUM_SMPL_JOINTS = len(SMPL_JOINTS)
 SMPL_INDEX: Dict[str, int] = {n: i for i, n in enumerate(SMPL_JOINTS)}
-SMPL_PARENTS: List[int] = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18,
-                           19, 20, 21]
+SMPL_PARENTS: List[int] = list(_PARENTS)
 
-LSP_JOINTS: List[str] = [
-    "right_ankle", "right_knee", "right_hip", "left_hip", "left_knee", "left_ankle",
-    "right_wrist", "right_elbow", "right_shoulder", "left_shoulder", "left_elbow", "left_wrist",
-    "neck", "head_top",
-]
+LSP_JOINTS: List[str] = list(LSP_JOINT_NAMES)
 NUM_LSP_JOINTS = len(LSP_JOINTS)
 LSP_INDEX: Dict[str, int] = {n: i for i, n in enumerate(LSP_JOINTS)}
 
