@@ -1,0 +1,49 @@
+"""Body, data engine and renderer agree: the template's Neural Body Volume, posed with a
+synthetic sample's ground truth, lands on that sample's image."""
+
+import cv2
+import numpy as np
+import torch
+
+from nbf.body import load_template
+from nbf.data.synth import SynthConfig, SynthPeople
+from nbf.demo import _nbv_image, run_demo
+from nbf.nbv import NeuralBodyVolume
+
+
+def _project(points, K):
+    uv = points @ K.T
+    return uv[:, :2] / uv[:, 2:]
+
+
+def test_nbv_posed_with_ground_truth_lands_on_the_synthetic_person():
+    bm = load_template()
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=858)
+    synth = SynthPeople(SynthConfig(num_samples=3, seed=5, occluder_prob=0.0), body_model=bm)
+    for i in range(3):
+        s = synth.render(i)
+        sil = s["silhouette"] > 0
+        t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
+        pose = t(s["pose"])
+        with torch.no_grad():
+            out = nbv(betas=t(s["betas"]), global_orient=pose[:, :3], body_pose=pose[:, 3:], transl=t(s["transl"]))
+            _, alpha, _ = _nbv_image(nbv, s, sil.shape[0])
+        # Same joints through both paths (float32 projection of ~1e3 px coordinates).
+        assert np.abs(_project(out.joints[0].numpy(), s["K"]) - s["smpl_joints2d"][:, :2]).max() < 1e-2
+        # Kernel centres are surface points: each projects into the silhouette or onto its
+        # border (rasterization decides border pixels by their centres: <= 1.5 px).
+        uv = np.clip(np.round(_project(out.means[0].numpy(), s["K"])).astype(int), 0, sil.shape[0] - 1)
+        outside = cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, 3)[uv[:, 1], uv[:, 0]]
+        assert outside.max() <= 1.5, f"sample {i}: a kernel centre {outside.max():.1f} px off the body"
+        # The rendered volume covers the person. It is wider than the mesh (spacing-sized
+        # kernels reach ~1.5 sigma = 2-6 cm past the surface at alpha 0.5), so only coverage is
+        # tight; a wrong camera or axis convention would drop it far below.
+        covered = alpha[..., 0] > 0.5
+        assert (covered & sil).sum() / sil.sum() > 0.97, f"sample {i}"
+
+
+def test_demo_writes_its_sheet(tmp_path):
+    path = run_demo(str(tmp_path), num=1, seed=0)
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[1] == 3 * img.shape[0]
+    assert np.unique(img.reshape(-1, 3), axis=0).shape[0] > 100  # a picture, not a blank
