@@ -21,11 +21,11 @@ echo "build: $(( $(date +%s) - t0 )) s"
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'; print('cuda kernels loaded')" || exit 1
 rc=0
 if [ "$what" != bench ]; then
-  python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -x -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -25 || rc=1
+  timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -25 || rc=1
   timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > "$OUT/sanitizer.log" 2>&1
   echo "compute-sanitizer rc=$?"; tail -5 "$OUT/sanitizer.log"
 fi
 if [ "$what" != tests ]; then
-  python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | tee "$OUT/bench.log" | tail -14
+  timeout 300 python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | tee "$OUT/bench.log" | tail -14
 fi
 exit $rc
