@@ -22,6 +22,7 @@ import warnings
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
+from torch.autograd.function import once_differentiable
 
 __version__ = "0.1.0"
 
@@ -54,6 +55,8 @@ def _load_backend() -> Tuple[bool, str]:
 
 
 _HAS_EXT, _EXT_ERROR = _load_backend()
+# Asked once: an op returning a bool inside render() would break torch.compile's graph.
+_BUILT_WITH_CUDA = _HAS_EXT and bool(torch.ops.nbf.built_with_cuda())
 _WARNED = False
 
 
@@ -64,7 +67,7 @@ def has_extension() -> bool:
 
 def has_cuda_kernels() -> bool:
     """True when the compiled module was built with the CUDA kernels."""
-    return _HAS_EXT and bool(torch.ops.nbf.built_with_cuda())
+    return _BUILT_WITH_CUDA
 
 
 def _use_extension(device: torch.device) -> bool:
@@ -179,9 +182,12 @@ class _RenderFunction(torch.autograd.Function):
         ctx.save_for_backward(means, precisions, features, intrinsics, out_i)
         ctx.absorptivity = absorptivity
         ctx.mark_non_differentiable(out_i)
+        # An unused output's cotangent stays None, so its share of the backward is skipped.
+        ctx.set_materialize_grads(False)
         return out_f, out_w, out_i
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g_feat, g_w, _g_idx):
         means, precisions, features, intrinsics, indices = ctx.saved_tensors
         need_geo = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
@@ -205,17 +211,24 @@ class _SplatFunction(torch.autograd.Function):
     def forward(ctx, indices, weights, image_features, num_kernels):
         sums, wsum = torch.ops.nbf.splat_forward(indices, weights, image_features, num_kernels)
         ctx.save_for_backward(indices, weights, image_features)
+        ctx.num_kernels = num_kernels
         ctx.mark_non_differentiable(indices)
+        ctx.set_materialize_grads(False)
         return sums, wsum
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, g_sums, g_wsum):
         # splat is bilinear in (weights, image_features): its VJP is a gather of the per-kernel
-        # cotangents back to the slots, done with plain torch ops on any device.
+        # cotangents back to the slots, done with plain torch ops on any device. Slots outside
+        # 0..N-1 took no part in the forward (the CUDA kernels skip them) and get no gradient.
         indices, weights, image_features = ctx.saved_tensors
+        if ctx.num_kernels == 0:  # nothing was summed
+            g_w = torch.zeros_like(weights) if ctx.needs_input_grad[1] else None
+            return None, g_w, torch.zeros_like(image_features) if ctx.needs_input_grad[2] else None, None
         b, h, w, k = indices.shape
-        occupied = indices >= 0
-        flat = indices.clamp(min=0).long().reshape(b, -1)  # B x HWK
+        occupied = (indices >= 0) & (indices < ctx.num_kernels)
+        flat = torch.where(occupied, indices, 0).long().reshape(b, -1)  # B x HWK
         g_w = torch.zeros_like(weights) if g_wsum is None else torch.gather(g_wsum, 1, flat).reshape(b, h, w, k)
         g_img = None
         if g_sums is not None:

@@ -45,12 +45,16 @@ def symmetrize(precisions: torch.Tensor) -> torch.Tensor:
 
 
 def valid_kernels(means: torch.Tensor, a_sym: torch.Tensor) -> torch.Tensor:
-    """Finite centre and precision, A_sym positive definite (leading minors > 0). [B, N]"""
+    """Finite centre and precision, A_sym positive definite (leading minors > 0, formed in
+    float64 whatever the input dtype, as in render_math.h's kernel_valid). [B, N]"""
     finite = torch.isfinite(means).all(-1) & torch.isfinite(a_sym).flatten(-2).all(-1)
-    a = torch.where(finite[..., None, None], a_sym, torch.eye(3, dtype=a_sym.dtype, device=a_sym.device))
+    eye = torch.eye(3, dtype=torch.float64, device=a_sym.device)
+    a = torch.where(finite[..., None, None], a_sym.double(), eye)
     m1 = a[..., 0, 0]
     m2 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-    m3 = torch.linalg.det(a)
+    m3 = (a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
+          - a[..., 0, 1] * (a[..., 1, 0] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 0])
+          + a[..., 0, 2] * (a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]))
     return finite & (m1 > 0) & (m2 > 0) & (m3 > 0)
 
 

@@ -340,3 +340,45 @@ def test_import_without_compiled_module_falls_back_with_a_warning(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "fallback ok" in res.stdout
+
+
+def test_direct_backward_rejects_more_than_32_slots():
+    idx = torch.arange(40, dtype=torch.int32).expand(1, 4, 4, 40).contiguous()
+    with pytest.raises(ValueError, match="K in 1..32"):
+        torch.ops.nbf.render_backward(torch.zeros(1, 50, 3), torch.eye(3).expand(1, 50, 3, 3).contiguous(),
+                                      torch.zeros(50, 2), torch.ones(1, 4), idx, None, torch.ones(1, 4, 4, 40),
+                                      1.0, False, True, True)
+
+
+def test_validity_is_decided_in_float64_for_ill_conditioned_float32_precisions():
+    # Indefinite matrices with eigenvalues spanning 8 decades: float32 minors can round
+    # positive. The true float64 eigenvalues of the float32 entries decide, in every backend.
+    from nbf_ext._reference import symmetrize, valid_kernels
+    from scenes import random_rotations
+
+    gen = torch.Generator().manual_seed(0)
+    n = 4000
+    r = random_rotations((1, n), gen, torch.float64)
+    eig = torch.tensor([1e4, 1e-4, -1e-4], dtype=torch.float64)
+    eig = eig[torch.stack([torch.randperm(3, generator=gen) for _ in range(n)])]
+    prec = (r @ torch.diag_embed(eig[None]) @ r.transpose(-1, -2)).float()
+    truth = (torch.linalg.eigvalsh(symmetrize(prec).double()) > 0).all(-1)
+    means = torch.tensor([0.0, 0.0, 2.0]).expand(1, n, 3).contiguous()
+    assert torch.equal(valid_kernels(means, symmetrize(prec)), truth)
+    # Rendered: an invalid kernel is never selected, and the extension agrees with the reference.
+    scene = Scene(means + torch.randn(1, n, 3, generator=gen) * 0.2, prec, torch.randn(n, 2, generator=gen),
+                  torch.tensor([[8.0, 8.0, 4.0, 4.0]]), (9, 9))
+    out = nbf_ext.render(*scene.args(), 4, cutoff=50.0)
+    ref = nbf_ext.render_reference(*scene.args(), 4, cutoff=50.0)
+    assert torch.equal(out.indices, ref.indices)
+    selected = out.indices[out.indices >= 0].unique().long()
+    assert truth[0, selected].all()
+
+
+def test_second_order_gradients_raise_instead_of_returning_nothing():
+    scene = make_scene("anisotropic", seed=3)
+    m = scene.means.clone().requires_grad_()
+    out = nbf_ext.render(m, scene.precisions, scene.features, scene.intrinsics, scene.image_size, 4)
+    (g,) = torch.autograd.grad(out.features.square().sum(), m, create_graph=True)
+    with pytest.raises(RuntimeError):
+        g.sum().backward()

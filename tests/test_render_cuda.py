@@ -190,3 +190,37 @@ def test_cuda_graph_capture_of_forward_and_backward_replays_to_eager():
     assert torch.equal(graph_out, eager_out)
     # Atomic accumulation order differs between runs: float32 rounding only.
     assert torch.allclose(graph_grad, means.grad, rtol=1e-4, atol=1e-4 * float(means.grad.abs().max()))
+
+
+def test_cuda_misaligned_feature_rows_fall_back_from_float4():
+    scene = make_scene("overlapping", b=2, n=50, d=8, h=30, w=30, seed=3, dtype=torch.float32).to(device="cuda")
+    # A contiguous view starting one element into its storage: rows are not 16-byte aligned.
+    buf = torch.empty(50 * 8 + 1, device="cuda")
+    feats = buf[1:].view(50, 8)
+    feats.copy_(scene.features)
+    assert feats.is_contiguous() and feats.data_ptr() % 16 != 0
+    a = nbf_ext.render(scene.means, scene.precisions, feats, scene.intrinsics, (30, 30), 5)
+    b = nbf_ext.render(*scene.args(), 5)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_cuda_deterministic_backward_ignores_slots_after_a_gap():
+    scene = make_scene("overlapping", b=1, n=20, h=8, w=8, seed=1, dtype=torch.float32).to(device="cuda")
+    out = nbf_ext.render(*scene.args(), 4)
+    idx = out.indices.clone()
+    idx[..., 0] = -1  # caller-made gap: the valid prefix is empty, later slots must not count
+    gw = torch.randn_like(out.weights)
+    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, None, gw, 1.0, False, True)
+    det = torch.ops.nbf.render_backward(*args, True)
+    atomic = torch.ops.nbf.render_backward(*args, False)
+    assert torch.equal(det[0], torch.zeros_like(det[0])) and torch.equal(atomic[0], det[0])
+
+
+def test_cuda_splat_backward_skips_out_of_range_slots():
+    idx = torch.tensor([0, 1, 7, -1], dtype=torch.int32, device="cuda").view(1, 2, 2, 1)
+    w = torch.ones(1, 2, 2, 1, device="cuda", requires_grad=True)
+    img = torch.ones(1, 2, 2, 3, device="cuda")
+    sums, wsum = nbf_ext.splat(idx, w, img, 2)
+    wsum.sum().backward()
+    assert torch.equal(wsum, torch.ones(1, 2, device="cuda"))
+    assert torch.equal(w.grad.flatten(), torch.tensor([1.0, 1.0, 0.0, 0.0], device="cuda"))

@@ -5,6 +5,8 @@
 
 #include <ATen/ATen.h>
 
+#include "macros.h"
+
 #include <optional>
 #include <utility>
 
@@ -45,17 +47,22 @@ inline void check_render_sizes(int64_t height, int64_t width, int64_t k, double 
   TORCH_CHECK_VALUE(cutoff > 0, "cutoff must be > 0, got ", cutoff);
 }
 
-inline void check_slots(const at::Tensor& indices, int64_t b, int64_t h, int64_t w) {
+// indices [B, H, W, K] int32 on `device`, K in 1..32 (per-pixel arrays hold at most 32 slots).
+inline void check_slots(const at::Tensor& indices, int64_t b, int64_t h, int64_t w, const at::Device& device) {
   TORCH_CHECK_VALUE(indices.dim() == 4 && indices.size(0) == b && indices.size(1) == h && indices.size(2) == w,
                     "indices must be [B, H, W, K] matching the image, got ", indices.sizes());
+  TORCH_CHECK_VALUE(indices.size(3) >= 1 && indices.size(3) <= kMaxSlots, "indices must have K in 1..", kMaxSlots,
+                    " slots, got ", indices.size(3));
   TORCH_CHECK_VALUE(indices.scalar_type() == at::kInt, "indices must be int32");
+  TORCH_CHECK_VALUE(indices.device() == device, "indices must be on ", device, ", got ", indices.device());
   NBF_CHECK_CONTIGUOUS(indices);
 }
 
 // The render backward's optional cotangents [B, H, W, D] and [B, H, W, K]; returns which are given.
 inline std::pair<bool, bool> check_render_cotangents(const std::optional<at::Tensor>& grad_features_out,
                                                      const std::optional<at::Tensor>& grad_weights,
-                                                     const at::Tensor& indices, int64_t dim) {
+                                                     const at::Tensor& indices, int64_t dim,
+                                                     const at::Tensor& reference) {
   const bool has_gf = grad_features_out.has_value() && grad_features_out->defined();
   const bool has_gw = grad_weights.has_value() && grad_weights->defined();
   if (has_gf) {
@@ -68,14 +75,20 @@ inline std::pair<bool, bool> check_render_cotangents(const std::optional<at::Ten
                       grad_weights->sizes());
     NBF_CHECK_CONTIGUOUS(*grad_weights);
   }
+  for (const std::optional<at::Tensor>* g : {&grad_features_out, &grad_weights}) {
+    if (!(g->has_value() && (*g)->defined())) continue;
+    TORCH_CHECK_VALUE((*g)->device() == reference.device() && (*g)->scalar_type() == reference.scalar_type(),
+                      "cotangents must be ", reference.scalar_type(), " on ", reference.device());
+  }
   return {has_gf, has_gw};
 }
 
 // splat's inputs: indices [B, H, W, K] int32, weights [B, H, W, K], image_features [B, H, W, D].
 inline void check_splat_inputs(const at::Tensor& indices, const at::Tensor& weights, const at::Tensor& image_features,
                                int64_t num_kernels) {
-  check_slots(indices, indices.size(0), indices.size(1), indices.size(2));
+  check_slots(indices, indices.size(0), indices.size(1), indices.size(2), weights.device());
   NBF_CHECK_FLOAT(weights);
+  TORCH_CHECK_VALUE(image_features.device() == weights.device(), "image_features must be on the device of weights");
   TORCH_CHECK_VALUE(weights.sizes() == indices.sizes(), "weights must have the shape of indices");
   TORCH_CHECK_VALUE(image_features.dim() == 4 && image_features.size(0) == indices.size(0) &&
                         image_features.size(1) == indices.size(1) && image_features.size(2) == indices.size(2),

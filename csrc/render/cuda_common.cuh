@@ -8,7 +8,9 @@
 
 #include <algorithm>
 #include <climits>
+#include <cstdint>
 #include <cstdlib>
+#include <initializer_list>
 #include <type_traits>
 
 #include "../common/checks.h"
@@ -41,13 +43,19 @@ struct GatherLayout {
   bool vec4;
 };
 
-inline GatherLayout gather_layout(int64_t d) {
-  const bool vec4 = d % 4 == 0;
+// float4 channels need D % 4 == 0 and 16-byte aligned rows: a contiguous tensor can still start
+// at an odd element offset (a view into a larger buffer), so the pointers are checked too.
+inline GatherLayout gather_layout(int64_t d, std::initializer_list<const void*> rows) {
+  bool vec4 = d % 4 == 0;
+  for (const void* p : rows) vec4 = vec4 && (p == nullptr || reinterpret_cast<uintptr_t>(p) % 16 == 0);
   const int64_t units = vec4 ? d / 4 : d;
   int lpp = 1;
   while (lpp < 32 && lpp < units) lpp *= 2;
   return {lpp, vec4};
 }
+
+// Images go to gridDim.z of the tile launches.
+constexpr int64_t kMaxImages = 65535;
 
 inline void check_cuda_inputs(const at::Tensor& means) {
   TORCH_CHECK_VALUE(means.is_cuda(), "expected CUDA tensors");

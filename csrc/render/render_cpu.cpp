@@ -403,9 +403,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     bool /*deterministic: the CPU path always is*/) {
   check_render_inputs(means, precisions, features, intrinsics);
   const int64_t b = means.size(0);
-  check_slots(indices, b, indices.size(1), indices.size(2));
+  check_slots(indices, b, indices.size(1), indices.size(2), means.device());
   const int64_t dim = features.size(-1);
-  const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim);
+  const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim, means);
   const bool has_gf = given.first, has_gw = given.second;
   auto opts = means.options();
   at::Tensor g_means = geometry_grad ? at::zeros_like(means) : at::empty({0}, opts);

@@ -198,10 +198,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const int64_t dim = check_render_inputs(means, precisions, features, intrinsics);
   check_cuda_inputs(means);
   const int64_t b = means.size(0), n = means.size(1);
-  check_slots(indices, b, indices.size(1), indices.size(2));
+  TORCH_CHECK_VALUE(b <= kMaxImages, "the CUDA kernels take at most ", kMaxImages, " images a call, got ", b);
+  check_slots(indices, b, indices.size(1), indices.size(2), means.device());
   const c10::cuda::CUDAGuard guard(means.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim);
+  const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim, means);
   const bool has_gf = given.first, has_gw = given.second;
   const int H = int(indices.size(1)), W = int(indices.size(2)), K = int(indices.size(3));
   auto opts = means.options();
@@ -215,7 +216,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const int64_t slots = b * H * W * K;
   const bool want_w = features_grad && has_gf;
   at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, kGeo}, opts) : at::Tensor();
-  at::Tensor contrib = geometry_grad && deterministic ? at::empty({slots, kGeo}, opts) : at::Tensor();
+  // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
+  at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, kGeo}, opts) : at::Tensor();
   at::Tensor wbuf = want_w ? at::empty({slots}, opts) : at::Tensor();
   BackwardArgs args;
   args.packed = reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>());
@@ -228,7 +230,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.N = int(n), args.H = H, args.W = W, args.D = int(dim), args.K = K, args.tiles_x = tiles_x;
   args.absorptivity = float(absorptivity);
   args.geometry = geometry_grad;
-  args.gl = gather_layout(dim);
+  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr});
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
   args.wbuf = want_w ? wbuf.data_ptr<float>() : nullptr;

@@ -255,6 +255,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   const c10::cuda::CUDAGuard guard(means.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   const int64_t b = means.size(0), n = means.size(1);
+  TORCH_CHECK_VALUE(b <= kMaxImages, "the CUDA kernels take at most ", kMaxImages, " images a call, got ", b);
   const int H = int(height), W = int(width), K = int(max_kernels), D = int(dim);
   auto opts = means.options();
   at::Tensor out_f = at::empty({b, H, W, dim}, opts);
@@ -283,7 +284,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   const TileLists tl = {offsets_p, counts_p, lists.data_ptr<int>(), capacity, binning && n > 0};
-  const GatherLayout gl = gather_layout(dim);
+  const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
   const size_t smem = size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
   dispatch_cap(K, [&](auto cap) {

@@ -84,17 +84,19 @@ NBF_HD Sym3<T> symmetric_part(const T* p) {
 }
 
 // A kernel may be a candidate anywhere only if mu and A are finite and A is positive definite
-// (all leading principal minors > 0).
+// (all leading principal minors > 0). The minors are formed in double whatever T is: in float32
+// an ill-conditioned indefinite A can round to positive minors (and then q < 0, weights > 1),
+// and every backend and the reference must decide alike.
 template <typename T>
 NBF_HD bool kernel_valid(const Vec3<T>& mu, const Sym3<T>& a) {
   const bool finite = is_finite(mu.x) && is_finite(mu.y) && is_finite(mu.z) && is_finite(a.xx) &&
                       is_finite(a.xy) && is_finite(a.xz) && is_finite(a.yy) && is_finite(a.yz) &&
                       is_finite(a.zz);
   if (!finite) return false;
-  const T m2 = a.xx * a.yy - a.xy * a.xy;
-  const T m3 = a.xx * (a.yy * a.zz - a.yz * a.yz) - a.xy * (a.xy * a.zz - a.yz * a.xz) +
-               a.xz * (a.xy * a.yz - a.yy * a.xz);
-  return a.xx > T(0) && m2 > T(0) && m3 > T(0);
+  const double xx = a.xx, xy = a.xy, xz = a.xz, yy = a.yy, yz = a.yz, zz = a.zz;
+  const double m2 = xx * yy - xy * xy;
+  const double m3 = xx * (yy * zz - yz * yz) - xy * (xy * zz - yz * xz) + xz * (xy * yz - yy * xz);
+  return xx > 0.0 && m2 > 0.0 && m3 > 0.0;
 }
 
 // Unit ray direction of pixel (row, col); pixel centres at integer coordinates.
