@@ -308,6 +308,8 @@ def splat(
     Returns:
         sums [B, N, D] = sum over pixels and slots with index n of w * f(pixel), and
         weight_sums [B, N] = sum of those w. Differentiable in weights and image_features.
+        Slots with an index outside -1..N-1: the CPU kernels raise ValueError; the CUDA kernels,
+        which cannot raise without synchronizing, skip them.
     """
     indices, weights, image_features = _check_splat_args(indices, weights, image_features, num_kernels)
     if not _use_extension(weights.device):
