@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import NamedTuple, Sequence, Tuple
 
 import torch
 from torch.autograd.function import once_differentiable

@@ -55,7 +55,7 @@ def test_perspective_correct_depth_on_a_slanted_plane():
     frag = rasterize(project(pts, K), torch.tensor([[0, 1, 2]]), 64, 64)
     ys, xs = torch.nonzero(frag.mask, as_tuple=True)
     # back-project each pixel's ray and intersect the plane analytically
-    u, w = (xs.float() - 32) / 100, (ys.float() - 32) / 100
+    u = (xs.float() - 32) / 100
     z_true = 2.0 / (1.0 - 0.5 * u)
     # float32 inverse-depth interpolation: relative error ~1e-6, allow 1e-4
     assert torch.allclose(frag.depth[ys, xs], z_true, rtol=1e-4)

@@ -104,7 +104,7 @@ def test_limit_table_signs_mean_what_the_docstring_says():
 
     assert joints("left_hip", [-60, 0, 0])[knee, 2] > rest[knee, 2] + 0.1
     assert joints("left_knee", [60, 0, 0])[ankle, 2] < rest[ankle, 2] - 0.1
-    ls, le = S.SMPL_INDEX["left_shoulder"], S.SMPL_INDEX["left_elbow"]
+    le = S.SMPL_INDEX["left_elbow"]
     assert joints("left_shoulder", [0, 0, -70])[le, 1] < rest[le, 1] - 0.15  # arm lowered
     assert joints("left_shoulder", [0, -70, 0])[le, 2] > rest[le, 2] + 0.15  # arm forward
 

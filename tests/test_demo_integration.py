@@ -7,7 +7,7 @@ import torch
 
 from nbf.body import load_template
 from nbf.data.synth import SynthConfig, SynthPeople
-from nbf.demo import _nbv_image, run_demo
+from nbf.demo import _nbv_image, pose_nbv, run_demo
 from nbf.nbv import NeuralBodyVolume
 
 
@@ -23,10 +23,8 @@ def test_nbv_posed_with_ground_truth_lands_on_the_synthetic_person():
     for i in range(3):
         s = synth.render(i)
         sil = s["silhouette"] > 0
-        t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
-        pose = t(s["pose"])
         with torch.no_grad():
-            out = nbv(betas=t(s["betas"]), global_orient=pose[:, :3], body_pose=pose[:, 3:], transl=t(s["transl"]))
+            out = pose_nbv(nbv, s)
             _, alpha, _ = _nbv_image(nbv, s, sil.shape[0])
         # Same joints through both paths (float32 projection of ~1e3 px coordinates).
         assert np.abs(_project(out.joints[0].numpy(), s["K"]) - s["smpl_joints2d"][:, :2]).max() < 1e-2

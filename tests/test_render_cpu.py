@@ -129,7 +129,6 @@ def test_gradcheck_float64(seed):
 
 def adversarial_scene(seed, dtype=torch.float64):
     """Kernels on tile borders, huge and tiny, needle-like, behind or around the camera."""
-    gen = torch.Generator().manual_seed(seed)
     base = make_scene("anisotropic", b=2, n=48, h=33, w=35, seed=seed, dtype=dtype)
     m, p = base.means.clone(), base.precisions.clone()
     fx, fy, cx, cy = base.intrinsics[0]

@@ -1,8 +1,6 @@
 """The CUDA kernels against the CPU kernels, the reference and the contract. Skipped without a
 CUDA device (CI has none); run on the GPU machine, see bench/device_run.sh."""
 
-import math
-import os
 
 import pytest
 import torch

@@ -14,14 +14,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import nbf_ext
 
-def _nbv_image(nbv, sample, size):
-    import nbf_ext
-    from nbf.nbv.export import limb_colors
 
+def pose_nbv(nbv, sample):
+    """The NBV posed with a synthetic sample's ground truth (pose, betas, translation), in its
+    camera frame. -> NBVOutput with batch 1."""
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
     pose = t(sample["pose"])
-    out = nbv(betas=t(sample["betas"]), global_orient=pose[:, :3], body_pose=pose[:, 3:], transl=t(sample["transl"]))
+    return nbv(betas=t(sample["betas"]), global_orient=pose[:, :3], body_pose=pose[:, 3:], transl=t(sample["transl"]))
+
+
+def _nbv_image(nbv, sample, size):
+    from nbf.nbv.export import limb_colors
+
+    out = pose_nbv(nbv, sample)
     K = np.asarray(sample["K"])
     intr = torch.tensor([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]], dtype=torch.float32)
     start = time.perf_counter()
@@ -61,8 +68,6 @@ def run_demo(out_dir: str, num: int = 4, seed: int = 0) -> Path:
     path = out / "demo.png"
     if not cv2.imwrite(str(path), sheet):
         raise OSError(f"could not write {path}")
-    import nbf_ext
-
     backend = "compiled CPU kernels" if nbf_ext.has_extension() else "pure-PyTorch reference"
     print(f"{num} synthetic people, NBV of {nbv.kernel_limb.numel()} kernels "
           f"rendered at {size}x{size} with the {backend}: median {np.median(times):.1f} ms per image")
