@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build with CUDA, run the CUDA tests, compute-sanitizer, bench.
-# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|all]
+# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|all]
 # pytest is not on the GPU image and it has no network: beforehand, on the development machine,
 #   echo /.whl/ >> .git/info/exclude
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
@@ -19,13 +19,19 @@ t0=$(date +%s)
 python3 -m pip install --no-build-isolation --no-deps -e . > "$OUT/build.log" 2>&1 || { tail -50 "$OUT/build.log"; exit 1; }
 echo "build: $(( $(date +%s) - t0 )) s"
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'; print('cuda kernels loaded')" || exit 1
+# Registers, shared memory and spills of every kernel (no rebuild needed).
+cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
 rc=0
-if [ "$what" != bench ]; then
+if [ "$what" = tests ] || [ "$what" = all ]; then
   timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -25 || rc=1
   timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > "$OUT/sanitizer.log" 2>&1
   echo "compute-sanitizer rc=$?"; tail -5 "$OUT/sanitizer.log"
 fi
-if [ "$what" != tests ]; then
+if [ "$what" = bench ] || [ "$what" = all ]; then
   timeout 300 python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | tee "$OUT/bench.log" | tail -14
+fi
+if [ "$what" = all ] || [ "$what" = profile ]; then
+  timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1
+  echo "profile rc=$?"
 fi
 exit $rc

@@ -1,0 +1,61 @@
+"""Where the GPU time of one render goes: per-kernel CUDA times from torch.profiler.
+
+    python bench/profile_kernels.py [--iters 20] [--out table.txt]
+
+Profiles forward+backward (gradients to means) of the W-fit (D=128) and W-scale workloads of
+bench_render.py and prints, per workload, the CUDA kernels sorted by total device time (divide
+by --iters for one call). A diagnostic for tuning, not a benchmark: the JSON numbers come from
+bench_render.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_render import Workload, make_inputs  # noqa: E402
+
+import nbf_ext  # noqa: E402
+
+
+def profile(w: Workload, iters: int) -> str:
+    x = make_inputs(w, torch.device("cuda"), 0)
+    m = x["means"].requires_grad_(True)
+
+    def step():
+        out = nbf_ext.render(m, x["precisions"], x["features"], x["intrinsics"], (w.size, w.size), w.k)
+        (out.features * x["cot"]).sum().backward()
+        m.grad = None
+
+    for _ in range(5):
+        step()
+    torch.cuda.synchronize()
+    acts = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    with torch.profiler.profile(activities=acts) as prof:
+        for _ in range(iters):
+            step()
+        torch.cuda.synchronize()
+    table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60)
+    return f"== {w.name} B={w.b} N={w.n} {w.size}x{w.size} K={w.k} D={w.d}, {iters} iterations\n{table}\n"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    text = ""
+    for w in (Workload("W-fit D=128", 32, 858, 80, 10, 128), Workload("W-scale", 4, 100_000, 512, 16, 32)):
+        text += profile(w, args.iters)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text)
+
+
+if __name__ == "__main__":
+    main()
