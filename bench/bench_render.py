@@ -163,8 +163,10 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
             forward()
 
     def fwd_bwd():
+        # The cotangent goes straight into backward: no loss kernels (a product and a sum over
+        # the 100 MB feature image would add their own ~0.1 ms at W-fit) are timed.
         out, x, m = forward(True)
-        (out.features * x["cot"]).sum().backward()
+        torch.autograd.backward(out.features, x["cot"])
         m.grad = None
 
     results = {}

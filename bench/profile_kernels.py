@@ -28,7 +28,7 @@ def profile(w: Workload, iters: int) -> str:
 
     def step():
         out = nbf_ext.render(m, x["precisions"], x["features"], x["intrinsics"], (w.size, w.size), w.k)
-        (out.features * x["cot"]).sum().backward()
+        torch.autograd.backward(out.features, x["cot"])
         m.grad = None
 
     for _ in range(5):
