@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build with CUDA, run the CUDA tests, compute-sanitizer, bench.
-# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|all]
+# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|ab|all]
 # pytest is not on the GPU image and it has no network: beforehand, on the development machine,
 #   echo /.whl/ >> .git/info/exclude
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
@@ -24,11 +24,20 @@ cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
 rc=0
 if [ "$what" = tests ] || [ "$what" = all ]; then
   timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -25 || rc=1
-  timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > "$OUT/sanitizer.log" 2>&1
-  echo "compute-sanitizer rc=$?"; tail -5 "$OUT/sanitizer.log"
+  timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
+  echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -5 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"
 fi
 if [ "$what" = bench ] || [ "$what" = all ]; then
-  timeout 300 python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | tee "$OUT/bench.log" | tail -14
+  timeout 300 python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | grep -v "^done" | tail -14
+fi
+if [ "$what" = all ] || [ "$what" = ab ]; then
+  # The same bench with one tuning switch flipped each (extension only), into one text file.
+  for v in NBF_CUDA_WARP_RUNS=0 NBF_CUDA_BWD_TWO_CTAS=0 NBF_CUDA_BINNING=lists; do
+    echo "== $v" >> "$OUT/ab.txt"
+    env "$v" timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
+      --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -14 >> "$OUT/ab.txt"
+  done
+  echo "ab done"
 fi
 if [ "$what" = all ] || [ "$what" = profile ]; then
   timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1

@@ -190,17 +190,16 @@ class _RenderFunction(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, g_feat, g_w, _g_idx):
         means, precisions, features, intrinsics, indices = ctx.saved_tensors
-        need_geo = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
-        need_feat = ctx.needs_input_grad[2]
+        need_means, need_prec, need_feat = ctx.needs_input_grad[:3]
         g_means, g_prec, g_features = torch.ops.nbf.render_backward(
             means, precisions, features, intrinsics, indices,
             g_feat.contiguous() if g_feat is not None else None,
             g_w.contiguous() if g_w is not None else None,
-            ctx.absorptivity, need_feat, need_geo, torch.are_deterministic_algorithms_enabled(),
+            ctx.absorptivity, need_feat, need_means, need_prec, torch.are_deterministic_algorithms_enabled(),
         )
         return (
-            g_means if ctx.needs_input_grad[0] else None,
-            g_prec if ctx.needs_input_grad[1] else None,
+            g_means if need_means else None,
+            g_prec if need_prec else None,
             g_features if need_feat else None,
             None, None, None, None, None, None, None, None, None,
         )

@@ -213,7 +213,7 @@ def test_splat_gradcheck():
 def test_gradient_subsets_are_each_correct():
     scene = make_scene("anisotropic", seed=9)
     _, full = render_with_grads(nbf_ext.render, scene, 4)
-    for subset in (("means",), ("features",), ("precisions", "features")):
+    for subset in (("means",), ("precisions",), ("features",), ("precisions", "features")):
         _, part = render_with_grads(nbf_ext.render, scene, 4, grads=subset)
         for name, g_full, g in zip(("means", "precisions", "features"), full, part):
             if name in subset:
@@ -308,7 +308,7 @@ def test_direct_op_calls_are_checked_too():
     with pytest.raises(ValueError, match="kernel index >= N"):
         torch.ops.nbf.render_backward(torch.zeros(1, 3, 3), torch.eye(3).expand(1, 3, 3, 3).contiguous(),
                                       torch.zeros(3, 2), torch.ones(1, 4), idx, None, torch.ones(1, 2, 2, 1),
-                                      1.0, False, True, False)
+                                      1.0, False, True, True, False)
 
 
 def test_bad_splat_inputs():
@@ -346,7 +346,7 @@ def test_direct_backward_rejects_more_than_32_slots():
     with pytest.raises(ValueError, match="K in 1..32"):
         torch.ops.nbf.render_backward(torch.zeros(1, 50, 3), torch.eye(3).expand(1, 50, 3, 3).contiguous(),
                                       torch.zeros(50, 2), torch.ones(1, 4), idx, None, torch.ones(1, 4, 4, 40),
-                                      1.0, False, True, True)
+                                      1.0, False, True, True, True)
 
 
 def test_validity_is_decided_in_float64_for_ill_conditioned_float32_precisions():

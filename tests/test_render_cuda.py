@@ -90,8 +90,12 @@ def test_cuda_matches_cpu_on_1e5_kernels():
         assert rel < 1e-3
 
 
+@pytest.mark.parametrize("mode", ["auto", "lists", "scan"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_cuda_binning_equals_brute_force(seed):
+def test_cuda_binning_equals_brute_force(seed, mode, monkeypatch):
+    # auto: small scenes have each tile scan all rectangles, large ones build per-tile lists;
+    # both ways, forced, must select exactly what the unbinned scan selects.
+    monkeypatch.setenv("NBF_CUDA_BINNING", mode)
     scene = adversarial_scene(seed).to(device="cuda", dtype=torch.float32)
     for kw in (dict(), dict(near=-2.0), dict(cutoff=2.0)):
         a = nbf_ext.render(*scene.args(), 7, **kw)
@@ -208,7 +212,7 @@ def test_cuda_deterministic_backward_ignores_slots_after_a_gap():
     idx = out.indices.clone()
     idx[..., 0] = -1  # caller-made gap: the valid prefix is empty, later slots must not count
     gw = torch.randn_like(out.weights)
-    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, None, gw, 1.0, False, True)
+    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, None, gw, 1.0, False, True, True)
     det = torch.ops.nbf.render_backward(*args, True)
     atomic = torch.ops.nbf.render_backward(*args, False)
     assert torch.equal(det[0], torch.zeros_like(det[0])) and torch.equal(atomic[0], det[0])
@@ -222,3 +226,58 @@ def test_cuda_splat_backward_skips_out_of_range_slots():
     wsum.sum().backward()
     assert torch.equal(wsum, torch.ones(1, 2, device="cuda"))
     assert torch.equal(w.grad.flatten(), torch.tensor([1.0, 1.0, 0.0, 0.0], device="cuda"))
+
+
+@pytest.mark.parametrize("mode", ["lists", "scan"])
+def test_cuda_binning_modes_agree_on_the_body_and_a_large_scene(mode, monkeypatch):
+    scenes = [make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=0, dtype=torch.float32),
+              big_scene(n=20_000, b=1, size=128)]
+    for scene in scenes:
+        sc = scene.to(device="cuda")
+        auto = nbf_ext.render(*sc.args(), 10)
+        monkeypatch.setenv("NBF_CUDA_BINNING", mode)
+        forced = nbf_ext.render(*sc.args(), 10)
+        monkeypatch.delenv("NBF_CUDA_BINNING")
+        assert all(torch.equal(x, y) for x, y in zip(auto, forced))
+
+
+def _grads_of(scene, k, grads, deterministic=False):
+    torch.use_deterministic_algorithms(deterministic)
+    try:
+        return render_grads(scene, k, "cuda", grads=grads)[1]
+    finally:
+        torch.use_deterministic_algorithms(False)
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_cuda_gradient_subsets_match_the_full_gradient(deterministic):
+    # Means alone reduce 3 sums per kernel instead of 9: the same values. Deterministic mode
+    # sums in the same order either way (bitwise); atomics only up to float32 reordering.
+    scene = make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=1, dtype=torch.float32)
+    full = _grads_of(scene, 10, ("means", "precisions", "features"), deterministic)
+    for subset in (("means",), ("precisions",), ("features",)):
+        part = _grads_of(scene, 10, subset, deterministic)
+        for name, g_full, g in zip(("means", "precisions", "features"), full, part):
+            if name not in subset:
+                assert g is None
+            elif deterministic or name == "features":
+                assert torch.equal(g, g_full), name
+            else:
+                assert torch.allclose(g, g_full, rtol=1e-4, atol=1e-5 * float(g_full.abs().max())), name
+
+
+@pytest.mark.parametrize("k", [10, 16])
+def test_cuda_backward_variants_agree(k, monkeypatch):
+    # Merging lane runs before the shared table, and CAP = 16 with or without the register
+    # cap, change only the order of float32 sums.
+    scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
+    base = _grads_of(scene, k, ("means", "precisions"))
+    for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0")):
+        monkeypatch.setenv(var, val)
+        other = _grads_of(scene, k, ("means", "precisions"))
+        monkeypatch.delenv(var)
+        for g, h in zip(base[:2], other[:2]):
+            assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max())), var
+    det = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
+    for g, h in zip(base[:2], det[:2]):
+        assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))

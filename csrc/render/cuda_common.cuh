@@ -91,16 +91,5 @@ Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, cud
 void launch_reduce_features(const Segments& seg, int rows, int K, const float* weights, const float* img, int D,
                             float* sums, float* wsums, cudaStream_t stream);
 
-// grad_means = A_sym v and grad_precisions = g_A from the 9 sums of each kernel. An invalid
-// kernel is never selected: its gradient stays zero (A v would be 0 * inf there).
-__device__ __forceinline__ void write_geometry(const GpuKernel& kn, const float (&acc)[kGeo], float* g_mu, float* g_a) {
-  if (kn.valid == 0.f) return;  // outputs are zero-initialized
-  const Vec3<float> gm = mul(kernel_a(kn), Vec3<float>{acc[0], acc[1], acc[2]});
-  g_mu[0] = gm.x, g_mu[1] = gm.y, g_mu[2] = gm.z;
-  const float full[9] = {acc[3], acc[4], acc[5], acc[4], acc[6], acc[7], acc[5], acc[7], acc[8]};
-#pragma unroll
-  for (int e = 0; e < 9; ++e) g_a[e] = full[e];
-}
-
 }  // namespace cuda_detail
 }  // namespace nbf

@@ -22,7 +22,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
-    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad, bool precisions_grad,
     bool deterministic);
 
 // indices [B, H, W, K] int32, weights [B, H, W, K], image_features [B, H, W, D]
@@ -38,7 +38,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
-    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad, bool precisions_grad,
     bool deterministic);
 std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,
                                                       const at::Tensor& image_features, int64_t num_kernels);

@@ -273,9 +273,12 @@ void backward_pixel(const PackedKernel<T>* kernels, const int32_t* ids_in, const
 template <typename T>
 void finalize_geometry(const PackedKernel<T>& kn, const double* acc, T* g_mu, T* g_a) {
   if (!kn.valid) return;  // outputs are zero-initialized
-  const Vec3<T> v = {T(acc[0]), T(acc[1]), T(acc[2])};
-  const Vec3<T> gm = mul(kn.a, v);
-  g_mu[0] = gm.x, g_mu[1] = gm.y, g_mu[2] = gm.z;
+  if (g_mu) {
+    const Vec3<T> v = {T(acc[0]), T(acc[1]), T(acc[2])};
+    const Vec3<T> gm = mul(kn.a, v);
+    g_mu[0] = gm.x, g_mu[1] = gm.y, g_mu[2] = gm.z;
+  }
+  if (!g_a) return;
   const T xx = T(acc[3]), xy = T(acc[4]), xz = T(acc[5]), yy = T(acc[6]), yz = T(acc[7]), zz = T(acc[8]);
   const T full[9] = {xx, xy, xz, xy, yy, yz, xz, yz, zz};
   for (int e = 0; e < 9; ++e) g_a[e] = full[e];
@@ -322,7 +325,8 @@ void backward_impl(const at::Tensor& means, const at::Tensor& precisions, const 
           const T* c = contrib.data() + (i * slots + m.entries[e]) * kContrib;
           for (int t = 0; t < kContrib; ++t) acc[t] += double(c[t]);
         }
-        finalize_geometry(kernels[job], acc, g_means.data_ptr<T>() + job * 3, g_prec.data_ptr<T>() + job * 9);
+        finalize_geometry(kernels[job], acc, g_means.numel() ? g_means.data_ptr<T>() + job * 3 : nullptr,
+                          g_prec.numel() ? g_prec.data_ptr<T>() + job * 9 : nullptr);
       }
       if (features_grad && g_f) {
         acc_f.setZero();
@@ -399,8 +403,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
-    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
-    bool /*deterministic: the CPU path always is*/) {
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad,
+    bool precisions_grad, bool /*deterministic: the CPU path always is*/) {
   check_render_inputs(means, precisions, features, intrinsics);
   const int64_t b = means.size(0);
   check_slots(indices, b, indices.size(1), indices.size(2), means.device());
@@ -408,9 +412,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
   const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim, means);
   const bool has_gf = given.first, has_gw = given.second;
   auto opts = means.options();
-  at::Tensor g_means = geometry_grad ? at::zeros_like(means) : at::empty({0}, opts);
-  at::Tensor g_prec = geometry_grad ? at::zeros_like(precisions) : at::empty({0}, opts);
+  at::Tensor g_means = means_grad ? at::zeros_like(means) : at::empty({0}, opts);
+  at::Tensor g_prec = precisions_grad ? at::zeros_like(precisions) : at::empty({0}, opts);
   at::Tensor g_feats = features_grad ? at::zeros_like(features) : at::empty({0}, opts);
+  const bool geometry_grad = means_grad || precisions_grad;
   if (b == 0 || means.size(1) == 0 || (!has_gf && !has_gw)) return {g_means, g_prec, g_feats};
   // indices come from the caller when the op is used directly: never read past the kernels.
   TORCH_CHECK_VALUE(indices.numel() == 0 || indices.max().item<int32_t>() < means.size(1),

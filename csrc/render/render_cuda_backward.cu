@@ -2,6 +2,10 @@
 // (ray, kernel) pair (render_math.h), reduced per tile in a shared-memory hash table and
 // flushed with one global atomic per (tile, kernel, component); in deterministic mode one
 // contribution per slot, summed in slot order through the kernel-major sort.
+// Per kernel the reduction carries v (3 sums) for grad_means and g_A (6 more) only when
+// grad_precisions is asked for. Before the shared table, lanes of a warp that hold the same
+// kernel in the same slot in neighbouring pixels (runs along a row) sum their values with
+// shuffles, so that one lane per run touches the table.
 #include "cuda_common.cuh"
 
 namespace nbf {
@@ -19,35 +23,72 @@ struct BackwardArgs {
   int N, H, W, D, K, tiles_x;
   float absorptivity;
   bool geometry;
+  int geo;         // sums per kernel: 3 (v) or kGeo (v and g_A)
+  bool warp_runs;  // merge runs of equal ids across lanes before the shared table
   GatherLayout gl;
-  float* acc;      // [B * N, 9] (atomic mode) or null
-  float* contrib;  // [B * H * W * K, 9] (deterministic mode) or null
+  float* acc;      // [B * N, geo] (atomic mode) or null
+  float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
   float* wbuf;     // [B * H * W * K] slot weights for the feature gradient, or null
 };
 
 // Adds one kernel's 9 sums to the tile's shared table, or straight to global memory when the
 // table has no room for it.
-__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo]) {
+__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo],
+                                         int geo) {
   unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
   for (int probe = 0; probe < kHashProbes; ++probe) {
     const int prev = atomicCAS(hkeys + h, -1, id);
     if (prev == -1 || prev == id) {
 #pragma unroll
-      for (int t = 0; t < kGeo; ++t) atomicAdd(hvals + t * kHashSize + h, g[t]);
+      for (int t = 0; t < kGeo; ++t)
+        if (t < geo) atomicAdd(hvals + t * kHashSize + h, g[t]);
       return;
     }
     h = (h + 1) & (kHashSize - 1);
   }
 #pragma unroll
-  for (int t = 0; t < kGeo; ++t) atomicAdd(global_acc + (long long)id * kGeo + t, g[t]);
+  for (int t = 0; t < kGeo; ++t)
+    if (t < geo) atomicAdd(global_acc + (long long)id * geo + t, g[t]);
 }
 
-template <int CAP>
-__global__ void __launch_bounds__(kThreads) render_backward_tiles(BackwardArgs a) {
+// Called by all 32 lanes of a warp, each with one (kernel id or -1, values): every maximal run
+// of consecutive lanes with the same id sums its values into the run's first lane (a segmented
+// suffix scan with shuffles), which returns true; the other lanes of a run return false.
+// Lanes of one warp are neighbouring pixels of a row, and a kernel covers runs of them.
+__device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) {
+  const unsigned full = 0xffffffffu;
+  const int lane = threadIdx.x & 31;
+  const int prev = __shfl_up_sync(full, id, 1);
+  const bool head = lane == 0 || prev != id;
+  const unsigned heads = __ballot_sync(full, head);
+  if (heads == full) return true;  // every run is one lane long (warp-uniform)
+  const unsigned later = lane == 31 ? 0u : heads & (full << (lane + 1));
+  const int end = later ? __ffs(later) - 1 : 32;  // one past the last lane of this lane's run
+#if !defined(__CUDA_ARCH__) || __CUDA_ARCH__ >= 800
+  const int longest = int(__reduce_max_sync(full, unsigned(head ? end - lane : 0)));
+#else
+  const int longest = 32;
+#endif
+  for (int o = 1; o < longest; o <<= 1) {
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t) {
+      if (t < geo) {  // geo is uniform: every lane takes part in each shuffle
+        const float x = __shfl_down_sync(full, g[t], o);
+        if (lane + o < end) g[t] += x;
+      }
+    }
+  }
+  return head;
+}
+
+// MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
+// spilling at CAP = 16, which otherwise takes 173 registers and runs one CTA per SM).
+template <int CAP, int MIN_BLOCKS>
+__global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
   int* hkeys = reinterpret_cast<int*>(smem);                  // [kHashSize]
-  float* hvals = reinterpret_cast<float*>(hkeys + kHashSize);  // [9, kHashSize]
-  float* gdot = hvals + kGeo * kHashSize;                      // [kThreads * K]
+  float* hvals = reinterpret_cast<float*>(hkeys + kHashSize);  // [geo, kHashSize]
+  float* gdot = hvals + a.geo * kHashSize;                     // [kThreads * K]
   int* sid = reinterpret_cast<int*>(gdot + kThreads * a.K);    // [kThreads * K]
   int* sn = sid + kThreads * a.K;                              // [kThreads]
   const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y;
@@ -61,7 +102,8 @@ __global__ void __launch_bounds__(kThreads) render_backward_tiles(BackwardArgs a
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
-    for (int t = 0; t < kGeo; ++t) hvals[t * kHashSize + e] = 0.f;
+    for (int t = 0; t < kGeo; ++t)
+      if (t < a.geo) hvals[t * kHashSize + e] = 0.f;
   }
   int ids[CAP];
   int n = 0;
@@ -122,33 +164,44 @@ __global__ void __launch_bounds__(kThreads) render_backward_tiles(BackwardArgs a
     }
   }
   __syncthreads();
-  if (inside && n > 0) {
-    float g_w[CAP], g_s[CAP], g_l[CAP], g_q[CAP];
+  // Every thread of the block takes part from here on (pixels outside the image have n = 0):
+  // the run merging shuffles across the whole warp.
+  float g_w[CAP], g_s[CAP], g_l[CAP], g_q[CAP];
 #pragma unroll
-    for (int j = 0; j < CAP; ++j) {
-      float g = 0.f;
-      if (j < n) {
-        if (a.g_w_in) g += a.g_w_in[pix * a.K + j];
-        if (a.g_f) g += gdot[threadIdx.x * a.K + j];
-      }
-      g_w[j] = g;
+  for (int j = 0; j < CAP; ++j) {
+    float g = 0.f;
+    if (j < n) {
+      if (a.g_w_in) g += a.g_w_in[pix * a.K + j];
+      if (a.g_f) g += gdot[threadIdx.x * a.K + j];
     }
-    composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+    g_w[j] = g;
+  }
+  composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
-    for (int j = 0; j < CAP; ++j) {
-      if (j < n) {
-        const GpuKernel kn = img[ids[j]];
-        const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-        const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s[j], g_l[j], g_q[j]);
-        const float g[kGeo] = {kg.v.x, kg.v.y, kg.v.z, kg.a.xx, kg.a.xy, kg.a.xz, kg.a.yy, kg.a.yz, kg.a.zz};
-        if (atomic_mode) {
-          hash_add(hkeys, hvals, a.acc + (long long)b * a.N * kGeo, ids[j], g);
-        } else {
-          float* c = a.contrib + (pix * a.K + j) * kGeo;
+  for (int j = 0; j < CAP; ++j) {
+    if (!__any_sync(0xffffffffu, j < n)) break;  // occupied slots are a prefix: none later in this warp
+    float g[kGeo];
+    int id = -1;
+    if (j < n) {
+      id = ids[j];
+      const GpuKernel kn = img[id];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s[j], g_l[j], g_q[j]);
+      g[0] = kg.v.x, g[1] = kg.v.y, g[2] = kg.v.z;
+      g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
+    } else {
 #pragma unroll
-          for (int t = 0; t < kGeo; ++t) c[t] = g[t];
-        }
-      }
+      for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
+    }
+    if (atomic_mode) {
+      const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
+      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
+    } else if (id >= 0) {
+      float* c = a.contrib + (pix * a.K + j) * a.geo;
+#pragma unroll
+      for (int t = 0; t < kGeo; ++t)
+        if (t < a.geo) c[t] = g[t];
     }
   }
   if (!atomic_mode) return;
@@ -156,45 +209,75 @@ __global__ void __launch_bounds__(kThreads) render_backward_tiles(BackwardArgs a
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
     const int id = hkeys[e];
     if (id < 0) continue;
-    float* dst = a.acc + ((long long)b * a.N + id) * kGeo;
+    float* dst = image_acc + (long long)id * a.geo;
 #pragma unroll
-    for (int t = 0; t < kGeo; ++t) atomicAdd(dst + t, hvals[t * kHashSize + e]);
+    for (int t = 0; t < kGeo; ++t)
+      if (t < a.geo) atomicAdd(dst + t, hvals[t * kHashSize + e]);
   }
 }
 
-__global__ void finalize_geometry(const GpuKernel* __restrict__ packed, const float* __restrict__ acc, long long rows,
-                                  float* __restrict__ g_mu, float* __restrict__ g_a) {
+// grad_means = A_sym v and grad_precisions = g_A from the sums of one kernel (either output may
+// be null); every row is written. An invalid kernel is never selected: its gradient is zero (A v
+// would be 0 * inf there).
+__device__ __forceinline__ void write_geometry(const GpuKernel& kn, const float (&acc)[kGeo], float* g_mu, float* g_a) {
+  const bool valid = kn.valid != 0.f;
+  if (g_mu) {
+    const Vec3<float> gm = mul(kernel_a(kn), Vec3<float>{acc[0], acc[1], acc[2]});
+    g_mu[0] = valid ? gm.x : 0.f, g_mu[1] = valid ? gm.y : 0.f, g_mu[2] = valid ? gm.z : 0.f;
+  }
+  if (g_a) {
+    const float full[9] = {acc[3], acc[4], acc[5], acc[4], acc[6], acc[7], acc[5], acc[7], acc[8]};
+#pragma unroll
+    for (int e = 0; e < 9; ++e) g_a[e] = valid ? full[e] : 0.f;
+  }
+}
+
+__global__ void finalize_geometry(const GpuKernel* __restrict__ packed, const float* __restrict__ acc, int geo,
+                                  long long rows, float* __restrict__ g_mu, float* __restrict__ g_a) {
   const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
   if (i >= rows) return;
   float v[kGeo];
 #pragma unroll
-  for (int t = 0; t < kGeo; ++t) v[t] = acc[i * kGeo + t];
-  write_geometry(packed[i], v, g_mu + 3 * i, g_a + 9 * i);
+  for (int t = 0; t < kGeo; ++t) v[t] = t < geo ? acc[i * geo + t] : 0.f;
+  write_geometry(packed[i], v, g_mu ? g_mu + 3 * i : nullptr, g_a ? g_a + 9 * i : nullptr);
 }
 
 // Deterministic geometry reduction: one thread per (image, kernel) sums its slots in order.
 __global__ void reduce_geometry(const int* __restrict__ values, const int* __restrict__ offsets, long long rows,
-                                const float* __restrict__ contrib, const GpuKernel* __restrict__ packed,
+                                const float* __restrict__ contrib, int geo, const GpuKernel* __restrict__ packed,
                                 float* __restrict__ g_mu, float* __restrict__ g_a) {
   const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
   if (i >= rows) return;
   float acc[kGeo] = {0.f};
   for (int e = offsets[i]; e < offsets[i + 1]; ++e) {
-    const float* c = contrib + (long long)values[e] * kGeo;
+    const float* c = contrib + (long long)values[e] * geo;
 #pragma unroll
-    for (int t = 0; t < kGeo; ++t) acc[t] += c[t];
+    for (int t = 0; t < kGeo; ++t)
+      if (t < geo) acc[t] += c[t];
   }
-  write_geometry(packed[i], acc, g_mu + 3 * i, g_a + 9 * i);
+  write_geometry(packed[i], acc, g_mu ? g_mu + 3 * i : nullptr, g_a ? g_a + 9 * i : nullptr);
 }
 }  // namespace cuda_detail
 
 using namespace cuda_detail;
 
+// NBF_CUDA_WARP_RUNS=0 turns the merging of lane runs off (for comparisons); default on.
+bool warp_runs_enabled() {
+  const char* env = std::getenv("NBF_CUDA_WARP_RUNS");
+  return !(env && env[0] == '0');
+}
+
+// NBF_CUDA_BWD_TWO_CTAS=0 runs CAP = 16 without the register cap (for comparisons).
+bool two_ctas_at_16() {
+  const char* env = std::getenv("NBF_CUDA_BWD_TWO_CTAS");
+  return !(env && env[0] == '0');
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
-    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool geometry_grad,
-    bool deterministic) {
+    const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad,
+    bool precisions_grad, bool deterministic) {
   const int64_t dim = check_render_inputs(means, precisions, features, intrinsics);
   check_cuda_inputs(means);
   const int64_t b = means.size(0), n = means.size(1);
@@ -205,19 +288,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim, means);
   const bool has_gf = given.first, has_gw = given.second;
   const int H = int(indices.size(1)), W = int(indices.size(2)), K = int(indices.size(3));
+  const bool geometry_grad = means_grad || precisions_grad;
+  const bool want_w = features_grad && has_gf;
   auto opts = means.options();
-  at::Tensor g_means = geometry_grad ? at::zeros_like(means) : at::empty({0}, opts);
-  at::Tensor g_prec = geometry_grad ? at::zeros_like(precisions) : at::empty({0}, opts);
-  at::Tensor g_feats = features_grad ? at::zeros_like(features) : at::empty({0}, opts);
-  if (b == 0 || n == 0 || (!has_gf && !has_gw) || (!geometry_grad && !(features_grad && has_gf)))
+  // Written whole by the kernels below (finalize / reduce write every row), hence empty.
+  at::Tensor g_means = means_grad ? at::empty_like(means) : at::empty({0}, opts);
+  at::Tensor g_prec = precisions_grad ? at::empty_like(precisions) : at::empty({0}, opts);
+  at::Tensor g_feats = features_grad ? at::empty_like(features) : at::empty({0}, opts);
+  if (b == 0 || n == 0 || (!has_gf && !has_gw) || (!geometry_grad && !want_w)) {
+    g_means.zero_(), g_prec.zero_(), g_feats.zero_();
     return {g_means, g_prec, g_feats};
+  }
+  if (!want_w) g_feats.zero_();
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
   const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, nullptr, stream);
   const int64_t slots = b * H * W * K;
-  const bool want_w = features_grad && has_gf;
-  at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, kGeo}, opts) : at::Tensor();
+  const int geo = precisions_grad ? kGeo : 3;
+  at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
   // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
-  at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, kGeo}, opts) : at::Tensor();
+  at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, geo}, opts) : at::Tensor();
   at::Tensor wbuf = want_w ? at::empty({slots}, opts) : at::Tensor();
   BackwardArgs args;
   args.packed = reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>());
@@ -230,29 +319,43 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.N = int(n), args.H = H, args.W = W, args.D = int(dim), args.K = K, args.tiles_x = tiles_x;
   args.absorptivity = float(absorptivity);
   args.geometry = geometry_grad;
+  args.geo = geo;
+  args.warp_runs = warp_runs_enabled();
   args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr});
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
   args.wbuf = want_w ? wbuf.data_ptr<float>() : nullptr;
-  const size_t smem = size_t(kHashSize) * (sizeof(int) + kGeo * sizeof(float)) +
+  const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                       size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
   dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
-    allow_smem(render_backward_tiles<CAP>, smem);
-    render_backward_tiles<CAP><<<grid, kThreads, smem, stream>>>(args);
+    bool launched = false;
+    if constexpr (CAP == 16) {
+      if (two_ctas_at_16()) {
+        allow_smem(render_backward_tiles<CAP, 2>, smem);
+        render_backward_tiles<CAP, 2><<<grid, kThreads, smem, stream>>>(args);
+        launched = true;
+      }
+    }
+    if (!launched) {
+      allow_smem(render_backward_tiles<CAP, 1>, smem);
+      render_backward_tiles<CAP, 1><<<grid, kThreads, smem, stream>>>(args);
+    }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   const int threads = 256;
+  float* g_mu_p = means_grad ? g_means.data_ptr<float>() : nullptr;
+  float* g_a_p = precisions_grad ? g_prec.data_ptr<float>() : nullptr;
   if (geometry_grad && !deterministic) {
     finalize_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
-        args.packed, acc.data_ptr<float>(), b * n, g_means.data_ptr<float>(), g_prec.data_ptr<float>());
+        args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   } else if (geometry_grad) {
     const Segments seg = kernel_major_cuda(indices, int(n), false, stream);
     reduce_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
-        seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n, contrib.data_ptr<float>(), args.packed,
-        g_means.data_ptr<float>(), g_prec.data_ptr<float>());
+        seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n, contrib.data_ptr<float>(), geo, args.packed,
+        g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   if (want_w) {

@@ -13,6 +13,9 @@
 //                        shared memory; then warps gather features channel-parallel (float4).
 //   If the lists overflow their capacity (detected on the device), every tile falls back to
 //   scanning all kernels of its image against their rectangles: slower, never truncated.
+//   Small scenes (N x tiles per image up to kDirectScanMax, e.g. the 3DNBF body at 80x80) skip
+//   steps 2-3 and take that scan directly: each tile CTA tests all rectangles of its image
+//   itself, which costs less than the extra launches and memsets of the lists.
 // Backward:
 //   render_backward_tiles recomputes each pixel's slots from the saved indices, the dot products
 //   <dL/dF, phi> channel-parallel, the compositing VJP and the per-(ray, kernel) VJP; the 9
@@ -23,6 +26,8 @@
 // This file: steps 1-4. render_cuda_backward.cu: the backward. render_cuda_sort.cu: the sort,
 // the per-kernel reductions, splat and the CUDA op registration.
 #include <cub/cub.cuh>
+
+#include <string>
 
 #include "cuda_common.cuh"
 
@@ -219,6 +224,18 @@ __global__ void __launch_bounds__(kThreads) render_tiles(
   }
 }
 
+// Rectangle tests per image (N x tiles) up to which tiles scan all kernels instead of lists.
+constexpr long long kDirectScanMax = 1ll << 17;
+
+// NBF_CUDA_BINNING=lists|scan forces one way (tests compare them); unset or auto: by size.
+bool use_tile_lists(long long n, long long tiles_per_image) {
+  if (const char* env = std::getenv("NBF_CUDA_BINNING")) {
+    if (std::string(env) == "lists") return true;
+    if (std::string(env) == "scan") return false;
+  }
+  return n * tiles_per_image > kDirectScanMax;
+}
+
 long long list_capacity(long long b, long long n, long long tiles) {
   if (const char* env = std::getenv("NBF_CUDA_LIST_CAPACITY")) return std::max(1ll, std::atoll(env));
   return std::min<long long>(std::max<long long>(1ll << 20, 8 * b * n + 2 * b * tiles), 1ll << 28);
@@ -264,15 +281,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   if (b == 0) return {out_f, out_w, out_i};
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
   const int64_t tiles = b * tiles_x * tiles_y;
+  const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
   auto lopts = opts.dtype(at::kLong);
-  at::Tensor counts = at::zeros({tiles}, lopts), offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
-  auto* counts_p = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
-  auto* offsets_p = reinterpret_cast<unsigned long long*>(offsets.data_ptr<int64_t>());
-  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning,
-                             binning ? counts_p : nullptr, stream);
-  const long long capacity = binning ? list_capacity(b, n, tiles) : 1;
-  at::Tensor lists = at::empty({capacity}, opts.dtype(at::kInt));
-  if (binning && n > 0) {
+  at::Tensor counts, offsets, cursor, lists;
+  unsigned long long *counts_p = nullptr, *offsets_p = nullptr;
+  long long capacity = 0;
+  if (lists_on) {
+    counts = at::zeros({tiles}, lopts), offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
+    counts_p = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
+    offsets_p = reinterpret_cast<unsigned long long*>(offsets.data_ptr<int64_t>());
+    capacity = list_capacity(b, n, tiles);
+    lists = at::empty({capacity}, opts.dtype(at::kInt));
+  }
+  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, counts_p,
+                             stream);
+  if (lists_on) {
     size_t bytes = 0;
     cub::DeviceScan::ExclusiveSum(nullptr, bytes, counts_p, offsets_p, int(tiles), stream);
     at::Tensor temp = at::empty({int64_t(bytes) + 1}, opts.dtype(at::kByte));
@@ -283,7 +306,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
         reinterpret_cast<unsigned long long*>(cursor.data_ptr<int64_t>()), lists.data_ptr<int>(), capacity);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
-  const TileLists tl = {offsets_p, counts_p, lists.data_ptr<int>(), capacity, binning && n > 0};
+  const TileLists tl = {offsets_p, counts_p, lists_on ? lists.data_ptr<int>() : nullptr, capacity, lists_on};
   const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
   const size_t smem = size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));

@@ -110,8 +110,9 @@ std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices,
   const c10::cuda::CUDAGuard guard(weights.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   const int64_t b = indices.size(0), dim = image_features.size(3);
-  at::Tensor sums = at::zeros({b, num_kernels, dim}, weights.options());
-  at::Tensor wsums = at::zeros({b, num_kernels}, weights.options());
+  // Every row is written by reduce_features (zero for a kernel no pixel selected).
+  at::Tensor sums = at::empty({b, num_kernels, dim}, weights.options());
+  at::Tensor wsums = at::empty({b, num_kernels}, weights.options());
   if (b == 0 || num_kernels == 0) return {sums, wsums};
   const Segments seg = kernel_major_cuda(indices, int(num_kernels), false, stream);
   const int rows = int(b * num_kernels);
