@@ -22,15 +22,20 @@ python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'
 # Registers, shared memory and spills of every kernel (no rebuild needed).
 cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
 rc=0
-if [ "$what" = tests ] || [ "$what" = all ]; then
-  timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -25 || rc=1
-  timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
-  echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -5 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"
-fi
+# Bench first: if the lease ends early, the numbers are what matters most.
 if [ "$what" = bench ] || [ "$what" = all ]; then
   timeout 300 python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | grep -v "^done" | tail -14
 fi
-if [ "$what" = all ] || [ "$what" = ab ]; then
+if [ "$what" = tests ] || [ "$what" = all ]; then
+  timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -4 || rc=1
+  timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
+  echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -5 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"
+fi
+if [ "$what" = all ] || [ "$what" = profile ]; then
+  timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1
+  echo "profile rc=$?"
+fi
+if [ "$what" = ab ]; then
   # The same bench with one tuning switch flipped each (extension only), into one text file.
   for v in NBF_CUDA_WARP_RUNS=0 NBF_CUDA_BWD_TWO_CTAS=0 NBF_CUDA_BINNING=lists; do
     echo "== $v" >> "$OUT/ab.txt"
@@ -38,9 +43,5 @@ if [ "$what" = all ] || [ "$what" = ab ]; then
       --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -14 >> "$OUT/ab.txt"
   done
   echo "ab done"
-fi
-if [ "$what" = all ] || [ "$what" = profile ]; then
-  timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1
-  echo "profile rc=$?"
 fi
 exit $rc
