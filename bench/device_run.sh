@@ -24,7 +24,7 @@ cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
 rc=0
 # Bench first: if the lease ends early, the numbers are what matters most.
 if [ "$what" = bench ] || [ "$what" = all ]; then
-  timeout 300 python3 bench/bench_render.py --device cuda --out "$OUT/render_cuda.json" 2>&1 | grep -v "^done" | tail -14
+  timeout 300 python3 bench/bench_render.py --device cuda ${NBF_BENCH_ARGS:-} --out "$OUT/render_cuda.json" 2>&1 | grep -v "^done" | tail -14
 fi
 if [ "$what" = tests ] || [ "$what" = all ]; then
   timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -4 || rc=1
