@@ -31,7 +31,7 @@ if [ "$what" = tests ] || [ "$what" = all ]; then
   timeout 300 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
   echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -5 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"
 fi
-if [ "$what" = all ] || [ "$what" = profile ]; then
+if { [ "$what" = all ] && [ -z "${NBF_SKIP_PROFILE:-}" ]; } || [ "$what" = profile ]; then
   timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1
   echo "profile rc=$?"
 fi
