@@ -96,9 +96,8 @@ struct Segments {
 };
 
 // Slot ids grouped by row (image * N + kernel, or kernel alone when by_kernel) in slot order,
-// through a stable radix sort; with prefix_only, slots after a gap of their pixel are left out.
-// In render_cuda_sort.cu.
-Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, bool prefix_only, cudaStream_t stream);
+// through a stable radix sort. In render_cuda_sort.cu.
+Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, cudaStream_t stream);
 
 // sums [rows, D] (and wsums [rows] unless null) of w * img[pixel] over each row's slots.
 void launch_reduce_features(const Segments& seg, int rows, int K, const float* weights, const float* img, int D,

@@ -16,9 +16,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
     int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
     int64_t tile_size, bool binning);
 
-// indices and weights [B, H, W, K]: the forward's outputs, unchanged (the CUDA backend reads the
-// weights rather than recomputing them, the CPU backend recomputes them, so weights that do not
-// belong to the indices give backend-dependent results); grad_features_out [B, H, W, D] and grad_weights
+// indices and weights [B, H, W, K] from the forward (the CUDA backend reads the weights rather
+// than recomputing them; the CPU backend recomputes them); grad_features_out [B, H, W, D] and grad_weights
 // [B, H, W, K] (either may be absent) -> grad_means [B, N, 3], grad_precisions [B, N, 3, 3]
 // (symmetric), grad_features (shape of features). A gradient not asked for is an empty tensor.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(

@@ -83,7 +83,7 @@ __device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) 
 }
 
 // MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
-// spilling at CAP = 16, which otherwise takes ~195 registers and runs one CTA per SM).
+// spilling at CAP = 16, which otherwise takes 173 registers and runs one CTA per SM).
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
@@ -299,16 +299,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   if (!want_w) g_feats.zero_();
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
-  const Packed p = geometry_grad ? pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false,
-                                             nullptr, stream)
-                                 : Packed();
+  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, nullptr, stream);
   const int64_t slots = b * H * W * K;
   const int geo = precisions_grad ? kGeo : 3;
   at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
   // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
   at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, geo}, opts) : at::Tensor();
   BackwardArgs args;
-  args.packed = geometry_grad ? reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()) : nullptr;
+  args.packed = reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>());
   args.intr = intrinsics.data_ptr<float>();
   args.feats = features.data_ptr<float>();
   args.shared_feats = features.dim() == 2;
@@ -350,7 +348,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
         args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   } else if (geometry_grad) {
-    const Segments seg = kernel_major_cuda(indices, int(n), false, true, stream);
+    const Segments seg = kernel_major_cuda(indices, int(n), false, stream);
     reduce_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
         seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n, contrib.data_ptr<float>(), geo, args.packed,
         g_mu_p, g_a_p);
@@ -358,7 +356,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   if (want_w) {
     const bool shared = features.dim() == 2;
-    const Segments seg = kernel_major_cuda(indices, int(n), shared, true, stream);
+    const Segments seg = kernel_major_cuda(indices, int(n), shared, stream);
     const int rows = shared ? int(n) : int(b * n);
     launch_reduce_features(seg, rows, K, weights.data_ptr<float>(), grad_features_out->data_ptr<float>(), int(dim),
                            g_feats.data_ptr<float>(), nullptr, stream);
