@@ -212,8 +212,7 @@ def test_cuda_deterministic_backward_ignores_slots_after_a_gap():
     idx = out.indices.clone()
     idx[..., 0] = -1  # caller-made gap: the valid prefix is empty, later slots must not count
     gw = torch.randn_like(out.weights)
-    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, out.weights, None, gw, 1.0, False,
-            True, True)
+    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, None, gw, 1.0, False, True, True)
     det = torch.ops.nbf.render_backward(*args, True)
     atomic = torch.ops.nbf.render_backward(*args, False)
     assert torch.equal(det[0], torch.zeros_like(det[0])) and torch.equal(atomic[0], det[0])
