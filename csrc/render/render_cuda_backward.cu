@@ -31,8 +31,8 @@ struct BackwardArgs {
   float* wbuf;     // [B * H * W * K] slot weights for the feature gradient, or null
 };
 
-// Adds one kernel's 9 sums to the tile's shared table, or straight to global memory when the
-// table has no room for it.
+// Adds one kernel's geo (3 or 9) sums to the tile's shared table, or straight to global memory
+// when the table has no room for it.
 __device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo],
                                          int geo) {
   unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
@@ -82,7 +82,7 @@ __device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) 
 }
 
 // MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
-// spilling at CAP = 16, which otherwise takes 173 registers and runs one CTA per SM).
+// spilling at CAP = 16, which otherwise takes ~177 registers and runs one CTA per SM).
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
