@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build with CUDA, run the CUDA tests, compute-sanitizer, bench.
 # Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|ab|all]
+# Give NBF_COMMIT as the literal sha of the development checkout: the device's copy of .git has
+# reported a stale HEAD (2026-12-13), so $(git rev-parse HEAD) there can name the wrong commit.
 # pytest is not on the GPU image and it has no network: beforehand, on the development machine,
 #   echo /.whl/ >> .git/info/exclude
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
