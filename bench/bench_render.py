@@ -164,7 +164,7 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
 
     def fwd_bwd():
         # The cotangent goes straight into backward: no loss kernels (a product and a sum over
-        # the 100 MB feature image would add their own ~0.1 ms at W-fit) are timed.
+        # the whole feature image) are timed, only the renderer.
         out, x, m = forward(True)
         torch.autograd.backward(out.features, x["cot"])
         m.grad = None

@@ -17,7 +17,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_render import Workload, make_inputs  # noqa: E402
+from bench_render import Workload, make_inputs, workloads  # noqa: E402
 
 import nbf_ext  # noqa: E402
 
@@ -49,7 +49,9 @@ def main():
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     text = ""
-    for w in (Workload("W-fit D=128", 32, 858, 80, 10, 128), Workload("W-scale", 4, 100_000, 512, 16, 32)):
+    for w in workloads(torch.device("cuda"), quick=False):
+        if w.name not in ("W-fit D=128", "W-scale"):
+            continue
         text += profile(w, args.iters)
     print(text)
     if args.out:

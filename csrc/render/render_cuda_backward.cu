@@ -261,15 +261,10 @@ __global__ void reduce_geometry(const int* __restrict__ values, const int* __res
 
 using namespace cuda_detail;
 
-// NBF_CUDA_WARP_RUNS=0 turns the merging of lane runs off (for comparisons); default on.
-bool warp_runs_enabled() {
-  const char* env = std::getenv("NBF_CUDA_WARP_RUNS");
-  return !(env && env[0] == '0');
-}
-
-// NBF_CUDA_BWD_TWO_CTAS=0 runs CAP = 16 without the register cap (for comparisons).
-bool two_ctas_at_16() {
-  const char* env = std::getenv("NBF_CUDA_BWD_TWO_CTAS");
+// Switches for comparisons, on unless the variable is set to 0: NBF_CUDA_WARP_RUNS (merging of
+// lane runs), NBF_CUDA_BWD_TWO_CTAS (CAP = 16 with the register cap).
+bool switched_on(const char* name) {
+  const char* env = std::getenv(name);
   return !(env && env[0] == '0');
 }
 
@@ -320,7 +315,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.absorptivity = float(absorptivity);
   args.geometry = geometry_grad;
   args.geo = geo;
-  args.warp_runs = warp_runs_enabled();
+  args.warp_runs = switched_on("NBF_CUDA_WARP_RUNS");
   args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr});
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
@@ -332,7 +327,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
     if constexpr (CAP == 16) {
-      if (two_ctas_at_16()) {
+      if (switched_on("NBF_CUDA_BWD_TWO_CTAS")) {
         allow_smem(render_backward_tiles<CAP, 2>, smem);
         render_backward_tiles<CAP, 2><<<grid, kThreads, smem, stream>>>(args);
         launched = true;
