@@ -20,7 +20,7 @@ TORCH_LIBRARY(nbf, m) {
       "-> (Tensor, Tensor, Tensor)");
   m.def(
       "render_backward(Tensor means, Tensor precisions, Tensor features, Tensor intrinsics, Tensor indices, "
-      "Tensor? grad_features_out, Tensor? grad_weights, float absorptivity, bool features_grad, bool means_grad, "
+      "Tensor weights, Tensor? grad_features_out, Tensor? grad_weights, float absorptivity, bool features_grad, bool means_grad, "
       "bool precisions_grad, bool deterministic) -> (Tensor, Tensor, Tensor)");
   m.def("splat_forward(Tensor indices, Tensor weights, Tensor image_features, int num_kernels) -> (Tensor, Tensor)");
   m.def("built_with_cuda() -> bool", &built_with_cuda);

@@ -16,7 +16,7 @@ def _render_forward_fake(means, precisions, features, intrinsics, height, width,
 
 
 @torch.library.register_fake("nbf::render_backward")
-def _render_backward_fake(means, precisions, features, intrinsics, indices, grad_features_out, grad_weights,
+def _render_backward_fake(means, precisions, features, intrinsics, indices, weights, grad_features_out, grad_weights,
                           absorptivity, features_grad, means_grad, precisions_grad, deterministic):
     g_means = torch.empty_like(means) if means_grad else means.new_empty((0,))
     g_prec = torch.empty_like(precisions) if precisions_grad else means.new_empty((0,))

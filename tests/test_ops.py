@@ -25,7 +25,7 @@ def test_opcheck_all_ops(device):
     _, w, idx = torch.ops.nbf.render_forward(*fwd_args)
     g_f = torch.randn(2, 9, 11, sc.features.shape[-1], device=device)
     g_w = torch.randn_like(w)
-    bwd_args = (sc.means, sc.precisions, sc.features, sc.intrinsics, idx, g_f, g_w, 1.0, True, True, True, True)
+    bwd_args = (sc.means, sc.precisions, sc.features, sc.intrinsics, idx, w, g_f, g_w, 1.0, True, True, True, True)
     torch.library.opcheck(torch.ops.nbf.render_backward.default, bwd_args)
     torch.library.opcheck(torch.ops.nbf.splat_forward.default, (idx, w, g_f, 20))
 

@@ -307,7 +307,8 @@ def test_direct_op_calls_are_checked_too():
         torch.ops.nbf.splat_forward(idx, torch.ones(1, 2, 2, 1), torch.ones(1, 2, 2, 3), 3)
     with pytest.raises(ValueError, match="kernel index >= N"):
         torch.ops.nbf.render_backward(torch.zeros(1, 3, 3), torch.eye(3).expand(1, 3, 3, 3).contiguous(),
-                                      torch.zeros(3, 2), torch.ones(1, 4), idx, None, torch.ones(1, 2, 2, 1),
+                                      torch.zeros(3, 2), torch.ones(1, 4), idx, torch.ones(1, 2, 2, 1), None,
+                                      torch.ones(1, 2, 2, 1),
                                       1.0, False, True, True, False)
 
 
@@ -345,7 +346,8 @@ def test_direct_backward_rejects_more_than_32_slots():
     idx = torch.arange(40, dtype=torch.int32).expand(1, 4, 4, 40).contiguous()
     with pytest.raises(ValueError, match="K in 1..32"):
         torch.ops.nbf.render_backward(torch.zeros(1, 50, 3), torch.eye(3).expand(1, 50, 3, 3).contiguous(),
-                                      torch.zeros(50, 2), torch.ones(1, 4), idx, None, torch.ones(1, 4, 4, 40),
+                                      torch.zeros(50, 2), torch.ones(1, 4), idx, torch.ones(1, 4, 4, 40), None,
+                                      torch.ones(1, 4, 4, 40),
                                       1.0, False, True, True, True)
 
 

@@ -212,10 +212,18 @@ def test_cuda_deterministic_backward_ignores_slots_after_a_gap():
     idx = out.indices.clone()
     idx[..., 0] = -1  # caller-made gap: the valid prefix is empty, later slots must not count
     gw = torch.randn_like(out.weights)
-    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, None, gw, 1.0, False, True, True)
+    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, out.weights, None, gw, 1.0, False,
+            True, True)
     det = torch.ops.nbf.render_backward(*args, True)
     atomic = torch.ops.nbf.render_backward(*args, False)
     assert torch.equal(det[0], torch.zeros_like(det[0])) and torch.equal(atomic[0], det[0])
+    # The feature gradient ignores them too, as on the CPU.
+    gf = torch.randn(*out.weights.shape[:3], scene.features.shape[-1], device="cuda")
+    fargs = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, out.weights, gf, None, 1.0, True,
+             False, False, False)
+    g_feat = torch.ops.nbf.render_backward(*fargs)[2]
+    cpu = torch.ops.nbf.render_backward(*(t.cpu() if isinstance(t, torch.Tensor) else t for t in fargs))[2]
+    assert torch.equal(g_feat, torch.zeros_like(g_feat)) and torch.equal(cpu, torch.zeros_like(cpu))
 
 
 def test_cuda_splat_backward_skips_out_of_range_slots():

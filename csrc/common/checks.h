@@ -58,6 +58,15 @@ inline void check_slots(const at::Tensor& indices, int64_t b, int64_t h, int64_t
   NBF_CHECK_CONTIGUOUS(indices);
 }
 
+// The forward's slot weights [B, H, W, K] handed to the backward with its indices.
+inline void check_slot_weights(const at::Tensor& weights, const at::Tensor& indices, const at::Tensor& reference) {
+  TORCH_CHECK_VALUE(weights.sizes() == indices.sizes(), "weights must have the shape of indices, got ",
+                    weights.sizes());
+  TORCH_CHECK_VALUE(weights.device() == reference.device() && weights.scalar_type() == reference.scalar_type(),
+                    "weights must be ", reference.scalar_type(), " on ", reference.device());
+  NBF_CHECK_CONTIGUOUS(weights);
+}
+
 // The render backward's optional cotangents [B, H, W, D] and [B, H, W, K]; returns which are given.
 inline std::pair<bool, bool> check_render_cotangents(const std::optional<at::Tensor>& grad_features_out,
                                                      const std::optional<at::Tensor>& grad_weights,

@@ -27,6 +27,17 @@ constexpr int kHashSize = 512;  // per-tile table of distinct kernels in the geo
 constexpr int kHashProbes = 32;
 constexpr int kGeo = 9;  // v (3) and g_A (6) per kernel
 
+// Pixel (dy, dx) of thread t of a 16x16 tile CTA: warp w covers the 4x8 block at rows
+// 4 (w / 2), columns 8 (w % 2), row-major within the warp. A squarer footprint than 2x16 rows,
+// so fewer kernels' rectangles touch a warp (the forward skips the others warp-uniformly).
+__device__ __forceinline__ int tile_dy(int t) { return ((t >> 6) << 2) | ((t & 31) >> 3); }
+__device__ __forceinline__ int tile_dx(int t) { return (((t >> 5) & 1) << 3) | (t & 7); }
+constexpr int kWarpRows = 4, kWarpCols = 8;
+
+// Tile index of a pixel coordinate of a rectangle (-1 stays -1: the empty rectangle is
+// (0, 0, -1, -1)).
+__host__ __device__ __forceinline__ int tile_of(int v) { return v >= 0 ? v / kTile : -1; }
+
 struct alignas(16) GpuKernel {
   float mx, my, mz, valid;
   float axx, axy, axz, ayy;
@@ -45,12 +56,14 @@ struct GatherLayout {
 
 // float4 channels need D % 4 == 0 and 16-byte aligned rows: a contiguous tensor can still start
 // at an odd element offset (a view into a larger buffer), so the pointers are checked too.
-inline GatherLayout gather_layout(int64_t d, std::initializer_list<const void*> rows) {
+// max_lpp bounds the lanes per pixel: the backward's dot products reduce over a pixel's lanes
+// per slot (log2(lpp) shuffles each), so fewer lanes and more channels per lane cost less there.
+inline GatherLayout gather_layout(int64_t d, std::initializer_list<const void*> rows, int max_lpp = 32) {
   bool vec4 = d % 4 == 0;
   for (const void* p : rows) vec4 = vec4 && (p == nullptr || reinterpret_cast<uintptr_t>(p) % 16 == 0);
   const int64_t units = vec4 ? d / 4 : d;
   int lpp = 1;
-  while (lpp < 32 && lpp < units) lpp *= 2;
+  while (lpp < max_lpp && lpp < units) lpp *= 2;
   return {lpp, vec4};
 }
 
@@ -67,11 +80,12 @@ struct Packed {
   at::Tensor kernels, rects;
 };
 
-// Pack mu / A_sym / validity and the tile rectangle of every (image, kernel); with tile_counts,
-// also count the kernels of each tile (atomics). In render_cuda_forward.cu.
+// Pack mu / A_sym / validity and (with_rects) the inclusive pixel rectangle of every (image,
+// kernel): the whole image without binning, (0, 0, -1, -1) for an invalid kernel; with
+// tile_counts, also count the kernels of each tile (atomics). In render_cuda_forward.cu.
 Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
-                 int tiles_x, int tiles_y, float cutoff, bool binning, unsigned long long* tile_counts,
-                 cudaStream_t stream);
+                 int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects,
+                 unsigned long long* tile_counts, cudaStream_t stream);
 
 template <typename Kernel>
 void allow_smem(Kernel kernel, size_t bytes) {
@@ -84,8 +98,9 @@ struct Segments {
 };
 
 // Slot ids grouped by row (image * N + kernel, or kernel alone when by_kernel) in slot order,
-// through a stable radix sort. In render_cuda_sort.cu.
-Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, cudaStream_t stream);
+// through a stable radix sort; with prefix_only, slots after a gap of their pixel are left out.
+// In render_cuda_sort.cu.
+Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, bool prefix_only, cudaStream_t stream);
 
 // sums [rows, D] (and wsums [rows] unless null) of w * img[pixel] over each row's slots.
 void launch_reduce_features(const Segments& seg, int rows, int K, const float* weights, const float* img, int D,

@@ -16,12 +16,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
     int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
     int64_t tile_size, bool binning);
 
-// indices [B, H, W, K] from the forward; grad_features_out [B, H, W, D] and grad_weights
+// indices and weights [B, H, W, K]: the forward's outputs, unchanged (the CUDA backend reads the
+// weights rather than recomputing them, the CPU backend recomputes them, so weights that do not
+// belong to the indices give backend-dependent results); grad_features_out [B, H, W, D] and grad_weights
 // [B, H, W, K] (either may be absent) -> grad_means [B, N, 3], grad_precisions [B, N, 3, 3]
 // (symmetric), grad_features (shape of features). A gradient not asked for is an empty tensor.
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
-    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad, bool precisions_grad,
     bool deterministic);
 
@@ -37,7 +39,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
     int64_t tile_size, bool binning);
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
-    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad, bool precisions_grad,
     bool deterministic);
 std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,

@@ -402,12 +402,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
-    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad,
     bool precisions_grad, bool /*deterministic: the CPU path always is*/) {
   check_render_inputs(means, precisions, features, intrinsics);
   const int64_t b = means.size(0);
   check_slots(indices, b, indices.size(1), indices.size(2), means.device());
+  check_slot_weights(weights, indices, means);  // checked only: the CPU recomputes them
   const int64_t dim = features.size(-1);
   const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim, means);
   const bool has_gf = given.first, has_gw = given.second;

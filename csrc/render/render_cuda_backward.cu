@@ -3,9 +3,10 @@
 // flushed with one global atomic per (tile, kernel, component); in deterministic mode one
 // contribution per slot, summed in slot order through the kernel-major sort.
 // Per kernel the reduction carries v (3 sums) for grad_means and g_A (6 more) only when
-// grad_precisions is asked for. Before the shared table, lanes of a warp that hold the same
-// kernel in the same slot in neighbouring pixels (runs along a row) sum their values with
-// shuffles, so that one lane per run touches the table.
+// grad_precisions is asked for. The slot weights are the forward's (not recomputed). Before the
+// shared table, lanes of a warp that hold the same kernel in the same slot in neighbouring
+// pixels (runs along a row) sum their values with shuffles, so that one lane per run touches
+// the table.
 #include "cuda_common.cuh"
 
 namespace nbf {
@@ -18,21 +19,20 @@ struct BackwardArgs {
   const float* feats;
   bool shared_feats;
   const int* indices;
+  const float* weights;  // [B, H, W, K] the forward's slot weights
   const float* g_f;     // [B, H, W, D] or null
   const float* g_w_in;  // [B, H, W, K] or null
   int N, H, W, D, K, tiles_x;
   float absorptivity;
-  bool geometry;
   int geo;         // sums per kernel: 3 (v) or kGeo (v and g_A)
   bool warp_runs;  // merge runs of equal ids across lanes before the shared table
   GatherLayout gl;
   float* acc;      // [B * N, geo] (atomic mode) or null
   float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
-  float* wbuf;     // [B * H * W * K] slot weights for the feature gradient, or null
 };
 
-// Adds one kernel's geo (3 or 9) sums to the tile's shared table, or straight to global memory
-// when the table has no room for it.
+// Adds one kernel's 9 sums to the tile's shared table, or straight to global memory when the
+// table has no room for it.
 __device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo],
                                          int geo) {
   unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
@@ -54,7 +54,8 @@ __device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global
 // Called by all 32 lanes of a warp, each with one (kernel id or -1, values): every maximal run
 // of consecutive lanes with the same id sums its values into the run's first lane (a segmented
 // suffix scan with shuffles), which returns true; the other lanes of a run return false.
-// Lanes of one warp are neighbouring pixels of a row, and a kernel covers runs of them.
+// A warp's lanes are a 4x8 pixel block, row-major (tile_dy/tile_dx): a kernel covers runs of
+// them along each row.
 __device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) {
   const unsigned full = 0xffffffffu;
   const int lane = threadIdx.x & 31;
@@ -82,7 +83,7 @@ __device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) 
 }
 
 // MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
-// spilling at CAP = 16, which otherwise takes ~177 registers and runs one CTA per SM).
+// spilling at CAP = 16, which otherwise takes ~195 registers and runs one CTA per SM).
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
@@ -92,7 +93,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   int* sid = reinterpret_cast<int*>(gdot + kThreads * a.K);    // [kThreads * K]
   int* sn = sid + kThreads * a.K;                              // [kThreads]
   const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y;
-  const int row = ty * kTile + threadIdx.x / kTile, col = tx * kTile + threadIdx.x % kTile;
+  const int row = ty * kTile + tile_dy(threadIdx.x), col = tx * kTile + tile_dx(threadIdx.x);
   const bool inside = row < a.H && col < a.W;
   const long long pix = ((long long)b * a.H + row) * a.W + col;
   const float* in = a.intr + 4 * b;
@@ -120,13 +121,9 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
       s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
     }
   }
-  composite<float, CAP>(n, s, l, q, a.absorptivity, w);
-  if (a.wbuf && inside) {
+  // The forward's weights of these slots (what composite() would recompute).
 #pragma unroll
-    for (int j = 0; j < CAP; ++j)
-      if (j < a.K) a.wbuf[pix * a.K + j] = j < n ? w[j] : 0.f;
-  }
-  if (!a.geometry) return;  // uniform across the block: no barrier below is skipped by some threads only
+  for (int j = 0; j < CAP; ++j) w[j] = j < n ? a.weights[pix * a.K + j] : 0.f;
 #pragma unroll
   for (int j = 0; j < CAP; ++j)
     if (j < a.K) sid[threadIdx.x * a.K + j] = j < n ? ids[j] : 0;
@@ -138,7 +135,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
     for (int p0 = warp * ppw; p0 < kThreads; p0 += kWarps * ppw) {
       const int p = p0 + lane / a.gl.lpp;
-      const int prow = ty * kTile + p / kTile, pcol = tx * kTile + p % kTile;
+      const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
       const bool pin = prow < a.H && pcol < a.W;
       const int np = pin ? sn[p] : 0;
       const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
@@ -275,7 +272,7 @@ bool two_ctas_at_16() {
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
-    const at::Tensor& indices, const std::optional<at::Tensor>& grad_features_out,
+    const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad,
     bool precisions_grad, bool deterministic) {
   const int64_t dim = check_render_inputs(means, precisions, features, intrinsics);
@@ -288,6 +285,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const std::pair<bool, bool> given = check_render_cotangents(grad_features_out, grad_weights, indices, dim, means);
   const bool has_gf = given.first, has_gw = given.second;
   const int H = int(indices.size(1)), W = int(indices.size(2)), K = int(indices.size(3));
+  check_slot_weights(weights, indices, means);
   const bool geometry_grad = means_grad || precisions_grad;
   const bool want_w = features_grad && has_gf;
   auto opts = means.options();
@@ -301,34 +299,34 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   if (!want_w) g_feats.zero_();
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
-  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, nullptr, stream);
+  const Packed p = geometry_grad ? pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false,
+                                             nullptr, stream)
+                                 : Packed();
   const int64_t slots = b * H * W * K;
   const int geo = precisions_grad ? kGeo : 3;
   at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
   // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
   at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, geo}, opts) : at::Tensor();
-  at::Tensor wbuf = want_w ? at::empty({slots}, opts) : at::Tensor();
   BackwardArgs args;
-  args.packed = reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>());
+  args.packed = geometry_grad ? reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()) : nullptr;
   args.intr = intrinsics.data_ptr<float>();
   args.feats = features.data_ptr<float>();
   args.shared_feats = features.dim() == 2;
   args.indices = indices.data_ptr<int>();
+  args.weights = weights.data_ptr<float>();
   args.g_f = has_gf ? grad_features_out->data_ptr<float>() : nullptr;
   args.g_w_in = has_gw ? grad_weights->data_ptr<float>() : nullptr;
   args.N = int(n), args.H = H, args.W = W, args.D = int(dim), args.K = K, args.tiles_x = tiles_x;
   args.absorptivity = float(absorptivity);
-  args.geometry = geometry_grad;
   args.geo = geo;
   args.warp_runs = warp_runs_enabled();
-  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr});
+  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr}, 8);
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
-  args.wbuf = want_w ? wbuf.data_ptr<float>() : nullptr;
   const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                       size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
-  dispatch_cap(K, [&](auto cap) {
+  if (geometry_grad) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
     if constexpr (CAP == 16) {
@@ -352,7 +350,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
         args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   } else if (geometry_grad) {
-    const Segments seg = kernel_major_cuda(indices, int(n), false, stream);
+    const Segments seg = kernel_major_cuda(indices, int(n), false, true, stream);
     reduce_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
         seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n, contrib.data_ptr<float>(), geo, args.packed,
         g_mu_p, g_a_p);
@@ -360,9 +358,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   if (want_w) {
     const bool shared = features.dim() == 2;
-    const Segments seg = kernel_major_cuda(indices, int(n), shared, stream);
+    const Segments seg = kernel_major_cuda(indices, int(n), shared, true, stream);
     const int rows = shared ? int(n) : int(b * n);
-    launch_reduce_features(seg, rows, K, wbuf.data_ptr<float>(), grad_features_out->data_ptr<float>(), int(dim),
+    launch_reduce_features(seg, rows, K, weights.data_ptr<float>(), grad_features_out->data_ptr<float>(), int(dim),
                            g_feats.data_ptr<float>(), nullptr, stream);
   }
   return {g_means, g_prec, g_feats};

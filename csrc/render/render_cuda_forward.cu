@@ -3,12 +3,14 @@
 //
 // Forward, one stream, no host synchronization (so a fitting step can be captured in a graph):
 //   1. prepare_kernels   one thread per (image, kernel): pack mu / A_sym / validity, the
-//                        dual-conic screen rectangle in 16x16 tiles, per-tile counts (atomics).
+//                        dual-conic screen rectangle (pixels), per-tile counts (atomics).
 //   2. cub scan          per-tile offsets into one fixed-capacity list buffer.
 //   3. fill_tile_lists   kernel ids into their tiles' segments (order is irrelevant: the slot
 //                        selection is by (depth, index), a total order).
 //   4. render_tiles      one CTA per (image, tile), one thread per pixel: the tile's kernels
-//                        stream through shared memory in chunks; each pixel keeps its K nearest
+//                        stream through shared memory in chunks with their rectangles; a warp
+//                        (a 4x8 pixel block) skips those whose rectangle misses it, a pixel
+//                        those whose rectangle misses the pixel; each pixel keeps its K nearest
 //                        candidates in registers, composites (K x K erf) and stages its slots in
 //                        shared memory; then warps gather features channel-parallel (float4).
 //   If the lists overflow their capacity (detected on the device), every tile falls back to
@@ -46,23 +48,24 @@ __global__ void prepare_kernels(const float* __restrict__ means, const float* __
   const Sym3<float> a = symmetric_part(prec + 9 * i);
   const bool valid = kernel_valid(mu, a);
   packed[i] = {mu.x, mu.y, mu.z, valid ? 1.f : 0.f, a.xx, a.xy, a.xz, a.yy, a.yz, a.zz, 0.f, 0.f};
+  if (!rects) return;
   int4 r = make_int4(0, 0, -1, -1);
   if (valid) {
     if (!binning) {
-      r = make_int4(0, 0, tiles_x - 1, tiles_y - 1);
+      r = make_int4(0, 0, W - 1, H - 1);
     } else {
       const float* in = intr + 4 * b;
       const PixelRect px = kernel_pixel_rect({double(mu.x), double(mu.y), double(mu.z)},
                                              {double(a.xx), double(a.xy), double(a.xz), double(a.yy), double(a.yz), double(a.zz)},
                                              double(cutoff), in[0], in[1], in[2], in[3], H, W);
-      if (px.x0 <= px.x1 && px.y0 <= px.y1) r = make_int4(px.x0 / kTile, px.y0 / kTile, px.x1 / kTile, px.y1 / kTile);
+      if (px.x0 <= px.x1 && px.y0 <= px.y1) r = make_int4(px.x0, px.y0, px.x1, px.y1);
     }
   }
   rects[i] = r;
   if (tile_counts) {
     const long long base = (long long)b * tiles_x * tiles_y;
-    for (int ty = r.y; ty <= r.w; ++ty)
-      for (int tx = r.x; tx <= r.z; ++tx) atomicAdd(tile_counts + base + ty * tiles_x + tx, 1ull);
+    for (int ty = tile_of(r.y); ty <= tile_of(r.w); ++ty)
+      for (int tx = tile_of(r.x); tx <= tile_of(r.z); ++tx) atomicAdd(tile_counts + base + ty * tiles_x + tx, 1ull);
   }
 }
 
@@ -73,8 +76,8 @@ __global__ void fill_tile_lists(const int4* __restrict__ rects, int B, int N, in
   if (i >= (long long)B * N) return;
   const int4 r = rects[i];
   const long long base = (i / N) * (long long)tiles_x * tiles_y;
-  for (int ty = r.y; ty <= r.w; ++ty)
-    for (int tx = r.x; tx <= r.z; ++tx) {
+  for (int ty = tile_of(r.y); ty <= tile_of(r.w); ++ty)
+    for (int tx = tile_of(r.x); tx <= tile_of(r.z); ++tx) {
       const long long t = base + ty * tiles_x + tx;
       const unsigned long long pos = offsets[t] + atomicAdd(cursor + t, 1ull);
       if (pos < (unsigned long long)capacity) lists[pos] = int(i % N);
@@ -93,11 +96,17 @@ struct TileLists {
 // memory in chunks of kThreads); returns the number of occupied slots among the first K.
 template <int CAP>
 __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const TileLists& tl,
-                           int b, int N, int T, int tile, int tx, int ty, bool inside, const Vec3<float>& d, int K,
-                           float cutoff, float near, float (&keys)[CAP], int (&ids)[CAP]) {
+                           int b, int N, int T, int tile, int tx, int ty, int row, int col, bool inside,
+                           const Vec3<float>& d, int K, float cutoff, float near, float (&keys)[CAP],
+                           int (&ids)[CAP]) {
   __shared__ GpuKernel chunk[kThreads];
+  __shared__ int4 chunk_rects[kThreads];
   __shared__ int chunk_ids[kThreads];
   __shared__ int chunk_n;
+  // This warp's 4x8 pixel block and this tile, in pixels.
+  const int wy0 = ty * kTile + tile_dy(threadIdx.x & ~31), wx0 = tx * kTile + tile_dx(threadIdx.x & ~31);
+  const int wy1 = wy0 + kWarpRows - 1, wx1 = wx0 + kWarpCols - 1;
+  const int ty0 = ty * kTile, tx0 = tx * kTile;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     keys[j] = INFINITY;
@@ -112,29 +121,38 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
     if (threadIdx.x == 0) chunk_n = 0;
     __syncthreads();
     const long long c = c0 + threadIdx.x;
+    int id = -1;
+    int4 r = make_int4(0, 0, -1, -1);
+    bool take = false;
     if (c < count) {
-      const int id = use_lists ? tl.lists[begin + c] : int(c);
-      bool take = true;
-      if (!use_lists) {
-        const int4 r = rects[(long long)b * N + id];
-        take = tx >= r.x && tx <= r.z && ty >= r.y && ty <= r.w;
-      }
-      if (take) {
-        const int slot = atomicAdd(&chunk_n, 1);
-        chunk[slot] = img[id];
-        chunk_ids[slot] = id;
-      }
+      id = use_lists ? tl.lists[begin + c] : int(c);
+      r = rects[(long long)b * N + id];
+      // Without lists, keep the kernels whose rectangle meets this tile.
+      take = use_lists || (r.x < tx0 + kTile && r.z >= tx0 && r.y < ty0 + kTile && r.w >= ty0);
+    }
+    // Compaction with one shared atomic per warp (all 256 threads reach this point).
+    const unsigned taken = __ballot_sync(0xffffffffu, take);
+    const int lane = threadIdx.x & 31;
+    int base = 0;
+    if (lane == 0 && taken) base = atomicAdd(&chunk_n, __popc(taken));
+    base = __shfl_sync(0xffffffffu, base, 0);
+    if (take) {
+      const int slot = base + __popc(taken & ((1u << lane) - 1u));
+      chunk[slot] = img[id];
+      chunk_rects[slot] = r;
+      chunk_ids[slot] = id;
     }
     __syncthreads();
     const int m = chunk_n;
-    if (inside) {
-      for (int j = 0; j < m; ++j) {
-        const GpuKernel kn = chunk[j];
-        const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-        const int id = chunk_ids[j];
-        if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1]))
-          insert_slot(keys, ids, rk.l, id);
-      }
+    for (int j = 0; j < m; ++j) {
+      const int4 r = chunk_rects[j];
+      if (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0) continue;  // misses the warp's block (uniform)
+      if (!inside || col < r.x || col > r.z || row < r.y || row > r.w) continue;  // misses this pixel
+      const GpuKernel kn = chunk[j];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      const int id = chunk_ids[j];
+      if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1]))
+        insert_slot(keys, ids, rk.l, id);
     }
     __syncthreads();
   }
@@ -178,14 +196,14 @@ __global__ void __launch_bounds__(kThreads) render_tiles(
   int* sid = reinterpret_cast<int*>(sw + kThreads * K);  // [kThreads * K]
   int* sn = sid + kThreads * K;                      // [kThreads]
   const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y, T = tiles_x * gridDim.y;
-  const int row = ty * kTile + threadIdx.x / kTile, col = tx * kTile + threadIdx.x % kTile;
+  const int row = ty * kTile + tile_dy(threadIdx.x), col = tx * kTile + tile_dx(threadIdx.x);
   const bool inside = row < H && col < W;
   const float* in = intr + 4 * b;
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   float keys[CAP];
   int ids[CAP];
-  const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, inside, d, K, cutoff, near,
-                                 keys, ids);
+  const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, row, col, inside, d, K,
+                                 cutoff, near, keys, ids);
   float s[CAP], l[CAP], q[CAP], w[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
@@ -218,7 +236,7 @@ __global__ void __launch_bounds__(kThreads) render_tiles(
   for (int p = warp * ppw + lane / gl.lpp; p < kThreads; p += kWarps * ppw) {
     const int np = sn[p];
     if (np < 0) continue;
-    const int prow = ty * kTile + p / kTile, pcol = tx * kTile + p % kTile;
+    const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
     float* dst = out_f + (((long long)b * H + prow) * W + pcol) * D;
     gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, dst, lane % gl.lpp, gl);
   }
@@ -242,18 +260,18 @@ long long list_capacity(long long b, long long n, long long tiles) {
 }
 
 Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
-                 int tiles_x, int tiles_y, float cutoff, bool binning, unsigned long long* tile_counts,
-                 cudaStream_t stream) {
+                 int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects,
+                 unsigned long long* tile_counts, cudaStream_t stream) {
   const int64_t b = means.size(0), n = means.size(1);
   Packed p;
   p.kernels = at::empty({b * n * int64_t(sizeof(GpuKernel) / sizeof(float))}, means.options());
-  p.rects = at::empty({b * n * 4}, means.options().dtype(at::kInt));
+  if (with_rects) p.rects = at::empty({b * n * 4}, means.options().dtype(at::kInt));
   if (b * n == 0) return p;
   const int threads = 256;
   prepare_kernels<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
       means.data_ptr<float>(), precisions.data_ptr<float>(), intrinsics.data_ptr<float>(), int(b), int(n), H, W,
       tiles_x, tiles_y, cutoff, binning, reinterpret_cast<GpuKernel*>(p.kernels.data_ptr<float>()),
-      reinterpret_cast<int4*>(p.rects.data_ptr<int>()), tile_counts);
+      with_rects ? reinterpret_cast<int4*>(p.rects.data_ptr<int>()) : nullptr, tile_counts);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return p;
 }
@@ -293,8 +311,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
     capacity = list_capacity(b, n, tiles);
     lists = at::empty({capacity}, opts.dtype(at::kInt));
   }
-  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, counts_p,
-                             stream);
+  const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, true,
+                             counts_p, stream);
   if (lists_on) {
     size_t bytes = 0;
     cub::DeviceScan::ExclusiveSum(nullptr, bytes, counts_p, offsets_p, int(tiles), stream);

@@ -12,20 +12,26 @@ namespace cuda_detail {
 // ------------------------------------------------------------------------------ kernel-major sort
 
 // key of a slot: its row (image * N + kernel, or kernel alone when summing over images), or
-// `rows` (sorted last) for an empty or out-of-range slot.
-__global__ void slot_keys(const int* __restrict__ indices, long long slots, long long per_image, int N, bool by_kernel,
-                          int rows, int* __restrict__ keys, int* __restrict__ values, int* __restrict__ counts) {
+// `rows` (sorted last) for an empty or out-of-range slot, and with prefix_only also for a slot
+// after an empty or out-of-range one of its pixel (the renderer's occupied slots are a prefix;
+// the backward ignores what follows a gap in caller-given indices).
+__global__ void slot_keys(const int* __restrict__ indices, long long slots, long long per_image, int N, int K,
+                          bool by_kernel, bool prefix_only, int rows, int* __restrict__ keys, int* __restrict__ values,
+                          int* __restrict__ counts) {
   const long long e = blockIdx.x * (long long)blockDim.x + threadIdx.x;
   if (e >= slots) return;
   const int id = indices[e];
+  bool ok = id >= 0 && id < N;
+  if (prefix_only)
+    for (long long f = e - e % K; ok && f < e; ++f) ok = indices[f] >= 0 && indices[f] < N;
   int key = rows;
-  if (id >= 0 && id < N) key = by_kernel ? id : int(e / per_image) * N + id;
+  if (ok) key = by_kernel ? id : int(e / per_image) * N + id;
   keys[e] = key;
   values[e] = int(e);
   if (key < rows) atomicAdd(counts + key, 1);
 }
 
-Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, cudaStream_t stream) {
+Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, bool prefix_only, cudaStream_t stream) {
   const long long slots = indices.numel();
   const long long per_image = slots / std::max<int64_t>(indices.size(0), 1);
   const int rows = by_kernel ? N : int(indices.size(0) * N);
@@ -37,8 +43,8 @@ Segments kernel_major_cuda(const at::Tensor& indices, int N, bool by_kernel, cud
   const int threads = 256;
   if (slots > 0) {
     slot_keys<<<int((slots + threads - 1) / threads), threads, 0, stream>>>(
-        indices.data_ptr<int>(), slots, per_image, N, by_kernel, rows, keys.data_ptr<int>(), vals.data_ptr<int>(),
-        counts.data_ptr<int>());
+        indices.data_ptr<int>(), slots, per_image, N, int(indices.size(3)), by_kernel, prefix_only, rows,
+        keys.data_ptr<int>(), vals.data_ptr<int>(), counts.data_ptr<int>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   int end_bit = 1;
@@ -114,7 +120,7 @@ std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices,
   at::Tensor sums = at::empty({b, num_kernels, dim}, weights.options());
   at::Tensor wsums = at::empty({b, num_kernels}, weights.options());
   if (b == 0 || num_kernels == 0) return {sums, wsums};
-  const Segments seg = kernel_major_cuda(indices, int(num_kernels), false, stream);
+  const Segments seg = kernel_major_cuda(indices, int(num_kernels), false, false, stream);
   const int rows = int(b * num_kernels);
   launch_reduce_features(seg, rows, int(indices.size(3)), weights.data_ptr<float>(), image_features.data_ptr<float>(),
                          int(dim), sums.data_ptr<float>(), wsums.data_ptr<float>(), stream);
