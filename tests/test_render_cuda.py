@@ -280,7 +280,8 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     # cap, change only the order of float32 sums.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
-    for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0")):
+    for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
+                     ("NBF_CUDA_BWD_LPP", "1")):
         monkeypatch.setenv(var, val)
         other = _grads_of(scene, k, ("means", "precisions"))
         monkeypatch.delenv(var)
@@ -289,3 +290,15 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     det = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     for g, h in zip(base[:2], det[:2]):
         assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
+
+
+def test_cuda_warp_culling_changes_nothing(monkeypatch):
+    # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects.
+    for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
+                  big_scene(n=20_000, b=1, size=128), adversarial_scene(0)):
+        sc = scene.to(device="cuda", dtype=torch.float32)
+        culled = nbf_ext.render(*sc.args(), 10)
+        monkeypatch.setenv("NBF_CUDA_WARP_CULL", "0")
+        full = nbf_ext.render(*sc.args(), 10)
+        monkeypatch.delenv("NBF_CUDA_WARP_CULL")
+        assert all(torch.equal(x, y) for x, y in zip(culled, full))

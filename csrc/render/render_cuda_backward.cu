@@ -270,6 +270,14 @@ bool two_ctas_at_16() {
   return !(env && env[0] == '0');
 }
 
+// NBF_CUDA_BWD_LPP=1|2|...|32 sets the most lanes per pixel of the backward's dot products
+// (default 8; for comparisons).
+int backward_max_lanes() {
+  const char* env = std::getenv("NBF_CUDA_BWD_LPP");
+  const int v = env ? std::atoi(env) : 8;
+  return (v >= 1 && v <= 32 && (v & (v - 1)) == 0) ? v : 8;
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
@@ -320,7 +328,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.absorptivity = float(absorptivity);
   args.geo = geo;
   args.warp_runs = warp_runs_enabled();
-  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr}, 8);
+  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr},
+                          backward_max_lanes());
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
   const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +

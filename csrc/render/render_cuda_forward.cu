@@ -97,7 +97,7 @@ struct TileLists {
 template <int CAP>
 __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const TileLists& tl,
                            int b, int N, int T, int tile, int tx, int ty, int row, int col, bool inside,
-                           const Vec3<float>& d, int K, float cutoff, float near, float (&keys)[CAP],
+                           const Vec3<float>& d, int K, float cutoff, float near, bool cull, float (&keys)[CAP],
                            int (&ids)[CAP]) {
   __shared__ GpuKernel chunk[kThreads];
   __shared__ int4 chunk_rects[kThreads];
@@ -146,8 +146,8 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
     const int m = chunk_n;
     for (int j = 0; j < m; ++j) {
       const int4 r = chunk_rects[j];
-      if (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0) continue;  // misses the warp's block (uniform)
-      if (!inside || col < r.x || col > r.z || row < r.y || row > r.w) continue;  // misses this pixel
+      if (cull && (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0)) continue;  // misses the warp's block (uniform)
+      if (!inside || (cull && (col < r.x || col > r.z || row < r.y || row > r.w))) continue;  // misses this pixel
       const GpuKernel kn = chunk[j];
       const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
       const int id = chunk_ids[j];
@@ -189,7 +189,7 @@ template <int CAP>
 __global__ void __launch_bounds__(kThreads) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
-    float near, float absorptivity, GatherLayout gl, float* __restrict__ out_f, float* __restrict__ out_w,
+    float near, float absorptivity, bool cull, GatherLayout gl, float* __restrict__ out_f, float* __restrict__ out_w,
     int* __restrict__ out_i) {
   extern __shared__ unsigned char smem[];
   float* sw = reinterpret_cast<float*>(smem);       // [kThreads * K]
@@ -203,7 +203,7 @@ __global__ void __launch_bounds__(kThreads) render_tiles(
   float keys[CAP];
   int ids[CAP];
   const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, row, col, inside, d, K,
-                                 cutoff, near, keys, ids);
+                                 cutoff, near, cull, keys, ids);
   float s[CAP], l[CAP], q[CAP], w[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
@@ -252,6 +252,12 @@ bool use_tile_lists(long long n, long long tiles_per_image) {
     if (std::string(env) == "scan") return false;
   }
   return n * tiles_per_image > kDirectScanMax;
+}
+
+// NBF_CUDA_WARP_CULL=0 evaluates every candidate of the tile at every pixel (for comparisons).
+bool warp_cull_enabled() {
+  const char* env = std::getenv("NBF_CUDA_WARP_CULL");
+  return !(env && env[0] == '0');
 }
 
 long long list_capacity(long long b, long long n, long long tiles) {
@@ -335,7 +341,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
         reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
         features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
-        float(absorptivity), gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(), out_i.data_ptr<int>());
+        float(absorptivity), warp_cull_enabled(), gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
+        out_i.data_ptr<int>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
   return {out_f, out_w, out_i};
