@@ -212,10 +212,18 @@ def test_cuda_deterministic_backward_ignores_slots_after_a_gap():
     idx = out.indices.clone()
     idx[..., 0] = -1  # caller-made gap: the valid prefix is empty, later slots must not count
     gw = torch.randn_like(out.weights)
-    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, None, gw, 1.0, False, True, True)
+    args = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, out.weights, None, gw, 1.0, False,
+            True, True)
     det = torch.ops.nbf.render_backward(*args, True)
     atomic = torch.ops.nbf.render_backward(*args, False)
     assert torch.equal(det[0], torch.zeros_like(det[0])) and torch.equal(atomic[0], det[0])
+    # The feature gradient ignores them too, as on the CPU.
+    gf = torch.randn(*out.weights.shape[:3], scene.features.shape[-1], device="cuda")
+    fargs = (scene.means, scene.precisions, scene.features, scene.intrinsics, idx, out.weights, gf, None, 1.0, True,
+             False, False, False)
+    g_feat = torch.ops.nbf.render_backward(*fargs)[2]
+    cpu = torch.ops.nbf.render_backward(*(t.cpu() if isinstance(t, torch.Tensor) else t for t in fargs))[2]
+    assert torch.equal(g_feat, torch.zeros_like(g_feat)) and torch.equal(cpu, torch.zeros_like(cpu))
 
 
 def test_cuda_splat_backward_skips_out_of_range_slots():
@@ -272,7 +280,8 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     # cap, change only the order of float32 sums.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
-    for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0")):
+    for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
+                     ("NBF_CUDA_BWD_LPP", "1")):
         monkeypatch.setenv(var, val)
         other = _grads_of(scene, k, ("means", "precisions"))
         monkeypatch.delenv(var)
@@ -281,3 +290,15 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     det = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     for g, h in zip(base[:2], det[:2]):
         assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
+
+
+def test_cuda_warp_culling_changes_nothing(monkeypatch):
+    # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects.
+    for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
+                  big_scene(n=20_000, b=1, size=128), adversarial_scene(0)):
+        sc = scene.to(device="cuda", dtype=torch.float32)
+        culled = nbf_ext.render(*sc.args(), 10)
+        monkeypatch.setenv("NBF_CUDA_WARP_CULL", "0")
+        full = nbf_ext.render(*sc.args(), 10)
+        monkeypatch.delenv("NBF_CUDA_WARP_CULL")
+        assert all(torch.equal(x, y) for x, y in zip(culled, full))
