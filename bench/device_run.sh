@@ -37,9 +37,10 @@ if { [ "$what" = all ] && [ -z "${NBF_SKIP_PROFILE:-}" ]; } || [ "$what" = profi
   timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1
   echo "profile rc=$?"
 fi
-if [ "$what" = ab ]; then
-  # The same bench with one tuning switch flipped each (extension only), into one text file.
-  for v in NBF_CUDA_WARP_CULL=0 NBF_CUDA_BWD_LPP=32 NBF_CUDA_WARP_RUNS=0 NBF_CUDA_BWD_TWO_CTAS=0 NBF_CUDA_BINNING=lists; do
+if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
+  # The same bench with one tuning switch flipped each (extension only), into one text file;
+  # NBF_AB="VAR=value ..." picks the switches (and runs them after the tests in 'all' too).
+  for v in ${NBF_AB:-NBF_CUDA_DEPTH_ORDER=0 NBF_CUDA_WARP_CULL=0 NBF_CUDA_BWD_LPP=32 NBF_CUDA_WARP_RUNS=0 NBF_CUDA_BWD_TWO_CTAS=0 NBF_CUDA_BINNING=lists}; do
     echo "== $v" >> "$OUT/ab.txt"
     env "$v" timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
       --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -14 >> "$OUT/ab.txt"

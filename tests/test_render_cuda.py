@@ -302,3 +302,20 @@ def test_cuda_warp_culling_changes_nothing(monkeypatch):
         full = nbf_ext.render(*sc.args(), 10)
         monkeypatch.delenv("NBF_CUDA_WARP_CULL")
         assert all(torch.equal(x, y) for x, y in zip(culled, full))
+
+
+def test_cuda_depth_ordered_traversal_changes_nothing(monkeypatch):
+    # Sorting a tile's kernels by their depth bound and stopping a pixel once the bound passes
+    # its K-th slot only skips kernels that cannot enter the first K slots: outputs bitwise equal.
+    # The scenes: the body (scan mode), W-scale-like (lists), anisotropic near-degenerate kernels,
+    # and 4000 kernels on a 32x32 image (scan mode with more than 2048 per tile: unordered fallback).
+    dense = big_scene(n=4000, b=1, size=32, seed=4)
+    for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
+                  big_scene(n=20_000, b=2, size=128), adversarial_scene(1), make_scene("anisotropic", seed=5), dense):
+        sc = scene.to(device="cuda", dtype=torch.float32)
+        for k, kw in ((1, {}), (10, {}), (16, {}), (10, dict(cutoff=2.0))):
+            ordered = nbf_ext.render(*sc.args(), k, **kw)
+            monkeypatch.setenv("NBF_CUDA_DEPTH_ORDER", "0")
+            plain = nbf_ext.render(*sc.args(), k, **kw)
+            monkeypatch.delenv("NBF_CUDA_DEPTH_ORDER")
+            assert all(torch.equal(x, y) for x, y in zip(ordered, plain)), (k, kw)

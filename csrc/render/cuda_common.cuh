@@ -38,10 +38,12 @@ constexpr int kWarpRows = 4, kWarpCols = 8;
 // (0, 0, -1, -1)).
 __host__ __device__ __forceinline__ int tile_of(int v) { return v >= 0 ? v / kTile : -1; }
 
+// zmin: depth_lower_bound (render_math.h) of the forward's candidates, rounded down (the
+// backward's packing leaves it 0: unused there).
 struct alignas(16) GpuKernel {
   float mx, my, mz, valid;
   float axx, axy, axz, ayy;
-  float ayz, azz, pad0, pad1;
+  float ayz, azz, zmin, pad1;
 };
 
 __device__ __forceinline__ Vec3<float> kernel_mu(const GpuKernel& k) { return {k.mx, k.my, k.mz}; }
@@ -86,6 +88,12 @@ struct Packed {
 Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
                  int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects,
                  unsigned long long* tile_counts, cudaStream_t stream);
+
+// Switches for comparisons, on unless the environment variable is set to 0: NBF_CUDA_WARP_CULL
+// (per-warp and per-pixel rectangle tests), NBF_CUDA_DEPTH_ORDER (depth-sorted traversal with
+// early termination), NBF_CUDA_WARP_RUNS (merging of lane runs in the backward),
+// NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap). In render_cuda_backward.cu.
+bool switched_on(const char* name);
 
 template <typename Kernel>
 void allow_smem(Kernel kernel, size_t bytes) {

@@ -254,16 +254,14 @@ __global__ void reduce_geometry(const int* __restrict__ values, const int* __res
   }
   write_geometry(packed[i], acc, g_mu ? g_mu + 3 * i : nullptr, g_a ? g_a + 9 * i : nullptr);
 }
-}  // namespace cuda_detail
 
-using namespace cuda_detail;
-
-// Switches for comparisons, on unless the variable is set to 0: NBF_CUDA_WARP_RUNS (merging of
-// lane runs), NBF_CUDA_BWD_TWO_CTAS (CAP = 16 with the register cap).
 bool switched_on(const char* name) {
   const char* env = std::getenv(name);
   return !(env && env[0] == '0');
 }
+}  // namespace cuda_detail
+
+using namespace cuda_detail;
 
 // NBF_CUDA_BWD_LPP=1|2|...|32 sets the most lanes per pixel of the backward's dot products
 // (default 8; for comparisons).

@@ -47,7 +47,10 @@ __global__ void prepare_kernels(const float* __restrict__ means, const float* __
   const Vec3<float> mu = {means[3 * i], means[3 * i + 1], means[3 * i + 2]};
   const Sym3<float> a = symmetric_part(prec + 9 * i);
   const bool valid = kernel_valid(mu, a);
-  packed[i] = {mu.x, mu.y, mu.z, valid ? 1.f : 0.f, a.xx, a.xy, a.xz, a.yy, a.yz, a.zz, 0.f, 0.f};
+  const Vec3<double> mu_d = {double(mu.x), double(mu.y), double(mu.z)};
+  const Sym3<double> a_d = {double(a.xx), double(a.xy), double(a.xz), double(a.yy), double(a.yz), double(a.zz)};
+  const float zmin = rects && valid ? __double2float_rd(depth_lower_bound(mu_d, a_d, double(cutoff))) : 0.f;
+  packed[i] = {mu.x, mu.y, mu.z, valid ? 1.f : 0.f, a.xx, a.xy, a.xz, a.yy, a.yz, a.zz, zmin, 0.f};
   if (!rects) return;
   int4 r = make_int4(0, 0, -1, -1);
   if (valid) {
@@ -55,9 +58,7 @@ __global__ void prepare_kernels(const float* __restrict__ means, const float* __
       r = make_int4(0, 0, W - 1, H - 1);
     } else {
       const float* in = intr + 4 * b;
-      const PixelRect px = kernel_pixel_rect({double(mu.x), double(mu.y), double(mu.z)},
-                                             {double(a.xx), double(a.xy), double(a.xz), double(a.yy), double(a.yz), double(a.zz)},
-                                             double(cutoff), in[0], in[1], in[2], in[3], H, W);
+      const PixelRect px = kernel_pixel_rect(mu_d, a_d, double(cutoff), in[0], in[1], in[2], in[3], H, W);
       if (px.x0 <= px.x1 && px.y0 <= px.y1) r = make_int4(px.x0, px.y0, px.x1, px.y1);
     }
   }
@@ -92,21 +93,94 @@ struct TileLists {
   bool enabled;
 };
 
+// Up to this many kernels of a tile are sorted by depth bound in shared memory (16 KB); a tile
+// with more streams them unsorted (no early termination, same result).
+constexpr int kSortMax = 2048;
+
+// Ascending order of (depth bound, id) as one 64-bit key: the float's bits mapped to an
+// unsigned order (negative values flipped), the id below.
+__device__ __forceinline__ unsigned long long depth_key(float z, int id) {
+  const unsigned u = __float_as_uint(z);
+  const unsigned o = (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+  return (static_cast<unsigned long long>(o) << 32) | static_cast<unsigned>(id);
+}
+
+__device__ __forceinline__ float key_depth(unsigned long long key) {
+  const unsigned o = unsigned(key >> 32);
+  return __uint_as_float((o & 0x80000000u) ? (o & 0x7fffffffu) : ~o);
+}
+
+// Bitonic sort of keys[0, n2) in shared memory, n2 a power of two; all threads of the CTA call it.
+__device__ void block_bitonic_sort(unsigned long long* keys, int n2) {
+  for (int k = 2; k <= n2; k <<= 1) {
+    for (int j = k >> 1; j > 0; j >>= 1) {
+      for (int t = threadIdx.x; t < n2 / 2; t += kThreads) {
+        const int i = ((t & ~(j - 1)) << 1) | (t & (j - 1)), p = i + j;
+        const unsigned long long x = keys[i], y = keys[p];
+        if ((x > y) == ((i & k) == 0)) keys[i] = y, keys[p] = x;
+      }
+      __syncthreads();
+    }
+  }
+}
+
+// Slot id j of the CAP-long register list, without dynamic indexing (which would spill it).
+template <int CAP>
+__device__ __forceinline__ float key_at(const float (&keys)[CAP], int j) {
+  float v = INFINITY;
+#pragma unroll
+  for (int i = 0; i < CAP; ++i)
+    if (i == j) v = keys[i];
+  return v;
+}
+
+// Candidates chunk[0, m) against this pixel (all threads of a warp call it). ordered: the chunk
+// is in ascending depth bound; `kth` is the K-th nearest key so far, and a pixel is `done` once
+// a bound exceeds it (no later kernel can enter its first K slots).
+template <int CAP>
+__device__ __forceinline__ void scan_chunk(const GpuKernel* chunk, const int4* chunk_rects, const int* chunk_ids, int m,
+                                           bool ordered, bool cull, int wx0, int wx1, int wy0, int wy1, int row,
+                                           int col, const Vec3<float>& d, int K, float cutoff, float near, bool& done,
+                                           float& kth, float (&keys)[CAP], int (&ids)[CAP]) {
+  for (int j = 0; j < m; ++j) {
+    const int4 r = chunk_rects[j];
+    if (cull && (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0)) continue;  // misses the warp's block (uniform)
+    if (ordered) {
+      if (chunk[j].zmin > kth) done = true;  // every later kernel's l is at least this bound
+      if (__all_sync(0xffffffffu, done)) break;
+    }
+    if (done || (cull && (col < r.x || col > r.z || row < r.y || row > r.w))) continue;  // misses this pixel
+    const GpuKernel kn = chunk[j];
+    const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+    const int id = chunk_ids[j];
+    if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1])) {
+      insert_slot(keys, ids, rk.l, id);
+      if (ordered) kth = key_at(keys, K - 1);
+    }
+  }
+}
+
 // Keep, per pixel, the nearest candidates among the tile's kernels (streamed through shared
 // memory in chunks of kThreads); returns the number of occupied slots among the first K.
+// With depth_order, the tile's kernels are first sorted by their depth bound (zmin): a pixel
+// whose K-th nearest candidate so far is nearer than the next bound is done, a warp whose
+// pixels are all done stops, and the tile stops when all its warps are. The selection is by
+// (l, id), a total order, so the traversal order changes nothing but the work.
 template <int CAP>
 __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const TileLists& tl,
                            int b, int N, int T, int tile, int tx, int ty, int row, int col, bool inside,
-                           const Vec3<float>& d, int K, float cutoff, float near, bool cull, float (&keys)[CAP],
-                           int (&ids)[CAP]) {
+                           const Vec3<float>& d, int K, float cutoff, float near, bool cull, bool depth_order,
+                           float (&keys)[CAP], int (&ids)[CAP]) {
   __shared__ GpuKernel chunk[kThreads];
   __shared__ int4 chunk_rects[kThreads];
   __shared__ int chunk_ids[kThreads];
   __shared__ int chunk_n;
+  __shared__ unsigned long long order[kSortMax];
   // This warp's 4x8 pixel block and this tile, in pixels.
   const int wy0 = ty * kTile + tile_dy(threadIdx.x & ~31), wx0 = tx * kTile + tile_dx(threadIdx.x & ~31);
   const int wy1 = wy0 + kWarpRows - 1, wx1 = wx0 + kWarpCols - 1;
   const int ty0 = ty * kTile, tx0 = tx * kTile;
+  const int lane = threadIdx.x & 31;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     keys[j] = INFINITY;
@@ -117,44 +191,83 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
   const long long begin = use_lists ? (long long)tl.offsets[(long long)b * T + tile] : 0;
   const long long count = use_lists ? (long long)tl.counts[(long long)b * T + tile] : N;
   const GpuKernel* img = packed + (long long)b * N;
-  for (long long c0 = 0; c0 < count; c0 += kThreads) {
-    if (threadIdx.x == 0) chunk_n = 0;
-    __syncthreads();
-    const long long c = c0 + threadIdx.x;
-    int id = -1;
-    int4 r = make_int4(0, 0, -1, -1);
-    bool take = false;
-    if (c < count) {
-      id = use_lists ? tl.lists[begin + c] : int(c);
-      r = rects[(long long)b * N + id];
-      // Without lists, keep the kernels whose rectangle meets this tile.
-      take = use_lists || (r.x < tx0 + kTile && r.z >= tx0 && r.y < ty0 + kTile && r.w >= ty0);
-    }
-    // Compaction with one shared atomic per warp (all 256 threads reach this point).
+  // The tile's kernels c0 + threadIdx.x: id, rectangle and whether it meets the tile; then a
+  // warp-aggregated compaction slot (one shared atomic per warp; all threads must call it).
+  auto fetch = [&](long long c, int& id, int4& r) {
+    id = -1;
+    r = make_int4(0, 0, -1, -1);
+    if (c >= count) return false;
+    id = use_lists ? tl.lists[begin + c] : int(c);
+    r = rects[(long long)b * N + id];
+    // Without lists, keep the kernels whose rectangle meets this tile.
+    return use_lists || (r.x < tx0 + kTile && r.z >= tx0 && r.y < ty0 + kTile && r.w >= ty0);
+  };
+  auto compact = [&](bool take) {
     const unsigned taken = __ballot_sync(0xffffffffu, take);
-    const int lane = threadIdx.x & 31;
     int base = 0;
     if (lane == 0 && taken) base = atomicAdd(&chunk_n, __popc(taken));
     base = __shfl_sync(0xffffffffu, base, 0);
-    if (take) {
-      const int slot = base + __popc(taken & ((1u << lane) - 1u));
-      chunk[slot] = img[id];
-      chunk_rects[slot] = r;
-      chunk_ids[slot] = id;
+    return base + __popc(taken & ((1u << lane) - 1u));
+  };
+  bool done = !inside;  // with depth_order: no later kernel can enter this pixel's first K slots
+  float kth = INFINITY;  // the K-th nearest key so far
+  bool ordered = false;
+  if (depth_order && (!use_lists || count <= kSortMax)) {
+    // Gather the tile's (depth bound, id) keys; more than kSortMax of them: unordered below.
+    if (threadIdx.x == 0) chunk_n = 0;
+    __syncthreads();
+    for (long long c0 = 0; c0 < count; c0 += kThreads) {
+      int id;
+      int4 r;
+      const bool take = fetch(c0 + threadIdx.x, id, r);
+      const int slot = compact(take);
+      if (take && slot < kSortMax) order[slot] = depth_key(img[id].zmin, id);
     }
     __syncthreads();
-    const int m = chunk_n;
-    for (int j = 0; j < m; ++j) {
-      const int4 r = chunk_rects[j];
-      if (cull && (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0)) continue;  // misses the warp's block (uniform)
-      if (!inside || (cull && (col < r.x || col > r.z || row < r.y || row > r.w))) continue;  // misses this pixel
-      const GpuKernel kn = chunk[j];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      const int id = chunk_ids[j];
-      if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1]))
-        insert_slot(keys, ids, rk.l, id);
-    }
+    const int m = chunk_n;  // uniform
     __syncthreads();
+    if (m <= kSortMax) {
+      ordered = true;
+      int n2 = 1;
+      while (n2 < m) n2 <<= 1;
+      for (int i = m + threadIdx.x; i < n2; i += kThreads) order[i] = ~0ull;
+      __syncthreads();
+      block_bitonic_sort(order, n2);
+      for (int c0 = 0; c0 < m; c0 += kThreads) {
+        const int c = c0 + threadIdx.x;
+        if (c < m) {
+          const int id = int(unsigned(order[c] & 0xffffffffu));
+          chunk[threadIdx.x] = img[id];
+          chunk_rects[threadIdx.x] = rects[(long long)b * N + id];
+          chunk_ids[threadIdx.x] = id;
+        }
+        __syncthreads();
+        scan_chunk<CAP>(chunk, chunk_rects, chunk_ids, min(kThreads, m - c0), true, cull, wx0, wx1, wy0, wy1, row,
+                        col, d, K, cutoff, near, done, kth, keys, ids);
+        // Pixels that no kernel of this chunk reached are done too if the next bound is past them.
+        if (c0 + kThreads < m && key_depth(order[c0 + kThreads]) > kth) done = true;
+        if (__syncthreads_and(done)) break;
+      }
+    }
+  }
+  if (!ordered) {
+    for (long long c0 = 0; c0 < count; c0 += kThreads) {
+      if (threadIdx.x == 0) chunk_n = 0;
+      __syncthreads();
+      int id;
+      int4 r;
+      const bool take = fetch(c0 + threadIdx.x, id, r);
+      const int slot = compact(take);
+      if (take) {
+        chunk[slot] = img[id];
+        chunk_rects[slot] = r;
+        chunk_ids[slot] = id;
+      }
+      __syncthreads();
+      scan_chunk<CAP>(chunk, chunk_rects, chunk_ids, chunk_n, false, cull, wx0, wx1, wy0, wy1, row, col, d, K,
+                      cutoff, near, done, kth, keys, ids);
+      __syncthreads();
+    }
   }
   int n = 0;
 #pragma unroll
@@ -189,7 +302,8 @@ template <int CAP>
 __global__ void __launch_bounds__(kThreads) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
-    float near, float absorptivity, bool cull, GatherLayout gl, float* __restrict__ out_f, float* __restrict__ out_w,
+    float near, float absorptivity, bool cull, bool depth_order, GatherLayout gl, float* __restrict__ out_f,
+    float* __restrict__ out_w,
     int* __restrict__ out_i) {
   extern __shared__ unsigned char smem[];
   float* sw = reinterpret_cast<float*>(smem);       // [kThreads * K]
@@ -203,7 +317,7 @@ __global__ void __launch_bounds__(kThreads) render_tiles(
   float keys[CAP];
   int ids[CAP];
   const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, row, col, inside, d, K,
-                                 cutoff, near, cull, keys, ids);
+                                 cutoff, near, cull, depth_order, keys, ids);
   float s[CAP], l[CAP], q[CAP], w[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
@@ -252,12 +366,6 @@ bool use_tile_lists(long long n, long long tiles_per_image) {
     if (std::string(env) == "scan") return false;
   }
   return n * tiles_per_image > kDirectScanMax;
-}
-
-// NBF_CUDA_WARP_CULL=0 evaluates every candidate of the tile at every pixel (for comparisons).
-bool warp_cull_enabled() {
-  const char* env = std::getenv("NBF_CUDA_WARP_CULL");
-  return !(env && env[0] == '0');
 }
 
 long long list_capacity(long long b, long long n, long long tiles) {
@@ -341,7 +449,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
         reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
         features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
-        float(absorptivity), warp_cull_enabled(), gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
+        float(absorptivity), switched_on("NBF_CUDA_WARP_CULL"), near >= 0.0 && switched_on("NBF_CUDA_DEPTH_ORDER"), gl,
+        out_f.data_ptr<float>(), out_w.data_ptr<float>(),
         out_i.data_ptr<int>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });

@@ -280,6 +280,28 @@ NBF_HD bool screen_bounds(const Vec3<double>& mu, const Sym3<double>& a, double 
   return is_finite(*u_lo) && is_finite(*u_hi) && is_finite(*v_lo) && is_finite(*v_hi);
 }
 
+// Lower bound on l of any candidate of a kernel (for depth-ordered traversal), computed in double.
+// A candidate has q < tau, so its peak l d lies in E = {x : (x-mu)^T A (x-mu) <= tau}; for l > 0
+// and the unit u = mu / |mu|, l = |l d| >= (l d).u >= min_{x in E} x.u = |mu| - sqrt(tau u^T A^-1 u).
+// So the bound needs near >= 0 (callers check). Margins cover the float32 evaluation of q (tau
+// grows by 1% + 0.05) and of l (relative 1e-5, scaled by sqrt(tr(A) tr(A^-1)), which bounds the
+// square root of A's condition number: l = mu^T A d / d^T A d loses that much more). -inf when no
+// finite bound exists (then the kernel is never skipped).
+NBF_HD double depth_lower_bound(const Vec3<double>& mu, const Sym3<double>& a, double tau) {
+  const double c_xx = a.yy * a.zz - a.yz * a.yz, c_xy = a.xz * a.yz - a.xy * a.zz, c_xz = a.xy * a.yz - a.xz * a.yy;
+  const double c_yy = a.xx * a.zz - a.xz * a.xz, c_yz = a.xy * a.xz - a.xx * a.yz, c_zz = a.xx * a.yy - a.xy * a.xy;
+  const double det = a.xx * c_xx + a.xy * c_xy + a.xz * c_xz;
+  const double norm = sqrt(mu.x * mu.x + mu.y * mu.y + mu.z * mu.z);
+  if (!(det > 0.0) || !(norm > 0.0)) return -INFINITY;
+  const double ux = mu.x / norm, uy = mu.y / norm, uz = mu.z / norm;
+  const double u_inv_u = (ux * (c_xx * ux + c_xy * uy + c_xz * uz) + uy * (c_xy * ux + c_yy * uy + c_yz * uz) +
+                          uz * (c_xz * ux + c_yz * uy + c_zz * uz)) / det;
+  const double ext = sqrt((1.01 * tau + 0.05) * (u_inv_u > 0.0 ? u_inv_u : 0.0));
+  const double cond_root = sqrt((a.xx + a.yy + a.zz) * (c_xx + c_yy + c_zz) / det);
+  const double lb = norm - ext - 1e-5 * norm * (1.0 + cond_root);
+  return is_finite(lb) ? lb : -INFINITY;
+}
+
 // Inclusive pixel rectangle [x0, x1] x [y0, y1] a kernel can touch, clamped to the image; empty
 // when x0 > x1. One pixel of padding covers the rounding of the float evaluation of q.
 struct PixelRect {
