@@ -11,6 +11,9 @@
 #include <cstdint>
 #include <cstdlib>
 #include <initializer_list>
+#include <mutex>
+#include <utility>
+#include <vector>
 #include <type_traits>
 
 #include "../common/checks.h"
@@ -95,9 +98,28 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
 // NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap). In render_cuda_backward.cu.
 bool switched_on(const char* name);
 
+// Opt a kernel in to `bytes` of dynamic shared memory where its static plus dynamic shared
+// memory passes the default 48 KB (the static size is queried once per kernel).
 template <typename Kernel>
 void allow_smem(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024) C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(bytes)));
+  static std::mutex mutex;
+  static std::vector<std::pair<const void*, size_t>> static_bytes;  // per kernel of this signature
+  size_t fixed = 0;
+  {
+    const std::lock_guard<std::mutex> lock(mutex);
+    const void* key = reinterpret_cast<const void*>(kernel);
+    auto it = std::find_if(static_bytes.begin(), static_bytes.end(), [&](const auto& e) { return e.first == key; });
+    if (it == static_bytes.end()) {
+      cudaFuncAttributes attr;
+      C10_CUDA_CHECK(cudaFuncGetAttributes(&attr, kernel));
+      static_bytes.emplace_back(key, attr.sharedSizeBytes);
+      fixed = attr.sharedSizeBytes;
+    } else {
+      fixed = it->second;
+    }
+  }
+  if (fixed + bytes > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(bytes)));
 }
 
 struct Segments {

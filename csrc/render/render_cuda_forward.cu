@@ -111,7 +111,7 @@ __device__ __forceinline__ float key_depth(unsigned long long key) {
 }
 
 // Bitonic sort of keys[0, n2) in shared memory, n2 a power of two; all threads of the CTA call it.
-__device__ void block_bitonic_sort(unsigned long long* keys, int n2) {
+__device__ __forceinline__ void block_bitonic_sort(unsigned long long* keys, int n2) {
   for (int k = 2; k <= n2; k <<= 1) {
     for (int j = k >> 1; j > 0; j >>= 1) {
       for (int t = threadIdx.x; t < n2 / 2; t += kThreads) {
@@ -298,8 +298,10 @@ __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ 
   }
 }
 
-template <int CAP>
-__global__ void __launch_bounds__(kThreads) render_tiles(
+// MIN_BLOCKS = 1 is given explicitly: without it nvcc 13 caps CAP = 10 at 64 registers and
+// spills; NBF_CUDA_FWD_MIN_BLOCKS=3 (CAP 10 and 16) trades registers for three CTAs an SM.
+template <int CAP, int MIN_BLOCKS>
+__global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
     float near, float absorptivity, bool cull, bool depth_order, GatherLayout gl, float* __restrict__ out_f,
@@ -442,17 +444,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
   const size_t smem = size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
-  dispatch_cap(K, [&](auto cap) {
-    constexpr int CAP = decltype(cap)::value;
-    allow_smem(render_tiles<CAP>, smem);
-    render_tiles<CAP><<<grid, kThreads, smem, stream>>>(
+  const bool cull = switched_on("NBF_CUDA_WARP_CULL");
+  const bool depth_order = near >= 0.0 && switched_on("NBF_CUDA_DEPTH_ORDER");  // the bound needs l > 0
+  const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
+  const bool three = min_blocks_env && std::atoi(min_blocks_env) == 3;
+  auto launch = [&](auto kernel) {
+    allow_smem(kernel, smem);
+    kernel<<<grid, kThreads, smem, stream>>>(
         reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
         features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
-        float(absorptivity), switched_on("NBF_CUDA_WARP_CULL"), near >= 0.0 && switched_on("NBF_CUDA_DEPTH_ORDER"), gl,
-        out_f.data_ptr<float>(), out_w.data_ptr<float>(),
+        float(absorptivity), cull, depth_order, gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
         out_i.data_ptr<int>());
     C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  dispatch_cap(K, [&](auto cap) {
+    constexpr int CAP = decltype(cap)::value;
+    if constexpr (CAP == 10 || CAP == 16) {
+      if (three) return launch(render_tiles<CAP, 3>);
+    }
+    launch(render_tiles<CAP, 1>);
   });
   return {out_f, out_w, out_i};
 }
