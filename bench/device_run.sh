@@ -37,6 +37,15 @@ if { [ "$what" = all ] && [ -z "${NBF_SKIP_PROFILE:-}" ]; } || [ "$what" = profi
   timeout 120 python3 bench/profile_kernels.py --out "$OUT/profile.txt" > /dev/null 2>&1
   echo "profile rc=$?"
 fi
+if [ -n "${NBF_NCU:-}" ] && command -v ncu > /dev/null; then
+  # Nsight Compute on the two tile kernels of one forward+backward per workload (NBF_NCU=1).
+  for wl in "W-fit D=128" W-scale; do
+    timeout 150 ncu --kernel-name regex:"render_(backward_)?tiles" --launch-count 2 --section SpeedOfLight \
+      --section Occupancy --section WarpStateStats --section SchedulerStats --section LaunchStats \
+      python3 bench/profile_kernels.py --bare --only "$wl" >> "$OUT/ncu.txt" 2>&1
+    echo "ncu $wl rc=$?"
+  done
+fi
 if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   # The same bench with one tuning switch flipped each (extension only), into one text file;
   # NBF_AB="VAR=value ..." picks the switches (and runs them after the tests in 'all' too).

@@ -43,16 +43,29 @@ def profile(w: Workload, iters: int) -> str:
     return f"== {w.name} B={w.b} N={w.n} {w.size}x{w.size} K={w.k} D={w.d}, {iters} iterations\n{table}\n"
 
 
+def bare_step(w: Workload) -> str:
+    """One forward+backward and nothing else: for running under Nsight Compute (ncu), whose
+    counters would clash with torch.profiler's."""
+    x = make_inputs(w, torch.device("cuda"), 0)
+    m = x["means"].requires_grad_(True)
+    out = nbf_ext.render(m, x["precisions"], x["features"], x["intrinsics"], (w.size, w.size), w.k)
+    torch.autograd.backward(out.features, x["cot"])
+    torch.cuda.synchronize()
+    return f"== {w.name}: one step for ncu\n"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--iters", type=int, default=20)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--only", default=None, help="one workload by name (e.g. W-scale)")
+    ap.add_argument("--bare", action="store_true", help="one step, no torch.profiler (run under ncu)")
     args = ap.parse_args()
     text = ""
     for w in workloads(torch.device("cuda"), quick=False):
-        if w.name not in ("W-fit D=128", "W-scale"):
+        if w.name not in ((args.only,) if args.only else ("W-fit D=128", "W-scale")):
             continue
-        text += profile(w, args.iters)
+        text += bare_step(w) if args.bare else profile(w, args.iters)
     print(text)
     if args.out:
         with open(args.out, "w") as fh:
