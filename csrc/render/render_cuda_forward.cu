@@ -13,6 +13,9 @@
 //                        those whose rectangle misses the pixel; each pixel keeps its K nearest
 //                        candidates in registers, composites (K x K erf) and stages its slots in
 //                        shared memory; then warps gather features channel-parallel (float4).
+//   With depth order (default; NBF_CUDA_DEPTH_ORDER=0 off) a tile first sorts its kernels by a
+//   depth lower bound in shared memory and streams them nearest first: a pixel stops once the
+//   bound passes its K-th slot, a warp and the tile once all their pixels have.
 //   If the lists overflow their capacity (detected on the device), every tile falls back to
 //   scanning all kernels of its image against their rectangles: slower, never truncated.
 //   Small scenes (N x tiles per image up to kDirectScanMax, e.g. the 3DNBF body at 80x80) skip
@@ -124,7 +127,8 @@ __device__ __forceinline__ void block_bitonic_sort(unsigned long long* keys, int
   }
 }
 
-// Slot id j of the CAP-long register list, without dynamic indexing (which would spill it).
+// The key of slot j of the CAP-long register list, without dynamic indexing (which would put
+// the list in local memory).
 template <int CAP>
 __device__ __forceinline__ float key_at(const float (&keys)[CAP], int j) {
   float v = INFINITY;
