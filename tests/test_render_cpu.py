@@ -147,6 +147,40 @@ def adversarial_scene(seed, dtype=torch.float64):
     return Scene(m, p, base.features, base.intrinsics, base.image_size)
 
 
+def _frustum_scene(n, size, seed, dtype):
+    """Kernels spread in depth 2..10 m in a frustum (the W-scale family, small)."""
+    gen = torch.Generator().manual_seed(seed)
+    z = 2 + 8 * torch.rand(1, n, 1, generator=gen, dtype=torch.float64)
+    xy = (torch.rand(1, n, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 0.5 * z
+    sig = 0.01 + 0.05 * torch.rand(1, n, 1, 1, generator=gen, dtype=torch.float64)
+    prec = torch.eye(3, dtype=torch.float64).expand(1, n, 3, 3) / (2 * sig**2)
+    intr = torch.tensor([[size, size, size / 2, size / 2]], dtype=torch.float64)
+    feats = torch.randn(n, 8, generator=gen, dtype=torch.float64)
+    return Scene(torch.cat([xy, z], -1), prec, feats, intr, (size, size)).to(dtype=dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_depth_order_changes_nothing(dtype, monkeypatch):
+    # Tile lists sorted by a depth lower bound let a pixel skip kernels that cannot enter its
+    # first K slots and a tile stop early; the selection is by (l, index), a total order, so
+    # every output must be bitwise what the unordered traversal gives. The frustum scene has
+    # many kernels per pixel (early stops happen), the adversarial one kernels around and behind
+    # the camera and needles (bounds near or below zero), near < 0 turns the order off.
+    scenes = [_frustum_scene(3000, 64, 0, dtype), adversarial_scene(0, dtype),
+              make_scene("anisotropic", seed=3, dtype=dtype), make_scene("body", b=1, n=858, h=80, w=80, seed=1, dtype=dtype)]
+    for scene in scenes:
+        for kw in (dict(max_kernels_per_pixel=1), dict(max_kernels_per_pixel=10), dict(max_kernels_per_pixel=4, cutoff=2.0),
+                   dict(max_kernels_per_pixel=4, near=-1.0)):
+            ordered = nbf_ext.render(*scene.args(), **kw)
+            monkeypatch.setenv("NBF_CPU_DEPTH_ORDER", "0")
+            plain = nbf_ext.render(*scene.args(), **kw)
+            monkeypatch.delenv("NBF_CPU_DEPTH_ORDER")
+            assert all(torch.equal(x, y) for x, y in zip(ordered, plain)), kw
+    # The frustum scene does fill the slots (so the bound can stop pixels): most pixels hold K = 10.
+    full = nbf_ext.render(*scenes[0].args(), max_kernels_per_pixel=10).indices[..., -1] >= 0
+    assert full.float().mean() > 0.5
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 @pytest.mark.parametrize("near", [0.0, -2.0])
 @pytest.mark.parametrize("cutoff", [nbf_ext.DEFAULT_CUTOFF, 2.0])

@@ -15,6 +15,8 @@
 
 #include <Eigen/Core>
 #include <algorithm>
+#include <cmath>
+#include <cstdlib>
 #include <limits>
 #include <vector>
 
@@ -47,18 +49,21 @@ std::vector<PackedKernel<T>> pack_kernels(const T* means, const T* precisions, i
   return out;
 }
 
-// Kernel lists per tile of one image, in ascending kernel index (CSR).
+// Kernel lists per tile of one image (CSR), in ascending kernel index, or with depth order in
+// ascending (depth lower bound, index).
+template <typename T>
 struct TileBins {
   int tiles_x = 0, tiles_y = 0;
   std::vector<PixelRect> pixel_rects;  // [N] per kernel; every pixel when binning is off
   std::vector<int64_t> offsets;  // [tiles + 1]
   std::vector<int32_t> kernels;
+  std::vector<T> zmin;  // [N] depth_lower_bound per kernel (rounded down to T); empty without depth order
 };
 
 template <typename T>
-TileBins bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, int height, int width, int tile,
-                   double cutoff, bool binning) {
-  TileBins bins;
+TileBins<T> bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, int height, int width, int tile,
+                      double cutoff, bool binning, bool depth_order) {
+  TileBins<T> bins;
   bins.tiles_x = (width + tile - 1) / tile;
   bins.tiles_y = (height + tile - 1) / tile;
   const int num_tiles = bins.tiles_x * bins.tiles_y;
@@ -95,6 +100,23 @@ TileBins bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, int
     for (int ty = r.y0; ty <= r.y1; ++ty)
       for (int tx = r.x0; tx <= r.x1; ++tx) bins.kernels[cursor[ty * bins.tiles_x + tx]++] = int32_t(i);
   }
+  if (depth_order) {
+    bins.zmin.assign(n, -std::numeric_limits<T>::infinity());
+    for (int64_t i = 0; i < n; ++i) {
+      if (!kernels[i].valid) continue;
+      const PackedKernel<T>& k = kernels[i];
+      const double z = depth_lower_bound({double(k.mu.x), double(k.mu.y), double(k.mu.z)},
+                                         {double(k.a.xx), double(k.a.xy), double(k.a.xz), double(k.a.yy),
+                                          double(k.a.yz), double(k.a.zz)},
+                                         cutoff);
+      T zt = T(z);
+      if (double(zt) > z) zt = std::nextafter(zt, -std::numeric_limits<T>::infinity());  // round down
+      bins.zmin[i] = zt;
+    }
+    for (int t = 0; t < num_tiles; ++t)
+      std::sort(bins.kernels.begin() + bins.offsets[t], bins.kernels.begin() + bins.offsets[t + 1],
+                [&](int32_t x, int32_t y) { return bins.zmin[x] < bins.zmin[y] || (bins.zmin[x] == bins.zmin[y] && x < y); });
+  }
   return bins;
 }
 
@@ -113,9 +135,11 @@ struct SlotList {
 // Kernel-major selection over one tile: each kernel of the tile's list visits only the pixels
 // of its screen rectangle, so the work is the sum of the kernels' footprints rather than
 // (pixels x list length). The result is the same as testing every pixel against every kernel:
-// the selection order (l, index) is total, and pixels outside a rectangle have q >= tau.
+// the selection order (l, index) is total, and pixels outside a rectangle have q >= tau. With
+// depth order (lists sorted by depth lower bound) a pixel skips a kernel whose bound is past its
+// K-th slot, and the tile stops once every pixel's K-th slot is nearer than the next bound.
 template <typename T, int CAP>
-void forward_tile(const PackedKernel<T>* kernels, const TileBins& bins, int tile_id, int tile, const T* intr,
+void forward_tile(const PackedKernel<T>* kernels, const TileBins<T>& bins, int tile_id, int tile, const T* intr,
                   const T* feats, int64_t dim, int height, int width, int k, T cutoff, T near, T absorptivity,
                   T* out_f, T* out_w, int32_t* out_i) {
   const int tx = tile_id % bins.tiles_x, ty = tile_id / bins.tiles_x;
@@ -132,14 +156,22 @@ void forward_tile(const PackedKernel<T>* kernels, const TileBins& bins, int tile
         slots[p].ids[j] = std::numeric_limits<int>::max();
       }
     }
+  const bool ordered = !bins.zmin.empty();
   for (int64_t c = bins.offsets[tile_id]; c < bins.offsets[tile_id + 1]; ++c) {
     const int id = bins.kernels[c];
+    const T zk = ordered ? bins.zmin[id] : -std::numeric_limits<T>::infinity();
+    if (ordered && (c - bins.offsets[tile_id]) % 32 == 31) {
+      T farthest = -std::numeric_limits<T>::infinity();  // of the tile's K-th slots (inf while one is open)
+      for (const SlotList<T, CAP>& sl : slots) farthest = std::max(farthest, sl.l[k - 1]);
+      if (zk > farthest) break;
+    }
     const PixelRect& r = bins.pixel_rects[id];
     const PackedKernel<T>& kn = kernels[id];
     for (int row = std::max(r.y0, r0); row <= std::min(r.y1, r1); ++row)
       for (int col = std::max(r.x0, c0); col <= std::min(r.x1, c1); ++col) {
         const size_t p = size_t(row - r0) * tw + (col - c0);
         SlotList<T, CAP>& sl = slots[p];
+        if (zk > sl.l[k - 1]) continue;  // every candidate's l is at least its bound
         const RayKernel<T> rk = eval_ray_kernel(rays[p], kn.mu, kn.a);
         if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, sl.l[k - 1], sl.ids[k - 1]))
           insert_slot(sl.l, sl.ids, rk.l, id);
@@ -209,10 +241,13 @@ void forward_impl(const at::Tensor& means, const at::Tensor& precisions, const a
   const bool shared = features.dim() == 2;
   const auto kernels = pack_kernels(means.data_ptr<T>(), precisions.data_ptr<T>(), b * n);
   const T* intr = intrinsics.data_ptr<T>();
-  std::vector<TileBins> bins(b);
+  // Depth order (NBF_CPU_DEPTH_ORDER=0 turns it off, for comparisons); its bound needs l > 0.
+  const char* order_env = std::getenv("NBF_CPU_DEPTH_ORDER");
+  const bool depth_order = near >= 0.0 && !(order_env && order_env[0] == '0');
+  std::vector<TileBins<T>> bins(b);
   at::parallel_for(0, b, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t i = lo; i < hi; ++i)
-      bins[i] = bin_image(kernels.data() + i * n, n, intr + 4 * i, height, width, tile, cutoff, binning);
+      bins[i] = bin_image(kernels.data() + i * n, n, intr + 4 * i, height, width, tile, cutoff, binning, depth_order);
   });
   const int tiles = bins[0].tiles_x * bins[0].tiles_y;
   const int64_t pixels = int64_t(height) * width;
