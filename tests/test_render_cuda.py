@@ -281,7 +281,7 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
-                     ("NBF_CUDA_BWD_LPP", "1")):
+                     ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3")):
         monkeypatch.setenv(var, val)
         other = _grads_of(scene, k, ("means", "precisions"))
         monkeypatch.delenv(var)
@@ -292,16 +292,20 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
         assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
 
 
-def test_cuda_warp_culling_changes_nothing(monkeypatch):
-    # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects.
+@pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
+                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4")])
+def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
+    # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
+    # register bounds change the schedule, not the arithmetic: bitwise equal.
     for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
                   big_scene(n=20_000, b=1, size=128), adversarial_scene(0)):
         sc = scene.to(device="cuda", dtype=torch.float32)
-        culled = nbf_ext.render(*sc.args(), 10)
-        monkeypatch.setenv("NBF_CUDA_WARP_CULL", "0")
-        full = nbf_ext.render(*sc.args(), 10)
-        monkeypatch.delenv("NBF_CUDA_WARP_CULL")
-        assert all(torch.equal(x, y) for x, y in zip(culled, full))
+        for k in (10, 16):
+            base = nbf_ext.render(*sc.args(), k)
+            monkeypatch.setenv(var, val)
+            other = nbf_ext.render(*sc.args(), k)
+            monkeypatch.delenv(var)
+            assert all(torch.equal(x, y) for x, y in zip(base, other)), k
 
 
 def test_cuda_depth_ordered_traversal_changes_nothing(monkeypatch):
@@ -314,6 +318,7 @@ def test_cuda_depth_ordered_traversal_changes_nothing(monkeypatch):
                   big_scene(n=20_000, b=2, size=128), adversarial_scene(1), make_scene("anisotropic", seed=5), dense):
         sc = scene.to(device="cuda", dtype=torch.float32)
         for k, kw in ((1, {}), (10, {}), (16, {}), (10, dict(cutoff=2.0))):
+            monkeypatch.setenv("NBF_CUDA_DEPTH_ORDER", "1")  # forced on (by default only with tile lists)
             ordered = nbf_ext.render(*sc.args(), k, **kw)
             monkeypatch.setenv("NBF_CUDA_DEPTH_ORDER", "0")
             plain = nbf_ext.render(*sc.args(), k, **kw)

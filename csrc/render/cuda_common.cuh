@@ -95,31 +95,38 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
 // Switches for comparisons, on unless the environment variable is set to 0: NBF_CUDA_WARP_CULL
 // (per-warp and per-pixel rectangle tests), NBF_CUDA_DEPTH_ORDER (depth-sorted traversal with
 // early termination), NBF_CUDA_WARP_RUNS (merging of lane runs in the backward),
-// NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap). In render_cuda_backward.cu.
+// NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap), NBF_CUDA_CARVEOUT (largest
+// shared-memory carveout). In render_cuda_backward.cu.
 bool switched_on(const char* name);
 
-// Opt a kernel in to `bytes` of dynamic shared memory where its static plus dynamic shared
-// memory passes the default 48 KB (the static size is queried once per kernel).
+// Before a launch with `bytes` of dynamic shared memory: opt in where static plus dynamic passes
+// the default 48 KB, and (once per kernel, unless NBF_CUDA_CARVEOUT=0) ask for the largest
+// shared-memory carveout, so that as many CTAs share an SM as their registers allow (the driver
+// otherwise picked 132-168 KB configurations that held two of the forward's CTAs).
 template <typename Kernel>
 void allow_smem(Kernel kernel, size_t bytes) {
+  struct Entry {
+    const void* key;
+    size_t fixed, opted;
+  };
   static std::mutex mutex;
-  static std::vector<std::pair<const void*, size_t>> static_bytes;  // per kernel of this signature
-  size_t fixed = 0;
-  {
-    const std::lock_guard<std::mutex> lock(mutex);
-    const void* key = reinterpret_cast<const void*>(kernel);
-    auto it = std::find_if(static_bytes.begin(), static_bytes.end(), [&](const auto& e) { return e.first == key; });
-    if (it == static_bytes.end()) {
-      cudaFuncAttributes attr;
-      C10_CUDA_CHECK(cudaFuncGetAttributes(&attr, kernel));
-      static_bytes.emplace_back(key, attr.sharedSizeBytes);
-      fixed = attr.sharedSizeBytes;
-    } else {
-      fixed = it->second;
-    }
+  static std::vector<Entry> seen;  // per kernel of this signature
+  const std::lock_guard<std::mutex> lock(mutex);
+  const void* key = reinterpret_cast<const void*>(kernel);
+  auto it = std::find_if(seen.begin(), seen.end(), [&](const Entry& e) { return e.key == key; });
+  if (it == seen.end()) {
+    cudaFuncAttributes attr;
+    C10_CUDA_CHECK(cudaFuncGetAttributes(&attr, kernel));
+    if (switched_on("NBF_CUDA_CARVEOUT"))
+      C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout,
+                                          int(cudaSharedmemCarveoutMaxShared)));
+    seen.push_back({key, attr.sharedSizeBytes, 0});
+    it = seen.end() - 1;
   }
-  if (fixed + bytes > 48 * 1024)
+  if (it->fixed + bytes > 48 * 1024 && bytes > it->opted) {
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(bytes)));
+    it->opted = bytes;
+  }
 }
 
 struct Segments {

@@ -331,6 +331,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   if (geometry_grad) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
+    if constexpr (CAP == 10) {
+      // NBF_CUDA_BWD_MIN_BLOCKS=3: CAP 10 bounded to three CTAs an SM (for comparison).
+      const char* env = std::getenv("NBF_CUDA_BWD_MIN_BLOCKS");
+      if (env && std::atoi(env) == 3) {
+        allow_smem(render_backward_tiles<CAP, 3>, smem);
+        render_backward_tiles<CAP, 3><<<grid, kThreads, smem, stream>>>(args);
+        launched = true;
+      }
+    }
     if constexpr (CAP == 16) {
       if (switched_on("NBF_CUDA_BWD_TWO_CTAS")) {
         allow_smem(render_backward_tiles<CAP, 2>, smem);

@@ -13,9 +13,9 @@
 //                        those whose rectangle misses the pixel; each pixel keeps its K nearest
 //                        candidates in registers, composites (K x K erf) and stages its slots in
 //                        shared memory; then warps gather features channel-parallel (float4).
-//   With depth order (default; NBF_CUDA_DEPTH_ORDER=0 off) a tile first sorts its kernels by a
-//   depth lower bound in shared memory and streams them nearest first: a pixel stops once the
-//   bound passes its K-th slot, a warp and the tile once all their pixels have.
+//   With tile lists (large scenes) a tile first sorts its kernels by a depth lower bound in
+//   shared memory and streams them nearest first: a pixel stops once the bound passes its K-th
+//   slot, a warp and the tile once all their pixels have (NBF_CUDA_DEPTH_ORDER=0|1 forces it).
 //   If the lists overflow their capacity (detected on the device), every tile falls back to
 //   scanning all kernels of its image against their rectangles: slower, never truncated.
 //   Small scenes (N x tiles per image up to kDirectScanMax, e.g. the 3DNBF body at 80x80) skip
@@ -174,12 +174,11 @@ template <int CAP>
 __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const TileLists& tl,
                            int b, int N, int T, int tile, int tx, int ty, int row, int col, bool inside,
                            const Vec3<float>& d, int K, float cutoff, float near, bool cull, bool depth_order,
-                           float (&keys)[CAP], int (&ids)[CAP]) {
+                           unsigned long long* order, float (&keys)[CAP], int (&ids)[CAP]) {
   __shared__ GpuKernel chunk[kThreads];
   __shared__ int4 chunk_rects[kThreads];
   __shared__ int chunk_ids[kThreads];
   __shared__ int chunk_n;
-  __shared__ unsigned long long order[kSortMax];
   // This warp's 4x8 pixel block and this tile, in pixels.
   const int wy0 = ty * kTile + tile_dy(threadIdx.x & ~31), wx0 = tx * kTile + tile_dx(threadIdx.x & ~31);
   const int wy1 = wy0 + kWarpRows - 1, wx1 = wx0 + kWarpCols - 1;
@@ -302,8 +301,10 @@ __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ 
   }
 }
 
-// MIN_BLOCKS = 1 is given explicitly: without it nvcc 13 caps CAP = 10 at 64 registers and
-// spills; NBF_CUDA_FWD_MIN_BLOCKS=3 (CAP 10 and 16) trades registers for three CTAs an SM.
+// MIN_BLOCKS: CTAs an SM must fit by registers (nvcc 13 without the bound capped CAP = 10 at 64
+// registers and spilled); see the launch for the choice. Dynamic shared memory: the pixels'
+// slot counts, then a region that holds the depth sort's keys (select_tile, when depth_order)
+// and afterwards the pixels' slot weights and ids.
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
@@ -311,10 +312,11 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     float near, float absorptivity, bool cull, bool depth_order, GatherLayout gl, float* __restrict__ out_f,
     float* __restrict__ out_w,
     int* __restrict__ out_i) {
-  extern __shared__ unsigned char smem[];
-  float* sw = reinterpret_cast<float*>(smem);       // [kThreads * K]
+  extern __shared__ __align__(16) unsigned char smem[];
+  int* sn = reinterpret_cast<int*>(smem);                // [kThreads]
+  float* sw = reinterpret_cast<float*>(sn + kThreads);   // [kThreads * K]
   int* sid = reinterpret_cast<int*>(sw + kThreads * K);  // [kThreads * K]
-  int* sn = sid + kThreads * K;                      // [kThreads]
+  unsigned long long* order = reinterpret_cast<unsigned long long*>(sn + kThreads);  // [kSortMax], before sw
   const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y, T = tiles_x * gridDim.y;
   const int row = ty * kTile + tile_dy(threadIdx.x), col = tx * kTile + tile_dx(threadIdx.x);
   const bool inside = row < H && col < W;
@@ -323,7 +325,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
   float keys[CAP];
   int ids[CAP];
   const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, row, col, inside, d, K,
-                                 cutoff, near, cull, depth_order, keys, ids);
+                                 cutoff, near, cull, depth_order, order, keys, ids);
+  __syncthreads();  // the sort keys share memory with sw / sid
   float s[CAP], l[CAP], q[CAP], w[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
@@ -446,12 +449,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   }
   const TileLists tl = {offsets_p, counts_p, lists_on ? lists.data_ptr<int>() : nullptr, capacity, lists_on};
   const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
-  const size_t smem = size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
   const bool cull = switched_on("NBF_CUDA_WARP_CULL");
-  const bool depth_order = near >= 0.0 && switched_on("NBF_CUDA_DEPTH_ORDER");  // the bound needs l > 0
+  // Depth order pays where tiles hold many kernels (the lists path, e.g. 550 a tile at W-scale:
+  // 3.6 -> 1.9 ms forward on an H200); at the 3DNBF body (scan path) the sort cost more than it
+  // saved (0.259 vs 0.240 ms). NBF_CUDA_DEPTH_ORDER=1 forces it on, 0 off. The bound needs l > 0.
+  const char* order_env = std::getenv("NBF_CUDA_DEPTH_ORDER");
+  const bool depth_order = near >= 0.0 && (order_env ? order_env[0] != '0' : lists_on);
+  const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (sizeof(float) + sizeof(int)),
+                                                        depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
+  // Register bound: CAP 10 and 16 at three CTAs an SM by default (77 / 80 registers), which
+  // evens out tiles of unequal work; NBF_CUDA_FWD_MIN_BLOCKS=1 lifts it, =4 (CAP 10) tightens it.
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
-  const bool three = min_blocks_env && std::atoi(min_blocks_env) == 3;
+  const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 3;
   auto launch = [&](auto kernel) {
     allow_smem(kernel, smem);
     kernel<<<grid, kThreads, smem, stream>>>(
@@ -464,8 +474,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   };
   dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
+    if constexpr (CAP == 10) {
+      if (min_blocks == 4) return launch(render_tiles<CAP, 4>);
+    }
     if constexpr (CAP == 10 || CAP == 16) {
-      if (three) return launch(render_tiles<CAP, 3>);
+      if (min_blocks >= 3) return launch(render_tiles<CAP, 3>);
     }
     launch(render_tiles<CAP, 1>);
   });
