@@ -42,14 +42,21 @@ if [ -n "${NBF_NCU:-}" ] && command -v ncu > /dev/null; then
   for wl in "W-fit D=128" W-scale; do
     timeout 150 ncu --kernel-name regex:"render_(backward_)?tiles" --launch-count 2 --section SpeedOfLight \
       --section Occupancy --section WarpStateStats --section SchedulerStats --section LaunchStats \
+      --section MemoryWorkloadAnalysis \
       python3 bench/profile_kernels.py --bare --only "$wl" >> "$OUT/ncu.txt" 2>&1
     echo "ncu $wl rc=$?"
+    # Stall reasons as plain metrics (the WarpStateStats section printed only its summary there on
+    # 2026-12-13); a separate run, so that a metric name this ncu lacks costs only this part.
+    timeout 100 ncu --kernel-name regex:"render_(backward_)?tiles" --launch-count 2 \
+      --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
+      python3 bench/profile_kernels.py --bare --only "$wl" >> "$OUT/ncu_stalls.txt" 2>&1
+    echo "ncu stalls $wl rc=$?"
   done
 fi
 if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   # The same bench with one tuning switch flipped each (extension only), into one text file;
   # NBF_AB="VAR=value ..." picks the switches (and runs them after the tests in 'all' too).
-  for v in ${NBF_AB:-NBF_CUDA_DEPTH_ORDER=0 NBF_CUDA_WARP_CULL=0 NBF_CUDA_BWD_LPP=32 NBF_CUDA_WARP_RUNS=0 NBF_CUDA_BWD_TWO_CTAS=0 NBF_CUDA_BINNING=lists}; do
+  for v in ${NBF_AB:-NBF_CUDA_FWD_MIN_BLOCKS=1 NBF_CUDA_FWD_MIN_BLOCKS=4 NBF_CUDA_BWD_MIN_BLOCKS=3 NBF_CUDA_CARVEOUT=0 NBF_CUDA_DEPTH_ORDER=1 NBF_CUDA_DEPTH_ORDER=0}; do
     echo "== $v" >> "$OUT/ab.txt"
     env "$v" timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
       --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -14 >> "$OUT/ab.txt"
