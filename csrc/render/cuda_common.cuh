@@ -43,6 +43,21 @@ __host__ __device__ __forceinline__ int tile_of(int v) { return v >= 0 ? v / kTi
 
 // zmin: depth_lower_bound (render_math.h) of the forward's candidates, rounded down (the
 // backward's packing leaves it 0: unused there).
+// The (image, tile row, tile column) this CTA of a (tiles_x, tiles_y, B) grid renders: its block
+// index, or with a heavy-first order perm (rank_tiles) the tile perm[linear block index]: CTAs
+// start in block order, so the busiest tiles start first and the light ones fill the tail.
+__device__ __forceinline__ void cta_tile(const int* perm, int tiles_x, int& b, int& ty, int& tx) {
+  if (!perm) {
+    b = blockIdx.z, ty = blockIdx.y, tx = blockIdx.x;
+    return;
+  }
+  const int per_image = tiles_x * gridDim.y;
+  const int lin = perm[(blockIdx.z * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x];
+  b = lin / per_image;
+  const int r = lin - b * per_image;
+  ty = r / tiles_x, tx = r - ty * tiles_x;
+}
+
 struct alignas(16) GpuKernel {
   float mx, my, mz, valid;
   float axx, axy, axz, ayy;
@@ -96,13 +111,20 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
 // (per-warp and per-pixel rectangle tests), NBF_CUDA_DEPTH_ORDER (depth-sorted traversal with
 // early termination), NBF_CUDA_WARP_RUNS (merging of lane runs in the backward),
 // NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap), NBF_CUDA_CARVEOUT (largest
-// shared-memory carveout). In render_cuda_backward.cu.
+// shared-memory carveout), NBF_CUDA_HEAVY_FIRST (tile order). In render_cuda_backward.cu.
 bool switched_on(const char* name);
 
 // Before a launch with `bytes` of dynamic shared memory: opt in where static plus dynamic passes
 // the default 48 KB, and (once per kernel, unless NBF_CUDA_CARVEOUT=0) ask for the largest
 // shared-memory carveout, so that as many CTAs share an SM as their registers allow (the driver
 // otherwise picked 132-168 KB configurations that held two of the forward's CTAs).
+// Heavy-first tile order for grids of at most kRankMax tiles (all images): perm[rank] = tile,
+// rank by descending work count (ties by tile index), one CTA, no host synchronization. Off with
+// NBF_CUDA_HEAVY_FIRST=0. In render_cuda_forward.cu.
+constexpr int kRankMax = 2048;
+void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream);
+inline bool heavy_first_enabled(long long tiles) { return tiles <= kRankMax && switched_on("NBF_CUDA_HEAVY_FIRST"); }
+
 template <typename Kernel>
 void allow_smem(Kernel kernel, size_t bytes) {
   struct Entry {

@@ -29,7 +29,26 @@ struct BackwardArgs {
   GatherLayout gl;
   float* acc;      // [B * N, geo] (atomic mode) or null
   float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
+  const int* perm;  // heavy-first tile order (cta_tile) or null
 };
+
+// Occupied slots per tile (the backward's work), one CTA per tile, for the heavy-first order.
+__global__ void count_tile_slots(const int* __restrict__ indices, int N, int H, int W, int K,
+                                 unsigned long long* __restrict__ counts) {
+  __shared__ int total;
+  if (threadIdx.x == 0) total = 0;
+  __syncthreads();
+  const int row = blockIdx.y * kTile + tile_dy(threadIdx.x), col = blockIdx.x * kTile + tile_dx(threadIdx.x);
+  int n = 0;
+  if (row < H && col < W) {
+    const int* ids = indices + (((long long)blockIdx.z * H + row) * W + col) * K;
+    for (int j = 0; j < K; ++j) n += (ids[j] >= 0 && ids[j] < N);
+  }
+  for (int o = 16; o > 0; o >>= 1) n += __shfl_xor_sync(0xffffffffu, n, o);
+  if ((threadIdx.x & 31) == 0) atomicAdd(&total, n);
+  __syncthreads();
+  if (threadIdx.x == 0) counts[((long long)blockIdx.z * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x] = total;
+}
 
 // Adds one kernel's 9 sums to the tile's shared table, or straight to global memory when the
 // table has no room for it.
@@ -92,7 +111,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   float* gdot = hvals + a.geo * kHashSize;                     // [kThreads * K]
   int* sid = reinterpret_cast<int*>(gdot + kThreads * a.K);    // [kThreads * K]
   int* sn = sid + kThreads * a.K;                              // [kThreads]
-  const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y;
+  int b, ty, tx;
+  cta_tile(a.perm, a.tiles_x, b, ty, tx);
   const int row = ty * kTile + tile_dy(threadIdx.x), col = tx * kTile + tile_dx(threadIdx.x);
   const bool inside = row < a.H && col < a.W;
   const long long pix = ((long long)b * a.H + row) * a.W + col;
@@ -328,6 +348,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                       size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
+  at::Tensor tile_work, perm;
+  args.perm = nullptr;
+  if (geometry_grad && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b)) {
+    tile_work = at::empty({int64_t(tiles_x) * tiles_y * b}, opts.dtype(at::kLong));
+    perm = at::empty({tile_work.numel()}, opts.dtype(at::kInt));
+    auto* work_p = reinterpret_cast<unsigned long long*>(tile_work.data_ptr<int64_t>());
+    count_tile_slots<<<grid, kThreads, 0, stream>>>(args.indices, int(n), H, W, K, work_p);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    launch_rank_tiles(work_p, int(tile_work.numel()), perm.data_ptr<int>(), stream);
+    args.perm = perm.data_ptr<int>();
+  }
   if (geometry_grad) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;

@@ -16,6 +16,9 @@
 //   With tile lists (large scenes) a tile first sorts its kernels by a depth lower bound in
 //   shared memory and streams them nearest first: a pixel stops once the bound passes its K-th
 //   slot, a warp and the tile once all their pixels have (NBF_CUDA_DEPTH_ORDER=0|1 forces it).
+//   Grids of at most kRankMax tiles (e.g. the 3DNBF body, 32 images at 80x80) run their tiles
+//   busiest first (rank_tiles on the per-tile kernel counts), so that the light tiles fill the
+//   tail instead of a busy one starting last (NBF_CUDA_HEAVY_FIRST=0 off).
 //   If the lists overflow their capacity (detected on the device), every tile falls back to
 //   scanning all kernels of its image against their rectangles: slower, never truncated.
 //   Small scenes (N x tiles per image up to kDirectScanMax, e.g. the 3DNBF body at 80x80) skip
@@ -86,6 +89,18 @@ __global__ void fill_tile_lists(const int4* __restrict__ rects, int B, int N, in
       const unsigned long long pos = offsets[t] + atomicAdd(cursor + t, 1ull);
       if (pos < (unsigned long long)capacity) lists[pos] = int(i % N);
     }
+}
+
+__global__ void rank_tiles(const unsigned long long* __restrict__ counts, int tiles, int* __restrict__ perm) {
+  __shared__ unsigned c[kRankMax];
+  for (int t = threadIdx.x; t < tiles; t += blockDim.x) c[t] = unsigned(min(counts[t], 0xffffffffull));
+  __syncthreads();
+  for (int t = threadIdx.x; t < tiles; t += blockDim.x) {
+    const unsigned mine = c[t];
+    int rank = 0;
+    for (int u = 0; u < tiles; ++u) rank += (c[u] > mine) | (c[u] == mine && u < t);
+    perm[rank] = t;
+  }
 }
 
 struct TileLists {
@@ -311,13 +326,15 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
     float near, float absorptivity, bool cull, bool depth_order, GatherLayout gl, float* __restrict__ out_f,
     float* __restrict__ out_w,
-    int* __restrict__ out_i) {
+    int* __restrict__ out_i, const int* __restrict__ perm) {
   extern __shared__ __align__(16) unsigned char smem[];
   int* sn = reinterpret_cast<int*>(smem);                // [kThreads]
   float* sw = reinterpret_cast<float*>(sn + kThreads);   // [kThreads * K]
   int* sid = reinterpret_cast<int*>(sw + kThreads * K);  // [kThreads * K]
   unsigned long long* order = reinterpret_cast<unsigned long long*>(sn + kThreads);  // [kSortMax], before sw
-  const int b = blockIdx.z, tx = blockIdx.x, ty = blockIdx.y, T = tiles_x * gridDim.y;
+  int b, ty, tx;
+  cta_tile(perm, tiles_x, b, ty, tx);
+  const int T = tiles_x * gridDim.y;
   const int row = ty * kTile + tile_dy(threadIdx.x), col = tx * kTile + tile_dx(threadIdx.x);
   const bool inside = row < H && col < W;
   const float* in = intr + 4 * b;
@@ -382,6 +399,11 @@ long long list_capacity(long long b, long long n, long long tiles) {
   return std::min<long long>(std::max<long long>(1ll << 20, 8 * b * n + 2 * b * tiles), 1ll << 28);
 }
 
+void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream) {
+  rank_tiles<<<1, 1024, 0, stream>>>(counts, tiles, perm);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
 Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
                  int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects,
                  unsigned long long* tile_counts, cudaStream_t stream) {
@@ -423,13 +445,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
   const int64_t tiles = b * tiles_x * tiles_y;
   const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
+  // Heavy first: tiles ranked by their kernel counts (from the binning's counting pass; on the
+  // scan path that pass runs for the ranking alone).
+  const bool heavy_first = binning && n > 0 && heavy_first_enabled(tiles);
   auto lopts = opts.dtype(at::kLong);
-  at::Tensor counts, offsets, cursor, lists;
+  at::Tensor counts, offsets, cursor, lists, perm;
   unsigned long long *counts_p = nullptr, *offsets_p = nullptr;
   long long capacity = 0;
-  if (lists_on) {
-    counts = at::zeros({tiles}, lopts), offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
+  if (lists_on || heavy_first) {
+    counts = at::zeros({tiles}, lopts);
     counts_p = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
+  }
+  if (lists_on) {
+    offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
     offsets_p = reinterpret_cast<unsigned long long*>(offsets.data_ptr<int64_t>());
     capacity = list_capacity(b, n, tiles);
     lists = at::empty({capacity}, opts.dtype(at::kInt));
@@ -446,6 +474,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), int(b), int(n), tiles_x, tiles_y, offsets_p,
         reinterpret_cast<unsigned long long*>(cursor.data_ptr<int64_t>()), lists.data_ptr<int>(), capacity);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (heavy_first) {
+    perm = at::empty({tiles}, opts.dtype(at::kInt));
+    launch_rank_tiles(counts_p, int(tiles), perm.data_ptr<int>(), stream);
   }
   const TileLists tl = {offsets_p, counts_p, lists_on ? lists.data_ptr<int>() : nullptr, capacity, lists_on};
   const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
@@ -469,7 +501,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
         features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
         float(absorptivity), cull, depth_order, gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
-        out_i.data_ptr<int>());
+        out_i.data_ptr<int>(), heavy_first ? perm.data_ptr<int>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   dispatch_cap(K, [&](auto cap) {
