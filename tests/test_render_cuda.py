@@ -293,10 +293,12 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
 
 
 @pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4"), ("NBF_CUDA_HEAVY_FIRST", "0")])
+                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4"), ("NBF_CUDA_HEAVY_FIRST", "0"),
+                                      ("NBF_CUDA_FWD_WARPS", "1")])
 def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
-    # register bounds and the tile order change the schedule, not the arithmetic: bitwise equal.
+    # register bounds, the tile order and warp-sized work units (scan path) change the schedule,
+    # not the arithmetic: bitwise equal.
     for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
                   big_scene(n=20_000, b=1, size=128), adversarial_scene(0)):
         sc = scene.to(device="cuda", dtype=torch.float32)

@@ -382,6 +382,103 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
   }
 }
 
+// Warp-granular forward for the scan path (NBF_CUDA_FWD_WARPS=1, for comparison): each warp
+// renders one 4x8 pixel block on its own, without CTA barriers, so that blocks of unequal work
+// even out at warp rather than tile granularity. A warp reads its image's rectangles 32 at a
+// time, keeps (ballot) those meeting its block, and walks them in index order: each lane tests
+// its pixel against the rectangle (shuffled from the lane that read it) and evaluates the
+// kernel (one broadcast load). Same selection, compositing and gather as render_tiles.
+constexpr int kUnitWarps = 4;  // independent warps a CTA
+
+template <int CAP>
+__global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
+    const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const float* __restrict__ intr,
+    const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int blocks_x,
+    int blocks_per_image, long long units, float cutoff, float near, float absorptivity, GatherLayout gl,
+    float* __restrict__ out_f, float* __restrict__ out_w, int* __restrict__ out_i) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  const unsigned full = 0xffffffffu;
+  const int lane = threadIdx.x & 31, wib = threadIdx.x >> 5;
+  const long long unit = (long long)blockIdx.x * kUnitWarps + wib;
+  if (unit >= units) return;  // the whole warp
+  // This warp's staging: slot counts [32], weights [32 * K], ids [32 * K].
+  int* sn = reinterpret_cast<int*>(smem) + wib * 32 * (1 + 2 * K);
+  float* sw = reinterpret_cast<float*>(sn + 32);
+  int* sid = sn + 32 + 32 * K;
+  const int b = int(unit / blocks_per_image), r = int(unit % blocks_per_image);
+  const int wy0 = (r / blocks_x) * kWarpRows, wx0 = (r % blocks_x) * kWarpCols;
+  const int wy1 = wy0 + kWarpRows - 1, wx1 = wx0 + kWarpCols - 1;
+  const int row = wy0 + lane / kWarpCols, col = wx0 + lane % kWarpCols;
+  const bool inside = row < H && col < W;
+  const float* in = intr + 4 * b;
+  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  float keys[CAP];
+  int ids[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    keys[j] = INFINITY;
+    ids[j] = INT_MAX;
+  }
+  const GpuKernel* img = packed + (long long)b * N;
+  const int4* img_rects = rects + (long long)b * N;
+  for (int c0 = 0; c0 < N; c0 += 32) {
+    const int c = c0 + lane;
+    int4 rr = make_int4(0, 0, -1, -1);
+    if (c < N) rr = img_rects[c];
+    unsigned hits = __ballot_sync(full, rr.x <= wx1 && rr.z >= wx0 && rr.y <= wy1 && rr.w >= wy0);
+    while (hits) {  // warp-uniform
+      const int src = __ffs(hits) - 1;
+      hits &= hits - 1;
+      const int x0 = __shfl_sync(full, rr.x, src), y0 = __shfl_sync(full, rr.y, src);
+      const int x1 = __shfl_sync(full, rr.z, src), y1 = __shfl_sync(full, rr.w, src);
+      if (!inside || col < x0 || col > x1 || row < y0 || row > y1) continue;
+      const int id = c0 + src;
+      const GpuKernel kn = img[id];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1]))
+        insert_slot(keys, ids, rk.l, id);
+    }
+  }
+  int n = 0;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j)
+    if (j < K && ids[j] != INT_MAX) n = j + 1;
+  float s[CAP], l[CAP], q[CAP], w[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < n) {
+      const GpuKernel kn = img[ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
+    } else {
+      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
+    }
+  }
+  composite<float, CAP>(n, s, l, q, absorptivity, w);
+  const long long pix = ((long long)b * H + row) * W + col;
+  if (inside) {
+#pragma unroll
+    for (int j = 0; j < CAP; ++j) {
+      if (j < K) {
+        out_w[pix * K + j] = j < n ? w[j] : 0.f;
+        out_i[pix * K + j] = j < n ? ids[j] : -1;
+        sw[lane * K + j] = j < n ? w[j] : 0.f;
+        sid[lane * K + j] = j < n ? ids[j] : 0;
+      }
+    }
+  }
+  sn[lane] = inside ? n : -1;
+  __syncwarp();
+  const int ppw = 32 / gl.lpp;
+  const float* fb = feats + (shared_feats ? 0 : (long long)b * N * D);
+  for (int p = lane / gl.lpp; p < 32; p += ppw) {
+    const int np = sn[p];
+    if (np < 0) continue;
+    float* dst = out_f + (((long long)b * H + wy0 + p / kWarpCols) * W + wx0 + p % kWarpCols) * D;
+    gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, dst, lane % gl.lpp, gl);
+  }
+}
+
 // Rectangle tests per image (N x tiles) up to which tiles scan all kernels instead of lists.
 constexpr long long kDirectScanMax = 1ll << 17;
 
@@ -447,7 +544,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
   // Heavy first: tiles ranked by their kernel counts (from the binning's counting pass; on the
   // scan path that pass runs for the ranking alone).
-  const bool heavy_first = binning && n > 0 && heavy_first_enabled(tiles);
+  const char* warps_env = std::getenv("NBF_CUDA_FWD_WARPS");
+  const bool warp_units = !lists_on && warps_env && warps_env[0] == '1';  // render_warps
+  const bool heavy_first = binning && n > 0 && !warp_units && heavy_first_enabled(tiles);
   auto lopts = opts.dtype(at::kLong);
   at::Tensor counts, offsets, cursor, lists, perm;
   unsigned long long *counts_p = nullptr, *offsets_p = nullptr;
@@ -474,6 +573,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), int(b), int(n), tiles_x, tiles_y, offsets_p,
         reinterpret_cast<unsigned long long*>(cursor.data_ptr<int64_t>()), lists.data_ptr<int>(), capacity);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
+  }
+  if (warp_units) {
+    const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
+    const int blocks_x = (W + kWarpCols - 1) / kWarpCols, blocks_y = (H + kWarpRows - 1) / kWarpRows;
+    const long long units = b * (long long)blocks_x * blocks_y;
+    const size_t smem = size_t(kUnitWarps) * 32 * (1 + 2 * K) * sizeof(int);
+    dispatch_cap(K, [&](auto cap) {
+      constexpr int CAP = decltype(cap)::value;
+      allow_smem(render_warps<CAP>, smem);
+      render_warps<CAP><<<int((units + kUnitWarps - 1) / kUnitWarps), kUnitWarps * 32, smem, stream>>>(
+          reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
+          reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), intrinsics.data_ptr<float>(),
+          features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, blocks_x, blocks_x * blocks_y, units,
+          float(cutoff), float(near), float(absorptivity), gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
+          out_i.data_ptr<int>());
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+    return {out_f, out_w, out_i};
   }
   if (heavy_first) {
     perm = at::empty({tiles}, opts.dtype(at::kInt));
