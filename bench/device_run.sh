@@ -56,7 +56,7 @@ fi
 if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   # The same bench with one tuning switch flipped each (extension only), into one text file;
   # NBF_AB="VAR=value ..." picks the switches (and runs them after the tests in 'all' too).
-  for v in ${NBF_AB:-NBF_CUDA_FWD_WARPS=1 NBF_CUDA_HEAVY_FIRST=0 NBF_CUDA_FWD_MIN_BLOCKS=1 NBF_CUDA_FWD_MIN_BLOCKS=4 NBF_CUDA_BWD_MIN_BLOCKS=3 NBF_CUDA_CARVEOUT=0 NBF_CUDA_DEPTH_ORDER=1 NBF_CUDA_DEPTH_ORDER=0}; do
+  for v in ${NBF_AB:-NBF_CUDA_FWD_WARPS=1 NBF_CUDA_BWD_WARPS=1 NBF_CUDA_HEAVY_FIRST=0 NBF_CUDA_FWD_MIN_BLOCKS=1 NBF_CUDA_FWD_MIN_BLOCKS=4 NBF_CUDA_BWD_MIN_BLOCKS=3 NBF_CUDA_CARVEOUT=0 NBF_CUDA_DEPTH_ORDER=1 NBF_CUDA_DEPTH_ORDER=0}; do
     echo "== $v" >> "$OUT/ab.txt"
     env "$v" timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
       --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -14 >> "$OUT/ab.txt"

@@ -276,12 +276,13 @@ def test_cuda_gradient_subsets_match_the_full_gradient(deterministic):
 
 @pytest.mark.parametrize("k", [10, 16])
 def test_cuda_backward_variants_agree(k, monkeypatch):
-    # Merging lane runs before the shared table, and CAP = 16 with or without the register
-    # cap, change only the order of float32 sums.
+    # Merging lane runs before the shared table, CAP = 16 with or without the register cap, the
+    # tile order and warp-granular work units change only the order of float32 sums.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
-                     ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3"), ("NBF_CUDA_HEAVY_FIRST", "0")):
+                     ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3"), ("NBF_CUDA_HEAVY_FIRST", "0"),
+                     ("NBF_CUDA_BWD_WARPS", "1")):
         monkeypatch.setenv(var, val)
         other = _grads_of(scene, k, ("means", "precisions"))
         monkeypatch.delenv(var)
@@ -290,6 +291,12 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     det = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     for g, h in zip(base[:2], det[:2]):
         assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
+    # Deterministic mode sums per-slot contributions in slot order: the warp-granular backward
+    # computes each contribution the same way, so the result is bitwise the tile version's.
+    monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
+    det_warps = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
+    monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
+    assert all(torch.equal(g, h) for g, h in zip(det[:2], det_warps[:2]))
 
 
 @pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
@@ -299,7 +306,9 @@ def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
     # register bounds, the tile order and warp-sized work units (scan path) change the schedule,
     # not the arithmetic: bitwise equal.
+    # A non-square tile grid too (48 x 80: 3 x 5 tiles), so a swapped tiles_x / tiles_y shows.
     for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
+                  make_scene("body", b=3, n=858, d=12, h=48, w=80, seed=4, dtype=torch.float32),
                   big_scene(n=20_000, b=1, size=128), adversarial_scene(0)):
         sc = scene.to(device="cuda", dtype=torch.float32)
         for k in (10, 16):

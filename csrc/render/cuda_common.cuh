@@ -36,6 +36,7 @@ constexpr int kGeo = 9;  // v (3) and g_A (6) per kernel
 __device__ __forceinline__ int tile_dy(int t) { return ((t >> 6) << 2) | ((t & 31) >> 3); }
 __device__ __forceinline__ int tile_dx(int t) { return (((t >> 5) & 1) << 3) | (t & 7); }
 constexpr int kWarpRows = 4, kWarpCols = 8;
+constexpr int kUnitWarps = 4;  // independent warps a CTA of the warp-granular kernels
 
 // Tile index of a pixel coordinate of a rectangle (-1 stays -1: the empty rectangle is
 // (0, 0, -1, -1)).
@@ -111,38 +112,43 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
 // (per-warp and per-pixel rectangle tests), NBF_CUDA_DEPTH_ORDER (depth-sorted traversal with
 // early termination), NBF_CUDA_WARP_RUNS (merging of lane runs in the backward),
 // NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap), NBF_CUDA_CARVEOUT (largest
-// shared-memory carveout), NBF_CUDA_HEAVY_FIRST (tile order). In render_cuda_backward.cu.
+// shared-memory carveout for the forward's tile kernel), NBF_CUDA_HEAVY_FIRST (tile order). In render_cuda_backward.cu.
 bool switched_on(const char* name);
 
-// Before a launch with `bytes` of dynamic shared memory: opt in where static plus dynamic passes
-// the default 48 KB, and (once per kernel, unless NBF_CUDA_CARVEOUT=0) ask for the largest
-// shared-memory carveout, so that as many CTAs share an SM as their registers allow (the driver
-// otherwise picked 132-168 KB configurations that held two of the forward's CTAs).
 // Heavy-first tile order for grids of at most kRankMax tiles (all images): perm[rank] = tile,
-// rank by descending work count (ties by tile index), one CTA, no host synchronization. Off with
-// NBF_CUDA_HEAVY_FIRST=0. In render_cuda_forward.cu.
+// rank by descending work count (ties by tile index), one thread per tile, no host sync. Off
+// with NBF_CUDA_HEAVY_FIRST=0. In render_cuda_forward.cu.
 constexpr int kRankMax = 2048;
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream);
 inline bool heavy_first_enabled(long long tiles) { return tiles <= kRankMax && switched_on("NBF_CUDA_HEAVY_FIRST"); }
 
+// Before a launch with `bytes` of dynamic shared memory on the current device: opt in where
+// static plus dynamic passes the default 48 KB, and with max_carveout (once per kernel and
+// device, unless NBF_CUDA_CARVEOUT=0, read then) ask for the largest shared-memory carveout, so
+// that as many CTAs share an SM as their registers allow (the driver otherwise picked 132-168 KB
+// configurations that held two of the forward's CTAs). Attributes are per device context, so
+// the cache is keyed by (device, kernel).
 template <typename Kernel>
-void allow_smem(Kernel kernel, size_t bytes) {
+void allow_smem(Kernel kernel, size_t bytes, bool max_carveout = false) {
   struct Entry {
+    int device;
     const void* key;
     size_t fixed, opted;
   };
   static std::mutex mutex;
-  static std::vector<Entry> seen;  // per kernel of this signature
+  static std::vector<Entry> seen;  // per (device, kernel) of this signature
+  int device = 0;
+  C10_CUDA_CHECK(cudaGetDevice(&device));
   const std::lock_guard<std::mutex> lock(mutex);
   const void* key = reinterpret_cast<const void*>(kernel);
-  auto it = std::find_if(seen.begin(), seen.end(), [&](const Entry& e) { return e.key == key; });
+  auto it = std::find_if(seen.begin(), seen.end(), [&](const Entry& e) { return e.key == key && e.device == device; });
   if (it == seen.end()) {
     cudaFuncAttributes attr;
     C10_CUDA_CHECK(cudaFuncGetAttributes(&attr, kernel));
-    if (switched_on("NBF_CUDA_CARVEOUT"))
+    if (max_carveout && switched_on("NBF_CUDA_CARVEOUT"))
       C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout,
                                           int(cudaSharedmemCarveoutMaxShared)));
-    seen.push_back({key, attr.sharedSizeBytes, 0});
+    seen.push_back({device, key, attr.sharedSizeBytes, 0});
     it = seen.end() - 1;
   }
   if (it->fixed + bytes > 48 * 1024 && bytes > it->opted) {

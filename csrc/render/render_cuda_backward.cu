@@ -233,6 +233,127 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
 }
 
+// Warp-granular backward (NBF_CUDA_BWD_WARPS=1, for comparison): each warp takes one 4x8 pixel
+// block on its own (no CTA barriers, no shared table): the dot products over its own pixels,
+// the compositing and per-(ray, kernel) VJPs as render_backward_tiles, then lane runs of equal
+// kernels are merged with shuffles and each run adds its sums to global memory (atomic mode),
+// or every slot writes its contribution (deterministic mode).
+// CAP <= 10: four CTAs an SM (128 registers; 141 unbounded).
+template <int CAP>
+__global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_backward_warps(BackwardArgs a, int blocks_x,
+                                                                         int blocks_per_image, long long units) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  const unsigned full = 0xffffffffu;
+  const int lane = threadIdx.x & 31, wib = threadIdx.x >> 5;
+  const long long unit = (long long)blockIdx.x * kUnitWarps + wib;
+  if (unit >= units) return;  // the whole warp
+  int* sn = reinterpret_cast<int*>(smem) + wib * 32 * (1 + 2 * a.K);  // [32]
+  float* gdot = reinterpret_cast<float*>(sn + 32);                     // [32 * K]
+  int* sid = sn + 32 + 32 * a.K;                                       // [32 * K]
+  const int b = int(unit / blocks_per_image), r = int(unit % blocks_per_image);
+  const int wy0 = (r / blocks_x) * kWarpRows, wx0 = (r % blocks_x) * kWarpCols;
+  const int row = wy0 + lane / kWarpCols, col = wx0 + lane % kWarpCols;
+  const bool inside = row < a.H && col < a.W;
+  const long long pix = ((long long)b * a.H + row) * a.W + col;
+  const float* in = a.intr + 4 * b;
+  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  const GpuKernel* img = a.packed + (long long)b * a.N;
+  int ids[CAP];
+  int n = 0;
+  float s[CAP], l[CAP], q[CAP], w[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
+    if (ids[j] >= 0 && ids[j] < a.N && n == j) {
+      const GpuKernel kn = img[ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
+      n = j + 1;
+    } else {
+      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
+    }
+  }
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) w[j] = j < n ? a.weights[pix * a.K + j] : 0.f;
+  if (a.g_f) {
+#pragma unroll
+    for (int j = 0; j < CAP; ++j)
+      if (j < a.K) sid[lane * a.K + j] = j < n ? ids[j] : 0;
+    sn[lane] = n;
+    __syncwarp();
+    const int ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
+    const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
+    for (int p0 = 0; p0 < 32; p0 += ppw) {
+      const int p = p0 + lane / a.gl.lpp;
+      const int prow = wy0 + p / kWarpCols, pcol = wx0 + p % kWarpCols;
+      const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
+      const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
+      int np_max = np;
+      for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(full, np_max, o));
+      for (int m = 0; m < np_max; ++m) {
+        float part = 0.f;
+        if (m < np) {
+          const float* phi = fb + (long long)sid[p * a.K + m] * a.D;
+          if (a.gl.vec4) {
+            for (int c = 4 * sub; c < a.D; c += 4 * a.gl.lpp) {
+              const float4 u = __ldg(reinterpret_cast<const float4*>(gf + c));
+              const float4 v = __ldg(reinterpret_cast<const float4*>(phi + c));
+              part += u.x * v.x + u.y * v.y + u.z * v.z + u.w * v.w;
+            }
+          } else {
+            for (int c = sub; c < a.D; c += a.gl.lpp) part += __ldg(gf + c) * __ldg(phi + c);
+          }
+        }
+        for (int o = a.gl.lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(full, part, o);
+        if (m < np && sub == 0) gdot[p * a.K + m] = part;
+      }
+    }
+    __syncwarp();
+  }
+  float g_w[CAP], g_s[CAP], g_l[CAP], g_q[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    float g = 0.f;
+    if (j < n) {
+      if (a.g_w_in) g += a.g_w_in[pix * a.K + j];
+      if (a.g_f) g += gdot[lane * a.K + j];
+    }
+    g_w[j] = g;
+  }
+  composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  float* const image_acc = a.acc ? a.acc + (long long)b * a.N * a.geo : nullptr;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (!__any_sync(full, j < n)) break;
+    float g[kGeo];
+    int id = -1;
+    if (j < n) {
+      id = ids[j];
+      const GpuKernel kn = img[id];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s[j], g_l[j], g_q[j]);
+      g[0] = kg.v.x, g[1] = kg.v.y, g[2] = kg.v.z;
+      g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
+    } else {
+#pragma unroll
+      for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
+    }
+    if (image_acc) {
+      const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
+      if (head && id >= 0) {
+#pragma unroll
+        for (int t = 0; t < kGeo; ++t)
+          if (t < a.geo) atomicAdd(image_acc + (long long)id * a.geo + t, g[t]);
+      }
+    } else if (id >= 0) {
+      float* c = a.contrib + (pix * a.K + j) * a.geo;
+#pragma unroll
+      for (int t = 0; t < kGeo; ++t)
+        if (t < a.geo) c[t] = g[t];
+    }
+  }
+}
+
 // grad_means = A_sym v and grad_precisions = g_A from the sums of one kernel (either output may
 // be null); every row is written. An invalid kernel is never selected: its gradient is zero (A v
 // would be 0 * inf there).
@@ -350,7 +471,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const dim3 grid(tiles_x, tiles_y, int(b));
   at::Tensor tile_work, perm;
   args.perm = nullptr;
-  if (geometry_grad && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b)) {
+  const char* warps_env = std::getenv("NBF_CUDA_BWD_WARPS");
+  const bool warp_units = geometry_grad && warps_env && warps_env[0] == '1';  // render_backward_warps
+  if (geometry_grad && !warp_units && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b)) {
     tile_work = at::empty({int64_t(tiles_x) * tiles_y * b}, opts.dtype(at::kLong));
     perm = at::empty({tile_work.numel()}, opts.dtype(at::kInt));
     auto* work_p = reinterpret_cast<unsigned long long*>(tile_work.data_ptr<int64_t>());
@@ -359,7 +482,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     launch_rank_tiles(work_p, int(tile_work.numel()), perm.data_ptr<int>(), stream);
     args.perm = perm.data_ptr<int>();
   }
-  if (geometry_grad) dispatch_cap(K, [&](auto cap) {
+  if (warp_units) {
+    const int blocks_x = (W + kWarpCols - 1) / kWarpCols, blocks_y = (H + kWarpRows - 1) / kWarpRows;
+    const long long units = b * (long long)blocks_x * blocks_y;
+    const size_t wsmem = size_t(kUnitWarps) * 32 * (1 + 2 * K) * sizeof(int);
+    dispatch_cap(K, [&](auto cap) {
+      constexpr int CAP = decltype(cap)::value;
+      allow_smem(render_backward_warps<CAP>, wsmem);
+      render_backward_warps<CAP><<<int((units + kUnitWarps - 1) / kUnitWarps), kUnitWarps * 32, wsmem, stream>>>(
+          args, blocks_x, blocks_x * blocks_y, units);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  }
+  if (geometry_grad && !warp_units) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
     if constexpr (CAP == 10) {

@@ -91,16 +91,17 @@ __global__ void fill_tile_lists(const int4* __restrict__ rects, int B, int N, in
     }
 }
 
+// One thread per tile; each CTA loads all counts and ranks its own 256 tiles.
 __global__ void rank_tiles(const unsigned long long* __restrict__ counts, int tiles, int* __restrict__ perm) {
   __shared__ unsigned c[kRankMax];
   for (int t = threadIdx.x; t < tiles; t += blockDim.x) c[t] = unsigned(min(counts[t], 0xffffffffull));
   __syncthreads();
-  for (int t = threadIdx.x; t < tiles; t += blockDim.x) {
-    const unsigned mine = c[t];
-    int rank = 0;
-    for (int u = 0; u < tiles; ++u) rank += (c[u] > mine) | (c[u] == mine && u < t);
-    perm[rank] = t;
-  }
+  const int t = blockIdx.x * blockDim.x + threadIdx.x;
+  if (t >= tiles) return;
+  const unsigned mine = c[t];
+  int rank = 0;
+  for (int u = 0; u < tiles; ++u) rank += (c[u] > mine) | (c[u] == mine && u < t);
+  perm[rank] = t;
 }
 
 struct TileLists {
@@ -240,6 +241,11 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
       const bool take = fetch(c0 + threadIdx.x, id, r);
       const int slot = compact(take);
       if (take && slot < kSortMax) order[slot] = depth_key(img[id].zmin, id);
+      if (!use_lists) {  // scan path: stop gathering once past kSortMax (then unordered below)
+        __syncthreads();
+        const bool over = chunk_n > kSortMax;
+        if (__syncthreads_or(over)) break;
+      }
     }
     __syncthreads();
     const int m = chunk_n;  // uniform
@@ -388,8 +394,6 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
 // time, keeps (ballot) those meeting its block, and walks them in index order: each lane tests
 // its pixel against the rectangle (shuffled from the lane that read it) and evaluates the
 // kernel (one broadcast load). Same selection, compositing and gather as render_tiles.
-constexpr int kUnitWarps = 4;  // independent warps a CTA
-
 template <int CAP>
 __global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const float* __restrict__ intr,
@@ -497,7 +501,7 @@ long long list_capacity(long long b, long long n, long long tiles) {
 }
 
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream) {
-  rank_tiles<<<1, 1024, 0, stream>>>(counts, tiles, perm);
+  rank_tiles<<<(tiles + 255) / 256, 256, 0, stream>>>(counts, tiles, perm);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
@@ -607,12 +611,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   const bool depth_order = near >= 0.0 && (order_env ? order_env[0] != '0' : lists_on);
   const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
-  // Register bound: CAP 10 and 16 at three CTAs an SM by default (77 / 80 registers), which
-  // evens out tiles of unequal work; NBF_CUDA_FWD_MIN_BLOCKS=1 lifts it, =4 (CAP 10) tightens it.
+  // Register bound: CAP 10 at three CTAs an SM by default (79 registers, no spill), which evens
+  // out tiles of unequal work; CAP 16 unbounded (119 registers; bounded to three it spills 276 B).
+  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts the bound, =3 bounds CAP 16 too, =4 tightens CAP 10.
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
-  const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 3;
+  const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
   auto launch = [&](auto kernel) {
-    allow_smem(kernel, smem);
+    allow_smem(kernel, smem, /*max_carveout=*/true);
     kernel<<<grid, kThreads, smem, stream>>>(
         reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
@@ -625,9 +630,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
     constexpr int CAP = decltype(cap)::value;
     if constexpr (CAP == 10) {
       if (min_blocks == 4) return launch(render_tiles<CAP, 4>);
+      if (min_blocks == 0 || min_blocks == 3) return launch(render_tiles<CAP, 3>);
     }
-    if constexpr (CAP == 10 || CAP == 16) {
-      if (min_blocks >= 3) return launch(render_tiles<CAP, 3>);
+    if constexpr (CAP == 16) {
+      if (min_blocks == 3) return launch(render_tiles<CAP, 3>);
     }
     launch(render_tiles<CAP, 1>);
   });
