@@ -50,7 +50,13 @@ def assert_parity(a_out, b_out, a_grads=None, b_grads=None, agree=0.999):
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("shared", [True, False])
 @pytest.mark.parametrize("k", [1, 5, 10, 32])
-def test_cuda_matches_cpu(family, shared, k):
+@pytest.mark.parametrize("warps", [False, True])
+def test_cuda_matches_cpu(family, shared, k, warps, monkeypatch):
+    # warps: the warp-granular forward and backward (NBF_CUDA_FWD_WARPS / NBF_CUDA_BWD_WARPS)
+    # on the same scenes; 37 x 45 pixels leave partial warp blocks at the borders.
+    if warps:
+        monkeypatch.setenv("NBF_CUDA_FWD_WARPS", "1")
+        monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
     scene = make_scene(family, b=3, n=120, d=9 if k == 5 else 16, h=37, w=45, seed=k, shared=shared)
     cpu = render_grads(scene, k, "cpu")
     gpu = render_grads(scene, k, "cuda")
@@ -299,24 +305,64 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     assert all(torch.equal(g, h) for g, h in zip(det[:2], det_warps[:2]))
 
 
+@pytest.mark.parametrize("k", [1, 5, 32])
+@pytest.mark.parametrize("cotangent", ["both", "weights"])
+def test_cuda_warp_backward_deterministic_is_bitwise_the_tile_version(k, cotangent, monkeypatch):
+    # Deterministic mode writes one contribution per slot and sums them in slot order; the
+    # warp-granular backward computes each contribution as the tile version does. Partial warp
+    # blocks at the borders (37 x 45, 33 x 35), per-image and shared features, scalar channels.
+    scenes = [make_scene("overlapping", b=2, n=120, d=9, h=37, w=45, seed=k, shared=False, dtype=torch.float32),
+              adversarial_scene(0, dtype=torch.float32)]
+    for scene in scenes:
+        sc = scene.to(device="cuda")
+        out = nbf_ext.render(*sc.args(), k)
+        gen = torch.Generator().manual_seed(k)
+        cw = torch.randn(out.weights.shape, generator=gen).cuda()
+        cf = torch.randn(out.features.shape, generator=gen).cuda() if cotangent == "both" else None
+
+        def grads():
+            ts = [t.clone().requires_grad_(True) for t in sc.args()[:3]]
+            o = nbf_ext.render(*ts, sc.intrinsics, sc.image_size, k)
+            loss = (o.weights * cw).sum() + ((o.features * cf).sum() if cf is not None else 0)
+            loss.backward()
+            return [t.grad for t in ts]
+
+        torch.use_deterministic_algorithms(True)
+        try:
+            tiles = grads()
+            monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
+            warps = grads()
+            monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
+        finally:
+            torch.use_deterministic_algorithms(False)
+        assert all(torch.equal(g, h) for g, h in zip(tiles, warps))
+
+
 @pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4"), ("NBF_CUDA_HEAVY_FIRST", "0"),
-                                      ("NBF_CUDA_FWD_WARPS", "1")])
+                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "3"), ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
+                                      ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_FWD_WARPS", "1")])
 def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
     # register bounds, the tile order and warp-sized work units (scan path) change the schedule,
     # not the arithmetic: bitwise equal.
-    # A non-square tile grid too (48 x 80: 3 x 5 tiles), so a swapped tiles_x / tiles_y shows.
-    for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
-                  make_scene("body", b=3, n=858, d=12, h=48, w=80, seed=4, dtype=torch.float32),
-                  big_scene(n=20_000, b=1, size=128), adversarial_scene(0)):
+    # A non-square tile grid too (48 x 80: 3 x 5 tiles; the body family is always square), so a
+    # swapped tiles_x / tiles_y shows; the large scene is rendered with its tile lists and, forced,
+    # on the scan path (where the warp-granular forward applies); K from 1 to 32, an odd D.
+    scenes = [(make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32), None),
+              (make_scene("anisotropic", b=3, n=300, d=9, h=48, w=80, seed=4, dtype=torch.float32, shared=False), None),
+              (big_scene(n=20_000, b=1, size=128), None), (big_scene(n=20_000, b=1, size=128), "scan"),
+              (adversarial_scene(0), None)]
+    for scene, binning in scenes:
         sc = scene.to(device="cuda", dtype=torch.float32)
-        for k in (10, 16):
+        if binning:
+            monkeypatch.setenv("NBF_CUDA_BINNING", binning)
+        for k in (1, 4, 10, 16, 32):
             base = nbf_ext.render(*sc.args(), k)
             monkeypatch.setenv(var, val)
             other = nbf_ext.render(*sc.args(), k)
             monkeypatch.delenv(var)
-            assert all(torch.equal(x, y) for x, y in zip(base, other)), k
+            assert all(torch.equal(x, y) for x, y in zip(base, other)), (k, binning)
+        monkeypatch.delenv("NBF_CUDA_BINNING", raising=False)
 
 
 def test_cuda_depth_ordered_traversal_changes_nothing(monkeypatch):
