@@ -193,7 +193,11 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     }
     g_w[j] = g;
   }
+#if NBF_CUDA_ROLLED
+  composite_vjp_rolled<CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+#else
   composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+#endif
   float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
@@ -320,7 +324,11 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
     }
     g_w[j] = g;
   }
+#if NBF_CUDA_ROLLED
+  composite_vjp_rolled<CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+#else
   composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+#endif
   float* const image_acc = a.acc ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {

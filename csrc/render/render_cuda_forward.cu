@@ -331,8 +331,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
     float near, float absorptivity, bool cull, bool depth_order, GatherLayout gl, float* __restrict__ out_f,
-    float* __restrict__ out_w,
-    int* __restrict__ out_i, const int* __restrict__ perm) {
+    float* __restrict__ out_w, int* __restrict__ out_i, const int* __restrict__ perm) {
   extern __shared__ __align__(16) unsigned char smem[];
   int* sn = reinterpret_cast<int*>(smem);                // [kThreads]
   float* sw = reinterpret_cast<float*>(sn + kThreads);   // [kThreads * K]
@@ -361,7 +360,11 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
       s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
     }
   }
+#if NBF_CUDA_ROLLED
+  composite_rolled<CAP>(n, s, l, q, absorptivity, w);
+#else
   composite<float, CAP>(n, s, l, q, absorptivity, w);
+#endif
   const long long pix = ((long long)b * H + row) * W + col;
   if (inside) {
 #pragma unroll
@@ -458,7 +461,11 @@ __global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
       s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
     }
   }
+#if NBF_CUDA_ROLLED
+  composite_rolled<CAP>(n, s, l, q, absorptivity, w);
+#else
   composite<float, CAP>(n, s, l, q, absorptivity, w);
+#endif
   const long long pix = ((long long)b * H + row) * W + col;
   if (inside) {
 #pragma unroll
