@@ -68,91 +68,14 @@ struct alignas(16) GpuKernel {
 __device__ __forceinline__ Vec3<float> kernel_mu(const GpuKernel& k) { return {k.mx, k.my, k.mz}; }
 __device__ __forceinline__ Sym3<float> kernel_a(const GpuKernel& k) { return {k.axx, k.axy, k.axz, k.ayy, k.ayz, k.azz}; }
 
-// ------------------------------------------------------------------ compact compositing loops
-// render_math.h's composite / composite_vjp unroll both loops over the CAP slots: CAP^2 pair
-// bodies, each with an inlined erf (and exp), which made the tile kernels 130-570 KB of code
-// (render_backward_tiles<16>: 35k instructions), well past the SM's instruction caches. These
-// versions keep the inner loop unrolled (registers indexed by constants) and run the outer one
-// as a loop, reading and updating its slot through unrolled selects: the same sums in the same
-// order per slot m, so the same values up to the compiler's contraction choices (and, in the
-// VJP, the order in which g_l[m]'s terms are added). A build-time choice, because with both in
-// one kernel the register allocation serves both: build with NVCC_APPEND_FLAGS=-DNBF_CUDA_ROLLED=1
-// (bench/device_run.sh rolled). Off by default: rolled, CAP 16 takes 149 registers instead of
-// 119 in the forward and 211 instead of 179 in the backward (fewer CTAs an SM) for 3-4x less
-// code; which wins is for the GPU to say.
+// The compact compositing loops (composite_rolled / composite_vjp_rolled, render_math.h) are a
+// build-time choice: NVCC_APPEND_FLAGS=-DNBF_CUDA_ROLLED=1 (bench/device_run.sh rolled). With both
+// in one kernel the register allocation would serve both. Off by default: rolled, CAP 16 takes
+// 149 registers instead of 119 in the forward and 211 instead of 179 in the backward (fewer CTAs
+// an SM) for 3-4x less code; which wins is for the GPU to say.
 #ifndef NBF_CUDA_ROLLED
 #define NBF_CUDA_ROLLED 0
 #endif
-template <typename T, int CAP>
-__device__ __forceinline__ T reg_get(const T (&a)[CAP], int m) {
-  T v = T(0);
-#pragma unroll
-  for (int i = 0; i < CAP; ++i)
-    if (i == m) v = a[i];
-  return v;
-}
-
-template <int CAP>
-__device__ __forceinline__ void composite_rolled(int n, const float (&s)[CAP], const float (&l)[CAP],
-                                                 const float (&q)[CAP], float absorptivity, float (&w)[CAP]) {
-  float peak[CAP], root_s[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    peak[j] = j < n ? nbf_exp(-q[j]) : 0.f;
-    root_s[j] = j < n ? nbf_sqrt(s[j]) : 0.f;
-    w[j] = 0.f;
-  }
-#pragma unroll 1
-  for (int m = 0; m < n; ++m) {
-    const float lm = reg_get(l, m);
-    float depth = 0.f;
-#pragma unroll
-    for (int j = 0; j < CAP; ++j)
-      if (j < n) depth += peak[j] * 0.5f * (1.f + erf_saturating((lm - l[j]) * root_s[j]));
-    const float wm = nbf_exp(-absorptivity * depth) * reg_get(peak, m) * float(kSqrtE);
-#pragma unroll
-    for (int i = 0; i < CAP; ++i)
-      if (i == m) w[i] = wm;
-  }
-}
-
-template <int CAP>
-__device__ __forceinline__ void composite_vjp_rolled(int n, const float (&s)[CAP], const float (&l)[CAP],
-                                                     const float (&q)[CAP], const float (&w)[CAP],
-                                                     const float (&g_w)[CAP], float absorptivity, float (&g_s)[CAP],
-                                                     float (&g_l)[CAP], float (&g_q)[CAP]) {
-  float peak[CAP], root_s[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    peak[j] = j < n ? nbf_exp(-q[j]) : 0.f;
-    root_s[j] = j < n ? nbf_sqrt(s[j]) : 1.f;
-    g_s[j] = 0.f;
-    g_l[j] = 0.f;
-    g_q[j] = j < n ? -g_w[j] * w[j] : 0.f;
-  }
-#pragma unroll 1
-  for (int m = 0; m < n; ++m) {
-    const float h = -absorptivity * reg_get(g_w, m) * reg_get(w, m);
-    const float lm = reg_get(l, m);
-    float glm = 0.f;
-#pragma unroll
-    for (int j = 0; j < CAP; ++j) {
-      if (j < n) {
-        const float dl = lm - l[j];
-        const float x = dl * root_s[j];
-        const float dmj = peak[j] * 0.5f * (1.f + erf_saturating(x));
-        const float e = h * peak[j] * gauss_density(x);
-        g_q[j] -= h * dmj;
-        glm += e * root_s[j];
-        g_l[j] -= e * root_s[j];
-        g_s[j] += e * dl / (2.f * root_s[j]);
-      }
-    }
-#pragma unroll
-    for (int i = 0; i < CAP; ++i)
-      if (i == m) g_l[i] += glm;
-  }
-}
 
 // Lanes of a warp split into groups of `lpp` lanes, one pixel per group; each lane owns
 // channels [4 * (lane % lpp) + 4 * lpp * t] (float4 when D % 4 == 0, else scalar channels).

@@ -194,7 +194,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     g_w[j] = g;
   }
 #if NBF_CUDA_ROLLED
-  composite_vjp_rolled<CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  composite_vjp_rolled<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
 #else
   composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
@@ -325,7 +325,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
     g_w[j] = g;
   }
 #if NBF_CUDA_ROLLED
-  composite_vjp_rolled<CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  composite_vjp_rolled<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
 #else
   composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif

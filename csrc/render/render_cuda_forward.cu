@@ -361,7 +361,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     }
   }
 #if NBF_CUDA_ROLLED
-  composite_rolled<CAP>(n, s, l, q, absorptivity, w);
+  composite_rolled<float, CAP>(n, s, l, q, absorptivity, w);
 #else
   composite<float, CAP>(n, s, l, q, absorptivity, w);
 #endif
@@ -462,7 +462,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
     }
   }
 #if NBF_CUDA_ROLLED
-  composite_rolled<CAP>(n, s, l, q, absorptivity, w);
+  composite_rolled<float, CAP>(n, s, l, q, absorptivity, w);
 #else
   composite<float, CAP>(n, s, l, q, absorptivity, w);
 #endif

@@ -222,6 +222,82 @@ NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (
   }
 }
 
+// The same compositing and VJP with only the inner loop over slots unrolled: the outer one runs
+// as a loop and reads / updates its slot through unrolled selects. render_math's versions
+// unroll both (CAP^2 pair bodies, each with an inlined erf and exp), which made the CUDA tile
+// kernels 130-570 KB of code (the CAP 16 backward: 35k instructions), past the SM's instruction
+// caches. Per slot m the same sums in the same order, so the same values up to the compiler's
+// contraction choices and, in the VJP, the order in which g_l[m]'s terms are added (checked in
+// csrc/tests/test_render_math.cpp).
+template <typename T, int CAP>
+NBF_HD T reg_get(const T (&a)[CAP], int m) {
+  T v = T(0);
+#pragma unroll
+  for (int i = 0; i < CAP; ++i)
+    if (i == m) v = a[i];
+  return v;
+}
+
+template <typename T, int CAP>
+NBF_HD void composite_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], T absorptivity,
+                             T (&w)[CAP]) {
+  T peak[CAP], root_s[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
+    root_s[j] = j < n ? nbf_sqrt(s[j]) : T(0);
+    w[j] = T(0);
+  }
+#pragma unroll 1
+  for (int m = 0; m < n; ++m) {
+    const T lm = reg_get(l, m);
+    T depth = T(0);
+#pragma unroll
+    for (int j = 0; j < CAP; ++j)
+      if (j < n) depth += peak[j] * T(0.5) * (T(1) + erf_saturating((lm - l[j]) * root_s[j]));
+    const T wm = nbf_exp(-absorptivity * depth) * reg_get(peak, m) * T(kSqrtE);
+#pragma unroll
+    for (int i = 0; i < CAP; ++i)
+      if (i == m) w[i] = wm;
+  }
+}
+
+template <typename T, int CAP>
+NBF_HD void composite_vjp_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], const T (&w)[CAP],
+                                 const T (&g_w)[CAP], T absorptivity, T (&g_s)[CAP], T (&g_l)[CAP], T (&g_q)[CAP]) {
+  T peak[CAP], root_s[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
+    root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
+    g_s[j] = T(0);
+    g_l[j] = T(0);
+    g_q[j] = j < n ? -g_w[j] * w[j] : T(0);
+  }
+#pragma unroll 1
+  for (int m = 0; m < n; ++m) {
+    const T h = -absorptivity * reg_get(g_w, m) * reg_get(w, m);
+    const T lm = reg_get(l, m);
+    T glm = T(0);
+#pragma unroll
+    for (int j = 0; j < CAP; ++j) {
+      if (j < n) {
+        const T dl = lm - l[j];
+        const T x = dl * root_s[j];
+        const T dmj = peak[j] * T(0.5) * (T(1) + erf_saturating(x));
+        const T e = h * peak[j] * gauss_density(x);
+        g_q[j] -= h * dmj;
+        glm += e * root_s[j];
+        g_l[j] -= e * root_s[j];
+        g_s[j] += e * dl / (T(2) * root_s[j]);
+      }
+    }
+#pragma unroll
+    for (int i = 0; i < CAP; ++i)
+      if (i == m) g_l[i] += glm;
+  }
+}
+
 // Per-kernel gradient accumulator of one (ray, kernel) pair (see the header comment):
 // v += (g_l / s) d + 2 g_q r;  g_a += g_s d d^T + (g_l / s) sym(r d^T) + g_q r r^T.
 template <typename T>

@@ -150,6 +150,48 @@ static void test_composite_and_its_vjp() {
   }
 }
 
+// composite_rolled / composite_vjp_rolled against the fully unrolled versions: the same sums per
+// slot in the same order, so equal weights; the VJP adds g_l[m]'s terms in another order, so it
+// agrees to rounding (double: 1e-12 of the largest cotangent; float: 1e-4, sums of up to 2 x 32
+// terms with cancellation at 6e-8 each).
+template <typename T, int CAP>
+static void check_rolled(double vjp_tol) {
+  for (int it = 0; it < 300; ++it) {
+    const int n = 1 + it % CAP;
+    T s[CAP], l[CAP], q[CAP], gw[CAP], w1[CAP], w2[CAP];
+    const double spread = it % 3 == 0 ? 0.02 : (it % 3 == 1 ? 0.3 : 3.0);  // overlapping to far apart
+    std::vector<double> ls;
+    for (int j = 0; j < n; ++j) ls.push_back(5 + spread * uni(0, 1));
+    std::sort(ls.begin(), ls.end());
+    for (int j = 0; j < CAP; ++j) {
+      s[j] = j < n ? T(uni(100, 5000)) : T(1);
+      l[j] = j < n ? T(ls[j]) : T(0);
+      q[j] = j < n ? T(uni(0, 20)) : T(0);
+      gw[j] = T(uni(-1, 1));
+    }
+    composite<T, CAP>(n, s, l, q, T(1), w1);
+    composite_rolled<T, CAP>(n, s, l, q, T(1), w2);
+    for (int j = 0; j < CAP; ++j)
+      EXPECT(std::fabs(double(w1[j]) - double(w2[j])) <= 1e-6 * std::fabs(double(w1[j])), "rolled w[%d] %.9g vs %.9g", j,
+             double(w2[j]), double(w1[j]));
+    T a1[CAP], b1[CAP], c1[CAP], a2[CAP], b2[CAP], c2[CAP];
+    composite_vjp<T, CAP>(n, s, l, q, w1, gw, T(1), a1, b1, c1);
+    composite_vjp_rolled<T, CAP>(n, s, l, q, w1, gw, T(1), a2, b2, c2);
+    double scale = 1e-30;
+    for (int j = 0; j < CAP; ++j) scale = std::max({scale, std::fabs(double(a1[j])), std::fabs(double(b1[j])), std::fabs(double(c1[j]))});
+    for (int j = 0; j < CAP; ++j) {
+      const double err = std::max({std::fabs(double(a1[j] - a2[j])), std::fabs(double(b1[j] - b2[j])), std::fabs(double(c1[j] - c2[j]))});
+      EXPECT(err <= vjp_tol * scale, "rolled vjp slot %d of %d (CAP %d): error %.3g of scale %.3g", j, n, CAP, err, scale);
+    }
+  }
+}
+
+static void test_rolled_compositing_matches() {
+  check_rolled<double, 1>(1e-12), check_rolled<double, 4>(1e-12), check_rolled<double, 10>(1e-12);
+  check_rolled<double, 16>(1e-12), check_rolled<double, 32>(1e-12);
+  check_rolled<float, 10>(1e-4), check_rolled<float, 16>(1e-4), check_rolled<float, 32>(1e-4);
+}
+
 static void test_screen_bound_contains_every_candidate_pixel() {
   const int H = 48, W = 64;
   const double fx = 50, fy = 55, cx = 31.3, cy = 23.8, tau = 23.03;
@@ -265,6 +307,7 @@ int main() {
   test_closed_form_is_the_minimum();
   test_pair_vjp_matches_finite_differences();
   test_composite_and_its_vjp();
+  test_rolled_compositing_matches();
   test_screen_bound_contains_every_candidate_pixel();
   test_depth_bound_is_below_every_candidate();
   test_insert_slot_keeps_the_k_nearest_in_order();
