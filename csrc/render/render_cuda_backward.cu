@@ -31,8 +31,8 @@ struct BackwardArgs {
   float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
 };
 
-// Adds one kernel's 9 sums to the tile's shared table, or straight to global memory when the
-// table has no room for it.
+// Adds one kernel's geo (3 or 9) sums to the tile's shared table, or straight to global memory
+// when the table has no room for it.
 __device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo],
                                          int geo) {
   unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
