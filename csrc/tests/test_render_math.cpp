@@ -1,6 +1,7 @@
 // Torch-free checks of csrc/render/render_math.h (run by ctest): the closed forms against
 // brute-force minimisation, every VJP against central finite differences, the screen bound
-// against a brute-force pixel scan, the slot insertion against a sort. Exits non-zero on failure.
+// against a brute-force pixel scan, the depth bound against float32 candidates, the slot insertion
+// against a sort. Exits non-zero on failure.
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
@@ -173,6 +174,63 @@ static void test_screen_bound_contains_every_candidate_pixel() {
   EXPECT(checked > 1000, "too few candidate pixels (%d) for the bound test to mean anything", checked);
 }
 
+// depth_lower_bound must not exceed l of any candidate, with l and q evaluated in float32 as the
+// kernels do (the bound rounded down to float, as the CUDA packing does), for ill-conditioned
+// kernels too (scales 1e-3..1e5 per axis): rays through random points of the truncated ellipsoid.
+static void test_depth_bound_is_below_every_candidate() {
+  const double tau = 23.03;
+  int checked = 0, tight = 0;
+  for (int it = 0; it < 400; ++it) {
+    // A = R diag(s) R^T with a random rotation (Gram-Schmidt) and log-uniform axis scales.
+    const Vec3<double> e0 = unit({uni(-1, 1), uni(-1, 1), uni(-1, 1)});
+    Vec3<double> e1 = {uni(-1, 1), uni(-1, 1), uni(-1, 1)};
+    const double p01 = dot(e1, e0);
+    e1 = unit({e1.x - p01 * e0.x, e1.y - p01 * e0.y, e1.z - p01 * e0.z});
+    const Vec3<double> e2 = {e0.y * e1.z - e0.z * e1.y, e0.z * e1.x - e0.x * e1.z, e0.x * e1.y - e0.y * e1.x};
+    const double sc[3] = {std::pow(10.0, uni(-3, 5)), std::pow(10.0, uni(-3, 5)), std::pow(10.0, uni(-3, 5))};
+    const Vec3<double> ax[3] = {e0, e1, e2};
+    Sym3<double> a = {0, 0, 0, 0, 0, 0};
+    for (int k = 0; k < 3; ++k) {
+      const Vec3<double>& u = ax[k];
+      a.xx += sc[k] * u.x * u.x, a.xy += sc[k] * u.x * u.y, a.xz += sc[k] * u.x * u.z;
+      a.yy += sc[k] * u.y * u.y, a.yz += sc[k] * u.y * u.z, a.zz += sc[k] * u.z * u.z;
+    }
+    const Vec3<double> mu = {uni(-3, 3), uni(-3, 3), uni(0.1, 40)};
+    // Round the kernel to float first: the bound is computed from the float inputs.
+    const Vec3<float> muf = {float(mu.x), float(mu.y), float(mu.z)};
+    const Sym3<float> af = {float(a.xx), float(a.xy), float(a.xz), float(a.yy), float(a.yz), float(a.zz)};
+    if (!kernel_valid(muf, af)) continue;
+    const double lb = depth_lower_bound({double(muf.x), double(muf.y), double(muf.z)},
+                                        {double(af.xx), double(af.xy), double(af.xz), double(af.yy), double(af.yz),
+                                         double(af.zz)},
+                                        tau);
+    float lbf = float(lb);
+    if (double(lbf) > lb) lbf = std::nextafter(lbf, -INFINITY);
+    for (int sample = 0; sample < 100; ++sample) {
+      // A point of E: mu + sum_k t_k sqrt(tau / s_k) e_k with |t| <= 1.
+      Vec3<double> t = {uni(-1, 1), uni(-1, 1), uni(-1, 1)};
+      if (dot(t, t) > 1) continue;
+      Vec3<double> x = mu;
+      const double tt[3] = {t.x, t.y, t.z};
+      for (int k = 0; k < 3; ++k) {
+        const double r = tt[k] * std::sqrt(tau / sc[k]);
+        x = {x.x + r * ax[k].x, x.y + r * ax[k].y, x.z + r * ax[k].z};
+      }
+      if (!(x.z > 0)) continue;
+      const Vec3<double> dd = unit(x);
+      const Vec3<float> d = {float(dd.x), float(dd.y), float(dd.z)};
+      const RayKernel<float> rk = eval_ray_kernel(d, muf, af);
+      if (!is_candidate(rk, float(tau), 0.f)) continue;
+      ++checked;
+      tight += rk.l - lbf < 0.01f * std::sqrt(float(dot(mu, mu)));
+      EXPECT(rk.l >= lbf, "candidate l = %.9g below the depth bound %.9g (|mu| = %.4g)", rk.l, lbf,
+             std::sqrt(dot(mu, mu)));
+    }
+  }
+  EXPECT(checked > 10000, "too few candidates (%d) for the depth bound test to mean anything", checked);
+  EXPECT(tight > 100, "the bound is never within 1%% of a candidate's l (%d of %d): too loose to prune", tight, checked);
+}
+
 static void test_insert_slot_keeps_the_k_nearest_in_order() {
   constexpr int CAP = 8;
   for (int it = 0; it < 200; ++it) {
@@ -208,6 +266,7 @@ int main() {
   test_pair_vjp_matches_finite_differences();
   test_composite_and_its_vjp();
   test_screen_bound_contains_every_candidate_pixel();
+  test_depth_bound_is_below_every_candidate();
   test_insert_slot_keeps_the_k_nearest_in_order();
   test_validity();
   if (failures) {
