@@ -70,7 +70,7 @@ if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   echo "ab done"
 fi
 if [ "$what" = rolled ] || [ -n "${NBF_ROLLED:-}" ]; then
-  # The compact compositing loops (cuda_common.cuh) are a build-time choice: rebuild with them,
+  # The compact compositing loops (render_math.h) are a build-time choice: rebuild with them,
   # then the same bench (no reference) and the CUDA tests. Last, since it replaces the build.
   if [ "$what" != rolled ]; then  # 'rolled' alone built with the flag at the start
     t0=$(date +%s)
