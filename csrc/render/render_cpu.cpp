@@ -69,18 +69,25 @@ TileBins<T> bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, 
   const int num_tiles = bins.tiles_x * bins.tiles_y;
   std::vector<PixelRect> tiles_of(n);
   bins.pixel_rects.assign(n, PixelRect{0, 0, width - 1, height - 1});
+  if (depth_order) bins.zmin.assign(n, -std::numeric_limits<T>::infinity());
   for (int64_t i = 0; i < n; ++i) {
     if (!kernels[i].valid) {
       tiles_of[i] = {0, 0, -1, -1};
       continue;
     }
+    const PackedKernel<T>& k = kernels[i];
+    const Vec3<double> mu = {double(k.mu.x), double(k.mu.y), double(k.mu.z)};
+    const Sym3<double> a = {double(k.a.xx), double(k.a.xy), double(k.a.xz), double(k.a.yy), double(k.a.yz), double(k.a.zz)};
+    if (depth_order) {
+      const double z = depth_lower_bound(mu, a, cutoff);
+      T zt = T(z);
+      if (double(zt) > z) zt = std::nextafter(zt, -std::numeric_limits<T>::infinity());  // round down
+      bins.zmin[i] = zt;
+    }
     if (!binning) {
       tiles_of[i] = {0, 0, bins.tiles_x - 1, bins.tiles_y - 1};
       continue;
     }
-    const PackedKernel<T>& k = kernels[i];
-    const Vec3<double> mu = {double(k.mu.x), double(k.mu.y), double(k.mu.z)};
-    const Sym3<double> a = {double(k.a.xx), double(k.a.xy), double(k.a.xz), double(k.a.yy), double(k.a.yz), double(k.a.zz)};
     const PixelRect px = kernel_pixel_rect(mu, a, cutoff, intr[0], intr[1], intr[2], intr[3], height, width);
     bins.pixel_rects[i] = px;
     tiles_of[i] = px.x0 > px.x1 || px.y0 > px.y1 ? PixelRect{0, 0, -1, -1}
@@ -101,18 +108,6 @@ TileBins<T> bin_image(const PackedKernel<T>* kernels, int64_t n, const T* intr, 
       for (int tx = r.x0; tx <= r.x1; ++tx) bins.kernels[cursor[ty * bins.tiles_x + tx]++] = int32_t(i);
   }
   if (depth_order) {
-    bins.zmin.assign(n, -std::numeric_limits<T>::infinity());
-    for (int64_t i = 0; i < n; ++i) {
-      if (!kernels[i].valid) continue;
-      const PackedKernel<T>& k = kernels[i];
-      const double z = depth_lower_bound({double(k.mu.x), double(k.mu.y), double(k.mu.z)},
-                                         {double(k.a.xx), double(k.a.xy), double(k.a.xz), double(k.a.yy),
-                                          double(k.a.yz), double(k.a.zz)},
-                                         cutoff);
-      T zt = T(z);
-      if (double(zt) > z) zt = std::nextafter(zt, -std::numeric_limits<T>::infinity());  // round down
-      bins.zmin[i] = zt;
-    }
     for (int t = 0; t < num_tiles; ++t)
       std::sort(bins.kernels.begin() + bins.offsets[t], bins.kernels.begin() + bins.offsets[t + 1],
                 [&](int32_t x, int32_t y) { return bins.zmin[x] < bins.zmin[y] || (bins.zmin[x] == bins.zmin[y] && x < y); });

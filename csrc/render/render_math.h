@@ -245,6 +245,18 @@ NBF_HD KernelGrad<T> ray_kernel_vjp(const Vec3<T>& d, const RayKernel<T>& rk, T 
   return g;
 }
 
+// Adjugate (upper triangle) and determinant of a symmetric A: A^-1 = adj / det.
+struct Adjugate {
+  Sym3<double> c;
+  double det;
+};
+
+NBF_HD Adjugate adjugate(const Sym3<double>& a) {
+  const double c_xx = a.yy * a.zz - a.yz * a.yz, c_xy = a.xz * a.yz - a.xy * a.zz, c_xz = a.xy * a.yz - a.xz * a.yy;
+  const double c_yy = a.xx * a.zz - a.xz * a.xz, c_yz = a.xy * a.xz - a.xx * a.yz, c_zz = a.xx * a.yy - a.xy * a.xy;
+  return {{c_xx, c_xy, c_xz, c_yy, c_yz, c_zz}, a.xx * c_xx + a.xy * c_xy + a.xz * c_xz};
+}
+
 // ---------------------------------------------------------------------------------------------
 // Screen-space bound of the truncated ellipsoid E = {x : (x-mu)^T A (x-mu) <= tau}: a ray has
 // q < tau iff it meets E. With M = tau A^{-1} the image dual conic is C* = K (M - mu mu^T) K^T and
@@ -255,14 +267,12 @@ NBF_HD KernelGrad<T> ray_kernel_vjp(const Vec3<T>& d, const RayKernel<T>& rk, T 
 // ---------------------------------------------------------------------------------------------
 NBF_HD bool screen_bounds(const Vec3<double>& mu, const Sym3<double>& a, double tau, double fx, double fy, double cx,
                           double cy, double* u_lo, double* u_hi, double* v_lo, double* v_hi) {
-  // Adjugate / determinant inverse of the symmetric A.
-  const double c_xx = a.yy * a.zz - a.yz * a.yz, c_xy = a.xz * a.yz - a.xy * a.zz, c_xz = a.xy * a.yz - a.xz * a.yy;
-  const double c_yy = a.xx * a.zz - a.xz * a.xz, c_yz = a.xy * a.xz - a.xx * a.yz, c_zz = a.xx * a.yy - a.xy * a.xy;
-  const double det = a.xx * c_xx + a.xy * c_xy + a.xz * c_xz;
-  if (!(det > 0.0)) return false;
-  const double k = tau / det;
-  const double m_xx = k * c_xx - mu.x * mu.x, m_xy = k * c_xy - mu.x * mu.y, m_xz = k * c_xz - mu.x * mu.z;
-  const double m_yy = k * c_yy - mu.y * mu.y, m_yz = k * c_yz - mu.y * mu.z, m_zz = k * c_zz - mu.z * mu.z;
+  const Adjugate adj = adjugate(a);
+  if (!(adj.det > 0.0)) return false;
+  const double k = tau / adj.det;
+  const Sym3<double>& c = adj.c;
+  const double m_xx = k * c.xx - mu.x * mu.x, m_xy = k * c.xy - mu.x * mu.y, m_xz = k * c.xz - mu.x * mu.z;
+  const double m_yy = k * c.yy - mu.y * mu.y, m_yz = k * c.yz - mu.y * mu.z, m_zz = k * c.zz - mu.z * mu.z;
   (void)m_xy;
   if (!(mu.z > 0.0) || !(m_zz < 0.0)) return false;  // m_zz = M33 - mu_z^2
   const double c33 = m_zz;
@@ -288,16 +298,13 @@ NBF_HD bool screen_bounds(const Vec3<double>& mu, const Sym3<double>& a, double 
 // square root of A's condition number: l = mu^T A d / d^T A d loses that much more). -inf when no
 // finite bound exists (then the kernel is never skipped).
 NBF_HD double depth_lower_bound(const Vec3<double>& mu, const Sym3<double>& a, double tau) {
-  const double c_xx = a.yy * a.zz - a.yz * a.yz, c_xy = a.xz * a.yz - a.xy * a.zz, c_xz = a.xy * a.yz - a.xz * a.yy;
-  const double c_yy = a.xx * a.zz - a.xz * a.xz, c_yz = a.xy * a.xz - a.xx * a.yz, c_zz = a.xx * a.yy - a.xy * a.xy;
-  const double det = a.xx * c_xx + a.xy * c_xy + a.xz * c_xz;
-  const double norm = sqrt(mu.x * mu.x + mu.y * mu.y + mu.z * mu.z);
-  if (!(det > 0.0) || !(norm > 0.0)) return -INFINITY;
-  const double ux = mu.x / norm, uy = mu.y / norm, uz = mu.z / norm;
-  const double u_inv_u = (ux * (c_xx * ux + c_xy * uy + c_xz * uz) + uy * (c_xy * ux + c_yy * uy + c_yz * uz) +
-                          uz * (c_xz * ux + c_yz * uy + c_zz * uz)) / det;
+  const Adjugate adj = adjugate(a);
+  const double norm = sqrt(dot(mu, mu));
+  if (!(adj.det > 0.0) || !(norm > 0.0)) return -INFINITY;
+  const Vec3<double> u = {mu.x / norm, mu.y / norm, mu.z / norm};
+  const double u_inv_u = dot(u, mul(adj.c, u)) / adj.det;
   const double ext = sqrt((1.01 * tau + 0.05) * (u_inv_u > 0.0 ? u_inv_u : 0.0));
-  const double cond_root = sqrt((a.xx + a.yy + a.zz) * (c_xx + c_yy + c_zz) / det);
+  const double cond_root = sqrt((a.xx + a.yy + a.zz) * (adj.c.xx + adj.c.yy + adj.c.zz) / adj.det);
   const double lb = norm - ext - 1e-5 * norm * (1.0 + cond_root);
   return is_finite(lb) ? lb : -INFINITY;
 }
