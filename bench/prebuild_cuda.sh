@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Build the CUDA extension HERE (no GPU needed) for the GPU machine, so that a device call can
+# skip its 2-minute build: bench/device_run.sh uses .prebuilt/<variant>/ (NBF_PREBUILT here) when the hash of the
+# sources it was built from matches the checkout there, and builds as before otherwise (or when
+# the prebuilt module fails to load). Not for users: it targets that machine's Python 3.12 +
+# torch 2.11.0+cu130, which PyPI's torch 2.11.0 wheel is (same version and CUDA, seen 2026-12-13).
+#
+# Usage (repo root): bash bench/prebuild_cuda.sh [plain|rolled|both]   -> .prebuilt/{plain,rolled}/
+# Needs: CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), Eigen headers
+# (EIGEN_INCLUDE_DIR or cmeel-eigen in the default python), ~5 GB for the venv in $VENV.
+# 2 cores: about 2.5 minutes a variant. Add .prebuilt to the device call's carry list.
+set -eu -o pipefail
+what=${1:-plain}
+root=$(cd "$(dirname "$0")/.." && pwd)
+VENV=${VENV:-/tmp/nbf_v312}
+PY312=${PY312:-$(command -v python3.12 || echo "$HOME/.pyenv/versions/3.12.1/bin/python3.12")}
+export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
+if [ ! -x "$VENV/bin/python" ]; then
+  "$PY312" -m venv "$VENV"
+  "$VENV/bin/pip" install -q torch==2.11.0 ninja numpy setuptools
+fi
+"$VENV/bin/python" -c "import torch; assert torch.__version__ == '2.11.0+cu130', torch.__version__"
+if [ -z "${EIGEN_INCLUDE_DIR:-}" ]; then
+  EIGEN_INCLUDE_DIR=$(python3 -c "import site, os; print(next(os.path.join(p, 'cmeel.prefix/include/eigen3') for p in site.getsitepackages() if os.path.isdir(os.path.join(p, 'cmeel.prefix/include/eigen3'))))")
+fi
+export EIGEN_INCLUDE_DIR
+out=${NBF_PREBUILT:-$root/.prebuilt}  # the device call sends the session's checkout: put it there
+exclude=$(cd "$root" && git rev-parse --path-format=absolute --git-common-dir)/info/exclude
+grep -qx '/.prebuilt/' "$exclude" 2>/dev/null || echo /.prebuilt/ >> "$exclude"
+# shellcheck source=bench/source_hash.sh
+. "$root/bench/source_hash.sh"
+build() {  # $1: variant, $2: extra nvcc flags
+  local scratch=/tmp/nbf_prebuild_$1
+  rm -rf "$scratch" && mkdir -p "$scratch"
+  (cd "$root" && tar cf - setup.py pyproject.toml README.md csrc nbf_ext python) | tar xf - -C "$scratch"
+  rm -f "$scratch"/nbf_ext/*.so
+  local t0=$SECONDS
+  (cd "$scratch" && NVCC_APPEND_FLAGS="$2" NBF_BUILD_CUDA=1 TORCH_CUDA_ARCH_LIST=9.0 MAX_JOBS=${MAX_JOBS:-2} \
+    "$VENV/bin/python" setup.py build_ext --inplace > build.log 2>&1) || { tail -30 "$scratch/build.log"; exit 1; }
+  mkdir -p "$out/$1"
+  rm -f "$out/$1"/*.so
+  cp "$scratch"/nbf_ext/_C*.so "$out/$1/"
+  (cd "$scratch" && nbf_source_hash) > "$out/$1/sources.sha256"
+  echo "$1: $((SECONDS - t0)) s, $(du -h "$out/$1"/_C*.so | cut -f1), sources $(cut -c1-12 "$out/$1/sources.sha256")"
+}
+case $what in
+  plain) build plain "" ;;
+  rolled) build rolled "-DNBF_CUDA_ROLLED=1" ;;
+  both) build plain "" && build rolled "-DNBF_CUDA_ROLLED=1" ;;
+  *) echo "usage: $0 [plain|rolled|both]" >&2; exit 2 ;;
+esac
