@@ -1,7 +1,7 @@
 """Renderer benchmark: compiled kernels against the pure-PyTorch reference.
 
     python bench/bench_render.py --device cpu            # W-fit (B=2) and W-scale on the CPU
-    python bench/bench_render.py --device cuda           # W-fit (B=32, D=128/64), W-train, W-scale
+    python bench/bench_render.py --device cuda           # W-fit (B=32, D=128/64), W-train, W-scale, overhead
 
 Prints a table and writes JSON (device, torch, commit, median / quartiles / min over repeats,
 peak memory) to bench/results/render_<device>.json. Timings on CUDA use events after warm-up;
@@ -76,7 +76,13 @@ class Workload:
 
 def make_inputs(w: Workload, device, seed: int):
     gen = torch.Generator().manual_seed(seed)
-    if w.name.startswith("W-scale"):
+    if w.name == "overhead":
+        # A scene too small to keep the GPU busy: its eager time is the fixed cost of a call
+        # (Python, autograd, launches), its graph time that of the kernels' launches alone.
+        means = torch.randn(w.b, w.n, 3, generator=gen) * 0.2 + torch.tensor([0.0, 0.0, 5.0])
+        prec = 100.0 * torch.eye(3).expand(w.b, w.n, 3, 3)
+        intr = torch.tensor([[40.0, 40.0, w.size / 2, w.size / 2]]).repeat(w.b, 1)
+    elif w.name.startswith("W-scale"):
         z = 2 + 8 * torch.rand(w.b, w.n, 1, generator=gen)
         xy = (torch.rand(w.b, w.n, 2, generator=gen) * 2 - 1) * 0.5 * z
         means = torch.cat([xy, z], -1)
@@ -241,6 +247,7 @@ def workloads(device, quick):
             Workload("W-fit D=64", 32, 858, 80, 10, 64),
             Workload("W-train", 64, 858, 80, 1, 128, grads=(), splat=True, note="render + splat, no grad"),
             Workload("W-scale", 4, 100_000, 512, 16, 32),
+            Workload("overhead", 1, 16, 16, 1, 4, note="fixed cost of a call: 16 kernels, 16x16"),
         ]
     else:
         ws = [Workload("W-fit D=64", 2, 858, 80, 10, 64), Workload("W-scale", 1 if quick else 2, 100_000, 256, 16, 32)]

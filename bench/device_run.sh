@@ -61,7 +61,7 @@ cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
 rc=0
 # Bench first: if the lease ends early, the numbers are what matters most.
 if [ "$what" = bench ] || [ "$what" = all ]; then
-  timeout 300 python3 bench/bench_render.py --device cuda ${NBF_BENCH_ARGS:-} --out "$OUT/render_cuda.json" 2>&1 | grep -v "^done" | tail -14
+  timeout 300 python3 bench/bench_render.py --device cuda ${NBF_BENCH_ARGS:-} --out "$OUT/render_cuda.json" 2>&1 | grep -v "^done" | tail -19
 fi
 if [ "$what" = tests ] || [ "$what" = all ]; then
   timeout 300 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 | tee "$OUT/tests_cuda.log" | tail -4 || rc=1
@@ -94,7 +94,7 @@ if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   for v in ${NBF_AB:-NBF_CUDA_FWD_WARPS=1 NBF_CUDA_BWD_WARPS=1 NBF_CUDA_HEAVY_FIRST=0 NBF_CUDA_FWD_MIN_BLOCKS=1 NBF_CUDA_FWD_MIN_BLOCKS=4 NBF_CUDA_BWD_MIN_BLOCKS=3 NBF_CUDA_CARVEOUT=0 NBF_CUDA_DEPTH_ORDER=1 NBF_CUDA_DEPTH_ORDER=0}; do
     echo "== $v" >> "$OUT/ab.txt"
     env "$v" timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
-      --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -14 >> "$OUT/ab.txt"
+      --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -19 >> "$OUT/ab.txt"
   done
   echo "ab done"
 fi
@@ -104,7 +104,7 @@ if [ "$what" = rolled ] || [ -n "${NBF_ROLLED:-}" ]; then
   [ "$what" != rolled ] && build_ext rolled  # 'rolled' alone built it at the start
   cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage_rolled.txt" 2>&1 || true
   timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
-    --out "$OUT/render_cuda_rolled.json" 2>&1 | grep -v "^done" | tail -14
+    --out "$OUT/render_cuda_rolled.json" 2>&1 | grep -v "^done" | tail -19
   timeout 200 python3 -m pytest tests/test_render_cuda.py -q -p no:cacheprovider 2>&1 | tail -3 | tee "$OUT/tests_rolled.log"
 fi
 exit $rc
