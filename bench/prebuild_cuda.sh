@@ -6,8 +6,8 @@
 # torch 2.11.0+cu130, which PyPI's torch 2.11.0 wheel is (same version and CUDA, seen 2026-12-13).
 #
 # Usage (repo root): bash bench/prebuild_cuda.sh [plain|rolled|both]   -> .prebuilt/{plain,rolled}/
-# Needs: CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), Eigen headers
-# (EIGEN_INCLUDE_DIR or cmeel-eigen in the default python), ~5 GB for the venv in $VENV.
+# Needs: CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), the package index
+# (torch 2.11.0 with its CUDA libraries, ~3 GB) and ~5 GB for the venv in $VENV.
 # 2 cores: about 2.5 minutes a variant. Add .prebuilt to the device call's carry list.
 set -eu -o pipefail
 what=${1:-plain}
@@ -17,13 +17,9 @@ PY312=${PY312:-$(command -v python3.12 || echo "$HOME/.pyenv/versions/3.12.1/bin
 export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
 if [ ! -x "$VENV/bin/python" ]; then
   "$PY312" -m venv "$VENV"
-  "$VENV/bin/pip" install -q torch==2.11.0 ninja numpy setuptools
+  "$VENV/bin/pip" install -q torch==2.11.0 ninja numpy setuptools cmeel-eigen  # setup.py finds Eigen there
 fi
 "$VENV/bin/python" -c "import torch; assert torch.__version__ == '2.11.0+cu130', torch.__version__"
-if [ -z "${EIGEN_INCLUDE_DIR:-}" ]; then
-  EIGEN_INCLUDE_DIR=$(python3 -c "import site, os; print(next(os.path.join(p, 'cmeel.prefix/include/eigen3') for p in site.getsitepackages() if os.path.isdir(os.path.join(p, 'cmeel.prefix/include/eigen3'))))")
-fi
-export EIGEN_INCLUDE_DIR
 out=${NBF_PREBUILT:-$root/.prebuilt}  # the device call sends the session's checkout: put it there
 exclude=$(cd "$root" && git rev-parse --path-format=absolute --git-common-dir)/info/exclude
 grep -qx '/.prebuilt/' "$exclude" 2>/dev/null || echo /.prebuilt/ >> "$exclude"
