@@ -13,7 +13,9 @@ set -eu -o pipefail
 what=${1:-plain}
 root=$(cd "$(dirname "$0")/.." && pwd)
 VENV=${VENV:-/tmp/nbf_v312}
-PY312=${PY312:-$(command -v python3.12 || echo "$HOME/.pyenv/versions/3.12.1/bin/python3.12")}
+# (pyenv's python3.12 shim fails unless 3.12 is selected, so its own install comes first)
+PY312=${PY312:-$(ls "$HOME"/.pyenv/versions/3.12*/bin/python3.12 2> /dev/null | head -1)}
+PY312=${PY312:-$(command -v python3.12)}
 export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
 if [ ! -x "$VENV/bin/python" ]; then
   "$PY312" -m venv "$VENV"
