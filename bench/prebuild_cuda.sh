@@ -14,7 +14,7 @@ what=${1:-plain}
 root=$(cd "$(dirname "$0")/.." && pwd)
 VENV=${VENV:-/tmp/nbf_v312}
 # (pyenv's python3.12 shim fails unless 3.12 is selected, so its own install comes first)
-PY312=${PY312:-$(ls "$HOME"/.pyenv/versions/3.12*/bin/python3.12 2> /dev/null | head -1)}
+PY312=${PY312:-$(ls "$HOME"/.pyenv/versions/3.12*/bin/python3.12 2> /dev/null | head -1 || true)}
 PY312=${PY312:-$(command -v python3.12)}
 export CUDA_HOME=${CUDA_HOME:-/usr/local/cuda}
 if [ ! -x "$VENV/bin/python" ]; then
