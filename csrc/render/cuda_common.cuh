@@ -125,7 +125,7 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
 bool switched_on(const char* name);
 
 // Heavy-first tile order for grids of at most kRankMax tiles (all images): perm[rank] = tile,
-// rank by descending work count (ties by tile index), one thread per tile, no host sync. Off
+// rank by descending work count (ties by tile index), one warp per tile, no host sync. Off
 // with NBF_CUDA_HEAVY_FIRST=0. In render_cuda_forward.cu.
 constexpr int kRankMax = 2048;
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream);
