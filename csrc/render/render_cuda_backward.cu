@@ -506,11 +506,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
     if constexpr (CAP == 10) {
-      // NBF_CUDA_BWD_MIN_BLOCKS=3: CAP 10 bounded to three CTAs an SM (for comparison).
+      // CAP 10 at two CTAs an SM (unbounded it takes 149 registers since the compositing is
+      // branch-free: one CTA an SM). NBF_CUDA_BWD_MIN_BLOCKS=1 lifts the bound, =3 tightens it.
       const char* env = std::getenv("NBF_CUDA_BWD_MIN_BLOCKS");
-      if (env && std::atoi(env) == 3) {
+      const int min_blocks = env ? std::atoi(env) : 2;
+      if (min_blocks == 3) {
         allow_smem(render_backward_tiles<CAP, 3>, smem);
         render_backward_tiles<CAP, 3><<<grid, kThreads, smem, stream>>>(args);
+        launched = true;
+      } else if (min_blocks != 1) {
+        allow_smem(render_backward_tiles<CAP, 2>, smem);
+        render_backward_tiles<CAP, 2><<<grid, kThreads, smem, stream>>>(args);
         launched = true;
       }
     }

@@ -624,8 +624,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
   // Register bound: CAP 10 at three CTAs an SM by default (79 registers, no spill), which evens
-  // out tiles of unequal work; CAP 16 unbounded (119 registers; bounded to three it spills 276 B).
-  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts the bound, =3 bounds CAP 16 too, =4 tightens CAP 10.
+  // out tiles of unequal work; CAP 16 at two (unbounded it takes 135 registers since the compositing
+  // is branch-free, one CTA an SM). NBF_CUDA_FWD_MIN_BLOCKS=1 lifts the bound, =2 or =3 bounds
+  // CAP 16 to that many, =4 tightens CAP 10.
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
   const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
   auto launch = [&](auto kernel) {
@@ -646,6 +647,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
     }
     if constexpr (CAP == 16) {
       if (min_blocks == 3) return launch(render_tiles<CAP, 3>);
+      if (min_blocks == 0 || min_blocks == 2) return launch(render_tiles<CAP, 2>);
     }
     launch(render_tiles<CAP, 1>);
   });

@@ -60,6 +60,46 @@ NBF_HD T gauss_density(T x) {
   return (x >= T(6) || x <= T(-6)) ? T(0) : nbf_exp(-x * x) * T(kInvSqrtPi);
 }
 
+// The two per-pair terms of the compositing at x = (l_m - l_j) sqrt(s_j): (1 + erf(x)) / 2
+// (D[m, j] over e^{-q_j}) and, for the VJP, its derivative e^{-x^2} / sqrt(pi).
+template <typename T>
+struct ErfTerms {
+  T half_1p_erf;
+  T density;
+};
+
+// Branch-free float32 version from one exponential: for z = |x|,
+//   erfc(z) ~ t (a1 + t (a2 + t (a3 + t (a4 + t a5)))) e^{-z^2},  t = 1 / (1 + p z)
+// (Abramowitz & Stegun 7.1.26, |error| <= 1.5e-7), so that (1 + erf(x)) / 2 is erfc(z) / 2 for
+// x < 0 (no cancellation) and 1 - erfc(z) / 2 otherwise, and e^{-z^2} serves the density too.
+// The CUDA kernels use it (erff and expf are branchy and cost a second exponential per pair);
+// the error is 1.5e-7 + a few float32 roundings, far inside the 1e-4 the backends are held to
+// (checked against double erf in csrc/tests/test_render_math.cpp).
+NBF_HD ErfTerms<float> erf_terms_fast(float x) {
+  const float z = fabsf(x);
+#if defined(__CUDA_ARCH__)
+  const float t = __fdividef(1.f, fmaf(0.3275911f, z, 1.f));
+  const float ez = __expf(-z * z);
+#else
+  const float t = 1.f / fmaf(0.3275911f, z, 1.f);
+  const float ez = expf(-z * z);
+#endif
+  const float poly = t * fmaf(t, fmaf(t, fmaf(t, fmaf(t, 1.061405429f, -1.453152027f), 1.421413741f), -0.284496736f),
+                              0.254829592f);
+  const float half_erfc = 0.5f * poly * ez;
+  return {x < 0.f ? half_erfc : 1.f - half_erfc, ez * float(kInvSqrtPi)};
+}
+
+// What the compositing uses: the fast form in CUDA float32 code, erf / exp elsewhere (the CPU
+// backend and float64).
+template <typename T>
+NBF_HD ErfTerms<T> erf_terms(T x) {
+#if defined(__CUDA_ARCH__)
+  if constexpr (sizeof(T) == 4) return erf_terms_fast(x);
+#endif
+  return {T(0.5) * (T(1) + erf_saturating(x)), gauss_density(x)};
+}
+
 template <typename T>
 NBF_HD bool is_finite(T v) {
   return (v - v) == T(0);  // false for NaN and +-Inf
@@ -175,7 +215,7 @@ NBF_HD void composite(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[
       T depth = T(0);
 #pragma unroll
       for (int j = 0; j < CAP; ++j) {
-        if (j < n) depth += peak[j] * T(0.5) * (T(1) + erf_saturating((l[m] - l[j]) * root_s[j]));
+        if (j < n) depth += peak[j] * erf_terms((l[m] - l[j]) * root_s[j]).half_1p_erf;
       }
       w[m] = nbf_exp(-absorptivity * depth) * peak[m] * T(kSqrtE);
     } else {
@@ -192,11 +232,12 @@ NBF_HD void composite(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[
 template <typename T, int CAP>
 NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], const T (&w)[CAP],
                           const T (&g_w)[CAP], T absorptivity, T (&g_s)[CAP], T (&g_l)[CAP], T (&g_q)[CAP]) {
-  T peak[CAP], root_s[CAP];
+  T peak[CAP], root_s[CAP], half_inv_root_s[CAP];  // one division per slot, not per pair
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
     root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
+    half_inv_root_s[j] = T(0.5) / root_s[j];
     g_s[j] = T(0);
     g_l[j] = T(0);
     g_q[j] = j < n ? -g_w[j] * w[j] : T(0);
@@ -210,12 +251,13 @@ NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (
         if (j < n) {
           const T dl = l[m] - l[j];
           const T x = dl * root_s[j];
-          const T dmj = peak[j] * T(0.5) * (T(1) + erf_saturating(x));
-          const T e = h * peak[j] * gauss_density(x);
+          const ErfTerms<T> et = erf_terms(x);
+          const T dmj = peak[j] * et.half_1p_erf;
+          const T e = h * peak[j] * et.density;
           g_q[j] -= h * dmj;
           g_l[m] += e * root_s[j];
           g_l[j] -= e * root_s[j];
-          g_s[j] += e * dl / (T(2) * root_s[j]);
+          g_s[j] += e * dl * half_inv_root_s[j];
         }
       }
     }
@@ -254,7 +296,7 @@ NBF_HD void composite_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const 
     T depth = T(0);
 #pragma unroll
     for (int j = 0; j < CAP; ++j)
-      if (j < n) depth += peak[j] * T(0.5) * (T(1) + erf_saturating((lm - l[j]) * root_s[j]));
+      if (j < n) depth += peak[j] * erf_terms((lm - l[j]) * root_s[j]).half_1p_erf;
     const T wm = nbf_exp(-absorptivity * depth) * reg_get(peak, m) * T(kSqrtE);
 #pragma unroll
     for (int i = 0; i < CAP; ++i)
@@ -265,11 +307,12 @@ NBF_HD void composite_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const 
 template <typename T, int CAP>
 NBF_HD void composite_vjp_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], const T (&w)[CAP],
                                  const T (&g_w)[CAP], T absorptivity, T (&g_s)[CAP], T (&g_l)[CAP], T (&g_q)[CAP]) {
-  T peak[CAP], root_s[CAP];
+  T peak[CAP], root_s[CAP], half_inv_root_s[CAP];  // one division per slot, not per pair
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
     root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
+    half_inv_root_s[j] = T(0.5) / root_s[j];
     g_s[j] = T(0);
     g_l[j] = T(0);
     g_q[j] = j < n ? -g_w[j] * w[j] : T(0);
@@ -284,12 +327,13 @@ NBF_HD void composite_vjp_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], co
       if (j < n) {
         const T dl = lm - l[j];
         const T x = dl * root_s[j];
-        const T dmj = peak[j] * T(0.5) * (T(1) + erf_saturating(x));
-        const T e = h * peak[j] * gauss_density(x);
+        const ErfTerms<T> et = erf_terms(x);
+        const T dmj = peak[j] * et.half_1p_erf;
+        const T e = h * peak[j] * et.density;
         g_q[j] -= h * dmj;
         glm += e * root_s[j];
         g_l[j] -= e * root_s[j];
-        g_s[j] += e * dl / (T(2) * root_s[j]);
+        g_s[j] += e * dl * half_inv_root_s[j];
       }
     }
 #pragma unroll

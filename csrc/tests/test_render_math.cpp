@@ -1,7 +1,7 @@
 // Torch-free checks of csrc/render/render_math.h (run by ctest): the closed forms against
 // brute-force minimisation, every VJP against central finite differences, the screen bound
 // against a brute-force pixel scan, the depth bound against float32 candidates, the slot insertion
-// against a sort. Exits non-zero on failure.
+// against a sort, the CUDA kernels' fast erf terms against double erf. Exits non-zero on failure.
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
@@ -303,6 +303,31 @@ static void test_validity() {
   EXPECT(!kernel_valid(mu, Sym3<double>{INFINITY, 0, 0, 1, 0, 1}), "inf precision is invalid");
 }
 
+// erf_terms_fast (the CUDA kernels' compositing terms; here its host build, with expf and a true
+// division where the device uses __expf and __fdividef, each within 2 ulp) against double erf and
+// exp on a fine grid and at the branch points. Bound: 1.5e-7 (the approximation) plus a few
+// float32 roundings of O(1) values (6e-8 each); a term that were off by 1e-6 fails.
+static void test_fast_erf_terms() {
+  double worst_erf = 0, worst_density = 0;
+  auto check = [&](float x) {
+    const ErfTerms<float> t = erf_terms_fast(x);
+    const double xd = double(x);
+    worst_erf = std::max(worst_erf, std::fabs(double(t.half_1p_erf) - 0.5 * (1.0 + std::erf(xd))));
+    worst_density = std::max(worst_density, std::fabs(double(t.density) - std::exp(-xd * xd) / std::sqrt(M_PI)));
+  };
+  for (int i = -120000; i <= 120000; ++i) check(float(i) * 1e-4f);  // [-12, 12]
+  for (float x : {0.f, -0.f, 1e-30f, -1e-30f, 4.f, -4.f, 6.f, -6.f, 30.f, -30.f, 1e30f, -1e30f}) check(x);
+  EXPECT(worst_erf <= 4e-7, "fast (1 + erf) / 2 off by %.3e", worst_erf);
+  EXPECT(worst_density <= 2e-7, "fast exp(-x^2) / sqrt(pi) off by %.3e", worst_density);
+  // Beyond 4 standard deviations the terms saturate as erff's do (within 1e-8 of 0 and 1).
+  EXPECT(erf_terms_fast(-4.f).half_1p_erf < 1e-8f && erf_terms_fast(4.f).half_1p_erf > 1.f - 6e-8f, "saturation");
+  EXPECT(erf_terms_fast(-1e30f).half_1p_erf == 0.f && erf_terms_fast(1e30f).half_1p_erf == 1.f, "far tails");
+  // Its tail is relative-accurate where 1 + erf(x) would cancel: erfc(3) / 2 = 1.1e-5.
+  const double tail = 0.5 * std::erfc(3.0);
+  EXPECT(std::fabs(erf_terms_fast(-3.f).half_1p_erf - tail) <= 2e-3 * tail, "tail at -3: %.6e vs %.6e",
+         double(erf_terms_fast(-3.f).half_1p_erf), tail);
+}
+
 int main() {
   test_closed_form_is_the_minimum();
   test_pair_vjp_matches_finite_differences();
@@ -312,6 +337,7 @@ int main() {
   test_depth_bound_is_below_every_candidate();
   test_insert_slot_keeps_the_k_nearest_in_order();
   test_validity();
+  test_fast_erf_terms();
   if (failures) {
     std::printf("%d checks failed\n", failures);
     return 1;
