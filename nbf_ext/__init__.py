@@ -176,10 +176,11 @@ def _check_splat_args(indices, weights, image_features, num_kernels):
 class _RenderFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, precisions, features, intrinsics, h, w, k, cutoff, near, absorptivity, tile_size, binning):
-        out_f, out_w, out_i = torch.ops.nbf.render_forward(
+        out_f, out_w, out_i, packed, order = torch.ops.nbf.render_forward(
             means, precisions, features, intrinsics, h, w, k, cutoff, near, absorptivity, tile_size, binning
         )
-        ctx.save_for_backward(means, precisions, features, intrinsics, out_i, out_w)
+        # packed / order: the backend's working state, which the backward reuses (empty on the CPU).
+        ctx.save_for_backward(means, precisions, features, intrinsics, out_i, out_w, packed, order)
         ctx.absorptivity = absorptivity
         ctx.mark_non_differentiable(out_i)
         # An unused output's cotangent stays None, so its share of the backward is skipped.
@@ -189,13 +190,14 @@ class _RenderFunction(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, g_feat, g_w, _g_idx):
-        means, precisions, features, intrinsics, indices, weights = ctx.saved_tensors
+        means, precisions, features, intrinsics, indices, weights, packed, order = ctx.saved_tensors
         need_means, need_prec, need_feat = ctx.needs_input_grad[:3]
         g_means, g_prec, g_features = torch.ops.nbf.render_backward(
             means, precisions, features, intrinsics, indices, weights,
             g_feat.contiguous() if g_feat is not None else None,
             g_w.contiguous() if g_w is not None else None,
             ctx.absorptivity, need_feat, need_means, need_prec, torch.are_deterministic_algorithms_enabled(),
+            packed if packed.numel() else None, order if order.numel() else None,
         )
         return (
             g_means if need_means else None,

@@ -12,12 +12,22 @@ def _render_forward_fake(means, precisions, features, intrinsics, height, width,
     out_f = means.new_empty((b, height, width, dim))
     out_w = means.new_empty((b, height, width, max_kernels))
     out_i = means.new_empty((b, height, width, max_kernels), dtype=torch.int32)
-    return out_f, out_w, out_i
+    # The backend's state for the backward (csrc/registration.cpp): on CUDA the packed kernels
+    # (12 floats each) and the order of the 16x16 tiles; nothing on the CPU.
+    if means.device.type == "cuda":
+        tiles = b * ((height + 15) // 16) * ((width + 15) // 16)
+        packed = means.new_empty((b, means.shape[1], 12), dtype=torch.float32)
+        order = means.new_empty((tiles,), dtype=torch.int32)
+    else:
+        packed = means.new_empty((0,), dtype=torch.float32)
+        order = means.new_empty((0,), dtype=torch.int32)
+    return out_f, out_w, out_i, packed, order
 
 
 @torch.library.register_fake("nbf::render_backward")
 def _render_backward_fake(means, precisions, features, intrinsics, indices, weights, grad_features_out, grad_weights,
-                          absorptivity, features_grad, means_grad, precisions_grad, deterministic):
+                          absorptivity, features_grad, means_grad, precisions_grad, deterministic, packed=None,
+                          tile_order=None):
     g_means = torch.empty_like(means) if means_grad else means.new_empty((0,))
     g_prec = torch.empty_like(precisions) if precisions_grad else means.new_empty((0,))
     g_feat = torch.empty_like(features) if features_grad else means.new_empty((0,))

@@ -22,11 +22,15 @@ def test_opcheck_all_ops(device):
     sc = make_scene("overlapping", b=2, n=20, h=9, w=11, seed=0, dtype=dtype).to(device=device)
     fwd_args = (sc.means, sc.precisions, sc.features, sc.intrinsics, 9, 11, 4, 23.0, 0.0, 1.0, 16, True)
     torch.library.opcheck(torch.ops.nbf.render_forward.default, fwd_args)
-    _, w, idx = torch.ops.nbf.render_forward(*fwd_args)
+    _, w, idx, packed, order = torch.ops.nbf.render_forward(*fwd_args)
     g_f = torch.randn(2, 9, 11, sc.features.shape[-1], device=device)
     g_w = torch.randn_like(w)
     bwd_args = (sc.means, sc.precisions, sc.features, sc.intrinsics, idx, w, g_f, g_w, 1.0, True, True, True, True)
     torch.library.opcheck(torch.ops.nbf.render_backward.default, bwd_args)
+    if device == "cuda":  # with the forward's state, as the autograd function calls it
+        torch.library.opcheck(torch.ops.nbf.render_backward.default, bwd_args + (packed, order))
+    else:
+        assert packed.numel() == 0 and order.numel() == 0
     torch.library.opcheck(torch.ops.nbf.splat_forward.default, (idx, w, g_f, 20))
 
 

@@ -383,3 +383,39 @@ def test_cuda_depth_ordered_traversal_changes_nothing(monkeypatch):
             plain = nbf_ext.render(*sc.args(), k, **kw)
             monkeypatch.delenv("NBF_CUDA_DEPTH_ORDER")
             assert all(torch.equal(x, y) for x, y in zip(ordered, plain)), (k, kw)
+
+
+@pytest.mark.parametrize("heavy_first", ["1", "0"])
+def test_cuda_backward_with_the_forward_state_matches_without(heavy_first, monkeypatch):
+    # The forward hands its packed kernels and tile order to the backward (the autograd function
+    # does); the backward without them packs and ranks again. Same gradients: bitwise in
+    # deterministic mode, up to the order of float32 atomics otherwise. The order is a
+    # permutation of the tiles (the identity where the forward ranks none).
+    monkeypatch.setenv("NBF_CUDA_HEAVY_FIRST", heavy_first)
+    sc = make_scene("body", b=3, n=858, d=32, h=80, w=80, seed=5, dtype=torch.float32).to(device="cuda")
+    fwd = (sc.means, sc.precisions, sc.features, sc.intrinsics, 80, 80, 10, nbf_ext.DEFAULT_CUTOFF, 0.0, 1.0, 16, True)
+    _, w, idx, packed, order = torch.ops.nbf.render_forward(*fwd)
+    tiles = 3 * 5 * 5
+    assert packed.shape == (3, 858, 12) and order.shape == (tiles,) and order.dtype == torch.int32
+    assert torch.equal(order.sort().values, torch.arange(tiles, dtype=torch.int32, device="cuda"))
+    if heavy_first == "0":
+        assert torch.equal(order, torch.arange(tiles, dtype=torch.int32, device="cuda"))
+    else:  # busiest first: the order is not the identity for a body in the middle of the image
+        assert not torch.equal(order, torch.arange(tiles, dtype=torch.int32, device="cuda"))
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    g_f = torch.randn(3, 80, 80, 32, device="cuda", generator=gen)
+    g_w = torch.randn(w.shape, device="cuda", generator=gen)
+    for det in (True, False):
+        bwd = (sc.means, sc.precisions, sc.features, sc.intrinsics, idx, w, g_f, g_w, 1.0, True, True, True, det)
+        own = torch.ops.nbf.render_backward(*bwd)
+        given = torch.ops.nbf.render_backward(*bwd, packed, order)
+        for g, h in zip(given, own):
+            if det:
+                assert torch.equal(g, h)
+            else:
+                assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
+    # State of other inputs is refused with a clear error, not used.
+    with pytest.raises(ValueError, match="packed"):
+        torch.ops.nbf.render_backward(*bwd, packed[:2], order)
+    with pytest.raises(ValueError, match="tile_order"):
+        torch.ops.nbf.render_backward(*bwd, packed, order.long())

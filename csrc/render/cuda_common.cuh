@@ -53,7 +53,9 @@ __device__ __forceinline__ void cta_tile(const int* perm, int tiles_x, int& b, i
     return;
   }
   const int per_image = tiles_x * gridDim.y;
-  const int lin = perm[(blockIdx.z * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x];
+  const int own = (blockIdx.z * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x;
+  int lin = perm[own];
+  if (lin < 0 || lin >= per_image * int(gridDim.z)) lin = own;  // a caller-given order is never trusted to index
   b = lin / per_image;
   const int r = lin - b * per_image;
   ty = r / tiles_x, tx = r - ty * tiles_x;
@@ -64,6 +66,10 @@ struct alignas(16) GpuKernel {
   float axx, axy, axz, ayy;
   float ayz, azz, zmin, pad1;
 };
+// Floats of one packed kernel (render_forward's `packed` output is [B, N, kPackedFloats]).
+constexpr int64_t kPackedFloats = int64_t(sizeof(GpuKernel) / sizeof(float));
+static_assert(sizeof(GpuKernel) == 12 * sizeof(float), "nbf_ext/_fake.py assumes 12 floats a packed kernel");
+
 
 __device__ __forceinline__ Vec3<float> kernel_mu(const GpuKernel& k) { return {k.mx, k.my, k.mz}; }
 __device__ __forceinline__ Sym3<float> kernel_a(const GpuKernel& k) { return {k.axx, k.axy, k.axz, k.ayy, k.ayz, k.azz}; }

@@ -9,9 +9,12 @@
 
 namespace nbf {
 
+using RenderForwardOut = std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor>;
+
 // means [B, N, 3], precisions [B, N, 3, 3], features [N, D] or [B, N, D], intrinsics [B, 4]
-// -> features_out [B, H, W, D], weights [B, H, W, K], indices [B, H, W, K] int32 (-1 empty)
-std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
+// -> features_out [B, H, W, D], weights [B, H, W, K], indices [B, H, W, K] int32 (-1 empty), and
+// the backend's state for the backward (registration.cpp; empty on the CPU)
+RenderForwardOut render_forward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
     int64_t tile_size, bool binning);
@@ -25,7 +28,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad, bool precisions_grad,
-    bool deterministic);
+    bool deterministic, const std::optional<at::Tensor>& packed, const std::optional<at::Tensor>& tile_order);
 
 // indices [B, H, W, K] int32, weights [B, H, W, K], image_features [B, H, W, D]
 // -> sums [B, N, D], weight_sums [B, N]
@@ -33,7 +36,7 @@ std::tuple<at::Tensor, at::Tensor> splat_forward_cpu(const at::Tensor& indices, 
                                                      const at::Tensor& image_features, int64_t num_kernels);
 
 // The CUDA twins (float32), same shapes: csrc/render/render_cuda_*.cu.
-std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
+RenderForwardOut render_forward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
     int64_t tile_size, bool binning);
@@ -41,7 +44,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad, bool precisions_grad,
-    bool deterministic);
+    bool deterministic, const std::optional<at::Tensor>& packed, const std::optional<at::Tensor>& tile_order);
 std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,
                                                       const at::Tensor& image_features, int64_t num_kernels);
 

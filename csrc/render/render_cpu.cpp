@@ -410,7 +410,7 @@ void splat_impl(const at::Tensor& indices, const at::Tensor& weights, const at::
 
 }  // namespace
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
+RenderForwardOut render_forward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
     int64_t tile_size, bool binning) {
@@ -422,19 +422,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cpu(
   at::Tensor out_f = at::zeros({b, height, width, dim}, opts);
   at::Tensor out_w = at::zeros({b, height, width, max_kernels}, opts);
   at::Tensor out_i = at::full({b, height, width, max_kernels}, -1, opts.dtype(at::kInt));
-  if (b == 0) return {out_f, out_w, out_i};
+  // The CPU backward keeps no state from the forward.
+  at::Tensor packed = at::empty({0}, opts.dtype(at::kFloat)), order = at::empty({0}, opts.dtype(at::kInt));
+  if (b == 0) return {out_f, out_w, out_i, packed, order};
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "render_forward_cpu", [&] {
     forward_impl<scalar_t>(means, precisions, features, intrinsics, int(height), int(width), int(max_kernels), cutoff,
                            near, absorptivity, int(tile_size), binning, out_f, out_w, out_i);
   });
-  return {out_f, out_w, out_i};
+  return {out_f, out_w, out_i, packed, order};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cpu(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad,
-    bool precisions_grad, bool /*deterministic: the CPU path always is*/) {
+    bool precisions_grad, bool /*deterministic: the CPU path always is*/,
+    const std::optional<at::Tensor>& /*packed: CUDA only*/, const std::optional<at::Tensor>& /*tile_order*/) {
   check_render_inputs(means, precisions, features, intrinsics);
   const int64_t b = means.size(0);
   check_slots(indices, b, indices.size(1), indices.size(2), means.device());

@@ -424,7 +424,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     const at::Tensor& indices, const at::Tensor& weights, const std::optional<at::Tensor>& grad_features_out,
     const std::optional<at::Tensor>& grad_weights, double absorptivity, bool features_grad, bool means_grad,
-    bool precisions_grad, bool deterministic) {
+    bool precisions_grad, bool deterministic, const std::optional<at::Tensor>& packed,
+    const std::optional<at::Tensor>& tile_order) {
   const int64_t dim = check_render_inputs(means, precisions, features, intrinsics);
   check_cuda_inputs(means);
   const int64_t b = means.size(0), n = means.size(1);
@@ -449,9 +450,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   if (!want_w) g_feats.zero_();
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
-  const Packed p = geometry_grad ? pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false,
-                                             nullptr, stream)
-                                 : Packed();
+  // The forward's packed kernels and tile order when given (registration.cpp), else recomputed
+  // (NBF_CUDA_REUSE_FORWARD=0 always recomputes, for comparisons).
+  const bool reuse = switched_on("NBF_CUDA_REUSE_FORWARD");
+  auto usable = [&](const std::optional<at::Tensor>& t, at::ScalarType type, int64_t numel, const char* name) {
+    if (!reuse || !t || !t->defined()) return false;
+    TORCH_CHECK_VALUE(t->scalar_type() == type && t->numel() == numel && t->is_contiguous() &&
+                          t->device() == means.device(),
+                      name, " must be the forward's output for these inputs (", numel, " contiguous ",
+                      c10::toString(type), " on ", means.device(), "), got ", t->numel(), " ",
+                      c10::toString(t->scalar_type()), " on ", t->device());
+    return true;
+  };
+  const bool packed_given = geometry_grad && usable(packed, at::kFloat, b * n * kPackedFloats, "packed");
+  const bool order_given = usable(tile_order, at::kInt, b * tiles_x * tiles_y, "tile_order");
+  Packed p;
+  if (packed_given) {
+    p.kernels = *packed;
+  } else if (geometry_grad) {
+    p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, nullptr, stream);
+  }
   const int64_t slots = b * H * W * K;
   const int geo = precisions_grad ? kGeo : 3;
   at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
@@ -481,7 +499,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.perm = nullptr;
   const char* warps_env = std::getenv("NBF_CUDA_BWD_WARPS");
   const bool warp_units = geometry_grad && warps_env && warps_env[0] == '1';  // render_backward_warps
-  if (geometry_grad && !warp_units && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b)) {
+  if (geometry_grad && !warp_units && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b) && order_given) {
+    // The forward's order (ranked on its kernel counts per tile) saves counting and ranking the
+    // slots here.
+    args.perm = tile_order->data_ptr<int>();
+  } else if (geometry_grad && !warp_units && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b)) {
     tile_work = at::empty({int64_t(tiles_x) * tiles_y * b}, opts.dtype(at::kLong));
     perm = at::empty({tile_work.numel()}, opts.dtype(at::kInt));
     auto* work_p = reinterpret_cast<unsigned long long*>(tile_work.data_ptr<int64_t>());

@@ -538,7 +538,7 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
 
 using namespace cuda_detail;
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
+RenderForwardOut render_forward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
     int64_t height, int64_t width, int64_t max_kernels, double cutoff, double near, double absorptivity,
     int64_t /*tile_size: fixed at 16 on CUDA*/, bool binning) {
@@ -554,9 +554,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   at::Tensor out_f = at::empty({b, H, W, dim}, opts);
   at::Tensor out_w = at::empty({b, H, W, K}, opts);
   at::Tensor out_i = at::empty({b, H, W, K}, opts.dtype(at::kInt));
-  if (b == 0) return {out_f, out_w, out_i};
   const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
   const int64_t tiles = b * tiles_x * tiles_y;
+  if (b == 0) return {out_f, out_w, out_i, at::empty({0, n, kPackedFloats}, opts), at::empty({0}, opts.dtype(at::kInt))};
   const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
   // Heavy first: tiles ranked by their kernel counts (from the binning's counting pass; on the
   // scan path that pass runs for the ranking alone).
@@ -579,6 +579,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
   }
   const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, true,
                              counts_p, stream);
+  // Handed to the backward (registration.cpp): the packed kernels, and the tile order, which is
+  // the identity where the forward ranks no tiles (the backward then ranks its own or none).
+  const at::Tensor packed_out = p.kernels.view({b, n, kPackedFloats});
+  auto identity_order = [&] { return at::arange(tiles, opts.dtype(at::kInt)); };
   if (lists_on) {
     size_t bytes = 0;
     cub::DeviceScan::ExclusiveSum(nullptr, bytes, counts_p, offsets_p, int(tiles), stream);
@@ -606,7 +610,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
           out_i.data_ptr<int>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
-    return {out_f, out_w, out_i};
+    return {out_f, out_w, out_i, packed_out, identity_order()};
   }
   if (heavy_first) {
     perm = at::empty({tiles}, opts.dtype(at::kInt));
@@ -651,6 +655,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_forward_cuda(
     }
     launch(render_tiles<CAP, 1>);
   });
-  return {out_f, out_w, out_i};
+  return {out_f, out_w, out_i, packed_out, heavy_first ? perm : identity_order()};
 }
 }  // namespace nbf
