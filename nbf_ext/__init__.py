@@ -182,6 +182,7 @@ class _RenderFunction(torch.autograd.Function):
         # packed / order: the backend's working state, which the backward reuses (empty on the CPU).
         ctx.save_for_backward(means, precisions, features, intrinsics, out_i, out_w, packed, order)
         ctx.absorptivity = absorptivity
+        ctx.binning = binning  # the forward ranks its tiles only when binned
         ctx.mark_non_differentiable(out_i)
         # An unused output's cotangent stays None, so its share of the backward is skipped.
         ctx.set_materialize_grads(False)
@@ -197,7 +198,7 @@ class _RenderFunction(torch.autograd.Function):
             g_feat.contiguous() if g_feat is not None else None,
             g_w.contiguous() if g_w is not None else None,
             ctx.absorptivity, need_feat, need_means, need_prec, torch.are_deterministic_algorithms_enabled(),
-            packed if packed.numel() else None, order if order.numel() else None,
+            packed if packed.numel() else None, order if order.numel() and ctx.binning else None,
         )
         return (
             g_means if need_means else None,

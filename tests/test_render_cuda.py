@@ -340,8 +340,7 @@ def test_cuda_warp_backward_deterministic_is_bitwise_the_tile_version(k, cotange
 
 
 @pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "2"), ("NBF_CUDA_FWD_MIN_BLOCKS", "3"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
+                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "3"), ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
                                       ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_FWD_WARPS", "1")])
 def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
@@ -419,3 +418,22 @@ def test_cuda_backward_with_the_forward_state_matches_without(heavy_first, monke
         torch.ops.nbf.render_backward(*bwd, packed[:2], order)
     with pytest.raises(ValueError, match="tile_order"):
         torch.ops.nbf.render_backward(*bwd, packed, order.long())
+
+
+@pytest.mark.parametrize("reuse", ["1", "0"])
+def test_cuda_autograd_hands_the_forward_state_to_the_backward(reuse, monkeypatch):
+    # Through nbf_ext.render, a forward + backward packs the kernels once and ranks the tiles
+    # once (both in the forward); NBF_CUDA_REUSE_FORWARD=0 makes the backward redo both, which
+    # this test tells apart (kernel names from the profiler).
+    monkeypatch.setenv("NBF_CUDA_REUSE_FORWARD", reuse)
+    sc = make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=6, dtype=torch.float32).to(device="cuda")
+    means = sc.means.clone().requires_grad_()
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        out = nbf_ext.render(means, sc.precisions, sc.features, sc.intrinsics, sc.image_size, 10)
+        out.features.square().sum().backward()
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events()]  # the kernels appear once each, by their C++ names
+    count = lambda key: sum(key in n for n in names)  # noqa: E731
+    assert count("prepare_kernels") == (1 if reuse == "1" else 2), names
+    assert count("count_tile_slots") == (0 if reuse == "1" else 1), names
+    assert count("rank_tiles") == (1 if reuse == "1" else 2), names

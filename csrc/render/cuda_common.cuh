@@ -136,6 +136,11 @@ bool switched_on(const char* name);
 constexpr int kRankMax = 2048;
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream);
 inline bool heavy_first_enabled(long long tiles) { return tiles <= kRankMax && switched_on("NBF_CUDA_HEAVY_FIRST"); }
+// Whether the forward renders with warp-sized units (scan path, NBF_CUDA_FWD_WARPS=1), and whether
+// it ranks its tiles (then the order it returns is that ranking, else the identity): the backward
+// asks the same to tell which order it was given. In render_cuda_forward.cu.
+bool forward_warp_units(bool lists_on);
+bool forward_ranks_tiles(int64_t b, int64_t n, int tiles_x, int tiles_y, bool binning);
 
 // Before a launch with `bytes` of dynamic shared memory on the current device: opt in where
 // static plus dynamic passes the default 48 KB, and with max_carveout (once per kernel and

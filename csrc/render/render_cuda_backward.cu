@@ -462,10 +462,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
                       c10::toString(t->scalar_type()), " on ", t->device());
     return true;
   };
-  const bool packed_given = geometry_grad && usable(packed, at::kFloat, b * n * kPackedFloats, "packed");
-  const bool order_given = usable(tile_order, at::kInt, b * tiles_x * tiles_y, "tile_order");
+  const bool packed_given = usable(packed, at::kFloat, b * n * kPackedFloats, "packed");
+  // The forward's order is a ranking where it ranked (its kernel counts; nbf_ext passes it only
+  // for binned renders), else the identity, which the backward does not take for its own ranking.
+  const bool order_given = usable(tile_order, at::kInt, b * tiles_x * tiles_y, "tile_order") &&
+                           forward_ranks_tiles(b, n, tiles_x, tiles_y, /*binning=*/true);
   Packed p;
-  if (packed_given) {
+  if (packed_given && geometry_grad) {
     p.kernels = *packed;
   } else if (geometry_grad) {
     p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, nullptr, stream);

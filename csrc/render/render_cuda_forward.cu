@@ -512,6 +512,16 @@ long long list_capacity(long long b, long long n, long long tiles) {
   return std::min<long long>(std::max<long long>(1ll << 20, 8 * b * n + 2 * b * tiles), 1ll << 28);
 }
 
+bool forward_warp_units(bool lists_on) {
+  const char* env = std::getenv("NBF_CUDA_FWD_WARPS");
+  return !lists_on && env && env[0] == '1';
+}
+
+bool forward_ranks_tiles(int64_t b, int64_t n, int tiles_x, int tiles_y, bool binning) {
+  const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
+  return binning && n > 0 && !forward_warp_units(lists_on) && heavy_first_enabled(b * tiles_x * tiles_y);
+}
+
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream) {
   rank_tiles<<<(tiles + kRankWarps - 1) / kRankWarps, kRankWarps * 32, 0, stream>>>(counts, tiles, perm);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -560,9 +570,8 @@ RenderForwardOut render_forward_cuda(
   const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
   // Heavy first: tiles ranked by their kernel counts (from the binning's counting pass; on the
   // scan path that pass runs for the ranking alone).
-  const char* warps_env = std::getenv("NBF_CUDA_FWD_WARPS");
-  const bool warp_units = !lists_on && warps_env && warps_env[0] == '1';  // render_warps
-  const bool heavy_first = binning && n > 0 && !warp_units && heavy_first_enabled(tiles);
+  const bool warp_units = forward_warp_units(lists_on);  // render_warps
+  const bool heavy_first = forward_ranks_tiles(b, n, tiles_x, tiles_y, binning);
   auto lopts = opts.dtype(at::kLong);
   at::Tensor counts, offsets, cursor, lists, perm;
   unsigned long long *counts_p = nullptr, *offsets_p = nullptr;
@@ -580,7 +589,8 @@ RenderForwardOut render_forward_cuda(
   const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, true,
                              counts_p, stream);
   // Handed to the backward (registration.cpp): the packed kernels, and the tile order, which is
-  // the identity where the forward ranks no tiles (the backward then ranks its own or none).
+  // the identity where the forward ranks no tiles (forward_ranks_tiles false: the backward then
+  // ranks its own slot counts, or runs in block order).
   const at::Tensor packed_out = p.kernels.view({b, n, kPackedFloats});
   auto identity_order = [&] { return at::arange(tiles, opts.dtype(at::kInt)); };
   if (lists_on) {
@@ -629,8 +639,8 @@ RenderForwardOut render_forward_cuda(
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
   // Register bound: CAP 10 at three CTAs an SM by default (79 registers, no spill), which evens
   // out tiles of unequal work; CAP 16 at two (unbounded it takes 135 registers since the compositing
-  // is branch-free, one CTA an SM). NBF_CUDA_FWD_MIN_BLOCKS=1 lifts the bound, =2 or =3 bounds
-  // CAP 16 to that many, =4 tightens CAP 10.
+  // is branch-free, one CTA an SM). NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =3 bounds CAP 16
+  // to three, =4 tightens CAP 10.
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
   const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
   auto launch = [&](auto kernel) {
@@ -651,7 +661,7 @@ RenderForwardOut render_forward_cuda(
     }
     if constexpr (CAP == 16) {
       if (min_blocks == 3) return launch(render_tiles<CAP, 3>);
-      if (min_blocks == 0 || min_blocks == 2) return launch(render_tiles<CAP, 2>);
+      if (min_blocks != 1) return launch(render_tiles<CAP, 2>);
     }
     launch(render_tiles<CAP, 1>);
   });

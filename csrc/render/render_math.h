@@ -70,11 +70,12 @@ struct ErfTerms {
 
 // Branch-free float32 version from one exponential: for z = |x|,
 //   erfc(z) ~ t (a1 + t (a2 + t (a3 + t (a4 + t a5)))) e^{-z^2},  t = 1 / (1 + p z)
-// (Abramowitz & Stegun 7.1.26, |error| <= 1.5e-7), so that (1 + erf(x)) / 2 is erfc(z) / 2 for
-// x < 0 (no cancellation) and 1 - erfc(z) / 2 otherwise, and e^{-z^2} serves the density too.
-// The CUDA kernels use it (erff and expf are branchy and cost a second exponential per pair);
-// the error is 1.5e-7 + a few float32 roundings, far inside the 1e-4 the backends are held to
-// (checked against double erf in csrc/tests/test_render_math.cpp).
+// (Abramowitz & Stegun 7.1.26, |error| <= 1.5e-7 in exact arithmetic), so that (1 + erf(x)) / 2
+// is erfc(z) / 2 for x < 0 (no cancellation) and 1 - erfc(z) / 2 otherwise, and e^{-z^2} serves
+// the density too. The CUDA kernels use it (erff and expf are branchy and cost a second
+// exponential per pair). In float32 the host build is within 3e-7 of double erf (checked in
+// csrc/tests/test_render_math.cpp); the device intrinsics (__expf: 2 + floor(1.17 |x|) ulp,
+// __fdividef: 2 ulp) bound it near 5e-7: far inside the 1e-4 the backends are held to.
 NBF_HD ErfTerms<float> erf_terms_fast(float x) {
   const float z = fabsf(x);
 #if defined(__CUDA_ARCH__)
@@ -95,9 +96,14 @@ NBF_HD ErfTerms<float> erf_terms_fast(float x) {
 template <typename T>
 NBF_HD ErfTerms<T> erf_terms(T x) {
 #if defined(__CUDA_ARCH__)
-  if constexpr (sizeof(T) == 4) return erf_terms_fast(x);
-#endif
+  if constexpr (sizeof(T) == 4) {
+    return erf_terms_fast(x);
+  } else {
+    return {T(0.5) * (T(1) + erf_saturating(x)), gauss_density(x)};
+  }
+#else
   return {T(0.5) * (T(1) + erf_saturating(x)), gauss_density(x)};
+#endif
 }
 
 template <typename T>
@@ -237,7 +243,7 @@ NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (
   for (int j = 0; j < CAP; ++j) {
     peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
     root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
-    half_inv_root_s[j] = T(0.5) / root_s[j];
+    half_inv_root_s[j] = j < n ? T(0.5) / root_s[j] : T(0);
     g_s[j] = T(0);
     g_l[j] = T(0);
     g_q[j] = j < n ? -g_w[j] * w[j] : T(0);
@@ -312,7 +318,7 @@ NBF_HD void composite_vjp_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], co
   for (int j = 0; j < CAP; ++j) {
     peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
     root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
-    half_inv_root_s[j] = T(0.5) / root_s[j];
+    half_inv_root_s[j] = j < n ? T(0.5) / root_s[j] : T(0);
     g_s[j] = T(0);
     g_l[j] = T(0);
     g_q[j] = j < n ? -g_w[j] * w[j] : T(0);

@@ -304,9 +304,10 @@ static void test_validity() {
 }
 
 // erf_terms_fast (the CUDA kernels' compositing terms; here its host build, with expf and a true
-// division where the device uses __expf and __fdividef, each within 2 ulp) against double erf and
-// exp on a fine grid and at the branch points. Bound: 1.5e-7 (the approximation) plus a few
-// float32 roundings of O(1) values (6e-8 each); a term that were off by 1e-6 fails.
+// division where the device uses __expf and __fdividef) against double erf and exp on a fine
+// grid and at the branch points. Bound: 1.5e-7 (the approximation) plus a few float32 roundings
+// of O(1) values (6e-8 each; worst seen 3.0e-7); a term that were off by 1e-6 fails. The device
+// build's intrinsics add up to ~2e-7 more; the CUDA tests hold it to the CPU backend.
 static void test_fast_erf_terms() {
   double worst_erf = 0, worst_density = 0;
   auto check = [&](float x) {
