@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build with CUDA, run the CUDA tests, compute-sanitizer, bench.
-# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|ab|rolled|all]
+# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|ab|rolled|exact|all]
 # Faster: `bash bench/prebuild_cuda.sh both` here first and carry .prebuilt as well as .whl (the
 # build there takes 105-130 s of each call; a prebuilt module for the same sources skips it).
-# (NBF_NCU=1, NBF_AB="VAR=val ..." and NBF_ROLLED=1 add those stages to 'all'; NBF_SKIP_PROFILE=1 drops the profile)
+# (NBF_NCU=1, NBF_AB="VAR=val ..." and NBF_VARIANT=rolled|exact (NBF_ROLLED=1: rolled) add those
+# stages to 'all'; NBF_SKIP_PROFILE=1 drops the profile. Variants are build-time: rolled = compact
+# compositing loops, exact = CUDA erff / expf instead of the branch-free erf terms.)
 # Give NBF_COMMIT as the literal sha of the development checkout: the device's copy of .git has
 # reported a stale HEAD (2026-12-13), so $(git rev-parse HEAD) there can name the wrong commit.
 # pytest is not on the GPU image and it has no network: beforehand, on the development machine,
@@ -24,7 +26,7 @@ nvidia-smi -L; python3 -c "import torch; print('torch', torch.__version__, 'cuda
 # A module that bench/prebuild_cuda.sh built on the development machine for these very sources
 # (carry .prebuilt) saves the build here; other sources, or a module that does not load (another
 # Python or torch), build as before.
-use_prebuilt() {  # $1: plain|rolled
+use_prebuilt() {  # $1: plain|rolled|exact
   local d=.prebuilt/$1
   [ -f "$d/sources.sha256" ] && [ "$(cat "$d/sources.sha256")" = "$(nbf_source_hash)" ] || return 1
   ls "$d"/_C.cpython-*.so > /dev/null 2>&1 || return 1
@@ -38,23 +40,26 @@ use_prebuilt() {  # $1: plain|rolled
   rm -f nbf_ext/_C*.so
   return 1
 }
-# $1: plain|rolled. NVCC_APPEND_FLAGS is not in ninja's command lines, so objects of a rolled
+# $1: plain|rolled|exact. NVCC_APPEND_FLAGS is not in ninja's command lines, so objects of a variant
 # build would be reused by a later plain build on a warm machine: a marker makes it start clean.
 # A module copied from .prebuilt is removed first, or setuptools could keep it as up to date.
 build_ext() {
   use_prebuilt "$1" && return 0
   local t0 flags=""
   t0=$(date +%s)
-  if [ -f build/.nbf_rolled ] || [ "$1" = rolled ]; then rm -rf build; fi
+  if [ -f build/.nbf_variant ] || [ "$1" != plain ]; then rm -rf build; fi
   [ "$1" = rolled ] && flags="-DNBF_CUDA_ROLLED=1"
+  [ "$1" = exact ] && flags="-DNBF_CUDA_EXACT_ERF=1"
   rm -f nbf_ext/_C*.so
   env ${flags:+NVCC_APPEND_FLAGS=$flags} python3 -m pip install --no-build-isolation --no-deps -e . > "$OUT/build_$1.log" 2>&1 \
     || { tail -50 "$OUT/build_$1.log"; exit 1; }
-  [ "$1" = rolled ] && touch build/.nbf_rolled
+  [ "$1" != plain ] && touch build/.nbf_variant
   find build -name .ninja_log -exec cp {} "$OUT/ninja_log_$1.txt" \; 2> /dev/null  # per-unit compile times
   echo "$1 build: $(( $(date +%s) - t0 )) s"
 }
-if [ "$what" = rolled ]; then build_ext rolled; else build_ext plain; fi
+variant=${NBF_VARIANT:-${NBF_ROLLED:+rolled}}
+case $what in rolled | exact) variant=$what ;; esac
+if [ "$what" = rolled ] || [ "$what" = exact ]; then build_ext "$what"; else build_ext plain; fi
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'; print('cuda kernels loaded')" || exit 1
 # Registers, shared memory and spills of every kernel (no rebuild needed).
 cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
@@ -98,13 +103,13 @@ if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   done
   echo "ab done"
 fi
-if [ "$what" = rolled ] || [ -n "${NBF_ROLLED:-}" ]; then
-  # The compact compositing loops (render_math.h) are a build-time choice: rebuild with them,
-  # then the same bench (no reference) and the CUDA tests. Last, since it replaces the build.
-  [ "$what" != rolled ] && build_ext rolled  # 'rolled' alone built it at the start
-  cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage_rolled.txt" 2>&1 || true
+if [ -n "$variant" ]; then
+  # A build-time variant (rolled compositing loops, or exact erf): rebuild with it, then the same
+  # bench (no reference) and the CUDA tests. Last, since it replaces the build.
+  [ "$what" != "$variant" ] && build_ext "$variant"  # 'rolled' / 'exact' alone built it at the start
+  cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage_$variant.txt" 2>&1 || true
   timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
-    --out "$OUT/render_cuda_rolled.json" 2>&1 | grep -v "^done" | tail -19
-  timeout 200 python3 -m pytest tests/test_render_cuda.py -q -p no:cacheprovider 2>&1 | tail -3 | tee "$OUT/tests_rolled.log"
+    --out "$OUT/render_cuda_$variant.json" 2>&1 | grep -v "^done" | tail -19
+  timeout 200 python3 -m pytest tests/test_render_cuda.py -q -p no:cacheprovider 2>&1 | tail -3 | tee "$OUT/tests_$variant.log"
 fi
 exit $rc

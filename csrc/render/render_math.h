@@ -92,10 +92,11 @@ NBF_HD ErfTerms<float> erf_terms_fast(float x) {
 }
 
 // What the compositing uses: the fast form in CUDA float32 code, erf / exp elsewhere (the CPU
-// backend and float64).
+// backend and float64). Building with -DNBF_CUDA_EXACT_ERF=1 gives CUDA erff / expf too (for
+// comparisons: bench/device_run.sh exact).
 template <typename T>
 NBF_HD ErfTerms<T> erf_terms(T x) {
-#if defined(__CUDA_ARCH__)
+#if defined(__CUDA_ARCH__) && !NBF_CUDA_EXACT_ERF
   if constexpr (sizeof(T) == 4) {
     return erf_terms_fast(x);
   } else {
