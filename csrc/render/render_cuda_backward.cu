@@ -128,7 +128,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
   int ids[CAP];
   int n = 0;
-  float s[CAP], l[CAP], q[CAP], w[CAP];
+  float s[CAP], l[CAP], q[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
@@ -141,9 +141,6 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
       s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
     }
   }
-  // The forward's weights of these slots (what composite() would recompute).
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) w[j] = j < n ? a.weights[pix * a.K + j] : 0.f;
 #pragma unroll
   for (int j = 0; j < CAP; ++j)
     if (j < a.K) sid[threadIdx.x * a.K + j] = j < n ? ids[j] : 0;
@@ -193,10 +190,19 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     }
     g_w[j] = g;
   }
+  // The compositing VJP needs the slot weights (the forward's, not recomputed) only as products
+  // g_w * w: they are loaded only now and folded into g_w, with weights of one passed (constants
+  // the compiler folds), so that no weight array stays live across the dot products above.
+  float ones[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    g_w[j] = j < n ? g_w[j] * a.weights[pix * a.K + j] : 0.f;
+    ones[j] = 1.f;
+  }
 #if NBF_CUDA_ROLLED
-  composite_vjp_rolled<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  composite_vjp_rolled<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #else
-  composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
   float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
@@ -264,7 +270,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
   const GpuKernel* img = a.packed + (long long)b * a.N;
   int ids[CAP];
   int n = 0;
-  float s[CAP], l[CAP], q[CAP], w[CAP];
+  float s[CAP], l[CAP], q[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
@@ -277,8 +283,6 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
       s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
     }
   }
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) w[j] = j < n ? a.weights[pix * a.K + j] : 0.f;
   if (a.g_f) {
 #pragma unroll
     for (int j = 0; j < CAP; ++j)
@@ -324,10 +328,19 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
     }
     g_w[j] = g;
   }
+  // The compositing VJP needs the slot weights (the forward's, not recomputed) only as products
+  // g_w * w: they are loaded only now and folded into g_w, with weights of one passed (constants
+  // the compiler folds), so that no weight array stays live across the dot products above.
+  float ones[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    g_w[j] = j < n ? g_w[j] * a.weights[pix * a.K + j] : 0.f;
+    ones[j] = 1.f;
+  }
 #if NBF_CUDA_ROLLED
-  composite_vjp_rolled<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  composite_vjp_rolled<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #else
-  composite_vjp<float, CAP>(n, s, l, q, w, g_w, a.absorptivity, g_s, g_l, g_q);
+  composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
   float* const image_acc = a.acc ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
