@@ -42,8 +42,6 @@ constexpr int kUnitWarps = 4;  // independent warps a CTA of the warp-granular k
 // (0, 0, -1, -1)).
 __host__ __device__ __forceinline__ int tile_of(int v) { return v >= 0 ? v / kTile : -1; }
 
-// zmin: depth_lower_bound (render_math.h) of the forward's candidates, rounded down (the
-// backward's packing leaves it 0: unused there).
 // The (image, tile row, tile column) this CTA of a (tiles_x, tiles_y, B) grid renders: its block
 // index, or with a heavy-first order perm (rank_tiles) the tile perm[linear block index]: CTAs
 // start in block order, so the busiest tiles start first and the light ones fill the tail.
@@ -59,6 +57,8 @@ __device__ __forceinline__ void cta_tile(const int* perm, int tiles_x, int& b, i
   ty = r / tiles_x, tx = r - ty * tiles_x;
 }
 
+// zmin: depth_lower_bound (render_math.h) of the forward's candidates, rounded down (the
+// backward's packing leaves it 0: unused there).
 struct alignas(16) GpuKernel {
   float mx, my, mz, valid;
   float axx, axy, axz, ayy;
