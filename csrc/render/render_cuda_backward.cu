@@ -101,6 +101,63 @@ __device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) 
   return head;
 }
 
+// The pixel's occupied slots from the forward's indices (a prefix: the first empty or
+// out-of-range index ends it) and their (s, l, q); returns their count. Both backward kernels.
+template <int CAP>
+__device__ __forceinline__ int load_slots(const BackwardArgs& a, const GpuKernel* img, const Vec3<float>& d,
+                                          bool inside, long long pix, int (&ids)[CAP], float (&s)[CAP],
+                                          float (&l)[CAP], float (&q)[CAP]) {
+  int n = 0;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
+    if (ids[j] >= 0 && ids[j] < a.N && n == j) {
+      const GpuKernel kn = img[ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
+      n = j + 1;
+    } else {
+      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
+    }
+  }
+  return n;
+}
+
+// <dL/dF(pixel), phi[id]> for the pixel's np slots (ids sid), channel-parallel over its group of
+// gl.lpp lanes (sub: this lane's place in it), into gdot[m]. All lanes of the warp call it
+// together (each with its own pixel): they iterate to the warp's largest np for the shuffles.
+__device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* fb, const float* gf, const int* sid,
+                                           int np, int sub, float* gdot) {
+  int np_max = np;
+  for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(0xffffffffu, np_max, o));
+  for (int m = 0; m < np_max; ++m) {
+    float part = 0.f;
+    if (m < np) {
+      const float* phi = fb + (long long)sid[m] * a.D;
+      if (a.gl.vec4) {
+        for (int c = 4 * sub; c < a.D; c += 4 * a.gl.lpp) {
+          const float4 u = __ldg(reinterpret_cast<const float4*>(gf + c));
+          const float4 v = __ldg(reinterpret_cast<const float4*>(phi + c));
+          part += u.x * v.x + u.y * v.y + u.z * v.z + u.w * v.w;
+        }
+      } else {
+        for (int c = sub; c < a.D; c += a.gl.lpp) part += __ldg(gf + c) * __ldg(phi + c);
+      }
+    }
+    for (int o = a.gl.lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(0xffffffffu, part, o);
+    if (m < np && sub == 0) gdot[m] = part;
+  }
+}
+
+// One slot's per-kernel sums (v, then g_A) from its cotangents of (s, l, q).
+__device__ __forceinline__ void slot_grad(const Vec3<float>& d, const GpuKernel& kn, float g_s, float g_l, float g_q,
+                                          float (&g)[kGeo]) {
+  const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+  const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s, g_l, g_q);
+  g[0] = kg.v.x, g[1] = kg.v.y, g[2] = kg.v.z;
+  g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
+}
+
 // MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
 // spilling at CAP = 16, which otherwise takes ~195 registers and runs one CTA per SM).
 template <int CAP, int MIN_BLOCKS>
@@ -127,20 +184,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
       if (t < a.geo) hvals[t * kHashSize + e] = 0.f;
   }
   int ids[CAP];
-  int n = 0;
   float s[CAP], l[CAP], q[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
-    if (ids[j] >= 0 && ids[j] < a.N && n == j) {
-      const GpuKernel kn = img[ids[j]];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
-      n = j + 1;
-    } else {
-      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
-    }
-  }
+  const int n = load_slots<CAP>(a, img, d, inside, pix, ids, s, l, q);
 #pragma unroll
   for (int j = 0; j < CAP; ++j)
     if (j < a.K) sid[threadIdx.x * a.K + j] = j < n ? ids[j] : 0;
@@ -156,25 +201,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
       const bool pin = prow < a.H && pcol < a.W;
       const int np = pin ? sn[p] : 0;
       const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      int np_max = np;  // the lanes of a warp iterate together for the shuffles
-      for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(0xffffffffu, np_max, o));
-      for (int m = 0; m < np_max; ++m) {
-        float part = 0.f;
-        if (m < np) {
-          const float* phi = fb + (long long)sid[p * a.K + m] * a.D;
-          if (a.gl.vec4) {
-            for (int c = 4 * sub; c < a.D; c += 4 * a.gl.lpp) {
-              const float4 u = __ldg(reinterpret_cast<const float4*>(gf + c));
-              const float4 v = __ldg(reinterpret_cast<const float4*>(phi + c));
-              part += u.x * v.x + u.y * v.y + u.z * v.z + u.w * v.w;
-            }
-          } else {
-            for (int c = sub; c < a.D; c += a.gl.lpp) part += __ldg(gf + c) * __ldg(phi + c);
-          }
-        }
-        for (int o = a.gl.lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(0xffffffffu, part, o);
-        if (m < np && sub == 0) gdot[p * a.K + m] = part;
-      }
+      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K);
     }
   }
   __syncthreads();
@@ -212,11 +239,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     int id = -1;
     if (j < n) {
       id = ids[j];
-      const GpuKernel kn = img[id];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s[j], g_l[j], g_q[j]);
-      g[0] = kg.v.x, g[1] = kg.v.y, g[2] = kg.v.z;
-      g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
+      slot_grad(d, img[id], g_s[j], g_l[j], g_q[j], g);
     } else {
 #pragma unroll
       for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
@@ -269,20 +292,8 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   int ids[CAP];
-  int n = 0;
   float s[CAP], l[CAP], q[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    ids[j] = (inside && j < a.K) ? a.indices[pix * a.K + j] : -1;
-    if (ids[j] >= 0 && ids[j] < a.N && n == j) {
-      const GpuKernel kn = img[ids[j]];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
-      n = j + 1;
-    } else {
-      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
-    }
-  }
+  const int n = load_slots<CAP>(a, img, d, inside, pix, ids, s, l, q);
   if (a.g_f) {
 #pragma unroll
     for (int j = 0; j < CAP; ++j)
@@ -296,25 +307,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
       const int prow = wy0 + p / kWarpCols, pcol = wx0 + p % kWarpCols;
       const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
       const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      int np_max = np;
-      for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(full, np_max, o));
-      for (int m = 0; m < np_max; ++m) {
-        float part = 0.f;
-        if (m < np) {
-          const float* phi = fb + (long long)sid[p * a.K + m] * a.D;
-          if (a.gl.vec4) {
-            for (int c = 4 * sub; c < a.D; c += 4 * a.gl.lpp) {
-              const float4 u = __ldg(reinterpret_cast<const float4*>(gf + c));
-              const float4 v = __ldg(reinterpret_cast<const float4*>(phi + c));
-              part += u.x * v.x + u.y * v.y + u.z * v.z + u.w * v.w;
-            }
-          } else {
-            for (int c = sub; c < a.D; c += a.gl.lpp) part += __ldg(gf + c) * __ldg(phi + c);
-          }
-        }
-        for (int o = a.gl.lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(full, part, o);
-        if (m < np && sub == 0) gdot[p * a.K + m] = part;
-      }
+      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K);
     }
     __syncwarp();
   }
@@ -350,11 +343,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
     int id = -1;
     if (j < n) {
       id = ids[j];
-      const GpuKernel kn = img[id];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      const KernelGrad<float> kg = ray_kernel_vjp(d, rk, g_s[j], g_l[j], g_q[j]);
-      g[0] = kg.v.x, g[1] = kg.v.y, g[2] = kg.v.z;
-      g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
+      slot_grad(d, img[id], g_s[j], g_l[j], g_q[j], g);
     } else {
 #pragma unroll
       for (int t = 0; t < kGeo; ++t) g[t] = 0.f;

@@ -327,6 +327,41 @@ __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ 
   }
 }
 
+// A pixel's n selected slots (ids): their compositing weights, written with the ids to the
+// outputs (K slots, empty ones 0 / -1) and staged for the feature gather (sw, sid: this pixel's K).
+template <int CAP>
+__device__ __forceinline__ void composite_and_write(const GpuKernel* img, const Vec3<float>& d, int n, int K,
+                                                    float absorptivity, bool inside, long long pix,
+                                                    const int (&ids)[CAP], float* __restrict__ out_w,
+                                                    int* __restrict__ out_i, float* sw, int* sid) {
+  float s[CAP], l[CAP], q[CAP], w[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < n) {
+      const GpuKernel kn = img[ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
+    } else {
+      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
+    }
+  }
+#if NBF_CUDA_ROLLED
+  composite_rolled<float, CAP>(n, s, l, q, absorptivity, w);
+#else
+  composite<float, CAP>(n, s, l, q, absorptivity, w);
+#endif
+  if (!inside) return;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < K) {
+      out_w[pix * K + j] = j < n ? w[j] : 0.f;
+      out_i[pix * K + j] = j < n ? ids[j] : -1;
+      sw[j] = j < n ? w[j] : 0.f;
+      sid[j] = j < n ? ids[j] : 0;
+    }
+  }
+}
+
 // MIN_BLOCKS: CTAs an SM must fit by registers (nvcc 13 without the bound capped CAP = 10 at 64
 // registers and spilled); see the launch for the choice. Dynamic shared memory: the pixels'
 // slot counts, then a region that holds the depth sort's keys (select_tile, when depth_order)
@@ -354,34 +389,9 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
   const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, row, col, inside, d, K,
                                  cutoff, near, cull, depth_order, order, keys, ids);
   __syncthreads();  // the sort keys share memory with sw / sid
-  float s[CAP], l[CAP], q[CAP], w[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (j < n) {
-      const GpuKernel kn = packed[(long long)b * N + ids[j]];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
-    } else {
-      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
-    }
-  }
-#if NBF_CUDA_ROLLED
-  composite_rolled<float, CAP>(n, s, l, q, absorptivity, w);
-#else
-  composite<float, CAP>(n, s, l, q, absorptivity, w);
-#endif
   const long long pix = ((long long)b * H + row) * W + col;
-  if (inside) {
-#pragma unroll
-    for (int j = 0; j < CAP; ++j) {
-      if (j < K) {
-        out_w[pix * K + j] = j < n ? w[j] : 0.f;
-        out_i[pix * K + j] = j < n ? ids[j] : -1;
-        sw[threadIdx.x * K + j] = j < n ? w[j] : 0.f;
-        sid[threadIdx.x * K + j] = j < n ? ids[j] : 0;
-      }
-    }
-  }
+  composite_and_write<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, out_w, out_i,
+                           sw + threadIdx.x * K, sid + threadIdx.x * K);
   sn[threadIdx.x] = inside ? n : -1;
   __syncthreads();
   // Channel-parallel feature gather: coalesced reads of feature rows and writes of pixels.
@@ -455,34 +465,8 @@ __global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
 #pragma unroll
   for (int j = 0; j < CAP; ++j)
     if (j < K && ids[j] != INT_MAX) n = j + 1;
-  float s[CAP], l[CAP], q[CAP], w[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (j < n) {
-      const GpuKernel kn = img[ids[j]];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
-    } else {
-      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
-    }
-  }
-#if NBF_CUDA_ROLLED
-  composite_rolled<float, CAP>(n, s, l, q, absorptivity, w);
-#else
-  composite<float, CAP>(n, s, l, q, absorptivity, w);
-#endif
   const long long pix = ((long long)b * H + row) * W + col;
-  if (inside) {
-#pragma unroll
-    for (int j = 0; j < CAP; ++j) {
-      if (j < K) {
-        out_w[pix * K + j] = j < n ? w[j] : 0.f;
-        out_i[pix * K + j] = j < n ? ids[j] : -1;
-        sw[lane * K + j] = j < n ? w[j] : 0.f;
-        sid[lane * K + j] = j < n ? ids[j] : 0;
-      }
-    }
-  }
+  composite_and_write<CAP>(img, d, n, K, absorptivity, inside, pix, ids, out_w, out_i, sw + lane * K, sid + lane * K);
   sn[lane] = inside ? n : -1;
   __syncwarp();
   const int ppw = 32 / gl.lpp;
