@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: build with CUDA, run the CUDA tests, compute-sanitizer, bench.
-# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|ab|rolled|exact|all]
+# Usage (from the repo root there): NBF_COMMIT=<sha> bash bench/device_run.sh [tests|bench|profile|ab|rolled|exact|regs|all]
 # Faster: `bash bench/prebuild_cuda.sh both` here first and carry .prebuilt as well as .whl (the
 # build there takes 105-130 s of each call; a prebuilt module for the same sources skips it).
-# (NBF_NCU=1, NBF_AB="VAR=val ..." and NBF_VARIANT=rolled|exact (NBF_ROLLED=1: rolled) add those
-# stages to 'all'; NBF_SKIP_PROFILE=1 drops the profile. Variants are build-time: rolled = compact
-# compositing loops, exact = CUDA erff / expf instead of the branch-free erf terms.)
+# (NBF_NCU=1, NBF_AB="VAR=val ..." and NBF_VARIANT=rolled|exact|regs (NBF_ROLLED=1: rolled) add
+# those stages to 'all'; NBF_SKIP_PROFILE=1 drops the profile. Variants are build-time: rolled =
+# compact compositing loops, exact = CUDA erff / expf instead of the branch-free erf terms, regs =
+# the backward's slot state in register arrays (render_backward_tiles) instead of shared columns.)
 # Give NBF_COMMIT as the literal sha of the development checkout: the device's copy of .git has
 # reported a stale HEAD (2026-12-13), so $(git rev-parse HEAD) there can name the wrong commit.
 # pytest is not on the GPU image and it has no network: beforehand, on the development machine,
@@ -50,6 +51,7 @@ build_ext() {
   if [ -f build/.nbf_variant ] || [ "$1" != plain ]; then rm -rf build; fi
   [ "$1" = rolled ] && flags="-DNBF_CUDA_ROLLED=1"
   [ "$1" = exact ] && flags="-DNBF_CUDA_EXACT_ERF=1"
+  [ "$1" = regs ] && flags="-DNBF_CUDA_SLOT_REGS=1"
   rm -f nbf_ext/_C*.so
   env ${flags:+NVCC_APPEND_FLAGS=$flags} python3 -m pip install --no-build-isolation --no-deps -e . > "$OUT/build_$1.log" 2>&1 \
     || { tail -50 "$OUT/build_$1.log"; exit 1; }
@@ -58,8 +60,8 @@ build_ext() {
   echo "$1 build: $(( $(date +%s) - t0 )) s"
 }
 variant=${NBF_VARIANT:-${NBF_ROLLED:+rolled}}
-case $what in rolled | exact) variant=$what ;; esac
-if [ "$what" = rolled ] || [ "$what" = exact ]; then build_ext "$what"; else build_ext plain; fi
+case $what in rolled | exact | regs) variant=$what ;; esac
+case $what in rolled | exact | regs) build_ext "$what" ;; *) build_ext plain ;; esac
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'; print('cuda kernels loaded')" || exit 1
 # Registers, shared memory and spills of every kernel (no rebuild needed).
 cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage.txt" 2>&1 || true
@@ -104,9 +106,9 @@ if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   echo "ab done"
 fi
 if [ -n "$variant" ]; then
-  # A build-time variant (rolled compositing loops, or exact erf): rebuild with it, then the same
+  # A build-time variant (rolled compositing loops, exact erf, register slots): rebuild with it, then the same
   # bench (no reference) and the CUDA tests. Last, since it replaces the build.
-  [ "$what" != "$variant" ] && build_ext "$variant"  # 'rolled' / 'exact' alone built it at the start
+  [ "$what" != "$variant" ] && build_ext "$variant"  # a variant alone built it at the start
   cuobjdump -res-usage nbf_ext/_C*.so > "$OUT/res_usage_$variant.txt" 2>&1 || true
   timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
     --out "$OUT/render_cuda_$variant.json" 2>&1 | grep -v "^done" | tail -19

@@ -5,8 +5,9 @@
 # the prebuilt module fails to load). Not for users: it targets that machine's Python 3.12 +
 # torch 2.11.0+cu130, which PyPI's torch 2.11.0 wheel is (same version and CUDA, seen 2026-12-13).
 #
-# Usage (repo root): bash bench/prebuild_cuda.sh [plain|rolled|exact|both]   -> .prebuilt/<variant>/
-# (rolled: compact compositing loops; exact: CUDA erff / expf in the compositing; both: plain + rolled)
+# Usage (repo root): bash bench/prebuild_cuda.sh [plain|rolled|exact|regs|both]   -> .prebuilt/<variant>/
+# (rolled: compact compositing loops; exact: CUDA erff / expf in the compositing; regs: the
+# backward's slot state in registers; both: plain + rolled)
 # Needs: CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), the package index
 # (torch 2.11.0 with its CUDA libraries, ~3 GB) and ~5 GB for the venv in $VENV.
 # 2 cores: about 2.5 minutes a variant. Add .prebuilt to the device call's carry list.
@@ -46,6 +47,7 @@ case $what in
   plain) build plain "" ;;
   rolled) build rolled "-DNBF_CUDA_ROLLED=1" ;;
   exact) build exact "-DNBF_CUDA_EXACT_ERF=1" ;;
+  regs) build regs "-DNBF_CUDA_SLOT_REGS=1" ;;
   both) build plain "" && build rolled "-DNBF_CUDA_ROLLED=1" ;;
-  *) echo "usage: $0 [plain|rolled|exact|both]" >&2; exit 2 ;;
+  *) echo "usage: $0 [plain|rolled|exact|regs|both]" >&2; exit 2 ;;
 esac

@@ -282,8 +282,8 @@ def test_cuda_gradient_subsets_match_the_full_gradient(deterministic):
 
 @pytest.mark.parametrize("k", [10, 16])
 def test_cuda_backward_variants_agree(k, monkeypatch):
-    # Merging lane runs before the shared table, CAP = 16 with or without the register cap, the
-    # tile order and warp-granular work units change only the order of float32 sums.
+    # Merging lane runs before the shared table, the register bounds, the tile order and
+    # warp-granular work units change only the order of float32 sums.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
@@ -298,20 +298,26 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     det = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     for g, h in zip(base[:2], det[:2]):
         assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
-    # Deterministic mode sums per-slot contributions in slot order: the warp-granular backward
-    # computes each contribution the same way, so the result is bitwise the tile version's.
+    # Deterministic mode sums per-slot contributions in slot order; the warp-granular backward
+    # computes each contribution with the register form of the compositing VJP, the default tile
+    # kernel with the column form (render_math.h: the same sums, factored), so they agree to
+    # float32 rounding (bitwise where the module was built with -DNBF_CUDA_SLOT_REGS=1).
     monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
     det_warps = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
-    assert all(torch.equal(g, h) for g, h in zip(det[:2], det_warps[:2]))
+    for g, h in zip(det[:2], det_warps[:2]):
+        assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
 
 
 @pytest.mark.parametrize("k", [1, 5, 32])
 @pytest.mark.parametrize("cotangent", ["both", "weights"])
-def test_cuda_warp_backward_deterministic_is_bitwise_the_tile_version(k, cotangent, monkeypatch):
+def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotangent, monkeypatch):
     # Deterministic mode writes one contribution per slot and sums them in slot order; the
-    # warp-granular backward computes each contribution as the tile version does. Partial warp
-    # blocks at the borders (37 x 45, 33 x 35), per-image and shared features, scalar channels.
+    # warp-granular backward computes each contribution with the register form of the compositing
+    # VJP, the default tile kernel with the column form (the same sums factored): equal to float32
+    # rounding (rtol 1e-4 as the other float32 gradient comparisons; bitwise in a module built with
+    # -DNBF_CUDA_SLOT_REGS=1). Partial warp blocks at the borders (37 x 45, 33 x 35), per-image and
+    # shared features, scalar channels.
     scenes = [make_scene("overlapping", b=2, n=120, d=9, h=37, w=45, seed=k, shared=False, dtype=torch.float32),
               adversarial_scene(0, dtype=torch.float32)]
     for scene in scenes:
@@ -336,7 +342,8 @@ def test_cuda_warp_backward_deterministic_is_bitwise_the_tile_version(k, cotange
             monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
         finally:
             torch.use_deterministic_algorithms(False)
-        assert all(torch.equal(g, h) for g, h in zip(tiles, warps))
+        for g, h in zip(tiles, warps):
+            assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
 
 
 @pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),

@@ -82,6 +82,12 @@ __device__ __forceinline__ Sym3<float> kernel_a(const GpuKernel& k) { return {k.
 #ifndef NBF_CUDA_ROLLED
 #define NBF_CUDA_ROLLED 0
 #endif
+// The backward's tile kernel: render_backward_columns (slot state in shared-memory columns,
+// default) or, built with -DNBF_CUDA_SLOT_REGS=1, render_backward_tiles (register arrays; for
+// comparisons: bench/device_run.sh regs).
+#ifndef NBF_CUDA_SLOT_REGS
+#define NBF_CUDA_SLOT_REGS 0
+#endif
 
 // Lanes of a warp split into groups of `lpp` lanes, one pixel per group; each lane owns
 // channels [4 * (lane % lpp) + 4 * lpp * t] (float4 when D % 4 == 0, else scalar channels).

@@ -123,17 +123,18 @@ __device__ __forceinline__ int load_slots(const BackwardArgs& a, const GpuKernel
   return n;
 }
 
-// <dL/dF(pixel), phi[id]> for the pixel's np slots (ids sid), channel-parallel over its group of
-// gl.lpp lanes (sub: this lane's place in it), into gdot[m]. All lanes of the warp call it
-// together (each with its own pixel): they iterate to the warp's largest np for the shuffles.
+// <dL/dF(pixel), phi[id]> for the pixel's np slots (ids sid[m * stride]), channel-parallel over
+// its group of gl.lpp lanes (sub: this lane's place in it), into gdot[m * stride]. All lanes of
+// the warp call it together (each with its own pixel): they iterate to the warp's largest np for
+// the shuffles.
 __device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* fb, const float* gf, const int* sid,
-                                           int np, int sub, float* gdot) {
+                                           int np, int sub, float* gdot, int stride) {
   int np_max = np;
   for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(0xffffffffu, np_max, o));
   for (int m = 0; m < np_max; ++m) {
     float part = 0.f;
     if (m < np) {
-      const float* phi = fb + (long long)sid[m] * a.D;
+      const float* phi = fb + (long long)sid[m * stride] * a.D;
       if (a.gl.vec4) {
         for (int c = 4 * sub; c < a.D; c += 4 * a.gl.lpp) {
           const float4 u = __ldg(reinterpret_cast<const float4*>(gf + c));
@@ -145,7 +146,7 @@ __device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* f
       }
     }
     for (int o = a.gl.lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(0xffffffffu, part, o);
-    if (m < np && sub == 0) gdot[m] = part;
+    if (m < np && sub == 0) gdot[m * stride] = part;
   }
 }
 
@@ -201,7 +202,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
       const bool pin = prow < a.H && pcol < a.W;
       const int np = pin ? sn[p] : 0;
       const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K);
+      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K, 1);
     }
   }
   __syncthreads();
@@ -266,6 +267,135 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
 }
 
+// The largest v of the warp (all lanes call it).
+__device__ __forceinline__ int warp_max(int v) {
+#if !defined(__CUDA_ARCH__) || __CUDA_ARCH__ >= 800
+  return int(__reduce_max_sync(0xffffffffu, unsigned(v)));
+#else
+  for (int o = 16; o > 0; o >>= 1) v = max(v, __shfl_xor_sync(0xffffffffu, v, o));
+  return v;
+#endif
+}
+
+// The default tile backward: as render_backward_tiles, with each pixel's slot state in
+// shared-memory columns (slot j of thread t at [j * kThreads + t]: conflict-free) instead of
+// register arrays, so that the slot loops are not unrolled and the compositing VJP runs one
+// copy of its pair code (composite_vjp_columns, render_math.h). A fraction of the registers and
+// of the code (the unrolled K x K VJP thrashed the instruction cache at K = 16), for
+// 4 K floats a pixel of shared memory. Phases: the slot ids; the dot products <dL/dF, phi>
+// (other lanes write a pixel's column); then each thread on its own column: c = g_w w, the
+// slots' l, sqrt(s), e^{-q}, the VJP in place, the per-(ray, kernel) VJP and the reduction.
+// -DNBF_CUDA_SLOT_REGS=1 builds render_backward_tiles instead (for comparisons).
+template <int CAP, int MIN_BLOCKS>
+__global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(BackwardArgs a) {
+  extern __shared__ unsigned char smem[];
+  int* hkeys = reinterpret_cast<int*>(smem);                  // [kHashSize]
+  float* hvals = reinterpret_cast<float*>(hkeys + kHashSize);  // [geo, kHashSize]
+  int* sid = reinterpret_cast<int*>(hvals + a.geo * kHashSize);  // [K, kThreads] slot ids
+  float* col_l = reinterpret_cast<float*>(sid + kThreads * a.K);  // dot products, then l, then g_l
+  float* col_s = col_l + kThreads * a.K;                          // sqrt(s), then g_s
+  float* col_q = col_s + kThreads * a.K;                          // e^{-q}, then g_q
+  int* sn = reinterpret_cast<int*>(col_q + kThreads * a.K);        // [kThreads]
+  const int t = threadIdx.x;
+  int b, ty, tx;
+  cta_tile(a.perm, a.tiles_x, b, ty, tx);
+  const int row = ty * kTile + tile_dy(t), col = tx * kTile + tile_dx(t);
+  const bool inside = row < a.H && col < a.W;
+  const long long pix = ((long long)b * a.H + row) * a.W + col;
+  const float* in = a.intr + 4 * b;
+  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  const GpuKernel* img = a.packed + (long long)b * a.N;
+  const bool atomic_mode = a.acc != nullptr;
+  for (int e = t; e < kHashSize; e += kThreads) {
+    hkeys[e] = -1;
+#pragma unroll
+    for (int u = 0; u < kGeo; ++u)
+      if (u < a.geo) hvals[u * kHashSize + e] = 0.f;
+  }
+  // The occupied slots: a prefix of the forward's indices (the first empty or out-of-range one
+  // ends it).
+  int n = 0;
+  if (inside) {
+    for (int j = 0; j < a.K; ++j) {
+      const int id = a.indices[pix * a.K + j];
+      if (id < 0 || id >= a.N) break;
+      sid[j * kThreads + t] = id;
+      n = j + 1;
+    }
+  }
+  sn[t] = n;
+  __syncthreads();
+  if (a.g_f) {
+    const int lane = t % 32, warp = t / 32, ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
+    const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
+    for (int p0 = warp * ppw; p0 < kThreads; p0 += kWarps * ppw) {
+      const int p = p0 + lane / a.gl.lpp;
+      const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
+      const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
+      const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
+      pixel_dots(a, fb, gf, sid + p, np, sub, col_l + p, kThreads);
+    }
+  }
+  __syncthreads();
+  // From here on a thread touches only its own column; every thread of the block takes part
+  // (pixels outside the image have n = 0): the run merging shuffles across the whole warp.
+  float c[CAP];  // g_w w per slot (zero beyond n)
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) {
+    float g = 0.f;
+    if (m < n) {
+      if (a.g_w_in) g += a.g_w_in[pix * a.K + m];
+      if (a.g_f) g += col_l[m * kThreads + t];
+      g *= a.weights[pix * a.K + m];
+    }
+    c[m] = g;
+  }
+  for (int j = 0; j < n; ++j) {
+    const GpuKernel kn = img[sid[j * kThreads + t]];
+    const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+    col_l[j * kThreads + t] = rk.l;
+    col_s[j * kThreads + t] = nbf_sqrt(rk.s);
+    col_q[j * kThreads + t] = nbf_exp(-rk.q);
+  }
+  float l[CAP];
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) l[m] = m < n ? col_l[m * kThreads + t] : 0.f;
+  const int n_max = warp_max(n);
+  composite_vjp_columns<float, CAP>(n, n_max, l, c, a.absorptivity, col_l + t, col_s + t, col_q + t, kThreads);
+  float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
+#pragma unroll 1
+  for (int j = 0; j < n_max; ++j) {
+    float g[kGeo];
+    int id = -1;
+    if (j < n) {
+      id = sid[j * kThreads + t];
+      slot_grad(d, img[id], col_s[j * kThreads + t], col_l[j * kThreads + t], col_q[j * kThreads + t], g);
+    } else {
+#pragma unroll
+      for (int u = 0; u < kGeo; ++u) g[u] = 0.f;
+    }
+    if (atomic_mode) {
+      const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
+      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
+    } else if (id >= 0) {
+      float* cp = a.contrib + (pix * a.K + j) * a.geo;
+#pragma unroll
+      for (int u = 0; u < kGeo; ++u)
+        if (u < a.geo) cp[u] = g[u];
+    }
+  }
+  if (!atomic_mode) return;
+  __syncthreads();
+  for (int e = t; e < kHashSize; e += kThreads) {
+    const int id = hkeys[e];
+    if (id < 0) continue;
+    float* dst = image_acc + (long long)id * a.geo;
+#pragma unroll
+    for (int u = 0; u < kGeo; ++u)
+      if (u < a.geo) atomicAdd(dst + u, hvals[u * kHashSize + e]);
+  }
+}
+
 // Warp-granular backward (NBF_CUDA_BWD_WARPS=1, for comparison): each warp takes one 4x8 pixel
 // block on its own (no CTA barriers, no shared table): the dot products over its own pixels,
 // the compositing and per-(ray, kernel) VJPs as render_backward_tiles, then lane runs of equal
@@ -307,7 +437,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
       const int prow = wy0 + p / kWarpCols, pcol = wx0 + p % kWarpCols;
       const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
       const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K);
+      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K, 1);
     }
     __syncwarp();
   }
@@ -529,6 +659,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   }
+#if NBF_CUDA_SLOT_REGS
   if (geometry_grad && !warp_units) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
@@ -560,6 +691,31 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
+#else
+  // Shared memory of render_backward_columns: the table, then four [K, kThreads] columns and the
+  // slot counts (K = 10: 49 KB, four CTAs an SM with the largest carveout; K = 16: 73 KB, three).
+  const size_t col_smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
+                          size_t(kThreads) * K * (sizeof(int) + 3 * sizeof(float)) + kThreads * sizeof(int);
+  if (geometry_grad && !warp_units) dispatch_cap(K, [&](auto cap) {
+    constexpr int CAP = decltype(cap)::value;
+    auto launch = [&](auto kernel) {
+      allow_smem(kernel, col_smem, /*max_carveout=*/true);
+      kernel<<<grid, kThreads, col_smem, stream>>>(args);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    };
+    // Register bounds (ptxas, sm_90): CAP 10 at four CTAs an SM (60 registers; 64 unbounded),
+    // CAP 16 at three (78; 83 unbounded, two CTAs), no spills. NBF_CUDA_BWD_MIN_BLOCKS=1 lifts them.
+    const char* env = std::getenv("NBF_CUDA_BWD_MIN_BLOCKS");
+    const bool bounded = !(env && std::atoi(env) == 1);
+    if constexpr (CAP == 10) {
+      if (bounded) return launch(render_backward_columns<CAP, 4>);
+    }
+    if constexpr (CAP == 16) {
+      if (bounded) return launch(render_backward_columns<CAP, 3>);
+    }
+    launch(render_backward_columns<CAP, 1>);
+  });
+#endif
   const int threads = 256;
   float* g_mu_p = means_grad ? g_means.data_ptr<float>() : nullptr;
   float* g_a_p = precisions_grad ? g_prec.data_ptr<float>() : nullptr;

@@ -349,6 +349,76 @@ NBF_HD void composite_vjp_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], co
   }
 }
 
+// The compositing and its VJP with the per-slot state in memory ("columns": slot j of this pixel
+// at [j * stride]; the CUDA tile kernels use shared-memory columns, stride kThreads) and only
+// the m-side of each pair in registers. The pair loop then runs over j (not unrolled), the inner
+// loop over m (unrolled over CAP, stopping at n_max): one copy of the pair code instead of
+// CAP x CAP, and no j-indexed register arrays. n_max >= n is the loop bound (on CUDA the warp's
+// largest n, so that the loops stay warp-uniform); registers at m >= n must hold zeros.
+// The forward: from l[m] (registers) and the columns l, root_s = sqrt(s), peak = e^{-q}, the
+// weights w[m] (same sums in the same order as composite).
+template <typename T, int CAP>
+NBF_HD void composite_columns(int n, int n_max, const T (&l)[CAP], T absorptivity, const T* lc, const T* rs,
+                              const T* pk, int stride, T (&w)[CAP]) {
+  T depth[CAP];
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) depth[m] = T(0);
+  for (int j = 0; j < n_max; ++j) {
+    const bool jv = j < n;
+    const T lj = jv ? lc[j * stride] : T(0), r = jv ? rs[j * stride] : T(1), p = jv ? pk[j * stride] : T(0);
+#pragma unroll
+    for (int m = 0; m < CAP; ++m) {
+      if (m >= n_max) break;
+      depth[m] += p * erf_terms((l[m] - lj) * r).half_1p_erf;
+    }
+  }
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) w[m] = m < n ? nbf_exp(-absorptivity * depth[m]) * pk[m * stride] * T(kSqrtE) : T(0);
+}
+
+// The VJP, from l[m] and c[m] = g_w[m] w[m] (registers) and the columns lg = l, rs = root_s,
+// pk = peak, which it overwrites at j < n with g_l, g_s and g_q (as composite_vjp's). Per pair
+// the sums are factored: with Phi, rho the erf terms of x = (l_m - l_j) root_s_j,
+//   g_q[j] = -c_j + a peak_j sum_m c_m Phi,   g_l[j] += a peak_j root_s_j sum_m c_m rho,
+//   g_s[j] = -a peak_j / (2 root_s_j) sum_m c_m rho (l_m - l_j),
+//   g_l[m] -= a c_m sum_j peak_j root_s_j rho.
+template <typename T, int CAP>
+NBF_HD void composite_vjp_columns(int n, int n_max, const T (&l)[CAP], const T (&c)[CAP], T absorptivity, T* lg,
+                                  T* rs, T* pk, int stride) {
+  T acc[CAP];  // sum_j peak_j root_s_j rho(m, j)
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) acc[m] = T(0);
+  for (int j = 0; j < n_max; ++j) {
+    const bool jv = j < n;
+    const T lj = jv ? lg[j * stride] : T(0), r = jv ? rs[j * stride] : T(1), p = jv ? pk[j * stride] : T(0);
+    const T pr = p * r;
+    T sum_phi = T(0), sum_rho = T(0), sum_rho_dl = T(0);
+#pragma unroll
+    for (int m = 0; m < CAP; ++m) {
+      if (m >= n_max) break;
+      const T dl = l[m] - lj;
+      const ErfTerms<T> et = erf_terms(dl * r);
+      sum_phi += c[m] * et.half_1p_erf;
+      const T cr = c[m] * et.density;
+      sum_rho += cr;
+      sum_rho_dl += cr * dl;
+      acc[m] += pr * et.density;
+    }
+    if (jv) {
+      lg[j * stride] = absorptivity * pr * sum_rho;
+      rs[j * stride] = -absorptivity * p * (T(0.5) / r) * sum_rho_dl;
+      pk[j * stride] = absorptivity * p * sum_phi;
+    }
+  }
+#pragma unroll
+  for (int m = 0; m < CAP; ++m) {
+    if (m < n) {
+      lg[m * stride] -= absorptivity * c[m] * acc[m];
+      pk[m * stride] -= c[m];
+    }
+  }
+}
+
 // Per-kernel gradient accumulator of one (ray, kernel) pair (see the header comment):
 // v += (g_l / s) d + 2 g_q r;  g_a += g_s d d^T + (g_l / s) sym(r d^T) + g_q r r^T.
 template <typename T>

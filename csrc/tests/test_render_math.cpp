@@ -192,6 +192,65 @@ static void test_rolled_compositing_matches() {
   check_rolled<float, 10>(1e-4), check_rolled<float, 16>(1e-4), check_rolled<float, 32>(1e-4);
 }
 
+// composite_columns / composite_vjp_columns (slot state in strided memory, the CUDA tile kernels'
+// layout) against composite / composite_vjp: the forward sums per slot in the same order (equal
+// up to the last bit, held to 1e-6 relative for float's contractions); the VJP factors its sums
+// differently, so it agrees to rounding (double: 1e-12 of the largest cotangent; float: 1e-4,
+// sums of up to 32 terms with cancellation at 6e-8 each). n_max > n pads with zero registers
+// as a warp's loop bound does.
+template <typename T, int CAP>
+static void check_columns(double vjp_tol) {
+  const int stride = 3;
+  for (int it = 0; it < 300; ++it) {
+    const int n = 1 + it % CAP, n_max = std::min(CAP, n + it % 3);
+    T s[CAP], l[CAP], q[CAP], gw[CAP], w1[CAP], w2[CAP];
+    const double spread = it % 3 == 0 ? 0.02 : (it % 3 == 1 ? 0.3 : 3.0);
+    const T absorb = T(it % 4 == 3 ? 0.0 : 1.0 + 0.5 * (it % 4));
+    std::vector<double> ls;
+    for (int j = 0; j < n; ++j) ls.push_back(5 + spread * uni(0, 1));
+    std::sort(ls.begin(), ls.end());
+    for (int j = 0; j < CAP; ++j) {
+      s[j] = j < n ? T(uni(100, 5000)) : T(1);
+      l[j] = j < n ? T(ls[j]) : T(0);
+      q[j] = j < n ? T(uni(0, 20)) : T(0);
+      gw[j] = T(uni(-1, 1));
+    }
+    // Columns: garbage beyond n (never read there), registers zero beyond n.
+    std::vector<T> lc(CAP * stride, T(-7)), rs(CAP * stride, T(-7)), pk(CAP * stride, T(-7));
+    T lr[CAP], c[CAP];
+    for (int j = 0; j < CAP; ++j) {
+      if (j < n) lc[j * stride] = l[j], rs[j * stride] = std::sqrt(s[j]), pk[j * stride] = std::exp(-q[j]);
+      lr[j] = j < n ? l[j] : T(0);
+    }
+    composite<T, CAP>(n, s, l, q, absorb, w1);
+    composite_columns<T, CAP>(n, n_max, lr, absorb, lc.data(), rs.data(), pk.data(), stride, w2);
+    for (int j = 0; j < CAP; ++j)
+      EXPECT(std::fabs(double(w1[j]) - double(w2[j])) <= 1e-6 * std::fabs(double(w1[j])), "columns w[%d] %.9g vs %.9g",
+             j, double(w2[j]), double(w1[j]));
+    for (int j = 0; j < CAP; ++j) c[j] = j < n ? gw[j] * w1[j] : T(0);
+    T ones[CAP], a1[CAP], b1[CAP], c1[CAP];
+    for (int j = 0; j < CAP; ++j) ones[j] = T(1);
+    composite_vjp<T, CAP>(n, s, l, q, ones, c, absorb, a1, b1, c1);
+    composite_vjp_columns<T, CAP>(n, n_max, lr, c, absorb, lc.data(), rs.data(), pk.data(), stride);
+    double scale = 1e-30;
+    for (int j = 0; j < CAP; ++j) scale = std::max({scale, std::fabs(double(a1[j])), std::fabs(double(b1[j])), std::fabs(double(c1[j]))});
+    for (int j = 0; j < n; ++j) {
+      const double err = std::max({std::fabs(double(a1[j] - rs[j * stride])), std::fabs(double(b1[j] - lc[j * stride])),
+                                   std::fabs(double(c1[j] - pk[j * stride]))});
+      EXPECT(err <= vjp_tol * scale, "columns vjp slot %d of %d (CAP %d): error %.3g of scale %.3g", j, n, CAP, err, scale);
+    }
+    for (int j = n; j < CAP; ++j)
+      EXPECT(lc[j * stride] == T(-7) && rs[j * stride] == T(-7) && pk[j * stride] == T(-7),
+             "columns vjp wrote slot %d beyond n = %d", j, n);
+  }
+}
+
+static void test_column_compositing_matches() {
+  check_columns<double, 1>(1e-12), check_columns<double, 4>(1e-12), check_columns<double, 10>(1e-12);
+  check_columns<double, 16>(1e-12), check_columns<double, 32>(1e-12);
+  check_columns<float, 10>(1e-4), check_columns<float, 16>(1e-4), check_columns<float, 32>(1e-4);
+}
+
 static void test_screen_bound_contains_every_candidate_pixel() {
   const int H = 48, W = 64;
   const double fx = 50, fy = 55, cx = 31.3, cy = 23.8, tau = 23.03;
@@ -334,6 +393,7 @@ int main() {
   test_pair_vjp_matches_finite_differences();
   test_composite_and_its_vjp();
   test_rolled_compositing_matches();
+  test_column_compositing_matches();
   test_screen_bound_contains_every_candidate_pixel();
   test_depth_bound_is_below_every_candidate();
   test_insert_slot_keeps_the_k_nearest_in_order();
