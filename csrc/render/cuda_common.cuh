@@ -38,6 +38,16 @@ __device__ __forceinline__ int tile_dx(int t) { return (((t >> 5) & 1) << 3) | (
 constexpr int kWarpRows = 4, kWarpCols = 8;
 constexpr int kUnitWarps = 4;  // independent warps a CTA of the warp-granular kernels
 
+// The largest v of the warp (all lanes call it).
+__device__ __forceinline__ int warp_max(int v) {
+#if !defined(__CUDA_ARCH__) || __CUDA_ARCH__ >= 800
+  return int(__reduce_max_sync(0xffffffffu, unsigned(v)));
+#else
+  for (int o = 16; o > 0; o >>= 1) v = max(v, __shfl_xor_sync(0xffffffffu, v, o));
+  return v;
+#endif
+}
+
 // Tile index of a pixel coordinate of a rectangle (-1 stays -1: the empty rectangle is
 // (0, 0, -1, -1)).
 __host__ __device__ __forceinline__ int tile_of(int v) { return v >= 0 ? v / kTile : -1; }

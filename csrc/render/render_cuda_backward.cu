@@ -267,16 +267,6 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
 }
 
-// The largest v of the warp (all lanes call it).
-__device__ __forceinline__ int warp_max(int v) {
-#if !defined(__CUDA_ARCH__) || __CUDA_ARCH__ >= 800
-  return int(__reduce_max_sync(0xffffffffu, unsigned(v)));
-#else
-  for (int o = 16; o > 0; o >>= 1) v = max(v, __shfl_xor_sync(0xffffffffu, v, o));
-  return v;
-#endif
-}
-
 // The default tile backward: as render_backward_tiles, with each pixel's slot state in
 // shared-memory columns (slot j of thread t at [j * kThreads + t]: conflict-free) instead of
 // register arrays, so that the slot loops are not unrolled and the compositing VJP runs one

@@ -305,15 +305,16 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
   return n;
 }
 
+// The pixel's feature row from its np slots (weights sw[m * stride], ids sid[m * stride]).
 __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ feats, int D, int np,
-                                                      const float* sw, const int* sid, float* __restrict__ dst,
-                                                      int sub, const GatherLayout& g) {
+                                                      const float* sw, const int* sid, int stride,
+                                                      float* __restrict__ dst, int sub, const GatherLayout& g) {
   if (g.vec4) {
     for (int c = 4 * sub; c < D; c += 4 * g.lpp) {
       float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
       for (int m = 0; m < np; ++m) {
-        const float wt = sw[m];
-        const float4 v = __ldg(reinterpret_cast<const float4*>(feats + (long long)sid[m] * D + c));
+        const float wt = sw[m * stride];
+        const float4 v = __ldg(reinterpret_cast<const float4*>(feats + (long long)sid[m * stride] * D + c));
         acc.x += wt * v.x, acc.y += wt * v.y, acc.z += wt * v.z, acc.w += wt * v.w;
       }
       *reinterpret_cast<float4*>(dst + c) = acc;
@@ -321,19 +322,20 @@ __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ 
   } else {
     for (int c = sub; c < D; c += g.lpp) {
       float acc = 0.f;
-      for (int m = 0; m < np; ++m) acc += sw[m] * __ldg(feats + (long long)sid[m] * D + c);
+      for (int m = 0; m < np; ++m) acc += sw[m * stride] * __ldg(feats + (long long)sid[m * stride] * D + c);
       dst[c] = acc;
     }
   }
 }
 
 // A pixel's n selected slots (ids): their compositing weights, written with the ids to the
-// outputs (K slots, empty ones 0 / -1) and staged for the feature gather (sw, sid: this pixel's K).
+// outputs (K slots, empty ones 0 / -1) and staged for the feature gather (slot j at sw[j * stride],
+// sid[j * stride]).
 template <int CAP>
 __device__ __forceinline__ void composite_and_write(const GpuKernel* img, const Vec3<float>& d, int n, int K,
                                                     float absorptivity, bool inside, long long pix,
                                                     const int (&ids)[CAP], float* __restrict__ out_w,
-                                                    int* __restrict__ out_i, float* sw, int* sid) {
+                                                    int* __restrict__ out_i, float* sw, int* sid, int stride) {
   float s[CAP], l[CAP], q[CAP], w[CAP];
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
@@ -356,8 +358,47 @@ __device__ __forceinline__ void composite_and_write(const GpuKernel* img, const 
     if (j < K) {
       out_w[pix * K + j] = j < n ? w[j] : 0.f;
       out_i[pix * K + j] = j < n ? ids[j] : -1;
-      sw[j] = j < n ? w[j] : 0.f;
-      sid[j] = j < n ? ids[j] : 0;
+      sw[j * stride] = j < n ? w[j] : 0.f;
+      sid[j * stride] = j < n ? ids[j] : 0;
+    }
+  }
+}
+
+// As composite_and_write, with the slots' l, sqrt(s), e^{-q} in shared-memory columns (slot j
+// of thread t at [j * kThreads + t]) so that the compositing runs one copy of its pair code
+// (composite_columns, render_math.h) with only the m-side in registers; all threads of the
+// warp call it. col_w / col_id are this thread's columns of the staged weights and ids (they
+// hold l and sqrt(s) during the compositing), col_p its column of e^{-q}.
+template <int CAP>
+__device__ __forceinline__ void composite_and_write_columns(const GpuKernel* img, const Vec3<float>& d, int n, int K,
+                                                            float absorptivity, bool inside, long long pix,
+                                                            const int (&ids)[CAP], float* __restrict__ out_w,
+                                                            int* __restrict__ out_i, float* col_w, int* col_id,
+                                                            float* col_p) {
+  float* col_r = reinterpret_cast<float*>(col_id);
+  float l[CAP], w[CAP];
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < n) {
+      const GpuKernel kn = img[ids[j]];
+      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
+      l[j] = rk.l;
+      col_w[j * kThreads] = rk.l;
+      col_r[j * kThreads] = nbf_sqrt(rk.s);
+      col_p[j * kThreads] = nbf_exp(-rk.q);
+    } else {
+      l[j] = 0.f;
+    }
+  }
+  composite_columns<float, CAP>(n, warp_max(n), l, absorptivity, col_w, col_r, col_p, kThreads, w);
+  if (!inside) return;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < K) {
+      out_w[pix * K + j] = j < n ? w[j] : 0.f;
+      out_i[pix * K + j] = j < n ? ids[j] : -1;
+      col_w[j * kThreads] = j < n ? w[j] : 0.f;
+      col_id[j * kThreads] = j < n ? ids[j] : 0;
     }
   }
 }
@@ -365,7 +406,7 @@ __device__ __forceinline__ void composite_and_write(const GpuKernel* img, const 
 // MIN_BLOCKS: CTAs an SM must fit by registers (nvcc 13 without the bound capped CAP = 10 at 64
 // registers and spilled); see the launch for the choice. Dynamic shared memory: the pixels'
 // slot counts, then a region that holds the depth sort's keys (select_tile, when depth_order)
-// and afterwards the pixels' slot weights and ids.
+// and afterwards the pixels' slot columns ([K, kThreads] each: weights, ids, e^{-q}).
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
@@ -374,8 +415,9 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     float* __restrict__ out_w, int* __restrict__ out_i, const int* __restrict__ perm) {
   extern __shared__ __align__(16) unsigned char smem[];
   int* sn = reinterpret_cast<int*>(smem);                // [kThreads]
-  float* sw = reinterpret_cast<float*>(sn + kThreads);   // [kThreads * K]
-  int* sid = reinterpret_cast<int*>(sw + kThreads * K);  // [kThreads * K]
+  float* sw = reinterpret_cast<float*>(sn + kThreads);   // [K, kThreads] (columns)
+  int* sid = reinterpret_cast<int*>(sw + kThreads * K);  // [K, kThreads]
+  float* sp = reinterpret_cast<float*>(sid + kThreads * K);  // [K, kThreads] e^{-q} while compositing
   unsigned long long* order = reinterpret_cast<unsigned long long*>(sn + kThreads);  // [kSortMax], before sw
   int b, ty, tx;
   cta_tile(perm, tiles_x, b, ty, tx);
@@ -390,8 +432,14 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
                                  cutoff, near, cull, depth_order, order, keys, ids);
   __syncthreads();  // the sort keys share memory with sw / sid
   const long long pix = ((long long)b * H + row) * W + col;
+#if NBF_CUDA_SLOT_REGS
+  (void)sp;
   composite_and_write<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, out_w, out_i,
-                           sw + threadIdx.x * K, sid + threadIdx.x * K);
+                           sw + threadIdx.x, sid + threadIdx.x, kThreads);
+#else
+  composite_and_write_columns<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, out_w, out_i,
+                                   sw + threadIdx.x, sid + threadIdx.x, sp + threadIdx.x);
+#endif
   sn[threadIdx.x] = inside ? n : -1;
   __syncthreads();
   // Channel-parallel feature gather: coalesced reads of feature rows and writes of pixels.
@@ -402,7 +450,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     if (np < 0) continue;
     const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
     float* dst = out_f + (((long long)b * H + prow) * W + pcol) * D;
-    gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, dst, lane % gl.lpp, gl);
+    gather_pixel_features(fb, D, np, sw + p, sid + p, kThreads, dst, lane % gl.lpp, gl);
   }
 }
 
@@ -466,7 +514,8 @@ __global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
   for (int j = 0; j < CAP; ++j)
     if (j < K && ids[j] != INT_MAX) n = j + 1;
   const long long pix = ((long long)b * H + row) * W + col;
-  composite_and_write<CAP>(img, d, n, K, absorptivity, inside, pix, ids, out_w, out_i, sw + lane * K, sid + lane * K);
+  composite_and_write<CAP>(img, d, n, K, absorptivity, inside, pix, ids, out_w, out_i, sw + lane * K, sid + lane * K,
+                           1);
   sn[lane] = inside ? n : -1;
   __syncwarp();
   const int ppw = 32 / gl.lpp;
@@ -475,7 +524,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
     const int np = sn[p];
     if (np < 0) continue;
     float* dst = out_f + (((long long)b * H + wy0 + p / kWarpCols) * W + wx0 + p % kWarpCols) * D;
-    gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, dst, lane % gl.lpp, gl);
+    gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, 1, dst, lane % gl.lpp, gl);
   }
 }
 
@@ -619,12 +668,14 @@ RenderForwardOut render_forward_cuda(
   // saved (0.259 vs 0.240 ms). NBF_CUDA_DEPTH_ORDER=1 forces it on, 0 off. The bound needs l > 0.
   const char* order_env = std::getenv("NBF_CUDA_DEPTH_ORDER");
   const bool depth_order = near >= 0.0 && (order_env ? order_env[0] != '0' : lists_on);
-  const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (sizeof(float) + sizeof(int)),
+  // The slot counts, then the depth sort's keys or (afterwards) the columns sw, sid, sp.
+  const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (2 * sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
-  // Register bound: CAP 10 at three CTAs an SM by default (79 registers, no spill), which evens
-  // out tiles of unequal work; CAP 16 at two (unbounded it takes 135 registers since the compositing
-  // is branch-free, one CTA an SM). NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =3 bounds CAP 16
-  // to three, =4 tightens CAP 10.
+  // Register bound (ptxas, sm_90; the slot selection sets the peak with the column compositing):
+  // CAP 10 at three CTAs an SM by default (79 registers, no spill; 107 unbounded), which evens out
+  // tiles of unequal work; CAP 16 at two (107, no spill; at three: 80 with 16 bytes of spill).
+  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =3 bounds CAP 16 to three, =4 tightens CAP 10
+  // (64 registers, 16 bytes of spill).
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
   const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
   auto launch = [&](auto kernel) {
