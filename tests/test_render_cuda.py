@@ -351,8 +351,11 @@ def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotang
                                       ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_FWD_WARPS", "1")])
 def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
-    # register bounds, the tile order and warp-sized work units (scan path) change the schedule,
-    # not the arithmetic: bitwise equal.
+    # register bounds and the tile order change the schedule, not the arithmetic: bitwise equal.
+    # Warp-sized work units (scan path) select the same slots (indices equal) and composite with
+    # the register form instead of the tile kernel's column form: the same sums in the same order,
+    # which nvcc may still contract differently, so weights and features are held to 1e-6
+    # (a few float32 ulps).
     # A non-square tile grid too (48 x 80: 3 x 5 tiles; the body family is always square), so a
     # swapped tiles_x / tiles_y shows; the large scene is rendered with its tile lists and, forced,
     # on the scan path (where the warp-granular forward applies); K from 1 to 32, an odd D.
@@ -369,7 +372,12 @@ def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
             monkeypatch.setenv(var, val)
             other = nbf_ext.render(*sc.args(), k)
             monkeypatch.delenv(var)
-            assert all(torch.equal(x, y) for x, y in zip(base, other)), (k, binning)
+            if var == "NBF_CUDA_FWD_WARPS":
+                assert torch.equal(base.indices, other.indices), (k, binning)
+                for x, y in ((base.weights, other.weights), (base.features, other.features)):
+                    assert torch.allclose(x, y, rtol=1e-6, atol=1e-7), (k, binning)
+            else:
+                assert all(torch.equal(x, y) for x, y in zip(base, other)), (k, binning)
         monkeypatch.delenv("NBF_CUDA_BINNING", raising=False)
 
 
