@@ -288,7 +288,7 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     base = _grads_of(scene, k, ("means", "precisions"))
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
                      ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3"), ("NBF_CUDA_BWD_MIN_BLOCKS", "1"),
-                     ("NBF_CUDA_HEAVY_FIRST", "0"),
+                     ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_BWD_COLUMNS", "0"), ("NBF_CUDA_BWD_COLUMNS", "1"),
                      ("NBF_CUDA_BWD_WARPS", "1")):
         monkeypatch.setenv(var, val)
         other = _grads_of(scene, k, ("means", "precisions"))
@@ -347,7 +347,8 @@ def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotang
 
 
 @pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "3"), ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
+                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "2"), ("NBF_CUDA_FWD_MIN_BLOCKS", "3"),
+                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
                                       ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_FWD_WARPS", "1")])
 def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the

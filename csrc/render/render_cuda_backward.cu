@@ -649,8 +649,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   }
+  // The tile kernel: slot state in registers (render_backward_tiles) up to K = 10, in
+  // shared-memory columns (render_backward_columns) above. On an H200 (2026-12-13, 7ed35e3) the
+  // columns took W-scale's backward (K = 16) from 2.04 to 1.36 ms and W-fit's (K = 10) from 118
+  // to 134 us. NBF_CUDA_BWD_COLUMNS=0|1 forces one; a module built with -DNBF_CUDA_SLOT_REGS=1
+  // has only the register kernel.
 #if NBF_CUDA_SLOT_REGS
-  if (geometry_grad && !warp_units) dispatch_cap(K, [&](auto cap) {
+  const bool columns = false;
+#else
+  const char* columns_env = std::getenv("NBF_CUDA_BWD_COLUMNS");
+  const bool columns = columns_env ? columns_env[0] != '0' : K > 10;
+#endif
+  if (geometry_grad && !warp_units && !columns) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     bool launched = false;
     if constexpr (CAP == 10) {
@@ -681,12 +691,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   });
-#else
+#if !NBF_CUDA_SLOT_REGS
   // Shared memory of render_backward_columns: the table, then four [K, kThreads] columns and the
   // slot counts (K = 10: 49 KB, four CTAs an SM with the largest carveout; K = 16: 73 KB, three).
   const size_t col_smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                           size_t(kThreads) * K * (sizeof(int) + 3 * sizeof(float)) + kThreads * sizeof(int);
-  if (geometry_grad && !warp_units) dispatch_cap(K, [&](auto cap) {
+  if (geometry_grad && !warp_units && columns) dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
     auto launch = [&](auto kernel) {
       allow_smem(kernel, col_smem, /*max_carveout=*/true);

@@ -673,8 +673,9 @@ RenderForwardOut render_forward_cuda(
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
   // Register bound (ptxas, sm_90; the slot selection sets the peak with the column compositing):
   // CAP 10 at three CTAs an SM by default (79 registers, no spill; 107 unbounded), which evens out
-  // tiles of unequal work; CAP 16 at two (107, no spill; at three: 80 with 16 bytes of spill).
-  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =3 bounds CAP 16 to three, =4 tightens CAP 10
+  // tiles of unequal work; CAP 16 at three too (80, 16 bytes of spill; W-scale forward + backward
+  // 2.80 ms against 2.92 at two CTAs with 107 registers, H200, 7ed35e3).
+  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =2 bounds CAP 16 to two, =4 tightens CAP 10
   // (64 registers, 16 bytes of spill).
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
   const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
@@ -695,8 +696,8 @@ RenderForwardOut render_forward_cuda(
       if (min_blocks == 0 || min_blocks == 3) return launch(render_tiles<CAP, 3>);
     }
     if constexpr (CAP == 16) {
-      if (min_blocks == 3) return launch(render_tiles<CAP, 3>);
-      if (min_blocks != 1) return launch(render_tiles<CAP, 2>);
+      if (min_blocks == 2) return launch(render_tiles<CAP, 2>);
+      if (min_blocks != 1) return launch(render_tiles<CAP, 3>);
     }
     launch(render_tiles<CAP, 1>);
   });
