@@ -6,7 +6,9 @@
 // grad_precisions is asked for. The slot weights are the forward's (not recomputed). Before the
 // shared table, lanes of a warp that hold the same kernel in the same slot in neighbouring
 // pixels (runs along a row) sum their values with shuffles, so that one lane per run touches
-// the table.
+// the table. Two forms of the tile kernel: render_backward_tiles (slot state in register
+// arrays, fully unrolled; K <= 10) and render_backward_columns (in shared-memory columns, rolled
+// slot loops; K > 10); see the launch.
 #include "cuda_common.cuh"
 
 namespace nbf {

@@ -25,8 +25,9 @@
 //   steps 2-3 and take that scan directly: each tile CTA tests all rectangles of its image
 //   itself, which costs less than the extra launches and memsets of the lists.
 // Backward:
-//   render_backward_tiles recomputes each pixel's slots from the saved indices, the dot products
-//   <dL/dF, phi> channel-parallel, the compositing VJP and the per-(ray, kernel) VJP; the 9
+//   render_backward_tiles (K <= 10; slot state in registers) or render_backward_columns (K > 10;
+//   in shared-memory columns) recomputes each pixel's slots from the saved indices, the dot
+//   products <dL/dF, phi> channel-parallel, the compositing VJP and the per-(ray, kernel) VJP; the 9
 //   per-kernel sums (render_math.h) are reduced in a shared-memory hash table per tile and
 //   flushed with one global atomic per (tile, kernel, component). Deterministic mode instead
 //   writes one contribution per slot and reduces them in slot order through a kernel-major sort.
