@@ -92,9 +92,11 @@ __device__ __forceinline__ Sym3<float> kernel_a(const GpuKernel& k) { return {k.
 #ifndef NBF_CUDA_ROLLED
 #define NBF_CUDA_ROLLED 0
 #endif
-// The backward's tile kernel: render_backward_columns (slot state in shared-memory columns,
-// default) or, built with -DNBF_CUDA_SLOT_REGS=1, render_backward_tiles (register arrays; for
-// comparisons: bench/device_run.sh regs).
+// Built with -DNBF_CUDA_SLOT_REGS=1 (bench/device_run.sh regs, for comparisons), the module
+// composites with the slot state in register arrays only: the forward's tile kernel with
+// composite_and_write, the backward with render_backward_tiles at every K. By default the
+// forward uses shared-memory columns (composite_and_write_columns) and the backward them above
+// K = 10 (render_backward_columns).
 #ifndef NBF_CUDA_SLOT_REGS
 #define NBF_CUDA_SLOT_REGS 0
 #endif

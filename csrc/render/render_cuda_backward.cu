@@ -269,7 +269,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
 }
 
-// The default tile backward: as render_backward_tiles, with each pixel's slot state in
+// The tile backward at K > 10: as render_backward_tiles, with each pixel's slot state in
 // shared-memory columns (slot j of thread t at [j * kThreads + t]: conflict-free) instead of
 // register arrays, so that the slot loops are not unrolled and the compositing VJP runs one
 // copy of its pair code (composite_vjp_columns, render_math.h). A fraction of the registers and
@@ -277,7 +277,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
 // 4 K floats a pixel of shared memory. Phases: the slot ids; the dot products <dL/dF, phi>
 // (other lanes write a pixel's column); then each thread on its own column: c = g_w w, the
 // slots' l, sqrt(s), e^{-q}, the VJP in place, the per-(ray, kernel) VJP and the reduction.
-// -DNBF_CUDA_SLOT_REGS=1 builds render_backward_tiles instead (for comparisons).
+// Not built with -DNBF_CUDA_SLOT_REGS=1 (for comparisons).
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
@@ -652,7 +652,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     });
   }
   // The tile kernel: slot state in registers (render_backward_tiles) up to K = 10, in
-  // shared-memory columns (render_backward_columns) above. On an H200 (2026-12-13, 7ed35e3) the
+  // shared-memory columns (render_backward_columns) above. On an H200 (2026-12-13, ab98f74) the
   // columns took W-scale's backward (K = 16) from 2.04 to 1.36 ms and W-fit's (K = 10) from 118
   // to 134 us. NBF_CUDA_BWD_COLUMNS=0|1 forces one; a module built with -DNBF_CUDA_SLOT_REGS=1
   // has only the register kernel.

@@ -675,7 +675,7 @@ RenderForwardOut render_forward_cuda(
   // Register bound (ptxas, sm_90; the slot selection sets the peak with the column compositing):
   // CAP 10 at three CTAs an SM by default (79 registers, no spill; 107 unbounded), which evens out
   // tiles of unequal work; CAP 16 at three too (80, 16 bytes of spill; W-scale forward + backward
-  // 2.80 ms against 2.92 at two CTAs with 107 registers, H200, 7ed35e3).
+  // 2.80 ms against 2.92 at two CTAs with 107 registers, H200, ab98f74).
   // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =2 bounds CAP 16 to two, =4 tightens CAP 10
   // (64 registers, 16 bytes of spill).
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
