@@ -299,9 +299,9 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     for g, h in zip(base[:2], det[:2]):
         assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
     # Deterministic mode sums per-slot contributions in slot order; the warp-granular backward
-    # computes each contribution with the register form of the compositing VJP, the default tile
-    # kernel with the column form (render_math.h: the same sums, factored), so they agree to
-    # float32 rounding (bitwise where the module was built with -DNBF_CUDA_SLOT_REGS=1).
+    # computes each contribution with the register form of the compositing VJP, the tile kernel
+    # above K = 10 with the column form (render_math.h: the same sums, factored), so they agree
+    # to float32 rounding (bitwise at K <= 10, where both use the register form).
     monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
     det_warps = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
@@ -314,10 +314,10 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
 def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotangent, monkeypatch):
     # Deterministic mode writes one contribution per slot and sums them in slot order; the
     # warp-granular backward computes each contribution with the register form of the compositing
-    # VJP, the default tile kernel with the column form (the same sums factored): equal to float32
-    # rounding (rtol 1e-4 as the other float32 gradient comparisons; bitwise in a module built with
-    # -DNBF_CUDA_SLOT_REGS=1). Partial warp blocks at the borders (37 x 45, 33 x 35), per-image and
-    # shared features, scalar channels.
+    # VJP, the tile kernel above K = 10 with the column form (the same sums factored): equal to
+    # float32 rounding there (rtol 1e-4 as the other float32 gradient comparisons; bitwise at
+    # K <= 10, where both use the register form). Partial warp blocks at the borders (37 x 45,
+    # 33 x 35), per-image and shared features, scalar channels.
     scenes = [make_scene("overlapping", b=2, n=120, d=9, h=37, w=45, seed=k, shared=False, dtype=torch.float32),
               adversarial_scene(0, dtype=torch.float32)]
     for scene in scenes:
