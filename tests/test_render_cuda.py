@@ -301,7 +301,7 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     # Deterministic mode sums per-slot contributions in slot order; the warp-granular backward
     # computes each contribution with the register form of the compositing VJP, the tile kernel
     # above K = 10 with the column form (render_math.h: the same sums, factored), so they agree
-    # to float32 rounding (bitwise at K <= 10, where both use the register form).
+    # to float32 rounding (at K <= 10 both use the register form).
     monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
     det_warps = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
     monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
@@ -315,9 +315,9 @@ def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotang
     # Deterministic mode writes one contribution per slot and sums them in slot order; the
     # warp-granular backward computes each contribution with the register form of the compositing
     # VJP, the tile kernel above K = 10 with the column form (the same sums factored): equal to
-    # float32 rounding there (rtol 1e-4 as the other float32 gradient comparisons; bitwise at
-    # K <= 10, where both use the register form). Partial warp blocks at the borders (37 x 45,
-    # 33 x 35), per-image and shared features, scalar channels.
+    # float32 rounding there (rtol 1e-4 as the other float32 gradient comparisons; at K <= 10
+    # both use the register form). Partial warp blocks at the borders (37 x 45, 33 x 35),
+    # per-image and shared features, scalar channels.
     scenes = [make_scene("overlapping", b=2, n=120, d=9, h=37, w=45, seed=k, shared=False, dtype=torch.float32),
               adversarial_scene(0, dtype=torch.float32)]
     for scene in scenes:
