@@ -6,7 +6,8 @@
 # (NBF_NCU=1, NBF_AB="VAR=val ..." and NBF_VARIANT=rolled|exact|regs (NBF_ROLLED=1: rolled) add
 # those stages to 'all'; NBF_SKIP_PROFILE=1 drops the profile. Variants are build-time: rolled =
 # compact compositing loops, exact = CUDA erff / expf instead of the branch-free erf terms, regs =
-# the backward's slot state in register arrays (render_backward_tiles) instead of shared columns.)
+# the compositing's slot state in register arrays only (forward and backward) instead of
+# shared-memory columns.)
 # Give NBF_COMMIT as the literal sha of the development checkout: the device's copy of .git has
 # reported a stale HEAD (2026-12-13), so $(git rev-parse HEAD) there can name the wrong commit.
 # pytest is not on the GPU image and it has no network: beforehand, on the development machine,

@@ -7,7 +7,7 @@
 #
 # Usage (repo root): bash bench/prebuild_cuda.sh [plain|rolled|exact|regs|both]   -> .prebuilt/<variant>/
 # (rolled: compact compositing loops; exact: CUDA erff / expf in the compositing; regs: the
-# backward's slot state in registers; both: plain + rolled)
+# compositing's slot state in registers only, forward and backward; both: plain + rolled)
 # Needs: CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), the package index
 # (torch 2.11.0 with its CUDA libraries, ~3 GB) and ~5 GB for the venv in $VENV.
 # 2 cores: about 2.5 minutes a variant. Add .prebuilt to the device call's carry list.

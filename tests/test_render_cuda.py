@@ -283,7 +283,8 @@ def test_cuda_gradient_subsets_match_the_full_gradient(deterministic):
 @pytest.mark.parametrize("k", [10, 16])
 def test_cuda_backward_variants_agree(k, monkeypatch):
     # Merging lane runs before the shared table, the register bounds, the tile order and
-    # warp-granular work units change only the order of float32 sums.
+    # warp-granular work units change only the order of float32 sums; the backward's register or
+    # column form (NBF_CUDA_BWD_COLUMNS) how they are factored.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),

@@ -695,7 +695,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   });
 #if !NBF_CUDA_SLOT_REGS
   // Shared memory of render_backward_columns: the table, then four [K, kThreads] columns and the
-  // slot counts (K = 10: 49 KB, four CTAs an SM with the largest carveout; K = 16: 73 KB, three).
+  // slot counts (means only, geo 3: K = 10 49 KB, four CTAs an SM with the largest carveout;
+  // K = 16 73 KB, three; with grad_precisions, geo 9, 12 KB more: three and two).
   const size_t col_smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                           size_t(kThreads) * K * (sizeof(int) + 3 * sizeof(float)) + kThreads * sizeof(int);
   if (geometry_grad && !warp_units && columns) dispatch_cap(K, [&](auto cap) {
