@@ -202,7 +202,7 @@ template <typename T, int CAP>
 static void check_columns(double vjp_tol) {
   const int stride = 3;
   for (int it = 0; it < 300; ++it) {
-    const int n = 1 + it % CAP, n_max = std::min(CAP, n + it % 3);
+    const int n = it % (CAP + 1), n_max = std::min(CAP, n + (it / 3) % 3);  // n = 0 too; padding at every spread
     T s[CAP], l[CAP], q[CAP], gw[CAP], w1[CAP], w2[CAP];
     const double spread = it % 3 == 0 ? 0.02 : (it % 3 == 1 ? 0.3 : 3.0);
     const T absorb = T(it % 4 == 3 ? 0.0 : 1.0 + 0.5 * (it % 4));
@@ -232,12 +232,31 @@ static void check_columns(double vjp_tol) {
     for (int j = 0; j < CAP; ++j) ones[j] = T(1);
     composite_vjp<T, CAP>(n, s, l, q, ones, c, absorb, a1, b1, c1);
     composite_vjp_columns<T, CAP>(n, n_max, lr, c, absorb, lc.data(), rs.data(), pk.data(), stride);
-    double scale = 1e-30;
-    for (int j = 0; j < CAP; ++j) scale = std::max({scale, std::fabs(double(a1[j])), std::fabs(double(b1[j])), std::fabs(double(c1[j]))});
+    // g_s and g_q against their own scales (g_s is orders of magnitude below the others); g_l,
+    // whose pair terms cancel (exactly 0 for n = 1), against the size of those terms,
+    // a sum_m |c_m| e^{-q_j} sqrt(s_j) rho(m, j) + a |c_j| sum_i e^{-q_i} sqrt(s_i) rho(j, i).
+    double l_terms = 0;
     for (int j = 0; j < n; ++j) {
-      const double err = std::max({std::fabs(double(a1[j] - rs[j * stride])), std::fabs(double(b1[j] - lc[j * stride])),
-                                   std::fabs(double(c1[j] - pk[j * stride]))});
-      EXPECT(err <= vjp_tol * scale, "columns vjp slot %d of %d (CAP %d): error %.3g of scale %.3g", j, n, CAP, err, scale);
+      double t = 0;
+      for (int m = 0; m < n; ++m) {
+        const double rj = std::sqrt(double(s[j])), ri = std::sqrt(double(s[m]));
+        const double rho_mj = gauss_density((double(l[m]) - double(l[j])) * rj);
+        const double rho_jm = gauss_density((double(l[j]) - double(l[m])) * ri);
+        t += std::fabs(double(c[m])) * std::exp(-double(q[j])) * rj * rho_mj +
+             std::fabs(double(c[j])) * std::exp(-double(q[m])) * ri * rho_jm;
+      }
+      l_terms = std::max(l_terms, double(absorb) * t);
+    }
+    const T* ref[3] = {a1, b1, c1};
+    const std::vector<T>* got[3] = {&rs, &lc, &pk};
+    for (int o = 0; o < 3; ++o) {
+      double scale = o == 1 ? l_terms : 1e-30;
+      for (int j = 0; j < n; ++j) scale = std::max(scale, std::fabs(double(ref[o][j])));
+      for (int j = 0; j < n; ++j) {
+        const double err = std::fabs(double(ref[o][j]) - double((*got[o])[j * stride]));
+        EXPECT(err <= vjp_tol * scale, "columns vjp %s slot %d of %d (CAP %d): error %.3g of scale %.3g",
+               o == 0 ? "g_s" : (o == 1 ? "g_l" : "g_q"), j, n, CAP, err, scale);
+      }
     }
     for (int j = n; j < CAP; ++j)
       EXPECT(lc[j * stride] == T(-7) && rs[j * stride] == T(-7) && pk[j * stride] == T(-7),
