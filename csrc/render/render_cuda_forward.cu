@@ -329,6 +329,23 @@ __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ 
   }
 }
 
+// The K slots of pixel pix (n occupied: weights w, ids) to the outputs (empty ones 0 / -1) and
+// staged for the feature gather (slot j at sw[j * stride], sid[j * stride]).
+template <int CAP>
+__device__ __forceinline__ void write_slots(int n, int K, long long pix, const int (&ids)[CAP], const float (&w)[CAP],
+                                            float* __restrict__ out_w, int* __restrict__ out_i, float* sw, int* sid,
+                                            int stride) {
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < K) {
+      out_w[pix * K + j] = j < n ? w[j] : 0.f;
+      out_i[pix * K + j] = j < n ? ids[j] : -1;
+      sw[j * stride] = j < n ? w[j] : 0.f;
+      sid[j * stride] = j < n ? ids[j] : 0;
+    }
+  }
+}
+
 // A pixel's n selected slots (ids): their compositing weights, written with the ids to the
 // outputs (K slots, empty ones 0 / -1) and staged for the feature gather (slot j at sw[j * stride],
 // sid[j * stride]).
@@ -353,16 +370,7 @@ __device__ __forceinline__ void composite_and_write(const GpuKernel* img, const 
 #else
   composite<float, CAP>(n, s, l, q, absorptivity, w);
 #endif
-  if (!inside) return;
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (j < K) {
-      out_w[pix * K + j] = j < n ? w[j] : 0.f;
-      out_i[pix * K + j] = j < n ? ids[j] : -1;
-      sw[j * stride] = j < n ? w[j] : 0.f;
-      sid[j * stride] = j < n ? ids[j] : 0;
-    }
-  }
+  if (inside) write_slots<CAP>(n, K, pix, ids, w, out_w, out_i, sw, sid, stride);
 }
 
 // As composite_and_write, with the slots' l, sqrt(s), e^{-q} in shared-memory columns (slot j
@@ -392,16 +400,7 @@ __device__ __forceinline__ void composite_and_write_columns(const GpuKernel* img
     }
   }
   composite_columns<float, CAP>(n, warp_max(n), l, absorptivity, col_w, col_r, col_p, kThreads, w);
-  if (!inside) return;
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (j < K) {
-      out_w[pix * K + j] = j < n ? w[j] : 0.f;
-      out_i[pix * K + j] = j < n ? ids[j] : -1;
-      col_w[j * kThreads] = j < n ? w[j] : 0.f;
-      col_id[j * kThreads] = j < n ? ids[j] : 0;
-    }
-  }
+  if (inside) write_slots<CAP>(n, K, pix, ids, w, out_w, out_i, col_w, col_id, kThreads);
 }
 
 // MIN_BLOCKS: CTAs an SM must fit by registers (nvcc 13 without the bound capped CAP = 10 at 64

@@ -150,6 +150,22 @@ static void test_composite_and_its_vjp() {
   }
 }
 
+// n occupied slots in ascending l (spread_kind 0, 1, 2: overlapping to far apart), the rest
+// empty, and a cotangent per slot.
+template <typename T, int CAP>
+static void random_slots(int n, int spread_kind, T (&s)[CAP], T (&l)[CAP], T (&q)[CAP], T (&gw)[CAP]) {
+  const double spread = spread_kind == 0 ? 0.02 : (spread_kind == 1 ? 0.3 : 3.0);
+  std::vector<double> ls;
+  for (int j = 0; j < n; ++j) ls.push_back(5 + spread * uni(0, 1));
+  std::sort(ls.begin(), ls.end());
+  for (int j = 0; j < CAP; ++j) {
+    s[j] = j < n ? T(uni(100, 5000)) : T(1);
+    l[j] = j < n ? T(ls[j]) : T(0);
+    q[j] = j < n ? T(uni(0, 20)) : T(0);
+    gw[j] = T(uni(-1, 1));
+  }
+}
+
 // composite_rolled / composite_vjp_rolled against the fully unrolled versions: the same sums per
 // slot in the same order, so equal weights; the VJP adds g_l[m]'s terms in another order, so it
 // agrees to rounding (double: 1e-12 of the largest cotangent; float: 1e-4, sums of up to 2 x 32
@@ -159,16 +175,7 @@ static void check_rolled(double vjp_tol) {
   for (int it = 0; it < 300; ++it) {
     const int n = 1 + it % CAP;
     T s[CAP], l[CAP], q[CAP], gw[CAP], w1[CAP], w2[CAP];
-    const double spread = it % 3 == 0 ? 0.02 : (it % 3 == 1 ? 0.3 : 3.0);  // overlapping to far apart
-    std::vector<double> ls;
-    for (int j = 0; j < n; ++j) ls.push_back(5 + spread * uni(0, 1));
-    std::sort(ls.begin(), ls.end());
-    for (int j = 0; j < CAP; ++j) {
-      s[j] = j < n ? T(uni(100, 5000)) : T(1);
-      l[j] = j < n ? T(ls[j]) : T(0);
-      q[j] = j < n ? T(uni(0, 20)) : T(0);
-      gw[j] = T(uni(-1, 1));
-    }
+    random_slots(n, it % 3, s, l, q, gw);
     composite<T, CAP>(n, s, l, q, T(1), w1);
     composite_rolled<T, CAP>(n, s, l, q, T(1), w2);
     for (int j = 0; j < CAP; ++j)
@@ -204,17 +211,8 @@ static void check_columns(double vjp_tol) {
   for (int it = 0; it < 300; ++it) {
     const int n = it % (CAP + 1), n_max = std::min(CAP, n + (it / 3) % 3);  // n = 0 too; padding at every spread
     T s[CAP], l[CAP], q[CAP], gw[CAP], w1[CAP], w2[CAP];
-    const double spread = it % 3 == 0 ? 0.02 : (it % 3 == 1 ? 0.3 : 3.0);
     const T absorb = T(it % 4 == 3 ? 0.0 : 1.0 + 0.5 * (it % 4));
-    std::vector<double> ls;
-    for (int j = 0; j < n; ++j) ls.push_back(5 + spread * uni(0, 1));
-    std::sort(ls.begin(), ls.end());
-    for (int j = 0; j < CAP; ++j) {
-      s[j] = j < n ? T(uni(100, 5000)) : T(1);
-      l[j] = j < n ? T(ls[j]) : T(0);
-      q[j] = j < n ? T(uni(0, 20)) : T(0);
-      gw[j] = T(uni(-1, 1));
-    }
+    random_slots(n, it % 3, s, l, q, gw);
     // Columns: garbage beyond n (never read there), registers zero beyond n.
     std::vector<T> lc(CAP * stride, T(-7)), rs(CAP * stride, T(-7)), pk(CAP * stride, T(-7));
     T lr[CAP], c[CAP];
