@@ -274,6 +274,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smaller CPU W-scale batch")
     ap.add_argument("--no-reference", action="store_true", help="time the extension only")
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/render_<device>.json)")
+    ap.add_argument("--only", default=None, help="comma-separated workload names (e.g. 'W-fit D=128,overhead')")
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     if not nbf_ext.has_extension():
@@ -284,7 +285,14 @@ def main(argv=None):
     ref_reps = args.ref_repeats or (10 if cuda else 3)
     report = {"meta": metadata(device), "workloads": []}
     rows = []
-    for w in workloads(device, args.quick):
+    chosen = workloads(device, args.quick)
+    if args.only:
+        names = [x.strip() for x in args.only.split(",")]
+        unknown = [x for x in names if x not in {w.name for w in chosen}]
+        if unknown:
+            sys.exit(f"unknown workload(s) {unknown}; choose from {[w.name for w in chosen]}")
+        chosen = [w for w in chosen if w.name in names]
+    for w in chosen:
         inputs = [make_inputs(w, device, seed) for seed in range(3 if w.n < 10_000 else 1)]
         entry = {"name": w.name, "B": w.b, "N": w.n, "H": w.size, "W": w.size, "K": w.k, "D": w.d,
                  "grads": list(w.grads), "note": w.note}

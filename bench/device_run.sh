@@ -82,15 +82,21 @@ if { [ "$what" = all ] && [ -z "${NBF_SKIP_PROFILE:-}" ]; } || [ "$what" = profi
 fi
 if [ -n "${NBF_NCU:-}" ] && command -v ncu > /dev/null; then
   # Nsight Compute on the two tile kernels of one forward+backward per workload (NBF_NCU=1).
-  for wl in "W-fit D=128" W-scale; do
-    timeout 150 ncu --kernel-name regex:"render_(backward_)?tiles" --launch-count 2 --section SpeedOfLight \
+  # NBF_NCU_WL=W-fit: the W-fit workload only; NBF_NCU_SOURCE=1 adds the instruction mix and the
+  # hottest SASS locations (SourceCounters).
+  wls=("W-fit D=128" W-scale)
+  [ "${NBF_NCU_WL:-}" = W-fit ] && wls=("W-fit D=128")
+  extra=()
+  [ -n "${NBF_NCU_SOURCE:-}" ] && extra=(--section InstructionStats --section SourceCounters)
+  for wl in "${wls[@]}"; do
+    timeout 150 ncu --kernel-name regex:"render_(backward_)?(tiles|columns)" --launch-count 2 --section SpeedOfLight \
       --section Occupancy --section WarpStateStats --section SchedulerStats --section LaunchStats \
-      --section MemoryWorkloadAnalysis \
+      --section MemoryWorkloadAnalysis "${extra[@]}" \
       python3 bench/profile_kernels.py --bare --only "$wl" >> "$OUT/ncu.txt" 2>&1
     echo "ncu $wl rc=$?"
     # Stall reasons as plain metrics (the WarpStateStats section printed only its summary there on
     # 2026-12-13); a separate run, so that a metric name this ncu lacks costs only this part.
-    timeout 100 ncu --kernel-name regex:"render_(backward_)?tiles" --launch-count 2 \
+    timeout 100 ncu --kernel-name regex:"render_(backward_)?(tiles|columns)" --launch-count 2 \
       --metrics "regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
       python3 bench/profile_kernels.py --bare --only "$wl" >> "$OUT/ncu_stalls.txt" 2>&1
     echo "ncu stalls $wl rc=$?"
@@ -99,10 +105,14 @@ fi
 if [ "$what" = ab ] || [ -n "${NBF_AB:-}" ]; then
   # The same bench with one tuning switch flipped each (extension only), into one text file;
   # NBF_AB="VAR=value ..." picks the switches (and runs them after the tests in 'all' too).
+  # An item may set several variables at once, comma-joined (A=1,B=2); "base" flips nothing (a
+  # baseline in the same sequence). NBF_AB_ONLY="W-fit D=128,overhead" limits the workloads.
   for v in ${NBF_AB:-NBF_CUDA_FWD_WARPS=1 NBF_CUDA_BWD_WARPS=1 NBF_CUDA_HEAVY_FIRST=0 NBF_CUDA_FWD_MIN_BLOCKS=1 NBF_CUDA_FWD_MIN_BLOCKS=4 NBF_CUDA_BWD_MIN_BLOCKS=3 NBF_CUDA_CARVEOUT=0 NBF_CUDA_DEPTH_ORDER=1 NBF_CUDA_DEPTH_ORDER=0}; do
     echo "== $v" >> "$OUT/ab.txt"
-    env "$v" timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
-      --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -19 >> "$OUT/ab.txt"
+    vars=""
+    [ "$v" != base ] && vars=$(echo "$v" | tr ',' ' ')
+    env $vars timeout 200 python3 bench/bench_render.py --device cuda --no-reference --repeats 50 \
+      ${NBF_AB_ONLY:+--only "$NBF_AB_ONLY"} --out /tmp/ab.json 2>&1 | grep -v "^done" | tail -19 >> "$OUT/ab.txt"
   done
   echo "ab done"
 fi

@@ -69,8 +69,8 @@ __device__ __forceinline__ void cta_tile(const int* perm, int tiles_x, int& b, i
   ty = r / tiles_x, tx = r - ty * tiles_x;
 }
 
-// zmin: depth_lower_bound (render_math.h) of the forward's candidates, rounded down (the
-// backward's packing leaves it 0: unused there).
+// zmin: depth_lower_bound (render_math.h) of the forward's candidates, rounded down, where the
+// forward traverses tiles in depth order; 0 elsewhere (unused: the scan path, the backward).
 struct alignas(16) GpuKernel {
   float mx, my, mz, valid;
   float axx, axy, axz, ayy;
@@ -138,7 +138,7 @@ struct Packed {
 // kernel): the whole image without binning, (0, 0, -1, -1) for an invalid kernel; with
 // tile_counts, also count the kernels of each tile (atomics). In render_cuda_forward.cu.
 Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
-                 int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects,
+                 int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects, bool depth_bounds,
                  unsigned long long* tile_counts, cudaStream_t stream);
 
 // Switches for comparisons, on unless the environment variable is set to 0: NBF_CUDA_WARP_CULL

@@ -29,8 +29,14 @@ struct BackwardArgs {
   int geo;         // sums per kernel: 3 (v) or kGeo (v and g_A)
   bool warp_runs;  // merge runs of equal ids across lanes before the shared table
   GatherLayout gl;
-  float* acc;      // [B * N, geo] (atomic mode) or null
+  float* acc;      // [B * N, geo] (atomic mode without direct) or null
   float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
+  // Atomic mode with direct: the sums go straight into the (zeroed) gradients, no accumulator.
+  bool direct;
+  float* g_mu;  // [B * N, 3] or null
+  float* g_a;   // [B * N, 9] or null
+  bool prefetch;  // L2 prefetch of each pixel's dL/dF row at the start (NBF_CUDA_BWD_PREFETCH=1)
+  bool dots_rows;  // pixel_dots_rows where D = 8 or 16 lanes per pixel (NBF_CUDA_BWD_DOTS_ROWS=0: off)
   const int* perm;  // heavy-first tile order (cta_tile) or null
 };
 
@@ -52,10 +58,64 @@ __global__ void count_tile_slots(const int* __restrict__ indices, int N, int H, 
   if (threadIdx.x == 0) counts[((long long)blockIdx.z * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x] = total;
 }
 
+// Adds one kernel's sums (v, then g_A: a.geo of them) of image rows row0 + id to global memory:
+// to the accumulator, which finalize_geometry turns into the gradients, or (a.direct) straight
+// to the gradients as A_sym v and g_A's nine entries. Both are linear in the sums, so partial
+// sums from many tiles add up to the same gradients (to float rounding), and the finalize pass
+// and the accumulator's zeroing go away. An invalid kernel gets nothing, as finalize writes
+// zero for it (A v would be 0 * inf there).
+__device__ __forceinline__ void global_geo_add(const BackwardArgs& a, const GpuKernel* img, long long row0, int id,
+                                               const float (&g)[kGeo]) {
+  if (a.direct) {
+    const GpuKernel kn = img[id];
+    if (kn.valid == 0.f) return;
+    if (a.g_mu) {
+      const Vec3<float> gm = mul(kernel_a(kn), Vec3<float>{g[0], g[1], g[2]});
+      float* dst = a.g_mu + (row0 + id) * 3;
+      atomicAdd(dst, gm.x), atomicAdd(dst + 1, gm.y), atomicAdd(dst + 2, gm.z);
+    }
+    if (a.g_a) {
+      const float full[9] = {g[3], g[4], g[5], g[4], g[6], g[7], g[5], g[7], g[8]};
+      float* dst = a.g_a + (row0 + id) * 9;
+#pragma unroll
+      for (int e = 0; e < 9; ++e) atomicAdd(dst + e, full[e]);
+    }
+    return;
+  }
+  float* dst = a.acc + (row0 + id) * a.geo;
+#pragma unroll
+  for (int t = 0; t < kGeo; ++t)
+    if (t < a.geo) atomicAdd(dst + t, g[t]);
+}
+
+// The tile's shared table to global memory (global_geo_add per entry); after a barrier.
+__device__ __forceinline__ void flush_table(const BackwardArgs& a, const GpuKernel* img, long long row0,
+                                            const int* hkeys, const float* hvals) {
+  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
+    const int id = hkeys[e];
+    if (id < 0) continue;
+    float g[kGeo];
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t) g[t] = t < a.geo ? hvals[t * kHashSize + e] : 0.f;
+    global_geo_add(a, img, row0, id, g);
+  }
+}
+
+// Prefetch of this pixel's dL/dF row into L2 (NBF_CUDA_BWD_PREFETCH=1): issued at the start of
+// the tile kernels, so that the rows stream in while the slots are loaded and the table is
+// cleared, instead of one request per lane group when the dot products reach them.
+__device__ __forceinline__ void prefetch_row(const BackwardArgs& a, long long pix) {
+  const char* r = reinterpret_cast<const char*>(a.g_f + pix * a.D);
+  const int bytes = a.D * int(sizeof(float));
+  for (int o = 0; o < bytes; o += 128) asm volatile("prefetch.global.L2 [%0];" ::"l"(r + o));
+  asm volatile("prefetch.global.L2 [%0];" ::"l"(r + bytes - 1));
+}
+
 // Adds one kernel's geo (3 or 9) sums to the tile's shared table, or straight to global memory
 // when the table has no room for it.
-__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo],
-                                         int geo) {
+__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, const BackwardArgs& a, const GpuKernel* img,
+                                         long long row0, int id, const float (&g)[kGeo]) {
+  const int geo = a.geo;
   unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
   for (int probe = 0; probe < kHashProbes; ++probe) {
     const int prev = atomicCAS(hkeys + h, -1, id);
@@ -67,9 +127,7 @@ __device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global
     }
     h = (h + 1) & (kHashSize - 1);
   }
-#pragma unroll
-  for (int t = 0; t < kGeo; ++t)
-    if (t < geo) atomicAdd(global_acc + (long long)id * geo + t, g[t]);
+  global_geo_add(a, img, row0, id, g);
 }
 
 // Called by all 32 lanes of a warp, each with one (kernel id or -1, values): every maximal run
@@ -129,10 +187,41 @@ __device__ __forceinline__ int load_slots(const BackwardArgs& a, const GpuKernel
 // its group of gl.lpp lanes (sub: this lane's place in it), into gdot[m * stride]. All lanes of
 // the warp call it together (each with its own pixel): they iterate to the warp's largest np for
 // the shuffles.
+// pixel_dots where each lane takes V float4 of the rows (D = 4 V lpp): its part of the pixel's
+// dL/dF row is loaded once, not once a slot.
+template <int V>
+__device__ __forceinline__ void pixel_dots_rows(const BackwardArgs& a, const float* fb, const float* gf,
+                                                const int* sid, int np, int np_max, int sub, float* gdot,
+                                                int stride) {
+  const int lpp = a.gl.lpp;
+  float4 u[V];
+#pragma unroll
+  for (int v = 0; v < V; ++v)
+    u[v] = np > 0 ? __ldg(reinterpret_cast<const float4*>(gf) + sub + v * lpp) : make_float4(0.f, 0.f, 0.f, 0.f);
+#pragma unroll 2
+  for (int m = 0; m < np_max; ++m) {
+    float part = 0.f;
+    if (m < np) {
+      const float4* phi = reinterpret_cast<const float4*>(fb + (long long)sid[m * stride] * a.D) + sub;
+#pragma unroll
+      for (int v = 0; v < V; ++v) {
+        const float4 x = __ldg(phi + v * lpp);
+        part += u[v].x * x.x + u[v].y * x.y + u[v].z * x.z + u[v].w * x.w;
+      }
+    }
+    for (int o = lpp / 2; o > 0; o >>= 1) part += __shfl_xor_sync(0xffffffffu, part, o);
+    if (m < np && sub == 0) gdot[m * stride] = part;
+  }
+}
+
 __device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* fb, const float* gf, const int* sid,
                                            int np, int sub, float* gdot, int stride) {
   int np_max = np;
   for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(0xffffffffu, np_max, o));
+  if (a.gl.vec4 && a.dots_rows && a.D == 16 * a.gl.lpp)
+    return pixel_dots_rows<4>(a, fb, gf, sid, np, np_max, sub, gdot, stride);
+  if (a.gl.vec4 && a.dots_rows && a.D == 8 * a.gl.lpp)
+    return pixel_dots_rows<2>(a, fb, gf, sid, np, np_max, sub, gdot, stride);
   for (int m = 0; m < np_max; ++m) {
     float part = 0.f;
     if (m < np) {
@@ -179,7 +268,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   const float* in = a.intr + 4 * b;
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
-  const bool atomic_mode = a.acc != nullptr;
+  const bool atomic_mode = a.contrib == nullptr;
+  if (a.prefetch && a.g_f && inside) prefetch_row(a, pix);
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
@@ -234,7 +324,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
 #else
   composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
-  float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
+  const long long row0 = (long long)b * a.N;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     if (!__any_sync(0xffffffffu, j < n)) break;  // occupied slots are a prefix: none later in this warp
@@ -249,7 +339,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     }
     if (atomic_mode) {
       const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
+      if (head && id >= 0) hash_add(hkeys, hvals, a, img, row0, id, g);
     } else if (id >= 0) {
       float* c = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -259,14 +349,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
   if (!atomic_mode) return;
   __syncthreads();
-  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
-    const int id = hkeys[e];
-    if (id < 0) continue;
-    float* dst = image_acc + (long long)id * a.geo;
-#pragma unroll
-    for (int t = 0; t < kGeo; ++t)
-      if (t < a.geo) atomicAdd(dst + t, hvals[t * kHashSize + e]);
-  }
+  flush_table(a, img, row0, hkeys, hvals);
 }
 
 // The tile backward at K > 10: as render_backward_tiles, with each pixel's slot state in
@@ -297,7 +380,8 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   const float* in = a.intr + 4 * b;
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
-  const bool atomic_mode = a.acc != nullptr;
+  const bool atomic_mode = a.contrib == nullptr;
+  if (a.prefetch && a.g_f && inside) prefetch_row(a, pix);
   for (int e = t; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
@@ -354,7 +438,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   for (int m = 0; m < CAP; ++m) l[m] = m < n ? col_l[m * kThreads + t] : 0.f;
   const int n_max = warp_max(n);
   composite_vjp_columns<float, CAP>(n, n_max, l, c, a.absorptivity, col_l + t, col_s + t, col_q + t, kThreads);
-  float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
+  const long long row0 = (long long)b * a.N;
 #pragma unroll 1
   for (int j = 0; j < n_max; ++j) {
     float g[kGeo];
@@ -368,7 +452,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
     }
     if (atomic_mode) {
       const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
+      if (head && id >= 0) hash_add(hkeys, hvals, a, img, row0, id, g);
     } else if (id >= 0) {
       float* cp = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -378,14 +462,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   }
   if (!atomic_mode) return;
   __syncthreads();
-  for (int e = t; e < kHashSize; e += kThreads) {
-    const int id = hkeys[e];
-    if (id < 0) continue;
-    float* dst = image_acc + (long long)id * a.geo;
-#pragma unroll
-    for (int u = 0; u < kGeo; ++u)
-      if (u < a.geo) atomicAdd(dst + u, hvals[u * kHashSize + e]);
-  }
+  flush_table(a, img, row0, hkeys, hvals);
 }
 
 // Warp-granular backward (NBF_CUDA_BWD_WARPS=1, for comparison): each warp takes one 4x8 pixel
@@ -457,7 +534,8 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
 #else
   composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
-  float* const image_acc = a.acc ? a.acc + (long long)b * a.N * a.geo : nullptr;
+  const bool atomic_mode = a.contrib == nullptr;
+  const long long row0 = (long long)b * a.N;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     if (!__any_sync(full, j < n)) break;
@@ -470,13 +548,9 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
 #pragma unroll
       for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
     }
-    if (image_acc) {
+    if (atomic_mode) {
       const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) {
-#pragma unroll
-        for (int t = 0; t < kGeo; ++t)
-          if (t < a.geo) atomicAdd(image_acc + (long long)id * a.geo + t, g[t]);
-      }
+      if (head && id >= 0) global_geo_add(a, img, row0, id, g);
     } else if (id >= 0) {
       float* c = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -564,7 +638,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const bool geometry_grad = means_grad || precisions_grad;
   const bool want_w = features_grad && has_gf;
   auto opts = means.options();
-  // Written whole by the kernels below (finalize / reduce write every row), hence empty.
+  // Written whole by the kernels below (finalize / reduce write every row), hence empty; zeroed
+  // below where the backward adds into them (direct).
   at::Tensor g_means = means_grad ? at::empty_like(means) : at::empty({0}, opts);
   at::Tensor g_prec = precisions_grad ? at::empty_like(precisions) : at::empty({0}, opts);
   at::Tensor g_feats = features_grad ? at::empty_like(features) : at::empty({0}, opts);
@@ -595,11 +670,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   if (packed_given && geometry_grad) {
     p.kernels = *packed;
   } else if (geometry_grad) {
-    p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, nullptr, stream);
+    p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, false, nullptr, stream);
   }
   const int64_t slots = b * H * W * K;
   const int geo = precisions_grad ? kGeo : 3;
-  at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
+  // Atomic mode adds the per-tile sums straight into the gradients (global_geo_add), zeroed
+  // here; NBF_CUDA_DIRECT_GRAD=0: into an accumulator that finalize_geometry turns into them
+  // (one launch more where only grad_means is asked for).
+  const bool direct = geometry_grad && !deterministic && switched_on("NBF_CUDA_DIRECT_GRAD");
+  if (direct) {
+    if (means_grad) g_means.zero_();
+    if (precisions_grad) g_prec.zero_();
+  }
+  at::Tensor acc = geometry_grad && !deterministic && !direct ? at::zeros({b * n, geo}, opts) : at::Tensor();
   // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
   at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, geo}, opts) : at::Tensor();
   BackwardArgs args;
@@ -619,6 +702,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
                           backward_max_lanes());
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
+  args.direct = direct;
+  args.g_mu = direct && means_grad ? g_means.data_ptr<float>() : nullptr;
+  args.g_a = direct && precisions_grad ? g_prec.data_ptr<float>() : nullptr;
+  const char* prefetch_env = std::getenv("NBF_CUDA_BWD_PREFETCH");
+  args.prefetch = prefetch_env && prefetch_env[0] == '1';
+  args.dots_rows = switched_on("NBF_CUDA_BWD_DOTS_ROWS");
   const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                       size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
   const dim3 grid(tiles_x, tiles_y, int(b));
@@ -722,7 +811,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const int threads = 256;
   float* g_mu_p = means_grad ? g_means.data_ptr<float>() : nullptr;
   float* g_a_p = precisions_grad ? g_prec.data_ptr<float>() : nullptr;
-  if (geometry_grad && !deterministic) {
+  if (geometry_grad && !deterministic && !direct) {
     finalize_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
         args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -46,8 +46,8 @@ namespace cuda_detail {
 
 __global__ void prepare_kernels(const float* __restrict__ means, const float* __restrict__ prec,
                                 const float* __restrict__ intr, int B, int N, int H, int W, int tiles_x, int tiles_y,
-                                float cutoff, bool binning, GpuKernel* __restrict__ packed, int4* __restrict__ rects,
-                                unsigned long long* __restrict__ tile_counts) {
+                                float cutoff, bool binning, bool depth_bounds, GpuKernel* __restrict__ packed,
+                                int4* __restrict__ rects, unsigned long long* __restrict__ tile_counts) {
   const long long i = blockIdx.x * (long long)blockDim.x + threadIdx.x;
   if (i >= (long long)B * N) return;
   const int b = int(i / N);
@@ -56,7 +56,8 @@ __global__ void prepare_kernels(const float* __restrict__ means, const float* __
   const bool valid = kernel_valid(mu, a);
   const Vec3<double> mu_d = {double(mu.x), double(mu.y), double(mu.z)};
   const Sym3<double> a_d = {double(a.xx), double(a.xy), double(a.xz), double(a.yy), double(a.yz), double(a.zz)};
-  const float zmin = rects && valid ? __double2float_rd(depth_lower_bound(mu_d, a_d, double(cutoff))) : 0.f;
+  // The depth bound only where the tiles traverse in depth order (double precision: it costs).
+  const float zmin = depth_bounds && valid ? __double2float_rd(depth_lower_bound(mu_d, a_d, double(cutoff))) : 0.f;
   packed[i] = {mu.x, mu.y, mu.z, valid ? 1.f : 0.f, a.xx, a.xy, a.xz, a.yy, a.yz, a.zz, zmin, 0.f};
   if (!rects) return;
   int4 r = make_int4(0, 0, -1, -1);
@@ -306,11 +307,38 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
   return n;
 }
 
+// gather_pixel_features where each lane of the pixel's group takes V float4 of the row (D = 4 V
+// lpp): the V loads of a slot are independent, so more of them are in flight per lane.
+template <int V>
+__device__ __forceinline__ void gather_rows(const float* __restrict__ feats, int D, int np, const float* sw,
+                                            const int* sid, int stride, float* __restrict__ dst, int sub, int lpp) {
+  float4 acc[V];
+#pragma unroll
+  for (int v = 0; v < V; ++v) acc[v] = make_float4(0.f, 0.f, 0.f, 0.f);
+#pragma unroll 4
+  for (int m = 0; m < np; ++m) {
+    const float wt = sw[m * stride];
+    const float4* row = reinterpret_cast<const float4*>(feats + (long long)sid[m * stride] * D) + sub;
+#pragma unroll
+    for (int v = 0; v < V; ++v) {
+      const float4 x = __ldg(row + v * lpp);
+      acc[v].x += wt * x.x, acc[v].y += wt * x.y, acc[v].z += wt * x.z, acc[v].w += wt * x.w;
+    }
+  }
+  float4* out = reinterpret_cast<float4*>(dst) + sub;
+#pragma unroll
+  for (int v = 0; v < V; ++v) out[v * lpp] = acc[v];
+}
+
 // The pixel's feature row from its np slots (weights sw[m * stride], ids sid[m * stride]).
 __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ feats, int D, int np,
                                                       const float* sw, const int* sid, int stride,
                                                       float* __restrict__ dst, int sub, const GatherLayout& g) {
-  if (g.vec4) {
+  if (g.vec4 && D == 16 * g.lpp) {
+    gather_rows<4>(feats, D, np, sw, sid, stride, dst, sub, g.lpp);
+  } else if (g.vec4 && D == 8 * g.lpp) {
+    gather_rows<2>(feats, D, np, sw, sid, stride, dst, sub, g.lpp);
+  } else if (g.vec4) {
     for (int c = 4 * sub; c < D; c += 4 * g.lpp) {
       float4 acc = make_float4(0.f, 0.f, 0.f, 0.f);
       for (int m = 0; m < np; ++m) {
@@ -338,8 +366,10 @@ __device__ __forceinline__ void write_slots(int n, int K, long long pix, const i
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     if (j < K) {
-      out_w[pix * K + j] = j < n ? w[j] : 0.f;
-      out_i[pix * K + j] = j < n ? ids[j] : -1;
+      if (out_w) {  // null: the tile writes the outputs from the staged columns (write_staged_slots)
+        out_w[pix * K + j] = j < n ? w[j] : 0.f;
+        out_i[pix * K + j] = j < n ? ids[j] : -1;
+      }
       sw[j * stride] = j < n ? w[j] : 0.f;
       sid[j * stride] = j < n ? ids[j] : 0;
     }
@@ -403,6 +433,25 @@ __device__ __forceinline__ void composite_and_write_columns(const GpuKernel* img
   if (inside) write_slots<CAP>(n, K, pix, ids, w, out_w, out_i, col_w, col_id, kThreads);
 }
 
+// The tile's slot outputs (weights, ids; empty slots 0 / -1) from the staged columns (slot j of
+// pixel thread t at sw / sid[j * kThreads + t]; slot counts sn[t]), tile row by tile row: the
+// K slots of a row's pixels are contiguous in the outputs, so the stores coalesce (each thread
+// writing its own K slots strides them by K floats). NBF_CUDA_FWD_STAGE_SLOTS=1.
+__device__ __forceinline__ void write_staged_slots(const int* sn, const float* sw, const int* sid, int b, int ty,
+                                                   int tx, int H, int W, int K, float* __restrict__ out_w,
+                                                   int* __restrict__ out_i) {
+  const int rows = min(kTile, H - ty * kTile), cols = min(kTile, W - tx * kTile);
+  const int per_row = cols * K;
+  for (int e = threadIdx.x; e < rows * per_row; e += kThreads) {
+    const int r = e / per_row, rem = e - r * per_row, c = rem / K, j = rem - c * K;
+    const int t = ((r >> 2) << 6) | ((c >> 3) << 5) | ((r & 3) << 3) | (c & 7);  // tile_dy / tile_dx inverted
+    const long long o = (((long long)b * H + ty * kTile + r) * W + tx * kTile + c) * K + j;
+    const bool used = j < sn[t];
+    out_w[o] = used ? sw[j * kThreads + t] : 0.f;
+    out_i[o] = used ? sid[j * kThreads + t] : -1;
+  }
+}
+
 // MIN_BLOCKS: CTAs an SM must fit by registers (nvcc 13 without the bound capped CAP = 10 at 64
 // registers and spilled); see the launch for the choice. Dynamic shared memory: the pixels'
 // slot counts, then a region that holds the depth sort's keys (select_tile, when depth_order)
@@ -411,8 +460,8 @@ template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
-    float near, float absorptivity, bool cull, bool depth_order, GatherLayout gl, float* __restrict__ out_f,
-    float* __restrict__ out_w, int* __restrict__ out_i, const int* __restrict__ perm) {
+    float near, float absorptivity, bool cull, bool depth_order, bool stage_slots, GatherLayout gl,
+    float* __restrict__ out_f, float* __restrict__ out_w, int* __restrict__ out_i, const int* __restrict__ perm) {
   extern __shared__ __align__(16) unsigned char smem[];
   int* sn = reinterpret_cast<int*>(smem);                // [kThreads]
   float* sw = reinterpret_cast<float*>(sn + kThreads);   // [K, kThreads] (columns)
@@ -432,16 +481,18 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
                                  cutoff, near, cull, depth_order, order, keys, ids);
   __syncthreads();  // the sort keys share memory with sw / sid
   const long long pix = ((long long)b * H + row) * W + col;
+  float* const own_w = stage_slots ? nullptr : out_w;  // null: written from the columns below
 #if NBF_CUDA_SLOT_REGS
   (void)sp;
-  composite_and_write<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, out_w, out_i,
+  composite_and_write<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, own_w, out_i,
                            sw + threadIdx.x, sid + threadIdx.x, kThreads);
 #else
-  composite_and_write_columns<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, out_w, out_i,
+  composite_and_write_columns<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, own_w, out_i,
                                    sw + threadIdx.x, sid + threadIdx.x, sp + threadIdx.x);
 #endif
   sn[threadIdx.x] = inside ? n : -1;
   __syncthreads();
+  if (stage_slots) write_staged_slots(sn, sw, sid, b, ty, tx, H, W, K, out_w, out_i);
   // Channel-parallel feature gather: coalesced reads of feature rows and writes of pixels.
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, ppw = 32 / gl.lpp;
   const float* fb = feats + (shared_feats ? 0 : (long long)b * N * D);
@@ -545,6 +596,14 @@ long long list_capacity(long long b, long long n, long long tiles) {
   return std::min<long long>(std::max<long long>(1ll << 20, 8 * b * n + 2 * b * tiles), 1ll << 28);
 }
 
+// Lanes per pixel of the forward's feature gather (at most; fewer where D is small):
+// NBF_CUDA_FWD_LPP=1..32 (a power of two), default 32 (one pixel a warp at D = 128).
+int forward_max_lanes() {
+  const char* env = std::getenv("NBF_CUDA_FWD_LPP");
+  const int v = env ? std::atoi(env) : 32;
+  return (v >= 1 && v <= 32 && (v & (v - 1)) == 0) ? v : 32;
+}
+
 bool forward_warp_units(bool lists_on) {
   const char* env = std::getenv("NBF_CUDA_FWD_WARPS");
   return !lists_on && env && env[0] == '1';
@@ -561,7 +620,7 @@ void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, c
 }
 
 Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& intrinsics, int H, int W,
-                 int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects,
+                 int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects, bool depth_bounds,
                  unsigned long long* tile_counts, cudaStream_t stream) {
   const int64_t b = means.size(0), n = means.size(1);
   Packed p;
@@ -571,7 +630,7 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
   const int threads = 256;
   prepare_kernels<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
       means.data_ptr<float>(), precisions.data_ptr<float>(), intrinsics.data_ptr<float>(), int(b), int(n), H, W,
-      tiles_x, tiles_y, cutoff, binning, reinterpret_cast<GpuKernel*>(p.kernels.data_ptr<float>()),
+      tiles_x, tiles_y, cutoff, binning, depth_bounds && with_rects, reinterpret_cast<GpuKernel*>(p.kernels.data_ptr<float>()),
       with_rects ? reinterpret_cast<int4*>(p.rects.data_ptr<int>()) : nullptr, tile_counts);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return p;
@@ -619,8 +678,13 @@ RenderForwardOut render_forward_cuda(
     capacity = list_capacity(b, n, tiles);
     lists = at::empty({capacity}, opts.dtype(at::kInt));
   }
+  // Depth order pays where tiles hold many kernels (the lists path, e.g. 550 a tile at W-scale:
+  // 3.6 -> 1.9 ms forward on an H200); at the 3DNBF body (scan path) the sort cost more than it
+  // saved (0.259 vs 0.240 ms). NBF_CUDA_DEPTH_ORDER=1 forces it on, 0 off. The bound needs l > 0.
+  const char* order_env = std::getenv("NBF_CUDA_DEPTH_ORDER");
+  const bool depth_order = near >= 0.0 && (order_env ? order_env[0] != '0' : lists_on);
   const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, true,
-                             counts_p, stream);
+                             depth_order && !warp_units, counts_p, stream);
   // Handed to the backward (registration.cpp): the packed kernels, and the tile order, which is
   // the identity where the forward ranks no tiles (forward_ranks_tiles false: the backward then
   // ranks its own slot counts, or runs in block order).
@@ -638,7 +702,7 @@ RenderForwardOut render_forward_cuda(
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   }
   if (warp_units) {
-    const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
+    const GatherLayout gl = gather_layout(dim, {features.data_ptr()}, forward_max_lanes());
     const int blocks_x = (W + kWarpCols - 1) / kWarpCols, blocks_y = (H + kWarpRows - 1) / kWarpRows;
     const long long units = b * (long long)blocks_x * blocks_y;
     const size_t smem = size_t(kUnitWarps) * 32 * (1 + 2 * K) * sizeof(int);
@@ -660,14 +724,11 @@ RenderForwardOut render_forward_cuda(
     launch_rank_tiles(counts_p, int(tiles), perm.data_ptr<int>(), stream);
   }
   const TileLists tl = {offsets_p, counts_p, lists_on ? lists.data_ptr<int>() : nullptr, capacity, lists_on};
-  const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
+  const GatherLayout gl = gather_layout(dim, {features.data_ptr()}, forward_max_lanes());
   const dim3 grid(tiles_x, tiles_y, int(b));
   const bool cull = switched_on("NBF_CUDA_WARP_CULL");
-  // Depth order pays where tiles hold many kernels (the lists path, e.g. 550 a tile at W-scale:
-  // 3.6 -> 1.9 ms forward on an H200); at the 3DNBF body (scan path) the sort cost more than it
-  // saved (0.259 vs 0.240 ms). NBF_CUDA_DEPTH_ORDER=1 forces it on, 0 off. The bound needs l > 0.
-  const char* order_env = std::getenv("NBF_CUDA_DEPTH_ORDER");
-  const bool depth_order = near >= 0.0 && (order_env ? order_env[0] != '0' : lists_on);
+  const char* stage_env = std::getenv("NBF_CUDA_FWD_STAGE_SLOTS");
+  const bool stage_slots = stage_env && stage_env[0] == '1';  // write_staged_slots
   // The slot counts, then the depth sort's keys or (afterwards) the columns sw, sid, sp.
   const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (2 * sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
@@ -685,7 +746,7 @@ RenderForwardOut render_forward_cuda(
         reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
         features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
-        float(absorptivity), cull, depth_order, gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
+        float(absorptivity), cull, depth_order, stage_slots, gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
         out_i.data_ptr<int>(), heavy_first ? perm.data_ptr<int>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
