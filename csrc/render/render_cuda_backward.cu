@@ -183,12 +183,8 @@ __device__ __forceinline__ int load_slots(const BackwardArgs& a, const GpuKernel
   return n;
 }
 
-// <dL/dF(pixel), phi[id]> for the pixel's np slots (ids sid[m * stride]), channel-parallel over
-// its group of gl.lpp lanes (sub: this lane's place in it), into gdot[m * stride]. All lanes of
-// the warp call it together (each with its own pixel): they iterate to the warp's largest np for
-// the shuffles.
 // pixel_dots where each lane takes V float4 of the rows (D = 4 V lpp): its part of the pixel's
-// dL/dF row is loaded once, not once a slot.
+// dL/dF row is loaded once, not once a slot, and the loads of two slots can be in flight.
 template <int V>
 __device__ __forceinline__ void pixel_dots_rows(const BackwardArgs& a, const float* fb, const float* gf,
                                                 const int* sid, int np, int np_max, int sub, float* gdot,
@@ -214,6 +210,10 @@ __device__ __forceinline__ void pixel_dots_rows(const BackwardArgs& a, const flo
   }
 }
 
+// <dL/dF(pixel), phi[id]> for the pixel's np slots (ids sid[m * stride]), channel-parallel over
+// its group of gl.lpp lanes (sub: this lane's place in it), into gdot[m * stride]. All lanes of
+// the warp call it together (each with its own pixel): they iterate to the warp's largest np for
+// the shuffles.
 __device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* fb, const float* gf, const int* sid,
                                            int np, int sub, float* gdot, int stride) {
   int np_max = np;
@@ -811,7 +811,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const int threads = 256;
   float* g_mu_p = means_grad ? g_means.data_ptr<float>() : nullptr;
   float* g_a_p = precisions_grad ? g_prec.data_ptr<float>() : nullptr;
-  if (geometry_grad && !deterministic && !direct) {
+  if (direct) {
+    // the tile kernels wrote the gradients
+  } else if (geometry_grad && !deterministic) {
     finalize_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
         args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
