@@ -30,6 +30,10 @@ def main():
     for i, family in enumerate(FAMILIES):
         for k in (1, 10, 32):
             exercise(make_scene(family, b=2, n=60, d=7 if k == 1 else 16, h=21, w=35, seed=i, shared=k != 10), k, k == 32)
+    # The W-fit feature sizes (two and four float4 a lane in the gather and the dot products) on
+    # partial tiles.
+    for d in (64, 128):
+        exercise(make_scene("body", b=2, n=300, d=d, h=37, w=45, seed=d), 10)
     exercise(make_scene("anisotropic", n=0), 4)
     os.environ["NBF_CUDA_LIST_CAPACITY"] = "7"
     exercise(make_scene("overlapping", b=2, n=200, h=40, w=40, seed=1), 8)

@@ -67,7 +67,7 @@ def test_cuda_matches_cpu(family, shared, k, warps, monkeypatch):
 def test_cuda_wide_feature_paths(d, monkeypatch):
     # The W-fit feature sizes: the forward's gather and the backward's dot products take two or
     # four float4 a lane (gather_rows / pixel_dots_rows) where D is 8 or 16 times the lanes per
-    # pixel: the backward's 8 by default (D = 64 and 128), the forward's with NBF_CUDA_FWD_LPP.
+    # pixel: 8 by default in both (D = 64 and 128); the forward's one float4 at NBF_CUDA_FWD_LPP=32.
     # Against the CPU (whole-gradient check where all slots agree), then against the one-float4
     # forms on the GPU: the same products summed in the same order (forward bitwise; backward in
     # deterministic mode, to 1e-6 relative, a few ulps, should nvcc contract them differently).
@@ -77,7 +77,7 @@ def test_cuda_wide_feature_paths(d, monkeypatch):
     assert_parity(gpu[0], cpu[0], gpu[1], cpu[1])
     sc = scene.to(device="cuda", dtype=torch.float32)
     base = nbf_ext.render(*sc.args(), 10)
-    for lanes in ("8", "16"):
+    for lanes in ("16", "32"):
         monkeypatch.setenv("NBF_CUDA_FWD_LPP", lanes)
         other = nbf_ext.render(*sc.args(), 10)
         monkeypatch.delenv("NBF_CUDA_FWD_LPP")
@@ -314,15 +314,15 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     # column form (NBF_CUDA_BWD_COLUMNS) how they are factored.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
-    # NBF_CUDA_DIRECT_GRAD=0 sums into an accumulator first (then finalize_geometry); at D = 32,
+    # NBF_CUDA_DIRECT_GRAD=1 sums straight into the gradients (no accumulator, no finalize); at D = 32,
     # 4 and 2 lanes a pixel take the dot products' two- and four-float4 forms (pixel_dots_rows),
     # which NBF_CUDA_BWD_DOTS_ROWS=0 turns off.
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
                      ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_LPP", "2"), ("NBF_CUDA_BWD_LPP", "4"),
                      ("NBF_CUDA_BWD_LPP", "2,NBF_CUDA_BWD_DOTS_ROWS=0"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3"),
                      ("NBF_CUDA_BWD_MIN_BLOCKS", "1"), ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_BWD_COLUMNS", "0"),
-                     ("NBF_CUDA_BWD_COLUMNS", "1"), ("NBF_CUDA_BWD_WARPS", "1"), ("NBF_CUDA_DIRECT_GRAD", "0"),
-                     ("NBF_CUDA_BWD_PREFETCH", "1"), ("NBF_CUDA_BWD_WARPS", "1,NBF_CUDA_DIRECT_GRAD=0")):
+                     ("NBF_CUDA_BWD_COLUMNS", "1"), ("NBF_CUDA_BWD_WARPS", "1"), ("NBF_CUDA_DIRECT_GRAD", "1"),
+                     ("NBF_CUDA_BWD_COLUMNS", "1,NBF_CUDA_DIRECT_GRAD=1"), ("NBF_CUDA_BWD_WARPS", "1,NBF_CUDA_DIRECT_GRAD=1")):
         first, *more = val.split(",")
         pairs = [(var, first)] + [tuple(x.split("=")) for x in more]
         for name, value in pairs:
@@ -388,7 +388,7 @@ def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotang
                                       ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
                                       ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_FWD_WARPS", "1"),
                                       ("NBF_CUDA_FWD_LPP", "1"), ("NBF_CUDA_FWD_LPP", "2"),
-                                      ("NBF_CUDA_FWD_STAGE_SLOTS", "1")])
+                                      ("NBF_CUDA_FWD_STAGE_SLOTS", "0")])
 def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
     # register bounds and the tile order change the schedule, not the arithmetic: bitwise equal.
@@ -398,7 +398,8 @@ def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # (a few float32 ulps).
     # Fewer lanes a pixel in the feature gather (NBF_CUDA_FWD_LPP: at D = 16 one and two lanes take
     # four and two float4 each, gather_rows) sum each channel over the same slots in the same order;
-    # the slot outputs written from the staged columns (NBF_CUDA_FWD_STAGE_SLOTS) are the same values.
+    # the slot outputs written by each thread (NBF_CUDA_FWD_STAGE_SLOTS=0) instead of from the staged
+    # columns are the same values.
     # A non-square tile grid too (48 x 80: 3 x 5 tiles; the body family is always square), so a
     # swapped tiles_x / tiles_y shows; the large scene is rendered with its tile lists and, forced,
     # on the scan path (where the warp-granular forward applies); K from 1 to 32, an odd D.

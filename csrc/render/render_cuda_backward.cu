@@ -35,7 +35,6 @@ struct BackwardArgs {
   bool direct;
   float* g_mu;  // [B * N, 3] or null
   float* g_a;   // [B * N, 9] or null
-  bool prefetch;  // L2 prefetch of each pixel's dL/dF row at the start (NBF_CUDA_BWD_PREFETCH=1)
   bool dots_rows;  // pixel_dots_rows where D = 8 or 16 lanes per pixel (NBF_CUDA_BWD_DOTS_ROWS=0: off)
   const int* perm;  // heavy-first tile order (cta_tile) or null
 };
@@ -59,11 +58,11 @@ __global__ void count_tile_slots(const int* __restrict__ indices, int N, int H, 
 }
 
 // Adds one kernel's sums (v, then g_A: a.geo of them) of image rows row0 + id to global memory:
-// to the accumulator, which finalize_geometry turns into the gradients, or (a.direct) straight
-// to the gradients as A_sym v and g_A's nine entries. Both are linear in the sums, so partial
-// sums from many tiles add up to the same gradients (to float rounding), and the finalize pass
-// and the accumulator's zeroing go away. An invalid kernel gets nothing, as finalize writes
-// zero for it (A v would be 0 * inf there).
+// to the accumulator, which finalize_geometry turns into the gradients, or (a.direct,
+// NBF_CUDA_DIRECT_GRAD=1) straight to the gradients as A_sym v and g_A's nine entries. Both are
+// linear in the sums, so partial sums from many tiles add up to the same gradients (to float
+// rounding) without the finalize pass. An invalid kernel gets nothing, as finalize writes zero
+// for it (A v would be 0 * inf there).
 __device__ __forceinline__ void global_geo_add(const BackwardArgs& a, const GpuKernel* img, long long row0, int id,
                                                const float (&g)[kGeo]) {
   if (a.direct) {
@@ -99,16 +98,6 @@ __device__ __forceinline__ void flush_table(const BackwardArgs& a, const GpuKern
     for (int t = 0; t < kGeo; ++t) g[t] = t < a.geo ? hvals[t * kHashSize + e] : 0.f;
     global_geo_add(a, img, row0, id, g);
   }
-}
-
-// Prefetch of this pixel's dL/dF row into L2 (NBF_CUDA_BWD_PREFETCH=1): issued at the start of
-// the tile kernels, so that the rows stream in while the slots are loaded and the table is
-// cleared, instead of one request per lane group when the dot products reach them.
-__device__ __forceinline__ void prefetch_row(const BackwardArgs& a, long long pix) {
-  const char* r = reinterpret_cast<const char*>(a.g_f + pix * a.D);
-  const int bytes = a.D * int(sizeof(float));
-  for (int o = 0; o < bytes; o += 128) asm volatile("prefetch.global.L2 [%0];" ::"l"(r + o));
-  asm volatile("prefetch.global.L2 [%0];" ::"l"(r + bytes - 1));
 }
 
 // Adds one kernel's geo (3 or 9) sums to the tile's shared table, or straight to global memory
@@ -269,7 +258,6 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   const bool atomic_mode = a.contrib == nullptr;
-  if (a.prefetch && a.g_f && inside) prefetch_row(a, pix);
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
@@ -381,7 +369,6 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   const bool atomic_mode = a.contrib == nullptr;
-  if (a.prefetch && a.g_f && inside) prefetch_row(a, pix);
   for (int e = t; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
@@ -674,10 +661,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   const int64_t slots = b * H * W * K;
   const int geo = precisions_grad ? kGeo : 3;
-  // Atomic mode adds the per-tile sums straight into the gradients (global_geo_add), zeroed
-  // here; NBF_CUDA_DIRECT_GRAD=0: into an accumulator that finalize_geometry turns into them
-  // (one launch more where only grad_means is asked for).
-  const bool direct = geometry_grad && !deterministic && switched_on("NBF_CUDA_DIRECT_GRAD");
+  // Atomic mode adds the per-tile sums into an accumulator that finalize_geometry turns into the
+  // gradients; NBF_CUDA_DIRECT_GRAD=1 adds them straight into the zeroed gradients
+  // (global_geo_add), one launch fewer where only grad_means is asked for, but a packed-kernel
+  // load per flushed sum: W-fit forward + backward 0.275 vs 0.276 ms graph on an H100 (4feb893),
+  // W-scale not measured apart (2.94 ms with it against 2.82 at 62843e4), hence off.
+  const char* direct_env = std::getenv("NBF_CUDA_DIRECT_GRAD");
+  const bool direct = geometry_grad && !deterministic && direct_env && direct_env[0] == '1';
   if (direct) {
     if (means_grad) g_means.zero_();
     if (precisions_grad) g_prec.zero_();
@@ -705,8 +695,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.direct = direct;
   args.g_mu = direct && means_grad ? g_means.data_ptr<float>() : nullptr;
   args.g_a = direct && precisions_grad ? g_prec.data_ptr<float>() : nullptr;
-  const char* prefetch_env = std::getenv("NBF_CUDA_BWD_PREFETCH");
-  args.prefetch = prefetch_env && prefetch_env[0] == '1';
   args.dots_rows = switched_on("NBF_CUDA_BWD_DOTS_ROWS");
   const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                       size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);

@@ -436,7 +436,7 @@ __device__ __forceinline__ void composite_and_write_columns(const GpuKernel* img
 // The tile's slot outputs (weights, ids; empty slots 0 / -1) from the staged columns (slot j of
 // pixel thread t at sw / sid[j * kThreads + t]; slot counts sn[t]), tile row by tile row: the
 // K slots of a row's pixels are contiguous in the outputs, so the stores coalesce (each thread
-// writing its own K slots strides them by K floats). NBF_CUDA_FWD_STAGE_SLOTS=1.
+// writing its own K slots strides them by K floats). Off with NBF_CUDA_FWD_STAGE_SLOTS=0.
 __device__ __forceinline__ void write_staged_slots(const int* sn, const float* sw, const int* sid, int b, int ty,
                                                    int tx, int H, int W, int K, float* __restrict__ out_w,
                                                    int* __restrict__ out_i) {
@@ -597,11 +597,13 @@ long long list_capacity(long long b, long long n, long long tiles) {
 }
 
 // Lanes per pixel of the forward's feature gather (at most; fewer where D is small):
-// NBF_CUDA_FWD_LPP=1..32 (a power of two), default 32 (one pixel a warp at D = 128).
+// NBF_CUDA_FWD_LPP=1..32 (a power of two), default 8: four pixels a warp, four float4 a lane at
+// D = 128 (gather_rows). W-fit D = 128 forward 0.174 ms graph against 0.193 at 32 lanes and
+// 0.177 at 16 (H100, 4feb893).
 int forward_max_lanes() {
   const char* env = std::getenv("NBF_CUDA_FWD_LPP");
-  const int v = env ? std::atoi(env) : 32;
-  return (v >= 1 && v <= 32 && (v & (v - 1)) == 0) ? v : 32;
+  const int v = env ? std::atoi(env) : 8;
+  return (v >= 1 && v <= 32 && (v & (v - 1)) == 0) ? v : 8;
 }
 
 bool forward_warp_units(bool lists_on) {
@@ -727,8 +729,9 @@ RenderForwardOut render_forward_cuda(
   const GatherLayout gl = gather_layout(dim, {features.data_ptr()}, forward_max_lanes());
   const dim3 grid(tiles_x, tiles_y, int(b));
   const bool cull = switched_on("NBF_CUDA_WARP_CULL");
-  const char* stage_env = std::getenv("NBF_CUDA_FWD_STAGE_SLOTS");
-  const bool stage_slots = stage_env && stage_env[0] == '1';  // write_staged_slots
+  // Slot outputs from the staged columns (write_staged_slots; W-fit D = 128 forward 0.189 ms graph
+  // against 0.193 per thread, H100, 4feb893); NBF_CUDA_FWD_STAGE_SLOTS=0: each thread its own.
+  const bool stage_slots = switched_on("NBF_CUDA_FWD_STAGE_SLOTS");
   // The slot counts, then the depth sort's keys or (afterwards) the columns sw, sid, sp.
   const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (2 * sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
