@@ -314,15 +314,14 @@ def test_cuda_backward_variants_agree(k, monkeypatch):
     # column form (NBF_CUDA_BWD_COLUMNS) how they are factored.
     scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
     base = _grads_of(scene, k, ("means", "precisions"))
-    # NBF_CUDA_DIRECT_GRAD=1 sums straight into the gradients (no accumulator, no finalize); at D = 32,
-    # 4 and 2 lanes a pixel take the dot products' two- and four-float4 forms (pixel_dots_rows),
-    # which NBF_CUDA_BWD_DOTS_ROWS=0 turns off.
+    # At D = 32, 4 and 2 lanes a pixel take the dot products' two- and four-float4 forms
+    # (pixel_dots_rows), which NBF_CUDA_BWD_DOTS_ROWS=0 turns off.
     for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
                      ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_LPP", "2"), ("NBF_CUDA_BWD_LPP", "4"),
                      ("NBF_CUDA_BWD_LPP", "2,NBF_CUDA_BWD_DOTS_ROWS=0"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3"),
                      ("NBF_CUDA_BWD_MIN_BLOCKS", "1"), ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_BWD_COLUMNS", "0"),
-                     ("NBF_CUDA_BWD_COLUMNS", "1"), ("NBF_CUDA_BWD_WARPS", "1"), ("NBF_CUDA_DIRECT_GRAD", "1"),
-                     ("NBF_CUDA_BWD_COLUMNS", "1,NBF_CUDA_DIRECT_GRAD=1"), ("NBF_CUDA_BWD_WARPS", "1,NBF_CUDA_DIRECT_GRAD=1")):
+                     ("NBF_CUDA_BWD_COLUMNS", "1"), ("NBF_CUDA_BWD_COLUMNS", "1,NBF_CUDA_BWD_LPP=2"),
+                     ("NBF_CUDA_BWD_WARPS", "1"), ("NBF_CUDA_BWD_WARPS", "1,NBF_CUDA_BWD_LPP=4")):
         first, *more = val.split(",")
         pairs = [(var, first)] + [tuple(x.split("=")) for x in more]
         for name, value in pairs:

@@ -29,12 +29,8 @@ struct BackwardArgs {
   int geo;         // sums per kernel: 3 (v) or kGeo (v and g_A)
   bool warp_runs;  // merge runs of equal ids across lanes before the shared table
   GatherLayout gl;
-  float* acc;      // [B * N, geo] (atomic mode without direct) or null
+  float* acc;      // [B * N, geo] (atomic mode) or null
   float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
-  // Atomic mode with direct: the sums go straight into the (zeroed) gradients, no accumulator.
-  bool direct;
-  float* g_mu;  // [B * N, 3] or null
-  float* g_a;   // [B * N, 9] or null
   bool dots_rows;  // pixel_dots_rows where D = 8 or 16 lanes per pixel (NBF_CUDA_BWD_DOTS_ROWS=0: off)
   const int* perm;  // heavy-first tile order (cta_tile) or null
 };
@@ -57,54 +53,10 @@ __global__ void count_tile_slots(const int* __restrict__ indices, int N, int H, 
   if (threadIdx.x == 0) counts[((long long)blockIdx.z * gridDim.y + blockIdx.y) * gridDim.x + blockIdx.x] = total;
 }
 
-// Adds one kernel's sums (v, then g_A: a.geo of them) of image rows row0 + id to global memory:
-// to the accumulator, which finalize_geometry turns into the gradients, or (a.direct,
-// NBF_CUDA_DIRECT_GRAD=1) straight to the gradients as A_sym v and g_A's nine entries. Both are
-// linear in the sums, so partial sums from many tiles add up to the same gradients (to float
-// rounding) without the finalize pass. An invalid kernel gets nothing, as finalize writes zero
-// for it (A v would be 0 * inf there).
-__device__ __forceinline__ void global_geo_add(const BackwardArgs& a, const GpuKernel* img, long long row0, int id,
-                                               const float (&g)[kGeo]) {
-  if (a.direct) {
-    const GpuKernel kn = img[id];
-    if (kn.valid == 0.f) return;
-    if (a.g_mu) {
-      const Vec3<float> gm = mul(kernel_a(kn), Vec3<float>{g[0], g[1], g[2]});
-      float* dst = a.g_mu + (row0 + id) * 3;
-      atomicAdd(dst, gm.x), atomicAdd(dst + 1, gm.y), atomicAdd(dst + 2, gm.z);
-    }
-    if (a.g_a) {
-      const float full[9] = {g[3], g[4], g[5], g[4], g[6], g[7], g[5], g[7], g[8]};
-      float* dst = a.g_a + (row0 + id) * 9;
-#pragma unroll
-      for (int e = 0; e < 9; ++e) atomicAdd(dst + e, full[e]);
-    }
-    return;
-  }
-  float* dst = a.acc + (row0 + id) * a.geo;
-#pragma unroll
-  for (int t = 0; t < kGeo; ++t)
-    if (t < a.geo) atomicAdd(dst + t, g[t]);
-}
-
-// The tile's shared table to global memory (global_geo_add per entry); after a barrier.
-__device__ __forceinline__ void flush_table(const BackwardArgs& a, const GpuKernel* img, long long row0,
-                                            const int* hkeys, const float* hvals) {
-  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
-    const int id = hkeys[e];
-    if (id < 0) continue;
-    float g[kGeo];
-#pragma unroll
-    for (int t = 0; t < kGeo; ++t) g[t] = t < a.geo ? hvals[t * kHashSize + e] : 0.f;
-    global_geo_add(a, img, row0, id, g);
-  }
-}
-
 // Adds one kernel's geo (3 or 9) sums to the tile's shared table, or straight to global memory
 // when the table has no room for it.
-__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, const BackwardArgs& a, const GpuKernel* img,
-                                         long long row0, int id, const float (&g)[kGeo]) {
-  const int geo = a.geo;
+__device__ __forceinline__ void hash_add(int* hkeys, float* hvals, float* global_acc, int id, const float (&g)[kGeo],
+                                         int geo) {
   unsigned h = (unsigned(id) * 2654435761u) & (kHashSize - 1);
   for (int probe = 0; probe < kHashProbes; ++probe) {
     const int prev = atomicCAS(hkeys + h, -1, id);
@@ -116,7 +68,9 @@ __device__ __forceinline__ void hash_add(int* hkeys, float* hvals, const Backwar
     }
     h = (h + 1) & (kHashSize - 1);
   }
-  global_geo_add(a, img, row0, id, g);
+#pragma unroll
+  for (int t = 0; t < kGeo; ++t)
+    if (t < geo) atomicAdd(global_acc + (long long)id * geo + t, g[t]);
 }
 
 // Called by all 32 lanes of a warp, each with one (kernel id or -1, values): every maximal run
@@ -257,7 +211,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   const float* in = a.intr + 4 * b;
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
-  const bool atomic_mode = a.contrib == nullptr;
+  const bool atomic_mode = a.acc != nullptr;
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
@@ -312,7 +266,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
 #else
   composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
-  const long long row0 = (long long)b * a.N;
+  float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     if (!__any_sync(0xffffffffu, j < n)) break;  // occupied slots are a prefix: none later in this warp
@@ -327,7 +281,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     }
     if (atomic_mode) {
       const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) hash_add(hkeys, hvals, a, img, row0, id, g);
+      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
     } else if (id >= 0) {
       float* c = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -337,7 +291,14 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   }
   if (!atomic_mode) return;
   __syncthreads();
-  flush_table(a, img, row0, hkeys, hvals);
+  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
+    const int id = hkeys[e];
+    if (id < 0) continue;
+    float* dst = image_acc + (long long)id * a.geo;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t)
+      if (t < a.geo) atomicAdd(dst + t, hvals[t * kHashSize + e]);
+  }
 }
 
 // The tile backward at K > 10: as render_backward_tiles, with each pixel's slot state in
@@ -368,7 +329,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   const float* in = a.intr + 4 * b;
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
-  const bool atomic_mode = a.contrib == nullptr;
+  const bool atomic_mode = a.acc != nullptr;
   for (int e = t; e < kHashSize; e += kThreads) {
     hkeys[e] = -1;
 #pragma unroll
@@ -425,7 +386,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   for (int m = 0; m < CAP; ++m) l[m] = m < n ? col_l[m * kThreads + t] : 0.f;
   const int n_max = warp_max(n);
   composite_vjp_columns<float, CAP>(n, n_max, l, c, a.absorptivity, col_l + t, col_s + t, col_q + t, kThreads);
-  const long long row0 = (long long)b * a.N;
+  float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll 1
   for (int j = 0; j < n_max; ++j) {
     float g[kGeo];
@@ -439,7 +400,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
     }
     if (atomic_mode) {
       const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) hash_add(hkeys, hvals, a, img, row0, id, g);
+      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
     } else if (id >= 0) {
       float* cp = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -449,7 +410,14 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   }
   if (!atomic_mode) return;
   __syncthreads();
-  flush_table(a, img, row0, hkeys, hvals);
+  for (int e = t; e < kHashSize; e += kThreads) {
+    const int id = hkeys[e];
+    if (id < 0) continue;
+    float* dst = image_acc + (long long)id * a.geo;
+#pragma unroll
+    for (int u = 0; u < kGeo; ++u)
+      if (u < a.geo) atomicAdd(dst + u, hvals[u * kHashSize + e]);
+  }
 }
 
 // Warp-granular backward (NBF_CUDA_BWD_WARPS=1, for comparison): each warp takes one 4x8 pixel
@@ -521,8 +489,7 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
 #else
   composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
 #endif
-  const bool atomic_mode = a.contrib == nullptr;
-  const long long row0 = (long long)b * a.N;
+  float* const image_acc = a.acc ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     if (!__any_sync(full, j < n)) break;
@@ -535,9 +502,13 @@ __global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_bac
 #pragma unroll
       for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
     }
-    if (atomic_mode) {
+    if (image_acc) {
       const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) global_geo_add(a, img, row0, id, g);
+      if (head && id >= 0) {
+#pragma unroll
+        for (int t = 0; t < kGeo; ++t)
+          if (t < a.geo) atomicAdd(image_acc + (long long)id * a.geo + t, g[t]);
+      }
     } else if (id >= 0) {
       float* c = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -625,8 +596,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const bool geometry_grad = means_grad || precisions_grad;
   const bool want_w = features_grad && has_gf;
   auto opts = means.options();
-  // Written whole by the kernels below (finalize / reduce write every row), hence empty; zeroed
-  // below where the backward adds into them (direct).
+  // Written whole by the kernels below (finalize / reduce write every row), hence empty.
   at::Tensor g_means = means_grad ? at::empty_like(means) : at::empty({0}, opts);
   at::Tensor g_prec = precisions_grad ? at::empty_like(precisions) : at::empty({0}, opts);
   at::Tensor g_feats = features_grad ? at::empty_like(features) : at::empty({0}, opts);
@@ -661,18 +631,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   }
   const int64_t slots = b * H * W * K;
   const int geo = precisions_grad ? kGeo : 3;
-  // Atomic mode adds the per-tile sums into an accumulator that finalize_geometry turns into the
-  // gradients; NBF_CUDA_DIRECT_GRAD=1 adds them straight into the zeroed gradients
-  // (global_geo_add), one launch fewer where only grad_means is asked for, but a packed-kernel
-  // load per flushed sum: W-fit forward + backward 0.275 vs 0.276 ms graph on an H100 (4feb893),
-  // W-scale not measured apart (2.94 ms with it against 2.82 at 62843e4), hence off.
-  const char* direct_env = std::getenv("NBF_CUDA_DIRECT_GRAD");
-  const bool direct = geometry_grad && !deterministic && direct_env && direct_env[0] == '1';
-  if (direct) {
-    if (means_grad) g_means.zero_();
-    if (precisions_grad) g_prec.zero_();
-  }
-  at::Tensor acc = geometry_grad && !deterministic && !direct ? at::zeros({b * n, geo}, opts) : at::Tensor();
+  at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
   // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
   at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, geo}, opts) : at::Tensor();
   BackwardArgs args;
@@ -692,9 +651,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
                           backward_max_lanes());
   args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
   args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
-  args.direct = direct;
-  args.g_mu = direct && means_grad ? g_means.data_ptr<float>() : nullptr;
-  args.g_a = direct && precisions_grad ? g_prec.data_ptr<float>() : nullptr;
   args.dots_rows = switched_on("NBF_CUDA_BWD_DOTS_ROWS");
   const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
                       size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
@@ -799,9 +755,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   const int threads = 256;
   float* g_mu_p = means_grad ? g_means.data_ptr<float>() : nullptr;
   float* g_a_p = precisions_grad ? g_prec.data_ptr<float>() : nullptr;
-  if (direct) {
-    // the tile kernels wrote the gradients
-  } else if (geometry_grad && !deterministic) {
+  if (geometry_grad && !deterministic) {
     finalize_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
         args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
     C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -736,11 +736,12 @@ RenderForwardOut render_forward_cuda(
   const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (2 * sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
   // Register bound (ptxas, sm_90; the slot selection sets the peak with the column compositing):
-  // CAP 10 at three CTAs an SM by default (79 registers, no spill; 107 unbounded), which evens out
-  // tiles of unequal work; CAP 16 at three too (80, 16 bytes of spill; W-scale forward + backward
-  // 2.80 ms against 2.92 at two CTAs with 107 registers, H200, ab98f74).
-  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =2 bounds CAP 16 to two, =4 tightens CAP 10
-  // (64 registers, 16 bytes of spill).
+  // CAP 10 at three CTAs an SM by default (80 registers, no spill; 112 unbounded), which evens out
+  // tiles of unequal work; CAP 16 at three too (80, 64 bytes of spill; W-scale forward + backward
+  // 2.80 ms against 2.92 at two CTAs, H200, ab98f74; 2.98 against 2.88 on an H100, f455a6f).
+  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =2 bounds CAP 16 to two and leaves CAP 10
+  // unbounded (W-fit 0.251 against 0.255 ms, H100, f455a6f), =4 tightens CAP 10 (64 registers,
+  // 32 bytes of spill).
   const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
   const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
   auto launch = [&](auto kernel) {
