@@ -307,7 +307,7 @@ def test_cuda_gradient_subsets_match_the_full_gradient(deterministic):
                 assert torch.allclose(g, g_full, rtol=1e-4, atol=1e-5 * float(g_full.abs().max())), name
 
 
-@pytest.mark.parametrize("k", [10, 16])
+@pytest.mark.parametrize("k", [1, 4, 10, 16])
 def test_cuda_backward_variants_agree(k, monkeypatch):
     # Merging lane runs before the shared table, the register bounds, the tile order and
     # warp-granular work units change only the order of float32 sums; the backward's register or
@@ -402,11 +402,14 @@ def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
     # A non-square tile grid too (48 x 80: 3 x 5 tiles; the body family is always square), so a
     # swapped tiles_x / tiles_y shows; the large scene is rendered with its tile lists and, forced,
     # on the scan path (where the warp-granular forward applies); K from 1 to 32, an odd D.
-    scenes = [(make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32), None),
-              (make_scene("anisotropic", b=3, n=300, d=9, h=48, w=80, seed=4, dtype=torch.float32, shared=False), None),
-              (big_scene(n=20_000, b=1, size=128), None), (big_scene(n=20_000, b=1, size=128), "scan"),
-              (adversarial_scene(0), None)]
-    for scene, binning in scenes:
+    # scan: whether the scene takes the scan path (where the warp-granular forward applies; with
+    # tile lists it does not, and the outputs stay bitwise equal).
+    scenes = [(make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32), None, True),
+              (make_scene("anisotropic", b=3, n=300, d=9, h=48, w=80, seed=4, dtype=torch.float32, shared=False), None,
+               True),
+              (big_scene(n=20_000, b=1, size=128), None, False), (big_scene(n=20_000, b=1, size=128), "scan", True),
+              (adversarial_scene(0), None, True)]
+    for scene, binning, scan in scenes:
         sc = scene.to(device="cuda", dtype=torch.float32)
         if binning:
             monkeypatch.setenv("NBF_CUDA_BINNING", binning)
@@ -415,7 +418,7 @@ def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
             monkeypatch.setenv(var, val)
             other = nbf_ext.render(*sc.args(), k)
             monkeypatch.delenv(var)
-            if var == "NBF_CUDA_FWD_WARPS":
+            if var == "NBF_CUDA_FWD_WARPS" and scan:
                 assert torch.equal(base.indices, other.indices), (k, binning)
                 for x, y in ((base.weights, other.weights), (base.features, other.features)):
                     assert torch.allclose(x, y, rtol=1e-6, atol=1e-7), (k, binning)

@@ -159,8 +159,7 @@ __device__ __forceinline__ void pixel_dots_rows(const BackwardArgs& a, const flo
 // the shuffles.
 __device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* fb, const float* gf, const int* sid,
                                            int np, int sub, float* gdot, int stride) {
-  int np_max = np;
-  for (int o = 16; o > 0; o >>= 1) np_max = max(np_max, __shfl_xor_sync(0xffffffffu, np_max, o));
+  const int np_max = warp_max(np);
   if (a.gl.vec4 && a.dots_rows && a.D == 16 * a.gl.lpp)
     return pixel_dots_rows<4>(a, fb, gf, sid, np, np_max, sub, gdot, stride);
   if (a.gl.vec4 && a.dots_rows && a.D == 8 * a.gl.lpp)
@@ -193,6 +192,60 @@ __device__ __forceinline__ void slot_grad(const Vec3<float>& d, const GpuKernel&
   g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
 }
 
+// The tile kernels' shared table, emptied (all threads of the CTA).
+__device__ __forceinline__ void clear_table(int* hkeys, float* hvals, int geo) {
+  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
+    hkeys[e] = -1;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t)
+      if (t < geo) hvals[t * kHashSize + e] = 0.f;
+  }
+}
+
+// The tile's dot products <dL/dF, phi> (pixel_dots), a group of gl.lpp lanes per pixel, all
+// threads of the CTA: pixel p's slot m id at sid[p * pixel_stride + m * slot_stride] (slot counts
+// sn[p]), its products to gdot at the same place. Pixels outside the image have none.
+__device__ __forceinline__ void tile_dots(const BackwardArgs& a, int b, int ty, int tx, const int* sn, const int* sid,
+                                          float* gdot, int pixel_stride, int slot_stride) {
+  const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
+  const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
+  for (int p0 = warp * ppw; p0 < kThreads; p0 += kWarps * ppw) {
+    const int p = p0 + lane / a.gl.lpp;
+    const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
+    const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
+    const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
+    pixel_dots(a, fb, gf, sid + p * pixel_stride, np, sub, gdot + p * pixel_stride, slot_stride);
+  }
+}
+
+// Slot j of pixel pix (kernel id, -1 for none; its sums g) into the reduction: in atomic mode
+// (lane runs merged first unless off) into the tile's table, else its own contribution row.
+// All lanes of the warp call it (the run merging shuffles).
+__device__ __forceinline__ void reduce_slot(const BackwardArgs& a, bool atomic_mode, int* hkeys, float* hvals,
+                                            float* image_acc, long long pix, int j, int id, float (&g)[kGeo]) {
+  if (atomic_mode) {
+    const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
+    if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
+  } else if (id >= 0) {
+    float* c = a.contrib + (pix * a.K + j) * a.geo;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t)
+      if (t < a.geo) c[t] = g[t];
+  }
+}
+
+// The tile's table to the image's accumulator, one atomic per (kernel, sum); after a barrier.
+__device__ __forceinline__ void flush_table(const int* hkeys, const float* hvals, float* image_acc, int geo) {
+  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
+    const int id = hkeys[e];
+    if (id < 0) continue;
+    float* dst = image_acc + (long long)id * geo;
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t)
+      if (t < geo) atomicAdd(dst + t, hvals[t * kHashSize + e]);
+  }
+}
+
 // MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
 // spilling at CAP = 16, which otherwise takes ~195 registers and runs one CTA per SM).
 template <int CAP, int MIN_BLOCKS>
@@ -212,12 +265,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   const bool atomic_mode = a.acc != nullptr;
-  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
-    hkeys[e] = -1;
-#pragma unroll
-    for (int t = 0; t < kGeo; ++t)
-      if (t < a.geo) hvals[t * kHashSize + e] = 0.f;
-  }
+  clear_table(hkeys, hvals, a.geo);
   int ids[CAP];
   float s[CAP], l[CAP], q[CAP];
   const int n = load_slots<CAP>(a, img, d, inside, pix, ids, s, l, q);
@@ -227,18 +275,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   sn[threadIdx.x] = n;
   __syncthreads();
   // <dL/dF(pixel), phi[id]> per slot, channel-parallel with a reduction over the pixel's lanes.
-  if (a.g_f) {
-    const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
-    const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
-    for (int p0 = warp * ppw; p0 < kThreads; p0 += kWarps * ppw) {
-      const int p = p0 + lane / a.gl.lpp;
-      const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
-      const bool pin = prow < a.H && pcol < a.W;
-      const int np = pin ? sn[p] : 0;
-      const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K, 1);
-    }
-  }
+  if (a.g_f) tile_dots(a, b, ty, tx, sn, sid, gdot, a.K, 1);
   __syncthreads();
   // Every thread of the block takes part from here on (pixels outside the image have n = 0):
   // the run merging shuffles across the whole warp.
@@ -279,26 +316,11 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
 #pragma unroll
       for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
     }
-    if (atomic_mode) {
-      const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
-    } else if (id >= 0) {
-      float* c = a.contrib + (pix * a.K + j) * a.geo;
-#pragma unroll
-      for (int t = 0; t < kGeo; ++t)
-        if (t < a.geo) c[t] = g[t];
-    }
+    reduce_slot(a, atomic_mode, hkeys, hvals, image_acc, pix, j, id, g);
   }
   if (!atomic_mode) return;
   __syncthreads();
-  for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
-    const int id = hkeys[e];
-    if (id < 0) continue;
-    float* dst = image_acc + (long long)id * a.geo;
-#pragma unroll
-    for (int t = 0; t < kGeo; ++t)
-      if (t < a.geo) atomicAdd(dst + t, hvals[t * kHashSize + e]);
-  }
+  flush_table(hkeys, hvals, image_acc, a.geo);
 }
 
 // The tile backward at K > 10: as render_backward_tiles, with each pixel's slot state in
@@ -330,12 +352,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   const bool atomic_mode = a.acc != nullptr;
-  for (int e = t; e < kHashSize; e += kThreads) {
-    hkeys[e] = -1;
-#pragma unroll
-    for (int u = 0; u < kGeo; ++u)
-      if (u < a.geo) hvals[u * kHashSize + e] = 0.f;
-  }
+  clear_table(hkeys, hvals, a.geo);
   // The occupied slots: a prefix of the forward's indices (the first empty or out-of-range one
   // ends it).
   int n = 0;
@@ -349,17 +366,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   }
   sn[t] = n;
   __syncthreads();
-  if (a.g_f) {
-    const int lane = t % 32, warp = t / 32, ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
-    const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
-    for (int p0 = warp * ppw; p0 < kThreads; p0 += kWarps * ppw) {
-      const int p = p0 + lane / a.gl.lpp;
-      const int prow = ty * kTile + tile_dy(p), pcol = tx * kTile + tile_dx(p);
-      const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
-      const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      pixel_dots(a, fb, gf, sid + p, np, sub, col_l + p, kThreads);
-    }
-  }
+  if (a.g_f) tile_dots(a, b, ty, tx, sn, sid, col_l, 1, kThreads);
   __syncthreads();
   // From here on a thread touches only its own column; every thread of the block takes part
   // (pixels outside the image have n = 0): the run merging shuffles across the whole warp.
@@ -398,26 +405,11 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
 #pragma unroll
       for (int u = 0; u < kGeo; ++u) g[u] = 0.f;
     }
-    if (atomic_mode) {
-      const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
-    } else if (id >= 0) {
-      float* cp = a.contrib + (pix * a.K + j) * a.geo;
-#pragma unroll
-      for (int u = 0; u < kGeo; ++u)
-        if (u < a.geo) cp[u] = g[u];
-    }
+    reduce_slot(a, atomic_mode, hkeys, hvals, image_acc, pix, j, id, g);
   }
   if (!atomic_mode) return;
   __syncthreads();
-  for (int e = t; e < kHashSize; e += kThreads) {
-    const int id = hkeys[e];
-    if (id < 0) continue;
-    float* dst = image_acc + (long long)id * a.geo;
-#pragma unroll
-    for (int u = 0; u < kGeo; ++u)
-      if (u < a.geo) atomicAdd(dst + u, hvals[u * kHashSize + e]);
-  }
+  flush_table(hkeys, hvals, image_acc, a.geo);
 }
 
 // Warp-granular backward (NBF_CUDA_BWD_WARPS=1, for comparison): each warp takes one 4x8 pixel
