@@ -7,7 +7,8 @@ image [3, S, S] (normalized RGB) · keypoints2d [14, 3] / smpl_joints2d [24, 3] 
 visibility) · keypoints3d [14, 4] / smpl_joints3d [24, 4] (camera frame, metres) · pose [72] ·
 betas [10] · transl [3] · K [3, 3] (crop camera) · silhouette (the whole body, occluded
 parts included) / part_map / occlusion_mask (occluders in the source and the pipeline's patch)
-[S, S] uint8 · has_smpl, has_keypoints3d, has_smpl_joints, has_transl, has_camera,
+[S, S] uint8 · surface_map [S, S] int16 (template vertex seen, occluders ignored; −1 on
+background and for sources without one) · has_smpl, has_keypoints3d, has_smpl_joints, has_transl, has_camera,
 has_silhouette · center [2], box_size, rotation, flipped · index.
 
 Randomness: the generator of sample i is ``np.random.default_rng([seed, epoch, i])``, so a

@@ -10,6 +10,9 @@ moves every label with it:
 * 3D joints, global orientation and translation by the in-plane rotation Q (a rotation about
   the optical axis commutes with the pinhole projection) and, on flip, the mirror x ↦ −x
   (pose mirrored with :func:`skeleton.flip_smpl_pose`);
+* per-pixel maps by the nearest pixel; the surface map's vertex ids (−1 outside the source),
+  on flip, through the mirror permutation of the body's vertices (the subject's left side
+  becomes its right);
 * the camera: a crop scales the focal length by k = crop / box and moves the principal point,
   so the returned ``K`` projects the returned 3D joints onto the returned 2D joints (exactly,
   see :func:`_camera`).
@@ -180,11 +183,14 @@ def denormalize_image(chw: np.ndarray) -> np.ndarray:
 def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
             rng: Optional[np.random.Generator] = None,
             textures: Optional[TextureSource] = None,
-            patch: Optional[Patch] = None) -> Dict[str, np.ndarray]:
+            patch: Optional[Patch] = None,
+            surface_mirror: Optional[np.ndarray] = None) -> Dict[str, np.ndarray]:
     """Crop / augment / occlude / normalize one raw sample (see :func:`make_raw_sample`).
 
     ``patch`` forces an occluder (e.g. an AdvOcc position); otherwise one is drawn with
-    ``config.occlusion.prob``. A patch needs ``textures``.
+    ``config.occlusion.prob``. A patch needs ``textures``. ``surface_mirror`` [V] (mirror
+    vertex of each vertex, ``nbf.body.symmetry``) maps the surface map's ids on a flip; it is
+    needed only when the sample has a surface map and is flipped.
     """
     S = config.crop_size
     aug = config.augment
@@ -203,6 +209,8 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
             out[key] = np.zeros((S, S), np.uint8)
         else:
             out[key] = src if identity else _warp(src, m, S, nearest=True)
+    out["surface_map"] = _surface_map(raw.get("surface_map"), m, S, identity, params.flip,
+                                      surface_mirror)
     if aug is not None and rng is not None:
         crop = _color_and_fill(crop, inside, rng, aug, textures)
 
@@ -236,13 +244,33 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
     return out
 
 
+def _surface_map(src: Optional[np.ndarray], m: np.ndarray, S: int, identity: bool, flip: bool,
+                 mirror: Optional[np.ndarray]) -> np.ndarray:
+    """The surface map [S, S] int16 through the crop (−1 where the source has none)."""
+    if src is None:
+        return np.full((S, S), -1, np.int16)
+    out = src.astype(np.int16) if identity else _warp(src.astype(np.int16), m, S, nearest=True,
+                                                      border=-1)
+    if flip and (out >= 0).any():
+        if mirror is None:
+            raise ValueError("surface_mirror is required to flip a sample with a surface_map")
+        mirror = np.asarray(mirror)
+        if int(out.max()) >= mirror.shape[0]:
+            raise ValueError(f"surface_mirror has {mirror.shape[0]} vertices, the surface map "
+                             f"names vertex {int(out.max())}")
+        out = np.where(out >= 0, mirror[np.maximum(out, 0)], -1).astype(np.int16)
+    return out
+
+
 def make_raw_sample(image: np.ndarray, center, box_size: float, *,
                     keypoints2d: np.ndarray, pose=None, betas=None, keypoints3d=None,
                     smpl_joints2d=None, smpl_joints3d=None, transl=None, focal=None,
                     principal_point=None, silhouette=None, part_map=None,
-                    occlusion_mask=None) -> Dict[str, np.ndarray]:
+                    occlusion_mask=None, surface_map=None) -> Dict[str, np.ndarray]:
     """Assemble a raw sample, filling absent labels with zeros and ``has_*`` flags of 0 so
-    that every processed sample has the same keys and shapes (batchable)."""
+    that every processed sample has the same keys and shapes (batchable). ``surface_map``
+    [H, W] int16: the body-model vertex seen at each pixel (−1 background); absent, the
+    processed sample's map is all −1."""
     z = lambda *s: np.zeros(s, np.float32)  # noqa: E731
     raw = dict(
         image=image, center=np.asarray(center, np.float64), box_size=float(box_size),
@@ -264,6 +292,6 @@ def make_raw_sample(image: np.ndarray, center, box_size: float, *,
                          else np.asarray(principal_point, np.float64)),
         has_camera=np.float32(focal is not None),
         silhouette=silhouette, part_map=part_map, occlusion_mask=occlusion_mask,
-        has_silhouette=np.float32(silhouette is not None),
+        surface_map=surface_map, has_silhouette=np.float32(silhouette is not None),
     )
     return raw

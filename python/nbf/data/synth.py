@@ -12,12 +12,14 @@ Per sample i (generator ``np.random.default_rng([seed, i])``, so any worker repr
    (``appearance.py``) over a random background texture, optional textured occluders;
 4. labels: pose, β, translation, K, 24 SMPL and 14 LSP joints in 3D (camera frame) and 2D
    (visibility 0 when outside the crop or under an occluder), silhouette, part map (SMPL joint
-   index + 1, 0 = background), box.
+   index + 1, 0 = background), surface map (template vertex seen per pixel, occluders
+   ignored, −1 = background), box.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 from dataclasses import dataclass, field
 from typing import Dict, Iterator, Optional, Tuple
 
@@ -229,9 +231,30 @@ class SynthPeople(Dataset):
         occ = self._occluders(rng, image)
         part_map = np.zeros((S, S), np.uint8)
         part_map[mnp] = (part_px + 1).numpy().astype(np.uint8)
-        return self._labels(body, K, image, mnp.astype(np.uint8), part_map, occ)
+        surface_map = np.full((S, S), -1, np.int16)
+        surface_map[mnp] = self._template_ids(body, near.numpy())
+        return self._labels(body, K, image, mnp.astype(np.uint8), part_map, occ, surface_map)
 
-    def _labels(self, body, K, image, silhouette, part_map, occ) -> Dict[str, np.ndarray]:
+    def _template_ids(self, body, vertex: np.ndarray) -> np.ndarray:
+        """Template vertex [P] of body vertices [P]: through the body's ``template_vertex``
+        map when it has one (people who are not the template), else the ids themselves."""
+        tv = body.get("template_vertex", getattr(self.body, "template_vertex", None))
+        if tv is None:
+            return vertex
+        tv = tv.cpu().numpy() if isinstance(tv, torch.Tensor) else np.asarray(tv)
+        return tv[vertex]
+
+    @functools.cached_property
+    def surface_mirror(self) -> np.ndarray:
+        """Mirror permutation [V] of the vertex ids in ``surface_map`` (for flips)."""
+        from nbf.body.symmetry import template_mirror_permutation, vertex_mirror_permutation
+
+        if getattr(self.body, "template_vertex", None) is not None:
+            return template_mirror_permutation()
+        return vertex_mirror_permutation(self.body.v_template.double().cpu().numpy())
+
+    def _labels(self, body, K, image, silhouette, part_map, occ,
+                surface_map) -> Dict[str, np.ndarray]:
         S = self.config.crop_size
 
         def to2d(pts: np.ndarray) -> np.ndarray:
@@ -249,6 +272,7 @@ class SynthPeople(Dataset):
                 else np.zeros(4, np.float32))
         homog = lambda p: np.concatenate([p, np.ones((len(p), 1))], 1).astype(np.float32)  # noqa
         return dict(image=image, silhouette=silhouette, part_map=part_map, occluder_mask=occ,
+                    surface_map=surface_map,
                     pose=body["pose"], betas=body["betas"], transl=body["transl"], K=K,
                     keypoints2d=to2d(body["lsp"]), smpl_joints2d=to2d(body["joints"]),
                     keypoints3d=homog(body["lsp"]), smpl_joints3d=homog(body["joints"]),
@@ -264,13 +288,13 @@ class SynthPeople(Dataset):
             smpl_joints2d=r["smpl_joints2d"], smpl_joints3d=r["smpl_joints3d"],
             transl=r["transl"], focal=np.array([K[0, 0], K[1, 1]]),
             principal_point=K[:2, 2], silhouette=r["silhouette"], part_map=r["part_map"],
-            occlusion_mask=r["occluder_mask"])
+            occlusion_mask=r["occluder_mask"], surface_map=r["surface_map"])
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
         cfg = self.config
         raw = self.raw_sample(index)
         rng = np.random.default_rng([cfg.seed, index, 1])  # augmentation stream
-        out = process(raw, cfg.pipeline, rng, self.textures)
+        out = process(raw, cfg.pipeline, rng, self.textures, surface_mirror=self.surface_mirror)
         out["index"] = np.int64(index)
         return to_tensors(out)
 
