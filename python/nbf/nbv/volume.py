@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from torch import nn
 
+import nbf_ext
+
 from ..body import constants as BC
 from ..body.lbs import blend_shapes, forward_kinematics, skin_points
 from ..body.model import BodyModel, pose_to_rotmats
@@ -29,6 +31,20 @@ DEFAULT_SPACING_SCALE = 0.5  # σ = 0.5 × mean 1-ring spacing (kernels.spacing_
 # compete for the K = 10 depth-sorted slots and push out the ones that matter (measured on the
 # template: only 28 % of the silhouette got alpha > 0.05 at 1e-10, 94 % at 1e-2).
 RENDER_CUTOFF = 4.605  # −ln(0.01)
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+    """The ``nbf_ext.render`` settings that go with a volume's kernels (RENDERER.md)."""
+
+    cutoff: float = RENDER_CUTOFF
+    absorptivity: float = 1.0
+
+    def __post_init__(self):
+        if not self.cutoff > 0:
+            raise ValueError(f"cutoff must be > 0, got {self.cutoff}")
+        if not self.absorptivity > 0:
+            raise ValueError(f"absorptivity must be > 0, got {self.absorptivity}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,19 +74,20 @@ class NeuralBodyVolume(nn.Module):
     [24, 3, L] (exact rest joints as a function of β), joint_regressor [24, N] (fitted, for
     users who move kernels themselves), kernel_vertex [N] (mesh vertex of each kernel),
     kernel_limb [N] (index into ``limbs.LIMB_NAMES``), adjacency [E, 2] (1-ring kernel pairs,
-    i < j), flip_permutation [N] (the mirror kernel of each kernel, for left/right flips).
+    i < j), flip_permutation [N] (the mirror kernel of each kernel, for left/right flips),
+    vertex_kernel [V] (the kernel whose surface cell holds each mesh vertex: per-pixel
+    training labels, ``labels.py``).
 
-    ``render_cutoff`` is the ``cutoff`` to pass to ``nbf_ext.render`` for these kernels (see
-    RENDER_CUTOFF).
+    ``render_settings`` are the renderer settings that go with these kernels; ``render``
+    applies them, so no caller picks a cutoff by hand.
     """
 
-    render_cutoff: float = RENDER_CUTOFF
-
     def __init__(self, arrays: dict[str, np.ndarray], parents, orientation: OrientationConfig,
-                 num_betas: int = 10):
+                 num_betas: int = 10, render_settings: RenderSettings | None = None):
         super().__init__()
         self.parents = tuple(parents)
         self.orientation = orientation
+        self.render_settings = render_settings or RenderSettings()
         for name, value in arrays.items():
             t = torch.as_tensor(value)
             self.register_buffer(name, t.float() if t.is_floating_point() else t.long())
@@ -81,7 +98,8 @@ class NeuralBodyVolume(nn.Module):
                         precision: str = "spacing", spacing_scale: float = DEFAULT_SPACING_SCALE,
                         flatten: float = 1.0, constant_precision: float = RELEASE_PRECISION,
                         orientation: OrientationConfig | None = None,
-                        symmetric: bool | None = None) -> "NeuralBodyVolume":
+                        symmetric: bool | None = None,
+                        render_settings: RenderSettings | None = None) -> "NeuralBodyVolume":
         """Place ``num_kernels`` kernels on the rest mesh of ``bm`` (see ``kernels.py``).
 
         precision: ``"spacing"`` (per-kernel, ``kernels.spacing_precisions`` with
@@ -114,9 +132,27 @@ class NeuralBodyVolume(nn.Module):
             joint_regressor=K.fit_kernel_regressor(means, shapedirs[idx], joint_template,
                                                    joint_shapedirs),
             kernel_vertex=idx, kernel_limb=kernel_limbs(weights, partner),
-            adjacency=edges, flip_permutation=partner,
+            adjacency=edges, flip_permutation=partner, vertex_kernel=cell,
         )
-        return cls(arrays, bm.parents, orientation or OrientationConfig(), bm.num_betas)
+        return cls(arrays, bm.parents, orientation or OrientationConfig(), bm.num_betas,
+                   render_settings)
+
+    @property
+    def render_cutoff(self) -> float:
+        """The renderer cutoff of these kernels (``render_settings.cutoff``)."""
+        return self.render_settings.cutoff
+
+    def render(self, out: NBVOutput, features: torch.Tensor, intrinsics: torch.Tensor,
+               image_size, max_kernels_per_pixel: int = 10) -> nbf_ext.RenderOutput:
+        """Render posed kernels with this volume's settings (``nbf_ext.render``).
+
+        out: ``forward``'s result, means and precisions in the camera frame; features [N, D]
+        or [B, N, D]; intrinsics [B, 4] (fx, fy, cx, cy); image_size (H, W).
+        """
+        st = self.render_settings
+        return nbf_ext.render(out.means, out.precisions, features, intrinsics, image_size,
+                              max_kernels_per_pixel=max_kernels_per_pixel, cutoff=st.cutoff,
+                              absorptivity=st.absorptivity)
 
     @property
     def num_kernels(self) -> int:
