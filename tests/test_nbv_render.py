@@ -1,12 +1,12 @@
 """Rendering the NBV through nbf_ext: gradients reach pose and shape; previews and exports."""
 
+import dataclasses
 import warnings
 
 import numpy as np
 import pytest
 import torch
 
-import nbf_ext
 from nbf.body import load_template
 from nbf.body.export import export_mesh
 from nbf.nbv import NeuralBodyVolume
@@ -23,12 +23,10 @@ def nbv():
 def _render(nbv, betas, go, bp):
     out = nbv(betas=betas, global_orient=go, body_pose=bp)
     R, t, K = preview_camera(out.means[0].detach(), SIZE)
-    mu = out.means @ R.T + t
-    A = R @ out.precisions @ R.T
+    cam = dataclasses.replace(out, means=out.means @ R.T + t, precisions=R @ out.precisions @ R.T)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # fallback-to-reference notice
-        return nbf_ext.render(mu, A, limb_colors(nbv.kernel_limb), K[None], SIZE,
-                              cutoff=nbv.render_cutoff)
+        return nbv.render(cam, limb_colors(nbv.kernel_limb), K[None], SIZE)
 
 
 def test_gradients_flow_from_the_render_to_pose_and_shape(nbv):

@@ -2,7 +2,8 @@
 
 For each sample the synthetic engine renders a textured person with ground truth; the shipped
 template's Neural Body Volume is posed with that ground truth and drawn through
-``nbf_ext.render`` into the same camera, in limb colours. The sheet shows image | NBV |
+``nbf_ext.render`` into the same camera, in limb colours, with the volume's own render settings
+(``NeuralBodyVolume.render``). The sheet shows image | NBV |
 overlay per row, so a user sees at a glance that body, data and renderer agree.
 """
 
@@ -32,8 +33,7 @@ def _nbv_image(nbv, sample, size):
     K = np.asarray(sample["K"])
     intr = torch.tensor([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]], dtype=torch.float32)
     start = time.perf_counter()
-    r = nbf_ext.render(out.means, out.precisions, limb_colors(nbv.kernel_limb), intr, (size, size),
-                       cutoff=nbv.render_cutoff)
+    r = nbv.render(out, limb_colors(nbv.kernel_limb), intr, (size, size))
     ms = (time.perf_counter() - start) * 1e3
     alpha = r.weights.sum(-1, keepdim=True).clamp(max=1.0)[0].numpy()
     rgb = r.features[0].clamp(0, 1).numpy()

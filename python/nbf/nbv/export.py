@@ -70,7 +70,7 @@ def preview_camera(means: torch.Tensor, image_size: tuple[int, int]):
 
 def render_limbs(means: torch.Tensor, precisions: torch.Tensor, kernel_limb: torch.Tensor,
                  image_size: tuple[int, int] = (320, 320), background: float = 0.1,
-                 cutoff: float = RENDER_CUTOFF):
+                 cutoff: float = RENDER_CUTOFF, absorptivity: float = 1.0):
     """Render one body's kernels [N, 3], [N, 3, 3] (body frame) in limb colours.
     → RGB image [H, W, 3] in [0, 1] (float tensor) composited over a grey level."""
     import nbf_ext
@@ -79,7 +79,7 @@ def render_limbs(means: torch.Tensor, precisions: torch.Tensor, kernel_limb: tor
     mu = (means @ R.T + t)[None]
     A = (R @ precisions @ R.T)[None]
     out = nbf_ext.render(mu, A, limb_colors(kernel_limb).to(means.dtype), K[None], image_size,
-                         cutoff=cutoff)
+                         cutoff=cutoff, absorptivity=absorptivity)
     alpha = out.weights.sum(-1, keepdim=True).clamp(max=1.0)
     return (out.features + (1.0 - alpha) * background)[0].clamp(0.0, 1.0)
 
@@ -94,8 +94,9 @@ def save_preview(path: str | os.PathLike, nbv, output=None,
         with torch.no_grad():
             output = nbv()
     with torch.no_grad():
+        st = nbv.render_settings
         img = render_limbs(output.means[0], output.precisions[0], nbv.kernel_limb, image_size,
-                           cutoff=nbv.render_cutoff)
+                           cutoff=st.cutoff, absorptivity=st.absorptivity)
     rgb = (img.cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f"cv2 could not write {path}")
