@@ -80,10 +80,10 @@ def test_rest_precisions(bm, nbv):
     ev = torch.linalg.eigvalsh(nbv.rest_precisions.double())
     assert (ev > 0).all()
     sigma = (0.5 / ev).sqrt()
-    assert 0.005 < sigma.min() and sigma.max() < 0.08  # 0.5 x spacing: cm scale
+    assert 0.002 < sigma.min() and sigma.max() < 0.08  # a fraction of the spacing: mm to cm
     const = NeuralBodyVolume.from_body_model(bm, precision="constant")
     assert torch.equal(const.rest_precisions, 4000.0 * torch.eye(3).expand(858, 3, 3))
-    flat = NeuralBodyVolume.from_body_model(bm, flatten=3.0)
+    flat = NeuralBodyVolume.from_body_model(bm, flatten=3.0, inset=0.0)
     ev_flat = torch.linalg.eigvalsh(flat.rest_precisions.double())
     # flattening scales the normal direction's precision by 9 and leaves the other two alone
     ratio = ev_flat[:, 2] / ev_flat[:, 0]
@@ -100,8 +100,12 @@ def test_rest_pose_returns_rest_kernels(nbv):
 
 def test_kernels_follow_the_mesh(bm, nbv):
     args = _args(3, seed=4)
-    out, body = nbv(**args), bm(**args)
+    on_surface = NeuralBodyVolume.from_body_model(bm, inset=0.0)
+    out, body = on_surface(**args), bm(**args)
     assert torch.allclose(out.means, body.vertices[:, nbv.kernel_vertex], atol=POS_TOL)
+    # the default kernels sit just inside the surface (a fraction of their normal σ, mm)
+    inset = (nbv(**args).means - out.means).norm(dim=-1)
+    assert inset.max() < 0.01 and inset.median() > 0.001
     assert torch.allclose(out.joints, body.joints, atol=POS_TOL)
     assert out.orientation_weights.shape == (3, 858, 4)
 

@@ -19,6 +19,7 @@ from ..body.regress import fit_joint_regressor
 
 MID_PLANE_TOL = 1e-4  # m: vertices this close to x = 0 count as on the mirror plane
 SYMMETRY_TOL = 5e-3  # m: median mirror mismatch below which a mesh counts as symmetric
+MIRROR_MATRIX = np.diag([-1.0, 1.0, 1.0])  # x → −x, the left/right mirror of the rest frame
 
 
 def symmetric_fps(verts: np.ndarray, num: int) -> tuple[np.ndarray, np.ndarray]:
@@ -142,6 +143,14 @@ def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def outward_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``vertex_normals`` turned outward whatever the winding: a closed mesh wound outward
+    has a positive signed volume. [V, 3]."""
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    volume = np.einsum("fi,fi->", v0, np.cross(v1, v2))
+    return vertex_normals(verts, faces) * (1.0 if volume >= 0 else -1.0)
+
+
 def spacing_precisions(means: np.ndarray, edges: np.ndarray, normals: np.ndarray,
                        scale: float, flatten: float) -> np.ndarray:
     """Per-kernel rest precisions from the spacing to neighbouring kernels.
@@ -164,6 +173,21 @@ def spacing_precisions(means: np.ndarray, edges: np.ndarray, normals: np.ndarray
     nnT = normals[:, :, None] * normals[:, None, :]
     A = np.eye(3)[None] + (flatten**2 - 1.0) * nnT
     return A / (2.0 * sigma[:, None, None] ** 2)
+
+
+def inset_means(means: np.ndarray, normals: np.ndarray, precisions: np.ndarray,
+                inset: float) -> np.ndarray:
+    """Kernel centres moved inward along the surface normal by ``inset`` times each kernel's
+    standard deviation along that normal (σ_n = (2 nᵀ A n)^(−1/2)).
+
+    A kernel centred on the surface puts half its density outside the body: at the outline
+    that half is seen edge-on and widens the volume's silhouette by about a σ all round. Moved
+    in by ~σ_n, a flat kernel's outer face lies on the surface instead.
+    means [N, 3], normals [N, 3] (outward, unit), precisions [N, 3, 3] → [N, 3].
+    """
+    curv = np.einsum("ni,nij,nj->n", normals, precisions, normals)
+    sigma_n = 1.0 / np.sqrt(2.0 * curv)
+    return means - inset * sigma_n[:, None] * normals
 
 
 def fit_kernel_regressor(means: np.ndarray, means_dirs: np.ndarray, joints: np.ndarray,

@@ -63,8 +63,8 @@ def block_majority(mask: torch.Tensor, stride: int) -> torch.Tensor:
 
 
 def block_mode(ids: torch.Tensor, stride: int, num_ids: int) -> torch.Tensor:
-    """Per block the most frequent id ≥ 0 (ties: the smaller id), −1 where the block holds
-    no id ≥ 0 or fewer than half + 1 of its pixels do. ids [B, H, W] int64 → [B, h, w]."""
+    """Per block the most frequent id ≥ 0 (ties: the smaller id); −1 unless more than half
+    of the block's pixels hold an id ≥ 0. ids [B, H, W] int64 → [B, h, w] int64."""
     b = blocks(ids, stride)  # B x h x w x s²
     valid = b >= 0
     same = (b[..., :, None] == b[..., None, :]) & valid[..., None, :]

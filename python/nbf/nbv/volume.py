@@ -24,13 +24,22 @@ from .orientation import OrientationConfig, limb_orientation_labels, limb_orient
 
 DEFAULT_NUM_KERNELS = 858  # paper and release
 RELEASE_PRECISION = 4000.0  # the release's isotropic A = 4000·I (σ ≈ 1.1 cm)
-DEFAULT_SPACING_SCALE = 0.5  # σ = 0.5 × mean 1-ring spacing (kernels.spacing_precisions)
-# Renderer cutoff to use with these kernels: a kernel is a candidate at a pixel while its peak
-# density on the ray exceeds 1 %. With nbf_ext's default (1e-10, VoGE's), a kernel reaches
-# 6.8 σ sideways, so with spacing-sized kernels dozens of candidates of negligible density
-# compete for the K = 10 depth-sorted slots and push out the ones that matter (measured on the
-# template: only 28 % of the silhouette got alpha > 0.05 at 1e-10, 94 % at 1e-2).
-RENDER_CUTOFF = 4.605  # −ln(0.01)
+# Kernel shape and render settings, chosen by measurement (bench/nbv_fit_quality.py, the
+# numbers in docs/nbv-fit.md): on synthetic people at the ground-truth pose and the 80 x 80
+# feature map, the soft silhouette has to match the mesh's (IoU >= 0.8) and the heaviest slot
+# has to be the seen kernel or a 1-ring neighbour in >= 90 % of the silhouette. Round
+# spacing-sized kernels (σ = 0.5 × spacing, centred on the surface) overflow the outline by
+# about a σ all round, which at 80 x 80 is a feature pixel on each side of a limb a few pixels
+# wide (IoU 0.57).
+DEFAULT_SPACING_SCALE = 0.38  # σ along the surface = 0.38 × mean 1-ring spacing
+DEFAULT_FLATTEN = 2.5  # σ along the normal = σ / 2.5: thin shells, narrow seen edge-on
+DEFAULT_INSET = 1.25  # centres 1.25 σ_n inside the surface (kernels.inset_means)
+# Renderer cutoff: a kernel is a candidate at a pixel while its peak density on the ray
+# exceeds e^-2.5 (8 %). With nbf_ext's default (1e-10, VoGE's), a kernel reaches 6.8 σ
+# sideways, so dozens of candidates of negligible density compete for the K = 10 depth-sorted
+# slots and push out the ones that matter; a low cutoff also keeps the hard mask
+# (indices[..., 0] >= 0) near the soft one.
+RENDER_CUTOFF = 2.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +105,8 @@ class NeuralBodyVolume(nn.Module):
     @classmethod
     def from_body_model(cls, bm: BodyModel, num_kernels: int = DEFAULT_NUM_KERNELS,
                         precision: str = "spacing", spacing_scale: float = DEFAULT_SPACING_SCALE,
-                        flatten: float = 1.0, constant_precision: float = RELEASE_PRECISION,
+                        flatten: float = DEFAULT_FLATTEN, inset: float | None = None,
+                        constant_precision: float = RELEASE_PRECISION,
                         orientation: OrientationConfig | None = None,
                         symmetric: bool | None = None,
                         render_settings: RenderSettings | None = None) -> "NeuralBodyVolume":
@@ -105,6 +115,10 @@ class NeuralBodyVolume(nn.Module):
         precision: ``"spacing"`` (per-kernel, ``kernels.spacing_precisions`` with
         ``spacing_scale`` and ``flatten`` along the normal) or ``"constant"``
         (``constant_precision``·I for every kernel, the release's choice).
+        inset: kernel centres moved inward along the normal by this many σ_n
+        (``kernels.inset_means``); None: DEFAULT_INSET for ``"spacing"``, 0 (on the vertices,
+        as the release) for ``"constant"``.
+        render_settings: the renderer settings ``render`` uses (default ``RenderSettings()``).
         orientation: the bin scheme (default: paper, O = 4).
         symmetric: mirror-symmetric placement (None: if the mesh is, ``kernels.place_kernels``).
         """
@@ -114,13 +128,20 @@ class NeuralBodyVolume(nn.Module):
         cell = K.kernel_cells(verts, faces, idx)
         edges = K.kernel_adjacency(faces, cell, num_kernels)
         means = verts[idx]
+        normals = K.outward_normals(verts, faces)[idx]
         if precision == "spacing":
-            normals = K.vertex_normals(verts, faces)[idx]
             A = K.spacing_precisions(means, edges, normals, spacing_scale, flatten)
+            # the Voronoi cells (hence spacings) of mirror partners differ where the geodesic
+            # distances tie; averaging gives mirror kernels mirror shapes
+            A = 0.5 * (A + K.MIRROR_MATRIX @ A[partner] @ K.MIRROR_MATRIX)
         elif precision == "constant":
             A = np.broadcast_to(constant_precision * np.eye(3), (num_kernels, 3, 3)).copy()
         else:
             raise ValueError(f"precision must be 'spacing' or 'constant', got {precision!r}")
+        if inset is None:
+            inset = DEFAULT_INSET if precision == "spacing" else 0.0
+        if inset:
+            means = K.inset_means(means, normals, A, inset)
         shapedirs = bm.shapedirs.double().cpu().numpy()
         J_reg = bm.J_regressor.double().cpu().numpy()
         joint_template = J_reg @ verts

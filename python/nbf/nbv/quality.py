@@ -1,0 +1,117 @@
+"""How well a Neural Body Volume stands for the mesh it was built from, measured in the image.
+
+The NBV, posed with a sample's ground truth, is rendered at the feature-map resolution (the
+crop camera through ``feature_camera``) and compared with the z-buffer labels of the same
+sample (``labels.py``):
+
+* foreground: the likelihood's foreground mask, the soft silhouette ``weights.sum(-1) >
+  FOREGROUND_THRESHOLD`` (``foreground_mask``), against the mesh silhouette at the same
+  resolution (the block rule of ``labels.py``): IoU, and coverage (share of the silhouette
+  that is foreground);
+* the hard render mask ``indices[..., 0] >= 0`` likewise (IoU only: it is what the release's
+  plain likelihood used);
+* correspondence over silhouette pixels: the front slot's kernel and the heaviest slot's
+  kernel, equal to the labelled kernel (exact) or in its 1-ring, self included (ring); a
+  pixel the volume leaves empty counts as a miss;
+* background weight share: the render weight that falls outside the silhouette, of all the
+  weight (what an unmasked splat would learn from background pixels).
+
+Takes tensors only (no ``nbf.data``): the bench script and the tests feed it synthetic samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from . import labels as L
+
+FOREGROUND_THRESHOLD = 0.5  # soft silhouette level that splits object from background
+
+
+@dataclasses.dataclass(frozen=True)
+class FitQuality:
+    """Pooled over all pixels of all samples (fractions in [0, 1]); ``per_sample_iou`` [B]."""
+
+    iou: float
+    coverage: float
+    hard_iou: float
+    front_exact: float
+    front_ring: float
+    heaviest_exact: float
+    heaviest_ring: float
+    background_weight_share: float
+    per_sample_iou: list
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def feature_camera(K: torch.Tensor, stride: int = 4) -> torch.Tensor:
+    """Intrinsics (fx, fy, cx, cy) [B, 4] of the stride-``stride`` feature map from crop
+    cameras K [B, 3, 3], pixel centres at integers: f' = f / s, c' = (c + 0.5) / s − 0.5."""
+    f = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1) / stride
+    c = (torch.stack([K[:, 0, 2], K[:, 1, 2]], -1) + 0.5) / stride - 0.5
+    return torch.cat([f, c], -1)
+
+
+def foreground_mask(render) -> torch.Tensor:
+    """The likelihood's foreground [B, H, W] bool: soft silhouette above the threshold."""
+    return render.weights.sum(-1) > FOREGROUND_THRESHOLD
+
+
+def render_ground_truth(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor,
+                        K: torch.Tensor, size: int, stride: int = 4):
+    """The NBV posed with ground truth (pose [B, 72] axis-angle, betas [B, L], transl [B, 3],
+    camera frame) rendered into the stride-``stride`` feature map of crops of ``size`` pixels
+    with crop cameras K [B, 3, 3]; features are ones [N, 1]. → nbf_ext.RenderOutput."""
+    out = nbv(betas=betas[:, :nbv.num_betas], global_orient=pose[:, :3], body_pose=pose[:, 3:],
+              transl=transl)
+    ones = torch.ones(nbv.num_kernels, 1, dtype=out.means.dtype, device=out.means.device)
+    h = size // stride
+    return nbv.render(out, ones, feature_camera(K, stride), (h, h))
+
+
+def fit_quality(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor,
+                K: torch.Tensor, surface_map: torch.Tensor, stride: int = 4) -> FitQuality:
+    """Measure the NBV against z-buffer labels (see the module docstring).
+
+    pose [B, 72], betas [B, L], transl [B, 3], K [B, 3, 3] (crop camera), surface_map
+    [B, S, S] (template vertex per crop pixel, −1 background).
+    """
+    B, S, _ = surface_map.shape
+    with torch.no_grad():
+        r = render_ground_truth(nbv, pose, betas, transl, K, S, stride)
+    kernel_map = L.block_mode(L.surface_kernels(nbv.vertex_kernel, surface_map), stride,
+                              nbv.num_kernels)
+    sil = kernel_map >= 0
+    fg = foreground_mask(r)
+    hard = r.indices[..., 0] >= 0
+    ring = nbv.adjacency_matrix() | torch.eye(nbv.num_kernels, dtype=torch.bool,
+                                               device=sil.device)
+    idx = r.indices.long()
+    front = idx[..., 0]
+    heavy = idx.gather(-1, r.weights.argmax(-1, keepdim=True)).squeeze(-1)
+    heavy = torch.where(r.weights.amax(-1) > 0, heavy, torch.full_like(heavy, -1))
+    n_sil = sil.sum().clamp_min(1)
+
+    def share(pred: torch.Tensor, within_ring: bool) -> float:
+        ok = (pred >= 0) & sil
+        if within_ring:
+            hit = ring[kernel_map.clamp_min(0), pred.clamp_min(0)]
+        else:
+            hit = pred == kernel_map
+        return float((ok & hit).sum() / n_sil)
+
+    def iou(a: torch.Tensor) -> float:
+        return float((a & sil).sum() / (a | sil).sum().clamp_min(1))
+
+    per = ((fg & sil).flatten(1).sum(1) / (fg | sil).flatten(1).sum(1).clamp_min(1))
+    wsum = r.weights.sum(-1)
+    return FitQuality(
+        iou=iou(fg), coverage=float((fg & sil).sum() / n_sil), hard_iou=iou(hard),
+        front_exact=share(front, False), front_ring=share(front, True),
+        heaviest_exact=share(heavy, False), heaviest_ring=share(heavy, True),
+        background_weight_share=float(wsum[~sil].sum() / wsum.sum().clamp_min(1e-12)),
+        per_sample_iou=[round(float(v), 4) for v in per])
