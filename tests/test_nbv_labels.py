@@ -184,3 +184,16 @@ def test_sources_without_a_map_give_minus_one():
                   np.random.default_rng(0))
     assert out["surface_map"].shape == (32, 32) and (out["surface_map"] == -1).all()
     assert out["surface_map"].dtype == np.int16
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_labels_on_cuda_match_cpu(nbv, synth):
+    _, t = _batch(synth, 2)
+    args = (t("surface_map"), t("occluder_mask"), t("smpl_joints3d")[..., :3])
+    cpu = feature_labels(nbv, *args)
+    gpu = feature_labels(nbv.cuda(), *(a.cuda() for a in args))
+    nbv.cpu()
+    for name in ("kernel_map", "orientation_map", "occluded_map", "kernel_visible",
+                 "orientation_labels"):
+        assert torch.equal(getattr(gpu, name).cpu(), getattr(cpu, name)), name

@@ -22,7 +22,10 @@ def nbv():
 
 def _render(nbv, betas, go, bp):
     out = nbv(betas=betas, global_orient=go, body_pose=bp)
-    R, t, K = preview_camera(out.means[0].detach(), SIZE)
+    # one camera for every pose (framed on the rest body): a camera that followed the body
+    # would make the loss depend on the pose through a path the gradient does not see
+    with torch.no_grad():
+        R, t, K = preview_camera(nbv().means[0], SIZE)
     cam = dataclasses.replace(out, means=out.means @ R.T + t, precisions=R @ out.precisions @ R.T)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # fallback-to-reference notice

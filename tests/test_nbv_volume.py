@@ -8,6 +8,8 @@ from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.nbv import LIMB_NAMES, NeuralBodyVolume, posed_precisions
 from nbf.nbv.limbs import LIMB_FLIP_PERMUTATION
+from nbf.nbv.kernels import outward_normals
+from nbf.nbv.volume import DEFAULT_INSET
 
 # float32 positions of order 1 m: rounding after skinning stays under 1e-5 m; precisions are of
 # order 1e3 m^-2, so their rounding is ~1e-4 relative to that scale (rtol 1e-5, atol 1e-2).
@@ -103,9 +105,15 @@ def test_kernels_follow_the_mesh(bm, nbv):
     on_surface = NeuralBodyVolume.from_body_model(bm, inset=0.0)
     out, body = on_surface(**args), bm(**args)
     assert torch.allclose(out.means, body.vertices[:, nbv.kernel_vertex], atol=POS_TOL)
-    # the default kernels sit just inside the surface (a fraction of their normal σ, mm)
-    inset = (nbv(**args).means - out.means).norm(dim=-1)
-    assert inset.max() < 0.01 and inset.median() > 0.001
+    # the default kernels sit inside the surface by DEFAULT_INSET of their σ along the normal
+    delta = (nbv.rest_means - on_surface.rest_means).double()
+    n = delta / delta.norm(dim=-1, keepdim=True)
+    sigma_n = (2.0 * torch.einsum("ni,nij,nj->n", n, nbv.rest_precisions.double(), n)) ** -0.5
+    torch.testing.assert_close(delta.norm(dim=-1), DEFAULT_INSET * sigma_n, rtol=1e-4, atol=1e-6)
+    normals = torch.from_numpy(outward_normals(bm.v_template.double().numpy(),
+                                               bm.faces.numpy()))[nbv.kernel_vertex]
+    assert ((n * normals).sum(-1) < -0.999).all()  # straight inward
+    assert 0.003 < delta.norm(dim=-1).median() < 0.015  # millimetres to a centimetre
     assert torch.allclose(out.joints, body.joints, atol=POS_TOL)
     assert out.orientation_weights.shape == (3, 858, 4)
 
