@@ -29,11 +29,14 @@ from nbf.body import load_template
 from nbf.data import SynthConfig, SynthPeople
 from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.quality import fit_quality
+from nbf.nbv import volume as V
 from nbf.nbv.volume import RenderSettings
 
 # name → (from_body_model kwargs, render settings)
 NAMED = {
     "default": ({}, {}),
+    "default kernels, cutoff 4.6 (smoother)": ({}, dict(cutoff=4.605)),
+    "default kernels, cutoff 3.5": ({}, dict(cutoff=3.5)),
     "before (spacing 0.5, round, on the surface, cutoff 4.6)":
         (dict(spacing_scale=0.5, flatten=1.0, inset=0.0), dict(cutoff=4.605)),
     "release A = 4000 I, cutoff 4.6": (dict(precision="constant"), dict(cutoff=4.605)),
@@ -104,7 +107,11 @@ def main() -> None:
         what="NBV fit to the mesh at the 80x80 feature map, ground-truth pose (fit_quality)",
         population=args.population, num_samples=args.num, seed=args.seed,
         device=str(torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"),
-        torch=torch.__version__, commit=_commit(), named=named, grid=grid)
+        torch=torch.__version__, commit=_commit(),
+        chosen=dict(spacing_scale=V.DEFAULT_SPACING_SCALE, flatten=V.DEFAULT_FLATTEN,
+                    inset=V.DEFAULT_INSET, render=dataclasses.asdict(RenderSettings()),
+                    foreground="weights.sum(-1) > 0.5", chosen_on="seed 100, 32 samples"),
+        named=named, grid=grid)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
     keys = ("iou", "coverage", "hard_iou", "front_ring", "heaviest_exact", "heaviest_ring",
