@@ -33,9 +33,9 @@ def test_nbv_posed_with_ground_truth_lands_on_the_synthetic_person():
         uv = np.clip(np.round(_project(out.means[0].numpy(), s["K"])).astype(int), 0, sil.shape[0] - 1)
         outside = cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, 3)[uv[:, 1], uv[:, 0]]
         assert outside.max() <= 1.5, f"sample {i}: a kernel centre {outside.max():.1f} px off the body"
-        # The rendered volume covers the person. It is wider than the mesh (spacing-sized
-        # kernels reach ~1.5 sigma = 2-6 cm past the surface at alpha 0.5), so only coverage is
-        # tight; a wrong camera or axis convention would drop it far below.
+        # The rendered volume covers the person (its fit to the outline is measured at the
+        # feature-map resolution in test_nbv_fit_quality); a wrong camera or axis convention
+        # would drop the coverage far below.
         covered = alpha[..., 0] > 0.5
         assert (covered & sil).sum() / sil.sum() > 0.97, f"sample {i}"
 
