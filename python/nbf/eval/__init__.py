@@ -1,0 +1,14 @@
+"""Evaluation: the paper's pose metrics and occlusion protocols.
+
+Layering: ``metrics`` is stateless maths on joint tensors (MPJPE, PA-MPJPE, PCKh, the two
+protocols); ``advocc`` pastes the AdvOcc patches into crop batches on the device and finds each
+image's worst position with a caller's predictor (the grid comes from ``nbf.data.occlusion``).
+"""
+
+from .advocc import WorstPositions, advocc_grid, paste_patches, visible_under_patches, \
+    worst_positions
+from .metrics import JointMetrics, evaluate_joints, mid_hip, pckh, procrustes_align
+
+__all__ = ["JointMetrics", "WorstPositions", "advocc_grid", "evaluate_joints", "mid_hip",
+           "paste_patches", "pckh", "procrustes_align", "visible_under_patches",
+           "worst_positions"]
