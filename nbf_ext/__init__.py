@@ -17,8 +17,11 @@ pure-PyTorch reference with a warning.
 from __future__ import annotations
 
 import math
+import numbers
+import operator
 import os
 import warnings
+import weakref
 from typing import NamedTuple, Sequence, Tuple
 
 import torch
@@ -89,6 +92,17 @@ def _use_extension(device: torch.device) -> bool:
 
 # --------------------------------------------------------------------------- input checks
 
+# Slot positions (B * H * W * K) and kernel rows (B * N) are int32 in the CUDA kernel-major sort,
+# and kernel indices are int32 in every backend's output.
+MAX_INT32 = 2**31 - 1
+# The CUDA kernels launch one block per 16 x 16 tile with the rows of tiles on the grid's y axis,
+# which holds at most 65535 blocks. Held on every device, so that a call that works on one works
+# on all (up to the CUDA kernels' batch limit of 65535 images).
+MAX_IMAGE_SIDE = 65535 * 16
+# Identity and version of the last CUDA intrinsics found valid (see _check_intrinsics_values).
+_VALID_INTRINSICS: list = []
+_VALID_INTRINSICS_KEPT = 8
+
 
 def _shape_error(name: str, want: str, got: torch.Tensor) -> ValueError:
     return ValueError(f"{name} must have shape {want}, got {tuple(got.shape)}")
@@ -102,7 +116,89 @@ def _check_tensor(name: str, t, dtypes=(torch.float32, torch.float64)) -> torch.
     return t
 
 
-def _check_render_args(means, precisions, features, intrinsics, image_size, k, cutoff, near):
+def _as_int(v):
+    """v as an int if it is a Python or NumPy integer (or a one-element integer tensor), else
+    None: a bool, or a float such as 8.0 or 8.5, is refused rather than truncated."""
+    if isinstance(v, bool):
+        return None
+    try:
+        return operator.index(v)
+    except TypeError:
+        return None
+
+
+def _check_int(name: str, v, lo: int, hi: int) -> int:
+    i = _as_int(v)
+    if i is None or not lo <= i <= hi:
+        raise ValueError(f"{name} must be an int in {lo}..{hi}, got {v!r}")
+    return i
+
+
+def _check_real(name: str, v, lo: float = -math.inf, strict: bool = False) -> float:
+    """v as a finite float >= lo (> lo if strict); a bool, a string or a tensor is refused."""
+    ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+    if not (ok and (v > lo if strict else v >= lo)):
+        bound = "" if lo == -math.inf else f" {'>' if strict else '>='} {lo:g}"
+        raise ValueError(f"{name} must be a finite number{bound}, got {v!r}")
+    return float(v)
+
+
+def _check_image_size(image_size, b: int, k: int) -> Tuple[int, int]:
+    try:
+        h, w = (_as_int(v) for v in image_size)
+    except (TypeError, ValueError):
+        h = w = None
+    if h is None or w is None:
+        raise ValueError(f"image_size must be a pair (H, W) of ints, got {image_size!r}")
+    if h <= 0 or w <= 0:
+        raise ValueError(f"image_size must be positive, got {(h, w)}")
+    if max(h, w) > MAX_IMAGE_SIDE:
+        raise ValueError(f"image_size must have sides of at most {MAX_IMAGE_SIDE} pixels, got {(h, w)}")
+    # Refused before anything is allocated, instead of failing in the allocator or overflowing
+    # the kernels' int32 slot positions.
+    if b * h * w * k > MAX_INT32:
+        raise ValueError(
+            f"image_size {(h, w)} with B = {b} and K = {k} gives {b * h * w * k} pixel slots, more than "
+            f"the {MAX_INT32} the kernels can index; render fewer or smaller images or a smaller K"
+        )
+    return h, w
+
+
+def _check_intrinsics_values(intrinsics: torch.Tensor) -> None:
+    """fx, fy finite and > 0, cx, cy finite.
+
+    Reading a CUDA tensor's values waits for the GPU, and cannot happen while a CUDA graph is
+    captured or torch.compile traces. So those cases skip the check, and a CUDA tensor found
+    valid is not read again while it is unchanged (same object, same version counter): a
+    fitting loop that renders with one intrinsics tensor waits once, not at every step.
+    """
+    if torch.compiler.is_compiling() or intrinsics.device.type == "meta" or intrinsics.numel() == 0:
+        return
+    on_cuda = intrinsics.device.type == "cuda"
+    if on_cuda and torch.cuda.is_current_stream_capturing():
+        return
+    version = None  # inference tensors keep no version counter: those are read every time
+    if on_cuda and not intrinsics.is_inference():
+        version = intrinsics._version
+        if any(ref() is intrinsics and v == version for ref, v in _VALID_INTRINSICS):
+            return
+    with torch.no_grad():
+        focal, centre = intrinsics[:, :2], intrinsics[:, 2:]
+        bad_focal = ~(torch.isfinite(focal) & (focal > 0)).all(-1)  # B
+        bad_centre = ~torch.isfinite(centre).all(-1)  # B
+        bad = torch.stack([bad_focal, bad_centre]).any(-1).tolist()  # one transfer
+    if bad[0]:
+        row = int(bad_focal.nonzero()[0, 0])
+        raise ValueError(f"intrinsics must have finite fx, fy > 0, got {intrinsics[row].tolist()} in image {row}")
+    if bad[1]:
+        row = int(bad_centre.nonzero()[0, 0])
+        raise ValueError(f"intrinsics must have finite cx, cy, got {intrinsics[row].tolist()} in image {row}")
+    if version is not None:
+        _VALID_INTRINSICS.insert(0, (weakref.ref(intrinsics), version))
+        del _VALID_INTRINSICS[_VALID_INTRINSICS_KEPT:]
+
+
+def _check_render_args(means, precisions, features, intrinsics, image_size, k, cutoff, near, absorptivity=1.0):
     means = _check_tensor("means", means)
     precisions = _check_tensor("precisions", precisions)
     features = _check_tensor("features", features)
@@ -110,6 +206,8 @@ def _check_render_args(means, precisions, features, intrinsics, image_size, k, c
     if means.dim() != 3 or means.shape[-1] != 3:
         raise _shape_error("means", "(B, N, 3)", means)
     b, n = means.shape[:2]
+    if b * n > MAX_INT32:
+        raise _shape_error("means", f"(B, N, 3) with B * N <= {MAX_INT32}", means)
     if precisions.shape != (b, n, 3, 3):
         raise _shape_error("precisions", f"(B, N, 3, 3) = ({b}, {n}, 3, 3)", precisions)
     if features.dim() == 2:
@@ -127,27 +225,22 @@ def _check_render_args(means, precisions, features, intrinsics, image_size, k, c
     for name, t in (("precisions", precisions), ("features", features)):
         if t.dtype != means.dtype:
             raise ValueError(f"{name} must have the dtype of means ({means.dtype}), got {t.dtype}")
-    devices = {t.device for t in (means, precisions, features, intrinsics)}
-    if len(devices) != 1:
+    named = {"means": means, "precisions": precisions, "features": features, "intrinsics": intrinsics}
+    if len({t.device for t in named.values()}) != 1:
         raise ValueError(
             "means, precisions, features and intrinsics must be on one device, got "
-            + ", ".join(f"{nm}={t.device}" for nm, t in zip(("means", "precisions", "features", "intrinsics"), (means, precisions, features, intrinsics)))
+            + ", ".join(f"{nm}={t.device}" for nm, t in named.items())
         )
-    try:
-        h, w = (int(v) for v in image_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"image_size must be a pair (H, W) of ints, got {image_size!r}") from None
-    if h <= 0 or w <= 0:
-        raise ValueError(f"image_size must be positive, got {(h, w)}")
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_KERNELS_PER_PIXEL:
-        raise ValueError(f"max_kernels_per_pixel must be an int in 1..{MAX_KERNELS_PER_PIXEL}, got {k!r}")
-    if not (isinstance(cutoff, (int, float)) and math.isfinite(cutoff) and cutoff > 0):
-        raise ValueError(f"cutoff must be a finite number > 0, got {cutoff!r}")
-    if not (isinstance(near, (int, float)) and math.isfinite(near)):
-        raise ValueError(f"near must be a finite number, got {near!r}")
-    # Intrinsics are not checked for finiteness here: that would read device memory back and
-    # break CUDA-graph capture. A non-finite ray direction simply meets no kernel.
-    return means, precisions, features, intrinsics.to(means.dtype), (h, w), k
+    if intrinsics.requires_grad and torch.is_grad_enabled():
+        # The kernels give no gradient to the camera: say so rather than leave .grad empty.
+        raise ValueError("intrinsics must not require grad (render is not differentiable in it); pass .detach()")
+    k = _check_int("max_kernels_per_pixel", k, 1, MAX_KERNELS_PER_PIXEL)
+    h, w = _check_image_size(image_size, b, k)
+    cutoff = _check_real("cutoff", cutoff, 0.0, strict=True)
+    near = _check_real("near", near)
+    absorptivity = _check_real("absorptivity", absorptivity, 0.0)
+    _check_intrinsics_values(intrinsics)
+    return means, precisions, features, intrinsics.to(means.dtype), (h, w), k, cutoff, near, absorptivity
 
 
 def _check_splat_args(indices, weights, image_features, num_kernels):
@@ -158,16 +251,18 @@ def _check_splat_args(indices, weights, image_features, num_kernels):
         raise _shape_error("indices", "(B, H, W, K)", indices)
     if weights.shape != indices.shape:
         raise _shape_error("weights", f"{tuple(indices.shape)} (the shape of indices)", weights)
-    b, h, w, _ = indices.shape
+    b, h, w, k = indices.shape
+    if not 1 <= k <= MAX_KERNELS_PER_PIXEL:
+        raise _shape_error("indices", f"(B, H, W, K) with K in 1..{MAX_KERNELS_PER_PIXEL}", indices)
     if image_features.dim() != 4 or image_features.shape[:3] != (b, h, w):
         raise _shape_error("image_features", f"(B, H, W, D) with B, H, W = {b}, {h}, {w}", image_features)
     if image_features.dtype != weights.dtype:
         raise ValueError(f"image_features must have the dtype of weights ({weights.dtype}), got {image_features.dtype}")
-    if isinstance(num_kernels, bool) or not isinstance(num_kernels, int) or num_kernels < 0:
-        raise ValueError(f"num_kernels must be an int >= 0, got {num_kernels!r}")
+    # The sums [B, N, D] are allocated from num_kernels: bound it by what int32 indices address.
+    num_kernels = _check_int("num_kernels", num_kernels, 0, MAX_INT32 // max(b, 1))
     if len({indices.device, weights.device, image_features.device}) != 1:
         raise ValueError("indices, weights and image_features must be on one device")
-    return indices.to(torch.int32), weights, image_features
+    return indices.to(torch.int32), weights, image_features, num_kernels
 
 
 # --------------------------------------------------------------------------- autograd wrappers
@@ -280,18 +375,19 @@ def render(
         RenderOutput(features [B, H, W, D], weights [B, H, W, K], indices [B, H, W, K] int32).
         Gradients flow to means, precisions (symmetric) and features, from features and weights.
     """
-    means, precisions, features, intrinsics, (h, w), k = _check_render_args(
-        means, precisions, features, intrinsics, image_size, max_kernels_per_pixel, cutoff, near
+    means, precisions, features, intrinsics, (h, w), k, cutoff, near, absorptivity = _check_render_args(
+        means, precisions, features, intrinsics, image_size, max_kernels_per_pixel, cutoff, near, absorptivity
     )
-    if not isinstance(tile_size, int) or not 1 <= tile_size <= 64:
-        raise ValueError(f"tile_size must be an int in 1..64, got {tile_size!r}")
+    tile_size = _check_int("tile_size", tile_size, 1, 64)
+    if not isinstance(binning, bool):
+        raise ValueError(f"binning must be a bool, got {binning!r}")
     if not _use_extension(means.device):
         from ._reference import render_reference as _ref
 
         return _ref(means, precisions, features, intrinsics, (h, w), k, cutoff, near, absorptivity)
     out = _RenderFunction.apply(
         means.contiguous(), precisions.contiguous(), features.contiguous(), intrinsics.contiguous(),
-        h, w, k, float(cutoff), float(near), float(absorptivity), tile_size, bool(binning),
+        h, w, k, cutoff, near, absorptivity, tile_size, binning,
     )
     return RenderOutput(*out)
 
@@ -313,7 +409,7 @@ def splat(
         Slots with an index outside -1..N-1: the CPU kernels raise ValueError; the CUDA kernels,
         which cannot raise without synchronizing, skip them.
     """
-    indices, weights, image_features = _check_splat_args(indices, weights, image_features, num_kernels)
+    indices, weights, image_features, num_kernels = _check_splat_args(indices, weights, image_features, num_kernels)
     if not _use_extension(weights.device):
         from ._reference import splat_reference as _ref
 

@@ -113,8 +113,8 @@ def render_reference(
     """Pure-PyTorch ``render``: same arguments and outputs as :func:`nbf_ext.render`."""
     from . import RenderOutput, _check_render_args
 
-    means, precisions, features, intrinsics, (h, w), k = _check_render_args(
-        means, precisions, features, intrinsics, image_size, max_kernels_per_pixel, cutoff, near
+    means, precisions, features, intrinsics, (h, w), k, cutoff, near, absorptivity = _check_render_args(
+        means, precisions, features, intrinsics, image_size, max_kernels_per_pixel, cutoff, near, absorptivity
     )
     b, n = means.shape[:2]
     dim = features.shape[-1]
@@ -162,7 +162,7 @@ def splat_reference(indices: torch.Tensor, weights: torch.Tensor, image_features
     """Pure-PyTorch ``splat``: sums [B, N, D] and weight_sums [B, N]."""
     from . import _check_splat_args
 
-    indices, weights, image_features = _check_splat_args(indices, weights, image_features, num_kernels)
+    indices, weights, image_features, num_kernels = _check_splat_args(indices, weights, image_features, num_kernels)
     b, h, w, k = indices.shape
     dim = image_features.shape[-1]
     idx = indices.reshape(b, h * w * k).long()
