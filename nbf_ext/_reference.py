@@ -1,4 +1,4 @@
-"""Pure-PyTorch reference of the renderer contract (``shared/design/RENDERER.md``).
+"""Pure-PyTorch reference of the renderer contract (``docs/renderer.md``).
 
 This mirrors ``csrc/render/render_math.h`` (per ray-kernel maths) and the per-pixel
 selection/compositing of ``csrc/render/render_cpu.cpp`` and ``render_cuda.cu``, but is written

@@ -144,7 +144,7 @@ def test_crop_matrix_maps_the_box_onto_the_crop():
 
 
 def test_advocc_grid_counts():
-    # n = ceil((224 - a) / 10 + 1): 20 x 20 for a = 40, 16 x 16 for a = 80 (METHOD.md §7)
+    # n = ceil((224 - a) / 10 + 1): 20 x 20 for a = 40, 16 x 16 for a = 80 (docs/method.md §7)
     assert advocc_grid_size(40) == 20 and advocc_grid_size(80) == 16
     assert len(advocc_positions(40, 320)) == 400 and len(advocc_positions(80, 320)) == 256
     assert advocc_patch_size(40, 320) == 57 and advocc_patch_size(80, 320) == 114

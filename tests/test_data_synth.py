@@ -42,7 +42,7 @@ def test_labels_agree_with_each_other(body, synth):
         # 2D joints are the projections of the 3D ones (float32: 1e-3 px)
         uv = r["smpl_joints3d"][:, :3] @ K.T
         assert np.allclose(uv[:, :2] / uv[:, 2:], r["smpl_joints2d"][:, :2], atol=1e-3)
-        # METHOD.md §4: t_z = 2 f / (320 s); s was chosen so the body's larger side spans the
+        # docs/method.md §4: t_z = 2 f / (320 s); s was chosen so the body's larger side spans the
         # fill fraction of the crop (perspective changes it by the depth spread: < 3 %)
         s_wp = 2 * 5000.0 / (320 * r["transl"][2])
         side = max(r["bbox"][2] - r["bbox"][0], r["bbox"][3] - r["bbox"][1]) / 320

@@ -1,4 +1,4 @@
-"""The CPU kernels against the pure-PyTorch reference and the contract (RENDERER.md)."""
+"""The CPU kernels against the pure-PyTorch reference and the contract (docs/renderer.md)."""
 
 import math
 import os

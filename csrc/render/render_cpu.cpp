@@ -1,4 +1,4 @@
-// CPU backend of the renderer (RENDERER.md): Eigen for the D-wide feature arithmetic,
+// CPU backend of the renderer (docs/renderer.md): Eigen for the D-wide feature arithmetic,
 // at::parallel_for over tiles / pixels / kernels, the per-(ray, kernel) maths from
 // render_math.h. Every reduction runs in a fixed order, so results are bitwise identical for
 // any thread count.

@@ -1,4 +1,4 @@
-// CUDA backend of the renderer (RENDERER.md), float32. The per-(ray, kernel) maths and the
+// CUDA backend of the renderer (docs/renderer.md), float32. The per-(ray, kernel) maths and the
 // compositing come from render_math.h, shared with the CPU backend.
 //
 // Forward, one stream, no host synchronization (so a fitting step can be captured in a graph):

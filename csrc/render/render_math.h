@@ -1,7 +1,7 @@
-// The per-(ray, kernel) maths of the renderer contract (shared/design/RENDERER.md) and its
+// The per-(ray, kernel) maths of the renderer contract (docs/renderer.md) and its
 // vector-Jacobian products, written once for the CPU (g++) and CUDA (nvcc) backends.
 //
-// Notation (RENDERER.md): ray direction d (unit), kernel centre mu, symmetric precision A.
+// Notation (docs/renderer.md): ray direction d (unit), kernel centre mu, symmetric precision A.
 //   s = d^T A d,  l = mu^T A d / s,  r = mu - l d,  q = r^T A r
 // q is evaluated at the closest point r rather than as mu^T A mu - m^2/s: the two are equal, but
 // the second cancels catastrophically in float32 for far kernels (mu^T A mu ~ 5e6 for a kernel

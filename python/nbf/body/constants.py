@@ -31,7 +31,7 @@ H36M_JOINT_NAMES = (
     "left_wrist", "right_shoulder", "right_elbow", "right_wrist",
 )
 
-# The 14 LSP-order joints used for MPJPE / PA-MPJPE / PCKh (METHOD.md section 7).
+# The 14 LSP-order joints used for MPJPE / PA-MPJPE / PCKh (docs/method.md section 7).
 LSP_JOINT_NAMES = (
     "right_ankle", "right_knee", "right_hip", "left_hip", "left_knee", "left_ankle",
     "right_wrist", "right_elbow", "right_shoulder", "left_shoulder", "left_elbow",

@@ -1,4 +1,4 @@
-"""The occlusion patch of METHOD.md §7 and the AdvOcc sliding-window grid.
+"""The occlusion patch of docs/method.md §7 and the AdvOcc sliding-window grid.
 
 A square textured patch is pasted on the crop; joints under it (or outside the crop) lose
 their visibility flag, which is what the evaluation masks by.

@@ -34,7 +34,7 @@ from .skeleton import LSP_FLIP_PERM, NUM_LSP_JOINTS, NUM_SMPL_JOINTS, SMPL_FLIP_
 IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
 IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
 REFERENCE_CROP = 320
-REFERENCE_FOCAL = 5000.0  # METHOD.md §4: f = 5000 px at a 320-px crop
+REFERENCE_FOCAL = 5000.0  # docs/method.md §4: f = 5000 px at a 320-px crop
 
 
 class TextureSource(Protocol):
@@ -257,7 +257,7 @@ def make_raw_sample(image: np.ndarray, center, box_size: float, *,
         has_smpl_joints=np.float32(smpl_joints3d is not None),
         transl=z(3) if transl is None else np.asarray(transl, np.float32),
         has_transl=np.float32(transl is not None and smpl_joints3d is not None),
-        # With no camera, assume METHOD.md §4's f = 5000 at 320 px for the box, centred on it.
+        # With no camera, assume docs/method.md §4's f = 5000 at 320 px for the box, centred on it.
         focal=(np.full(2, REFERENCE_FOCAL * box_size / REFERENCE_CROP) if focal is None
                else np.asarray(focal, np.float64)),
         principal_point=(np.asarray(center, np.float64) if principal_point is None

@@ -6,7 +6,7 @@ Everything here is a named constant or a small pure function over numpy arrays; 
 Conventions
 -----------
 * ``SMPL_JOINTS``: the 24 joints of SMPL's kinematic tree, in SMPL's order.
-* ``LSP_JOINTS``: the 14 evaluation joints of METHOD.md §7, in LSP order (the first 14 of
+* ``LSP_JOINTS``: the 14 evaluation joints of docs/method.md §7, in LSP order (the first 14 of
   SPIN's 24-joint ``part`` / ``S`` arrays).
 * Keypoint arrays are ``[..., J, 3]`` with (x, y, visibility) in pixels, OpenCV convention:
   the centre of pixel column ``j`` is at x = j.

@@ -4,7 +4,7 @@ Per sample i (generator ``np.random.default_rng([seed, i])``, so any worker repr
 
 1. pose from :class:`~nbf.data.pose_sampler.PoseSampler`, β ~ N(0, σ²) clipped, global
    rotation: yaw uniform over the full circle (front, side and back views) and a small tilt;
-2. the body model poses the mesh; the camera is METHOD.md §4's: f = 5000 px at a 320 px crop
+2. the body model poses the mesh; the camera is docs/method.md §4's: f = 5000 px at a 320 px crop
    (f scales with the crop), principal point at the crop centre, and the body placed at
    t_z = 2 f / (S · s) for a weak-perspective scale s chosen so the body fills a random
    fraction of the crop;
@@ -146,7 +146,7 @@ class SynthPeople(Dataset):
         joints = out.joints[0].numpy()
         lsp = (out.joints_lsp[0].numpy() if out.joints_lsp is not None
                else lsp_from_smpl(joints, verts, self.parts))
-        # weak-perspective framing → perspective translation (METHOD.md §4)
+        # weak-perspective framing → perspective translation (docs/method.md §4)
         lo, hi = verts[:, :2].min(0), verts[:, :2].max(0)
         s = 2.0 * rng.uniform(*cfg.fill_range) / float((hi - lo).max())
         offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0

@@ -1,5 +1,5 @@
 """Neural Body Volume: Gaussian kernels on a body model, posed by LBS, with limbs and
-pose-dependent orientation weights (METHOD.md sections 2 and 3).
+pose-dependent orientation weights (docs/method.md sections 2 and 3).
 
 Layering: ``limbs`` and ``orientation`` are stateless maths on joints and directions;
 ``kernels`` builds a volume from a mesh in numpy (placement, adjacency, precisions);

@@ -148,7 +148,7 @@ def spacing_precisions(means: np.ndarray, edges: np.ndarray, normals: np.ndarray
 
     Rule: σ_k = scale · (mean distance from kernel k to its 1-ring neighbours); along the
     surface the kernel is isotropic with that σ, along the normal its σ is divided by
-    ``flatten`` (1 = a ball). A = (I + (flatten² − 1) n nᵀ) / (2 σ²) (RENDERER.md: an isotropic
+    ``flatten`` (1 = a ball). A = (I + (flatten² − 1) n nᵀ) / (2 σ²) (docs/renderer.md: an isotropic
     kernel of std σ has A = I / (2σ²)). With scale 0.5, two neighbouring densities cross at
     half their spacing at e^(−1/2) of their peak: the surface is covered without holes, the
     way VoGE's mesh converter sizes its Gaussians from the local vertex spacing.

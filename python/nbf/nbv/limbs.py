@@ -1,4 +1,4 @@
-"""The nine limbs of 3DNBF (METHOD.md section 3) and their orientations.
+"""The nine limbs of 3DNBF (docs/method.md section 3) and their orientations.
 
 A limb is a segment between two SMPL joints; its orientation is the unit vector from its first
 joint to its second, taken in the camera frame (OpenCV: x right, y down, z forward).

@@ -1,4 +1,4 @@
-"""Orientation bins of the limbs (METHOD.md section 3): soft weights for fitting, hard labels
+"""Orientation bins of the limbs (docs/method.md section 3): soft weights for fitting, hard labels
 for training. Both schemes are differentiable in the limb directions, hence in the pose.
 
 * ``paper`` (default): O directions evenly spaced on the unit circle of the camera's y–z plane,
