@@ -2,7 +2,7 @@
 
 Public functions:
 
-* :func:`render` / :func:`render_reference` -- the function of ``RENDERER.md``: B images of N
+* :func:`render` / :func:`render_reference` -- the function of ``docs/renderer.md``: B images of N
   Gaussian ellipsoids that emit D-dimensional features, composited front to back along each
   pixel's ray with closed-form (erf) transmittance over the K nearest kernels.
 * :func:`splat` / :func:`splat_reference` -- its transpose: per-kernel weighted sums of an
@@ -356,24 +356,30 @@ def render(
     tile_size: int = DEFAULT_TILE_SIZE,
     binning: bool = True,
 ) -> RenderOutput:
-    """Render Gaussian-ellipsoid kernels' features (RENDERER.md), differentiably.
+    """Render Gaussian-ellipsoid kernels' features (docs/renderer.md), differentiably.
 
     Args:
         means: kernel centres in camera coordinates (OpenCV: x right, y down, z forward) [B, N, 3]
         precisions: A of each density exp(-(x-mu)^T A (x-mu)); used as (A + A^T)/2 [B, N, 3, 3]
         features: what each kernel emits, shared [N, D] or per image [B, N, D]
-        intrinsics: fx, fy, cx, cy in pixels, pixel centres at integer coordinates [B, 4]
-        image_size: (H, W)
+        intrinsics: fx, fy > 0, cx, cy in pixels, pixel centres at integer coordinates; not
+            differentiable [B, 4]
+        image_size: (H, W), positive ints
         max_kernels_per_pixel: K in 1..32, the nearest K candidates composited per pixel
         cutoff: tau > 0; a kernel counts only where its peak density along the ray exceeds e^-tau
         near: a kernel counts only where its density peaks beyond this depth along the ray
-        absorptivity: scale of the optical depth
+        absorptivity: scale of the optical depth, >= 0 (0: no occlusion)
         tile_size: screen tile edge of the binning (tuning only; the result does not depend on it)
         binning: False tests every kernel at every pixel (for tests; same result, more cost)
 
     Returns:
         RenderOutput(features [B, H, W, D], weights [B, H, W, K], indices [B, H, W, K] int32).
         Gradients flow to means, precisions (symmetric) and features, from features and weights.
+
+    Raises:
+        ValueError naming the argument, before anything is allocated, for a wrong type, shape,
+        dtype or device, an out-of-range value, non-finite or non-positive focal lengths, or
+        more than 2^31 - 1 pixel slots (B * H * W * K); see docs/renderer.md section 12.
     """
     means, precisions, features, intrinsics, (h, w), k, cutoff, near, absorptivity = _check_render_args(
         means, precisions, features, intrinsics, image_size, max_kernels_per_pixel, cutoff, near, absorptivity
@@ -401,13 +407,13 @@ def splat(
         indices: slot kernel indices from :func:`render`, -1 where empty [B, H, W, K]
         weights: slot weights [B, H, W, K]
         image_features: a feature map, channel-last [B, H, W, D]
-        num_kernels: N
+        num_kernels: N, an int >= 0
 
     Returns:
         sums [B, N, D] = sum over pixels and slots with index n of w * f(pixel), and
         weight_sums [B, N] = sum of those w. Differentiable in weights and image_features.
-        Slots with an index outside -1..N-1: the CPU kernels raise ValueError; the CUDA kernels,
-        which cannot raise without synchronizing, skip them.
+        A negative index is an empty slot. An index >= N: the CPU kernels raise ValueError; the
+        CUDA kernels, which cannot raise without synchronizing, skip the slot.
     """
     indices, weights, image_features, num_kernels = _check_splat_args(indices, weights, image_features, num_kernels)
     if not _use_extension(weights.device):
