@@ -35,21 +35,33 @@ def rigid_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], dim=-2)
 
 
+def parent_index(parents: Sequence[int], device=None) -> torch.Tensor:
+    """The parents as an int64 index tensor [J], the root pointing at itself (index 0).
+
+    Modules keep it as a buffer and pass it to :func:`forward_kinematics`, so that posing builds
+    no tensor from host data (a host-to-device copy per call, which a CUDA graph cannot hold).
+    """
+    return torch.as_tensor([max(p, 0) for p in parents], dtype=torch.int64, device=device)
+
+
 def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
-                       parents: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+                       parents: Sequence[int], parent_idx: torch.Tensor | None = None,
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose the kinematic tree.
 
     Args:
         rot_mats: local joint rotations (joint 0 is the global orientation) [B, J, 3, 3]
         rest_joints: joint locations of the shaped rest body [B, J, 3]
         parents: parent index of each joint, -1 for the root; parents precede children
+        parent_idx: ``parent_index(parents)`` on the device of rest_joints [J] (optional: built
+            here when left out, which copies it from the host on every call)
     Returns:
         posed joint locations [B, J, 3] and the skinning transforms [B, J, 4, 4], i.e. the maps
         from rest-pose space to posed space of each joint's rigid part (G_j · G_j,rest⁻¹).
     """
     B, J = rot_mats.shape[:2]
     rel = rest_joints.clone()
-    par = torch.as_tensor([max(p, 0) for p in parents], device=rest_joints.device)
+    par = parent_index(parents, rest_joints.device) if parent_idx is None else parent_idx
     rel[:, 1:] = rest_joints[:, 1:] - rest_joints[:, par[1:]]
     local = rigid_transform(rot_mats, rel)  # B x J x 4 x 4
     chain = [local[:, 0]]
@@ -83,12 +95,14 @@ def pose_features(rot_mats: torch.Tensor) -> torch.Tensor:
 
 def lbs(betas: torch.Tensor, rot_mats: torch.Tensor, v_template: torch.Tensor,
         shapedirs: torch.Tensor, J_regressor: torch.Tensor, parents: Sequence[int],
-        weights: torch.Tensor, posedirs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        weights: torch.Tensor, posedirs: torch.Tensor | None = None,
+        parent_idx: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """The SMPL function.
 
     Args:
         betas [B, L'], rot_mats [B, J, 3, 3], v_template [V, 3], shapedirs [V, 3, L],
-        J_regressor [J, V], weights [V, J], posedirs [(J−1)·9, V·3] or None
+        J_regressor [J, V], weights [V, J], posedirs [(J−1)·9, V·3] or None, parent_idx [J]
+        (see :func:`forward_kinematics`)
     Returns:
         dict with v_shaped [B, V, 3], rest_joints [B, J, 3], vertices [B, V, 3],
         joints [B, J, 3] and transforms [B, J, 4, 4] (no global translation applied)
@@ -98,7 +112,7 @@ def lbs(betas: torch.Tensor, rot_mats: torch.Tensor, v_template: torch.Tensor,
     v_posed = v_shaped
     if posedirs is not None:
         v_posed = v_shaped + (pose_features(rot_mats) @ posedirs).reshape(v_shaped.shape)
-    joints, transforms = forward_kinematics(rot_mats, rest_joints, parents)
+    joints, transforms = forward_kinematics(rot_mats, rest_joints, parents, parent_idx)
     vertices = skin_points(v_posed, weights, transforms)
     return dict(v_shaped=v_shaped, rest_joints=rest_joints, vertices=vertices,
                 joints=joints, transforms=transforms)

@@ -17,7 +17,7 @@ from torch import nn
 
 from . import constants as C
 from .io import load_model_dict
-from .lbs import lbs, skin_points
+from .lbs import lbs, parent_index, skin_points
 from .rotations import axis_angle_to_matrix, rot6d_to_matrix
 
 
@@ -100,6 +100,11 @@ class BodyModel(nn.Module):
         self.register_buffer("h36m_joint_weights", wj)
         self.register_buffer("h36m_vertex_weights", wv)
         self.register_buffer("vertex_parts", self.weights.argmax(dim=1))
+        # index tensors of forward, kept on the model's device so that posing builds no tensor
+        # from host data (non-persistent: derived from the layout, not part of a checkpoint)
+        self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
+        self.register_buffer("lsp_idx", torch.as_tensor(C.H36M_TO_LSP, dtype=torch.int64),
+                             persistent=False)
         self.metadata = _read_metadata(data)
 
     @classmethod
@@ -129,7 +134,8 @@ class BodyModel(nn.Module):
                 global_orient: torch.Tensor | None = None,
                 body_pose: torch.Tensor | None = None,
                 transl: torch.Tensor | None = None) -> BodyOutput:
-        """Pose and shape the body.
+        """Pose and shape the body. Capture-safe: no host-device copy, no value read back, so a
+        step that calls it can be captured in a CUDA graph (inputs on the model's device).
 
         Args:
             betas: shape coefficients [B, L'] (L' ≤ L; default zeros of num_betas)
@@ -152,7 +158,7 @@ class BodyModel(nn.Module):
             pose_to_rotmats(body_pose, C.NUM_BODY_JOINTS, "body_pose").expand(B, -1, -1, -1),
         ], dim=1)
         out = lbs(betas.expand(B, -1), rot_mats, self.v_template, self.shapedirs,
-                  self.J_regressor, self.parents, self.weights, self.posedirs)
+                  self.J_regressor, self.parents, self.weights, self.posedirs, self.parent_idx)
         vertices, joints, transforms = out["vertices"], out["joints"], out["transforms"]
         if transl is not None:
             vertices = vertices + transl[:, None]
@@ -163,7 +169,7 @@ class BodyModel(nn.Module):
             h36m = torch.einsum("jv,bvc->bjc", self.h36m_vertex_weights, vertices)
             if self.h36m_joint_weights is not None:
                 h36m = h36m + torch.einsum("ik,bkc->bic", self.h36m_joint_weights, joints)
-            lsp = h36m[:, list(C.H36M_TO_LSP)]
+            lsp = h36m[:, self.lsp_idx]
         return BodyOutput(vertices=vertices, joints=joints, joints_h36m=h36m, joints_lsp=lsp,
                           rot_mats=rot_mats, transforms=transforms,
                           v_shaped=out["v_shaped"], rest_joints=out["rest_joints"])

@@ -53,7 +53,9 @@ def limb_endpoints(joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """joints [B, 24, 3] → limb start and end points, each [B, 9, 3]."""
     starts, ends = [], []
     for a, b in LIMB_JOINTS:
-        starts.append(joints[:, list(a)].mean(1) if isinstance(a, tuple) else joints[:, a])
+        # a joint pair from selects and a stack, not a list index: no host tensor per call
+        starts.append(torch.stack([joints[:, i] for i in a], 1).mean(1) if isinstance(a, tuple)
+                      else joints[:, a])
         ends.append(joints[:, b])
     return torch.stack(starts, 1), torch.stack(ends, 1)
 

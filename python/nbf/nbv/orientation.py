@@ -73,10 +73,11 @@ def release_weights(directions: torch.Tensor, temperature: float) -> torch.Tenso
 def release_labels(directions: torch.Tensor) -> torch.Tensor:
     """Hard depth bins of the release [...] (int64)."""
     p = directions[..., 2]
-    labels = torch.zeros(p.shape, dtype=torch.int64, device=p.device)
-    labels[p > RELEASE_THRESHOLD] = 1
-    labels[p < -RELEASE_THRESHOLD] = 2
-    return labels
+    # torch.where, not masked assignment: a boolean-mask write reads the mask's count back to
+    # the host, which a CUDA graph capture forbids
+    zero = torch.zeros(p.shape, dtype=torch.int64, device=p.device)
+    labels = torch.where(p > RELEASE_THRESHOLD, zero + 1, zero)
+    return torch.where(p < -RELEASE_THRESHOLD, zero + 2, labels)
 
 
 def limb_orientation_weights(directions: torch.Tensor, config: OrientationConfig) -> torch.Tensor:

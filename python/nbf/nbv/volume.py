@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from ..body import constants as BC
-from ..body.lbs import blend_shapes, forward_kinematics, skin_points
+from ..body.lbs import blend_shapes, forward_kinematics, parent_index, skin_points
 from ..body.model import BodyModel, pose_to_rotmats
 from . import kernels as K
 from .limbs import JOINT_TO_LIMB, LIMB_FLIP_PERMUTATION, NUM_LIMBS, limb_directions
@@ -75,6 +75,8 @@ class NeuralBodyVolume(nn.Module):
             t = torch.as_tensor(value)
             self.register_buffer(name, t.float() if t.is_floating_point() else t.long())
         self.num_betas = min(num_betas, self.shapedirs.shape[-1])
+        # forward's parent gather as a device buffer (see lbs.parent_index); not persistent
+        self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
 
     @classmethod
     def from_body_model(cls, bm: BodyModel, num_kernels: int = DEFAULT_NUM_KERNELS,
@@ -159,7 +161,7 @@ class NeuralBodyVolume(nn.Module):
                 camera_rotation: Optional[torch.Tensor] = None) -> NBVOutput:
         """Pose the kernels. Arguments as ``BodyModel.forward`` (axis-angle or matrices);
         ``camera_rotation`` [B, 3, 3] world → camera for the orientation bins (default: the
-        body is already in the camera frame)."""
+        body is already in the camera frame). Capture-safe like ``BodyModel.forward``."""
         B = _batch(betas, global_orient, body_pose, transl, camera_rotation)
         dev, dt = self.rest_means.device, self.rest_means.dtype
         betas = torch.zeros(B, self.num_betas, device=dev, dtype=dt) if betas is None else betas
@@ -172,7 +174,7 @@ class NeuralBodyVolume(nn.Module):
         betas = betas.expand(B, -1)
         rest_means = self.rest_means[None] + blend_shapes(betas, self.shapedirs)
         rest_joints = self.joint_template[None] + blend_shapes(betas, self.joint_shapedirs)
-        joints, T = forward_kinematics(rot, rest_joints, self.parents)
+        joints, T = forward_kinematics(rot, rest_joints, self.parents, self.parent_idx)
         if transl is not None:
             joints = joints + transl[:, None]
             T = T.clone()
