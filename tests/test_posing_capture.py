@@ -2,8 +2,9 @@
 from host data and read no value back, and give the same bits as the code they replace.
 
 How "nothing syncs" is shown on a machine without a GPU (``find_host_traffic``): the models and
-their inputs are moved to the ``meta`` device, where tensors have no values, and forward (and
-backward) run under two interposers.
+their inputs are moved to the ``meta`` device, where tensors have no values, and forward and
+backward (alone, and in a whole fitting step with the renderer's registered meta kernels) run
+under two interposers.
 
 * On ``meta`` any op that reads a value — ``.item()``, ``bool(t)``, ``nonzero``, a boolean-mask
   write — raises, so a device→host sync cannot hide: the run itself is the proof.
@@ -28,6 +29,7 @@ from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
+import nbf_ext
 from nbf import camera
 from nbf.body import constants as C
 from nbf.body import load_template
@@ -317,3 +319,24 @@ def test_camera_helpers_cause_no_host_traffic():
     assert found == [] and out.shape == (2, 4)
     assert torch.equal(limb_orientation_labels(torch.zeros(1, 9, 3), OrientationConfig("release", 3)),
                        torch.zeros(1, 9, dtype=torch.int64))
+
+
+@pytest.mark.skipif(not nbf_ext.has_extension(), reason="the renderer's meta kernels need the compiled module")
+def test_a_whole_fitting_step_causes_no_host_traffic(nbv):
+    # the step of tests/test_nbv_graph_cuda.py (posing, render with the NBV's cutoff, loss,
+    # backward) on meta, the renderer running its registered fake kernels
+    meta = copy.deepcopy(nbv).to("meta")
+    x = {k: v.requires_grad_() for k, v in _to_meta(_inputs(2, 0, "axis-angle")).items()}
+    features = torch.zeros(meta.num_kernels, 16, device="meta")
+    target = torch.zeros(2, 80, 80, 16, device="meta")
+    intrinsics = camera.feature_map_intrinsics(camera.crop_intrinsics(2, device="meta"))
+
+    def step():
+        out = meta(**x)
+        r = nbf_ext.render(out.means, out.precisions, features, intrinsics, (80, 80), 10,
+                           cutoff=meta.render_cutoff)
+        loss = 1.0 - (r.features * target).sum(-1).mean() + 0.1 * r.weights.sum(-1).mean()
+        return torch.autograd.grad(loss, list(x.values()))
+
+    found, grads = find_host_traffic(step)
+    assert found == [] and [g.shape for g in grads] == [v.shape for v in x.values()]
