@@ -231,6 +231,35 @@ def test_nbv_forward_is_bitwise_the_old_code_path(nbv, form):
         assert set(labels.unique().tolist()) == {0, 1, 2}
 
 
+def _cotangent_loss(outputs):
+    """A fixed random linear function of every output (seeded per output)."""
+    return sum((v * torch.randn(v.shape, generator=torch.Generator().manual_seed(i))).sum()
+               for i, v in enumerate(outputs))
+
+
+def test_body_model_gradients_are_bitwise_the_old_code_path(bm):
+    x = {k: v.requires_grad_() for k, v in _inputs(3, 2, "axis-angle").items()}
+    keys = ("vertices", "joints", "joints_lsp", "transforms")
+    new = bm(**x)
+    g_new = torch.autograd.grad(_cotangent_loss([getattr(new, k) for k in keys]), list(x.values()))
+    old = _old_body_forward(bm, *x.values(), 3)
+    g_old = torch.autograd.grad(_cotangent_loss([old[k] for k in keys]), list(x.values()))
+    assert all(torch.equal(a, b) for a, b in zip(g_new, g_old))
+
+
+def test_nbv_gradients_match_the_old_code_path(nbv):
+    x = {k: v.requires_grad_() for k, v in _inputs(3, 2, "axis-angle").items()}
+    keys = ("means", "precisions", "joints", "limb_directions", "orientation_weights", "transforms")
+    new = nbv(**x)
+    g_new = torch.autograd.grad(_cotangent_loss([getattr(new, k) for k in keys]), list(x.values()))
+    old = _old_nbv_forward(nbv, *x.values(), None, 3)
+    g_old = torch.autograd.grad(_cotangent_loss([old[k] for k in keys]), list(x.values()))
+    # The limbs now read the joints through one unbind: each joint's cotangent is summed in
+    # another order (measured: at most 4e-7 of the largest entry), so float32 rounding only.
+    for a, b in zip(g_new, g_old):
+        assert torch.allclose(a, b, rtol=0, atol=2e-6 * float(b.abs().max()))
+
+
 def test_defaults_and_batch_broadcast_are_unchanged(bm):
     new = bm(betas=torch.zeros(1, 10), body_pose=torch.zeros(2, 69))
     old = _old_body_forward(bm, torch.zeros(1, 10), torch.zeros(2, 3), torch.zeros(2, 69), None, 2)

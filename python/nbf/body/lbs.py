@@ -63,10 +63,12 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
     rel = rest_joints.clone()
     par = parent_index(parents, rest_joints.device) if parent_idx is None else parent_idx
     rel[:, 1:] = rest_joints[:, 1:] - rest_joints[:, par[1:]]
-    local = rigid_transform(rot_mats, rel)  # B x J x 4 x 4
-    chain = [local[:, 0]]
+    local = rigid_transform(rot_mats, rel).unbind(1)  # J x (B x 4 x 4)
+    # one unbind rather than J selects: its backward is one stack, where J selects would each
+    # scatter into a zero [B, J, 4, 4] and then be summed (2J more kernels, same values)
+    chain = [local[0]]
     for j in range(1, J):
-        chain.append(chain[parents[j]] @ local[:, j])
+        chain.append(chain[parents[j]] @ local[j])
     world = torch.stack(chain, dim=1)  # B x J x 4 x 4: joint frames in posed space
     posed_joints = world[..., :3, 3]
     # G_j · G_j,rest⁻¹ with G_j,rest a pure translation by the rest joint: t' = t − R j_rest

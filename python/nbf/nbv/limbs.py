@@ -51,12 +51,13 @@ LIMB_COLORS = (
 
 def limb_endpoints(joints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """joints [B, 24, 3] → limb start and end points, each [B, 9, 3]."""
+    # One unbind, not a list index (a host tensor per call) nor a select per use (each one's
+    # backward scatters into a zero [B, 24, 3]); the torso's hip pair is stacked back.
+    j = joints.unbind(1)
     starts, ends = [], []
     for a, b in LIMB_JOINTS:
-        # a joint pair from selects and a stack, not a list index: no host tensor per call
-        starts.append(torch.stack([joints[:, i] for i in a], 1).mean(1) if isinstance(a, tuple)
-                      else joints[:, a])
-        ends.append(joints[:, b])
+        starts.append(torch.stack([j[i] for i in a], 1).mean(1) if isinstance(a, tuple) else j[a])
+        ends.append(j[b])
     return torch.stack(starts, 1), torch.stack(ends, 1)
 
 
