@@ -351,10 +351,10 @@ def test_camera_helpers_cause_no_host_traffic():
 
 
 @pytest.mark.skipif(not nbf_ext.has_extension(), reason="the renderer's meta kernels need the compiled module")
-def test_a_whole_fitting_step_causes_no_host_traffic(nbv):
+def test_a_whole_fitting_step_causes_no_host_traffic(bm):
     # the step of tests/test_nbv_graph_cuda.py (posing, render with the NBV's cutoff, loss,
     # backward) on meta, the renderer running its registered fake kernels
-    meta = copy.deepcopy(nbv).to("meta")
+    meta = NeuralBodyVolume.from_body_model(bm, num_kernels=60).to("meta")
     x = {k: v.requires_grad_() for k, v in _to_meta(_inputs(2, 0, "axis-angle")).items()}
     features = torch.zeros(meta.num_kernels, 16, device="meta")
     target = torch.zeros(2, 80, 80, 16, device="meta")
