@@ -9,7 +9,7 @@ import torch
 from nbf.body import load_template
 from nbf.data import SynthConfig, SynthPeople
 from nbf.nbv import NeuralBodyVolume
-from nbf.nbv.quality import feature_camera, fit_quality
+from nbf.nbv.quality import fit_quality
 from nbf.nbv.volume import RenderSettings
 
 NUM = 8  # pooled: per-sample correspondence varies by a few points
@@ -52,13 +52,3 @@ def test_release_precision_stays_an_option(bm):
     assert torch.equal(nbv.rest_precisions, 4000.0 * torch.eye(3).expand(858, 3, 3))
     # on the vertices, as the release
     assert torch.equal(nbv.rest_means, bm.v_template[nbv.kernel_vertex].double().float())
-
-
-def test_feature_camera_pixel_centres():
-    """Crop pixel centre 4i + 1.5 is feature pixel i: c' = (c + 0.5) / 4 − 0.5."""
-    K = torch.tensor([[[5000.0, 0, 159.5], [0, 5000.0, 100.0], [0, 0, 1]]])
-    intr = feature_camera(K)
-    assert intr.tolist() == [[1250.0, 1250.0, 39.5, 24.625]]
-    X = torch.tensor([0.01, -0.02, 4.0])  # any point: crop pixel u ↦ feature (u − 1.5) / 4
-    u = 5000.0 * X[0] / X[2] + 159.5
-    assert float(intr[0, 0] * X[0] / X[2] + intr[0, 2]) == pytest.approx((float(u) - 1.5) / 4)

@@ -9,11 +9,11 @@ import torch
 
 from nbf.body import load_template
 from nbf.body.symmetry import template_mirror_permutation, vertex_mirror_permutation
+from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data import PipelineConfig, SynthConfig, SynthPeople
 from nbf.data.pipeline import AugmentConfig, process
 from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.labels import block_majority, feature_labels
-from nbf.nbv.quality import feature_camera
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +102,7 @@ def test_engine_labels_agree_with_the_mesh(nbv, synth):
     pose, betas, transl = t("pose"), t("betas"), t("transl")
     with torch.no_grad():
         out = nbv(betas=betas, global_orient=pose[:, :3], body_pose=pose[:, 3:], transl=transl)
-    intr = feature_camera(t("K"))
+    intr = feature_map_intrinsics(intrinsics_from_matrix(t("K")))
     b, i, j = torch.nonzero(lab.foreground, as_tuple=True)
     mu = out.means[b, lab.kernel_map[b, i, j]]
     u = intr[b, 0] * mu[:, 0] / mu[:, 2] + intr[b, 2]

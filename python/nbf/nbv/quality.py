@@ -1,8 +1,8 @@
 """How well a Neural Body Volume stands for the mesh it was built from, measured in the image.
 
 The NBV, posed with a sample's ground truth, is rendered at the feature-map resolution (the
-crop camera through ``feature_camera``) and compared with the z-buffer labels of the same
-sample (``labels.py``):
+crop camera through ``nbf.camera.feature_map_intrinsics``) and compared with the z-buffer
+labels of the same sample (``labels.py``):
 
 * foreground: the likelihood's foreground mask, the soft silhouette ``weights.sum(-1) >
   FOREGROUND_THRESHOLD`` (``foreground_mask``), against the mesh silhouette at the same
@@ -25,6 +25,7 @@ import dataclasses
 
 import torch
 
+from ..camera import feature_map_intrinsics, intrinsics_from_matrix
 from . import labels as L
 
 FOREGROUND_THRESHOLD = 0.5  # soft silhouette level that splits object from background
@@ -48,14 +49,6 @@ class FitQuality:
         return dataclasses.asdict(self)
 
 
-def feature_camera(K: torch.Tensor, stride: int = 4) -> torch.Tensor:
-    """Intrinsics (fx, fy, cx, cy) [B, 4] of the stride-``stride`` feature map from crop
-    cameras K [B, 3, 3], pixel centres at integers: f' = f / s, c' = (c + 0.5) / s − 0.5."""
-    f = torch.stack([K[:, 0, 0], K[:, 1, 1]], -1) / stride
-    c = (torch.stack([K[:, 0, 2], K[:, 1, 2]], -1) + 0.5) / stride - 0.5
-    return torch.cat([f, c], -1)
-
-
 def foreground_mask(render) -> torch.Tensor:
     """The likelihood's foreground [B, H, W] bool: soft silhouette above the threshold."""
     return render.weights.sum(-1) > FOREGROUND_THRESHOLD
@@ -70,7 +63,8 @@ def render_ground_truth(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: to
               transl=transl)
     ones = torch.ones(nbv.num_kernels, 1, dtype=out.means.dtype, device=out.means.device)
     h = size // stride
-    return nbv.render(out, ones, feature_camera(K, stride), (h, h))
+    intrinsics = feature_map_intrinsics(intrinsics_from_matrix(K), stride)
+    return nbv.render(out, ones, intrinsics, (h, h))
 
 
 def fit_quality(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: torch.Tensor,
