@@ -102,12 +102,48 @@ def add_demo_parser(subparsers) -> None:
     demo.set_defaults(func=_cmd_demo)
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import torch.distributed as dist
+
+    from nbf.train import TrainConfig, load_config, train
+
+    cfg = load_config(args.config) if args.config else TrainConfig()
+    if args.backbone_weights:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+            cfg.model, backbone_weights=args.backbone_weights))
+    try:
+        trainer = train(cfg, args.out, resume=args.resume, show_progress=not args.quiet)
+        if trainer.rank == 0:
+            print(f"trained to step {trainer.step}: {args.out}")
+    finally:
+        if dist.is_available() and dist.is_initialized():
+            dist.destroy_process_group()
+    return 0
+
+
+def add_train_parser(subparsers) -> None:
+    tr = subparsers.add_parser(
+        "train", help="train the feature network, bank and regression head "
+                      "(several GPUs: torchrun --nproc_per_node N -m nbf train ...)")
+    tr.add_argument("--config", default=None,
+                    help="a .toml or .json file of nbf.train.TrainConfig fields (default: defaults)")
+    tr.add_argument("--out", default="nbf_train", help="output folder (default nbf_train)")
+    tr.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
+    tr.add_argument("--backbone-weights", default=None,
+                    help="torchvision-format ResNet state dict (e.g. ImageNet weights) for the backbone")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_cmd_train)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
     sub = parser.add_subparsers(dest="command", required=True)
     add_data_parser(sub)
     add_demo_parser(sub)
+    add_train_parser(sub)
     return parser
 
 
@@ -117,7 +153,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         return int(args.func(args) or 0)
     except Exception as err:  # a clean one-line message for expected input errors
         from nbf.data.errors import DataFormatError
-        if isinstance(err, (DataFormatError, FileNotFoundError)):
+        from nbf.train.checkpoint import CheckpointError
+        if isinstance(err, (DataFormatError, FileNotFoundError, CheckpointError)):
             print(f"nbf: error: {err}", file=sys.stderr)
             return 2
         raise

@@ -1,0 +1,229 @@
+"""The training configuration: typed, frozen dataclasses, read from a JSON or TOML file.
+
+A file gives any subset of the fields, nested by section (``[optim]`` in TOML, ``"optim":
+{...}`` in JSON); the rest keep their defaults. Unknown keys and values of the wrong type are
+errors that name the key, so a typo never silently trains with a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Tuple
+
+from ..model.net import NetConfig
+
+
+@dataclass(frozen=True)
+class NBVSettings:
+    """The Neural Body Volume whose kernels the bank holds.
+
+    num_kernels: N (paper and release 858).
+    orientation_scheme: "paper" (O directions on the camera y–z circle) or "release" (O = 3).
+    num_orientations: O; 1 for the paper's "no 3D-aware features" ablation.
+    precision: "spacing" (per-kernel, from the neighbour spacing) or "constant" (release).
+    """
+
+    num_kernels: int = 858
+    orientation_scheme: str = "paper"
+    num_orientations: int = 4
+    precision: str = "spacing"
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    """Where the training images come from.
+
+    source: "synth" (the synthetic engine, rendered on the fly) or "spin" (a SPIN-style
+        annotation .npz, e.g. one written by ``nbf data synth``, read with its images).
+    path: the annotation file for source "spin".
+    population: the synthetic engine's population (used once ``SynthConfig.population`` exists).
+    crop_size: image side in pixels (320 in the method; a multiple of 32).
+    num_samples: size of the synthetic index space; step t reads samples t·B … (mod this).
+    seed: seed of the synthetic engine and of the shuffling of a table.
+    occluder_prob: probability of random occluders per synthetic image.
+    augment: flip / scale / rotation / colour augmentation.
+    workers: DataLoader worker processes per rank (0: load in the training process).
+    prefetch: batches each worker prepares ahead.
+    """
+
+    source: str = "synth"
+    path: Optional[str] = None
+    population: str = "train"
+    crop_size: int = 320
+    num_samples: int = 10_000_000
+    seed: int = 0
+    occluder_prob: float = 0.25
+    augment: bool = True
+    workers: int = 4
+    prefetch: int = 4
+
+
+@dataclass(frozen=True)
+class LossSettings:
+    """Loss terms and weights (METHOD.md section 5; regression weights are the release's).
+
+    contrastive: False trains without the contrastive term (the paper's ablation).
+    contrastive_weight: weight of the contrastive cross-entropy.
+    temperature: softmax temperature of the contrastive term (0.07).
+    background_weight: exp-space weight of the background rows in its softmax (0.005).
+    repulsion_weight: weight of the background-repulsion term (mean cosine of background
+        features to every kernel feature); METHOD.md gives no value, 1 is this project's.
+    joints3d, joints2d, pose, betas, cam_scale: regression weights (300, 150, 60, 0.06, 1).
+    momentum: bank momentum m in φ ← normalize(m φ + (1 − m) x̄) (0.9).
+    queue_size: background queue length (2160).
+    background_per_image: background features pushed per image (10).
+    """
+
+    contrastive: bool = True
+    contrastive_weight: float = 1.0
+    temperature: float = 0.07
+    background_weight: float = 0.005
+    repulsion_weight: float = 1.0
+    joints3d: float = 300.0
+    joints2d: float = 150.0
+    pose: float = 60.0
+    betas: float = 0.06
+    cam_scale: float = 1.0
+    momentum: float = 0.9
+    queue_size: int = 2160
+    background_per_image: int = 10
+
+
+@dataclass(frozen=True)
+class OptimSettings:
+    """Optimiser and schedule.
+
+    optimizer: "adam" (paper) or "adamw".
+    lr: peak learning rate (paper 5e-5).
+    weight_decay: decoupled for adamw, L2 for adam.
+    schedule: "constant", "cosine" (to lr·min_lr_ratio at the last step) or "step"
+        (×0.1 at each of step_milestones).
+    warmup_steps: linear warm-up from 0.
+    min_lr_ratio: final lr of the cosine schedule, relative to lr.
+    step_milestones: steps of the "step" schedule.
+    grad_clip: max global gradient norm (0: no clipping).
+    accumulation: micro-batches per optimiser step.
+    """
+
+    optimizer: str = "adam"
+    lr: float = 5e-5
+    weight_decay: float = 0.0
+    schedule: str = "cosine"
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.01
+    step_milestones: Tuple[int, ...] = ()
+    grad_clip: float = 10.0
+    accumulation: int = 1
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    steps: optimiser steps in all (a resumed run continues to this).
+    batch_size: images per micro-batch per process (the global batch is batch_size ×
+        processes × accumulation).
+    seed: seed of the initial weights, the bank and each rank's sampling streams.
+    amp: bf16 autocast on CUDA (ignored on the CPU, which trains in float32).
+    device: "auto" (CUDA when available), "cpu" or "cuda".
+    log_every: steps between log lines (JSON lines, progress bar, TensorBoard).
+    checkpoint_every: steps between checkpoints (also written at the end).
+    keep_checkpoints: step checkpoints kept besides ``last.ckpt`` (0: only the last).
+    """
+
+    model: NetConfig = field(default_factory=NetConfig)
+    nbv: NBVSettings = field(default_factory=NBVSettings)
+    data: DataSettings = field(default_factory=DataSettings)
+    loss: LossSettings = field(default_factory=LossSettings)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    steps: int = 1000
+    batch_size: int = 64
+    seed: int = 0
+    amp: bool = True
+    device: str = "auto"
+    log_every: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 0
+
+    def __post_init__(self):
+        _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, ("paper", "release"))
+        _check_choice("nbv.precision", self.nbv.precision, ("spacing", "constant"))
+        _check_choice("data.source", self.data.source, ("synth", "spin"))
+        _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
+        _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
+        _check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        for name, v in (("steps", self.steps), ("batch_size", self.batch_size),
+                        ("log_every", self.log_every), ("checkpoint_every", self.checkpoint_every),
+                        ("optim.accumulation", self.optim.accumulation),
+                        ("nbv.num_kernels", self.nbv.num_kernels),
+                        ("nbv.num_orientations", self.nbv.num_orientations)):
+            if v < 1:
+                raise ValueError(f"{name} must be >= 1, got {v}")
+        if self.data.source == "spin" and not self.data.path:
+            raise ValueError("data.path is required for data.source = 'spin'")
+
+
+def _check_choice(name: str, value: str, choices) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+
+
+def config_to_dict(config) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def config_from_dict(d: dict, cls=TrainConfig, where: str = ""):
+    """Build ``cls`` from a (nested) dict: unknown keys and wrong types raise ValueError."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where or 'config'} must be a table of keys, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"unknown config key(s) {[where + k for k in unknown]}; "
+                         f"known in {where.rstrip('.') or 'the top level'}: {sorted(names)}")
+    kwargs = {k: _coerce(v, hints[k], where + k) for k, v in d.items()}
+    return cls(**kwargs)
+
+
+def _coerce(value: Any, hint, key: str):
+    if dataclasses.is_dataclass(hint):
+        return config_from_dict(value, hint, key + ".")
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:  # Optional[X]
+        if value is None:
+            return None
+        return _coerce(value, next(a for a in args if a is not type(None)), key)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"config key {key} must be a list, got {value!r}")
+        return tuple(_coerce(v, args[0], f"{key}[]") for v in value)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, str, bool, float) and (type(value) is not hint):
+        raise ValueError(f"config key {key} must be {hint.__name__}, got {value!r}")
+    return value
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a TrainConfig from a ``.json`` or ``.toml`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    text = path.read_text()
+    if path.suffix not in (".json", ".toml"):
+        raise ValueError(f"config file {path}: use a .json or .toml file")
+    try:
+        if path.suffix == ".toml":
+            import tomllib  # Python >= 3.11
+
+            d = tomllib.loads(text)
+        else:
+            d = json.loads(text)
+    except ValueError as err:  # JSONDecodeError and TOMLDecodeError are ValueErrors
+        raise ValueError(f"config file {path} does not parse: {err}") from None
+    return config_from_dict(d)

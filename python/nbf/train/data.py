@@ -1,0 +1,75 @@
+"""Training data: the dataset of a config and a sampler that can resume mid-epoch.
+
+The sample order is a pure function of (seed, step, rank): step t on rank r of W reads the
+positions t·B·W + r·B … + B − 1 of an endless stream made of one permutation of the dataset
+per epoch (the identity for the synthetic engine, whose every index is a new random person).
+A resumed run therefore reads exactly the samples the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterator, List
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from .config import DataSettings
+
+
+def build_dataset(cfg: DataSettings) -> Dataset:
+    """The training Dataset of ``cfg`` (synthetic engine or a SPIN-style annotation table)."""
+    from ..data import AugmentConfig, PipelineConfig
+
+    pipeline = PipelineConfig(crop_size=cfg.crop_size,
+                              augment=AugmentConfig() if cfg.augment else None)
+    if cfg.source == "synth":
+        from ..data import SynthConfig, SynthPeople
+
+        kw = dict(num_samples=cfg.num_samples, seed=cfg.seed, crop_size=cfg.crop_size,
+                  occluder_prob=cfg.occluder_prob, pipeline=pipeline)
+        if "population" in {f.name for f in dataclasses.fields(SynthConfig)}:
+            kw["population"] = cfg.population
+        return SynthPeople(SynthConfig(**kw))
+    from ..data import BodyDataset, load_spin_npz
+
+    return BodyDataset(load_spin_npz(cfg.path), pipeline, seed=cfg.seed)
+
+
+class StepSampler(Sampler[List[int]]):
+    """Batches of indices for steps ``start_step`` … ``end_step − 1`` (see module docstring).
+
+    shuffle: a new permutation of the dataset each epoch (seeded by (seed, epoch)); False:
+    the indices in order, epoch after epoch.
+    """
+
+    def __init__(self, length: int, batch_size: int, rank: int, world: int, seed: int,
+                 start_step: int, end_step: int, shuffle: bool):
+        if length < 1:
+            raise ValueError("the training dataset is empty")
+        self.length, self.batch, self.rank, self.world = length, batch_size, rank, world
+        self.seed, self.start, self.end, self.shuffle = seed, start_step, end_step, shuffle
+        self._perm_epoch, self._perm = -1, None
+
+    def __len__(self) -> int:
+        return max(0, self.end - self.start)
+
+    def _index(self, position: int) -> int:
+        epoch, i = divmod(position, self.length)
+        if not self.shuffle:
+            return i
+        if epoch != self._perm_epoch:
+            self._perm = np.random.default_rng([self.seed, epoch]).permutation(self.length)
+            self._perm_epoch = epoch
+        return int(self._perm[i])
+
+    def __iter__(self) -> Iterator[List[int]]:
+        for step in range(self.start, self.end):
+            first = (step * self.world + self.rank) * self.batch
+            yield [self._index(p) for p in range(first, first + self.batch)]
+
+
+def collate(samples):
+    """Stack a list of sample dicts (same keys and shapes) into a batch dict."""
+    return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}

@@ -1,0 +1,114 @@
+"""Training losses (METHOD.md section 5).
+
+* Contrastive (the release's form of the paper's L_FG, L_3D, L_BG): for each visible kernel of
+  each image, the query is the mean of its unit pixel features (one feature per visible kernel
+  and image, as the release samples one per kernel), normalised; softmax cross-entropy at
+  temperature τ over all N·O bank rows plus the background queue; the target is the query's own
+  (kernel, orientation) row; rows of its 1-ring neighbour kernels (every orientation) are
+  removed from the negatives; background rows count with weight w_bg in exp-space (log w_bg
+  added to their logits); the same kernel's other orientations stay negatives (L_3D).
+* Background repulsion: the mean cosine between sampled background features and every kernel
+  row, minimised.
+* Regression (release weights): 3D joints (pelvis-rooted, squared error), 2D joints (projected
+  with the weak-perspective camera as a perspective one at f = 5000 px per 320 px, squared
+  error in units of half the crop, weighted by visibility), pose rotation matrices (squared
+  error), β (squared error), camera scale prior exp(−10 s)².
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict
+
+import torch
+import torch.nn.functional as F
+
+REFERENCE_FOCAL = 5000.0  # px at a 320-px crop (METHOD.md section 4)
+REFERENCE_CROP = 320.0
+CAM_PRIOR_SHARPNESS = 10.0  # SPIN / PARE: exp(−10 s) penalises scales near and below 0
+MIN_CAM_SCALE = 1e-2  # keeps t_z = 2f/(S s) finite while the head is untrained
+PELVIS = 0
+
+
+def contrastive_loss(queries: torch.Tensor, target_rows: torch.Tensor, bank_rows: torch.Tensor,
+                     background: torch.Tensor, adjacency: torch.Tensor, num_orientations: int,
+                     temperature: float = 0.07, background_weight: float = 0.005
+                     ) -> torch.Tensor:
+    """queries [Q, D] (unit); target_rows [Q] int64 (kernel·O + orientation); bank_rows
+    [N·O, D]; background [M, D]; adjacency [N, N] bool (1-ring, False on the diagonal) →
+    mean cross-entropy (scalar; 0 when Q = 0)."""
+    if queries.shape[0] == 0:
+        return queries.sum() * 0.0
+    O = num_orientations
+    logits = queries @ bank_rows.T / temperature  # Q x N·O
+    neighbour = adjacency[target_rows // O]  # Q x N
+    masked = neighbour[:, :, None].expand(-1, -1, O).reshape(logits.shape)
+    logits = logits.masked_fill(masked, float("-inf"))
+    bg = queries @ background.T / temperature + math.log(background_weight)  # Q x M
+    return F.cross_entropy(torch.cat([logits, bg], dim=1), target_rows)
+
+
+def repulsion_loss(background_features: torch.Tensor, valid: torch.Tensor,
+                   bank_rows: torch.Tensor) -> torch.Tensor:
+    """Mean cosine of background features [P, D] (where ``valid`` [P]) to every bank row
+    [N·O, D] (scalar; 0 when none is valid)."""
+    x = F.normalize(background_features[valid], dim=-1)
+    if x.shape[0] == 0:
+        return background_features.sum() * 0.0
+    return (x @ bank_rows.T).mean()
+
+
+def project_weak_perspective(joints: torch.Tensor, cam: torch.Tensor) -> torch.Tensor:
+    """joints [B, J, 3] (body frame, rooted anywhere) and cam [B, 3] (s, tx, ty) → 2D [B, J, 2]
+    in units of half the crop around its centre, through the perspective camera the weak-
+    perspective one stands for: t = (tx, ty, 2 f / (S s)), f / S = 5000 / 320."""
+    s = cam[:, 0].clamp(min=MIN_CAM_SCALE)
+    f_half = 2.0 * REFERENCE_FOCAL / REFERENCE_CROP  # focal in units of half the crop
+    t = torch.stack([cam[:, 1], cam[:, 2], f_half / s], dim=-1)  # B x 3
+    p = joints + t[:, None]
+    return f_half * p[..., :2] / p[..., 2:3]
+
+
+def regression_losses(pred_rotmats: torch.Tensor, pred_betas: torch.Tensor, pred_cam: torch.Tensor,
+                      pred_joints: torch.Tensor, batch: Dict[str, torch.Tensor],
+                      crop_size: int) -> Dict[str, torch.Tensor]:
+    """Unweighted regression terms (scalars).
+
+    pred_rotmats [B, 24, 3, 3]; pred_betas [B, 10]; pred_cam [B, 3]; pred_joints [B, 24, 3]
+    (the NBV's joints for the predicted pose and β, no translation). batch: ``pose`` [B, 72]
+    axis-angle, ``betas`` [B, 10], ``smpl_joints3d`` [B, 24, 4], ``smpl_joints2d`` [B, 24, 3]
+    (crop pixels, visibility), ``has_smpl`` and ``has_smpl_joints`` [B].
+    """
+    from ..body.rotations import axis_angle_to_matrix
+
+    has_smpl = batch["has_smpl"].float()
+    has_j = batch["has_smpl_joints"].float()
+    gt_rot = axis_angle_to_matrix(batch["pose"].float().reshape(-1, 24, 3))
+    pose = _masked_mean(((pred_rotmats - gt_rot) ** 2).flatten(1).mean(1), has_smpl)
+    betas = _masked_mean(((pred_betas - batch["betas"].float()) ** 2).mean(1), has_smpl)
+    gt3 = batch["smpl_joints3d"][..., :3].float()
+    rel_pred = pred_joints - pred_joints[:, PELVIS:PELVIS + 1]
+    rel_gt = gt3 - gt3[:, PELVIS:PELVIS + 1]
+    j3 = _masked_mean(((rel_pred - rel_gt) ** 2).sum(-1).mean(1), has_j)
+    gt2 = batch["smpl_joints2d"].float()
+    half = crop_size / 2.0
+    gt_xy = (gt2[..., :2] - (crop_size - 1) / 2.0) / half
+    vis = gt2[..., 2]
+    pr_xy = project_weak_perspective(pred_joints, pred_cam)
+    err2 = ((pr_xy - gt_xy) ** 2).sum(-1) * vis
+    j2 = err2.sum() / vis.sum().clamp(min=1.0)
+    cam = (torch.exp(-CAM_PRIOR_SHARPNESS * pred_cam[:, 0]) ** 2).mean()
+    return {"joints3d": j3, "joints2d": j2, "pose": pose, "betas": betas, "cam_scale": cam}
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def kernel_queries(sums: torch.Tensor, counts: torch.Tensor):
+    """Per-image kernel queries from per-image id sums [B, R, D] and counts [B, R] →
+    (queries [Q, D] unit, target_rows [Q] int64) for every (image, row) with count > 0."""
+    b, r = torch.nonzero(counts > 0, as_tuple=True)
+    q = F.normalize(sums[b, r] / counts[b, r, None], dim=-1)
+    return q, r
+

@@ -1,0 +1,358 @@
+"""``nbf train``: 3D-aware contrastive training of the feature extractor with the regression
+head (METHOD.md section 5), on one device or under torchrun (DDP: NCCL on GPUs, gloo on CPUs).
+
+Per optimiser step and micro-batch: labels at feature resolution (``labels.batch_labels``),
+the network's forward, the losses against the current bank, backward (DDP averages the
+gradients); after the last micro-batch gradient clipping, the optimiser and the schedule.
+The bank is then updated from the batch's ground-truth labels (sums and counts all-reduced)
+and the background queue is fed (samples all-gathered), so every rank keeps the same bank.
+
+Output folder: ``config.json``, ``log.jsonl`` (one JSON object per logged step: losses,
+learning rate, images/s, share of time waiting for data), ``loss_curve.png``, ``last.ckpt``
+(and ``step_XXXXXXX.ckpt`` when ``keep_checkpoints`` > 0), TensorBoard scalars in ``tb/``
+when the tensorboard package is installed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import random
+import time
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+
+from ..body import load_template
+from ..body.rotations import rot6d_to_matrix
+from ..model import FeatureBank, NBFNet
+from ..model.bank import id_sums, label_ids, sample_background
+from ..model.unet import OUTPUT_STRIDE
+from ..nbv import NeuralBodyVolume, OrientationConfig
+from . import losses as L
+from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .config import TrainConfig, config_to_dict
+from .data import StepSampler, build_dataset, collate
+from .labels import batch_labels
+from .plot import draw_loss_curve
+
+# Config fields a resumed run may change (they do not alter what is computed).
+RESUMABLE_CHANGES = {"steps", "log_every", "checkpoint_every", "keep_checkpoints", "device",
+                     "data.workers", "data.prefetch"}
+REGRESSION_TERMS = ("joints3d", "joints2d", "pose", "betas", "cam_scale")
+
+
+def setup_distributed(device_kind: str) -> tuple[int, int, int]:
+    """(rank, world size, local rank); initialises the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device_kind == "cuda" else "gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0"))
+    return 0, 1, 0
+
+
+def _lr_lambda(cfg: TrainConfig):
+    o = cfg.optim
+
+    def factor(step: int) -> float:
+        if o.warmup_steps and step < o.warmup_steps:
+            return (step + 1) / o.warmup_steps
+        if o.schedule == "cosine":
+            t = min(1.0, (step - o.warmup_steps) / max(1, cfg.steps - o.warmup_steps))
+            return o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
+        if o.schedule == "step":
+            return 0.1 ** sum(step >= m for m in o.step_milestones)
+        return 1.0
+    return factor
+
+
+class Trainer:
+    """Builds everything from a TrainConfig; :meth:`run` trains to ``config.steps``.
+
+    dataset: overrides the config's data source (tests); resume: continue from
+    ``out_dir/last.ckpt``.
+    """
+
+    def __init__(self, config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False,
+                 dataset: Optional[Dataset] = None, show_progress: bool = True):
+        self.config = config
+        self.out = Path(out_dir)
+        kind = config.device if config.device != "auto" else (
+            "cuda" if torch.cuda.is_available() else "cpu")
+        self.rank, self.world, local = setup_distributed(kind)
+        self.device = torch.device(f"cuda:{local}" if kind == "cuda" else "cpu")
+        if kind == "cuda":
+            torch.cuda.set_device(self.device)
+        self.show_progress = show_progress and self.rank == 0
+        torch.manual_seed(config.seed)  # the same initial weights and bank on every rank
+        n = config.nbv
+        self.nbv = NeuralBodyVolume.from_body_model(
+            load_template(), num_kernels=n.num_kernels, precision=n.precision,
+            orientation=OrientationConfig(scheme=n.orientation_scheme,
+                                          num_bins=n.num_orientations)).to(self.device)
+        self.adjacency = self.nbv.adjacency_matrix()
+        self.net = NBFNet(config.model).to(self.device)
+        if kind == "cuda":
+            self.net = self.net.to(memory_format=torch.channels_last)
+        self.bank = FeatureBank(n.num_kernels, n.num_orientations, config.model.feature_dim,
+                                config.loss.queue_size, config.loss.momentum,
+                                torch.Generator().manual_seed(config.seed)).to(self.device)
+        self.model = (DistributedDataParallel(self.net, device_ids=[self.device] if kind == "cuda"
+                                              else None) if self.world > 1 else self.net)
+        opt = torch.optim.AdamW if config.optim.optimizer == "adamw" else torch.optim.Adam
+        self.optimizer = opt(self.net.parameters(), lr=config.optim.lr,
+                             weight_decay=config.optim.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(config))
+        # per-rank streams: background sampling here, anything global elsewhere
+        self.sample_gen = torch.Generator().manual_seed(config.seed * 7919 + 1 + self.rank)
+        random.seed(config.seed + self.rank)
+        np.random.seed(config.seed + self.rank)
+        torch.manual_seed(config.seed + 1 + self.rank)
+        self.step = 0
+        self.history: list[dict] = []
+        if resume:
+            self._resume(self.out / "last.ckpt")
+        self.dataset = dataset if dataset is not None else build_dataset(config.data)
+        self._tb = None
+
+    # ------------------------------------------------------------------ losses
+
+    def losses(self, batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+        """Forward and every loss term of one micro-batch (``total`` the weighted sum); also
+        returns the tensors the bank update needs under ``_ids``, ``_features``, ``_bg``."""
+        cfg, lc = self.config, self.config.loss
+        out = self.model(batch["image"])
+        feats = out.features
+        lab = batch_labels(self.nbv, batch, feats.shape[-2:], OUTPUT_STRIDE)
+        O = self.bank.num_orientations
+        ids = label_ids(lab.kernel_map, lab.orientation_map, lab.occluded_map, O)
+        terms: Dict[str, torch.Tensor] = {}
+        bg_x, bg_ok = sample_background(feats, lab.kernel_map, lc.background_per_image,
+                                        self.sample_gen)
+        zero = feats.new_zeros(())
+        if lc.contrastive:
+            sums, counts = id_sums(feats, ids, self.bank.num_rows)
+            q, rows = L.kernel_queries(sums, counts)
+            terms["contrastive"] = L.contrastive_loss(
+                q, rows, self.bank.rows(), self.bank.background, self.adjacency, O,
+                lc.temperature, lc.background_weight)
+            terms["repulsion"] = L.repulsion_loss(bg_x, bg_ok, self.bank.rows())
+        rot = rot6d_to_matrix(out.pose6d)
+        joints = self.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
+        terms.update(L.regression_losses(rot, out.betas, out.cam, joints, batch,
+                                         cfg.data.crop_size))
+        total = zero
+        if lc.contrastive:
+            total = total + lc.contrastive_weight * terms["contrastive"] \
+                + lc.repulsion_weight * terms["repulsion"]
+        for name in REGRESSION_TERMS:
+            total = total + getattr(lc, name) * terms[name]
+        terms["total"] = total
+        terms["_ids"], terms["_features"], terms["_bg"] = ids, feats.detach(), (bg_x, bg_ok)
+        return terms
+
+    # ------------------------------------------------------------------ loop
+
+    def _loader(self) -> DataLoader:
+        c = self.config
+        acc = c.optim.accumulation
+        sampler = StepSampler(len(self.dataset), c.batch_size, self.rank, self.world, c.data.seed,
+                              self.step * acc, c.steps * acc, shuffle=c.data.source != "synth")
+        kw = {}
+        if c.data.workers > 0:
+            kw = dict(num_workers=c.data.workers, prefetch_factor=c.data.prefetch,
+                      persistent_workers=False)
+        return DataLoader(self.dataset, batch_sampler=sampler, collate_fn=collate,
+                          pin_memory=self.device.type == "cuda", **kw)
+
+    def _to_device(self, batch):
+        return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+
+    def run(self, stop_at: Optional[int] = None) -> int:
+        """Train from the current step to ``config.steps`` (or to ``stop_at``, for tests that
+        simulate an interruption); returns the step reached."""
+        c = self.config
+        end = c.steps if stop_at is None else min(stop_at, c.steps)
+        if self.step >= end:
+            return self.step
+        self.net.train()
+        self._write_config()
+        acc = c.optim.accumulation
+        it = iter(self._loader())
+        bar = self._progress(end)
+        sums: Dict[str, torch.Tensor] = {}
+        wait = 0.0
+        t_log = time.perf_counter()
+        steps_logged = 0
+        while self.step < end:
+            self.optimizer.zero_grad(set_to_none=True)
+            for a in range(acc):
+                t0 = time.perf_counter()
+                batch = self._to_device(next(it))
+                wait += time.perf_counter() - t0
+                sync = a == acc - 1 or self.world == 1
+                ctx = self.model.no_sync() if not sync else contextlib.nullcontext()
+                with ctx:
+                    terms = self.losses(batch)
+                    (terms["total"] / acc).backward()
+                self._update_bank(terms)
+                for k, v in terms.items():
+                    if not k.startswith("_"):
+                        sums[k] = sums.get(k, 0.0) + v.detach() / acc
+            if c.optim.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(self.net.parameters(), c.optim.grad_clip)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.step += 1
+            steps_logged += 1
+            if self.step % c.log_every == 0 or self.step == end:
+                elapsed = time.perf_counter() - t_log
+                self._log(sums, steps_logged, elapsed, wait, bar)
+                sums, wait, steps_logged, t_log = {}, 0.0, 0, time.perf_counter()
+            if self.step % c.checkpoint_every == 0 or self.step == end:
+                self.save()
+        if bar is not None:
+            bar.close()
+        return self.step
+
+    @torch.no_grad()
+    def _update_bank(self, terms) -> None:
+        self.bank.update_from_labels(terms["_features"], terms["_ids"])
+        bg_x, bg_ok = terms["_bg"]
+        self.bank.enqueue(bg_x, bg_ok)
+
+    # ------------------------------------------------------------------ logging
+
+    def _progress(self, end: int):
+        if not self.show_progress:
+            return None
+        from tqdm import tqdm
+        return tqdm(total=end, initial=self.step, desc="nbf train", unit="step", dynamic_ncols=True)
+
+    def _log(self, sums, n: int, elapsed: float, wait: float, bar) -> None:
+        if self.rank != 0:
+            return
+        c = self.config
+        images = n * c.batch_size * c.optim.accumulation * self.world
+        rec = {"step": self.step, "lr": self.scheduler.get_last_lr()[0],
+               **{k: float(v) / n for k, v in sums.items()},
+               "images_per_s": images / max(elapsed, 1e-9),
+               "data_wait_share": wait / max(elapsed, 1e-9), "time": time.time()}
+        self.history.append(rec)
+        with open(self.out / "log.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if bar is not None:
+            bar.update(self.step - bar.n)
+            bar.set_postfix(loss=f"{rec['total']:.3g}", con=f"{rec.get('contrastive', 0):.3g}",
+                            img_s=f"{rec['images_per_s']:.1f}", wait=f"{rec['data_wait_share']:.0%}")
+        self._tensorboard(rec)
+
+    def _tensorboard(self, rec) -> None:
+        if self._tb is None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except Exception:  # tensorboard not installed
+                self._tb = False
+                return
+            self._tb = SummaryWriter(str(self.out / "tb"))
+        if self._tb:
+            for k, v in rec.items():
+                if k not in ("step", "time"):
+                    self._tb.add_scalar(k, v, rec["step"])
+
+    def _write_config(self) -> None:
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.json").write_text(json.dumps(config_to_dict(self.config), indent=2))
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state(self) -> dict:
+        rngs = [{"global": rng_state(), "sample": self.sample_gen.get_state()}]
+        if self.world > 1:
+            rngs = [None] * self.world
+            dist.all_gather_object(rngs, {"global": rng_state(),
+                                          "sample": self.sample_gen.get_state()})
+        return {"config": config_to_dict(self.config), "step": self.step,
+                "world_size": self.world, "model": self.net.state_dict(),
+                "bank": self.bank.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "rng": rngs}
+
+    def save(self) -> None:
+        state = self.state()  # a collective under DDP: every rank takes part
+        if self.rank == 0:
+            save_checkpoint(self.out / "last.ckpt", state)
+            if self.config.keep_checkpoints > 0:
+                save_checkpoint(self.out / f"step_{self.step:07d}.ckpt", state)
+                old = sorted(self.out.glob("step_*.ckpt"))[:-self.config.keep_checkpoints]
+                for p in old:
+                    p.unlink()
+            if self.history:
+                draw_loss_curve(self._read_log(), self.out / "loss_curve.png")
+        if self.world > 1:
+            dist.barrier()
+
+    def _read_log(self) -> list:
+        path = self.out / "log.jsonl"
+        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+    def _resume(self, path: Path) -> None:
+        state = load_checkpoint(path)
+        diff = _config_diff(state["config"], config_to_dict(self.config))
+        bad = sorted(k for k in diff if k not in RESUMABLE_CHANGES)
+        if bad:
+            raise CheckpointError(f"checkpoint {path} was trained with another configuration: "
+                                  + "; ".join(f"{k}: {diff[k][0]!r} → {diff[k][1]!r}" for k in bad[:8]))
+        if state["world_size"] != self.world:
+            raise CheckpointError(f"checkpoint {path} was written by {state['world_size']} "
+                                  f"process(es), this run has {self.world}: an exact resume "
+                                  "needs the same number")
+        try:
+            self.net.load_state_dict(state["model"], strict=True)
+            self.bank.load_state_dict(state["bank"], strict=True)
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.scheduler.load_state_dict(state["scheduler"])
+        except (RuntimeError, ValueError, KeyError) as err:
+            raise CheckpointError(f"checkpoint {path} does not fit this model: {err}") from None
+        self.bank.to(self.device)
+        mine = state["rng"][self.rank]
+        set_rng_state(mine["global"])
+        self.sample_gen.set_state(mine["sample"])
+        self.step = int(state["step"])
+        if self.rank == 0 and (self.out / "log.jsonl").is_file():
+            self.history = [r for r in self._read_log() if r["step"] <= self.step]
+
+    def close(self) -> None:
+        if self._tb:
+            self._tb.close()
+
+
+def _config_diff(old: dict, new: dict, prefix: str = "") -> Dict[str, tuple]:
+    out = {}
+    for k in set(old) | set(new):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.update(_config_diff(a, b, prefix + k + "."))
+        elif a != b:
+            out[prefix + k] = (a, b)
+    return out
+
+
+def train(config: TrainConfig, out_dir, resume: bool = False, show_progress: bool = True,
+          dataset: Optional[Dataset] = None) -> Trainer:
+    """Build a Trainer, run it to ``config.steps``, return it (the ``nbf train`` command)."""
+    trainer = Trainer(config, out_dir, resume=resume, dataset=dataset,
+                      show_progress=show_progress)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    return trainer
