@@ -1,0 +1,86 @@
+"""NBFNet: shapes, unit features, the head's starting point, the backbone-weights loader."""
+
+import warnings
+
+import pytest
+import torch
+
+from nbf.body.rotations import rot6d_to_matrix
+from nbf.model import NBFNet, NetConfig, UNet, load_backbone_weights
+from nbf.model.head import MEAN_CAM_SCALE
+from nbf.model.resnet import ResNet, build_resnet
+
+warnings.filterwarnings("ignore", message="nbf.model: torchvision does not import")
+
+
+def _torchvision_ok() -> bool:
+    try:
+        import torchvision.models  # noqa: F401
+        return True
+    except Exception:
+        return False
+
+
+@pytest.mark.parametrize("stages", [4, 3])
+def test_forward_shapes_and_unit_features(stages):
+    torch.manual_seed(0)
+    net = NBFNet(NetConfig(feature_dim=8, encoder_stages=stages, head_hidden=32)).eval()
+    with torch.no_grad():
+        out = net(torch.randn(2, 3, 64, 64))
+    assert out.features.shape == (2, 8, 16, 16)  # stride 4
+    assert out.pose6d.shape == (2, 24, 6) and out.betas.shape == (2, 10) and out.cam.shape == (2, 3)
+    # float32 normalisation: norms 1 to rounding
+    assert torch.allclose(out.features.norm(dim=1), torch.ones(2, 16, 16), atol=1e-5)
+    R = rot6d_to_matrix(out.pose6d)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand_as(R), atol=1e-5)
+    # the head starts near its mean: small output layers (gain 0.01), three iterations
+    assert torch.allclose(out.cam[:, 0], torch.full((2,), MEAN_CAM_SCALE), atol=0.2)
+
+
+def test_input_size_checked():
+    net = NBFNet(NetConfig(feature_dim=4, head_hidden=16))
+    with pytest.raises(ValueError, match="multiples of 32"):
+        net(torch.randn(1, 3, 48, 48))
+
+
+def test_backbone_weights_roundtrip(tmp_path):
+    torch.manual_seed(1)
+    donor = build_resnet(18)  # a torchvision-format ResNet-18 state dict, classifier included
+    path = tmp_path / "resnet18.pth"
+    torch.save(donor.state_dict(), path)
+    torch.manual_seed(2)
+    unet = UNet(18, 8)
+    load_backbone_weights(unet, path)
+    got = unet.backbone.state_dict()
+    for k, v in donor.state_dict().items():
+        if not k.startswith("fc."):
+            assert torch.equal(got[k], v), k
+    # the config route loads the same file
+    net = NBFNet(NetConfig(feature_dim=8, head_hidden=16, backbone_weights=str(path)))
+    assert torch.equal(net.unet.backbone.conv1.weight, donor.conv1.weight)
+
+
+def test_backbone_weights_mismatch_is_a_clear_error(tmp_path):
+    path = tmp_path / "resnet34.pth"
+    torch.save(ResNet(34).state_dict(), path)
+    with pytest.raises(ValueError, match="do not match a torchvision ResNet-18.*missing|unexpected"):
+        load_backbone_weights(UNet(18, 8), path)
+    sd = ResNet(18).state_dict()
+    sd["conv1.weight"] = sd["conv1.weight"][:32]
+    torch.save(sd, path)
+    with pytest.raises(ValueError, match="of another shape.*conv1.weight"):
+        load_backbone_weights(UNet(18, 8), path)
+    (tmp_path / "junk.pth").write_bytes(b"not a state dict")
+    with pytest.raises(ValueError, match="not a readable torch state dict"):
+        load_backbone_weights(UNet(18, 8), tmp_path / "junk.pth")
+
+
+@pytest.mark.skipif(not _torchvision_ok(), reason="torchvision does not import here")
+def test_twin_matches_torchvision():
+    import torchvision.models as tvm
+    torch.manual_seed(3)
+    tv = tvm.resnet50(weights=None).state_dict()
+    torch.manual_seed(3)
+    twin = ResNet(50).state_dict()
+    assert list(tv) == list(twin)
+    assert all(torch.equal(tv[k], twin[k]) for k in tv)

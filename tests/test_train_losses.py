@@ -1,0 +1,70 @@
+"""Losses against independent formulas; the config files."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nbf.train import TrainConfig, load_config
+from nbf.train.losses import contrastive_loss, project_weak_perspective, repulsion_loss
+
+
+def test_contrastive_matches_the_formula():
+    g = torch.Generator().manual_seed(0)
+    N, O, D, M = 4, 2, 5, 3
+    rows = F.normalize(torch.randn(N * O, D, generator=g), dim=1)
+    bg = F.normalize(torch.randn(M, D, generator=g), dim=1)
+    q = F.normalize(torch.randn(3, D, generator=g), dim=1)
+    target = torch.tensor([1, 4, 7])  # (kernel 0, o 1), (kernel 2, o 0), (kernel 3, o 1)
+    adj = torch.zeros(N, N, dtype=torch.bool)
+    adj[0, 1] = adj[1, 0] = adj[2, 3] = adj[3, 2] = True
+    got = contrastive_loss(q, target, rows, bg, adj, O, temperature=0.07, background_weight=0.005)
+    Q, R, B = q.double().numpy(), rows.double().numpy(), bg.double().numpy()
+    losses = []
+    for i, t in enumerate(target.tolist()):
+        k = t // O
+        allowed = [r for r in range(N * O) if not adj[k, r // O]]  # own kernel's rows stay
+        num = math.exp(Q[i] @ R[t] / 0.07)
+        den = sum(math.exp(Q[i] @ R[r] / 0.07) for r in allowed)
+        den += 0.005 * sum(math.exp(Q[i] @ B[m] / 0.07) for m in range(M))
+        losses.append(-math.log(num / den))
+    assert got.item() == pytest.approx(np.mean(losses), rel=1e-5)  # float32 logits up to 1/0.07
+
+
+def test_repulsion_is_mean_cosine():
+    x = torch.tensor([[1.0, 0.0], [0.0, 2.0], [9.0, 9.0]])
+    rows = torch.tensor([[1.0, 0.0], [0.0, -1.0]])
+    got = repulsion_loss(x, torch.tensor([True, True, False]), rows)
+    assert got.item() == pytest.approx((1 + 0 + 0 - 1) / 4)
+
+
+def test_weak_perspective_is_the_perspective_camera():
+    # a point at X in the body frame, camera (s, tx, ty): t_z = 2 f / (S s) with f = 5000 at
+    # S = 320; pixel u = f (X + tx) / (Z + tz) + (S - 1) / 2, returned as (u - c) / (S / 2)
+    X = torch.tensor([[[0.3, -0.5, 0.2]]])
+    cam = torch.tensor([[0.8, 0.1, -0.05]])
+    tz = 2 * 5000 / (320 * 0.8)
+    u = 5000 * (0.3 + 0.1) / (0.2 + tz) + 159.5
+    v = 5000 * (-0.5 - 0.05) / (0.2 + tz) + 159.5
+    got = project_weak_perspective(X, cam)[0, 0]
+    assert got.tolist() == pytest.approx([(u - 159.5) / 160, (v - 159.5) / 160], rel=1e-5)
+
+
+def test_config_files(tmp_path):
+    (tmp_path / "a.toml").write_text('steps = 7\n[optim]\nlr = 1\n[model]\ndecoder_channels = [8, 8, 8]\n')
+    cfg = load_config(tmp_path / "a.toml")
+    assert cfg.steps == 7 and cfg.optim.lr == 1.0 and cfg.model.decoder_channels == (8, 8, 8)
+    assert cfg.loss.temperature == 0.07 and cfg.loss.joints3d == 300.0  # defaults kept
+    (tmp_path / "b.json").write_text(json.dumps({"optim": {"lrr": 1}}))
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['optim.lrr'\]"):
+        load_config(tmp_path / "b.json")
+    (tmp_path / "c.json").write_text(json.dumps({"steps": "10"}))
+    with pytest.raises(ValueError, match="steps must be int"):
+        load_config(tmp_path / "c.json")
+    (tmp_path / "d.json").write_text(json.dumps({"optim": {"schedule": "linear"}}))
+    with pytest.raises(ValueError, match="optim.schedule must be one of"):
+        load_config(tmp_path / "d.json")
+    assert TrainConfig().batch_size == 64
