@@ -13,11 +13,13 @@ from nbf.train import TrainConfig
 from nbf.train.config import DataSettings, NBVSettings, OptimSettings
 
 TINY_KERNELS = 100
+# ResNet-18 without layer4 (2.8 M instead of 11.2 M parameters): the optimiser step and the
+# backward dominate a CPU step at these sizes.
 
 
 def tiny_config(crop: int = 32, **overrides) -> TrainConfig:
     cfg = TrainConfig(
-        model=NetConfig(backbone_depth=18, feature_dim=8, decoder_channels=(32, 16, 16),
+        model=NetConfig(backbone_depth=18, feature_dim=8, encoder_stages=3, decoder_channels=(16, 16),
                         head_hidden=32),
         nbv=NBVSettings(num_kernels=TINY_KERNELS),
         data=DataSettings(crop_size=crop, workers=0, augment=True),

@@ -1,0 +1,71 @@
+"""Checkpoints: corrupt files refused, atomic writes, and an exact resume."""
+
+import warnings
+
+import pytest
+import torch
+
+from nbf.train import CheckpointError, Trainer, load_checkpoint, save_checkpoint
+from train_fixtures import CachedSamples, tiny_config
+
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+
+
+def test_corrupt_checkpoint_refused(tmp_path):
+    p = save_checkpoint(tmp_path / "a.ckpt", {"step": 3, "w": torch.arange(1000.0)})
+    assert load_checkpoint(p)["step"] == 3
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one flipped bit in the tensor data
+    (tmp_path / "b.ckpt").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="corrupt or truncated: its checksum does not match"):
+        load_checkpoint(tmp_path / "b.ckpt")
+    (tmp_path / "c.ckpt").write_bytes(p.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_checkpoint(tmp_path / "c.ckpt")
+    torch.save({"step": 1}, tmp_path / "d.ckpt")
+    with pytest.raises(CheckpointError, match="not an nbf training checkpoint"):
+        load_checkpoint(tmp_path / "d.ckpt")
+
+
+def test_interrupted_write_keeps_the_old_checkpoint(tmp_path, monkeypatch):
+    p = save_checkpoint(tmp_path / "last.ckpt", {"step": 1})
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt  # a kill between writing the temporary file and the rename
+
+    monkeypatch.setattr("nbf.train.checkpoint.os.replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(p, {"step": 2})
+    assert load_checkpoint(p)["step"] == 1
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["last.ckpt"]  # no temporary left
+
+
+def _state(tr: Trainer):
+    return {**{"m." + k: v for k, v in tr.net.state_dict().items()},
+            **{"b." + k: v for k, v in tr.bank.state_dict().items()}}
+
+
+def test_resume_equals_uninterrupted_run(tmp_path):
+    torch.use_deterministic_algorithms(True)
+    data = CachedSamples(32, 8)
+    cfg = tiny_config(steps=3, checkpoint_every=1)
+    full = Trainer(cfg, tmp_path / "full", dataset=data, show_progress=False)
+    full.run()
+    part = Trainer(cfg, tmp_path / "part", dataset=data, show_progress=False)
+    part.run(stop_at=1)  # the "interruption": the process ends after the step-1 checkpoint
+    del part
+    resumed = Trainer(cfg, tmp_path / "part", resume=True, dataset=data, show_progress=False)
+    assert resumed.step == 1
+    resumed.run()
+    a, b = _state(full), _state(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k  # bitwise on the CPU
+    sa, sb = full.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    log = (tmp_path / "part" / "log.jsonl").read_text().splitlines()
+    assert len(log) == 3 and (tmp_path / "part" / "loss_curve.png").stat().st_size > 0
+
+    other = tiny_config(steps=3, seed=1)
+    with pytest.raises(CheckpointError, match="another configuration: seed: 0 → 1"):
+        Trainer(other, tmp_path / "part", resume=True, dataset=data, show_progress=False)
