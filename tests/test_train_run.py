@@ -1,0 +1,56 @@
+"""A tiny training run on one batch lowers the contrastive loss and raises kernel
+identification on that batch; ``nbf train`` is registered."""
+
+import dataclasses
+import warnings
+
+import torch
+
+from nbf.cli import build_parser
+from nbf.model import kernel_identification
+from nbf.model.unet import OUTPUT_STRIDE
+from nbf.train import Trainer
+from nbf.train.config import OptimSettings
+from nbf.train.data import collate
+from nbf.train.labels import batch_labels
+from train_fixtures import CachedSamples, tiny_config
+
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+STEPS = 12
+
+
+def _accuracy(tr: Trainer, batch) -> float:
+    # train-mode BatchNorm (batch statistics), as in the steps: a dozen steps barely move the
+    # running statistics that eval mode would use
+    with torch.no_grad():
+        f = tr.net(batch["image"]).features
+    lab = batch_labels(tr.nbv, batch, f.shape[-2:], OUTPUT_STRIDE)
+    return kernel_identification(f, lab.kernel_map, lab.orientation_map, lab.occluded_map,
+                                 tr.bank.features, tr.adjacency)["top1_kernel"]
+
+
+def test_tiny_run_learns_its_batch(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_config(crop=64, optim=OptimSettings(lr=3e-3, warmup_steps=0, schedule="constant"))
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, feature_dim=16))
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, 2), show_progress=False)
+    batch = collate([tr.dataset[0], tr.dataset[1]])
+    tr._update_bank(tr.losses(batch))  # the bank first holds the batch's own statistics
+    first = tr.losses(batch)["contrastive"].item()
+    acc0 = _accuracy(tr, batch)
+    for _ in range(STEPS):
+        tr.optimizer.zero_grad()
+        terms = tr.losses(batch)
+        terms["total"].backward()
+        tr.optimizer.step()
+        tr._update_bank(terms)
+    last = tr.losses(batch)["contrastive"].item()
+    acc1 = _accuracy(tr, batch)
+    print(f"contrastive {first:.3f} -> {last:.3f}, top-1 kernel {acc0:.3f} -> {acc1:.3f}")
+    assert last < 0.8 * first, (first, last)
+    assert acc1 > acc0 + 0.1, (acc0, acc1)
+
+
+def test_train_command_is_registered():
+    args = build_parser().parse_args(["train", "--config", "x.toml", "--resume", "--out", "d"])
+    assert args.command == "train" and args.resume and args.out == "d"
