@@ -4,6 +4,7 @@ identification on that batch; ``nbf train`` is registered."""
 import dataclasses
 import warnings
 
+import pytest
 import torch
 
 from nbf.cli import build_parser
@@ -54,3 +55,18 @@ def test_tiny_run_learns_its_batch(tmp_path):
 def test_train_command_is_registered():
     args = build_parser().parse_args(["train", "--config", "x.toml", "--resume", "--out", "d"])
     assert args.command == "train" and args.resume and args.out == "d"
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_steps_and_bf16_forward(tmp_path):
+    cfg = dataclasses.replace(tiny_config(crop=64, steps=2), device="cuda", amp=True)
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, 4), show_progress=False)
+    tr.run()
+    out = tr.net(collate([tr.dataset[0]])["image"].cuda())
+    assert out.features.dtype == torch.float32 and out.pose6d.dtype == torch.float32
+    # bf16 convolutions, float32 normalisation: unit to float32 rounding
+    assert torch.allclose(out.features.norm(dim=1), torch.ones_like(out.features[:, 0]), atol=1e-4)
+    rec = (tmp_path / "log.jsonl").read_text().splitlines()
+    assert len(rec) == 2 and all(torch.isfinite(torch.tensor(list(
+        v for k, v in __import__("json").loads(r).items() if isinstance(v, float)))).all() for r in rec)

@@ -3,7 +3,8 @@
 Subpackages (each depends only on those before it and on ``nbf_ext``'s public functions):
 ``body`` (SMPL-layout body model, the shipped Anny-derived template), ``nbv`` (Neural Body
 Volume: Gaussian kernels, limbs and orientation weights), ``data`` (synthetic engine, real
-loaders, crop/augmentation/occlusion).
+loaders, crop/augmentation/occlusion), ``model`` (U-Net features, regression head, feature
+bank), ``train`` (losses, checkpoints, the ``nbf train`` loop).
 """
 
 __version__ = "0.1.0"
