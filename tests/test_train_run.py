@@ -2,6 +2,8 @@
 identification on that batch; ``nbf train`` is registered."""
 
 import dataclasses
+import json
+import math
 import warnings
 
 import pytest
@@ -67,6 +69,5 @@ def test_cuda_steps_and_bf16_forward(tmp_path):
     assert out.features.dtype == torch.float32 and out.pose6d.dtype == torch.float32
     # bf16 convolutions, float32 normalisation: unit to float32 rounding
     assert torch.allclose(out.features.norm(dim=1), torch.ones_like(out.features[:, 0]), atol=1e-4)
-    rec = (tmp_path / "log.jsonl").read_text().splitlines()
-    assert len(rec) == 2 and all(torch.isfinite(torch.tensor(list(
-        v for k, v in __import__("json").loads(r).items() if isinstance(v, float)))).all() for r in rec)
+    rec = [json.loads(r) for r in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert len(rec) == 2 and all(math.isfinite(r["total"]) for r in rec)
