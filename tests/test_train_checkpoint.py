@@ -69,3 +69,20 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     other = tiny_config(steps=3, seed=1)
     with pytest.raises(CheckpointError, match="another configuration: seed: 0 → 1"):
         Trainer(other, tmp_path / "part", resume=True, dataset=data, show_progress=False)
+
+
+def test_export_and_load_pretrained(tmp_path):
+    from nbf.model import load_pretrained
+    from nbf.train import export_pretrained
+
+    data = CachedSamples(32, 8)
+    tr = Trainer(tiny_config(steps=1), tmp_path / "run", dataset=data, show_progress=False)
+    tr.run()
+    f = export_pretrained(tmp_path / "run" / "last.ckpt", tmp_path / "net.pt", torch.float32)
+    net, bank = load_pretrained(f)
+    assert torch.equal(bank.features, tr.bank.features)
+    x = data[0]["image"][None]
+    with torch.no_grad():
+        assert torch.equal(net(x).features, tr.net.eval()(x).features)
+    with pytest.raises(FileNotFoundError, match="no pretrained network"):
+        load_pretrained(tmp_path / "missing.pt")

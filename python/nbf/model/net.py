@@ -55,14 +55,15 @@ class NetOutput:
 class NBFNet(nn.Module):
     """image [B, 3, H, W] (ImageNet-normalised RGB; 320 × 320 in the method) → NetOutput.
 
-    On CUDA the forward runs under bf16 autocast with channels-last activations (move the
-    module with ``.to(memory_format=torch.channels_last)`` too for the full gain); on the CPU
-    it runs in float32. The outputs are float32 either way.
+    On CUDA the forward runs under bf16 autocast (``use_autocast``, default True) with
+    channels-last activations (move the module with ``.to(memory_format=torch.channels_last)``
+    too for the full gain); on the CPU it runs in float32. The outputs are float32 either way.
     """
 
     def __init__(self, config: NetConfig = NetConfig()):
         super().__init__()
         self.config = config
+        self.use_autocast = True
         self.unet = UNet(config.backbone_depth, config.feature_dim, config.encoder_stages,
                          config.decoder_channels or None)
         maps = (self.unet.bottleneck_channels,) + tuple(self.unet.decoder_channels)
@@ -78,7 +79,8 @@ class NBFNet(nn.Module):
         ctx = contextlib.nullcontext()
         if image.is_cuda:
             image = image.contiguous(memory_format=torch.channels_last)
-            ctx = torch.autocast("cuda", dtype=torch.bfloat16)
+            if self.use_autocast:
+                ctx = torch.autocast("cuda", dtype=torch.bfloat16)
         with ctx:
             u = self.unet(image)
             pose, betas, cam = self.head((u.bottleneck,) + u.decoder)

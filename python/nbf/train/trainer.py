@@ -100,6 +100,7 @@ class Trainer:
                                           num_bins=n.num_orientations)).to(self.device)
         self.adjacency = self.nbv.adjacency_matrix()
         self.net = NBFNet(config.model).to(self.device)
+        self.net.use_autocast = config.amp
         if kind == "cuda":
             self.net = self.net.to(memory_format=torch.channels_last)
         self.bank = FeatureBank(n.num_kernels, n.num_orientations, config.model.feature_dim,
