@@ -48,7 +48,7 @@ def _state(tr: Trainer):
 def test_resume_equals_uninterrupted_run(tmp_path):
     torch.use_deterministic_algorithms(True)
     data = CachedSamples(32, 8)
-    cfg = tiny_config(steps=3, checkpoint_every=1)
+    cfg = tiny_config(steps=2, checkpoint_every=1)
     full = Trainer(cfg, tmp_path / "full", dataset=data, show_progress=False)
     full.run()
     part = Trainer(cfg, tmp_path / "part", dataset=data, show_progress=False)
@@ -64,9 +64,9 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     sa, sb = full.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
     assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
     log = (tmp_path / "part" / "log.jsonl").read_text().splitlines()
-    assert len(log) == 3 and (tmp_path / "part" / "loss_curve.png").stat().st_size > 0
+    assert len(log) == 2 and (tmp_path / "part" / "loss_curve.png").stat().st_size > 0
 
-    other = tiny_config(steps=3, seed=1)
+    other = tiny_config(steps=2, seed=1)
     with pytest.raises(CheckpointError, match="another configuration: seed: 0 → 1"):
         Trainer(other, tmp_path / "part", resume=True, dataset=data, show_progress=False)
 

@@ -68,3 +68,18 @@ def test_config_files(tmp_path):
     with pytest.raises(ValueError, match="optim.schedule must be one of"):
         load_config(tmp_path / "d.json")
     assert TrainConfig().batch_size == 64
+
+
+def test_step_sampler_streams():
+    from nbf.train.data import StepSampler
+
+    # 2 ranks x batch 2 over a 5-row table: positions 4t + 2r …, one permutation per epoch
+    a = list(StepSampler(5, 2, 0, 2, seed=3, start_step=0, end_step=3, shuffle=True))
+    b = list(StepSampler(5, 2, 1, 2, seed=3, start_step=0, end_step=3, shuffle=True))
+    stream = [i for s in range(3) for i in a[s] + b[s]]
+    assert sorted(stream[:5]) == list(range(5)) and sorted(stream[5:10]) == list(range(5))
+    resumed = list(StepSampler(5, 2, 1, 2, seed=3, start_step=2, end_step=3, shuffle=True))
+    assert resumed == b[2:]
+    enc = list(StepSampler(5, 2, 0, 1, seed=3, start_step=0, end_step=4, shuffle=False,
+                           epoch_indexed=True))
+    assert enc[2] == [4, 5]  # row 4 of epoch 0, then row 0 of epoch 1 (5 = 1·5 + 0)

@@ -34,35 +34,56 @@ def build_dataset(cfg: DataSettings) -> Dataset:
         return SynthPeople(SynthConfig(**kw))
     from ..data import BodyDataset, load_spin_npz
 
-    return BodyDataset(load_spin_npz(cfg.path), pipeline, seed=cfg.seed)
+    return EpochDataset(BodyDataset(load_spin_npz(cfg.path), pipeline, seed=cfg.seed))
+
+
+class EpochDataset(Dataset):
+    """A table dataset read by stream position: item ``epoch·n + i`` is row i with the
+    augmentation stream of that epoch (``BodyDataset.set_epoch``), so each epoch draws new
+    augmentations while every (epoch, row) stays reproducible in any worker."""
+
+    epoch_indexed = True
+
+    def __init__(self, base):
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, position: int):
+        epoch, i = divmod(int(position), len(self.base))
+        self.base.set_epoch(epoch)
+        return self.base[i]
 
 
 class StepSampler(Sampler[List[int]]):
     """Batches of indices for steps ``start_step`` … ``end_step − 1`` (see module docstring).
 
     shuffle: a new permutation of the dataset each epoch (seeded by (seed, epoch)); False:
-    the indices in order, epoch after epoch.
+    the indices in order, epoch after epoch. epoch_indexed: yield epoch·length + index (for
+    :class:`EpochDataset`) instead of the index.
     """
 
     def __init__(self, length: int, batch_size: int, rank: int, world: int, seed: int,
-                 start_step: int, end_step: int, shuffle: bool):
+                 start_step: int, end_step: int, shuffle: bool, epoch_indexed: bool = False):
         if length < 1:
             raise ValueError("the training dataset is empty")
         self.length, self.batch, self.rank, self.world = length, batch_size, rank, world
         self.seed, self.start, self.end, self.shuffle = seed, start_step, end_step, shuffle
         self._perm_epoch, self._perm = -1, None
+        self.epoch_indexed = epoch_indexed
 
     def __len__(self) -> int:
         return max(0, self.end - self.start)
 
     def _index(self, position: int) -> int:
         epoch, i = divmod(position, self.length)
-        if not self.shuffle:
-            return i
-        if epoch != self._perm_epoch:
-            self._perm = np.random.default_rng([self.seed, epoch]).permutation(self.length)
-            self._perm_epoch = epoch
-        return int(self._perm[i])
+        if self.shuffle:
+            if epoch != self._perm_epoch:
+                self._perm = np.random.default_rng([self.seed, epoch]).permutation(self.length)
+                self._perm_epoch = epoch
+            i = int(self._perm[i])
+        return epoch * self.length + i if self.epoch_indexed else i
 
     def __iter__(self) -> Iterator[List[int]]:
         for step in range(self.start, self.end):

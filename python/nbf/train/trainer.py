@@ -166,7 +166,8 @@ class Trainer:
         c = self.config
         acc = c.optim.accumulation
         sampler = StepSampler(len(self.dataset), c.batch_size, self.rank, self.world, c.data.seed,
-                              self.step * acc, c.steps * acc, shuffle=c.data.source != "synth")
+                              self.step * acc, c.steps * acc, shuffle=c.data.source != "synth",
+                              epoch_indexed=getattr(self.dataset, "epoch_indexed", False))
         kw = {}
         if c.data.workers > 0:
             kw = dict(num_workers=c.data.workers, prefetch_factor=c.data.prefetch,
