@@ -32,6 +32,8 @@ def build_resnet(depth: int) -> nn.Module:
     global _WARNED
     try:
         import torchvision.models as tvm
+    except ModuleNotFoundError:  # not installed: the twin is the intended fallback, no warning
+        return ResNet(depth)
     except Exception as err:  # a broken torchvision install raises RuntimeError, not ImportError
         if not _WARNED:
             warnings.warn(f"nbf.model: torchvision does not import ({type(err).__name__}: {err});"
