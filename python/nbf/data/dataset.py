@@ -8,7 +8,8 @@ visibility) · keypoints3d [14, 4] / smpl_joints3d [24, 4] (camera frame, metres
 betas [10] · transl [3] · K [3, 3] (crop camera) · silhouette (the whole body, occluded
 parts included) / part_map / occlusion_mask (occluders in the source and the pipeline's patch)
 [S, S] uint8 · has_smpl, has_keypoints3d, has_smpl_joints, has_transl, has_camera,
-has_silhouette · center [2], box_size, rotation, flipped · index.
+has_silhouette · center [2], box_size, rotation, flipped · index. Every per-sample scalar is
+0-d, so a batch holds each of them as [B].
 
 Randomness: the generator of sample i is ``np.random.default_rng([seed, epoch, i])``, so a
 sample depends only on (seed, epoch, index) — not on worker count or order.
@@ -43,9 +44,17 @@ def read_image(path: str | os.PathLike, source: str = "", index: int = -1,
     return img
 
 
+def _tensor(value) -> torch.Tensor:
+    """A tensor of ``value``'s own shape: a 0-d array or a numpy / Python scalar stays 0-d, so
+    per-sample scalars collate to [B] (``np.ascontiguousarray`` would make them [1])."""
+    if not isinstance(value, (np.ndarray, np.generic)):
+        return torch.tensor(value)
+    a = np.asarray(value)
+    return torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a))
+
+
 def to_tensors(sample: Dict[str, np.ndarray]) -> Dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray)
-            else torch.tensor(v) for k, v in sample.items()}
+    return {k: _tensor(v) for k, v in sample.items()}
 
 
 class BodyDataset(Dataset):
