@@ -24,15 +24,17 @@ from .pose_sampler import ANGLE_LIMITS_DEG, PoseSampler, PoseSamplerConfig
 from .raster import Fragments, rasterize
 from .synth import SynthConfig, SynthPeople
 from .textures import (DTD_CATEGORIES, DTD_TEST_CATEGORIES, DTD_TRAIN_CATEGORIES,
-                       ImageFolderTextures, ProceduralTextures, dtd_textures)
+                       PROCEDURAL_FAMILIES, PROCEDURAL_TEST_FAMILIES, PROCEDURAL_TRAIN_FAMILIES,
+                       ImageFolderTextures, ProceduralTextures, dtd_textures, textures_for_split)
 
 __all__ = [
     "ANGLE_LIMITS_DEG", "AnnotationTable", "AugmentConfig", "BodyDataset", "DTD_CATEGORIES",
     "DTD_TEST_CATEGORIES", "DTD_TRAIN_CATEGORIES", "DataFormatError", "Fragments",
-    "ImageFolderTextures", "OcclusionConfig", "Patch", "PipelineConfig", "PoseSampler",
+    "ImageFolderTextures", "OcclusionConfig", "PROCEDURAL_FAMILIES",
+    "PROCEDURAL_TEST_FAMILIES", "PROCEDURAL_TRAIN_FAMILIES", "Patch", "PipelineConfig", "PoseSampler",
     "PoseSamplerConfig", "ProceduralTextures", "SynthConfig", "SynthPeople",
     "advocc_grid_size", "advocc_patch_size", "advocc_patches", "advocc_positions", "denormalize_image",
     "dtd_textures", "load_3doh50k_json", "load_3dpw_pkl", "load_humandata_npz",
     "load_spin_npz", "process", "rasterize", "read_image", "write_spin_npz",
-    "write_synthetic_dataset",
+    "textures_for_split", "write_synthetic_dataset",
 ]

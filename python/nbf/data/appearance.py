@@ -6,7 +6,10 @@ draws sleeve and leg lengths, a colour per region, a pattern per garment and a l
 shades every pixel by Lambert's law on interpolated vertex normals.
 
 Patterns are functions of the *rest-pose* surface point under the pixel, so they stay glued
-to the body when it moves (stripes follow the torso, checks bend with the legs).
+to the body when it moves (stripes follow the torso, checks bend with the legs). Like the
+background textures, the pattern families are split: garments of the test population wear only
+:data:`CLOTH_TEST_PATTERNS`, all others only :data:`CLOTH_TRAIN_PATTERNS` (plain cloth, a colour
+without a pattern, is worn in both: it has no structure to memorise).
 """
 
 from __future__ import annotations
@@ -73,6 +76,14 @@ def surface_regions(parts: np.ndarray, rest_points: np.ndarray, rest_joints: np.
     return region
 
 
+#: Garment pattern families (names index :data:`CLOTH_PATTERNS`; id 0 is plain cloth).
+CLOTH_PLAIN = "plain"
+CLOTH_TRAIN_PATTERNS: Tuple[str, ...] = ("hstripes", "vstripes", "checks", "diagonal")
+CLOTH_TEST_PATTERNS: Tuple[str, ...] = ("dots", "zigzag", "plaid", "waves")
+CLOTH_PATTERNS: Tuple[str, ...] = (CLOTH_PLAIN,) + CLOTH_TRAIN_PATTERNS + CLOTH_TEST_PATTERNS
+PLAIN_PROB = 0.45  # share of plain garments; the split's patterns share the rest evenly
+
+
 @dataclass(frozen=True)
 class LightConfig:
     ambient: Tuple[float, float] = (0.25, 0.5)
@@ -88,7 +99,7 @@ class Outfit:
     leg: float  # trouser length, fraction hip → ankle
     colors: np.ndarray  # [NUM_REGIONS, 3] BGR float 0..255
     second: np.ndarray  # [NUM_REGIONS, 3] pattern colour
-    pattern: np.ndarray  # [NUM_REGIONS] pattern id (0 solid, 1 h-stripes, 2 v-stripes, 3 checks)
+    pattern: np.ndarray  # [NUM_REGIONS] index into CLOTH_PATTERNS (0: plain)
     period: np.ndarray  # [NUM_REGIONS] pattern period in metres
     light_dir: np.ndarray  # [3] unit, from the surface towards the light (camera frame)
     ambient: float
@@ -100,14 +111,22 @@ def _cloth_color(rng: np.random.Generator) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0].astype(np.float32)
 
 
-def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig()) -> Outfit:
+def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
+                  patterns: Tuple[str, ...] = CLOTH_TRAIN_PATTERNS) -> Outfit:
+    """One appearance draw; garments wear plain cloth or one of ``patterns`` (names in
+    :data:`CLOTH_PATTERNS`)."""
+    if not patterns or any(p not in CLOTH_PATTERNS[1:] for p in patterns):
+        raise ValueError(f"patterns must be a non-empty subset of {CLOTH_PATTERNS[1:]}, "
+                         f"got {patterns}")
     colors = np.stack([_cloth_color(rng) for _ in range(NUM_REGIONS)])
     second = np.stack([_cloth_color(rng) for _ in range(NUM_REGIONS)])
     skin = SKIN_TONES_RGB[rng.integers(len(SKIN_TONES_RGB))] * rng.uniform(0.9, 1.1, 3)
     colors[SKIN] = np.clip(skin[::-1], 0, 255)
     colors[HAIR] = HAIR_RGB[rng.integers(len(HAIR_RGB))][::-1]
     colors[SHOES] *= 0.5
-    pattern = rng.choice(4, size=NUM_REGIONS, p=[0.45, 0.2, 0.15, 0.2])
+    ids = np.array([0] + [CLOTH_PATTERNS.index(p) for p in patterns])
+    prob = np.array([PLAIN_PROB] + [(1 - PLAIN_PROB) / len(patterns)] * len(patterns))
+    pattern = ids[rng.choice(len(ids), size=NUM_REGIONS, p=prob)]
     pattern[[SKIN, HAIR, SHOES]] = 0
     lx, ly = rng.uniform(-light.spread, light.spread, 2)
     d = np.array([lx, ly - 0.5, -1.0])  # from above on average; camera looks along +z
@@ -129,6 +148,32 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.normalize(n, dim=1, eps=1e-12)
 
 
+def _even(x: torch.Tensor) -> torch.Tensor:
+    return torch.floor(x).remainder(2) == 0
+
+
+def cloth_pattern_mask(pattern: torch.Tensor, u: torch.Tensor, v: torch.Tensor,
+                       period: torch.Tensor) -> torch.Tensor:
+    """[P] bool: where a garment shows its second colour, from the pattern id [P] (index into
+    :data:`CLOTH_PATTERNS`) and the rest-pose surface coordinates u (x + z, around the body)
+    and v (y, up) [P] in units of the pattern period [P] (metres)."""
+    a, b = u / period, v / period
+    fa, fb = a - torch.floor(a), b - torch.floor(b)
+    tri = (2 * fa - 1).abs()  # triangle wave along u, in [0, 1]
+    masks = {
+        "hstripes": _even(b), "vstripes": _even(a), "checks": _even(torch.floor(a) + b),
+        "diagonal": _even(a + b),
+        "dots": torch.hypot(fa - 0.5, fb - 0.5) < 0.3,
+        "zigzag": _even(b + 0.5 * tri),
+        "plaid": (fa < 0.3) ^ (fb < 0.3),
+        "waves": _even(b + 0.25 * torch.sin(2 * torch.pi * a)),
+    }
+    out = torch.zeros_like(pattern, dtype=torch.bool)
+    for name, mask in masks.items():
+        out |= (pattern == CLOTH_PATTERNS.index(name)) & mask
+    return out
+
+
 def shade(region: torch.Tensor, rest_xyz: torch.Tensor, normal: torch.Tensor,
           outfit: Outfit) -> torch.Tensor:
     """Colour [P, 3] (BGR 0..255) of P visible pixels from their region [P], rest-pose
@@ -137,12 +182,7 @@ def shade(region: torch.Tensor, rest_xyz: torch.Tensor, normal: torch.Tensor,
     alt = torch.from_numpy(outfit.second)[region]
     pat = torch.from_numpy(outfit.pattern)[region]
     period = torch.from_numpy(outfit.period.astype(np.float32))[region]
-    phase_y = torch.floor(rest_xyz[:, 1] / period)
-    phase_x = torch.floor((rest_xyz[:, 0] + rest_xyz[:, 2]) / period)
-    use_alt = torch.zeros_like(pat, dtype=torch.bool)
-    use_alt |= (pat == 1) & (phase_y.remainder(2) == 0)
-    use_alt |= (pat == 2) & (phase_x.remainder(2) == 0)
-    use_alt |= (pat == 3) & ((phase_x + phase_y).remainder(2) == 0)
+    use_alt = cloth_pattern_mask(pat, rest_xyz[:, 0] + rest_xyz[:, 2], rest_xyz[:, 1], period)
     albedo = torch.where(use_alt[:, None], alt, base)
     light = torch.from_numpy(outfit.light_dir.astype(np.float32))
     lambert = (normal @ light).clamp_min(0.0)

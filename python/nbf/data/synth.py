@@ -26,20 +26,31 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .appearance import LightConfig, sample_outfit, shade, surface_regions, vertex_normals
+from .appearance import (CLOTH_TEST_PATTERNS, CLOTH_TRAIN_PATTERNS, LightConfig, sample_outfit,
+                         shade, surface_regions, vertex_normals)
 from .dataset import to_tensors
 from .geometry import matrix_to_axis_angle, rot_x, rot_y, rot_z
 from .pipeline import REFERENCE_CROP, REFERENCE_FOCAL, PipelineConfig, make_raw_sample, process
 from .pose_sampler import PoseSampler, PoseSamplerConfig
 from .raster import front_facing, project, rasterize
 from .skeleton import LSP_JOINTS, SMPL_INDEX
-from .textures import ImageFolderTextures, ProceduralTextureConfig, ProceduralTextures
+from .textures import split_of_population, textures_for_split
+
+#: Stream tag of the augmentation generator (the render stream is [seed, index]).
+AUGMENT_STREAM = 1
+
+
+def augmentation_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
+    """The augmentation generator of sample ``index`` in ``epoch``: a sample depends only on
+    (seed, epoch, index), the same whether rendered on the fly or read from a shard."""
+    return np.random.default_rng([seed, index, AUGMENT_STREAM, epoch])
 
 
 @dataclass(frozen=True)
 class SynthConfig:
     num_samples: int = 10000
     seed: int = 0
+    population: str = "template"
     crop_size: int = REFERENCE_CROP
     focal_at_reference: float = REFERENCE_FOCAL  # px at a 320-px crop; scaled with crop_size
     fill_range: Tuple[float, float] = (0.6, 0.92)  # body's larger side / crop side
@@ -115,12 +126,17 @@ class SynthPeople(Dataset):
             self.rest_joints = self.body().joints[0].cpu().numpy()
         self.rest_verts = torch.from_numpy(rest).float()
         self.outward_ccw = _outward_ccw(self.rest_verts, self.faces)
-        tex_seed = int(np.random.default_rng([config.seed, 7]).integers(2**31))
-        self.textures = (ImageFolderTextures(config.background_dir) if config.background_dir
-                         else ProceduralTextures(ProceduralTextureConfig(seed=tex_seed)))
+        self.split = split_of_population(config.population)
+        self.textures = synth_textures(config)
+        self.cloth_patterns = CLOTH_TEST_PATTERNS if self.split == "test" else CLOTH_TRAIN_PATTERNS
+        self.epoch = 0
 
     def __len__(self) -> int:
         return self.config.num_samples
+
+    def set_epoch(self, epoch: int) -> None:
+        """Augmentation draws depend on the epoch (the rendered people do not)."""
+        self.epoch = int(epoch)
 
     @property
     def focal(self) -> float:
@@ -207,7 +223,7 @@ class SynthPeople(Dataset):
         vpx = project(verts, torch.from_numpy(K))
         frag = rasterize(vpx, self.faces, S, S,
                          front_facing(verts, self.faces, self.outward_ccw))
-        outfit = sample_outfit(rng, self.config.light)
+        outfit = sample_outfit(rng, self.config.light, self.cloth_patterns)
         image = self._background(rng)
         m = frag.mask
         f = frag.face[m]
@@ -255,24 +271,44 @@ class SynthPeople(Dataset):
                     bbox=bbox, family=body["family"], yaw=np.float32(body["yaw"]))
 
     def raw_sample(self, index: int) -> Dict[str, np.ndarray]:
-        r = self.render(index)
-        S = self.config.crop_size
-        K = r["K"]
-        return make_raw_sample(
-            r["image"], ((S - 1) / 2.0, (S - 1) / 2.0), float(S), keypoints2d=r["keypoints2d"],
-            pose=r["pose"], betas=r["betas"], keypoints3d=r["keypoints3d"],
-            smpl_joints2d=r["smpl_joints2d"], smpl_joints3d=r["smpl_joints3d"],
-            transl=r["transl"], focal=np.array([K[0, 0], K[1, 1]]),
-            principal_point=K[:2, 2], silhouette=r["silhouette"], part_map=r["part_map"],
-            occlusion_mask=r["occluder_mask"])
+        return raw_from_render(self.render(index))
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
-        cfg = self.config
-        raw = self.raw_sample(index)
-        rng = np.random.default_rng([cfg.seed, index, 1])  # augmentation stream
-        out = process(raw, cfg.pipeline, rng, self.textures)
-        out["index"] = np.int64(index)
-        return to_tensors(out)
+        return process_rendered(self.render(index), index, self.config, self.epoch,
+                                self.textures)
+
+
+def synth_textures(config: SynthConfig):
+    """The texture source of a config: its population's split of the procedural families
+    (bank seeded from ``config.seed``) or of ``config.background_dir``'s categories."""
+    tex_seed = int(np.random.default_rng([config.seed, 7]).integers(2**31))
+    return textures_for_split(split_of_population(config.population), config.background_dir,
+                              tex_seed)
+
+
+def raw_from_render(r: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """The pipeline's raw sample (:func:`make_raw_sample`) of a rendered sample (crop frame:
+    the box is the whole image)."""
+    S = r["image"].shape[0]
+    K = r["K"]
+    return make_raw_sample(
+        r["image"], ((S - 1) / 2.0, (S - 1) / 2.0), float(S), keypoints2d=r["keypoints2d"],
+        pose=r["pose"], betas=r["betas"], keypoints3d=r["keypoints3d"],
+        smpl_joints2d=r["smpl_joints2d"], smpl_joints3d=r["smpl_joints3d"],
+        transl=r["transl"], focal=np.array([K[0, 0], K[1, 1]]),
+        principal_point=K[:2, 2], silhouette=r["silhouette"], part_map=r["part_map"],
+        occlusion_mask=r["occluder_mask"])
+
+
+def process_rendered(r: Dict[str, np.ndarray], index: int, config: SynthConfig, epoch: int,
+                     textures) -> Dict[str, torch.Tensor]:
+    """The training sample of rendered sample ``index``: crop pipeline with the augmentation
+    stream of (seed, epoch, index). Shared by :class:`SynthPeople` and the shard loader, so
+    both give the same sample for the same raw one."""
+    rng = augmentation_rng(config.seed, epoch, index)
+    out = process(raw_from_render(r), config.pipeline, rng, textures)
+    out["index"] = np.int64(index)
+    return to_tensors(out)
 
 
 def _outward_ccw(verts: torch.Tensor, faces: torch.Tensor) -> bool:
