@@ -16,11 +16,20 @@ from typing import List, Optional
 def _cmd_data_synth(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from nbf.data.export import PREVIEW_FILE, write_synthetic_dataset
     from nbf.data.synth import SynthConfig
 
-    cfg = replace(SynthConfig(), crop_size=args.crop_size, occluder_prob=args.occluder_prob,
+    cfg = replace(SynthConfig(), seed=args.seed, population=args.population,
+                  crop_size=args.crop_size, occluder_prob=args.occluder_prob,
                   background_dir=args.background_dir)
+    if args.shards:
+        from nbf.data.shards import write_shards
+
+        index = write_shards(args.shards, args.num, cfg, shard_size=args.shard_size,
+                             workers=args.workers, show_progress=not args.quiet)
+        print(f"wrote {args.num} samples in shards: {index}")
+        return 0
+    from nbf.data.export import PREVIEW_FILE, write_synthetic_dataset
+
     ann = write_synthetic_dataset(args.out, args.num, args.seed, cfg, workers=args.workers,
                                   preview_count=args.preview, show_progress=not args.quiet)
     print(f"wrote {args.num} samples: {ann}")
@@ -62,8 +71,18 @@ def add_data_parser(subparsers) -> None:
     data = subparsers.add_parser("data", help="datasets: synthesize, inspect")
     sub = data.add_subparsers(dest="data_command", required=True)
 
-    synth = sub.add_parser("synth", help="render a synthetic people dataset (SPIN-style npz)")
-    synth.add_argument("--out", required=True, help="output folder")
+    synth = sub.add_parser("synth", help="render a synthetic people dataset (SPIN-style npz, "
+                                          "or memory-mappable shards for training)")
+    where = synth.add_mutually_exclusive_group(required=True)
+    where.add_argument("--out", help="output folder: JPEG/PNG files + annotations.npz")
+    where.add_argument("--shards", metavar="DIR",
+                       help="output folder: uint8 .npy shards + index.json, read by "
+                            "nbf.data.ShardDataset; rerun to resume an interrupted write")
+    synth.add_argument("--shard-size", type=int, default=1000,
+                       help="samples per shard (default 1000)")
+    synth.add_argument("--population", default="template",
+                       help="people and texture split: train, test or template (default); "
+                            "test draws textures and garment patterns from the test families")
     synth.add_argument("--num", type=int, required=True, help="number of samples")
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     synth.add_argument("--crop-size", type=int, default=320, help="image side (default 320)")

@@ -5,31 +5,39 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Iterable, Iterator, Optional, TypeVar
+from typing import Callable, Iterable, Iterator, Optional, TypeVar
 
 T = TypeVar("T")
 
 
 def progress(items: Iterable[T], total: Optional[int] = None, desc: str = "",
-             enabled: bool = True) -> Iterator[T]:
+             enabled: bool = True, count: Optional[Callable[[T], int]] = None,
+             initial: int = 0) -> Iterator[T]:
+    """Yield ``items``, reporting progress towards ``total``. Each item counts 1, or
+    ``count(item)`` (e.g. the images in a written shard); ``initial`` is work already done
+    (a resumed job)."""
     if not enabled:
         yield from items
         return
+    weight = count or (lambda item: 1)
     try:
         from tqdm import tqdm
     except ImportError:
         tqdm = None
     if tqdm is not None:
-        yield from tqdm(items, total=total, desc=desc, file=sys.stderr)
+        with tqdm(total=total, initial=initial, desc=desc, file=sys.stderr) as bar:
+            for item in items:
+                yield item
+                bar.update(weight(item))
         return
     start = last = time.monotonic()
-    done = 0
+    done = initial
     for item in items:
         yield item
-        done += 1
+        done += weight(item)
         now = time.monotonic()
         if now - last >= 1.0 or done == total:
-            rate = done / max(now - start, 1e-9)
+            rate = (done - initial) / max(now - start, 1e-9)
             of = f"/{total}" if total else ""
             sys.stderr.write(f"\r{desc} {done}{of} ({rate:.1f}/s)")
             sys.stderr.flush()
