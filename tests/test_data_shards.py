@@ -194,3 +194,13 @@ def test_the_cli_writes_shards(tmp_path, body, monkeypatch):
     ref = SynthPeople(ds.config, body)
     assert np.array_equal(ds.raw(2)["image"], ref.render(2)["image"])
     assert shards_mod.read_index(out)["population"] == "test"
+
+
+def test_normalize_batch_matches_the_per_sample_normalization():
+    from nbf.data.pipeline import normalize_batch, normalize_image
+    img = np.random.default_rng(0).integers(0, 256, (2, 5, 7, 3), dtype=np.uint8)
+    got = normalize_batch(torch.from_numpy(img)).numpy()
+    assert got.shape == (2, 3, 5, 7) and got.dtype == np.float32
+    assert np.array_equal(got[1], normalize_image(img[1]))  # the same table: exact
+    with pytest.raises(ValueError, match="uint8"):
+        normalize_batch(torch.zeros(1, 5, 7, 3))

@@ -176,6 +176,20 @@ def normalize_image(img_bgr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(hwc.transpose(2, 0, 1)[::-1])
 
 
+def normalize_batch(images: "torch.Tensor") -> "torch.Tensor":
+    """:func:`normalize_image` for a batch on any device: uint8 [B, H, W, 3] BGR (samples of a
+    pipeline with ``normalize=False``) → float32 [B, 3, H, W] RGB. Moving uint8 through the
+    loader and normalizing on the GPU carries 4x fewer bytes."""
+    import torch
+
+    if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
+        raise ValueError(f"images must be uint8 [B, H, W, 3], got {images.dtype} "
+                         f"{tuple(images.shape)}")
+    lut = torch.from_numpy(_NORM_LUT).to(images.device)  # [3 (RGB), 256]
+    idx = images.flip(-1).permute(0, 3, 1, 2).long()  # B x 3 (RGB) x H x W
+    return torch.stack([lut[c][idx[:, c]] for c in range(3)], 1)
+
+
 def denormalize_image(chw: np.ndarray) -> np.ndarray:
     """Inverse of :func:`normalize_image` → uint8 [H, W, 3] BGR."""
     rgb = chw.transpose(1, 2, 0) * np.array(IMAGENET_STD_RGB) + np.array(IMAGENET_MEAN_RGB)

@@ -1,0 +1,190 @@
+"""Training data throughput: the synthetic engine against pre-rendered shards (images/s, 320 px,
+augmented: flip / rotation / scale / colour / background fill, occlusion patch p = 0.5).
+
+Labels, each warmed up and timed over ``--repeats`` runs (median, min, max):
+
+* ``engine_render``, ``engine_getitem`` — one process, SynthPeople.render / __getitem__;
+* ``shard_getitem`` — one process, ShardDataset.__getitem__ (memory map + crop pipeline):
+  images/s per core of the augmentation alone;
+* ``shard_write_w{N}`` — write_shards of ``--num`` samples with N workers (one run);
+* ``engine_loader_w{N}``, ``shard_loader_w{N}`` — DataLoader, batch 64, N workers, shuffled;
+  with ``--device cuda`` pinned memory and every tensor copied to the GPU (synchronized);
+* ``shard_loader_uint8_w{N}`` — the same with uint8 HWC images out of the workers
+  (``normalize=False``), normalized on the device: 4x fewer bytes through the queues.
+
+It writes its own shard set into a temporary folder first (the GPU machine holds none).
+
+    PYTHONPATH=python python bench/bench_data.py --device cpu --workers 2 \\
+        --out bench/results/data_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import torch
+from torch.utils.data import DataLoader, RandomSampler
+
+from nbf.body import load_template
+from nbf.data import (AugmentConfig, OcclusionConfig, PipelineConfig, ShardDataset, SynthConfig,
+                      SynthPeople, write_shards)
+from nbf.data.pipeline import normalize_batch
+
+BATCH = 64
+
+
+def _cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _commit() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
+                                       text=True, stderr=subprocess.DEVNULL).strip()
+        dirty = subprocess.check_output(
+            ["git", "-C", str(root), "status", "--porcelain", "--", "python", "bench/*.py"],
+            text=True, stderr=subprocess.DEVNULL).strip()
+    except Exception:
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def _stats(rates, per_run: int) -> dict:
+    return {"images_per_s_median": statistics.median(rates), "images_per_s_min": min(rates),
+            "images_per_s_max": max(rates), "images_per_run": per_run, "repeats": len(rates)}
+
+
+def _time(fn, n: int, repeats: int) -> dict:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(n)
+        rates.append(n / (time.perf_counter() - t0))
+    return _stats(rates, n)
+
+
+def _worker_init(_: int) -> None:
+    cv2.setNumThreads(1)  # one worker per core: OpenCV's own pool would oversubscribe
+
+
+def _loader_rate(ds, workers: int, device: torch.device, batches: int, repeats: int,
+                 normalize_on_device: bool = False) -> dict:
+    cuda = device.type == "cuda"
+    warm = 2 * max(workers, 1)
+    total = (warm + repeats * batches) * BATCH
+    loader = DataLoader(ds, batch_size=BATCH, num_workers=workers, pin_memory=cuda,
+                        sampler=RandomSampler(ds, replacement=True, num_samples=total,
+                                              generator=torch.Generator().manual_seed(0)),
+                        persistent_workers=workers > 0, worker_init_fn=_worker_init,
+                        prefetch_factor=4 if workers > 0 else None)
+    it = iter(loader)
+
+    def take(n: int) -> None:
+        for _ in range(n):
+            batch = next(it)
+            moved = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            if normalize_on_device:
+                moved["image"] = normalize_batch(moved["image"])
+        if cuda:
+            torch.cuda.synchronize()
+
+    take(warm)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        take(batches)
+        rates.append(batches * BATCH / (time.perf_counter() - t0))
+    del it
+    return _stats(rates, batches * BATCH)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--num", type=int, default=1024, help="samples in the temporary shard set")
+    p.add_argument("--shard-size", type=int, default=128)
+    p.add_argument("--engine-images", type=int, default=30, help="per single-process run")
+    p.add_argument("--batches", type=int, default=20, help="batches of 64 per loader run")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--out", required=True)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    if device.type == "cuda":
+        torch.zeros(1, device=device)  # context creation outside the timings
+    t_start = time.perf_counter()
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+    body = load_template()
+    pipe = PipelineConfig(augment=AugmentConfig(), occlusion=OcclusionConfig(prob=0.5))
+    cfg = SynthConfig(num_samples=args.num, seed=0, population="train", pipeline=pipe)
+    results = {}
+    engine = SynthPeople(cfg, body)
+    for i in range(3):
+        engine[i]
+    counter = iter(range(10, 10**9))
+    results["engine_render"] = _time(lambda n: [engine.render(next(counter)) for _ in range(n)],
+                                     args.engine_images, args.repeats)
+    results["engine_getitem"] = _time(lambda n: [engine[next(counter) % len(engine)]
+                                                 for _ in range(n)],
+                                      args.engine_images, args.repeats)
+    with tempfile.TemporaryDirectory(prefix="nbf_bench_data_") as tmp:
+        t0 = time.perf_counter()
+        write_shards(tmp, args.num, cfg, body_model=body, shard_size=args.shard_size,
+                     workers=args.workers, show_progress=False)
+        rate = args.num / (time.perf_counter() - t0)
+        results[f"shard_write_w{args.workers}"] = _stats([rate], args.num)
+        shards = ShardDataset(tmp)
+        for i in range(3):
+            shards[i]
+        results["shard_getitem"] = _time(
+            lambda n: [shards[next(counter) % len(shards)] for _ in range(n)],
+            4 * args.engine_images, args.repeats)
+        w = args.workers
+        results[f"engine_loader_w{w}"] = _loader_rate(engine, w, device, max(2, args.batches // 4),
+                                                      args.repeats)
+        results[f"shard_loader_w{w}"] = _loader_rate(shards, w, device, args.batches,
+                                                     args.repeats)
+        raw8 = ShardDataset(tmp, pipeline=PipelineConfig(augment=AugmentConfig(),
+                                                         occlusion=OcclusionConfig(prob=0.5),
+                                                         normalize=False))
+        results[f"shard_loader_uint8_w{w}"] = _loader_rate(raw8, w, device, args.batches,
+                                                           args.repeats, normalize_on_device=True)
+    report = {
+        "benchmark": "training data path: synthetic engine vs shards", "crop_size": 320,
+        "batch_size": BATCH, "augment": "AugmentConfig() + occlusion patch p=0.5",
+        "device": (torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"),
+        "pinned_memory": device.type == "cuda", "workers": args.workers, "results": results,
+        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "platform": platform.platform(),
+                    "python": platform.python_version(),
+                    "load_average_at_end": list(os.getloadavg())},
+        "torch": torch.__version__, "git_commit": _commit(),
+        "wall_s": time.perf_counter() - t_start,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    for name, r in results.items():
+        print(f"{name:24s} {r['images_per_s_median']:8.1f} img/s "
+              f"(min {r['images_per_s_min']:.1f}, max {r['images_per_s_max']:.1f})")
+    print(f"{report['wall_s']:.0f} s; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
