@@ -71,12 +71,15 @@ def _stats(rates, per_run: int) -> dict:
 
 
 def _time(fn, n: int, repeats: int) -> dict:
-    rates = []
+    """Wall-clock rates, and images per CPU-second of this process (single-threaded: the
+    rate of one core, less disturbed than wall time on a shared machine)."""
+    rates, cpu_rates = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn(n)
         rates.append(n / (time.perf_counter() - t0))
-    return _stats(rates, n)
+        cpu_rates.append(n / max(time.process_time() - c0, 1e-9))
+    return {**_stats(rates, n), "images_per_cpu_s_median": statistics.median(cpu_rates)}
 
 
 def _worker_init(_: int) -> None:
@@ -181,8 +184,10 @@ def main() -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     for name, r in results.items():
+        cpu = (f"; {r['images_per_cpu_s_median']:.1f} per CPU-s"
+               if "images_per_cpu_s_median" in r else "")
         print(f"{name:24s} {r['images_per_s_median']:8.1f} img/s "
-              f"(min {r['images_per_s_min']:.1f}, max {r['images_per_s_max']:.1f})")
+              f"(min {r['images_per_s_min']:.1f}, max {r['images_per_s_max']:.1f}{cpu})")
     print(f"{report['wall_s']:.0f} s; wrote {args.out}")
 
 

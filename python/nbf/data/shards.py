@@ -31,6 +31,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
@@ -200,6 +201,8 @@ class _ShardJob(Dataset):
         return len(self.todo)
 
     def __getitem__(self, j: int) -> Dict[str, Any]:
+        if torch.utils.data.get_worker_info() is not None:
+            cv2.setNumThreads(1)  # one worker per core (see ShardDataset.__getitem__)
         return write_shard(self.synth, self.root, self.todo[j], self.shard_size)
 
 
@@ -359,6 +362,7 @@ class ShardDataset(Dataset):
             self._arrays[k] = _open_shard(self.root, self.entries[k], self.keys)
         self.textures = textures if textures is not None else synth_textures(self.config)
         self.epoch = 0
+        self._worker_ready = False
 
     def __len__(self) -> int:
         return self._num
@@ -391,6 +395,10 @@ class ShardDataset(Dataset):
         return out
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
+        if not self._worker_ready and torch.utils.data.get_worker_info() is not None:
+            # a DataLoader worker per core: OpenCV's own thread pool would oversubscribe
+            cv2.setNumThreads(1)
+            self._worker_ready = True
         return process_rendered(self.raw(index), index, self.config, self.epoch, self.textures)
 
 
