@@ -82,10 +82,6 @@ def _time(fn, n: int, repeats: int) -> dict:
     return {**_stats(rates, n), "images_per_cpu_s_median": statistics.median(cpu_rates)}
 
 
-def _worker_init(_: int) -> None:
-    cv2.setNumThreads(1)  # one worker per core: OpenCV's own pool would oversubscribe
-
-
 def _loader_rate(ds, workers: int, device: torch.device, batches: int, repeats: int,
                  normalize_on_device: bool = False) -> dict:
     cuda = device.type == "cuda"
@@ -94,7 +90,7 @@ def _loader_rate(ds, workers: int, device: torch.device, batches: int, repeats: 
     loader = DataLoader(ds, batch_size=BATCH, num_workers=workers, pin_memory=cuda,
                         sampler=RandomSampler(ds, replacement=True, num_samples=total,
                                               generator=torch.Generator().manual_seed(0)),
-                        persistent_workers=workers > 0, worker_init_fn=_worker_init,
+                        persistent_workers=workers > 0,
                         prefetch_factor=4 if workers > 0 else None)
     it = iter(loader)
 
@@ -132,7 +128,7 @@ def main() -> None:
     if device.type == "cuda":
         torch.zeros(1, device=device)  # context creation outside the timings
     t_start = time.perf_counter()
-    cv2.setNumThreads(1)
+    cv2.setNumThreads(1)  # inherited by the forked workers: one thread per worker process
     torch.set_num_threads(1)
 
     body = load_template()

@@ -44,7 +44,8 @@ def test_every_family_and_pattern_has_structure():
     u, v = torch.meshgrid(torch.linspace(0, 1, 50), torch.linspace(0, 1, 50), indexing="ij")
     for name in CLOTH_TRAIN_PATTERNS + CLOTH_TEST_PATTERNS:
         pid = torch.full((u.numel(),), CLOTH_PATTERNS.index(name))
-        m = cloth_pattern_mask(pid, u.reshape(-1), v.reshape(-1), torch.full_like(u, 0.1).reshape(-1))
+        m = cloth_pattern_mask(pid, u.reshape(-1), v.reshape(-1),
+                               torch.full((u.numel(),), 0.1))
         assert 0.15 < m.float().mean() < 0.85, name
     plain = cloth_pattern_mask(torch.zeros(u.numel(), dtype=torch.long), u.reshape(-1),
                                v.reshape(-1), torch.full((u.numel(),), 0.1))

@@ -22,6 +22,7 @@ sample equals the on-the-fly one.
 from __future__ import annotations
 
 import bisect
+import contextlib
 import dataclasses
 import json
 import os
@@ -29,7 +30,7 @@ import shutil
 import typing
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Iterator, List, Optional
 
 import cv2
 import numpy as np
@@ -201,8 +202,6 @@ class _ShardJob(Dataset):
         return len(self.todo)
 
     def __getitem__(self, j: int) -> Dict[str, Any]:
-        if torch.utils.data.get_worker_info() is not None:
-            cv2.setNumThreads(1)  # one worker per core (see ShardDataset.__getitem__)
         return write_shard(self.synth, self.root, self.todo[j], self.shard_size)
 
 
@@ -210,6 +209,19 @@ def _key_specs(meta: Dict[str, Any]) -> Dict[str, Dict[str, Any]]:
     """Per key: dtype and per-sample shape, text as ``"text"`` (its width varies by shard)."""
     return {key: {"dtype": TEXT_DTYPE if np.dtype(a["dtype"]).kind == _TEXT_KIND
                   else a["dtype"], "shape": a["shape"]} for key, a in meta["arrays"].items()}
+
+
+@contextlib.contextmanager
+def opencv_threads(n: int) -> Iterator[None]:
+    """OpenCV's thread count set to ``n`` in this process, then restored. Forked DataLoader
+    workers inherit it: with one worker per core, OpenCV's own pool would oversubscribe. Set
+    it in the parent before the workers start, not inside a worker."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 def _as_is(record):
@@ -266,10 +278,11 @@ def write_shards(out_dir: str | os.PathLike, num: int, config: Optional[SynthCon
         job = _ShardJob(synth, root, shard_size, todo)
         loader = DataLoader(job, batch_size=None, shuffle=False, num_workers=workers,
                             collate_fn=_as_is)
-        for _ in progress(loader, total=num, desc="nbf data synth --shards",
-                          enabled=show_progress, count=lambda meta: meta["count"],
-                          initial=done):
-            pass
+        with opencv_threads(1 if workers > 0 else cv2.getNumThreads()):
+            for _ in progress(loader, total=num, desc="nbf data synth --shards",
+                              enabled=show_progress, count=lambda meta: meta["count"],
+                              initial=done):
+                pass
     metas = [_read_json(root / shard_name(k) / META_FILE) for k in range(n)]
     keys = _key_specs(metas[0])
     for m in metas[1:]:
@@ -362,7 +375,6 @@ class ShardDataset(Dataset):
             self._arrays[k] = _open_shard(self.root, self.entries[k], self.keys)
         self.textures = textures if textures is not None else synth_textures(self.config)
         self.epoch = 0
-        self._worker_ready = False
 
     def __len__(self) -> int:
         return self._num
@@ -395,12 +407,9 @@ class ShardDataset(Dataset):
         return out
 
     def __getitem__(self, index: int) -> Dict[str, torch.Tensor]:
-        if not self._worker_ready and torch.utils.data.get_worker_info() is not None:
-            # a DataLoader worker per core: OpenCV's own thread pool would oversubscribe
-            cv2.setNumThreads(1)
-            self._worker_ready = True
         return process_rendered(self.raw(index), index, self.config, self.epoch, self.textures)
 
 
 __all__ = ["DEFAULT_SHARD_SIZE", "INDEX_FILE", "SHARD_FORMAT", "SHARD_VERSION", "ShardDataset",
-           "config_from_dict", "config_to_dict", "read_index", "write_shard", "write_shards"]
+           "config_from_dict", "config_to_dict", "opencv_threads", "read_index", "write_shard",
+           "write_shards"]
