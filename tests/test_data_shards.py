@@ -148,7 +148,7 @@ def test_a_crashed_write_leaves_no_half_shard_and_resumes(tmp_path, engine, monk
                                                           "shard_00001"]
     ds = ShardDataset(tmp_path)
     assert np.array_equal(ds.raw(5)["image"], render(5)["image"])
-    with pytest.raises(ValueError, match="another shard set"):
+    with pytest.raises(DataFormatError, match="another shard set"):
         write_shards(tmp_path, 6, engine.config, shard_size=3, show_progress=False,
                      engine=engine)
 

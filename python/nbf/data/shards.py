@@ -237,8 +237,8 @@ def _start_or_resume(root: Path, header: Dict[str, Any]) -> Optional[Dict[str, A
     mine = {k: old.get(k) for k in header}
     if mine != header:
         differ = sorted(k for k in header if old.get(k) != header[k])
-        raise ValueError(f"{root} holds another shard set (different {differ}); resume with "
-                         f"the same arguments or use another folder")
+        raise DataFormatError(f"{root} holds another shard set (different {differ}); resume "
+                              f"with the same arguments or use another folder")
     return old
 
 
