@@ -1,0 +1,113 @@
+"""A trained network on held-out people: kernel identification and regression error.
+
+On ``--num`` images of the synthetic ``test`` population (people, textures and seed disjoint
+from training; no augmentation, no occluders): the features' kernel identification against
+the bank (top-1 over the N·O rows, own kernel in any bin, within the 1-ring; on visible
+pixels, labels from the engine's z-buffer) and the regression head's MPJPE / PA-MPJPE /
+PCKh (standard protocol, LSP-14; the prediction is the template posed with the predicted
+pose and β, the truth the test body's own skeleton).
+
+    PYTHONPATH=python:. python bench/eval_checkpoint.py --weights FILE --out F.json \
+        [--num 256] [--seed 1000] [--device cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from nbf.body import load_template
+from nbf.body.rotations import rot6d_to_matrix
+from nbf.data.synth import SynthConfig, SynthPeople
+from nbf.eval import evaluate_joints
+from nbf.model import kernel_identification, load_pretrained
+from nbf.nbv import NeuralBodyVolume, OrientationConfig
+from nbf.nbv.labels import feature_labels
+
+
+def _commit() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        return subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
+                                       text=True).strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _nbv(settings: dict, device) -> NeuralBodyVolume:
+    orient = OrientationConfig(scheme=settings["orientation_scheme"],
+                               num_bins=settings["num_orientations"])
+    return NeuralBodyVolume.from_body_model(load_template(), num_kernels=settings["num_kernels"],
+                                            precision=settings["precision"],
+                                            orientation=orient).to(device)
+
+
+@torch.no_grad()
+def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int = 32,
+             workers: int = 4) -> dict:
+    net, bank = load_pretrained(weights, map_location=device)
+    net, bank = net.to(device), bank.to(device)
+    blob = torch.load(weights, map_location="cpu", weights_only=True)
+    nbv = _nbv(blob["nbv"], device)
+    body = load_template().to(device)
+    adjacency = nbv.adjacency_matrix()
+    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
+                                   occluder_prob=0.0))
+    loader = DataLoader(data, batch_size=batch, num_workers=workers)
+    feats_hits, preds, truths = [], [], []
+    for b in loader:
+        b = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+        out = net(b["image"].float())
+        lab = feature_labels(nbv, b["surface_map"], b["occlusion_mask"],
+                             b["smpl_joints3d"][..., :3].float())
+        ident = kernel_identification(out.features, lab.kernel_map, lab.orientation_map,
+                                      lab.occluded_map, bank.features, adjacency)
+        feats_hits.append(ident)
+        R = rot6d_to_matrix(out.pose6d.float())
+        posed = body(betas=out.betas.float(), global_orient=R[:, :1], body_pose=R[:, 1:])
+        preds.append(posed.joints_lsp)
+        truths.append(b["keypoints3d"][..., :3].float())
+    pixels = sum(h["pixels"] for h in feats_hits)
+    ident = {k: sum(h[k] * h["pixels"] for h in feats_hits) / max(pixels, 1)
+             for k in ("top1", "top1_kernel", "ring1")}
+    m = evaluate_joints(torch.cat(preds), torch.cat(truths))
+    return {"kernel_identification": dict(ident, pixels=pixels),
+            "regression": {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh3d": m.pckh,
+                           "n": m.num_samples},
+            "checkpoint_step": int(blob.get("step", -1)),
+            "nbv": blob["nbv"], "bank_rows": int(bank.num_rows)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", required=True, help="file written by export_pretrained")
+    p.add_argument("--num", type=int, default=256)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--workers", type=int, default=4)
+    p.add_argument("--out", required=True)
+    a = p.parse_args()
+    dev = torch.device(a.device)
+    t0 = time.perf_counter()
+    res = evaluate(a.weights, a.num, a.seed, dev, workers=a.workers)
+    res.update(population="test", seed=a.seed, num_images=a.num, occluders="none",
+               protocol="standard", seconds=round(time.perf_counter() - t0, 1),
+               device=torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor(),
+               torch=torch.__version__, commit=_commit())
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=1))
+    ki, rg = res["kernel_identification"], res["regression"]
+    print(f"kernel id top1 {ki['top1']:.3f}  own kernel {ki['top1_kernel']:.3f}  "
+          f"1-ring {ki['ring1']:.3f}  ({ki['pixels']} px) | regression MPJPE "
+          f"{rg['mpjpe_mm']:.1f} PA-MPJPE {rg['pa_mpjpe_mm']:.1f} mm on {rg['n']} images")
+
+
+if __name__ == "__main__":
+    main()
