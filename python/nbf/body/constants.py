@@ -43,3 +43,35 @@ H36M_TO_LSP = (3, 2, 1, 4, 5, 6, 16, 15, 14, 11, 12, 13, 8, 10)
 
 # H36M-17 pelvis index, used to root joint sets for evaluation.
 H36M_PELVIS = 0
+
+# Joint-angle limits: Euler XYZ angles (R = Rx(x) @ Ry(y) @ Rz(z), degrees) of each non-root
+# joint's LOCAL rotation, in SMPL's rest frame (T-pose, y up, facing +z, the person's left at
+# +x). x is flexion (hip −x lifts the thigh forward, knee +x bends the calf back), y twist (for
+# the arms: swing forward, left −y / right +y), z sideways (shoulder z lowers the arm, left −z /
+# right +z). Wider than typical motion but excluding what no person can reach; the pose
+# sampler clips to it and the fitter's joint-limit prior penalises leaving it.
+ANGLE_LIMITS_DEG = {
+    "left_hip": ((-125, 30), (-40, 40), (-20, 50)),
+    "right_hip": ((-125, 30), (-40, 40), (-50, 20)),
+    "spine1": ((-20, 45), (-30, 30), (-25, 25)),
+    "left_knee": ((0, 150), (-5, 5), (-5, 5)),
+    "right_knee": ((0, 150), (-5, 5), (-5, 5)),
+    "spine2": ((-10, 25), (-20, 20), (-15, 15)),
+    "left_ankle": ((-30, 45), (-15, 15), (-20, 20)),
+    "right_ankle": ((-30, 45), (-15, 15), (-20, 20)),
+    "spine3": ((-10, 25), (-20, 20), (-15, 15)),
+    "left_foot": ((-15, 30), (-5, 5), (-5, 5)),
+    "right_foot": ((-15, 30), (-5, 5), (-5, 5)),
+    "neck": ((-30, 40), (-45, 45), (-25, 25)),
+    "left_collar": ((-10, 10), (-20, 15), (-10, 25)),
+    "right_collar": ((-10, 10), (-15, 20), (-25, 10)),
+    "head": ((-25, 30), (-35, 35), (-20, 20)),
+    "left_shoulder": ((-70, 70), (-110, 40), (-95, 70)),
+    "right_shoulder": ((-70, 70), (-40, 110), (-70, 95)),
+    "left_elbow": ((-30, 30), (-150, 0), (-10, 10)),
+    "right_elbow": ((-30, 30), (0, 150), (-10, 10)),
+    "left_wrist": ((-45, 45), (-30, 30), (-70, 70)),
+    "right_wrist": ((-45, 45), (-30, 30), (-70, 70)),
+    "left_hand": ((-10, 10), (-10, 10), (-10, 10)),
+    "right_hand": ((-10, 10), (-10, 10), (-10, 10)),
+}

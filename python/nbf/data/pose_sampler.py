@@ -21,37 +21,13 @@ from typing import Callable, Dict, Tuple
 
 import numpy as np
 
+from ..body.constants import ANGLE_LIMITS_DEG
 from .geometry import euler_xyz_to_axis_angle
 from .skeleton import NUM_SMPL_JOINTS, SMPL_INDEX, SMPL_JOINTS
 
+# ANGLE_LIMITS_DEG lives in nbf.body.constants (the fitter's joint-limit prior reads it too)
+# and is re-exported here.
 Range = Tuple[float, float]
-
-# (x range, y range, z range) in degrees, for the 23 non-root joints.
-ANGLE_LIMITS_DEG: Dict[str, Tuple[Range, Range, Range]] = {
-    "left_hip": ((-125, 30), (-40, 40), (-20, 50)),
-    "right_hip": ((-125, 30), (-40, 40), (-50, 20)),
-    "spine1": ((-20, 45), (-30, 30), (-25, 25)),
-    "left_knee": ((0, 150), (-5, 5), (-5, 5)),
-    "right_knee": ((0, 150), (-5, 5), (-5, 5)),
-    "spine2": ((-10, 25), (-20, 20), (-15, 15)),
-    "left_ankle": ((-30, 45), (-15, 15), (-20, 20)),
-    "right_ankle": ((-30, 45), (-15, 15), (-20, 20)),
-    "spine3": ((-10, 25), (-20, 20), (-15, 15)),
-    "left_foot": ((-15, 30), (-5, 5), (-5, 5)),
-    "right_foot": ((-15, 30), (-5, 5), (-5, 5)),
-    "neck": ((-30, 40), (-45, 45), (-25, 25)),
-    "left_collar": ((-10, 10), (-20, 15), (-10, 25)),
-    "right_collar": ((-10, 10), (-15, 20), (-25, 10)),
-    "head": ((-25, 30), (-35, 35), (-20, 20)),
-    "left_shoulder": ((-70, 70), (-110, 40), (-95, 70)),
-    "right_shoulder": ((-70, 70), (-40, 110), (-70, 95)),
-    "left_elbow": ((-30, 30), (-150, 0), (-10, 10)),
-    "right_elbow": ((-30, 30), (0, 150), (-10, 10)),
-    "left_wrist": ((-45, 45), (-30, 30), (-70, 70)),
-    "right_wrist": ((-45, 45), (-30, 30), (-70, 70)),
-    "left_hand": ((-10, 10), (-10, 10), (-10, 10)),
-    "right_hand": ((-10, 10), (-10, 10), (-10, 10)),
-}
 
 
 def limits_array() -> np.ndarray:
