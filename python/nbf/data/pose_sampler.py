@@ -17,7 +17,7 @@ it is wider than the typical range but excludes joint configurations no person c
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, Tuple
+from typing import Callable, Tuple
 
 import numpy as np
 
@@ -27,7 +27,6 @@ from .skeleton import NUM_SMPL_JOINTS, SMPL_INDEX, SMPL_JOINTS
 
 # ANGLE_LIMITS_DEG lives in nbf.body.constants (the fitter's joint-limit prior reads it too)
 # and is re-exported here.
-Range = Tuple[float, float]
 
 
 def limits_array() -> np.ndarray:
