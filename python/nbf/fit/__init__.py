@@ -1,0 +1,16 @@
+"""Inference by analysis-by-synthesis (METHOD.md section 6): fit a Neural Body Volume's pose
+and camera to a feature map.
+
+Layering: ``likelihood`` scores a posed NBV against an observed feature map (one render call
+per evaluation); ``priors`` are stateless pose and shape terms (and a GMM file loader);
+``fitter`` holds the schedule, the flip check, the hand-written Adam on static tensors and the
+CUDA-graph capture. Tensors in, tensors out: depends on ``nbf.body``, ``nbf.nbv`` and
+``nbf_ext`` only (never on ``nbf.data`` or training code).
+"""
+
+from .fitter import RELEASE_STAGES, FitConfig, Fitter, FitResult, Stage
+from .likelihood import LikelihoodOutput, background_score, likelihood
+from .priors import GMMPrior, load_gmm_prior
+
+__all__ = ["Fitter", "FitConfig", "FitResult", "Stage", "RELEASE_STAGES", "likelihood",
+           "LikelihoodOutput", "background_score", "GMMPrior", "load_gmm_prior"]

@@ -1,0 +1,441 @@
+"""``Fitter``: analysis-by-synthesis of pose and camera against an observed feature map.
+
+The schedule (METHOD.md section 6, release values): Adam, stage 1 = 40 steps on the global
+orientation and translation, stage 2 = 80 steps on the global orientation and body pose, lr
+0.02, β fixed, the best iterate of each sample kept. Rotations are optimised in 6D
+(``nbf.body.rotations``: first two columns). Before it, the 180° flip check (the init and the
+init turned about the camera's y axis with the pose mirrored: start from the better), or, with
+``two_hypotheses``, both optimised side by side and the better kept per sample.
+
+Batched throughout: B samples (2B with two hypotheses) are one batch of every call, and
+Adam acts per element, so samples never interact. One optimisation step (NBV forward, render,
+likelihood, priors, backward, Adam) works on static tensors only and never reads a value back
+to the host, so on CUDA it is captured once as a CUDA graph and replayed for every step; the
+stage switch, the moment reset and the step counter are device-side tables indexed by a
+device counter. On the CPU (or with ``cuda_graph=False``) the same step runs eagerly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+
+from ..body import constants as BC
+from ..body.model import pose_to_rotmats
+from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
+from . import priors as P
+from .likelihood import (MASK_RULES, ROBUST_TEMPERATURE, background_score, likelihood)
+
+PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
+_PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
+
+
+@dataclass(frozen=True)
+class Stage:
+    """``steps`` Adam steps on the parameters named in ``params`` (from ``PARAM_NAMES``)."""
+
+    steps: int
+    params: tuple[str, ...]
+
+
+RELEASE_STAGES = (Stage(40, ("global_orient", "transl")), Stage(80, ("global_orient", "body_pose")))
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Everything the fitter does, in one place (defaults: the release's schedule).
+
+    Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
+    ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
+    elbow/knee term (4 at the zero pose), ``betas_weight`` × Σβ², ``gmm_weight`` × the GMM
+    prior (when the Fitter has one), ``keypoint_weight`` × the Geman–McClure keypoint term
+    (when keypoints are passed; ``keypoint_sigma`` in pixels of the feature map).
+    """
+
+    stages: tuple[Stage, ...] = RELEASE_STAGES
+    lr: float = 0.02
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    robust: bool = True
+    temperature: float = ROBUST_TEMPERATURE
+    mask: str = "soft"
+    max_kernels_per_pixel: int = 10
+    flip_check: bool = True
+    two_hypotheses: bool = False
+    keep_best: bool = True
+    angle_limit_weight: float = 1.0
+    bend_weight: float = 1e-3
+    betas_weight: float = 1e-3
+    gmm_weight: float = 1e-4
+    keypoint_weight: float = 0.1
+    keypoint_sigma: float = 25.0
+    cuda_graph: bool = True
+
+    def __post_init__(self):
+        if self.mask not in MASK_RULES:
+            raise ValueError(f"mask must be one of {MASK_RULES}, got {self.mask!r}")
+        if not self.stages:
+            raise ValueError("stages must not be empty")
+        for s in self.stages:
+            bad = [p for p in s.params if p not in PARAM_NAMES]
+            if bad or s.steps < 0:
+                raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+    @property
+    def num_steps(self) -> int:
+        return sum(s.steps for s in self.stages)
+
+    @property
+    def optimised(self) -> tuple[str, ...]:
+        return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The fit of B samples (camera frame of the feature map, metres).
+
+    global_orient [B, 3, 3]; body_pose [B, 23, 3, 3]; betas [B, L]; transl [B, 3];
+    joints [B, 24, 3] the NBV's kinematic joints; joints_lsp [B, 14, 3] the 14 evaluation
+    joints from the body model's vertex regressor (None when the Fitter has no body model);
+    kernel_means [B, N, 3]; occlusion [B, h, w] (posterior of "occluded" on the body; zeros for
+    the plain likelihood); loss [B] at the returned pose; loss_trace [steps, B] the loss at each
+    step's starting point (of the kept hypothesis); hypothesis [B] int64 (0: the init, 1: its
+    180° flip) — what the flip check or the two-hypothesis run chose.
+    """
+
+    global_orient: torch.Tensor
+    body_pose: torch.Tensor
+    betas: torch.Tensor
+    transl: torch.Tensor
+    joints: torch.Tensor
+    joints_lsp: Optional[torch.Tensor]
+    kernel_means: torch.Tensor
+    occlusion: torch.Tensor
+    loss: torch.Tensor
+    loss_trace: torch.Tensor
+    hypothesis: torch.Tensor
+
+
+def _flip_180(global_orient, body_pose, transl, root):
+    """The body turned 180° about the camera's y axis, the pose mirrored left/right (stand-in
+    for ``nbf.camera.flip_180``, same signature). The root joint does not move under the root
+    rotation, so ``transl`` and ``root`` stay; the caller re-centres if its model differs."""
+    Ry = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=global_orient.dtype,
+                                 device=global_orient.device))
+    S = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=body_pose.dtype, device=body_pose.device))
+    perm = [p - 1 for p in BC.SMPL_FLIP_PERMUTATION[1:]]
+    return Ry @ global_orient, S @ body_pose[:, perm] @ S, transl.clone()
+
+
+class _State:
+    """The static tensors of one batch shape: parameters, Adam moments, schedule tables,
+    inputs, best iterate and trace. A captured graph reads and writes only these."""
+
+    def __init__(self, Be, h, w, D, L, T, num_params, device, dtype, with_keypoints):
+        z = lambda *s: torch.zeros(*s, device=device, dtype=dtype)  # noqa: E731
+        self.params = [z(Be, 6), z(Be, BC.NUM_BODY_JOINTS, 6), z(Be, 3), z(Be, L)]
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+        self.best = [torch.zeros_like(p) for p in self.params]
+        self.best_loss = torch.full((Be,), math.inf, device=device, dtype=dtype)
+        self.trace = z(max(T, 1), Be)
+        self.t = torch.zeros(1, device=device, dtype=torch.long)
+        self.active = z(max(T, 1), num_params)
+        self.reset = z(max(T, 1))
+        self.stage_step = torch.ones(max(T, 1), device=device, dtype=dtype)
+        self.observed = z(Be, h, w, D)
+        self.s_bg = z(Be, h, w)
+        self.intrinsics = z(Be, 4)
+        self.keypoints = z(Be, BC.NUM_JOINTS, 3) if with_keypoints else None
+        self.graph = None
+
+
+class Fitter:
+    """Fits pose and camera of a Neural Body Volume to feature maps.
+
+    nbv: the NeuralBodyVolume; bank: kernel features [N, O, D] (unit); background: the
+    background model, [D] or a queue [M, D] (its normalised mean is used); config: FitConfig;
+    body_model: the BodyModel the NBV was built from (optional; gives ``joints_lsp``);
+    gmm: a ``priors.GMMPrior`` (optional).
+    """
+
+    def __init__(self, nbv, bank: torch.Tensor, background: torch.Tensor,
+                 config: FitConfig = FitConfig(), body_model=None, gmm=None):
+        N, O = nbv.num_kernels, nbv.num_orientations
+        if bank.dim() != 3 or bank.shape[:2] != (N, O):
+            raise ValueError(f"bank must be [N, O, D] = [{N}, {O}, D], got {tuple(bank.shape)}")
+        if background.dim() not in (1, 2) or background.shape[-1] != bank.shape[-1]:
+            raise ValueError(f"background must be [D] or [M, D] with D = {bank.shape[-1]}, "
+                             f"got {tuple(background.shape)}")
+        self.nbv, self.config = nbv, config
+        self.bank = bank.detach()
+        self.background = (background.mean(0) if background.dim() == 2 else background).detach()
+        self.body_model, self.gmm = body_model, gmm
+        dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
+        self.limits = P.angle_limits_radians(dt, dev)
+        self._states: dict = {}
+        self.timer: Optional[Callable[[str], None]] = None  # bench hook: called at part ends
+
+    # ------------------------------------------------------------------ objective
+
+    def objective(self, go6, bp6, transl, betas, observed, s_bg, intrinsics, keypoints=None,
+                  robust: Optional[bool] = None):
+        """Total loss [B] and the likelihood output at 6D parameters (module doc)."""
+        cfg = self.config
+        mark = self.timer or (lambda name: None)
+        go, bp = rot6d_to_matrix(go6), rot6d_to_matrix(bp6)
+        out = self.nbv(betas=betas, global_orient=go, body_pose=bp, transl=transl)
+        mark("nbv")
+        lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
+                        cfg.robust if robust is None else robust, cfg.mask,
+                        cfg.max_kernels_per_pixel, cfg.temperature)
+        mark("likelihood")
+        total = lk.loss
+        if cfg.angle_limit_weight:
+            total = total + cfg.angle_limit_weight * P.angle_limit_prior(bp, self.limits)
+        aa = P.pose_axis_angle(bp) if (cfg.bend_weight or self.gmm is not None) else None
+        if cfg.bend_weight:
+            total = total + cfg.bend_weight * P.bend_prior(aa)
+        if cfg.betas_weight:
+            total = total + cfg.betas_weight * P.betas_prior(betas)
+        if self.gmm is not None and cfg.gmm_weight:
+            total = total + cfg.gmm_weight * self.gmm(aa.reshape(aa.shape[0], -1))
+        if keypoints is not None and cfg.keypoint_weight:
+            total = total + cfg.keypoint_weight * P.keypoint_prior(
+                out.joints, keypoints, intrinsics, cfg.keypoint_sigma)
+        mark("prior")
+        return total, lk, out
+
+    # ------------------------------------------------------------------ one step
+
+    def _step(self, s: _State) -> None:
+        """One Adam step on the static state: no host reads, so it can be captured."""
+        cfg = self.config
+        b1, b2 = cfg.adam_betas
+        opt = [_PARAM_INDEX[n] for n in cfg.optimised]
+        params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
+        loss, _, _ = self.objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
+        grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
+        mark = self.timer or (lambda name: None)
+        mark("backward")
+        with torch.no_grad():
+            loss = loss.detach()
+            s.trace.index_copy_(0, s.t, loss[None])
+            if cfg.keep_best:
+                better = loss < s.best_loss
+                s.best_loss.copy_(torch.where(better, loss, s.best_loss))
+                for p, b in zip(s.params, s.best):
+                    b.copy_(torch.where(better.view(-1, *[1] * (p.dim() - 1)), p, b))
+            active = s.active.index_select(0, s.t)[0]
+            keep = 1.0 - s.reset.index_select(0, s.t)
+            n = s.stage_step.index_select(0, s.t)
+            c1, c2 = 1.0 - torch.pow(b1, n), 1.0 - torch.pow(b2, n)
+            for i, g in zip(opt, grads):
+                p, m, v = s.params[i], s.m[i], s.v[i]
+                m.mul_(keep * b1).add_(g, alpha=1.0 - b1)
+                v.mul_(keep * b2).addcmul_(g, g, value=1.0 - b2)
+                step = (m / c1) / ((v / c2).sqrt() + cfg.adam_eps)
+                p.sub_(cfg.lr * active[i] * step)
+            s.t.add_(1)
+        mark("optimizer")
+
+    # ------------------------------------------------------------------ fit
+
+    def _state(self, Be, h, w, D, L, with_kp, device, dtype) -> _State:
+        key = (Be, h, w, D, L, with_kp, device, dtype)
+        if key not in self._states:
+            s = _State(Be, h, w, D, L, self.config.num_steps, len(PARAM_NAMES), device, dtype,
+                       with_kp)
+            self._fill_schedule(s)
+            self._states[key] = s
+        return self._states[key]
+
+    def _fill_schedule(self, s: _State) -> None:
+        t = 0
+        for stage in self.config.stages:
+            for k in range(stage.steps):
+                for name in stage.params:
+                    s.active[t, _PARAM_INDEX[name]] = 1.0
+                s.reset[t] = 1.0 if k == 0 else 0.0
+                s.stage_step[t] = k + 1
+                t += 1
+
+    def _reset(self, s: _State, init: list) -> None:
+        for p, b, m, v, x in zip(s.params, s.best, s.m, s.v, init):
+            with torch.no_grad():
+                p.copy_(x)
+                b.copy_(x)
+                m.zero_()
+                v.zero_()
+        s.best_loss.fill_(math.inf)
+        s.trace.zero_()
+        s.t.zero_()
+
+    def _run(self, s: _State, init: list) -> None:
+        cfg = self.config
+        T = cfg.num_steps
+        if T == 0:
+            self._reset(s, init)
+            return
+        use_graph = cfg.cuda_graph and s.observed.is_cuda and self.timer is None
+        if use_graph and s.graph is None:
+            self._capture(s, init)
+        self._reset(s, init)
+        for _ in range(T):
+            if use_graph:
+                s.graph.replay()
+            else:
+                self._step(s)
+
+    def _capture(self, s: _State, init: list) -> None:
+        """Warm up on a side stream (autograd and the allocator see every shape once), then
+        capture one step; the state is reset before the real run."""
+        self._reset(s, init)
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                self._step(s)
+        torch.cuda.current_stream().wait_stream(side)
+        self._reset(s, init)
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            self._step(s)
+        s.graph = g
+
+    @torch.no_grad()
+    def _evaluate(self, params, observed, s_bg, intrinsics, keypoints):
+        loss, lk, out = self.objective(*params, observed, s_bg, intrinsics, keypoints)
+        return loss, lk, out
+
+    def fit(self, features: torch.Tensor, intrinsics: torch.Tensor, global_orient: torch.Tensor,
+            body_pose: torch.Tensor, betas: Optional[torch.Tensor] = None,
+            transl: Optional[torch.Tensor] = None,
+            keypoints: Optional[torch.Tensor] = None) -> FitResult:
+        """Fit B samples.
+
+        Args:
+            features: observed feature map [B, D, h, w], unit per pixel
+            intrinsics: fx, fy, cx, cy of the feature map's pixels [B, 4]
+            global_orient: init root rotation, matrices [B, 3, 3], 6D [B, 6] or axis-angle [B, 3]
+            body_pose: init, matrices [B, 23, 3, 3], 6D [B, 23, 6] / [B, 138] or axis-angle
+            betas: shape [B, L] (default zeros; fixed unless a stage names it)
+            transl: init camera-frame translation [B, 3] (required)
+            keypoints: optional 2D keypoints [B, 24, 3] (u, v, confidence) of the SMPL joints in
+                feature-map pixels; confidence 0 leaves a joint out
+        """
+        cfg = self.config
+        obs, s_bg, K, go, bp, be, tr, kp = self._inputs(features, intrinsics, global_orient,
+                                                        body_pose, betas, transl, keypoints)
+        B, h, w, D = obs.shape
+        flipped = self._flip(go, bp, tr, be)
+        two = cfg.two_hypotheses
+        if two:
+            cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
+            init = [cat(x, y) for x, y in zip((go, bp, tr, be), flipped)]
+            obs, s_bg, K = cat(obs, obs), cat(s_bg, s_bg), cat(K, K)
+            kp = cat(kp, kp) if kp is not None else None
+            choice = None
+        else:
+            init, choice = self._flip_check((go, bp, tr, be), flipped, obs, s_bg, K, kp)
+        init6 = [matrix_to_rot6d(init[0]), matrix_to_rot6d(init[1]), init[2], init[3]]
+        s = self._state(obs.shape[0], h, w, D, be.shape[-1], kp is not None, obs.device, obs.dtype)
+        s.observed.copy_(obs)
+        s.s_bg.copy_(s_bg)
+        s.intrinsics.copy_(K)
+        if kp is not None:
+            s.keypoints.copy_(kp)
+        self._run(s, init6)
+        return self._finish(s, B, choice)
+
+    def _inputs(self, features, intrinsics, go, bp, betas, transl, keypoints):
+        if features.dim() != 4 or features.shape[1] != self.bank.shape[-1]:
+            raise ValueError(f"features must be [B, D, h, w] with D = {self.bank.shape[-1]}, "
+                             f"got {tuple(features.shape)}")
+        B = features.shape[0]
+        dev, dt = self.bank.device, self.bank.dtype
+        if intrinsics.shape != (B, 4):
+            raise ValueError(f"intrinsics must be [B, 4] = [{B}, 4], got {tuple(intrinsics.shape)}")
+        if transl is None or transl.shape != (B, 3):
+            raise ValueError(f"transl must be [B, 3] = [{B}, 3], got "
+                             f"{None if transl is None else tuple(transl.shape)}")
+        go = pose_to_rotmats(go.to(dev, dt), 1, "global_orient")[:, 0]
+        bp = pose_to_rotmats(bp.to(dev, dt), BC.NUM_BODY_JOINTS, "body_pose")
+        if go.shape[0] != B or bp.shape[0] != B:
+            raise ValueError(f"global_orient and body_pose must have batch {B}")
+        if betas is None:
+            betas = torch.zeros(B, self.nbv.num_betas, device=dev, dtype=dt)
+        if betas.shape != (B, self.nbv.num_betas):
+            raise ValueError(f"betas must be [B, {self.nbv.num_betas}], got {tuple(betas.shape)}")
+        if keypoints is not None and keypoints.shape != (B, BC.NUM_JOINTS, 3):
+            raise ValueError(f"keypoints must be [B, 24, 3], got {tuple(keypoints.shape)}")
+        obs = features.to(dev, dt).permute(0, 2, 3, 1).contiguous()
+        s_bg = background_score(self.background, obs)
+        kp = keypoints.to(dev, dt) if keypoints is not None else None
+        return (obs, s_bg, intrinsics.to(dev, dt), go, bp, betas.to(dev, dt), transl.to(dev, dt),
+                kp)
+
+    @torch.no_grad()
+    def _flip(self, go, bp, tr, be):
+        root = self.nbv(betas=be, global_orient=go, body_pose=bp, transl=tr).joints[:, 0]
+        fgo, fbp, ftr = _flip_180(go, bp, tr, root)
+        # the turn is about the root: put the flipped root back where it was
+        moved = self.nbv(betas=be, global_orient=fgo, body_pose=fbp, transl=ftr).joints[:, 0]
+        return fgo, fbp, ftr + (root - moved), be
+
+    def _flip_check(self, init, flipped, obs, s_bg, K, kp):
+        """Per sample the better of init and flip (by the total loss), and the choice [B]."""
+        B = obs.shape[0]
+        if not self.config.flip_check:
+            return list(init), torch.zeros(B, dtype=torch.long, device=obs.device)
+        cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
+        both = [cat(x, y) for x, y in zip(init, flipped)]
+        params = [matrix_to_rot6d(both[0]), matrix_to_rot6d(both[1]), both[2], both[3]]
+        loss, _, _ = self._evaluate(params, cat(obs, obs), cat(s_bg, s_bg), cat(K, K),
+                                    cat(kp, kp) if kp is not None else None)
+        use_flip = loss[B:] < loss[:B]
+        chosen = [_where(use_flip, y, x) for x, y in zip(init, flipped)]
+        return chosen, use_flip.long()
+
+    @torch.no_grad()
+    def _finish(self, s: _State, B: int, choice) -> FitResult:
+        """The final iterate's loss, the best iterate per sample, the better hypothesis."""
+        final_loss, _, _ = self._evaluate(s.params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
+        if self.config.keep_best:
+            better = final_loss < s.best_loss
+            params = [_where(better, p, b) for p, b in zip(s.params, s.best)]
+        else:
+            params = list(s.params)
+        loss, lk, out = self._evaluate(params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
+        trace = s.trace[:self.config.num_steps].clone()
+        if choice is None:  # two hypotheses: keep the better per sample
+            use_flip = loss[B:] < loss[:B]
+            pick = lambda x: _where(use_flip, x[B:], x[:B])  # noqa: E731
+            choice = use_flip.long()
+            params = [pick(p) for p in params]
+            loss, occ, means, joints = pick(loss), pick(lk.occlusion), pick(out.means), pick(out.joints)
+            trace = torch.where(use_flip[None], trace[:, B:], trace[:, :B])
+        else:
+            occ, means, joints = lk.occlusion, out.means, out.joints
+        go, bp = rot6d_to_matrix(params[0]), rot6d_to_matrix(params[1])
+        lsp = None
+        if self.body_model is not None:
+            lsp = self.body_model(betas=params[3], global_orient=go, body_pose=bp,
+                                  transl=params[2]).joints_lsp
+        return FitResult(global_orient=go, body_pose=bp, betas=params[3].clone(),
+                         transl=params[2].clone(), joints=joints, joints_lsp=lsp,
+                         kernel_means=means, occlusion=occ, loss=loss, loss_trace=trace,
+                         hypothesis=choice)
+
+
+def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per-sample select: cond [B] over tensors [B, ...]."""
+    return torch.where(cond.view(-1, *[1] * (a.dim() - 1)), a, b)
+
+
+__all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_STAGES", "PARAM_NAMES"]
