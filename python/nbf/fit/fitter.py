@@ -42,6 +42,11 @@ class Stage:
 
 
 RELEASE_STAGES = (Stage(40, ("global_orient", "transl")), Stage(80, ("global_orient", "body_pose")))
+# The release's schedule freezes the translation after stage 1, where it was fitted under the
+# init's (wrong) limb pose; on oracle features that leaves a depth error of up to 0.15 m at 5.5 m
+# that stage 2 cannot undo. This variant keeps the translation free in stage 2 as well.
+TRANSL_STAGES = (Stage(40, ("global_orient", "transl")),
+                 Stage(80, ("global_orient", "body_pose", "transl")))
 
 
 @dataclass(frozen=True)
@@ -438,4 +443,5 @@ def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
     return torch.where(cond.view(-1, *[1] * (a.dim() - 1)), a, b)
 
 
-__all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_STAGES", "PARAM_NAMES"]
+__all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_STAGES", "TRANSL_STAGES",
+           "PARAM_NAMES"]

@@ -1,0 +1,262 @@
+"""nbf.fit with oracle features: the observed map is the feature bank rendered at a known pose
+(normalised per pixel) plus noise, background pixels the background feature plus noise.
+
+Sizes: a 200-kernel NBV, 40 x 40 feature maps, D = 16, B = 2, the release's 120 steps.
+"""
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from nbf.body import load_template
+from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d
+from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
+from nbf.fit import priors as P
+from nbf.fit.fitter import _flip_180
+from nbf.fit.likelihood import render_nbv, scores_to_loss
+from nbf.nbv import NeuralBodyVolume
+
+S, D, B = 40, 16, 2
+NOISE = 0.3  # per-pixel noise norm before renormalising (cosine to the clean feature ≈ 0.96)
+PERTURB_DEG = 20.0
+PERTURBED_JOINTS = (0, 1, 3, 4, 15, 16, 17, 18)  # hips, knees, shoulders, elbows (body_pose)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # tiny tensors: on a shared 2-core machine intra-op threads only add contention
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    bm = load_template()
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
+    g = torch.Generator().manual_seed(1)
+    bank = F.normalize(torch.randn(nbv.num_kernels, nbv.num_orientations, D, generator=g), dim=-1)
+    bg = F.normalize(torch.randn(D, generator=g), dim=0)
+    K = torch.tensor([[100.0, 100.0, 19.5, 19.5]]).repeat(B, 1)
+    go = axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]])).repeat(B, 1, 1)  # facing us
+    bp = torch.zeros(B, 23, 3)
+    bp[:, 15, 2], bp[:, 16, 2] = -1.0, 1.0  # arms lowered
+    bp[:, 17, 1], bp[:, 18, 1] = -0.5, 0.5  # elbows bent
+    bp[1, 0, 0], bp[1, 3, 0] = -0.4, 0.6  # sample 1: left thigh lifted, knee bent
+    tr = torch.tensor([[0.0, 0.2, 5.5]]).repeat(B, 1)
+    return dict(bm=bm, nbv=nbv, bank=bank, bg=bg, K=K, go=go, bp=axis_angle_to_matrix(bp),
+                bp_aa=bp, tr=tr, g=g)
+
+
+def observe(sc, go, bp, tr):
+    """Oracle feature map [B, D, S, S], the true soft silhouette [B, S, S] and joints."""
+    nbv, bank = sc["nbv"], sc["bank"]
+    with torch.no_grad():
+        out = nbv(global_orient=go, body_pose=bp, transl=tr)
+        feats = torch.einsum("bno,nod->bnd", out.orientation_weights, bank)
+        r = render_nbv(nbv, out, feats, sc["K"], (S, S))
+        m = r.weights.sum(-1, keepdim=True).clamp(0, 1)
+        f = m * F.normalize(r.features, dim=-1, eps=1e-6) + (1 - m) * sc["bg"]
+        noise = torch.randn(f.shape, generator=sc["g"]) * (NOISE / math.sqrt(D))
+        f = F.normalize(f + noise, dim=-1)
+    return f.permute(0, 3, 1, 2).contiguous(), m[..., 0], out.joints
+
+
+def perturbed_init(sc):
+    g = torch.Generator().manual_seed(2)
+    aa = sc["bp_aa"].clone()
+    for j in PERTURBED_JOINTS:
+        axis = F.normalize(torch.randn(B, 3, generator=g), dim=-1)
+        aa[:, j] = aa[:, j] + axis * math.radians(PERTURB_DEG)
+    tr = sc["tr"] + torch.tensor([0.08, -0.06, 0.3])
+    return axis_angle_to_matrix(aa), tr
+
+
+def joint_error(joints, truth):
+    return (joints - truth).norm(dim=-1).mean(-1)  # B, metres
+
+
+def test_fit_from_a_perturbed_pose_cuts_the_joint_error(scene):
+    feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    bp0, tr0 = perturbed_init(scene)
+    # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES)
+    fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], FitConfig(stages=TRANSL_STAGES),
+                    body_model=scene["bm"])
+    with torch.no_grad():
+        before = joint_error(scene["nbv"](global_orient=scene["go"], body_pose=bp0,
+                                          transl=tr0).joints, truth)
+    res = fitter.fit(feats, scene["K"], scene["go"], bp0, None, tr0)
+    after = joint_error(res.joints, truth)
+    assert (after <= 0.3 * before).all(), (before, after)
+    assert res.loss_trace.shape == (120, B) and res.occlusion.shape == (B, S, S)
+    assert res.joints_lsp.shape == (B, 14, 3) and res.kernel_means.shape == (B, 200, 3)
+    assert (res.loss <= res.loss_trace.min(0).values + 1e-6).all()  # the best iterate is kept
+    assert (res.hypothesis == 0).all()
+
+
+def test_robust_likelihood_beats_plain_under_clutter_and_maps_it(scene):
+    feats, m_true, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    # 40 % of the map: a full-width band over hips and legs. Clutter features are random unit
+    # vectors pulled to the background side (normalize(u + b)): contrastive training pushes
+    # non-body features away from the kernels and towards the background model, which is what
+    # the outlier process relies on (a purely random feature is evidence for neither model).
+    rows = slice(20, 36)
+    g = torch.Generator().manual_seed(3)
+    u = F.normalize(torch.randn(B, D, rows.stop - rows.start, S, generator=g), dim=1)
+    feats = feats.clone()
+    feats[:, :, rows] = F.normalize(u + scene["bg"][None, :, None, None], dim=1)
+    clutter = torch.zeros(B, S, S, dtype=torch.bool)
+    clutter[:, rows] = True
+    bp0, tr0 = perturbed_init(scene)
+    errs, occ = {}, None
+    for robust in (False, True):
+        cfg = FitConfig(robust=robust, stages=TRANSL_STAGES)
+        fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg)
+        res = fitter.fit(feats, scene["K"], scene["go"], bp0, None, tr0)
+        errs[robust] = joint_error(res.joints, truth)
+        occ = res.occlusion
+    assert errs[True].mean() < errs[False].mean(), errs
+    hidden = clutter & (m_true > 0.5)  # body pixels under the clutter
+    marked = occ > 0.5
+    iou = (hidden & marked).sum((1, 2)).float() / (hidden | marked).sum((1, 2)).float()
+    assert (iou >= 0.5).all(), iou
+
+
+def test_flip_check_chooses_the_unflipped_body(scene):
+    feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    nbv = scene["nbv"]
+    root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
+    go_f, bp_f, tr_f = _flip_180(scene["go"], scene["bp"], scene["tr"], root)
+    cfg = FitConfig(stages=(Stage(0, ("global_orient",)),))  # the check alone, no steps
+    res = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(feats, scene["K"], go_f, bp_f, None, tr_f)
+    assert (res.hypothesis == 1).all()
+    # float32 rotations composed twice: ~1e-6 m on joints a few metres away
+    assert joint_error(res.joints, truth).max() < 1e-4
+    res2 = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(
+        feats, scene["K"], scene["go"], scene["bp"], None, scene["tr"])
+    assert (res2.hypothesis == 0).all()
+
+
+def test_two_hypotheses_keep_the_better_one(scene):
+    feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    nbv = scene["nbv"]
+    root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
+    go_f, bp_f, tr_f = _flip_180(scene["go"], scene["bp"], scene["tr"], root)
+    cfg = FitConfig(two_hypotheses=True, stages=(Stage(3, ("global_orient", "transl")),))
+    res = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(feats, scene["K"], go_f, bp_f, None, tr_f)
+    assert (res.hypothesis == 1).all() and res.loss_trace.shape == (3, B)
+    assert joint_error(res.joints, truth).max() < 0.05
+
+
+def test_likelihood_scores_and_occlusion_posterior():
+    s_obj = torch.tensor([[[1.0, -0.5, 0.2]]])
+    s_bg = torch.tensor([[[0.0, 0.8, 0.9]]])
+    mask = torch.tensor([[[1.0, 1.0, 0.0]]])
+    plain, _ = scores_to_loss(s_obj, s_bg, mask, robust=False)
+    assert torch.allclose(plain, torch.tensor([1 - (1.0 + -0.5 + 0.9) / 3]))
+    robust, occ = scores_to_loss(s_obj, s_bg, mask, robust=True, temperature=0.1)
+    a = torch.tensor([1.0, 0.25, 0.95])
+    c = torch.tensor([0.5, 0.9, 0.95])
+    ref = 0.1 * torch.log(0.5 * torch.exp(a / 0.1) + 0.5 * torch.exp(c / 0.1))
+    assert torch.allclose(robust, 1 - ref.mean()[None], atol=1e-6)
+    assert occ[0, 0, 0] < 0.01 and occ[0, 0, 1] > 0.99 and occ[0, 0, 2] == 0
+
+
+def test_euler_and_angle_limit_prior():
+    g = torch.Generator().manual_seed(4)
+    ang = (torch.rand(50, 3, generator=g) - 0.5) * torch.tensor([6.0, 3.0, 6.0])
+    rx, ry, rz = (axis_angle_to_matrix(torch.eye(3)[i] * ang[:, i:i + 1]) for i in range(3))
+    assert torch.allclose(P.matrix_to_euler_xyz(rx @ ry @ rz), ang, atol=1e-4)
+    lim = P.angle_limits_radians()
+    inside = torch.eye(3).expand(1, 23, 3, 3).clone()
+    inside[0, 3] = axis_angle_to_matrix(torch.tensor([0.5, 0.0, 0.0]))  # left knee bent 29°
+    assert P.angle_limit_prior(inside, lim).item() == 0.0
+    bad = inside.clone()
+    bad[0, 3] = axis_angle_to_matrix(torch.tensor([-0.3, 0.0, 0.0]))  # knee bent forwards
+    assert abs(P.angle_limit_prior(bad, lim).item() - 0.09) < 1e-4
+
+
+def test_bend_prior_penalises_the_wrong_direction():
+    aa = torch.zeros(2, 23, 3)
+    aa[0, 3, 0] = 1.0  # left knee bent the natural way (+x)
+    aa[1, 3, 0] = -1.0  # hyper-extended
+    v = P.bend_prior(aa)
+    assert torch.allclose(v, torch.tensor([3 + math.exp(-2), 3 + math.exp(2)]))
+
+
+def test_gmm_prior_loader(tmp_path):
+    rng = np.random.default_rng(0)
+    means = rng.normal(size=(2, 69))
+    covars = np.stack([np.eye(69) * 0.5, np.eye(69) * 2.0])
+    weights = np.array([0.3, 0.7])
+    path = tmp_path / "gmm_02.pkl"
+    with open(path, "wb") as fh:
+        pickle.dump({"means": means, "covars": covars, "weights": weights}, fh, protocol=2)
+    gmm = load_gmm_prior(path)
+    x = torch.as_tensor(rng.normal(size=(3, 69)), dtype=torch.float32)
+    ref = []
+    for k in range(2):
+        d = x.double().numpy() - means[k]
+        _, logdet = np.linalg.slogdet(covars[k])
+        q = np.einsum("bi,ij,bj->b", d, np.linalg.inv(covars[k]), d)
+        ref.append(0.5 * q - (np.log(weights[k]) - 34.5 * np.log(2 * np.pi) - 0.5 * logdet))
+    assert np.allclose(gmm(x).numpy(), np.min(ref, axis=0), rtol=1e-5)
+    with pytest.raises(ValueError, match="means"):
+        bad = tmp_path / "bad.pkl"
+        bad.write_bytes(pickle.dumps({"covars": covars}))
+        load_gmm_prior(bad)
+
+
+def test_keypoint_prior_is_zero_at_the_projection_and_saturates():
+    joints = torch.tensor([[[0.1, -0.2, 4.0], [0.0, 0.3, 5.0]]])
+    K = torch.tensor([[100.0, 100.0, 20.0, 20.0]])
+    uv = P.project(joints, K)
+    kp = torch.cat([uv, torch.ones(1, 2, 1)], -1)
+    assert P.keypoint_prior(joints, kp, K, 5.0).item() < 1e-10
+    far = kp.clone()
+    far[..., :2] += 1e4
+    assert abs(P.keypoint_prior(joints, far, K, 5.0).item() - 1.0) < 1e-3
+
+
+def test_bad_inputs_name_the_argument(scene):
+    fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"])
+    feats = torch.zeros(B, D, S, S)
+    with pytest.raises(ValueError, match="features"):
+        fitter.fit(torch.zeros(B, D + 1, S, S), scene["K"], scene["go"], scene["bp"], None, scene["tr"])
+    with pytest.raises(ValueError, match="intrinsics"):
+        fitter.fit(feats, scene["K"][:1], scene["go"], scene["bp"], None, scene["tr"])
+    with pytest.raises(ValueError, match="transl"):
+        fitter.fit(feats, scene["K"], scene["go"], scene["bp"], None, None)
+    with pytest.raises(ValueError, match="bank"):
+        Fitter(scene["nbv"], scene["bank"][:, :2], scene["bg"])
+    with pytest.raises(ValueError, match="mask"):
+        FitConfig(mask="alpha")
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_graph_captured_steps_equal_eager_steps(scene):
+    dev = torch.device("cuda")
+    nbv = NeuralBodyVolume.from_body_model(load_template(), num_kernels=200).to(dev)
+    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    bp0, tr0 = perturbed_init(scene)
+    args = [t.to(dev) for t in (feats, scene["K"], scene["go"], bp0)]
+    stages = (Stage(4, ("global_orient", "transl")), Stage(6, ("global_orient", "body_pose")))
+    out = {}
+    for graph in (False, True):
+        cfg = FitConfig(stages=stages, cuda_graph=graph)
+        fitter = Fitter(nbv, scene["bank"].to(dev), scene["bg"].to(dev), cfg)
+        out[graph] = fitter.fit(*args, None, tr0.to(dev))
+        again = fitter.fit(*args, None, tr0.to(dev))  # a replayed graph starts from a clean state
+        assert torch.allclose(again.loss_trace, out[graph].loss_trace, atol=1e-5)
+    # the renderer's backward sums with atomics: the two runs may differ in float rounding
+    # only, ~1e-6 relative per step, compounded over 10 Adam steps
+    assert torch.allclose(out[True].loss_trace, out[False].loss_trace, atol=1e-4)
+    assert torch.allclose(matrix_to_rot6d(out[True].body_pose),
+                          matrix_to_rot6d(out[False].body_pose), atol=1e-4)
+    assert torch.allclose(out[True].transl, out[False].transl, atol=1e-4)
