@@ -260,3 +260,27 @@ def test_graph_captured_steps_equal_eager_steps(scene):
     assert torch.allclose(matrix_to_rot6d(out[True].body_pose),
                           matrix_to_rot6d(out[False].body_pose), atol=1e-4)
     assert torch.allclose(out[True].transl, out[False].transl, atol=1e-4)
+
+
+@pytest.mark.parametrize("joint", [True, False])
+def test_object_score_value_and_gradient(joint):
+    from nbf.fit.likelihood import _NORM_EPS, object_score
+
+    g = torch.Generator().manual_seed(5)
+    b, h, w, o, d = 2, 3, 2, 3, 4
+    f = F.normalize(torch.randn(b, h, w, d, generator=g, dtype=torch.double), dim=-1)
+    R = torch.randn(b, h, w, o * d + (o if joint else 0), generator=g, dtype=torch.double)
+    Rw = None if joint else torch.rand(b, h, w, o, generator=g, dtype=torch.double)
+    if joint:
+        R[..., -o:] = R[..., -o:].abs()
+    inputs = (R.requires_grad_(),) if joint else (R.requires_grad_(), Rw.requires_grad_())
+
+    def reference(R, Rw=None):
+        phi = R[..., :o * d].reshape(b, h, w, o, d)
+        pi = R[..., -o:] if Rw is None else Rw
+        u = (phi * f[..., None, :]).sum(-1) / phi.norm(dim=-1).clamp_min(_NORM_EPS)
+        return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
+
+    fn = (lambda R: object_score(R, None, f, o)) if joint else (lambda R, W: object_score(R, W, f, o))
+    assert torch.allclose(fn(*inputs), reference(*inputs), atol=1e-12)
+    assert torch.autograd.gradcheck(fn, inputs)

@@ -9,9 +9,8 @@ CUDA-graph capture. Tensors in, tensors out: depends on ``nbf.body``, ``nbf.nbv`
 """
 
 from .fitter import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Fitter, FitResult, Stage
-from .likelihood import LikelihoodOutput, background_score, likelihood
+from .likelihood import LikelihoodOutput, background_score
 from .priors import GMMPrior, load_gmm_prior
 
 __all__ = ["Fitter", "FitConfig", "FitResult", "Stage", "RELEASE_STAGES", "TRANSL_STAGES",
-           "likelihood",
            "LikelihoodOutput", "background_score", "GMMPrior", "load_gmm_prior"]

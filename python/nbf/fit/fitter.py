@@ -27,7 +27,8 @@ from ..body import constants as BC
 from ..body.model import pose_to_rotmats
 from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from . import priors as P
-from .likelihood import (MASK_RULES, ROBUST_TEMPERATURE, background_score, likelihood)
+from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
+                         likelihood)
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
@@ -67,6 +68,7 @@ class FitConfig:
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
     mask: str = "soft"
+    orientation_render: str = "one_call"
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
@@ -88,6 +90,9 @@ class FitConfig:
             bad = [p for p in s.params if p not in PARAM_NAMES]
             if bad or s.steps < 0:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
+        if self.orientation_render not in ORIENTATION_RENDERS:
+            raise ValueError(f"orientation_render must be one of {ORIENTATION_RENDERS}, "
+                             f"got {self.orientation_render!r}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
 
@@ -184,7 +189,9 @@ class Fitter:
         dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
         self.limits = P.angle_limits_radians(dt, dev)
         self._states: dict = {}
-        self.timer: Optional[Callable[[str], None]] = None  # bench hook: called at part ends
+        # bench hook: called with "start", "nbv", "likelihood", "prior", "backward", "optimizer"
+        # at the ends of a step's parts (eager only: a set hook turns graph capture off)
+        self.timer: Optional[Callable[[str], None]] = None
 
     # ------------------------------------------------------------------ objective
 
@@ -198,7 +205,7 @@ class Fitter:
         mark("nbv")
         lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
                         cfg.robust if robust is None else robust, cfg.mask,
-                        cfg.max_kernels_per_pixel, cfg.temperature)
+                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render)
         mark("likelihood")
         total = lk.loss
         if cfg.angle_limit_weight:
@@ -221,12 +228,13 @@ class Fitter:
     def _step(self, s: _State) -> None:
         """One Adam step on the static state: no host reads, so it can be captured."""
         cfg = self.config
+        mark = self.timer or (lambda name: None)
+        mark("start")
         b1, b2 = cfg.adam_betas
         opt = [_PARAM_INDEX[n] for n in cfg.optimised]
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
         loss, _, _ = self.objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
         grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
-        mark = self.timer or (lambda name: None)
         mark("backward")
         with torch.no_grad():
             loss = loss.detach()

@@ -34,6 +34,7 @@ import nbf_ext
 
 ROBUST_TEMPERATURE = 0.1  # release
 MASK_RULES = ("soft", "hard")
+ORIENTATION_RENDERS = ("one_call", "split", "detached")
 _NORM_EPS = 1e-6  # per-pixel normalisation of rendered maps; empty pixels stay 0
 
 
@@ -67,18 +68,85 @@ def render_nbv(nbv, out, features: torch.Tensor, intrinsics: torch.Tensor, image
                           max_kernels_per_pixel, cutoff=nbv.render_cutoff)
 
 
-def object_score(rendered: torch.Tensor, observed: torch.Tensor, num_orientations: int
+class _ObjectScore(torch.autograd.Function):
+    """s = Σ_o p_o ⟨Φ_o, f⟩ / |Φ_o| with p = π / (Σπ + ε), written out so that the rendered
+    block is read once forward and once backward and its gradient written once, into one
+    buffer of the render's shape, instead of the several full-size temporaries (and the
+    slice-backward copies) autograd would make.
+
+    Inputs: R [B, h, w, C] whose first O·D channels are the O blocks Φ; Rw [B, h, w, O] the
+    rendered weights π, or None when they are R's last O channels (the one-call render).
+    Backward: with u_o = ⟨Φ_o, f⟩ / n_o and S = Σπ + ε,
+    ∂s/∂Φ_o = (p_o / n_o) (f − u_o Φ_o / n_o), ∂s/∂π_o = (u_o − s) / S (f is data: no grad).
+    """
+
+    @staticmethod
+    def forward(ctx, R, Rw, observed, O):
+        B, h, w, C = R.shape
+        D = observed.shape[-1]
+        phi = R[..., :O * D].reshape(B, h, w, O, D)
+        pi = R[..., C - O:] if Rw is None else Rw
+        dots = torch.matmul(phi, observed.unsqueeze(-1)).squeeze(-1)  # B x h x w x O
+        norms = torch.linalg.vector_norm(phi, dim=-1).clamp_min(_NORM_EPS)
+        total = pi.sum(-1, keepdim=True) + _NORM_EPS
+        u = dots / norms
+        s = (pi * u).sum(-1) / total.squeeze(-1)
+        ctx.O, ctx.D, ctx.joint = O, D, Rw is None
+        ctx.save_for_backward(R, observed, pi, norms, u, total, s)
+        return s
+
+    @staticmethod
+    def backward(ctx, g):
+        R, observed, pi, norms, u, total, s = ctx.saved_tensors
+        O, D = ctx.O, ctx.D
+        B, h, w, C = R.shape
+        gs = g.unsqueeze(-1)  # B x h x w x 1
+        g_R = g_w = None
+        want_pi = ctx.needs_input_grad[0] if ctx.joint else ctx.needs_input_grad[1]
+        g_pi = gs * (u - s.unsqueeze(-1)) / total if want_pi else None
+        if ctx.needs_input_grad[0]:
+            g_R = torch.empty_like(R)
+            a = gs * pi / (total * norms)  # B x h x w x O
+            b = a * u / norms
+            phi = R[..., :O * D].reshape(B, h, w, O, D)
+            g_phi = g_R[..., :O * D].view(B, h, w, O, D)
+            torch.mul(a.unsqueeze(-1), observed.unsqueeze(-2), out=g_phi)
+            g_phi.sub_(b.unsqueeze(-1) * phi)
+            if ctx.joint:
+                g_R[..., O * D:] = g_pi if g_pi is not None else 0.0
+            elif C > O * D:
+                g_R[..., O * D:] = 0.0
+        if not ctx.joint:
+            g_w = g_pi
+        return g_R, g_w, None, None
+
+
+def object_score(R: torch.Tensor, Rw: torch.Tensor | None, observed: torch.Tensor, O: int
                  ) -> torch.Tensor:
-    """s_obj [B, h, w] from the one-call render [B, h, w, O·D + O] and f [B, h, w, D] (unit)."""
-    O = num_orientations
-    B, h, w, C = rendered.shape
-    D = (C - O) // O
-    phi = rendered[..., :O * D].reshape(B, h, w, O, D)
-    pi = rendered[..., O * D:]  # B x h x w x O
-    dots = torch.einsum("bhwod,bhwd->bhwo", phi, observed)
-    norms = phi.pow(2).sum(-1).add(_NORM_EPS ** 2).sqrt()
-    pi = pi / (pi.sum(-1, keepdim=True) + _NORM_EPS)
-    return (pi * dots / norms).sum(-1)
+    """s_obj [B, h, w] from the render R [B, h, w, C] (first O·D channels: the orientation
+    blocks), the rendered orientation weights Rw [B, h, w, O] (None: R's last O channels) and
+    the observed features f [B, h, w, D] (unit)."""
+    return _ObjectScore.apply(R, Rw, observed, O)
+
+
+def _render_blocks(nbv, out, bank, intrinsics, size, k, mode):
+    """(RenderOutput with the orientation blocks first, rendered weights [B, h, w, O] or None
+    when they are the render's last O channels).
+
+    The renderer's backward scatters a feature gradient to every channel once any kernel
+    feature needs one; the orientation weights depend on the pose, so in ``"one_call"`` all
+    O·D + O channels get it. ``"split"`` renders the shared bank blocks (no gradient) and the
+    weights (O channels) in two calls; ``"detached"`` drops the weights' pose gradient.
+    """
+    N, O, D = bank.shape
+    w = out.orientation_weights.to(bank.dtype)
+    if mode == "split":
+        r = render_nbv(nbv, out, bank.reshape(N, O * D), intrinsics, size, k)
+        rw = render_nbv(nbv, out, w.contiguous(), intrinsics, size, k)
+        return r, rw.features
+    r = render_nbv(nbv, out, kernel_channels(bank, w.detach() if mode == "detached" else w),
+                   intrinsics, size, k)
+    return r, None
 
 
 def foreground_mask(render: nbf_ext.RenderOutput, rule: str) -> torch.Tensor:
@@ -114,8 +182,8 @@ def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, 
 
 def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch.Tensor,
                intrinsics: torch.Tensor, robust: bool, mask: str = "soft",
-               max_kernels_per_pixel: int = 10,
-               temperature: float = ROBUST_TEMPERATURE) -> LikelihoodOutput:
+               max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE,
+               orientation_render: str = "one_call") -> LikelihoodOutput:
     """Score a posed NBV against an observed feature map.
 
     Args:
@@ -127,16 +195,23 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
         intrinsics: of the feature map [B, 4]
         robust: the outlier process on (True) or the plain loss
         mask: the foreground rule, ``"soft"`` or ``"hard"``
+        orientation_render: ``"one_call"`` (features and weights in one render),
+            ``"split"`` (the shared bank blocks without a feature gradient, the weights in a
+            second, O-channel render) or ``"detached"`` (one call, no gradient through the
+            orientation weights): same values, different costs (see ``_render_blocks``)
     """
     if mask not in MASK_RULES:
         raise ValueError(f"mask must be one of {MASK_RULES}, got {mask!r}")
+    if orientation_render not in ORIENTATION_RENDERS:
+        raise ValueError(f"orientation_render must be one of {ORIENTATION_RENDERS}, "
+                         f"got {orientation_render!r}")
     B, h, w, D = observed.shape
     N, O, Db = bank.shape
     if Db != D:
         raise ValueError(f"bank has D = {Db}, the observed features D = {D}")
-    feats = kernel_channels(bank, out.orientation_weights)
-    r = render_nbv(nbv, out, feats, intrinsics, (h, w), max_kernels_per_pixel)
-    s_obj = object_score(r.features, observed, O)
+    r, rw = _render_blocks(nbv, out, bank, intrinsics, (h, w), max_kernels_per_pixel,
+                           orientation_render)
+    s_obj = object_score(r.features, rw, observed, O)
     m = foreground_mask(r, mask)
     loss, occ = scores_to_loss(s_obj, s_bg, m, robust, temperature)
     return LikelihoodOutput(loss=loss, s_obj=s_obj, s_bg=s_bg, mask=m, occlusion=occ, render=r)
