@@ -284,3 +284,27 @@ def test_object_score_value_and_gradient(joint):
     fn = (lambda R: object_score(R, None, f, o)) if joint else (lambda R, W: object_score(R, W, f, o))
     assert torch.allclose(fn(*inputs), reference(*inputs), atol=1e-12)
     assert torch.autograd.gradcheck(fn, inputs)
+
+
+def test_orientation_render_modes_agree(scene):
+    from nbf.fit.likelihood import background_score, likelihood
+
+    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    obs = feats.permute(0, 2, 3, 1).contiguous()
+    s_bg = background_score(scene["bg"], obs)
+    bp0, tr0 = perturbed_init(scene)
+    losses, grads = {}, {}
+    for mode in ("one_call", "split", "detached"):
+        bp6 = matrix_to_rot6d(bp0).requires_grad_(True)
+        from nbf.body.rotations import rot6d_to_matrix
+        out = scene["nbv"](global_orient=scene["go"], body_pose=rot6d_to_matrix(bp6), transl=tr0)
+        lk = likelihood(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"], robust=True,
+                        orientation_render=mode)
+        losses[mode] = lk.loss.detach()
+        grads[mode] = torch.autograd.grad(lk.loss.sum(), bp6)[0]
+    # same renders up to float32 summation order (the split renders composite the same slots)
+    assert torch.allclose(losses["one_call"], losses["split"], atol=1e-6)
+    assert torch.allclose(losses["one_call"], losses["detached"], atol=1e-6)
+    assert torch.allclose(grads["one_call"], grads["split"], atol=1e-5, rtol=1e-4)
+    # the orientation weights carry a pose gradient of their own
+    assert not torch.allclose(grads["one_call"], grads["detached"], atol=1e-5, rtol=1e-4)

@@ -269,14 +269,22 @@ class Fitter:
         return self._states[key]
 
     def _fill_schedule(self, s: _State) -> None:
+        """The device-side tables: which parameters move at step t, whether t starts a stage
+        (fresh Adam moments, as a new optimiser per stage would have) and t's step within it."""
+        active, reset, stage_step = (torch.zeros_like(x, device="cpu")
+                                     for x in (s.active, s.reset, s.stage_step))
         t = 0
         for stage in self.config.stages:
             for k in range(stage.steps):
                 for name in stage.params:
-                    s.active[t, _PARAM_INDEX[name]] = 1.0
-                s.reset[t] = 1.0 if k == 0 else 0.0
-                s.stage_step[t] = k + 1
+                    active[t, _PARAM_INDEX[name]] = 1.0
+                reset[t] = 1.0 if k == 0 else 0.0
+                stage_step[t] = k + 1
                 t += 1
+        stage_step[t:] = 1.0
+        s.active.copy_(active)
+        s.reset.copy_(reset)
+        s.stage_step.copy_(stage_step)
 
     def _reset(self, s: _State, init: list) -> None:
         for p, b, m, v, x in zip(s.params, s.best, s.m, s.v, init):
