@@ -212,6 +212,11 @@ def network_forward(batch, device, repeats):
     return out
 
 
+def _row(label, stats):
+    print(f"{label:44s} {stats['median_s'] * 1e3:9.1f} ms  {stats['images_per_s']:8.1f} img/s",
+          flush=True)
+
+
 def metadata(device):
     try:
         commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
@@ -244,7 +249,8 @@ def main(argv=None):
     ap.add_argument("--orientation-renders", default="split,detached",
                     help="extra FitConfig.orientation_render modes timed (one hypothesis, "
                          "graph on CUDA); empty: none")
-    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: torch's)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
@@ -267,16 +273,14 @@ def main(argv=None):
             if device.type == "cuda":
                 stats["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
             result["fits"][label] = stats
-            print(f"{label:28s} {stats['median_s'] * 1e3:9.1f} ms  {stats['images_per_s']:8.1f} img/s",
-                  flush=True)
+            _row(label, stats)
     for mode in filter(None, args.orientation_renders.split(",")):
         label = f"one_hypothesis_{'graph' if modes[0] else 'eager'}_orientation_{mode}"
         fitter = Fitter(nbv, bank, bg, FitConfig(orientation_render=mode, cuda_graph=modes[0]))
         stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
         result["fits"][label] = stats
-        print(f"{label:28s} {stats['median_s'] * 1e3:9.1f} ms  {stats['images_per_s']:8.1f} img/s",
-              flush=True)
+        _row(label, stats)
     for two in (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"
         result[key] = breakdown(nbv, bank, bg, feats, K, init, device, two)
@@ -288,7 +292,8 @@ def main(argv=None):
             best = "one_hypothesis_graph" if device.type == "cuda" else "one_hypothesis_eager"
             t = net[depth]["median_s"] + result["fits"][best]["median_s"]
             result[f"full_inference_one_hypothesis_{depth}_images_per_s"] = batch / t
-        print("network", json.dumps({k: round(v["median_s"] * 1e3, 2) for k, v in net.items()}), "ms")
+        ms = {k: round(v["median_s"] * 1e3, 2) for k, v in net.items()}
+        print("network forward ms", json.dumps(ms))
     out = args.out or f"bench/results/fit_{device.type}.json"
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w") as fh:

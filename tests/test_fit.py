@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from nbf.body import load_template
-from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d
+from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
 from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
 from nbf.fit.fitter import _flip_180
@@ -133,7 +133,8 @@ def test_flip_check_chooses_the_unflipped_body(scene):
     root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
     go_f, bp_f, tr_f = _flip_180(scene["go"], scene["bp"], scene["tr"], root)
     cfg = FitConfig(stages=(Stage(0, ("global_orient",)),))  # the check alone, no steps
-    res = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(feats, scene["K"], go_f, bp_f, None, tr_f)
+    fitter = Fitter(nbv, scene["bank"], scene["bg"], cfg)
+    res = fitter.fit(feats, scene["K"], go_f, bp_f, None, tr_f)
     assert (res.hypothesis == 1).all()
     # float32 rotations composed twice: ~1e-6 m on joints a few metres away
     assert joint_error(res.joints, truth).max() < 1e-4
@@ -148,7 +149,8 @@ def test_two_hypotheses_keep_the_better_one(scene):
     root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
     go_f, bp_f, tr_f = _flip_180(scene["go"], scene["bp"], scene["tr"], root)
     cfg = FitConfig(two_hypotheses=True, stages=(Stage(3, ("global_orient", "transl")),))
-    res = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(feats, scene["K"], go_f, bp_f, None, tr_f)
+    fitter = Fitter(nbv, scene["bank"], scene["bg"], cfg)
+    res = fitter.fit(feats, scene["K"], go_f, bp_f, None, tr_f)
     assert (res.hypothesis == 1).all() and res.loss_trace.shape == (3, B)
     assert joint_error(res.joints, truth).max() < 0.05
 
@@ -227,7 +229,8 @@ def test_bad_inputs_name_the_argument(scene):
     fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"])
     feats = torch.zeros(B, D, S, S)
     with pytest.raises(ValueError, match="features"):
-        fitter.fit(torch.zeros(B, D + 1, S, S), scene["K"], scene["go"], scene["bp"], None, scene["tr"])
+        fitter.fit(torch.zeros(B, D + 1, S, S), scene["K"], scene["go"], scene["bp"], None,
+                   scene["tr"])
     with pytest.raises(ValueError, match="intrinsics"):
         fitter.fit(feats, scene["K"][:1], scene["go"], scene["bp"], None, scene["tr"])
     with pytest.raises(ValueError, match="transl"):
@@ -281,7 +284,9 @@ def test_object_score_value_and_gradient(joint):
         u = (phi * f[..., None, :]).sum(-1) / phi.norm(dim=-1).clamp_min(_NORM_EPS)
         return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
 
-    fn = (lambda R: object_score(R, None, f, o)) if joint else (lambda R, W: object_score(R, W, f, o))
+    def fn(R, W=None):
+        return object_score(R, W, f, o)
+
     assert torch.allclose(fn(*inputs), reference(*inputs), atol=1e-12)
     assert torch.autograd.gradcheck(fn, inputs)
 
@@ -296,7 +301,6 @@ def test_orientation_render_modes_agree(scene):
     losses, grads = {}, {}
     for mode in ("one_call", "split", "detached"):
         bp6 = matrix_to_rot6d(bp0).requires_grad_(True)
-        from nbf.body.rotations import rot6d_to_matrix
         out = scene["nbv"](global_orient=scene["go"], body_pose=rot6d_to_matrix(bp6), transl=tr0)
         lk = likelihood(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"], robust=True,
                         orientation_render=mode)

@@ -439,7 +439,8 @@ class Fitter:
             pick = lambda x: _where(use_flip, x[B:], x[:B])  # noqa: E731
             choice = use_flip.long()
             params = [pick(p) for p in params]
-            loss, occ, means, joints = pick(loss), pick(lk.occlusion), pick(out.means), pick(out.joints)
+            loss, occ = pick(loss), pick(lk.occlusion)
+            means, joints = pick(out.means), pick(out.joints)
             trace = torch.where(use_flip[None], trace[:, B:], trace[:, :B])
         else:
             occ, means, joints = lk.occlusion, out.means, out.joints

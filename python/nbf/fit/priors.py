@@ -97,7 +97,8 @@ class GMMPrior(nn.Module):
             raise ValueError("covars must be positive definite and weights positive")
         log_norm = np.log(weights) - 0.5 * d * math.log(2 * math.pi) - 0.5 * logdet
         self.register_buffer("means", torch.as_tensor(means, dtype=torch.float32))
-        self.register_buffer("precisions", torch.as_tensor(np.linalg.inv(covars), dtype=torch.float32))
+        precisions = np.linalg.inv(covars)
+        self.register_buffer("precisions", torch.as_tensor(precisions, dtype=torch.float32))
         self.register_buffer("log_norm", torch.as_tensor(log_norm, dtype=torch.float32))
 
     @property
