@@ -8,6 +8,8 @@ from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.nbv import LIMB_NAMES, NeuralBodyVolume, posed_precisions
 from nbf.nbv.limbs import LIMB_FLIP_PERMUTATION
+from nbf.nbv.kernels import outward_normals
+from nbf.nbv.volume import DEFAULT_INSET
 
 # float32 positions of order 1 m: rounding after skinning stays under 1e-5 m; precisions are of
 # order 1e3 m^-2, so their rounding is ~1e-4 relative to that scale (rtol 1e-5, atol 1e-2).
@@ -80,10 +82,10 @@ def test_rest_precisions(bm, nbv):
     ev = torch.linalg.eigvalsh(nbv.rest_precisions.double())
     assert (ev > 0).all()
     sigma = (0.5 / ev).sqrt()
-    assert 0.005 < sigma.min() and sigma.max() < 0.08  # 0.5 x spacing: cm scale
+    assert 0.002 < sigma.min() and sigma.max() < 0.08  # a fraction of the spacing: mm to cm
     const = NeuralBodyVolume.from_body_model(bm, precision="constant")
     assert torch.equal(const.rest_precisions, 4000.0 * torch.eye(3).expand(858, 3, 3))
-    flat = NeuralBodyVolume.from_body_model(bm, flatten=3.0)
+    flat = NeuralBodyVolume.from_body_model(bm, flatten=3.0, inset=0.0)
     ev_flat = torch.linalg.eigvalsh(flat.rest_precisions.double())
     # flattening scales the normal direction's precision by 9 and leaves the other two alone
     ratio = ev_flat[:, 2] / ev_flat[:, 0]
@@ -100,8 +102,18 @@ def test_rest_pose_returns_rest_kernels(nbv):
 
 def test_kernels_follow_the_mesh(bm, nbv):
     args = _args(3, seed=4)
-    out, body = nbv(**args), bm(**args)
+    on_surface = NeuralBodyVolume.from_body_model(bm, inset=0.0)
+    out, body = on_surface(**args), bm(**args)
     assert torch.allclose(out.means, body.vertices[:, nbv.kernel_vertex], atol=POS_TOL)
+    # the default kernels sit inside the surface by DEFAULT_INSET of their σ along the normal
+    delta = (nbv.rest_means - on_surface.rest_means).double()
+    n = delta / delta.norm(dim=-1, keepdim=True)
+    sigma_n = (2.0 * torch.einsum("ni,nij,nj->n", n, nbv.rest_precisions.double(), n)) ** -0.5
+    torch.testing.assert_close(delta.norm(dim=-1), DEFAULT_INSET * sigma_n, rtol=1e-4, atol=1e-6)
+    normals = torch.from_numpy(outward_normals(bm.v_template.double().numpy(),
+                                               bm.faces.numpy()))[nbv.kernel_vertex]
+    assert ((n * normals).sum(-1) < -0.999).all()  # straight inward
+    assert 0.003 < delta.norm(dim=-1).median() < 0.015  # millimetres to a centimetre
     assert torch.allclose(out.joints, body.joints, atol=POS_TOL)
     assert out.orientation_weights.shape == (3, 858, 4)
 

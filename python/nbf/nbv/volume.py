@@ -13,8 +13,10 @@ import numpy as np
 import torch
 from torch import nn
 
+import nbf_ext
+
 from ..body import constants as BC
-from ..body.lbs import blend_shapes, forward_kinematics, skin_points
+from ..body.lbs import blend_shapes, forward_kinematics, parent_index, skin_points
 from ..body.model import BodyModel, pose_to_rotmats
 from . import kernels as K
 from .limbs import JOINT_TO_LIMB, LIMB_FLIP_PERMUTATION, NUM_LIMBS, limb_directions
@@ -22,13 +24,36 @@ from .orientation import OrientationConfig, limb_orientation_labels, limb_orient
 
 DEFAULT_NUM_KERNELS = 858  # paper and release
 RELEASE_PRECISION = 4000.0  # the release's isotropic A = 4000·I (σ ≈ 1.1 cm)
-DEFAULT_SPACING_SCALE = 0.5  # σ = 0.5 × mean 1-ring spacing (kernels.spacing_precisions)
-# Renderer cutoff to use with these kernels: a kernel is a candidate at a pixel while its peak
-# density on the ray exceeds 1 %. With nbf_ext's default (1e-10, VoGE's), a kernel reaches
-# 6.8 σ sideways, so with spacing-sized kernels dozens of candidates of negligible density
-# compete for the K = 10 depth-sorted slots and push out the ones that matter (measured on the
-# template: only 28 % of the silhouette got alpha > 0.05 at 1e-10, 94 % at 1e-2).
-RENDER_CUTOFF = 4.605  # −ln(0.01)
+# Kernel shape and render settings, chosen by measurement (bench/nbv_fit_quality.py, the
+# numbers in docs/nbv-fit.md): on synthetic people at the ground-truth pose and the 80 x 80
+# feature map, the soft silhouette has to match the mesh's (IoU >= 0.8) and the heaviest slot
+# has to be the seen kernel or a 1-ring neighbour in >= 90 % of the silhouette. Round
+# spacing-sized kernels (σ = 0.5 × spacing, centred on the surface) overflow the outline by
+# about a σ all round, which at 80 x 80 is a feature pixel on each side of a limb a few pixels
+# wide (IoU 0.57).
+DEFAULT_SPACING_SCALE = 0.38  # σ along the surface = 0.38 × mean 1-ring spacing
+DEFAULT_FLATTEN = 2.5  # σ along the normal = σ / 2.5: thin shells, narrow seen edge-on
+DEFAULT_INSET = 1.25  # centres 1.25 σ_n inside the surface (kernels.inset_means)
+# Renderer cutoff: a kernel is a candidate at a pixel while its peak density on the ray
+# exceeds e^-2.5 (8 %). With nbf_ext's default (1e-10, VoGE's), a kernel reaches 6.8 σ
+# sideways, so dozens of candidates of negligible density compete for the K = 10 depth-sorted
+# slots and push out the ones that matter; a low cutoff also keeps the hard mask
+# (indices[..., 0] >= 0) near the soft one.
+RENDER_CUTOFF = 2.5
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+    """The ``nbf_ext.render`` settings that go with a volume's kernels (RENDERER.md)."""
+
+    cutoff: float = RENDER_CUTOFF
+    absorptivity: float = 1.0
+
+    def __post_init__(self):
+        if not self.cutoff > 0:
+            raise ValueError(f"cutoff must be > 0, got {self.cutoff}")
+        if not self.absorptivity > 0:
+            raise ValueError(f"absorptivity must be > 0, got {self.absorptivity}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,35 +83,44 @@ class NeuralBodyVolume(nn.Module):
     [24, 3, L] (exact rest joints as a function of β), joint_regressor [24, N] (fitted, for
     users who move kernels themselves), kernel_vertex [N] (mesh vertex of each kernel),
     kernel_limb [N] (index into ``limbs.LIMB_NAMES``), adjacency [E, 2] (1-ring kernel pairs,
-    i < j), flip_permutation [N] (the mirror kernel of each kernel, for left/right flips).
+    i < j), flip_permutation [N] (the mirror kernel of each kernel, for left/right flips),
+    vertex_kernel [V] (the kernel whose surface cell holds each mesh vertex: per-pixel
+    training labels, ``labels.py``).
 
-    ``render_cutoff`` is the ``cutoff`` to pass to ``nbf_ext.render`` for these kernels (see
-    RENDER_CUTOFF).
+    ``render_settings`` are the renderer settings that go with these kernels; ``render``
+    applies them, so no caller picks a cutoff by hand.
     """
 
-    render_cutoff: float = RENDER_CUTOFF
-
     def __init__(self, arrays: dict[str, np.ndarray], parents, orientation: OrientationConfig,
-                 num_betas: int = 10):
+                 num_betas: int = 10, render_settings: RenderSettings | None = None):
         super().__init__()
         self.parents = tuple(parents)
         self.orientation = orientation
+        self.render_settings = render_settings or RenderSettings()
         for name, value in arrays.items():
             t = torch.as_tensor(value)
             self.register_buffer(name, t.float() if t.is_floating_point() else t.long())
         self.num_betas = min(num_betas, self.shapedirs.shape[-1])
+        # forward's parent gather as a device buffer (see lbs.parent_index); not persistent
+        self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
 
     @classmethod
     def from_body_model(cls, bm: BodyModel, num_kernels: int = DEFAULT_NUM_KERNELS,
                         precision: str = "spacing", spacing_scale: float = DEFAULT_SPACING_SCALE,
-                        flatten: float = 1.0, constant_precision: float = RELEASE_PRECISION,
+                        flatten: float = DEFAULT_FLATTEN, inset: float | None = None,
+                        constant_precision: float = RELEASE_PRECISION,
                         orientation: OrientationConfig | None = None,
-                        symmetric: bool | None = None) -> "NeuralBodyVolume":
+                        symmetric: bool | None = None,
+                        render_settings: RenderSettings | None = None) -> "NeuralBodyVolume":
         """Place ``num_kernels`` kernels on the rest mesh of ``bm`` (see ``kernels.py``).
 
         precision: ``"spacing"`` (per-kernel, ``kernels.spacing_precisions`` with
         ``spacing_scale`` and ``flatten`` along the normal) or ``"constant"``
         (``constant_precision``·I for every kernel, the release's choice).
+        inset: kernel centres moved inward along the normal by this many σ_n
+        (``kernels.inset_means``); None: DEFAULT_INSET for ``"spacing"``, 0 (on the vertices,
+        as the release) for ``"constant"``.
+        render_settings: the renderer settings ``render`` uses (default ``RenderSettings()``).
         orientation: the bin scheme (default: paper, O = 4).
         symmetric: mirror-symmetric placement (None: if the mesh is, ``kernels.place_kernels``).
         """
@@ -96,13 +130,20 @@ class NeuralBodyVolume(nn.Module):
         cell = K.kernel_cells(verts, faces, idx)
         edges = K.kernel_adjacency(faces, cell, num_kernels)
         means = verts[idx]
+        normals = K.outward_normals(verts, faces)[idx]
         if precision == "spacing":
-            normals = K.vertex_normals(verts, faces)[idx]
             A = K.spacing_precisions(means, edges, normals, spacing_scale, flatten)
+            # the Voronoi cells (hence spacings) of mirror partners differ where the geodesic
+            # distances tie; averaging gives mirror kernels mirror shapes
+            A = 0.5 * (A + K.MIRROR_MATRIX @ A[partner] @ K.MIRROR_MATRIX)
         elif precision == "constant":
             A = np.broadcast_to(constant_precision * np.eye(3), (num_kernels, 3, 3)).copy()
         else:
             raise ValueError(f"precision must be 'spacing' or 'constant', got {precision!r}")
+        if inset is None:
+            inset = DEFAULT_INSET if precision == "spacing" else 0.0
+        if inset:
+            means = K.inset_means(means, normals, A, inset)
         shapedirs = bm.shapedirs.double().cpu().numpy()
         J_reg = bm.J_regressor.double().cpu().numpy()
         joint_template = J_reg @ verts
@@ -114,9 +155,27 @@ class NeuralBodyVolume(nn.Module):
             joint_regressor=K.fit_kernel_regressor(means, shapedirs[idx], joint_template,
                                                    joint_shapedirs),
             kernel_vertex=idx, kernel_limb=kernel_limbs(weights, partner),
-            adjacency=edges, flip_permutation=partner,
+            adjacency=edges, flip_permutation=partner, vertex_kernel=cell,
         )
-        return cls(arrays, bm.parents, orientation or OrientationConfig(), bm.num_betas)
+        return cls(arrays, bm.parents, orientation or OrientationConfig(), bm.num_betas,
+                   render_settings)
+
+    @property
+    def render_cutoff(self) -> float:
+        """The renderer cutoff of these kernels (``render_settings.cutoff``)."""
+        return self.render_settings.cutoff
+
+    def render(self, out: NBVOutput, features: torch.Tensor, intrinsics: torch.Tensor,
+               image_size, max_kernels_per_pixel: int = 10) -> nbf_ext.RenderOutput:
+        """Render posed kernels with this volume's settings (``nbf_ext.render``).
+
+        out: ``forward``'s result, means and precisions in the camera frame; features [N, D]
+        or [B, N, D]; intrinsics [B, 4] (fx, fy, cx, cy); image_size (H, W).
+        """
+        st = self.render_settings
+        return nbf_ext.render(out.means, out.precisions, features, intrinsics, image_size,
+                              max_kernels_per_pixel=max_kernels_per_pixel, cutoff=st.cutoff,
+                              absorptivity=st.absorptivity)
 
     @property
     def num_kernels(self) -> int:
@@ -159,7 +218,7 @@ class NeuralBodyVolume(nn.Module):
                 camera_rotation: Optional[torch.Tensor] = None) -> NBVOutput:
         """Pose the kernels. Arguments as ``BodyModel.forward`` (axis-angle or matrices);
         ``camera_rotation`` [B, 3, 3] world → camera for the orientation bins (default: the
-        body is already in the camera frame)."""
+        body is already in the camera frame). Capture-safe like ``BodyModel.forward``."""
         B = _batch(betas, global_orient, body_pose, transl, camera_rotation)
         dev, dt = self.rest_means.device, self.rest_means.dtype
         betas = torch.zeros(B, self.num_betas, device=dev, dtype=dt) if betas is None else betas
@@ -172,7 +231,7 @@ class NeuralBodyVolume(nn.Module):
         betas = betas.expand(B, -1)
         rest_means = self.rest_means[None] + blend_shapes(betas, self.shapedirs)
         rest_joints = self.joint_template[None] + blend_shapes(betas, self.joint_shapedirs)
-        joints, T = forward_kinematics(rot, rest_joints, self.parents)
+        joints, T = forward_kinematics(rot, rest_joints, self.parents, self.parent_idx)
         if transl is not None:
             joints = joints + transl[:, None]
             T = T.clone()

@@ -1,0 +1,73 @@
+"""A tiny training run on one batch lowers the contrastive loss and raises kernel
+identification on that batch; ``nbf train`` is registered."""
+
+import dataclasses
+import json
+import math
+import warnings
+
+import pytest
+import torch
+
+from nbf.cli import build_parser
+from nbf.model import kernel_identification
+from nbf.model.unet import OUTPUT_STRIDE
+from nbf.train import Trainer
+from nbf.train.config import OptimSettings
+from nbf.train.data import collate
+from nbf.train.labels import batch_labels
+from train_fixtures import CachedSamples, tiny_config
+
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+STEPS = 12
+
+
+def _accuracy(tr: Trainer, batch) -> float:
+    # train-mode BatchNorm (batch statistics), as in the steps: a dozen steps barely move the
+    # running statistics that eval mode would use
+    with torch.no_grad():
+        f = tr.net(batch["image"]).features
+    lab = batch_labels(tr.nbv, batch, f.shape[-2:], OUTPUT_STRIDE)
+    return kernel_identification(f, lab.kernel_map, lab.orientation_map, lab.occluded_map,
+                                 tr.bank.features, tr.adjacency)["top1_kernel"]
+
+
+def test_tiny_run_learns_its_batch(tmp_path):
+    torch.manual_seed(0)
+    cfg = tiny_config(crop=64, optim=OptimSettings(lr=3e-3, warmup_steps=0, schedule="constant"))
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, feature_dim=16))
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, 2), show_progress=False)
+    batch = collate([tr.dataset[0], tr.dataset[1]])
+    tr._update_bank(tr.losses(batch))  # the bank first holds the batch's own statistics
+    first = tr.losses(batch)["contrastive"].item()
+    acc0 = _accuracy(tr, batch)
+    for _ in range(STEPS):
+        tr.optimizer.zero_grad()
+        terms = tr.losses(batch)
+        terms["total"].backward()
+        tr.optimizer.step()
+        tr._update_bank(terms)
+    last = tr.losses(batch)["contrastive"].item()
+    acc1 = _accuracy(tr, batch)
+    print(f"contrastive {first:.3f} -> {last:.3f}, top-1 kernel {acc0:.3f} -> {acc1:.3f}")
+    assert last < 0.8 * first, (first, last)
+    assert acc1 > acc0 + 0.1, (acc0, acc1)
+
+
+def test_train_command_is_registered():
+    args = build_parser().parse_args(["train", "--config", "x.toml", "--resume", "--out", "d"])
+    assert args.command == "train" and args.resume and args.out == "d"
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_steps_and_bf16_forward(tmp_path):
+    cfg = dataclasses.replace(tiny_config(crop=64, steps=2), device="cuda", amp=True)
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, 4), show_progress=False)
+    tr.run()
+    out = tr.net(collate([tr.dataset[0]])["image"].cuda())
+    assert out.features.dtype == torch.float32 and out.pose6d.dtype == torch.float32
+    # bf16 convolutions, float32 normalisation: unit to float32 rounding
+    assert torch.allclose(out.features.norm(dim=1), torch.ones_like(out.features[:, 0]), atol=1e-4)
+    rec = [json.loads(r) for r in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert len(rec) == 2 and all(math.isfinite(r["total"]) for r in rec)
