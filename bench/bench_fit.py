@@ -16,6 +16,7 @@ random-weight network forward is timed too (full inference = network + fit).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -147,8 +148,8 @@ def instrumented_render(timer):
     def render(nbv, out, features, intrinsics, image_size, max_kernels_per_pixel=10):
         m, p, f = _Mark.apply(timer, "render_bwd_end", out.means, out.precisions, features)
         timer("render_fwd_start")
-        r = nbf_ext.render(m, p, f, intrinsics, image_size, max_kernels_per_pixel,
-                           cutoff=nbv.render_cutoff)
+        r = nbv.render(dataclasses.replace(out, means=m, precisions=p), f, intrinsics,
+                       image_size, max_kernels_per_pixel)
         timer("render_fwd_end")
         feats, w = _Mark.apply(timer, "lik_bwd_end", r.features, r.weights)
         return nbf_ext.RenderOutput(feats, w, r.indices)

@@ -14,9 +14,9 @@ import torch.nn.functional as F
 
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
+from nbf.camera import flip_180
 from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
-from nbf.fit.fitter import _flip_180
 from nbf.fit.likelihood import render_nbv, scores_to_loss
 from nbf.nbv import NeuralBodyVolume
 
@@ -131,7 +131,7 @@ def test_flip_check_chooses_the_unflipped_body(scene):
     feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
     nbv = scene["nbv"]
     root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
-    go_f, bp_f, tr_f = _flip_180(scene["go"], scene["bp"], scene["tr"], root)
+    go_f, bp_f, tr_f = flip_180(scene["go"], scene["bp"], scene["tr"], root)
     cfg = FitConfig(stages=(Stage(0, ("global_orient",)),))  # the check alone, no steps
     fitter = Fitter(nbv, scene["bank"], scene["bg"], cfg)
     res = fitter.fit(feats, scene["K"], go_f, bp_f, None, tr_f)
@@ -147,7 +147,7 @@ def test_two_hypotheses_keep_the_better_one(scene):
     feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
     nbv = scene["nbv"]
     root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
-    go_f, bp_f, tr_f = _flip_180(scene["go"], scene["bp"], scene["tr"], root)
+    go_f, bp_f, tr_f = flip_180(scene["go"], scene["bp"], scene["tr"], root)
     cfg = FitConfig(two_hypotheses=True, stages=(Stage(3, ("global_orient", "transl")),))
     fitter = Fitter(nbv, scene["bank"], scene["bg"], cfg)
     res = fitter.fit(feats, scene["K"], go_f, bp_f, None, tr_f)

@@ -26,6 +26,7 @@ import torch
 from ..body import constants as BC
 from ..body.model import pose_to_rotmats
 from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
+from ..camera import flip_180
 from . import priors as P
 from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
                          likelihood)
@@ -129,17 +130,6 @@ class FitResult:
     loss: torch.Tensor
     loss_trace: torch.Tensor
     hypothesis: torch.Tensor
-
-
-def _flip_180(global_orient, body_pose, transl, root):
-    """The body turned 180° about the camera's y axis, the pose mirrored left/right (stand-in
-    for ``nbf.camera.flip_180``, same signature). The root joint does not move under the root
-    rotation, so ``transl`` and ``root`` stay; the caller re-centres if its model differs."""
-    Ry = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=global_orient.dtype,
-                                 device=global_orient.device))
-    S = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=body_pose.dtype, device=body_pose.device))
-    perm = [p - 1 for p in BC.SMPL_FLIP_PERMUTATION[1:]]
-    return Ry @ global_orient, S @ body_pose[:, perm] @ S, transl.clone()
 
 
 class _State:
@@ -403,11 +393,11 @@ class Fitter:
 
     @torch.no_grad()
     def _flip(self, go, bp, tr, be):
+        """The init turned 180° about the camera's y axis through its root joint, the pose
+        mirrored (``nbf.camera.flip_180``; the root joint stays where it is)."""
         root = self.nbv(betas=be, global_orient=go, body_pose=bp, transl=tr).joints[:, 0]
-        fgo, fbp, ftr = _flip_180(go, bp, tr, root)
-        # the turn is about the root: put the flipped root back where it was
-        moved = self.nbv(betas=be, global_orient=fgo, body_pose=fbp, transl=ftr).joints[:, 0]
-        return fgo, fbp, ftr + (root - moved), be
+        fgo, fbp, ftr = flip_180(go, bp, tr, root)
+        return fgo, fbp, ftr, be
 
     def _flip_check(self, init, flipped, obs, s_bg, K, kp):
         """Per sample the better of init and flip (by the total loss), and the choice [B]."""

@@ -63,9 +63,8 @@ def kernel_channels(bank: torch.Tensor, orientation_weights: torch.Tensor) -> to
 
 def render_nbv(nbv, out, features: torch.Tensor, intrinsics: torch.Tensor, image_size,
                max_kernels_per_pixel: int = 10) -> nbf_ext.RenderOutput:
-    """The NBV rendered with its own settings (the one place that picks the cutoff)."""
-    return nbf_ext.render(out.means, out.precisions, features, intrinsics, image_size,
-                          max_kernels_per_pixel, cutoff=nbv.render_cutoff)
+    """The NBV rendered with its own settings (``NeuralBodyVolume.render``)."""
+    return nbv.render(out, features, intrinsics, image_size, max_kernels_per_pixel)
 
 
 class _ObjectScore(torch.autograd.Function):
