@@ -1,0 +1,125 @@
+"""The whole inference: network once (feature map and regression init), then fitting.
+
+``NBFPipeline(net, bank, nbv, body_model)`` takes network-ready crops [B, 3, S, S] and their
+crop cameras [B, 4] and returns the regression init and the fitted result side by side, so
+every caller (``nbf fit``, ``nbf demo``, ``nbf eval``) compares them the same way.
+
+The regression head predicts a weak-perspective camera (s, tx, ty); it becomes a perspective
+translation with the crop's own focal length, t = (tx, ty, 2 f / (S s)) (``nbf.camera``), and
+the fitter works in the feature map's camera (``feature_map_intrinsics``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from ..body.rotations import rot6d_to_matrix
+from ..camera import feature_map_intrinsics, weak_perspective_to_translation
+from ..model.unet import OUTPUT_STRIDE
+from ..nbv import NeuralBodyVolume, OrientationConfig
+from .fitter import FitConfig, Fitter, FitResult
+
+
+@dataclass(frozen=True)
+class Regression:
+    """The network's own estimate (camera frame, m): global_orient [B, 3, 3], body_pose
+    [B, 23, 3, 3], betas [B, L], transl [B, 3], joints [B, 24, 3], joints_lsp [B, 14, 3]."""
+
+    global_orient: torch.Tensor
+    body_pose: torch.Tensor
+    betas: torch.Tensor
+    transl: torch.Tensor
+    joints: torch.Tensor
+    joints_lsp: torch.Tensor
+
+
+@dataclass(frozen=True)
+class PipelineOutput:
+    """``init`` the regression, ``fit`` the fitted result (``None`` when fitting was skipped),
+    ``features`` the observed feature map [B, D, S/4, S/4]."""
+
+    init: Regression
+    fit: Optional[FitResult]
+    features: torch.Tensor
+
+
+class NBFPipeline:
+    """Network + fitter. ``bank`` is the trained ``nbf.model.FeatureBank``; ``nbv`` must be the
+    volume it was trained with (same kernels and orientation bins); ``body_model`` gives the
+    14 evaluation joints."""
+
+    def __init__(self, net, bank, nbv: NeuralBodyVolume, body_model,
+                 config: FitConfig = FitConfig()):
+        if bank.features.shape[:2] != (nbv.num_kernels, nbv.num_orientations):
+            raise ValueError(f"the bank holds {tuple(bank.features.shape[:2])} (kernels, bins), "
+                             f"the NBV {nbv.num_kernels} x {nbv.num_orientations}")
+        self.net, self.bank, self.nbv, self.body_model = net.eval(), bank, nbv, body_model
+        self.config = config
+        self.fitter = Fitter(nbv, bank.features.float(), bank.background_feature().float(),
+                             config, body_model=body_model)
+
+    @classmethod
+    def from_pretrained(cls, path=None, device="cpu", config: FitConfig = FitConfig()
+                        ) -> "NBFPipeline":
+        """The pipeline of a file written by ``nbf.train.checkpoint.export_pretrained`` (default:
+        the network shipped in the package); the NBV is rebuilt from the settings it records."""
+        from ..body import load_template
+        from ..model import load_pretrained
+        from ..model.net import PRETRAINED_PATH
+
+        net, bank = load_pretrained(path, map_location="cpu")
+        blob = torch.load(path or PRETRAINED_PATH, map_location="cpu", weights_only=True)
+        s = blob["nbv"]
+        body = load_template()
+        nbv = NeuralBodyVolume.from_body_model(
+            body, num_kernels=s["num_kernels"], precision=s["precision"],
+            orientation=OrientationConfig(scheme=s["orientation_scheme"],
+                                          num_bins=s["num_orientations"]))
+        dev = torch.device(device)
+        return cls(net.to(dev), bank.to(dev), nbv.to(dev), body.to(dev), config)
+
+    @property
+    def device(self) -> torch.device:
+        return self.nbv.rest_means.device
+
+    @torch.no_grad()
+    def regress(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
+        """(Regression, features [B, D, h, w]) of crops [B, 3, S, S] with cameras [B, 4]."""
+        _check_inputs(images, crop_intrinsics)
+        out = self.net(images)
+        R = rot6d_to_matrix(out.pose6d.float())
+        # the helper takes one focal length and crops may differ: f = 1, then t_z times each f
+        transl = weak_perspective_to_translation(out.cam.float(), focal=1.0,
+                                                 crop_size=images.shape[-1])
+        transl = torch.cat([transl[:, :2], transl[:, 2:] * crop_intrinsics[:, :1].float()], 1)
+        betas = out.betas.float()
+        posed = self.body_model(betas=betas, global_orient=R[:, :1], body_pose=R[:, 1:],
+                                transl=transl)
+        reg = Regression(global_orient=R[:, 0], body_pose=R[:, 1:], betas=betas, transl=transl,
+                         joints=posed.joints, joints_lsp=posed.joints_lsp)
+        return reg, out.features.float()
+
+    def __call__(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
+                 fit: bool = True) -> PipelineOutput:
+        """Regression, then (``fit``) fitting from it. images [B, 3, S, S] (normalised like the
+        training crops); crop_intrinsics [B, 4] (fx, fy, cx, cy in crop pixels)."""
+        reg, feats = self.regress(images, crop_intrinsics)
+        if not fit:
+            return PipelineOutput(init=reg, fit=None, features=feats)
+        K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
+        res = self.fitter.fit(feats, K, reg.global_orient, reg.body_pose, reg.betas, reg.transl)
+        return PipelineOutput(init=reg, fit=res, features=feats)
+
+
+def _check_inputs(images: torch.Tensor, crop_intrinsics: torch.Tensor) -> None:
+    if images.dim() != 4 or images.shape[1] != 3 or images.shape[2] != images.shape[3]:
+        raise ValueError(f"images must be square crops [B, 3, S, S], got {tuple(images.shape)}")
+    if images.shape[-1] % 32:
+        raise ValueError(f"the crop side must be a multiple of 32 (the U-Net's stride), got "
+                         f"{images.shape[-1]}")
+    if tuple(crop_intrinsics.shape) != (images.shape[0], 4):
+        raise ValueError(f"crop_intrinsics must be [{images.shape[0]}, 4] (fx, fy, cx, cy), "
+                         f"got {tuple(crop_intrinsics.shape)}")

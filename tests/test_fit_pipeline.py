@@ -1,0 +1,61 @@
+"""The inference pipeline: network → regression init → fitting, on a random small network."""
+
+import pytest
+import torch
+
+from nbf.body import load_template
+from nbf.camera import crop_intrinsics, translation_to_weak_perspective
+from nbf.fit import FitConfig, Stage
+from nbf.fit.pipeline import NBFPipeline
+from nbf.model import FeatureBank, NBFNet, NetConfig
+from nbf.nbv import NeuralBodyVolume
+
+S = 64  # crop side (a multiple of 32): a 16 x 16 feature map
+
+
+@pytest.fixture(scope="module")
+def pipeline():
+    torch.manual_seed(0)
+    body = load_template()
+    nbv = NeuralBodyVolume.from_body_model(body, num_kernels=100)
+    net = NBFNet(NetConfig(feature_dim=8, encoder_stages=3, head_hidden=64))
+    bank = FeatureBank(100, nbv.num_orientations, 8, queue_size=16)
+    cfg = FitConfig(stages=(Stage(3, ("global_orient", "transl")),
+                            Stage(3, ("global_orient", "body_pose"))), cuda_graph=False)
+    return NBFPipeline(net, bank, nbv, body, cfg)
+
+
+def test_regression_translation_inverts_to_the_predicted_camera(pipeline):
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    reg, feats = pipeline.regress(images, K)
+    assert feats.shape == (2, 8, S // 4, S // 4)
+    cam = pipeline.net(images).cam
+    # t_z = 2 f / (S s) with the crop's own focal length: inverting with that f gives back s
+    back = translation_to_weak_perspective(reg.transl, focal=float(K[0, 0]), crop_size=S)
+    torch.testing.assert_close(back, cam, rtol=1e-5, atol=1e-6)
+    assert reg.joints_lsp.shape == (2, 14, 3)
+    # the posed body sits at the translation: its mean depth is t_z give or take a body's depth
+    assert torch.allclose(reg.joints[:, :, 2].mean(1), reg.transl[:, 2], atol=0.5)
+
+
+def test_fit_starts_from_the_regression_and_returns_both(pipeline):
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    out = pipeline(images, K)
+    assert out.fit is not None and out.fit.joints_lsp.shape == (2, 14, 3)
+    assert out.fit.loss_trace.shape[0] == 6
+    assert out.fit.occlusion.shape == (2, S // 4, S // 4)
+    assert pipeline(images, K, fit=False).fit is None
+
+
+def test_bad_inputs_are_named(pipeline):
+    K = crop_intrinsics(1, crop_size=S)
+    with pytest.raises(ValueError, match="square crops"):
+        pipeline.regress(torch.zeros(1, 3, S, S + 32), K)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        pipeline.regress(torch.zeros(1, 3, 40, 40), K)
+    with pytest.raises(ValueError, match="crop_intrinsics"):
+        pipeline.regress(torch.zeros(1, 3, S, S), torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="bank"):
+        NBFPipeline(pipeline.net, FeatureBank(50, 4, 8), pipeline.nbv, pipeline.body_model)
