@@ -156,6 +156,50 @@ def add_train_parser(subparsers) -> None:
     tr.set_defaults(func=_cmd_train)
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from nbf.eval.command import eval_command
+
+    return eval_command(args)
+
+
+def add_eval_parser(subparsers) -> None:
+    from nbf.eval.runner import ABLATIONS, SEARCHES, SETTINGS
+
+    ev = subparsers.add_parser(
+        "eval", help="MPJPE / PA-MPJPE / PCKh of regression and fitting under occlusion "
+                     "(several GPUs: torchrun --nproc_per_node N -m nbf eval ...)")
+    ev.add_argument("--checkpoint", action="append", metavar="[NAME=]FILE",
+                    help="pretrained network file (default: the shipped one); repeat as "
+                         "NAME=FILE to compare other models (the first is the reference)")
+    ev.add_argument("--data", default="synth:test",
+                    help="synth:POPULATION (default synth:test) or an mmhuman3d / SPIN .npz")
+    ev.add_argument("--protocol", nargs="+", choices=SETTINGS, default=["clean"],
+                    help="occlusion settings, one column group each (default clean)")
+    ev.add_argument("--num", type=int, default=None,
+                    help="images (synthetic default 500; a table: all rows)")
+    ev.add_argument("--seed", type=int, default=1000,
+                    help="synthetic people and AdvOcc texture seed (default 1000)")
+    ev.add_argument("--batch-size", type=int, default=16, help="images per batch (default 16)")
+    ev.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
+    ev.add_argument("--search", choices=SEARCHES, default="regression",
+                    help="how the AdvOcc position is found (default regression, as the release)")
+    ev.add_argument("--search-chunk", type=int, default=64,
+                    help="AdvOcc positions per forward pass (default 64)")
+    ev.add_argument("--ablation", nargs="*", choices=ABLATIONS, default=[],
+                    help="init: regression only; plain: also fit with the plain likelihood")
+    ev.add_argument("--metric-protocol", choices=("standard", "release"), default="standard")
+    ev.add_argument("--textures", default=None, metavar="DTD_ROOT",
+                    help="AdvOcc / occluder textures from DTD's test categories "
+                         "(default: the procedural test families)")
+    ev.add_argument("--crop-size", type=int, default=320, help="crop side (default 320)")
+    ev.add_argument("--fit-steps", default=None, metavar="N1,N2",
+                    help="fitter stage lengths (default the release's 40,80)")
+    ev.add_argument("--workers", type=int, default=0, help="data loader workers (default 0)")
+    ev.add_argument("--quiet", action="store_true", help="no progress bars")
+    ev.add_argument("--out", required=True, help="output folder")
+    ev.set_defaults(func=_cmd_eval)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
@@ -163,11 +207,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_parser(sub)
     add_demo_parser(sub)
     add_train_parser(sub)
+    add_eval_parser(sub)
     return parser
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for reports that quote it
     try:
         return int(args.func(args) or 0)
     except Exception as err:  # a clean one-line message for expected input errors

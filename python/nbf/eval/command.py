@@ -1,0 +1,121 @@
+"""``nbf eval`` from parsed arguments: models, data, run, outputs (rank 0 writes)."""
+
+from __future__ import annotations
+
+import os
+import platform
+import shlex
+import subprocess
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import List, Optional, Sequence, Tuple
+
+import torch
+
+from .runner import EvalConfig, EvalModel, dist_info, run_evaluation, synth_data, table_data
+
+DEFAULT_MODEL_NAME = "main"
+
+
+def parse_checkpoints(entries: Optional[Sequence[str]]) -> List[Tuple[str, Optional[str]]]:
+    """``FILE`` or ``NAME=FILE`` entries → [(name, path)]; none: the shipped network. The
+    first entry is the reference model (named "main" unless named)."""
+    if not entries:
+        return [(DEFAULT_MODEL_NAME, None)]
+    out = []
+    for k, e in enumerate(entries):
+        name, sep, path = e.partition("=")
+        if not sep:
+            name, path = (DEFAULT_MODEL_NAME if k == 0 else Path(e).stem), e
+        if not name or not path or ":" in name:
+            raise ValueError(f"--checkpoint must be FILE or NAME=FILE (NAME without ':'), "
+                             f"got {e!r}")
+        out.append((name, path))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--checkpoint names must differ, got {names}")
+    return out
+
+
+def fit_config(steps: Optional[str]):
+    """The release's FitConfig, optionally with other stage lengths ("40,80")."""
+    from ..fit.fitter import RELEASE_STAGES, FitConfig, Stage
+
+    if not steps:
+        return FitConfig()
+    n = [int(s) for s in steps.split(",")]
+    if len(n) != len(RELEASE_STAGES) or min(n) < 0:
+        raise ValueError(f"--fit-steps must be {len(RELEASE_STAGES)} comma-separated counts "
+                         f">= 0, got {steps!r}")
+    return FitConfig(stages=tuple(Stage(k, s.params) for k, s in zip(n, RELEASE_STAGES)))
+
+
+def load_data(spec: str, num: Optional[int], seed: int, crop_size: int,
+              textures: Optional[str]):
+    """``synth:POPULATION`` or an ``.npz`` test table."""
+    if spec.startswith("synth:"):
+        return synth_data(spec.split(":", 1)[1] or "test", num or 500, seed, crop_size,
+                          textures)
+    if not Path(spec).is_file():
+        raise FileNotFoundError(f"--data {spec}: neither synth:POPULATION nor an existing file")
+    return table_data(spec, num, seed, crop_size, textures)
+
+
+def git_commit() -> str:
+    root = Path(__file__).resolve().parents[3]
+    try:
+        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
+                                       text=True, stderr=subprocess.DEVNULL).strip()
+        dirty = subprocess.check_output(["git", "-C", str(root), "status", "--porcelain",
+                                         "--untracked-files=no"], text=True,
+                                        stderr=subprocess.DEVNULL).strip()
+        return head + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
+
+
+def eval_command(args) -> int:
+    from ..fit.pipeline import NBFPipeline
+    from .report import write_report
+
+    rank, world = dist_info()
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
+    fcfg = fit_config(args.fit_steps)
+    if device.type != "cuda":
+        fcfg = replace(fcfg, cuda_graph=False)
+    ckpts = parse_checkpoints(args.checkpoint)
+    models = [EvalModel(n, NBFPipeline.from_pretrained(p, device, fcfg)) for n, p in ckpts]
+    data = load_data(args.data, args.num, args.seed, args.crop_size, args.textures)
+    cfg = EvalConfig(settings=tuple(args.protocol), metric_protocol=args.metric_protocol,
+                     batch_size=args.batch_size, search=args.search,
+                     search_chunk=args.search_chunk, ablations=tuple(args.ablation or ()),
+                     seed=args.seed, num_workers=args.workers,
+                     show_progress=not args.quiet and rank == 0)
+    t0 = time.perf_counter()
+    results = run_evaluation(models, data, cfg, device, rank, world)
+    if rank != 0:
+        return 0
+    prefix = f"torchrun --nproc_per_node {world} -m nbf" if world > 1 else "nbf"
+    meta = dict(command=f"{prefix} " + shlex.join(getattr(args, "argv", [])),
+                commit=git_commit(), device=device_name(device), torch=torch.__version__,
+                world_size=world, data=data.name, num_images=data.num_samples, seed=args.seed,
+                crop_size=data.crop_size, metric_protocol=args.metric_protocol,
+                search=args.search, ablations=list(cfg.ablations),
+                textures=args.textures or "procedural test families",
+                fit_steps=[s.steps for s in fcfg.stages],
+                models={n: p or "shipped network" for n, p in ckpts},
+                total_seconds=round(time.perf_counter() - t0, 1))
+    paths = write_report(args.out, results, meta)
+    from .report import _table
+    print("\n".join(_table(results)))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
