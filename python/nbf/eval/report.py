@@ -243,9 +243,6 @@ def figure_per_joint(results: dict, W: int = 900) -> np.ndarray:
                 x1 = label_w + int(bar_w * min(v / vmax, 1.0)) if np.isfinite(v) else label_w
                 cv2.rectangle(img, (label_w, y + 3 + 6 * k), (x1, y + 7 + 6 * k),
                               _colour(m, k), -1)
-            best = min(float(np.nanmean(results[s]["metrics"][m]["per_joint"][:, j]))
-                       for m in methods)
-            _text(img, f"{best:.0f}", (W - margin - 50, y + row / 2 + 3), 0.38, (90, 90, 90))
     _legend(img, methods, 10, panel_h * len(settings) + 18)
     return img
 
@@ -291,7 +288,8 @@ def figure_worst(results: dict, tile: int = 200, per_row: int = 2) -> Optional[n
         while len(tiles) % per_row:
             tiles.append(np.full_like(tiles[0], 255))
         head = np.full((24, tiles[0].shape[1] * per_row, 3), 255, np.uint8)
-        _text(head, f"{SETTING_TITLE.get(s, s)}: worst cases (MPJPE mm)", (6, 17), 0.5)
+        _text(head, f"{SETTING_TITLE.get(s, s)}: worst cases (MPJPE mm); truth green, init "
+              "red, fit blue | fit's occlusion posterior, occluder outlined", (6, 17), 0.42)
         rows.append(head)
         rows += [np.concatenate(tiles[i:i + per_row], 1) for i in range(0, len(tiles), per_row)]
     return np.concatenate(rows, 0) if rows else None

@@ -250,7 +250,7 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig
                 ) -> Dict[str, dict]:
     """Every method's prediction on the batch: name → {joints3d [B, 14, 3], joints2d
     [B, 14, 2], occlusion [B, h, w] (fits only)}. Names: ``init``, ``fit``, ``fit_plain`` for
-    the reference model, ``<model>:<method>`` for the others."""
+    the reference model, ``<model>:init`` / ``<model>:fit`` for the others."""
     out: Dict[str, dict] = {}
     for k, model in enumerate(models):
         pipe = model.pipeline
@@ -259,7 +259,7 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig
         out[prefix + "init"] = dict(joints3d=res.init.joints_lsp)
         if res.fit is not None:
             out[prefix + "fit"] = dict(joints3d=res.fit.joints_lsp, occlusion=res.fit.occlusion)
-        if "plain" in config.ablations and config.fits:
+        if "plain" in config.ablations and config.fits and k == 0:  # the paper's ablation
             plain = _plain_fitter(pipe)
             Kf = feature_map_intrinsics(batch.intrinsics, stride=OUTPUT_STRIDE)
             r = res.init

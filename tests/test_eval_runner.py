@@ -1,0 +1,145 @@
+"""``nbf eval`` end to end on the CPU: a tiny random network (100-kernel NBV, 64 px crops),
+3 synthetic images, a 1 + 1-step fit, and an AdvOcc grid thinned to a few positions."""
+
+import dataclasses
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import nbf.eval.runner as runner
+from nbf.cli import main
+from nbf.data.occlusion import Patch
+from nbf.eval import evaluate_joints
+from nbf.eval.command import parse_checkpoints
+from nbf.eval.report import FIG_JOINTS, FIG_OCCLUDER, FIG_WORST
+from nbf.model import FeatureBank, NBFNet, NetConfig
+from nbf.model.net import PRETRAINED_FORMAT
+
+S, NUM = 64, 3
+ARGS = ["--data", "synth:template", "--num", str(NUM), "--crop-size", str(S), "--fit-steps",
+        "1,1", "--batch-size", "3", "--device", "cpu", "--seed", "5", "--quiet"]
+GRID_STEP = 57  # keep every 57th AdvOcc position: 8 of 400 (advocc40), 5 of 256 (advocc80)
+
+
+def _tiny_checkpoint(path, seed):
+    """A pretrained-format file of a random small network and bank."""
+    torch.manual_seed(seed)
+    cfg = NetConfig(feature_dim=8, encoder_stages=3, head_hidden=64)
+    bank = FeatureBank(100, 4, 8, queue_size=16)
+    torch.save({"format": PRETRAINED_FORMAT, "net_config": dataclasses.asdict(cfg),
+                "net": NBFNet(cfg).state_dict(), "bank": bank.state_dict(), "step": 0,
+                "nbv": {"num_kernels": 100, "precision": "spacing",
+                        "orientation_scheme": "paper", "num_orientations": 4}}, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def thin_grid():
+    mp = pytest.MonkeyPatch()
+    full = runner.advocc_grid
+    mp.setattr(runner, "advocc_grid",
+               lambda setting, crop, device=None: (full(setting, crop, device)[0][::GRID_STEP],
+                                                   full(setting, crop, device)[1]))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, thin_grid):
+    d = tmp_path_factory.mktemp("eval")
+    ck = _tiny_checkpoint(d / "tiny.pt", 0)
+    other = _tiny_checkpoint(d / "other.pt", 1)
+    out = d / "out"
+    rc = main(["eval", "--checkpoint", str(ck), "--checkpoint", f"o1={other}",
+               "--protocol", "clean", "advocc40", "--ablation", "plain", "--out", str(out)]
+              + ARGS)
+    assert rc == 0
+    return out
+
+
+def test_outputs_have_every_setting_method_and_count(run):
+    res = json.loads((run / "results.json").read_text())
+    assert set(res["settings"]) == {"clean", "advocc40"}
+    for s, methods in res["settings"].items():
+        assert set(methods) == {"init", "fit", "fit_plain", "o1:init", "o1:fit"}
+        for m, v in methods.items():
+            assert set(v) == {"mpjpe", "pa_mpjpe", "pckh", "n"} and v["n"] == NUM
+            assert v["mpjpe"] > 0 and 0 <= v["pckh"] <= 100
+    assert res["command"].startswith("nbf eval --checkpoint") and res["num_images"] == NUM
+    md = (run / "report.md").read_text()
+    for text in ("| regression init |", "| 3DNBF fitting |", "AdvOcc@40 MPJPE / PA-MPJPE / PCKh",
+                 "## What the numbers say", res["command"], res["commit"]):
+        assert text in md
+    for fig in (FIG_OCCLUDER, FIG_JOINTS, FIG_WORST):
+        img = cv2.imread(str(run / fig))
+        assert img is not None and img.std() > 0, fig
+
+
+def test_per_sample_mpjpe_matches_evaluate_joints(run):
+    d = np.load(run / "samples.npz")
+    for s in ("clean", "advocc40"):
+        gt = d[f"{s}/gt3d"]
+        assert sorted(d[f"{s}/index"]) == list(range(NUM))
+        for m in ("init", "fit", "o1:fit"):
+            pred = d[f"{s}/{m}/joints3d"].astype(np.float64)
+            ref = evaluate_joints(torch.from_numpy(pred).double(), torch.from_numpy(gt).double())
+            np.testing.assert_allclose(d[f"{s}/{m}/mpjpe"], ref.per_sample_mpjpe.numpy(),
+                                       rtol=1e-9)
+            # independent: root both at their mid-hip (LSP 2, 3), mean joint distance in mm
+            root = lambda x: x - x[:, [2, 3]].mean(1, keepdims=True)  # noqa: E731
+            mine = 1000 * np.linalg.norm(root(pred) - root(gt), axis=-1).mean(1)
+            np.testing.assert_allclose(d[f"{s}/{m}/mpjpe"], mine, rtol=1e-6)
+    js = json.loads((run / "results.json").read_text())["settings"]
+    assert js["advocc40"]["fit"]["mpjpe"] == pytest.approx(d["advocc40/fit/mpjpe"].mean())
+
+
+def test_advocc_patch_is_on_the_grid_and_hides_its_joints(run):
+    d = np.load(run / "samples.npz")
+    positions, size = runner.advocc_grid("advocc40", S)
+    grid = {tuple(p) for p in positions.tolist()}
+    assert (d["clean/corner"] == -1).all() and np.isnan(d["clean/search_error"]).all()
+    for corner, kp, clean_kp, err in zip(d["advocc40/corner"], d["advocc40/gt2d"],
+                                         d["clean/gt2d"], d["advocc40/search_error"]):
+        assert tuple(corner) in grid and np.isfinite(err)
+        under = Patch(int(corner[0]), int(corner[1]), size).covers(clean_kp)
+        assert (kp[under, 2] == 0).all()
+        np.testing.assert_array_equal(kp[~under, 2], clean_kp[~under, 2])
+    assert (d["advocc40/occluded_fraction"] > 0).all()
+
+
+def test_shards_and_batches_do_not_change_the_result(run, tmp_path, thin_grid):
+    """Strided shards of 2 ranks, merged, and another batch size give the same per-sample
+    arrays as the CLI run (AdvOcc textures depend on (seed, image) only)."""
+    from nbf.eval.command import fit_config
+    from nbf.fit.pipeline import NBFPipeline
+
+    cfg = dataclasses.replace(fit_config("1,1"), cuda_graph=False)
+    model = runner.EvalModel("main", NBFPipeline.from_pretrained(
+        _tiny_checkpoint(tmp_path / "t.pt", 0), "cpu", cfg))
+    data = runner.synth_data("template", NUM, 5, S)
+    ec = runner.EvalConfig(settings=("advocc40",), batch_size=1, seed=5, ablations=("init",),
+                           show_progress=False)
+    n = 2  # the first two images, one per rank, keep it fast
+    parts = [runner.evaluate_setting([model], data, "advocc40", ec, range(r, n, 2), "cpu")
+             for r in range(2)]
+    merged = runner._merge_ranks(parts, ec.num_worst)["records"]
+    d = np.load(run / "samples.npz")
+    np.testing.assert_array_equal(merged["corner"], d["advocc40/corner"][:n])
+    assert set(merged["methods"]) == {"init"}  # the ablation "init": no fitting
+    # float32 network on batches of 1 vs 3: equal to rounding (µm on metres)
+    np.testing.assert_allclose(merged["methods"]["init"]["joints3d"],
+                               d["advocc40/init/joints3d"][:n], atol=1e-5)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="settings"):
+        runner.EvalConfig(settings=("advocc60",))
+    with pytest.raises(ValueError, match="ablations"):
+        runner.EvalConfig(ablations=("O1",))
+    with pytest.raises(ValueError, match="--checkpoint names"):
+        parse_checkpoints(["a=x.pt", "a=y.pt"])
+    assert parse_checkpoints(["x.pt", "b=y.pt"]) == [("main", "x.pt"), ("b", "y.pt")]
+    assert parse_checkpoints(None) == [("main", None)]
