@@ -26,7 +26,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from ..camera import feature_map_intrinsics, intrinsics_from_matrix
-from ..data.pipeline import denormalize_image, normalize_image
+from ..data.pipeline import denormalize_image, normalize_batch
 from ..data.progress import progress
 from ..model.unet import OUTPUT_STRIDE
 from .advocc import ADVOCC_SETTINGS, advocc_grid, paste_patches, patch_masks, \
@@ -156,14 +156,33 @@ def table_data(path: str, num: Optional[int] = None, seed: int = 1000, crop_size
     return EvalData(str(path), sets, tex, crop_size)
 
 
-def advocc_textures(textures, seed: int, index: int, setting: str, count: int, size: int,
-                    device) -> torch.Tensor:
+def advocc_textures(textures, seed: int, index: int, setting: str, count: int,
+                    size: int) -> np.ndarray:
     """The AdvOcc patch textures of image ``index``: a new crop per position, from a
     generator of (seed, index, setting) alone, so shards and batch sizes do not change them.
-    → [count, 3, size, size] normalised like the network's input."""
+    → uint8 [count, size, size, 3] BGR (``normalize_batch`` makes network input of them)."""
     rng = np.random.default_rng([seed, index, _TEXTURE_STREAM[setting]])
-    crops = np.stack([normalize_image(textures.sample(rng, size, size)) for _ in range(count)])
-    return torch.from_numpy(crops).to(device)
+    return np.stack([textures.sample(rng, size, size) for _ in range(count)])
+
+
+class _WithTextures(Dataset):
+    """A dataset whose samples also carry their AdvOcc textures (``advocc_textures``), so the
+    CPU work of drawing them runs in the loader's workers, beside the device's search."""
+
+    def __init__(self, base: Dataset, data: "EvalData", setting: str, seed: int):
+        self.base, self.data, self.setting, self.seed = base, data, setting, seed
+        positions, self.size = advocc_grid(setting, data.crop_size)
+        self.count = positions.shape[0]
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict:
+        sample = self.base[i]
+        sample["advocc_textures"] = torch.from_numpy(advocc_textures(
+            self.data.textures, self.seed, int(sample["index"]), self.setting, self.count,
+            self.size))
+        return sample
 
 
 def _project(joints: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
@@ -219,17 +238,16 @@ def _search_predictor(model: EvalModel, search: str, intrinsics: torch.Tensor
     return predict
 
 
-def apply_advocc(batch: _Batch, model: EvalModel, data: EvalData, setting: str,
+def apply_advocc(batch: _Batch, textures: torch.Tensor, model: EvalModel, setting: str,
                  config: EvalConfig) -> _Batch:
     """Each image of ``batch`` with the patch at its worst position pasted in (the search
     batched over ``config.search_chunk`` positions per forward pass), visibility and the
-    occlusion mask updated."""
+    occlusion mask updated. textures: uint8 [B, P, s, s, 3] (``advocc_textures``)."""
     S = batch.images.shape[-1]
     positions, size = advocc_grid(setting, S, device=batch.images.device)
     masks = patch_masks(positions, size, S, S)
     for b in range(batch.images.shape[0]):
-        tex = advocc_textures(data.textures, config.seed, int(batch.index[b]), setting,
-                              positions.shape[0], size, batch.images.device)
+        tex = normalize_batch(textures[b].to(batch.images.device))  # P x 3 x s x s
         gt_root = batch.pelvis[b:b + 1] if config.metric_protocol == "release" and \
             not bool(batch.pelvis[b].isnan().any()) else None
         wp = worst_positions(_search_predictor(model, config.search, batch.intrinsics[b:b + 1]),
@@ -335,7 +353,10 @@ def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
                      config: EvalConfig, indices: Sequence[int], device) -> dict:
     """One setting on this rank's ``indices``: records (per-sample arrays), worst cases and
     seconds spent (data, search, methods)."""
-    ds = Subset(data.dataset(setting), list(indices))
+    base = data.dataset(setting)
+    if setting in ADVOCC_SETTINGS:
+        base = _WithTextures(base, data, setting, config.seed)
+    ds = Subset(base, list(indices))
     loader = DataLoader(ds, batch_size=config.batch_size, num_workers=config.num_workers,
                         shuffle=False)
     parts, worst = [], []
@@ -349,7 +370,7 @@ def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
         t1 = time.perf_counter()
         times["data"] += t1 - t0
         if setting in ADVOCC_SETTINGS:
-            batch = apply_advocc(batch, models[0], data, setting, config)
+            batch = apply_advocc(batch, raw["advocc_textures"], models[0], setting, config)
         _sync(device)
         t2 = time.perf_counter()
         times["search"] += t2 - t1
