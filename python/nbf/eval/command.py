@@ -115,7 +115,7 @@ def eval_command(args) -> int:
                 models={n: p or "shipped network" for n, p in ckpts},
                 total_seconds=round(time.perf_counter() - t0, 1))
     paths = write_report(args.out, results, meta)
-    from .report import _table
-    print("\n".join(_table(results)))
+    from .report import markdown_table
+    print("\n".join(markdown_table(results)))
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0

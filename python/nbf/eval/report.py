@@ -88,7 +88,7 @@ def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0) -> dict:
                 high=float(np.percentile(means, 97.5)), wins=int((d < 0).sum()), n=len(d))
 
 
-def _table(results: dict) -> List[str]:
+def markdown_table(results: dict) -> List[str]:
     settings = list(results)
     methods = list(next(iter(results.values()))["metrics"])
     head = "| method | " + " | ".join(f"{SETTING_TITLE.get(s, s)} MPJPE / PA-MPJPE / PCKh"
@@ -151,7 +151,7 @@ def report_markdown(results: dict, meta: dict) -> str:
              f"{meta.get('metric_protocol', 'standard')} protocol; MPJPE and PA-MPJPE in mm on "
              "the 14 LSP joints, PCKh@0.5 (%) on the 2D projections; images per setting: "
              + ", ".join(f"{SETTING_TITLE.get(s, s)} {n[s]}" for s in results) + ".", ""]
-    lines += _table(results)
+    lines += markdown_table(results)
     lines += ["", "## What the numbers say", ""] + claims(results)
     lines += ["", "## Run", "", "```", meta.get("command", "?"), "```", "",
               f"* commit: `{meta.get('commit', '?')}`",
@@ -248,7 +248,8 @@ def figure_per_joint(results: dict, W: int = 900) -> np.ndarray:
 
 
 def _draw_joints(img: np.ndarray, kp: np.ndarray, colour, k: float, thick: int) -> None:
-    pt = lambda j: (int(round((kp[j, 0] + 0.5) * k - 0.5)), int(round((kp[j, 1] + 0.5) * k - 0.5)))  # noqa
+    xy = np.round((kp[:, :2] + 0.5) * k - 0.5).astype(int)  # crop pixels → tile pixels
+    pt = lambda j: (int(xy[j, 0]), int(xy[j, 1]))  # noqa: E731
     for a, b in LSP_BONES:
         cv2.line(img, pt(LSP_INDEX[a]), pt(LSP_INDEX[b]), colour, thick, cv2.LINE_AA)
 
