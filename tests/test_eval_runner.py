@@ -143,3 +143,35 @@ def test_bad_arguments_are_named():
         parse_checkpoints(["a=x.pt", "a=y.pt"])
     assert parse_checkpoints(["x.pt", "b=y.pt"]) == [("main", "x.pt"), ("b", "y.pt")]
     assert parse_checkpoints(None) == [("main", None)]
+
+
+def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid):
+    """--search fit: the chosen corner is the argmax over positions of the fit's MPJPE on the
+    joints left visible, recomputed here from fits of all the pasted crops."""
+    from nbf.data.pipeline import normalize_batch
+    from nbf.eval.command import fit_config
+    from nbf.fit.pipeline import NBFPipeline
+
+    cfg = dataclasses.replace(fit_config("1,1"), cuda_graph=False)
+    pipe = NBFPipeline.from_pretrained(_tiny_checkpoint(tmp_path / "t.pt", 0), "cpu", cfg)
+    data = runner.synth_data("template", 1, 5, S)
+    ec = runner.EvalConfig(settings=("advocc80",), search="fit", seed=5, show_progress=False,
+                           ablations=("init",))
+    res = runner.evaluate_setting([runner.EvalModel("m", pipe)], data, "advocc80", ec, [0],
+                                  "cpu")
+    sample = runner._WithTextures(data.dataset("advocc80"), data, "advocc80", 5)[0]
+    positions, size = runner.advocc_grid("advocc80", S)
+    tex = normalize_batch(sample["advocc_textures"])
+    crops = runner.paste_patches(sample["image"][None], positions, tex)[0]
+    K = runner.intrinsics_from_matrix(sample["K"][None].float()).expand(len(positions), 4)
+    pred = pipe(crops, K).fit.joints_lsp.double().numpy()
+    gt = sample["keypoints3d"][:, :3].double().numpy()
+    root = lambda x: x - x[..., [2, 3], :].mean(-2, keepdims=True)  # noqa: E731
+    err = np.linalg.norm(root(pred) - root(gt)[None], axis=-1)  # P x 14
+    kp = sample["keypoints2d"].numpy()
+    vis = np.stack([(kp[:, 2] > 0) & ~Patch(int(x), int(y), size).covers(kp)
+                    for x, y in positions.tolist()])
+    score = np.where(vis.any(1), (err * vis).sum(1) / np.maximum(vis.sum(1), 1), -np.inf)
+    np.testing.assert_array_equal(res["records"]["corner"][0], positions[score.argmax()])
+    # float32 fits in both: the recomputed error agrees to a few µm over metre-scale joints
+    assert res["records"]["search_error"][0] == pytest.approx(1000 * score.max(), abs=0.05)

@@ -175,7 +175,8 @@ def add_eval_parser(subparsers) -> None:
                     help="synth:POPULATION (default synth:test) or an mmhuman3d / SPIN .npz")
     ev.add_argument("--protocol", nargs="+", choices=SETTINGS, default=["clean"],
                     help="occlusion settings, one column group each (default clean)")
-    ev.add_argument("--num", type=int, default=None,
+    # under torchrun, --num is ambiguous with torchrun's own --numa-binding: use --num-images
+    ev.add_argument("--num", "--num-images", dest="num", type=int, default=None,
                     help="images (synthetic default 500; a table: all rows)")
     ev.add_argument("--seed", type=int, default=1000,
                     help="synthetic people and AdvOcc texture seed (default 1000)")
