@@ -143,6 +143,9 @@ def test_bad_arguments_are_named():
         parse_checkpoints(["a=x.pt", "a=y.pt"])
     assert parse_checkpoints(["x.pt", "b=y.pt"]) == [("main", "x.pt"), ("b", "y.pt")]
     assert parse_checkpoints(None) == [("main", None)]
+    from nbf import cli
+    assert (cli.EVAL_SETTINGS, cli.EVAL_SEARCHES, cli.EVAL_ABLATIONS) == \
+        (runner.SETTINGS, runner.SEARCHES, runner.ABLATIONS)
 
 
 def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid):

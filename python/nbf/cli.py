@@ -162,9 +162,14 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return eval_command(args)
 
 
-def add_eval_parser(subparsers) -> None:
-    from nbf.eval.runner import ABLATIONS, SEARCHES, SETTINGS
+# nbf.eval.runner's SETTINGS / SEARCHES / ABLATIONS, spelt out so `nbf --help` imports no torch
+# (tests/test_eval_runner.py checks they agree)
+EVAL_SETTINGS = ("clean", "random", "advocc40", "advocc80")
+EVAL_SEARCHES = ("regression", "fit")
+EVAL_ABLATIONS = ("init", "plain")
 
+
+def add_eval_parser(subparsers) -> None:
     ev = subparsers.add_parser(
         "eval", help="MPJPE / PA-MPJPE / PCKh of regression and fitting under occlusion "
                      "(several GPUs: torchrun --nproc_per_node N -m nbf eval ...)")
@@ -173,7 +178,7 @@ def add_eval_parser(subparsers) -> None:
                          "NAME=FILE to compare other models (the first is the reference)")
     ev.add_argument("--data", default="synth:test",
                     help="synth:POPULATION (default synth:test) or an mmhuman3d / SPIN .npz")
-    ev.add_argument("--protocol", nargs="+", choices=SETTINGS, default=["clean"],
+    ev.add_argument("--protocol", nargs="+", choices=EVAL_SETTINGS, default=["clean"],
                     help="occlusion settings, one column group each (default clean)")
     # under torchrun, --num is ambiguous with torchrun's own --numa-binding: use --num-images
     ev.add_argument("--num", "--num-images", dest="num", type=int, default=None,
@@ -182,11 +187,11 @@ def add_eval_parser(subparsers) -> None:
                     help="synthetic people and AdvOcc texture seed (default 1000)")
     ev.add_argument("--batch-size", type=int, default=16, help="images per batch (default 16)")
     ev.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    ev.add_argument("--search", choices=SEARCHES, default="regression",
+    ev.add_argument("--search", choices=EVAL_SEARCHES, default="regression",
                     help="how the AdvOcc position is found (default regression, as the release)")
     ev.add_argument("--search-chunk", type=int, default=64,
                     help="AdvOcc positions per forward pass (default 64)")
-    ev.add_argument("--ablation", nargs="*", choices=ABLATIONS, default=[],
+    ev.add_argument("--ablation", nargs="*", choices=EVAL_ABLATIONS, default=[],
                     help="init: regression only; plain: also fit with the plain likelihood")
     ev.add_argument("--metric-protocol", choices=("standard", "release"), default="standard")
     ev.add_argument("--textures", default=None, metavar="DTD_ROOT",

@@ -214,6 +214,10 @@ class _Batch:
 def _prepare(raw: dict, device) -> _Batch:
     b = _to(raw, device)
     B = b["image"].shape[0]
+    missing = (b["has_keypoints3d"] <= 0).nonzero()[:, 0]
+    if len(missing):
+        raise ValueError(f"samples {b['index'][missing].tolist()} have no 3D joints "
+                         "(has_keypoints3d = 0): MPJPE needs them")
     has_j = b["has_smpl_joints"].bool()[:, None]
     pelvis = torch.where(has_j, b["smpl_joints3d"][:, 0, :3].float(),
                          torch.full((B, 3), torch.nan, device=device))
