@@ -109,6 +109,7 @@ def test_cli_writes_a_dataset_the_spin_loader_reads(tmp_path, body, monkeypatch)
     monkeypatch.setattr(body_pkg, "load_template", lambda: body)
     out = tmp_path / "synth"
     assert cli.main(["data", "synth", "--out", str(out), "--num", "6", "--seed", "4",
+                     "--population", "template",
                      "--preview", "4", "--quiet"]) == 0
     t = load_spin_npz(out / "annotations.npz")
     assert len(t) == 6 and t.mask_paths is not None

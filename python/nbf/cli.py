@@ -20,7 +20,7 @@ def _cmd_data_synth(args: argparse.Namespace) -> int:
     from nbf.data.synth import SynthConfig
 
     cfg = replace(SynthConfig(), crop_size=args.crop_size, occluder_prob=args.occluder_prob,
-                  background_dir=args.background_dir)
+                  background_dir=args.background_dir, population=args.population)
     ann = write_synthetic_dataset(args.out, args.num, args.seed, cfg, workers=args.workers,
                                   preview_count=args.preview, show_progress=not args.quiet)
     print(f"wrote {args.num} samples: {ann}")
@@ -66,6 +66,9 @@ def add_data_parser(subparsers) -> None:
     synth.add_argument("--out", required=True, help="output folder")
     synth.add_argument("--num", type=int, required=True, help="number of samples")
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--population", default="train", choices=("train", "test", "template"),
+                       help="people to render: train / test (not the template; disjoint "
+                       "bodies) or template (the body model itself) (default train)")
     synth.add_argument("--crop-size", type=int, default=320, help="image side (default 320)")
     synth.add_argument("--occluder-prob", type=float, default=0.25,
                        help="probability of random occluders per image (default 0.25)")

@@ -2,10 +2,14 @@
 
 Per sample i (generator ``np.random.default_rng([seed, i])``, so any worker reproduces it):
 
-1. pose from :class:`~nbf.data.pose_sampler.PoseSampler`, β ~ N(0, σ²) clipped, global
-   rotation: yaw uniform over the full circle (front, side and back views) and a small tilt;
-2. the body model poses the mesh; the camera is METHOD.md §4's: f = 5000 px at a 320 px crop
-   (f scales with the crop), principal point at the crop centre, and the body placed at
+1. pose from :class:`~nbf.data.pose_sampler.PoseSampler`; a person from the population
+   ``SynthConfig.population`` (``nbf.body.population``: "train" / "test" people who are not the
+   template, with their own mesh and skeleton, β label = the template's β fitted to them; or
+   "template": the body model with β ~ N(0, σ²) clipped); global rotation: yaw uniform over
+   the full circle (front, side and back views) and a small tilt;
+2. the person's own skeleton and skinning pose its mesh; the camera is METHOD.md §4's:
+   f = 5000 px at a 320 px crop (f scales with the crop), principal point at the crop
+   centre, and the body placed at
    t_z = 2 f / (S · s) for a weak-perspective scale s chosen so the body fills a random
    fraction of the crop;
 3. z-buffer rasterization (``raster.py``), Lambertian shading of clothing / skin / hair
@@ -18,6 +22,7 @@ Per sample i (generator ``np.random.default_rng([seed, i])``, so any worker repr
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Dict, Iterator, Optional, Tuple
 
@@ -25,6 +30,8 @@ import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+from nbf.body.population import POPULATION_NAMES, TemplatePopulation, load_population
 
 from .appearance import LightConfig, sample_outfit, shade, surface_regions, vertex_normals
 from .dataset import to_tensors
@@ -40,6 +47,7 @@ from .textures import ImageFolderTextures, ProceduralTextureConfig, ProceduralTe
 class SynthConfig:
     num_samples: int = 10000
     seed: int = 0
+    population: str = "template"
     crop_size: int = REFERENCE_CROP
     focal_at_reference: float = REFERENCE_FOCAL  # px at a 320-px crop; scaled with crop_size
     fill_range: Tuple[float, float] = (0.6, 0.92)  # body's larger side / crop side
@@ -101,20 +109,29 @@ class SynthPeople(Dataset):
     sample (uint8 image and labels at crop resolution) used by the writer and the tests."""
 
     def __init__(self, config: SynthConfig = SynthConfig(), body_model=None):
-        if body_model is None:
-            from nbf.body import load_template
-            body_model = load_template()
+        """``body_model``: a BodyModel to render instead of ``config.population`` (β drawn per
+        sample, like the "template" population)."""
+        if config.population not in POPULATION_NAMES:
+            raise ValueError(f"SynthConfig.population must be one of {POPULATION_NAMES}, "
+                             f"got {config.population!r}")
         self.config = config
-        self.body = body_model.eval()
+        if body_model is not None or config.population == "template":
+            if body_model is None:
+                from nbf.body import load_template
+                body_model = load_template()
+            self.population = TemplatePopulation(body_model.eval(), config.betas_std,
+                                                 config.betas_clip)
+            self.body = body_model  # a BodyModel (v_template, forward(betas, ...))
+        else:
+            self.population = load_population(config.population).eval()
+            self.body = self.population  # a MeshPopulation (template_vertex, forward(index, ...))
         self.sampler = PoseSampler(config.pose)
-        self.faces = self.body.faces.to(torch.int64)
-        self.parts = self.body.vertex_parts.cpu().numpy()
+        self.faces = self.population.faces.to(torch.int64)
+        self.parts = self.population.vertex_parts.cpu().numpy()
         self.vertex_parts = torch.from_numpy(self.parts)
-        rest = self.body.v_template.detach().cpu().numpy()
-        with torch.no_grad():
-            self.rest_joints = self.body().joints[0].cpu().numpy()
-        self.rest_verts = torch.from_numpy(rest).float()
-        self.outward_ccw = _outward_ccw(self.rest_verts, self.faces)
+        # one topology per population, so the winding found on one rest body holds for all
+        self.outward_ccw = _outward_ccw(self.population.rest(self.population.sample(
+            np.random.default_rng(0)))[0].float(), self.faces)
         tex_seed = int(np.random.default_rng([config.seed, 7]).integers(2**31))
         self.textures = (ImageFolderTextures(config.background_dir) if config.background_dir
                          else ProceduralTextures(ProceduralTextureConfig(seed=tex_seed)))
@@ -134,14 +151,13 @@ class SynthPeople(Dataset):
     def _sample_body(self, rng: np.random.Generator):
         cfg = self.config
         family, body_pose = self.sampler.sample(rng)
-        betas = np.clip(rng.normal(0, cfg.betas_std, self.body.num_betas), -cfg.betas_clip,
-                        cfg.betas_clip).astype(np.float32)
+        person = self.population.sample(rng)
         R, yaw = global_rotation(rng, cfg.tilt_deg)
         orient = matrix_to_axis_angle(R).astype(np.float32)
         with torch.no_grad():
-            out = self.body(betas=torch.from_numpy(betas)[None],
-                            global_orient=torch.from_numpy(orient)[None],
-                            body_pose=torch.from_numpy(body_pose)[None])
+            out = self.population.pose(person, torch.from_numpy(orient)[None],
+                                       torch.from_numpy(body_pose)[None])
+            rest_verts, rest_joints = self.population.rest(person)
         verts = out.vertices[0].numpy()
         joints = out.joints[0].numpy()
         lsp = (out.joints_lsp[0].numpy() if out.joints_lsp is not None
@@ -154,8 +170,11 @@ class SynthPeople(Dataset):
         tz = 2.0 * self.focal / (cfg.crop_size * s)
         transl = np.array([txy[0], txy[1], tz], np.float32)
         pose = np.concatenate([orient, body_pose]).astype(np.float32)
-        return dict(family=family, yaw=yaw, pose=pose, betas=betas, transl=transl,
-                    verts=verts + transl, joints=joints + transl, lsp=lsp + transl)
+        return dict(family=family, yaw=yaw, pose=pose, betas=person.betas, transl=transl,
+                    verts=verts + transl, joints=joints + transl, lsp=lsp + transl,
+                    body_index=person.index, sleeve=person.sleeve, leg=person.leg,
+                    rest_verts=rest_verts.float(), rest_joints=rest_joints.numpy(),
+                    template_vertex=self.population.template_vertex)
 
     def _background(self, rng: np.random.Generator) -> np.ndarray:
         """A texture with a random colour cast, partial desaturation and, sometimes, blur (out
@@ -208,6 +227,8 @@ class SynthPeople(Dataset):
         frag = rasterize(vpx, self.faces, S, S,
                          front_facing(verts, self.faces, self.outward_ccw))
         outfit = sample_outfit(rng, self.config.light)
+        if body["sleeve"] is not None:  # the body's garments are geometry: colours follow them
+            outfit = dataclasses.replace(outfit, sleeve=body["sleeve"], leg=body["leg"])
         image = self._background(rng)
         m = frag.mask
         f = frag.face[m]
@@ -215,14 +236,15 @@ class SynthPeople(Dataset):
         bary = frag.bary[m]
         normals = vertex_normals(verts, self.faces) * (1.0 if self.outward_ccw else -1.0)
         n_px = torch.nn.functional.normalize((normals[tri] * bary[..., None]).sum(1), dim=1)
-        rest_px = (self.rest_verts[tri] * bary[..., None]).sum(1)
+        rest_px = (body["rest_verts"][tri] * bary[..., None]).sum(1)
         # labels per pixel from the face's vertex nearest to it (largest weight): region and
         # part borders then follow the mesh's edges midway, not a sawtooth of whole faces
         near = tri.gather(1, bary.argmax(1, keepdim=True)).squeeze(1)
         # garment edges cut the interpolated rest-pose point, so hems are smooth within faces
         part_px = self.vertex_parts[near]
         regions = torch.from_numpy(surface_regions(part_px.numpy(), rest_px.numpy(),
-                                                   self.rest_joints, outfit.sleeve, outfit.leg))
+                                                   body["rest_joints"], outfit.sleeve,
+                                                   outfit.leg))
         color = shade(regions, rest_px, n_px, outfit)
         mnp = m.numpy()
         image[mnp] = color.round().to(torch.uint8).numpy()
