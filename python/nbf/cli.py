@@ -80,11 +80,12 @@ def add_data_parser(subparsers) -> None:
                             "nbf.data.ShardDataset; rerun to resume an interrupted write")
     synth.add_argument("--shard-size", type=int, default=1000,
                        help="samples per shard (default 1000)")
-    synth.add_argument("--population", default="template",
-                       help="people and texture split: train, test or template (default); "
-                            "test draws textures and garment patterns from the test families")
     synth.add_argument("--num", type=int, required=True, help="number of samples")
     synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--population", default="train", choices=("train", "test", "template"),
+                       help="people to render: train / test (not the template; disjoint "
+                       "bodies; test also draws the test texture families) or template (the "
+                       "body model itself) (default train)")
     synth.add_argument("--crop-size", type=int, default=320, help="image side (default 320)")
     synth.add_argument("--occluder-prob", type=float, default=0.25,
                        help="probability of random occluders per image (default 0.25)")
