@@ -40,7 +40,7 @@ class DataSettings:
     source: "synth" (the synthetic engine, rendered on the fly) or "spin" (a SPIN-style
         annotation .npz, e.g. one written by ``nbf data synth``, read with its images).
     path: the annotation file for source "spin".
-    population: the synthetic engine's population (used once ``SynthConfig.population`` exists).
+    population: the synthetic engine's people: "train" (default), "test" or "template".
     crop_size: image side in pixels (320 in the method; a multiple of 32).
     num_samples: size of the synthetic index space; step t reads samples t·B … (mod this).
     seed: seed of the synthetic engine and of the shuffling of a table.

@@ -8,7 +8,6 @@ A resumed run therefore reads exactly the samples the uninterrupted run would ha
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Iterator, List
 
 import numpy as np
@@ -27,11 +26,9 @@ def build_dataset(cfg: DataSettings) -> Dataset:
     if cfg.source == "synth":
         from ..data import SynthConfig, SynthPeople
 
-        kw = dict(num_samples=cfg.num_samples, seed=cfg.seed, crop_size=cfg.crop_size,
-                  occluder_prob=cfg.occluder_prob, pipeline=pipeline)
-        if "population" in {f.name for f in dataclasses.fields(SynthConfig)}:
-            kw["population"] = cfg.population
-        return SynthPeople(SynthConfig(**kw))
+        return SynthPeople(SynthConfig(num_samples=cfg.num_samples, seed=cfg.seed,
+                                       population=cfg.population, crop_size=cfg.crop_size,
+                                       occluder_prob=cfg.occluder_prob, pipeline=pipeline))
     from ..data import BodyDataset, load_spin_npz
 
     return EpochDataset(BodyDataset(load_spin_npz(cfg.path), pipeline, seed=cfg.seed))
