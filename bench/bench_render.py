@@ -1,7 +1,8 @@
 """Renderer benchmark: compiled kernels against the pure-PyTorch reference.
 
     python bench/bench_render.py --device cpu            # W-fit (B=2) and W-scale on the CPU
-    python bench/bench_render.py --device cuda           # W-fit (B=32, D=128/64), W-train, W-scale, overhead
+    python bench/bench_render.py --device cuda           # W-fit (B=32, D=128/64), W-train, W-scale, W-dense, overhead
+    python bench/bench_render.py --device cuda --peers gsplat --no-reference   # gsplat too, same inputs
 
 Prints a table and writes JSON (device, torch, commit, median / quartiles / min over repeats,
 peak memory) to bench/results/render_<device>.json. Timings on CUDA use events after warm-up;
@@ -82,6 +83,16 @@ def make_inputs(w: Workload, device, seed: int):
         means = torch.randn(w.b, w.n, 3, generator=gen) * 0.2 + torch.tensor([0.0, 0.0, 5.0])
         prec = 100.0 * torch.eye(3).expand(w.b, w.n, 3, 3)
         intr = torch.tensor([[40.0, 40.0, w.size / 2, w.size / 2]]).repeat(w.b, 1)
+    elif w.name == "W-dense":
+        # 1e5 isotropic kernels of 2.5 px filling a 512 x 512 view at 3-6 m (f = 600): ~10 tiles
+        # a kernel, ~340 candidates a pixel.
+        f = 600.0
+        z = 3 + 3 * torch.rand(w.b, w.n, 1, generator=gen)
+        xy = (torch.rand(w.b, w.n, 2, generator=gen) - 0.5) * (w.size / f) * z
+        sig = (2.5 * z / f)[..., None]
+        means = torch.cat([xy, z], -1)
+        prec = torch.eye(3).expand(w.b, w.n, 3, 3) / (2 * sig**2)
+        intr = torch.tensor([[f, f, w.size / 2, w.size / 2]]).repeat(w.b, 1)
     elif w.name.startswith("W-scale"):
         z = 2 + 8 * torch.rand(w.b, w.n, 1, generator=gen)
         xy = (torch.rand(w.b, w.n, 2, generator=gen) * 2 - 1) * 0.5 * z
@@ -201,6 +212,39 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
     return results
 
 
+def gsplat_render(means, precisions, features, intrinsics, size, k):
+    """The same scene through gsplat's 3D Gaussian rasterizer (gsplat.rasterization): density
+    exp(-(x-mu)^T A (x-mu)) is a Gaussian of covariance A^-1 / 2, here isotropic (scale
+    sigma = (2 A_xx)^-1/2, identity rotation), opacity 1, colours = the features, identity
+    camera pose, the same intrinsics; one camera per image. gsplat alpha-composites (no K)."""
+    import gsplat
+
+    b, n = means.shape[:2]
+    scales = (2 * precisions[..., 0, 0]).rsqrt()[..., None].expand(b, n, 3)
+    quats = means.new_tensor([1.0, 0.0, 0.0, 0.0]).expand(b, n, 4)
+    ks = torch.zeros(b, 1, 3, 3, device=means.device)
+    ks[:, 0, 0, 0], ks[:, 0, 1, 1] = intrinsics[:, 0], intrinsics[:, 1]
+    ks[:, 0, 0, 2], ks[:, 0, 1, 2], ks[:, 0, 2, 2] = intrinsics[:, 2], intrinsics[:, 3], 1.0
+    view = torch.eye(4, device=means.device).expand(b, 1, 4, 4)
+    feats = features if features.dim() == 3 else features.expand(b, n, features.shape[-1])
+    colors, _, _ = gsplat.rasterization(means, quats, scales, means.new_ones(b, n), feats, view, ks, size[1], size[0])
+
+    class Out:  # the fields run_case reads
+        pass
+
+    out = Out()
+    out.features = colors[:, 0]  # [B, H, W, D]
+    return out
+
+
+def check_isotropic(inputs):
+    for x in inputs:
+        p = x["precisions"]
+        iso = p[..., 0, 0, None, None] * torch.eye(3, device=p.device)
+        if not torch.allclose(p, iso):
+            raise ValueError("the gsplat mapping here takes isotropic kernels only")
+
+
 def _cpu_name():
     try:
         with open("/proc/cpuinfo") as fh:
@@ -230,6 +274,7 @@ def metadata(device):
         "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "threads": torch.get_num_threads(),
         "extension": nbf_ext.has_extension(),
+        "module": os.environ.get("NBF_EXT_LIBRARY") or "nbf_ext._C",
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
@@ -247,6 +292,7 @@ def workloads(device, quick):
             Workload("W-fit D=64", 32, 858, 80, 10, 64),
             Workload("W-train", 64, 858, 80, 1, 128, grads=(), splat=True, note="render + splat, no grad"),
             Workload("W-scale", 4, 100_000, 512, 16, 32),
+            Workload("W-dense", 4, 100_000, 512, 16, 32, note="the W-scale target's scene: 2.5 px kernels at 3-6 m"),
             Workload("overhead", 1, 16, 16, 1, 4, note="fixed cost of a call: 16 kernels, 16x16"),
         ]
     else:
@@ -275,6 +321,7 @@ def main(argv=None):
     ap.add_argument("--no-reference", action="store_true", help="time the extension only")
     ap.add_argument("--out", default=None, help="JSON path (default bench/results/render_<device>.json)")
     ap.add_argument("--only", default=None, help="comma-separated workload names (e.g. 'W-fit D=128,overhead')")
+    ap.add_argument("--peers", default="", help="comma-separated peers to time on the same inputs: gsplat")
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     if not nbf_ext.has_extension():
@@ -306,6 +353,16 @@ def main(argv=None):
             entry["reference"] = run_case(nbf_ext.render_reference, w, inputs, timer, 1, 0, device)
         else:
             entry["reference"] = "skipped (--reference-scale yes to time it)"
+        if "gsplat" in args.peers.split(",") and cuda and w.name.startswith(("W-fit", "W-scale", "W-dense")):
+            try:
+                check_isotropic(inputs)
+                entry["gsplat"] = run_case(gsplat_render, w, inputs, timer, reps, 5, device)
+            except Exception as exc:  # a peer that does not run is reported, not fatal
+                entry["gsplat"] = f"failed: {type(exc).__name__}: {exc}"[:500]
+            g = entry["gsplat"]
+            for label in ("forward", "forward_backward"):
+                if isinstance(g, dict) and label in g:
+                    rows.append((w.name, "gsplat " + label, g[label]["median_ms"], None, None))
         report["workloads"].append(entry)
         for label in ("forward", "forward_backward", "graph_forward", "graph_forward_backward"):
             if label not in entry["extension"]:

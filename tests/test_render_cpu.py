@@ -1,4 +1,4 @@
-"""The CPU kernels against the pure-PyTorch reference and the contract (RENDERER.md)."""
+"""The CPU kernels against the pure-PyTorch reference and the contract (docs/renderer.md)."""
 
 import math
 import os
@@ -160,21 +160,20 @@ def _frustum_scene(n, size, seed, dtype):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_depth_order_changes_nothing(dtype, monkeypatch):
-    # Tile lists sorted by a depth lower bound let a pixel skip kernels that cannot enter its
-    # first K slots and a tile stop early; the selection is by (l, index), a total order, so
-    # every output must be bitwise what the unordered traversal gives. The frustum scene has
-    # many kernels per pixel (early stops happen), the adversarial one kernels around and behind
-    # the camera and needles (bounds near or below zero), near < 0 turns the order off.
+def test_depth_order_changes_nothing(dtype):
+    # Binned tile lists are sorted by a depth lower bound, so a pixel skips kernels that cannot
+    # enter its first K slots and a tile stops early; binning=False is the plain traversal of
+    # every kernel in index order. The selection is by (l, index), a total order, so every
+    # output must be bitwise equal. The frustum scene has many kernels per pixel (early stops
+    # happen), the adversarial one kernels around and behind the camera and needles (bounds near
+    # or below zero), near < 0 turns the order off.
     scenes = [_frustum_scene(3000, 64, 0, dtype), adversarial_scene(0, dtype),
               make_scene("anisotropic", seed=3, dtype=dtype), make_scene("body", b=1, n=858, h=80, w=80, seed=1, dtype=dtype)]
     for scene in scenes:
         for kw in (dict(max_kernels_per_pixel=1), dict(max_kernels_per_pixel=10), dict(max_kernels_per_pixel=4, cutoff=2.0),
                    dict(max_kernels_per_pixel=4, near=-1.0)):
             ordered = nbf_ext.render(*scene.args(), **kw)
-            monkeypatch.setenv("NBF_CPU_DEPTH_ORDER", "0")
-            plain = nbf_ext.render(*scene.args(), **kw)
-            monkeypatch.delenv("NBF_CPU_DEPTH_ORDER")
+            plain = nbf_ext.render(*scene.args(), binning=False, **kw)
             assert all(torch.equal(x, y) for x, y in zip(ordered, plain)), kw
     # The frustum scene does fill the slots (so the bound can stop pixels): most pixels hold K = 10.
     full = nbf_ext.render(*scenes[0].args(), max_kernels_per_pixel=10).indices[..., -1] >= 0

@@ -49,14 +49,10 @@ def assert_parity(a_out, b_out, a_grads=None, b_grads=None, agree=0.999):
 
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("shared", [True, False])
-@pytest.mark.parametrize("k", [1, 5, 10, 32])
-@pytest.mark.parametrize("warps", [False, True])
-def test_cuda_matches_cpu(family, shared, k, warps, monkeypatch):
-    # warps: the warp-granular forward and backward (NBF_CUDA_FWD_WARPS / NBF_CUDA_BWD_WARPS)
-    # on the same scenes; 37 x 45 pixels leave partial warp blocks at the borders.
-    if warps:
-        monkeypatch.setenv("NBF_CUDA_FWD_WARPS", "1")
-        monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
+@pytest.mark.parametrize("k", [1, 5, 10, 16, 32])
+def test_cuda_matches_cpu(family, shared, k):
+    # K <= 10 takes the backward's register form, K > 10 its column form; 37 x 45 pixels leave
+    # partial tiles and warp blocks at the borders.
     scene = make_scene(family, b=3, n=120, d=9 if k == 5 else 16, h=37, w=45, seed=k, shared=shared)
     cpu = render_grads(scene, k, "cpu")
     gpu = render_grads(scene, k, "cuda")
@@ -64,30 +60,17 @@ def test_cuda_matches_cpu(family, shared, k, warps, monkeypatch):
 
 
 @pytest.mark.parametrize("d", [64, 128])
-def test_cuda_wide_feature_paths(d, monkeypatch):
+def test_cuda_wide_feature_paths(d):
     # The W-fit feature sizes: the forward's gather and the backward's dot products take two or
-    # four float4 a lane (gather_rows / pixel_dots_rows) where D is 8 or 16 times the lanes per
-    # pixel: 8 by default in both (D = 64 and 128); the forward's one float4 at NBF_CUDA_FWD_LPP=32.
-    # Against the CPU (whole-gradient check where all slots agree), then against the one-float4
-    # forms on the GPU: the same products summed in the same order (forward bitwise; backward in
-    # deterministic mode, to 1e-6 relative, a few ulps, should nvcc contract them differently).
+    # four float4 a lane (gather_rows / pixel_dots_rows) at 8 lanes a pixel. Against the CPU
+    # (whole-gradient check where all slots agree), in both backward modes.
     scene = make_scene("body", b=2, n=858, d=d, h=80, w=80, seed=7)
     cpu = render_grads(scene, 10, "cpu")
     gpu = render_grads(scene, 10, "cuda")
     assert_parity(gpu[0], cpu[0], gpu[1], cpu[1])
-    sc = scene.to(device="cuda", dtype=torch.float32)
-    base = nbf_ext.render(*sc.args(), 10)
-    for lanes in ("16", "32"):
-        monkeypatch.setenv("NBF_CUDA_FWD_LPP", lanes)
-        other = nbf_ext.render(*sc.args(), 10)
-        monkeypatch.delenv("NBF_CUDA_FWD_LPP")
-        assert all(torch.equal(x, y) for x, y in zip(base, other)), lanes
-    rows = _grads_of(scene, 10, ("means", "precisions"), deterministic=True)
-    monkeypatch.setenv("NBF_CUDA_BWD_DOTS_ROWS", "0")
-    plain = _grads_of(scene, 10, ("means", "precisions"), deterministic=True)
-    monkeypatch.delenv("NBF_CUDA_BWD_DOTS_ROWS")
-    for g, h in zip(rows[:2], plain[:2]):
-        assert torch.allclose(g, h, rtol=1e-6, atol=1e-6 * float(h.abs().max()))
+    det = _grads_of(scene, 10, ("means", "precisions", "features"), deterministic=True)
+    for g, h in zip(det, gpu[1]):
+        assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
 
 
 @pytest.mark.parametrize("family", ["anisotropic", "body", "degenerate"])
@@ -136,13 +119,40 @@ def test_cuda_binning_equals_brute_force(seed, mode, monkeypatch):
         assert all(torch.equal(x, y) for x, y in zip(a, b))
 
 
-def test_cuda_list_overflow_falls_back_not_truncates(monkeypatch):
-    scene = big_scene(n=20_000, b=2, size=128)
+def dense_scene(b=2, n=6000, size=128, seed=0):
+    """The W-dense family, small: isotropic kernels of 2.5 px at z ~ U(3, 6) m filling the view,
+    so that each spans about 3 x 3 tiles (the lists need ~8 entries a kernel here, ~100k in
+    all) and a pixel has ~300 candidates, as at W-dense's 512 x 512 with 1e5 kernels."""
+    gen = torch.Generator().manual_seed(seed)
+    f = 600.0 * size / 512
+    z = 3 + 3 * torch.rand(b, n, 1, generator=gen)
+    xy = (torch.rand(b, n, 2, generator=gen) - 0.5) * (size / f) * z
+    sigma = 2.5 * z[..., None] / f
+    prec = torch.eye(3).expand(b, n, 3, 3) / (2 * sigma**2)
+    feats = torch.randn(n, 8, generator=gen)
+    intr = torch.tensor([[f, f, size / 2, size / 2]]).repeat(b, 1)
+    return Scene(torch.cat([xy, z], -1), prec, feats, intr, (size, size))
+
+
+@pytest.mark.parametrize("capacity", ["1000", "40000"])
+def test_cuda_list_overflow_falls_back_per_tile_not_truncates(capacity, monkeypatch):
+    # Tiles whose list segment does not fit the capacity scan all kernels instead; the others
+    # keep their lists. 1000 entries: every tile but the first few scans; 40k of the ~100k
+    # needed: a prefix of the tiles keeps lists. Either way the result is the full lists' bitwise,
+    # and the CPU backend's (forward and gradients).
+    scene = dense_scene()
     sc = scene.to(device="cuda")
-    full = nbf_ext.render(*sc.args(), 8)
-    monkeypatch.setenv("NBF_CUDA_LIST_CAPACITY", "1000")  # far fewer than the ~40k (tile, kernel) pairs
-    small = nbf_ext.render(*sc.args(), 8)
+    full = nbf_ext.render(*sc.args(), 16)
+    monkeypatch.setenv("NBF_CUDA_LIST_CAPACITY", capacity)
+    small = nbf_ext.render(*sc.args(), 16)
     assert all(torch.equal(x, y) for x, y in zip(full, small))
+    gpu = render_grads(scene, 16, "cuda", grads=("means",))
+    monkeypatch.delenv("NBF_CUDA_LIST_CAPACITY")
+    cpu = render_grads(scene, 16, "cpu", grads=("means",))
+    assert (cpu[0][2][..., -1] >= 0).float().mean() > 0.5  # slots full: dense enough to matter
+    assert_parity(gpu[0], cpu[0], agree=0.999)
+    if (gpu[0][2] == cpu[0][2]).all():
+        assert float((gpu[1][0] - cpu[1][0]).norm() / cpu[1][0].norm()) < 1e-3
 
 
 def test_cuda_bad_kernels_and_empty_inputs():
@@ -307,54 +317,17 @@ def test_cuda_gradient_subsets_match_the_full_gradient(deterministic):
                 assert torch.allclose(g, g_full, rtol=1e-4, atol=1e-5 * float(g_full.abs().max())), name
 
 
-@pytest.mark.parametrize("k", [1, 4, 10, 16])
-def test_cuda_backward_variants_agree(k, monkeypatch):
-    # Merging lane runs before the shared table, the register bounds, the tile order and
-    # warp-granular work units change only the order of float32 sums; the backward's register or
-    # column form (NBF_CUDA_BWD_COLUMNS) how they are factored.
-    scene = make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32)
-    base = _grads_of(scene, k, ("means", "precisions"))
-    # At D = 32, 4 and 2 lanes a pixel take the dot products' two- and four-float4 forms
-    # (pixel_dots_rows), which NBF_CUDA_BWD_DOTS_ROWS=0 turns off.
-    for var, val in (("NBF_CUDA_WARP_RUNS", "0"), ("NBF_CUDA_BWD_TWO_CTAS", "0"), ("NBF_CUDA_BWD_LPP", "32"),
-                     ("NBF_CUDA_BWD_LPP", "1"), ("NBF_CUDA_BWD_LPP", "2"), ("NBF_CUDA_BWD_LPP", "4"),
-                     ("NBF_CUDA_BWD_LPP", "2,NBF_CUDA_BWD_DOTS_ROWS=0"), ("NBF_CUDA_BWD_MIN_BLOCKS", "3"),
-                     ("NBF_CUDA_BWD_MIN_BLOCKS", "1"), ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_BWD_COLUMNS", "0"),
-                     ("NBF_CUDA_BWD_COLUMNS", "1"), ("NBF_CUDA_BWD_COLUMNS", "1,NBF_CUDA_BWD_LPP=2"),
-                     ("NBF_CUDA_BWD_WARPS", "1"), ("NBF_CUDA_BWD_WARPS", "1,NBF_CUDA_BWD_LPP=4")):
-        first, *more = val.split(",")
-        pairs = [(var, first)] + [tuple(x.split("=")) for x in more]
-        for name, value in pairs:
-            monkeypatch.setenv(name, value)
-        other = _grads_of(scene, k, ("means", "precisions"))
-        for name, _ in pairs:
-            monkeypatch.delenv(name)
-        for g, h in zip(base[:2], other[:2]):
-            assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max())), (var, val)
-    det = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
-    for g, h in zip(base[:2], det[:2]):
-        assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
-    # Deterministic mode sums per-slot contributions in slot order; the warp-granular backward
-    # computes each contribution with the register form of the compositing VJP, the tile kernel
-    # above K = 10 with the column form (render_math.h: the same sums, factored), so they agree
-    # to float32 rounding (at K <= 10 both use the register form).
-    monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
-    det_warps = _grads_of(scene, k, ("means", "precisions"), deterministic=True)
-    monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
-    for g, h in zip(det[:2], det_warps[:2]):
-        assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
-
-
-@pytest.mark.parametrize("k", [1, 5, 32])
+@pytest.mark.parametrize("k", [1, 4, 10, 16, 32])
 @pytest.mark.parametrize("cotangent", ["both", "weights"])
-def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotangent, monkeypatch):
+def test_cuda_deterministic_backward_agrees_with_the_atomic_one(k, cotangent):
     # Deterministic mode writes one contribution per slot and sums them in slot order; the
-    # warp-granular backward computes each contribution with the register form of the compositing
-    # VJP, the tile kernel above K = 10 with the column form (the same sums factored): equal to
-    # float32 rounding there (rtol 1e-4 as the other float32 gradient comparisons; at K <= 10
-    # both use the register form). Partial warp blocks at the borders (37 x 45, 33 x 35),
-    # per-image and shared features, scalar channels.
+    # atomic mode merges lane runs and reduces per tile in shared memory: the same terms in
+    # another order, equal to float32 rounding (rtol 1e-4 as the other float32 gradient
+    # comparisons). Unbinned, the backward ranks its own tiles instead of taking the forward's
+    # order: the same sums again. Partial warp blocks at the borders (37 x 45), per-image
+    # features, scalar channels (D = 9), and the body at D = 32.
     scenes = [make_scene("overlapping", b=2, n=120, d=9, h=37, w=45, seed=k, shared=False, dtype=torch.float32),
+              make_scene("body", b=2, n=858, d=32, h=80, w=80, seed=2, dtype=torch.float32),
               adversarial_scene(0, dtype=torch.float32)]
     for scene in scenes:
         sc = scene.to(device="cuda")
@@ -363,105 +336,56 @@ def test_cuda_warp_backward_deterministic_agrees_with_the_tile_version(k, cotang
         cw = torch.randn(out.weights.shape, generator=gen).cuda()
         cf = torch.randn(out.features.shape, generator=gen).cuda() if cotangent == "both" else None
 
-        def grads():
+        def grads(deterministic, binning=True):
             ts = [t.clone().requires_grad_(True) for t in sc.args()[:3]]
-            o = nbf_ext.render(*ts, sc.intrinsics, sc.image_size, k)
-            loss = (o.weights * cw).sum() + ((o.features * cf).sum() if cf is not None else 0)
-            loss.backward()
+            torch.use_deterministic_algorithms(deterministic)
+            try:
+                o = nbf_ext.render(*ts, sc.intrinsics, sc.image_size, k, binning=binning)
+                loss = (o.weights * cw).sum() + ((o.features * cf).sum() if cf is not None else 0)
+                loss.backward()
+            finally:
+                torch.use_deterministic_algorithms(False)
             return [t.grad for t in ts]
 
-        torch.use_deterministic_algorithms(True)
-        try:
-            tiles = grads()
-            monkeypatch.setenv("NBF_CUDA_BWD_WARPS", "1")
-            warps = grads()
-            monkeypatch.delenv("NBF_CUDA_BWD_WARPS")
-        finally:
-            torch.use_deterministic_algorithms(False)
-        for g, h in zip(tiles, warps):
-            assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
+        atomic = grads(False)
+        for other in (grads(True), grads(False, binning=False)):
+            for g, h in zip(atomic, other):
+                assert torch.allclose(g, h, rtol=1e-4, atol=1e-5 * float(h.abs().max()))
 
 
-@pytest.mark.parametrize("var, val", [("NBF_CUDA_WARP_CULL", "0"), ("NBF_CUDA_FWD_MIN_BLOCKS", "1"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "2"), ("NBF_CUDA_FWD_MIN_BLOCKS", "3"),
-                                      ("NBF_CUDA_FWD_MIN_BLOCKS", "4"),
-                                      ("NBF_CUDA_HEAVY_FIRST", "0"), ("NBF_CUDA_FWD_WARPS", "1"),
-                                      ("NBF_CUDA_FWD_LPP", "1"), ("NBF_CUDA_FWD_LPP", "2"),
-                                      ("NBF_CUDA_FWD_STAGE_SLOTS", "0")])
-def test_cuda_forward_variants_change_nothing(var, val, monkeypatch):
-    # The per-warp and per-pixel rectangle tests only skip kernels the exact test rejects; the
-    # register bounds and the tile order change the schedule, not the arithmetic: bitwise equal.
-    # Warp-sized work units (scan path) select the same slots (indices equal) and composite with
-    # the register form instead of the tile kernel's column form: the same sums in the same order,
-    # which nvcc may still contract differently, so weights and features are held to 1e-6
-    # (a few float32 ulps).
-    # Fewer lanes a pixel in the feature gather (NBF_CUDA_FWD_LPP: at D = 16 one and two lanes take
-    # four and two float4 each, gather_rows) sum each channel over the same slots in the same order;
-    # the slot outputs written by each thread (NBF_CUDA_FWD_STAGE_SLOTS=0) instead of from the staged
-    # columns are the same values.
-    # A non-square tile grid too (48 x 80: 3 x 5 tiles; the body family is always square), so a
-    # swapped tiles_x / tiles_y shows; the large scene is rendered with its tile lists and, forced,
-    # on the scan path (where the warp-granular forward applies); K from 1 to 32, an odd D.
-    # scan: whether the scene takes the scan path (where the warp-granular forward applies; with
-    # tile lists it does not, and the outputs stay bitwise equal).
-    scenes = [(make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32), None, True),
-              (make_scene("anisotropic", b=3, n=300, d=9, h=48, w=80, seed=4, dtype=torch.float32, shared=False), None,
-               True),
-              (big_scene(n=20_000, b=1, size=128), None, False), (big_scene(n=20_000, b=1, size=128), "scan", True),
-              (adversarial_scene(0), None, True)]
-    for scene, binning, scan in scenes:
+@pytest.mark.parametrize("mode", ["lists", "scan"])
+def test_cuda_binning_paths_change_nothing(mode, monkeypatch):
+    # Tile lists (with depth-ordered traversal and early stops), the scan of all rectangles and
+    # no binning at all select the same slots and composite them the same way: bitwise equal.
+    # A non-square tile grid too (48 x 80: 3 x 5 tiles), so a swapped tiles_x / tiles_y shows;
+    # 4000 kernels on a 32 x 32 image put more than 2048 in a tile (lists stream them unsorted);
+    # K from 1 to 32, an odd D.
+    scenes = [make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
+              make_scene("anisotropic", b=3, n=300, d=9, h=48, w=80, seed=4, dtype=torch.float32, shared=False),
+              big_scene(n=20_000, b=1, size=128), big_scene(n=4000, b=1, size=32, seed=4), adversarial_scene(0)]
+    for scene in scenes:
         sc = scene.to(device="cuda", dtype=torch.float32)
-        if binning:
-            monkeypatch.setenv("NBF_CUDA_BINNING", binning)
-        for k in (1, 4, 10, 16, 32):
-            base = nbf_ext.render(*sc.args(), k)
-            monkeypatch.setenv(var, val)
-            other = nbf_ext.render(*sc.args(), k)
-            monkeypatch.delenv(var)
-            if var == "NBF_CUDA_FWD_WARPS" and scan:
-                assert torch.equal(base.indices, other.indices), (k, binning)
-                for x, y in ((base.weights, other.weights), (base.features, other.features)):
-                    assert torch.allclose(x, y, rtol=1e-6, atol=1e-7), (k, binning)
-            else:
-                assert all(torch.equal(x, y) for x, y in zip(base, other)), (k, binning)
-        monkeypatch.delenv("NBF_CUDA_BINNING", raising=False)
+        for k, kw in ((1, {}), (4, {}), (10, {}), (16, {}), (32, {}), (10, dict(cutoff=2.0)), (10, dict(near=-1.0))):
+            plain = nbf_ext.render(*sc.args(), k, binning=False, **kw)
+            monkeypatch.setenv("NBF_CUDA_BINNING", mode)
+            binned = nbf_ext.render(*sc.args(), k, **kw)
+            monkeypatch.delenv("NBF_CUDA_BINNING")
+            assert all(torch.equal(x, y) for x, y in zip(binned, plain)), (k, kw)
 
 
-def test_cuda_depth_ordered_traversal_changes_nothing(monkeypatch):
-    # Sorting a tile's kernels by their depth bound and stopping a pixel once the bound passes
-    # its K-th slot only skips kernels that cannot enter the first K slots: outputs bitwise equal.
-    # The scenes: the body (scan mode), W-scale-like (lists), anisotropic near-degenerate kernels,
-    # and 4000 kernels on a 32x32 image (scan mode with more than 2048 per tile: unordered fallback).
-    dense = big_scene(n=4000, b=1, size=32, seed=4)
-    for scene in (make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=3, dtype=torch.float32),
-                  big_scene(n=20_000, b=2, size=128), adversarial_scene(1), make_scene("anisotropic", seed=5), dense):
-        sc = scene.to(device="cuda", dtype=torch.float32)
-        for k, kw in ((1, {}), (10, {}), (16, {}), (10, dict(cutoff=2.0))):
-            monkeypatch.setenv("NBF_CUDA_DEPTH_ORDER", "1")  # forced on (by default only with tile lists)
-            ordered = nbf_ext.render(*sc.args(), k, **kw)
-            monkeypatch.setenv("NBF_CUDA_DEPTH_ORDER", "0")
-            plain = nbf_ext.render(*sc.args(), k, **kw)
-            monkeypatch.delenv("NBF_CUDA_DEPTH_ORDER")
-            assert all(torch.equal(x, y) for x, y in zip(ordered, plain)), (k, kw)
-
-
-@pytest.mark.parametrize("heavy_first", ["1", "0"])
-def test_cuda_backward_with_the_forward_state_matches_without(heavy_first, monkeypatch):
+def test_cuda_backward_with_the_forward_state_matches_without():
     # The forward hands its packed kernels and tile order to the backward (the autograd function
     # does); the backward without them packs and ranks again. Same gradients: bitwise in
     # deterministic mode, up to the order of float32 atomics otherwise. The order is a
-    # permutation of the tiles (the identity where the forward ranks none).
-    monkeypatch.setenv("NBF_CUDA_HEAVY_FIRST", heavy_first)
+    # permutation of the tiles, busiest first.
     sc = make_scene("body", b=3, n=858, d=32, h=80, w=80, seed=5, dtype=torch.float32).to(device="cuda")
     fwd = (sc.means, sc.precisions, sc.features, sc.intrinsics, 80, 80, 10, nbf_ext.DEFAULT_CUTOFF, 0.0, 1.0, 16, True)
     _, w, idx, packed, order = torch.ops.nbf.render_forward(*fwd)
     tiles = 3 * 5 * 5
     assert packed.shape == (3, 858, 12) and order.shape == (tiles,) and order.dtype == torch.int32
     assert torch.equal(order.sort().values, torch.arange(tiles, dtype=torch.int32, device="cuda"))
-    if heavy_first == "0":
-        assert torch.equal(order, torch.arange(tiles, dtype=torch.int32, device="cuda"))
-    else:  # busiest first: the order is not the identity for a body in the middle of the image
-        assert not torch.equal(order, torch.arange(tiles, dtype=torch.int32, device="cuda"))
+    # busiest first: the order is not the identity for a body in the middle of the image
+    assert not torch.equal(order, torch.arange(tiles, dtype=torch.int32, device="cuda"))
     gen = torch.Generator(device="cuda").manual_seed(0)
     g_f = torch.randn(3, 80, 80, 32, device="cuda", generator=gen)
     g_w = torch.randn(w.shape, device="cuda", generator=gen)
@@ -481,20 +405,19 @@ def test_cuda_backward_with_the_forward_state_matches_without(heavy_first, monke
         torch.ops.nbf.render_backward(*bwd, packed, order.long())
 
 
-@pytest.mark.parametrize("reuse", ["1", "0"])
-def test_cuda_autograd_hands_the_forward_state_to_the_backward(reuse, monkeypatch):
+@pytest.mark.parametrize("binning", [True, False])
+def test_cuda_autograd_hands_the_forward_state_to_the_backward(binning):
     # Through nbf_ext.render, a forward + backward packs the kernels once and ranks the tiles
-    # once (both in the forward); NBF_CUDA_REUSE_FORWARD=0 makes the backward redo both, which
-    # this test tells apart (kernel names from the profiler).
-    monkeypatch.setenv("NBF_CUDA_REUSE_FORWARD", reuse)
+    # once (both in the forward; kernel names from the profiler). Unbinned, the forward ranks
+    # nothing and the backward ranks its own slot counts.
     sc = make_scene("body", b=2, n=858, d=16, h=80, w=80, seed=6, dtype=torch.float32).to(device="cuda")
     means = sc.means.clone().requires_grad_()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
-        out = nbf_ext.render(means, sc.precisions, sc.features, sc.intrinsics, sc.image_size, 10)
+        out = nbf_ext.render(means, sc.precisions, sc.features, sc.intrinsics, sc.image_size, 10, binning=binning)
         out.features.square().sum().backward()
         torch.cuda.synchronize()
     names = [e.name for e in prof.events()]  # the kernels appear once each, by their C++ names
     count = lambda key: sum(key in n for n in names)  # noqa: E731
-    assert count("prepare_kernels") == (1 if reuse == "1" else 2), names
-    assert count("count_tile_slots") == (0 if reuse == "1" else 1), names
-    assert count("rank_tiles") == (1 if reuse == "1" else 2), names
+    assert count("prepare_kernels") == 1, names
+    assert count("count_tile_slots") == (0 if binning else 1), names
+    assert count("rank_tiles") == 1, names

@@ -36,7 +36,9 @@ constexpr int kGeo = 9;  // v (3) and g_A (6) per kernel
 __device__ __forceinline__ int tile_dy(int t) { return ((t >> 6) << 2) | ((t & 31) >> 3); }
 __device__ __forceinline__ int tile_dx(int t) { return (((t >> 5) & 1) << 3) | (t & 7); }
 constexpr int kWarpRows = 4, kWarpCols = 8;
-constexpr int kUnitWarps = 4;  // independent warps a CTA of the warp-granular kernels
+// Lanes a pixel (at most; fewer where D is small) of the forward's feature gather and the
+// backward's dot products: at D = 128 four pixels a warp, four float4 a lane.
+constexpr int kMaxLanesPerPixel = 8;
 
 // The largest v of the warp (all lanes call it).
 __device__ __forceinline__ int warp_max(int v) {
@@ -84,23 +86,6 @@ static_assert(sizeof(GpuKernel) == 12 * sizeof(float), "nbf_ext/_fake.py assumes
 __device__ __forceinline__ Vec3<float> kernel_mu(const GpuKernel& k) { return {k.mx, k.my, k.mz}; }
 __device__ __forceinline__ Sym3<float> kernel_a(const GpuKernel& k) { return {k.axx, k.axy, k.axz, k.ayy, k.ayz, k.azz}; }
 
-// The compact compositing loops (composite_rolled / composite_vjp_rolled, render_math.h) are a
-// build-time choice: NVCC_APPEND_FLAGS=-DNBF_CUDA_ROLLED=1 (bench/device_run.sh rolled). With both
-// in one kernel the register allocation would serve both. Off by default: rolled, CAP 16 takes
-// 149 registers instead of 119 in the forward and 211 instead of 179 in the backward (fewer CTAs
-// an SM) for 3-4x less code; which wins is for the GPU to say.
-#ifndef NBF_CUDA_ROLLED
-#define NBF_CUDA_ROLLED 0
-#endif
-// Built with -DNBF_CUDA_SLOT_REGS=1 (bench/device_run.sh regs, for comparisons), the module
-// composites with the slot state in register arrays only: the forward's tile kernel with
-// composite_and_write, the backward with render_backward_tiles at every K. By default the
-// forward uses shared-memory columns (composite_and_write_columns) and the backward them above
-// K = 10 (render_backward_columns).
-#ifndef NBF_CUDA_SLOT_REGS
-#define NBF_CUDA_SLOT_REGS 0
-#endif
-
 // Lanes of a warp split into groups of `lpp` lanes, one pixel per group; each lane owns
 // channels [4 * (lane % lpp) + 4 * lpp * t] (float4 when D % 4 == 0, else scalar channels).
 struct GatherLayout {
@@ -112,7 +97,7 @@ struct GatherLayout {
 // at an odd element offset (a view into a larger buffer), so the pointers are checked too.
 // max_lpp bounds the lanes per pixel: the backward's dot products reduce over a pixel's lanes
 // per slot (log2(lpp) shuffles each), so fewer lanes and more channels per lane cost less there.
-inline GatherLayout gather_layout(int64_t d, std::initializer_list<const void*> rows, int max_lpp = 32) {
+inline GatherLayout gather_layout(int64_t d, std::initializer_list<const void*> rows, int max_lpp = kMaxLanesPerPixel) {
   bool vec4 = d % 4 == 0;
   for (const void* p : rows) vec4 = vec4 && (p == nullptr || reinterpret_cast<uintptr_t>(p) % 16 == 0);
   const int64_t units = vec4 ? d / 4 : d;
@@ -141,28 +126,18 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
                  int tiles_x, int tiles_y, float cutoff, bool binning, bool with_rects, bool depth_bounds,
                  unsigned long long* tile_counts, cudaStream_t stream);
 
-// Switches for comparisons, on unless the environment variable is set to 0: NBF_CUDA_WARP_CULL
-// (per-warp and per-pixel rectangle tests), NBF_CUDA_DEPTH_ORDER (depth-sorted traversal with
-// early termination), NBF_CUDA_WARP_RUNS (merging of lane runs in the backward),
-// NBF_CUDA_BWD_TWO_CTAS (CAP = 16 backward with the register cap), NBF_CUDA_CARVEOUT (largest
-// shared-memory carveout for the forward's tile kernel), NBF_CUDA_HEAVY_FIRST (tile order). In render_cuda_backward.cu.
-bool switched_on(const char* name);
-
 // Heavy-first tile order for grids of at most kRankMax tiles (all images): perm[rank] = tile,
-// rank by descending work count (ties by tile index), one warp per tile, no host sync. Off
-// with NBF_CUDA_HEAVY_FIRST=0. In render_cuda_forward.cu.
+// rank by descending work count (ties by tile index), one warp per tile, no host sync.
+// In render_cuda_forward.cu.
 constexpr int kRankMax = 2048;
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream);
-inline bool heavy_first_enabled(long long tiles) { return tiles <= kRankMax && switched_on("NBF_CUDA_HEAVY_FIRST"); }
-// Whether the forward renders with warp-sized units (scan path, NBF_CUDA_FWD_WARPS=1), and whether
-// it ranks its tiles (then the order it returns is that ranking, else the identity): the backward
-// asks the same to tell which order it was given. In render_cuda_forward.cu.
-bool forward_warp_units(bool lists_on);
+// Whether the forward ranks its tiles (then the order it returns is that ranking, else the
+// identity): the backward asks the same to tell which order it was given. In render_cuda_forward.cu.
 bool forward_ranks_tiles(int64_t b, int64_t n, int tiles_x, int tiles_y, bool binning);
 
 // Before a launch with `bytes` of dynamic shared memory on the current device: opt in where
 // static plus dynamic passes the default 48 KB, and with max_carveout (once per kernel and
-// device, unless NBF_CUDA_CARVEOUT=0, read then) ask for the largest shared-memory carveout, so
+// device) ask for the largest shared-memory carveout, so
 // that as many CTAs share an SM as their registers allow (the driver otherwise picked 132-168 KB
 // configurations that held two of the forward's CTAs). Attributes are per device context, so
 // the cache is keyed by (device, kernel).
@@ -183,7 +158,7 @@ void allow_smem(Kernel kernel, size_t bytes, bool max_carveout = false) {
   if (it == seen.end()) {
     cudaFuncAttributes attr;
     C10_CUDA_CHECK(cudaFuncGetAttributes(&attr, kernel));
-    if (max_carveout && switched_on("NBF_CUDA_CARVEOUT"))
+    if (max_carveout)
       C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributePreferredSharedMemoryCarveout,
                                           int(cudaSharedmemCarveoutMaxShared)));
     seen.push_back({device, key, attr.sharedSizeBytes, 0});

@@ -1,4 +1,4 @@
-// Declarations of the renderer ops (RENDERER.md). The CPU and CUDA implementations register
+// Declarations of the renderer ops (docs/renderer.md). The CPU and CUDA implementations register
 // under TORCH_LIBRARY_IMPL(nbf, CPU|CUDA); schemas are in csrc/registration.cpp.
 #pragma once
 

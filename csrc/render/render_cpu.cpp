@@ -1,4 +1,4 @@
-// CPU backend of the renderer (RENDERER.md): Eigen for the D-wide feature arithmetic,
+// CPU backend of the renderer (docs/renderer.md): Eigen for the D-wide feature arithmetic,
 // at::parallel_for over tiles / pixels / kernels, the per-(ray, kernel) maths from
 // render_math.h. Every reduction runs in a fixed order, so results are bitwise identical for
 // any thread count.
@@ -16,7 +16,6 @@
 #include <Eigen/Core>
 #include <algorithm>
 #include <cmath>
-#include <cstdlib>
 #include <limits>
 #include <vector>
 
@@ -236,9 +235,9 @@ void forward_impl(const at::Tensor& means, const at::Tensor& precisions, const a
   const bool shared = features.dim() == 2;
   const auto kernels = pack_kernels(means.data_ptr<T>(), precisions.data_ptr<T>(), b * n);
   const T* intr = intrinsics.data_ptr<T>();
-  // Depth order (NBF_CPU_DEPTH_ORDER=0 turns it off, for comparisons); its bound needs l > 0.
-  const char* order_env = std::getenv("NBF_CPU_DEPTH_ORDER");
-  const bool depth_order = near >= 0.0 && !(order_env && order_env[0] == '0');
+  // Depth-ordered traversal with early termination where binned (binning off is the plain
+  // traversal that tests compare against); its bound needs l > 0.
+  const bool depth_order = binning && near >= 0.0;
   std::vector<TileBins<T>> bins(b);
   at::parallel_for(0, b, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t i = lo; i < hi; ++i)

@@ -27,11 +27,9 @@ struct BackwardArgs {
   int N, H, W, D, K, tiles_x;
   float absorptivity;
   int geo;         // sums per kernel: 3 (v) or kGeo (v and g_A)
-  bool warp_runs;  // merge runs of equal ids across lanes before the shared table
   GatherLayout gl;
   float* acc;      // [B * N, geo] (atomic mode) or null
   float* contrib;  // [B * H * W * K, geo] (deterministic mode) or null
-  bool dots_rows;  // pixel_dots_rows where D = 8 or 16 lanes per pixel (NBF_CUDA_BWD_DOTS_ROWS=0: off)
   const int* perm;  // heavy-first tile order (cta_tile) or null
 };
 
@@ -105,7 +103,7 @@ __device__ __forceinline__ bool warp_run_sum(int id, float (&g)[kGeo], int geo) 
 }
 
 // The pixel's occupied slots from the forward's indices (a prefix: the first empty or
-// out-of-range index ends it) and their (s, l, q); returns their count. Both backward kernels.
+// out-of-range index ends it) and their (s, l, q); returns their count.
 template <int CAP>
 __device__ __forceinline__ int load_slots(const BackwardArgs& a, const GpuKernel* img, const Vec3<float>& d,
                                           bool inside, long long pix, int (&ids)[CAP], float (&s)[CAP],
@@ -160,9 +158,9 @@ __device__ __forceinline__ void pixel_dots_rows(const BackwardArgs& a, const flo
 __device__ __forceinline__ void pixel_dots(const BackwardArgs& a, const float* fb, const float* gf, const int* sid,
                                            int np, int sub, float* gdot, int stride) {
   const int np_max = warp_max(np);
-  if (a.gl.vec4 && a.dots_rows && a.D == 16 * a.gl.lpp)
+  if (a.gl.vec4 && a.D == 16 * a.gl.lpp)
     return pixel_dots_rows<4>(a, fb, gf, sid, np, np_max, sub, gdot, stride);
-  if (a.gl.vec4 && a.dots_rows && a.D == 8 * a.gl.lpp)
+  if (a.gl.vec4 && a.D == 8 * a.gl.lpp)
     return pixel_dots_rows<2>(a, fb, gf, sid, np, np_max, sub, gdot, stride);
   for (int m = 0; m < np_max; ++m) {
     float part = 0.f;
@@ -192,6 +190,26 @@ __device__ __forceinline__ void slot_grad(const Vec3<float>& d, const GpuKernel&
   g[3] = kg.a.xx, g[4] = kg.a.xy, g[5] = kg.a.xz, g[6] = kg.a.yy, g[7] = kg.a.yz, g[8] = kg.a.zz;
 }
 
+// This thread's pixel of its CTA's tile (cta_tile: image b, tile row ty and column tx), whether
+// it lies inside the image, its linear index and its ray.
+struct TilePixel {
+  int b, ty, tx;
+  bool inside;
+  long long pix;
+  Vec3<float> d;
+};
+
+__device__ __forceinline__ TilePixel tile_pixel(const BackwardArgs& a) {
+  TilePixel p;
+  cta_tile(a.perm, a.tiles_x, p.b, p.ty, p.tx);
+  const int row = p.ty * kTile + tile_dy(threadIdx.x), col = p.tx * kTile + tile_dx(threadIdx.x);
+  p.inside = row < a.H && col < a.W;
+  p.pix = ((long long)p.b * a.H + row) * a.W + col;
+  const float* in = a.intr + 4 * p.b;
+  p.d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  return p;
+}
+
 // The tile kernels' shared table, emptied (all threads of the CTA).
 __device__ __forceinline__ void clear_table(int* hkeys, float* hvals, int geo) {
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
@@ -219,13 +237,12 @@ __device__ __forceinline__ void tile_dots(const BackwardArgs& a, int b, int ty, 
 }
 
 // Slot j of pixel pix (kernel id, -1 for none; its sums g) into the reduction: in atomic mode
-// (lane runs merged first unless off) into the tile's table, else its own contribution row.
+// (lane runs merged first) into the tile's table, else its own contribution row.
 // All lanes of the warp call it (the run merging shuffles).
 __device__ __forceinline__ void reduce_slot(const BackwardArgs& a, bool atomic_mode, int* hkeys, float* hvals,
                                             float* image_acc, long long pix, int j, int id, float (&g)[kGeo]) {
   if (atomic_mode) {
-    const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-    if (head && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
+    if (warp_run_sum(id, g, a.geo) && id >= 0) hash_add(hkeys, hvals, image_acc, id, g, a.geo);
   } else if (id >= 0) {
     float* c = a.contrib + (pix * a.K + j) * a.geo;
 #pragma unroll
@@ -234,8 +251,27 @@ __device__ __forceinline__ void reduce_slot(const BackwardArgs& a, bool atomic_m
   }
 }
 
-// The tile's table to the image's accumulator, one atomic per (kernel, sum); after a barrier.
-__device__ __forceinline__ void flush_table(const int* hkeys, const float* hvals, float* image_acc, int geo) {
+// Slot j's per-kernel sums from its cotangents of (s, l, q) into the reduction (reduce_slot);
+// id = -1 where the pixel has no slot j (zero sums). All lanes of the warp call it.
+__device__ __forceinline__ void reduce_slot_grad(const BackwardArgs& a, bool atomic_mode, int* hkeys, float* hvals,
+                                                 float* image_acc, const Vec3<float>& d, const GpuKernel* img,
+                                                 long long pix, int j, int id, float g_s, float g_l, float g_q) {
+  float g[kGeo];
+  if (id >= 0) {
+    slot_grad(d, img[id], g_s, g_l, g_q, g);
+  } else {
+#pragma unroll
+    for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
+  }
+  reduce_slot(a, atomic_mode, hkeys, hvals, image_acc, pix, j, id, g);
+}
+
+// After the tile's last slot, in atomic mode: its table to the image's accumulator, one atomic
+// per (kernel, sum). All threads of the CTA.
+__device__ __forceinline__ void flush_table(bool atomic_mode, const int* hkeys, const float* hvals, float* image_acc,
+                                            int geo) {
+  if (!atomic_mode) return;
+  __syncthreads();
   for (int e = threadIdx.x; e < kHashSize; e += kThreads) {
     const int id = hkeys[e];
     if (id < 0) continue;
@@ -246,8 +282,8 @@ __device__ __forceinline__ void flush_table(const int* hkeys, const float* hvals
   }
 }
 
-// MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM (with some
-// spilling at CAP = 16, which otherwise takes ~195 registers and runs one CTA per SM).
+// The tile backward at K <= 10, each pixel's slot state in register arrays (fully unrolled).
+// MIN_BLOCKS = 2 caps registers at 128 a thread so that two CTAs share an SM.
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
@@ -256,13 +292,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
   float* gdot = hvals + a.geo * kHashSize;                     // [kThreads * K]
   int* sid = reinterpret_cast<int*>(gdot + kThreads * a.K);    // [kThreads * K]
   int* sn = sid + kThreads * a.K;                              // [kThreads]
-  int b, ty, tx;
-  cta_tile(a.perm, a.tiles_x, b, ty, tx);
-  const int row = ty * kTile + tile_dy(threadIdx.x), col = tx * kTile + tile_dx(threadIdx.x);
-  const bool inside = row < a.H && col < a.W;
-  const long long pix = ((long long)b * a.H + row) * a.W + col;
-  const float* in = a.intr + 4 * b;
-  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  const auto [b, ty, tx, inside, pix, d] = tile_pixel(a);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   const bool atomic_mode = a.acc != nullptr;
   clear_table(hkeys, hvals, a.geo);
@@ -298,29 +328,15 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
     g_w[j] = j < n ? g_w[j] * a.weights[pix * a.K + j] : 0.f;
     ones[j] = 1.f;
   }
-#if NBF_CUDA_ROLLED
-  composite_vjp_rolled<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
-#else
   composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
-#endif
   float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll
   for (int j = 0; j < CAP; ++j) {
     if (!__any_sync(0xffffffffu, j < n)) break;  // occupied slots are a prefix: none later in this warp
-    float g[kGeo];
-    int id = -1;
-    if (j < n) {
-      id = ids[j];
-      slot_grad(d, img[id], g_s[j], g_l[j], g_q[j], g);
-    } else {
-#pragma unroll
-      for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
-    }
-    reduce_slot(a, atomic_mode, hkeys, hvals, image_acc, pix, j, id, g);
+    reduce_slot_grad(a, atomic_mode, hkeys, hvals, image_acc, d, img, pix, j, j < n ? ids[j] : -1, g_s[j], g_l[j],
+                     g_q[j]);
   }
-  if (!atomic_mode) return;
-  __syncthreads();
-  flush_table(hkeys, hvals, image_acc, a.geo);
+  flush_table(atomic_mode, hkeys, hvals, image_acc, a.geo);
 }
 
 // The tile backward at K > 10: as render_backward_tiles, with each pixel's slot state in
@@ -331,7 +347,6 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_tiles(Ba
 // 4 K floats a pixel of shared memory. Phases: the slot ids; the dot products <dL/dF, phi>
 // (other lanes write a pixel's column); then each thread on its own column: c = g_w w, the
 // slots' l, sqrt(s), e^{-q}, the VJP in place, the per-(ray, kernel) VJP and the reduction.
-// Not built with -DNBF_CUDA_SLOT_REGS=1 (for comparisons).
 template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(BackwardArgs a) {
   extern __shared__ unsigned char smem[];
@@ -343,13 +358,7 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   float* col_q = col_s + kThreads * a.K;                          // e^{-q}, then g_q
   int* sn = reinterpret_cast<int*>(col_q + kThreads * a.K);        // [kThreads]
   const int t = threadIdx.x;
-  int b, ty, tx;
-  cta_tile(a.perm, a.tiles_x, b, ty, tx);
-  const int row = ty * kTile + tile_dy(t), col = tx * kTile + tile_dx(t);
-  const bool inside = row < a.H && col < a.W;
-  const long long pix = ((long long)b * a.H + row) * a.W + col;
-  const float* in = a.intr + 4 * b;
-  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
+  const auto [b, ty, tx, inside, pix, d] = tile_pixel(a);
   const GpuKernel* img = a.packed + (long long)b * a.N;
   const bool atomic_mode = a.acc != nullptr;
   clear_table(hkeys, hvals, a.geo);
@@ -396,118 +405,12 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_backward_columns(
   float* const image_acc = atomic_mode ? a.acc + (long long)b * a.N * a.geo : nullptr;
 #pragma unroll 1
   for (int j = 0; j < n_max; ++j) {
-    float g[kGeo];
-    int id = -1;
-    if (j < n) {
-      id = sid[j * kThreads + t];
-      slot_grad(d, img[id], col_s[j * kThreads + t], col_l[j * kThreads + t], col_q[j * kThreads + t], g);
-    } else {
-#pragma unroll
-      for (int u = 0; u < kGeo; ++u) g[u] = 0.f;
-    }
-    reduce_slot(a, atomic_mode, hkeys, hvals, image_acc, pix, j, id, g);
+    const int e = j * kThreads + t;
+    const bool used = j < n;
+    reduce_slot_grad(a, atomic_mode, hkeys, hvals, image_acc, d, img, pix, j, used ? sid[e] : -1,
+                     used ? col_s[e] : 0.f, used ? col_l[e] : 0.f, used ? col_q[e] : 0.f);
   }
-  if (!atomic_mode) return;
-  __syncthreads();
-  flush_table(hkeys, hvals, image_acc, a.geo);
-}
-
-// Warp-granular backward (NBF_CUDA_BWD_WARPS=1, for comparison): each warp takes one 4x8 pixel
-// block on its own (no CTA barriers, no shared table): the dot products over its own pixels,
-// the compositing and per-(ray, kernel) VJPs as render_backward_tiles, then lane runs of equal
-// kernels are merged with shuffles and each run adds its sums to global memory (atomic mode),
-// or every slot writes its contribution (deterministic mode).
-// CAP <= 10: four CTAs an SM (128 registers; 141 unbounded).
-template <int CAP>
-__global__ void __launch_bounds__(kUnitWarps * 32, CAP <= 10 ? 4 : 1) render_backward_warps(BackwardArgs a, int blocks_x,
-                                                                         int blocks_per_image, long long units) {
-  extern __shared__ __align__(16) unsigned char smem[];
-  const unsigned full = 0xffffffffu;
-  const int lane = threadIdx.x & 31, wib = threadIdx.x >> 5;
-  const long long unit = (long long)blockIdx.x * kUnitWarps + wib;
-  if (unit >= units) return;  // the whole warp
-  int* sn = reinterpret_cast<int*>(smem) + wib * 32 * (1 + 2 * a.K);  // [32]
-  float* gdot = reinterpret_cast<float*>(sn + 32);                     // [32 * K]
-  int* sid = sn + 32 + 32 * a.K;                                       // [32 * K]
-  const int b = int(unit / blocks_per_image), r = int(unit % blocks_per_image);
-  const int wy0 = (r / blocks_x) * kWarpRows, wx0 = (r % blocks_x) * kWarpCols;
-  const int row = wy0 + lane / kWarpCols, col = wx0 + lane % kWarpCols;
-  const bool inside = row < a.H && col < a.W;
-  const long long pix = ((long long)b * a.H + row) * a.W + col;
-  const float* in = a.intr + 4 * b;
-  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
-  const GpuKernel* img = a.packed + (long long)b * a.N;
-  int ids[CAP];
-  float s[CAP], l[CAP], q[CAP];
-  const int n = load_slots<CAP>(a, img, d, inside, pix, ids, s, l, q);
-  if (a.g_f) {
-#pragma unroll
-    for (int j = 0; j < CAP; ++j)
-      if (j < a.K) sid[lane * a.K + j] = j < n ? ids[j] : 0;
-    sn[lane] = n;
-    __syncwarp();
-    const int ppw = 32 / a.gl.lpp, sub = lane % a.gl.lpp;
-    const float* fb = a.feats + (a.shared_feats ? 0 : (long long)b * a.N * a.D);
-    for (int p0 = 0; p0 < 32; p0 += ppw) {
-      const int p = p0 + lane / a.gl.lpp;
-      const int prow = wy0 + p / kWarpCols, pcol = wx0 + p % kWarpCols;
-      const int np = (prow < a.H && pcol < a.W) ? sn[p] : 0;
-      const float* gf = a.g_f + (((long long)b * a.H + prow) * a.W + pcol) * a.D;
-      pixel_dots(a, fb, gf, sid + p * a.K, np, sub, gdot + p * a.K, 1);
-    }
-    __syncwarp();
-  }
-  float g_w[CAP], g_s[CAP], g_l[CAP], g_q[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    float g = 0.f;
-    if (j < n) {
-      if (a.g_w_in) g += a.g_w_in[pix * a.K + j];
-      if (a.g_f) g += gdot[lane * a.K + j];
-    }
-    g_w[j] = g;
-  }
-  // The compositing VJP needs the slot weights (the forward's, not recomputed) only as products
-  // g_w * w: they are loaded only now and folded into g_w, with weights of one passed (constants
-  // the compiler folds), so that no weight array stays live across the dot products above.
-  float ones[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    g_w[j] = j < n ? g_w[j] * a.weights[pix * a.K + j] : 0.f;
-    ones[j] = 1.f;
-  }
-#if NBF_CUDA_ROLLED
-  composite_vjp_rolled<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
-#else
-  composite_vjp<float, CAP>(n, s, l, q, ones, g_w, a.absorptivity, g_s, g_l, g_q);
-#endif
-  float* const image_acc = a.acc ? a.acc + (long long)b * a.N * a.geo : nullptr;
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (!__any_sync(full, j < n)) break;
-    float g[kGeo];
-    int id = -1;
-    if (j < n) {
-      id = ids[j];
-      slot_grad(d, img[id], g_s[j], g_l[j], g_q[j], g);
-    } else {
-#pragma unroll
-      for (int t = 0; t < kGeo; ++t) g[t] = 0.f;
-    }
-    if (image_acc) {
-      const bool head = a.warp_runs ? warp_run_sum(id, g, a.geo) : true;
-      if (head && id >= 0) {
-#pragma unroll
-        for (int t = 0; t < kGeo; ++t)
-          if (t < a.geo) atomicAdd(image_acc + (long long)id * a.geo + t, g[t]);
-      }
-    } else if (id >= 0) {
-      float* c = a.contrib + (pix * a.K + j) * a.geo;
-#pragma unroll
-      for (int t = 0; t < kGeo; ++t)
-        if (t < a.geo) c[t] = g[t];
-    }
-  }
+  flush_table(atomic_mode, hkeys, hvals, image_acc, a.geo);
 }
 
 // grad_means = A_sym v and grad_precisions = g_A from the sums of one kernel (either output may
@@ -552,21 +455,75 @@ __global__ void reduce_geometry(const int* __restrict__ values, const int* __res
   write_geometry(packed[i], acc, g_mu ? g_mu + 3 * i : nullptr, g_a ? g_a + 9 * i : nullptr);
 }
 
-bool switched_on(const char* name) {
-  const char* env = std::getenv(name);
-  return !(env && env[0] == '0');
-}
 }  // namespace cuda_detail
 
 using namespace cuda_detail;
 
-// NBF_CUDA_BWD_LPP=1|2|...|32 sets the most lanes per pixel of the backward's dot products
-// (default 8; for comparisons).
-int backward_max_lanes() {
-  const char* env = std::getenv("NBF_CUDA_BWD_LPP");
-  const int v = env ? std::atoi(env) : 8;
-  return (v >= 1 && v <= 32 && (v & (v - 1)) == 0) ? v : 8;
+namespace {
+
+// A tensor the forward handed over (registration.cpp): usable when given; one that does not fit
+// these inputs is a caller's error, not a reason to recompute silently.
+bool forward_state_given(const std::optional<at::Tensor>& t, at::ScalarType type, int64_t numel,
+                         const at::Tensor& means, const char* name) {
+  if (!t || !t->defined()) return false;
+  TORCH_CHECK_VALUE(t->scalar_type() == type && t->numel() == numel && t->is_contiguous() &&
+                        t->device() == means.device(),
+                    name, " must be the forward's output for these inputs (", numel, " contiguous ",
+                    c10::toString(type), " on ", means.device(), "), got ", t->numel(), " ",
+                    c10::toString(t->scalar_type()), " on ", t->device());
+  return true;
 }
+
+// Heavy-first order of the backward's tiles: the forward's ranking when it made one (nbf_ext
+// passes it only for binned renders), else one ranked here on the occupied slots per tile, for
+// grids of at most kRankMax tiles; null (block order) for larger grids. `keep` holds the buffer.
+const int* backward_tile_order(const BackwardArgs& a, const std::optional<at::Tensor>& tile_order, int64_t b,
+                               int tiles_x, int tiles_y, const at::Tensor& means, at::Tensor& keep,
+                               cudaStream_t stream) {
+  const int64_t tiles = b * tiles_x * tiles_y;
+  if (tiles > kRankMax) return nullptr;
+  if (forward_state_given(tile_order, at::kInt, tiles, means, "tile_order") &&
+      forward_ranks_tiles(b, a.N, tiles_x, tiles_y, /*binning=*/true))
+    return tile_order->data_ptr<int>();
+  at::Tensor work = at::empty({tiles}, means.options().dtype(at::kLong));
+  keep = at::empty({tiles}, means.options().dtype(at::kInt));
+  auto* work_p = reinterpret_cast<unsigned long long*>(work.data_ptr<int64_t>());
+  count_tile_slots<<<dim3(tiles_x, tiles_y, int(b)), kThreads, 0, stream>>>(a.indices, a.N, a.H, a.W, a.K, work_p);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  launch_rank_tiles(work_p, int(tiles), keep.data_ptr<int>(), stream);
+  return keep.data_ptr<int>();
+}
+
+// The tile kernel: slot state in registers up to K = 10, where that form is faster, in
+// shared-memory columns above, where the unrolled K x K VJP outgrows the instruction cache and
+// the registers (DESIGN.md). Register bounds (ptxas, sm_90): registers CAP 10 at two CTAs an SM,
+// columns CAP 16 at three; the rarer CAPs unbounded.
+void launch_backward_tiles(const BackwardArgs& a, int b, cudaStream_t stream) {
+  const dim3 grid((a.W + kTile - 1) / kTile, (a.H + kTile - 1) / kTile, b);
+  const size_t table = size_t(kHashSize) * (sizeof(int) + a.geo * sizeof(float));
+  auto launch = [&](auto kernel, size_t column_floats) {
+    // The table, the slot ids, `column_floats` float columns [K, kThreads] and the slot counts.
+    const size_t smem = table + size_t(kThreads) * a.K * (sizeof(int) + column_floats * sizeof(float)) +
+                        kThreads * sizeof(int);
+    allow_smem(kernel, smem, /*max_carveout=*/column_floats > 1);
+    kernel<<<grid, kThreads, smem, stream>>>(a);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  dispatch_cap(a.K, [&](auto cap) {
+    constexpr int CAP = decltype(cap)::value;
+    if constexpr (CAP == 10) {
+      launch(render_backward_tiles<CAP, 2>, 1);
+    } else if constexpr (CAP < 10) {
+      launch(render_backward_tiles<CAP, 1>, 1);
+    } else if constexpr (CAP == 16) {
+      launch(render_backward_columns<CAP, 3>, 3);
+    } else {
+      launch(render_backward_columns<CAP, 1>, 3);
+    }
+  });
+}
+
+}  // namespace
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     const at::Tensor& means, const at::Tensor& precisions, const at::Tensor& features, const at::Tensor& intrinsics,
@@ -597,37 +554,26 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
     return {g_means, g_prec, g_feats};
   }
   if (!want_w) g_feats.zero_();
-  const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
-  // The forward's packed kernels and tile order when given (registration.cpp), else recomputed
-  // (NBF_CUDA_REUSE_FORWARD=0 always recomputes, for comparisons).
-  const bool reuse = switched_on("NBF_CUDA_REUSE_FORWARD");
-  auto usable = [&](const std::optional<at::Tensor>& t, at::ScalarType type, int64_t numel, const char* name) {
-    if (!reuse || !t || !t->defined()) return false;
-    TORCH_CHECK_VALUE(t->scalar_type() == type && t->numel() == numel && t->is_contiguous() &&
-                          t->device() == means.device(),
-                      name, " must be the forward's output for these inputs (", numel, " contiguous ",
-                      c10::toString(type), " on ", means.device(), "), got ", t->numel(), " ",
-                      c10::toString(t->scalar_type()), " on ", t->device());
-    return true;
-  };
-  const bool packed_given = usable(packed, at::kFloat, b * n * kPackedFloats, "packed");
-  // The forward's order is a ranking where it ranked (its kernel counts; nbf_ext passes it only
-  // for binned renders), else the identity, which the backward does not take for its own ranking.
-  const bool order_given = usable(tile_order, at::kInt, b * tiles_x * tiles_y, "tile_order") &&
-                           forward_ranks_tiles(b, n, tiles_x, tiles_y, /*binning=*/true);
-  Packed p;
-  if (packed_given && geometry_grad) {
-    p.kernels = *packed;
-  } else if (geometry_grad) {
-    p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, false, nullptr, stream);
+  if (want_w) {
+    const bool shared = features.dim() == 2;
+    const Segments seg = kernel_major_cuda(indices, int(n), shared, true, stream);
+    launch_reduce_features(seg, shared ? int(n) : int(b * n), K, weights.data_ptr<float>(),
+                           grad_features_out->data_ptr<float>(), int(dim), g_feats.data_ptr<float>(), nullptr, stream);
   }
-  const int64_t slots = b * H * W * K;
+  if (!geometry_grad) return {g_means, g_prec, g_feats};
+  const int tiles_x = (W + kTile - 1) / kTile, tiles_y = (H + kTile - 1) / kTile;
+  // The forward's packed kernels when given (registration.cpp), else packed here.
+  const at::Tensor kernels =
+      forward_state_given(packed, at::kFloat, b * n * kPackedFloats, means, "packed")
+          ? *packed
+          : pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, 1.f, false, false, false, nullptr, stream)
+                .kernels;
   const int geo = precisions_grad ? kGeo : 3;
-  at::Tensor acc = geometry_grad && !deterministic ? at::zeros({b * n, geo}, opts) : at::Tensor();
+  at::Tensor acc = deterministic ? at::Tensor() : at::zeros({b * n, geo}, opts);
   // Zeroed: slots after a gap in caller-given indices are never written but still reduced.
-  at::Tensor contrib = geometry_grad && deterministic ? at::zeros({slots, geo}, opts) : at::Tensor();
+  at::Tensor contrib = deterministic ? at::zeros({b * H * W * K, geo}, opts) : at::Tensor();
   BackwardArgs args;
-  args.packed = geometry_grad ? reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()) : nullptr;
+  args.packed = reinterpret_cast<const GpuKernel*>(kernels.data_ptr<float>());
   args.intr = intrinsics.data_ptr<float>();
   args.feats = features.data_ptr<float>();
   args.shared_feats = features.dim() == 2;
@@ -638,133 +584,23 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
   args.N = int(n), args.H = H, args.W = W, args.D = int(dim), args.K = K, args.tiles_x = tiles_x;
   args.absorptivity = float(absorptivity);
   args.geo = geo;
-  args.warp_runs = switched_on("NBF_CUDA_WARP_RUNS");
-  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr},
-                          backward_max_lanes());
-  args.acc = acc.defined() ? acc.data_ptr<float>() : nullptr;
-  args.contrib = contrib.defined() ? contrib.data_ptr<float>() : nullptr;
-  args.dots_rows = switched_on("NBF_CUDA_BWD_DOTS_ROWS");
-  const size_t smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
-                      size_t(kThreads) * K * (sizeof(float) + sizeof(int)) + kThreads * sizeof(int);
-  const dim3 grid(tiles_x, tiles_y, int(b));
-  at::Tensor tile_work, perm;
-  args.perm = nullptr;
-  const char* warps_env = std::getenv("NBF_CUDA_BWD_WARPS");
-  const bool warp_units = geometry_grad && warps_env && warps_env[0] == '1';  // render_backward_warps
-  if (geometry_grad && !warp_units && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b) && order_given) {
-    // The forward's order (ranked on its kernel counts per tile) saves counting and ranking the
-    // slots here.
-    args.perm = tile_order->data_ptr<int>();
-  } else if (geometry_grad && !warp_units && heavy_first_enabled(int64_t(tiles_x) * tiles_y * b)) {
-    tile_work = at::empty({int64_t(tiles_x) * tiles_y * b}, opts.dtype(at::kLong));
-    perm = at::empty({tile_work.numel()}, opts.dtype(at::kInt));
-    auto* work_p = reinterpret_cast<unsigned long long*>(tile_work.data_ptr<int64_t>());
-    count_tile_slots<<<grid, kThreads, 0, stream>>>(args.indices, int(n), H, W, K, work_p);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-    launch_rank_tiles(work_p, int(tile_work.numel()), perm.data_ptr<int>(), stream);
-    args.perm = perm.data_ptr<int>();
-  }
-  if (warp_units) {
-    const int blocks_x = (W + kWarpCols - 1) / kWarpCols, blocks_y = (H + kWarpRows - 1) / kWarpRows;
-    const long long units = b * (long long)blocks_x * blocks_y;
-    const size_t wsmem = size_t(kUnitWarps) * 32 * (1 + 2 * K) * sizeof(int);
-    dispatch_cap(K, [&](auto cap) {
-      constexpr int CAP = decltype(cap)::value;
-      allow_smem(render_backward_warps<CAP>, wsmem);
-      render_backward_warps<CAP><<<int((units + kUnitWarps - 1) / kUnitWarps), kUnitWarps * 32, wsmem, stream>>>(
-          args, blocks_x, blocks_x * blocks_y, units);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
-  }
-  // The tile kernel: slot state in registers (render_backward_tiles) up to K = 10, in
-  // shared-memory columns (render_backward_columns) above. On an H200 (2026-12-13, ab98f74) the
-  // columns took W-scale's backward (K = 16) from 2.04 to 1.36 ms and W-fit's (K = 10) from 118
-  // to 134 us. NBF_CUDA_BWD_COLUMNS=0|1 forces one; a module built with -DNBF_CUDA_SLOT_REGS=1
-  // has only the register kernel.
-#if NBF_CUDA_SLOT_REGS
-  const bool columns = false;
-#else
-  const char* columns_env = std::getenv("NBF_CUDA_BWD_COLUMNS");
-  const bool columns = columns_env ? columns_env[0] != '0' : K > 10;
-#endif
-  if (geometry_grad && !warp_units && !columns) dispatch_cap(K, [&](auto cap) {
-    constexpr int CAP = decltype(cap)::value;
-    bool launched = false;
-    if constexpr (CAP == 10) {
-      // CAP 10 at two CTAs an SM (unbounded it takes 149 registers since the compositing is
-      // branch-free: one CTA an SM). NBF_CUDA_BWD_MIN_BLOCKS=1 lifts the bound, =3 tightens it.
-      const char* env = std::getenv("NBF_CUDA_BWD_MIN_BLOCKS");
-      const int min_blocks = env ? std::atoi(env) : 2;
-      if (min_blocks == 3) {
-        allow_smem(render_backward_tiles<CAP, 3>, smem);
-        render_backward_tiles<CAP, 3><<<grid, kThreads, smem, stream>>>(args);
-        launched = true;
-      } else if (min_blocks != 1) {
-        allow_smem(render_backward_tiles<CAP, 2>, smem);
-        render_backward_tiles<CAP, 2><<<grid, kThreads, smem, stream>>>(args);
-        launched = true;
-      }
-    }
-    if constexpr (CAP == 16) {
-      if (switched_on("NBF_CUDA_BWD_TWO_CTAS")) {
-        allow_smem(render_backward_tiles<CAP, 2>, smem);
-        render_backward_tiles<CAP, 2><<<grid, kThreads, smem, stream>>>(args);
-        launched = true;
-      }
-    }
-    if (!launched) {
-      allow_smem(render_backward_tiles<CAP, 1>, smem);
-      render_backward_tiles<CAP, 1><<<grid, kThreads, smem, stream>>>(args);
-    }
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  });
-#if !NBF_CUDA_SLOT_REGS
-  // Shared memory of render_backward_columns: the table, then four [K, kThreads] columns and the
-  // slot counts (means only, geo 3: K = 10 49 KB, four CTAs an SM with the largest carveout;
-  // K = 16 73 KB, three; with grad_precisions, geo 9, 12 KB more: three and two).
-  const size_t col_smem = size_t(kHashSize) * (sizeof(int) + geo * sizeof(float)) +
-                          size_t(kThreads) * K * (sizeof(int) + 3 * sizeof(float)) + kThreads * sizeof(int);
-  if (geometry_grad && !warp_units && columns) dispatch_cap(K, [&](auto cap) {
-    constexpr int CAP = decltype(cap)::value;
-    auto launch = [&](auto kernel) {
-      allow_smem(kernel, col_smem, /*max_carveout=*/true);
-      kernel<<<grid, kThreads, col_smem, stream>>>(args);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    };
-    // Register bounds (ptxas, sm_90): CAP 10 at four CTAs an SM (60 registers; 64 unbounded),
-    // CAP 16 at three (78; 83 unbounded, two CTAs), no spills. NBF_CUDA_BWD_MIN_BLOCKS=1 lifts them.
-    const char* env = std::getenv("NBF_CUDA_BWD_MIN_BLOCKS");
-    const bool bounded = !(env && std::atoi(env) == 1);
-    if constexpr (CAP == 10) {
-      if (bounded) return launch(render_backward_columns<CAP, 4>);
-    }
-    if constexpr (CAP == 16) {
-      if (bounded) return launch(render_backward_columns<CAP, 3>);
-    }
-    launch(render_backward_columns<CAP, 1>);
-  });
-#endif
-  const int threads = 256;
+  args.gl = gather_layout(dim, {features.data_ptr(), has_gf ? grad_features_out->data_ptr() : nullptr});
+  args.acc = deterministic ? nullptr : acc.data_ptr<float>();
+  args.contrib = deterministic ? contrib.data_ptr<float>() : nullptr;
+  at::Tensor own_order;
+  args.perm = backward_tile_order(args, tile_order, b, tiles_x, tiles_y, means, own_order, stream);
+  launch_backward_tiles(args, int(b), stream);
+  const int threads = 256, blocks = int((b * n + threads - 1) / threads);
   float* g_mu_p = means_grad ? g_means.data_ptr<float>() : nullptr;
   float* g_a_p = precisions_grad ? g_prec.data_ptr<float>() : nullptr;
-  if (geometry_grad && !deterministic) {
-    finalize_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
-        args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  } else if (geometry_grad) {
+  if (!deterministic) {
+    finalize_geometry<<<blocks, threads, 0, stream>>>(args.packed, acc.data_ptr<float>(), geo, b * n, g_mu_p, g_a_p);
+  } else {
     const Segments seg = kernel_major_cuda(indices, int(n), false, true, stream);
-    reduce_geometry<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
-        seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n, contrib.data_ptr<float>(), geo, args.packed,
-        g_mu_p, g_a_p);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    reduce_geometry<<<blocks, threads, 0, stream>>>(seg.values.data_ptr<int>(), seg.offsets.data_ptr<int>(), b * n,
+                                                    contrib.data_ptr<float>(), geo, args.packed, g_mu_p, g_a_p);
   }
-  if (want_w) {
-    const bool shared = features.dim() == 2;
-    const Segments seg = kernel_major_cuda(indices, int(n), shared, true, stream);
-    const int rows = shared ? int(n) : int(b * n);
-    launch_reduce_features(seg, rows, K, weights.data_ptr<float>(), grad_features_out->data_ptr<float>(), int(dim),
-                           g_feats.data_ptr<float>(), nullptr, stream);
-  }
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
   return {g_means, g_prec, g_feats};
 }
 }  // namespace nbf

@@ -1,4 +1,4 @@
-// CUDA backend of the renderer (RENDERER.md), float32. The per-(ray, kernel) maths and the
+// CUDA backend of the renderer (docs/renderer.md), float32. The per-(ray, kernel) maths and the
 // compositing come from render_math.h, shared with the CPU backend.
 //
 // Forward, one stream, no host synchronization (so a fitting step can be captured in a graph):
@@ -15,12 +15,13 @@
 //                        shared memory; then warps gather features channel-parallel (float4).
 //   With tile lists (large scenes) a tile first sorts its kernels by a depth lower bound in
 //   shared memory and streams them nearest first: a pixel stops once the bound passes its K-th
-//   slot, a warp and the tile once all their pixels have (NBF_CUDA_DEPTH_ORDER=0|1 forces it).
+//   slot, a warp and the tile once all their pixels have.
 //   Grids of at most kRankMax tiles (e.g. the 3DNBF body, 32 images at 80x80) run their tiles
 //   busiest first (rank_tiles on the per-tile kernel counts), so that the light tiles fill the
-//   tail instead of a busy one starting last (NBF_CUDA_HEAVY_FIRST=0 off).
-//   If the lists overflow their capacity (detected on the device), every tile falls back to
-//   scanning all kernels of its image against their rectangles: slower, never truncated.
+//   tail instead of a busy one starting last.
+//   A tile whose list segment ends past the lists' capacity (decided on the device, per tile)
+//   scans all kernels of its image against their rectangles instead: slower, never truncated;
+//   the other tiles keep their lists.
 //   Small scenes (N x tiles per image up to kDirectScanMax, e.g. the 3DNBF body at 80x80) skip
 //   steps 2-3 and take that scan directly: each tile CTA tests all rectangles of its image
 //   itself, which costs less than the extra launches and memsets of the lists.
@@ -94,8 +95,8 @@ __global__ void fill_tile_lists(const int4* __restrict__ rects, int B, int N, in
 }
 
 // One warp per tile (8 a CTA): each CTA loads all counts, and a tile's rank (the tiles with a
-// larger count, or an equal count and a smaller index) is summed over its warp's lanes. (A
-// thread per tile walking all counts took 11.8 us for 800 tiles on an H100, latency-bound.)
+// larger count, or an equal count and a smaller index) is summed over its warp's lanes (a
+// thread per tile walking all counts is latency-bound).
 constexpr int kRankWarps = 8;
 __global__ void rank_tiles(const unsigned long long* __restrict__ counts, int tiles, int* __restrict__ perm) {
   __shared__ unsigned c[kRankMax];
@@ -166,17 +167,17 @@ __device__ __forceinline__ float key_at(const float (&keys)[CAP], int j) {
 // a bound exceeds it (no later kernel can enter its first K slots).
 template <int CAP>
 __device__ __forceinline__ void scan_chunk(const GpuKernel* chunk, const int4* chunk_rects, const int* chunk_ids, int m,
-                                           bool ordered, bool cull, int wx0, int wx1, int wy0, int wy1, int row,
+                                           bool ordered, int wx0, int wx1, int wy0, int wy1, int row,
                                            int col, const Vec3<float>& d, int K, float cutoff, float near, bool& done,
                                            float& kth, float (&keys)[CAP], int (&ids)[CAP]) {
   for (int j = 0; j < m; ++j) {
     const int4 r = chunk_rects[j];
-    if (cull && (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0)) continue;  // misses the warp's block (uniform)
+    if (r.x > wx1 || r.z < wx0 || r.y > wy1 || r.w < wy0) continue;  // misses the warp's block (uniform)
     if (ordered) {
       if (chunk[j].zmin > kth) done = true;  // every later kernel's l is at least this bound
       if (__all_sync(0xffffffffu, done)) break;
     }
-    if (done || (cull && (col < r.x || col > r.z || row < r.y || row > r.w))) continue;  // misses this pixel
+    if (done || col < r.x || col > r.z || row < r.y || row > r.w) continue;  // misses this pixel
     const GpuKernel kn = chunk[j];
     const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
     const int id = chunk_ids[j];
@@ -196,7 +197,7 @@ __device__ __forceinline__ void scan_chunk(const GpuKernel* chunk, const int4* c
 template <int CAP>
 __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const TileLists& tl,
                            int b, int N, int T, int tile, int tx, int ty, int row, int col, bool inside,
-                           const Vec3<float>& d, int K, float cutoff, float near, bool cull, bool depth_order,
+                           const Vec3<float>& d, int K, float cutoff, float near, bool depth_order,
                            unsigned long long* order, float (&keys)[CAP], int (&ids)[CAP]) {
   __shared__ GpuKernel chunk[kThreads];
   __shared__ int4 chunk_rects[kThreads];
@@ -212,10 +213,12 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
     keys[j] = INFINITY;
     ids[j] = INT_MAX;
   }
-  const long long last = (long long)gridDim.z * T - 1;
-  const bool use_lists = tl.enabled && tl.offsets[last] + tl.counts[last] <= (unsigned long long)tl.capacity;
-  const long long begin = use_lists ? (long long)tl.offsets[(long long)b * T + tile] : 0;
-  const long long count = use_lists ? (long long)tl.counts[(long long)b * T + tile] : N;
+  // This tile's list, if its whole segment fits in the capacity (fill_tile_lists wrote it
+  // then); otherwise all kernels of the image, filtered by their rectangles below.
+  const long long self = (long long)b * T + tile;
+  const bool use_lists = tl.enabled && tl.offsets[self] + tl.counts[self] <= (unsigned long long)tl.capacity;
+  const long long begin = use_lists ? (long long)tl.offsets[self] : 0;
+  const long long count = use_lists ? (long long)tl.counts[self] : N;
   const GpuKernel* img = packed + (long long)b * N;
   // The tile's kernels c0 + threadIdx.x: id, rectangle and whether it meets the tile; then a
   // warp-aggregated compaction slot (one shared atomic per warp; all threads must call it).
@@ -273,7 +276,7 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
           chunk_ids[threadIdx.x] = id;
         }
         __syncthreads();
-        scan_chunk<CAP>(chunk, chunk_rects, chunk_ids, min(kThreads, m - c0), true, cull, wx0, wx1, wy0, wy1, row,
+        scan_chunk<CAP>(chunk, chunk_rects, chunk_ids, min(kThreads, m - c0), true, wx0, wx1, wy0, wy1, row,
                         col, d, K, cutoff, near, done, kth, keys, ids);
         // Pixels that no kernel of this chunk reached are done too if the next bound is past them.
         if (c0 + kThreads < m && key_depth(order[c0 + kThreads]) > kth) done = true;
@@ -295,7 +298,7 @@ __device__ int select_tile(const GpuKernel* __restrict__ packed, const int4* __r
         chunk_ids[slot] = id;
       }
       __syncthreads();
-      scan_chunk<CAP>(chunk, chunk_rects, chunk_ids, chunk_n, false, cull, wx0, wx1, wy0, wy1, row, col, d, K,
+      scan_chunk<CAP>(chunk, chunk_rects, chunk_ids, chunk_n, false, wx0, wx1, wy0, wy1, row, col, d, K,
                       cutoff, near, done, kth, keys, ids);
       __syncthreads();
     }
@@ -357,62 +360,16 @@ __device__ __forceinline__ void gather_pixel_features(const float* __restrict__ 
   }
 }
 
-// The K slots of pixel pix (n occupied: weights w, ids) to the outputs (empty ones 0 / -1) and
-// staged for the feature gather (slot j at sw[j * stride], sid[j * stride]).
+// A pixel's n selected slots (ids): their compositing weights, staged with the ids in this
+// thread's shared-memory columns col_w / col_id (slot j at [j * kThreads]; empty slots 0 / 0)
+// for the slot outputs and the feature gather. The slots' l, sqrt(s), e^{-q} sit in the columns
+// during the compositing (col_w, col_id, col_p) so that it runs one copy of its pair code
+// (composite_columns, render_math.h) with only the m-side in registers: far less code and
+// fewer registers than register arrays for both sides. All threads of the warp call it.
 template <int CAP>
-__device__ __forceinline__ void write_slots(int n, int K, long long pix, const int (&ids)[CAP], const float (&w)[CAP],
-                                            float* __restrict__ out_w, int* __restrict__ out_i, float* sw, int* sid,
-                                            int stride) {
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (j < K) {
-      if (out_w) {  // null: the tile writes the outputs from the staged columns (write_staged_slots)
-        out_w[pix * K + j] = j < n ? w[j] : 0.f;
-        out_i[pix * K + j] = j < n ? ids[j] : -1;
-      }
-      sw[j * stride] = j < n ? w[j] : 0.f;
-      sid[j * stride] = j < n ? ids[j] : 0;
-    }
-  }
-}
-
-// A pixel's n selected slots (ids): their compositing weights, written with the ids to the
-// outputs (K slots, empty ones 0 / -1) and staged for the feature gather (slot j at sw[j * stride],
-// sid[j * stride]).
-template <int CAP>
-__device__ __forceinline__ void composite_and_write(const GpuKernel* img, const Vec3<float>& d, int n, int K,
-                                                    float absorptivity, bool inside, long long pix,
-                                                    const int (&ids)[CAP], float* __restrict__ out_w,
-                                                    int* __restrict__ out_i, float* sw, int* sid, int stride) {
-  float s[CAP], l[CAP], q[CAP], w[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    if (j < n) {
-      const GpuKernel kn = img[ids[j]];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      s[j] = rk.s, l[j] = rk.l, q[j] = rk.q;
-    } else {
-      s[j] = 1.f, l[j] = 0.f, q[j] = 0.f;
-    }
-  }
-#if NBF_CUDA_ROLLED
-  composite_rolled<float, CAP>(n, s, l, q, absorptivity, w);
-#else
-  composite<float, CAP>(n, s, l, q, absorptivity, w);
-#endif
-  if (inside) write_slots<CAP>(n, K, pix, ids, w, out_w, out_i, sw, sid, stride);
-}
-
-// As composite_and_write, with the slots' l, sqrt(s), e^{-q} in shared-memory columns (slot j
-// of thread t at [j * kThreads + t]) so that the compositing runs one copy of its pair code
-// (composite_columns, render_math.h) with only the m-side in registers; all threads of the
-// warp call it. col_w / col_id are this thread's columns of the staged weights and ids (they
-// hold l and sqrt(s) during the compositing), col_p its column of e^{-q}.
-template <int CAP>
-__device__ __forceinline__ void composite_and_write_columns(const GpuKernel* img, const Vec3<float>& d, int n, int K,
-                                                            float absorptivity, bool inside, long long pix,
-                                                            const int (&ids)[CAP], float* __restrict__ out_w,
-                                                            int* __restrict__ out_i, float* col_w, int* col_id,
+__device__ __forceinline__ void composite_columns_and_stage(const GpuKernel* img, const Vec3<float>& d, int n,
+                                                            int K, float absorptivity, bool inside,
+                                                            const int (&ids)[CAP], float* col_w, int* col_id,
                                                             float* col_p) {
   float* col_r = reinterpret_cast<float*>(col_id);
   float l[CAP], w[CAP];
@@ -430,13 +387,20 @@ __device__ __forceinline__ void composite_and_write_columns(const GpuKernel* img
     }
   }
   composite_columns<float, CAP>(n, warp_max(n), l, absorptivity, col_w, col_r, col_p, kThreads, w);
-  if (inside) write_slots<CAP>(n, K, pix, ids, w, out_w, out_i, col_w, col_id, kThreads);
+  if (!inside) return;
+#pragma unroll
+  for (int j = 0; j < CAP; ++j) {
+    if (j < K) {
+      col_w[j * kThreads] = j < n ? w[j] : 0.f;
+      col_id[j * kThreads] = j < n ? ids[j] : 0;
+    }
+  }
 }
 
 // The tile's slot outputs (weights, ids; empty slots 0 / -1) from the staged columns (slot j of
 // pixel thread t at sw / sid[j * kThreads + t]; slot counts sn[t]), tile row by tile row: the
 // K slots of a row's pixels are contiguous in the outputs, so the stores coalesce (each thread
-// writing its own K slots strides them by K floats). Off with NBF_CUDA_FWD_STAGE_SLOTS=0.
+// writing its own K slots strides them by K floats).
 __device__ __forceinline__ void write_staged_slots(const int* sn, const float* sw, const int* sid, int b, int ty,
                                                    int tx, int H, int W, int K, float* __restrict__ out_w,
                                                    int* __restrict__ out_i) {
@@ -460,7 +424,7 @@ template <int CAP, int MIN_BLOCKS>
 __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
     const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, TileLists tl, const float* __restrict__ intr,
     const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int tiles_x, float cutoff,
-    float near, float absorptivity, bool cull, bool depth_order, bool stage_slots, GatherLayout gl,
+    float near, float absorptivity, bool depth_order, GatherLayout gl,
     float* __restrict__ out_f, float* __restrict__ out_w, int* __restrict__ out_i, const int* __restrict__ perm) {
   extern __shared__ __align__(16) unsigned char smem[];
   int* sn = reinterpret_cast<int*>(smem);                // [kThreads]
@@ -478,21 +442,13 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
   float keys[CAP];
   int ids[CAP];
   const int n = select_tile<CAP>(packed, rects, tl, b, N, T, ty * tiles_x + tx, tx, ty, row, col, inside, d, K,
-                                 cutoff, near, cull, depth_order, order, keys, ids);
+                                 cutoff, near, depth_order, order, keys, ids);
   __syncthreads();  // the sort keys share memory with sw / sid
-  const long long pix = ((long long)b * H + row) * W + col;
-  float* const own_w = stage_slots ? nullptr : out_w;  // null: written from the columns below
-#if NBF_CUDA_SLOT_REGS
-  (void)sp;
-  composite_and_write<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, own_w, out_i,
-                           sw + threadIdx.x, sid + threadIdx.x, kThreads);
-#else
-  composite_and_write_columns<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, pix, ids, own_w, out_i,
-                                   sw + threadIdx.x, sid + threadIdx.x, sp + threadIdx.x);
-#endif
+  composite_columns_and_stage<CAP>(packed + (long long)b * N, d, n, K, absorptivity, inside, ids, sw + threadIdx.x,
+                                   sid + threadIdx.x, sp + threadIdx.x);
   sn[threadIdx.x] = inside ? n : -1;
   __syncthreads();
-  if (stage_slots) write_staged_slots(sn, sw, sid, b, ty, tx, H, W, K, out_w, out_i);
+  write_staged_slots(sn, sw, sid, b, ty, tx, H, W, K, out_w, out_i);
   // Channel-parallel feature gather: coalesced reads of feature rows and writes of pixels.
   const int lane = threadIdx.x % 32, warp = threadIdx.x / 32, ppw = 32 / gl.lpp;
   const float* fb = feats + (shared_feats ? 0 : (long long)b * N * D);
@@ -505,82 +461,12 @@ __global__ void __launch_bounds__(kThreads, MIN_BLOCKS) render_tiles(
   }
 }
 
-// Warp-granular forward for the scan path (NBF_CUDA_FWD_WARPS=1, for comparison): each warp
-// renders one 4x8 pixel block on its own, without CTA barriers, so that blocks of unequal work
-// even out at warp rather than tile granularity. A warp reads its image's rectangles 32 at a
-// time, keeps (ballot) those meeting its block, and walks them in index order: each lane tests
-// its pixel against the rectangle (shuffled from the lane that read it) and evaluates the
-// kernel (one broadcast load). Same selection, compositing and gather as render_tiles.
-template <int CAP>
-__global__ void __launch_bounds__(kUnitWarps * 32) render_warps(
-    const GpuKernel* __restrict__ packed, const int4* __restrict__ rects, const float* __restrict__ intr,
-    const float* __restrict__ feats, bool shared_feats, int N, int H, int W, int D, int K, int blocks_x,
-    int blocks_per_image, long long units, float cutoff, float near, float absorptivity, GatherLayout gl,
-    float* __restrict__ out_f, float* __restrict__ out_w, int* __restrict__ out_i) {
-  extern __shared__ __align__(16) unsigned char smem[];
-  const unsigned full = 0xffffffffu;
-  const int lane = threadIdx.x & 31, wib = threadIdx.x >> 5;
-  const long long unit = (long long)blockIdx.x * kUnitWarps + wib;
-  if (unit >= units) return;  // the whole warp
-  // This warp's staging: slot counts [32], weights [32 * K], ids [32 * K].
-  int* sn = reinterpret_cast<int*>(smem) + wib * 32 * (1 + 2 * K);
-  float* sw = reinterpret_cast<float*>(sn + 32);
-  int* sid = sn + 32 + 32 * K;
-  const int b = int(unit / blocks_per_image), r = int(unit % blocks_per_image);
-  const int wy0 = (r / blocks_x) * kWarpRows, wx0 = (r % blocks_x) * kWarpCols;
-  const int wy1 = wy0 + kWarpRows - 1, wx1 = wx0 + kWarpCols - 1;
-  const int row = wy0 + lane / kWarpCols, col = wx0 + lane % kWarpCols;
-  const bool inside = row < H && col < W;
-  const float* in = intr + 4 * b;
-  const Vec3<float> d = pixel_ray(row, col, in[0], in[1], in[2], in[3]);
-  float keys[CAP];
-  int ids[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    keys[j] = INFINITY;
-    ids[j] = INT_MAX;
-  }
-  const GpuKernel* img = packed + (long long)b * N;
-  const int4* img_rects = rects + (long long)b * N;
-  for (int c0 = 0; c0 < N; c0 += 32) {
-    const int c = c0 + lane;
-    int4 rr = make_int4(0, 0, -1, -1);
-    if (c < N) rr = img_rects[c];
-    unsigned hits = __ballot_sync(full, rr.x <= wx1 && rr.z >= wx0 && rr.y <= wy1 && rr.w >= wy0);
-    while (hits) {  // warp-uniform
-      const int src = __ffs(hits) - 1;
-      hits &= hits - 1;
-      const int x0 = __shfl_sync(full, rr.x, src), y0 = __shfl_sync(full, rr.y, src);
-      const int x1 = __shfl_sync(full, rr.z, src), y1 = __shfl_sync(full, rr.w, src);
-      if (!inside || col < x0 || col > x1 || row < y0 || row > y1) continue;
-      const int id = c0 + src;
-      const GpuKernel kn = img[id];
-      const RayKernel<float> rk = eval_ray_kernel(d, kernel_mu(kn), kernel_a(kn));
-      if (is_candidate(rk, cutoff, near) && slot_less(rk.l, id, keys[CAP - 1], ids[CAP - 1]))
-        insert_slot(keys, ids, rk.l, id);
-    }
-  }
-  int n = 0;
-#pragma unroll
-  for (int j = 0; j < CAP; ++j)
-    if (j < K && ids[j] != INT_MAX) n = j + 1;
-  const long long pix = ((long long)b * H + row) * W + col;
-  composite_and_write<CAP>(img, d, n, K, absorptivity, inside, pix, ids, out_w, out_i, sw + lane * K, sid + lane * K,
-                           1);
-  sn[lane] = inside ? n : -1;
-  __syncwarp();
-  const int ppw = 32 / gl.lpp;
-  const float* fb = feats + (shared_feats ? 0 : (long long)b * N * D);
-  for (int p = lane / gl.lpp; p < 32; p += ppw) {
-    const int np = sn[p];
-    if (np < 0) continue;
-    float* dst = out_f + (((long long)b * H + wy0 + p / kWarpCols) * W + wx0 + p % kWarpCols) * D;
-    gather_pixel_features(fb, D, np, sw + p * K, sid + p * K, 1, dst, lane % gl.lpp, gl);
-  }
-}
-
 // Rectangle tests per image (N x tiles) up to which tiles scan all kernels instead of lists.
 constexpr long long kDirectScanMax = 1ll << 17;
+// List entries allotted per kernel (and two per tile) by default, within [2^20, 2^28] entries:
+// enough for kernels that span about four tiles on each side. A tile past the capacity scans
+// instead (select_tile), so the choice trades memory against speed, never the result.
+constexpr long long kListEntriesPerKernel = 16;
 
 // NBF_CUDA_BINNING=lists|scan forces one way (tests compare them); unset or auto: by size.
 bool use_tile_lists(long long n, long long tiles_per_image) {
@@ -591,29 +477,14 @@ bool use_tile_lists(long long n, long long tiles_per_image) {
   return n * tiles_per_image > kDirectScanMax;
 }
 
+// NBF_CUDA_LIST_CAPACITY=<entries> overrides the lists' capacity (tests force an overflow).
 long long list_capacity(long long b, long long n, long long tiles) {
   if (const char* env = std::getenv("NBF_CUDA_LIST_CAPACITY")) return std::max(1ll, std::atoll(env));
-  return std::min<long long>(std::max<long long>(1ll << 20, 8 * b * n + 2 * b * tiles), 1ll << 28);
-}
-
-// Lanes per pixel of the forward's feature gather (at most; fewer where D is small):
-// NBF_CUDA_FWD_LPP=1..32 (a power of two), default 8: four pixels a warp, four float4 a lane at
-// D = 128 (gather_rows). W-fit D = 128 forward 0.174 ms graph against 0.193 at 32 lanes and
-// 0.177 at 16 (H100, 4feb893).
-int forward_max_lanes() {
-  const char* env = std::getenv("NBF_CUDA_FWD_LPP");
-  const int v = env ? std::atoi(env) : 8;
-  return (v >= 1 && v <= 32 && (v & (v - 1)) == 0) ? v : 8;
-}
-
-bool forward_warp_units(bool lists_on) {
-  const char* env = std::getenv("NBF_CUDA_FWD_WARPS");
-  return !lists_on && env && env[0] == '1';
+  return std::min<long long>(std::max<long long>(1ll << 20, kListEntriesPerKernel * b * n + 2 * tiles), 1ll << 28);
 }
 
 bool forward_ranks_tiles(int64_t b, int64_t n, int tiles_x, int tiles_y, bool binning) {
-  const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
-  return binning && n > 0 && !forward_warp_units(lists_on) && heavy_first_enabled(b * tiles_x * tiles_y);
+  return binning && n > 0 && b * tiles_x * tiles_y <= kRankMax;
 }
 
 void launch_rank_tiles(const unsigned long long* counts, int tiles, int* perm, cudaStream_t stream) {
@@ -636,6 +507,30 @@ Packed pack_cuda(const at::Tensor& means, const at::Tensor& precisions, const at
       with_rects ? reinterpret_cast<int4*>(p.rects.data_ptr<int>()) : nullptr, tile_counts);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
   return p;
+}
+
+// The per-tile lists: exclusive scan of the counts into offsets, then the kernel ids into
+// their tiles' segments (entries past the capacity are dropped; their tiles then scan).
+TileLists build_tile_lists(const Packed& p, int64_t b, int64_t n, int tiles_x, int tiles_y, at::Tensor& counts,
+                           std::vector<at::Tensor>& keep, cudaStream_t stream) {
+  const int64_t tiles = b * tiles_x * tiles_y;
+  auto lopts = counts.options();
+  at::Tensor offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
+  const long long capacity = list_capacity(b, n, tiles);
+  at::Tensor lists = at::empty({capacity}, lopts.dtype(at::kInt));
+  auto* counts_p = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
+  auto* offsets_p = reinterpret_cast<unsigned long long*>(offsets.data_ptr<int64_t>());
+  size_t bytes = 0;
+  cub::DeviceScan::ExclusiveSum(nullptr, bytes, counts_p, offsets_p, int(tiles), stream);
+  at::Tensor temp = at::empty({int64_t(bytes) + 1}, lopts.dtype(at::kByte));
+  C10_CUDA_CHECK(cub::DeviceScan::ExclusiveSum(temp.data_ptr(), bytes, counts_p, offsets_p, int(tiles), stream));
+  const int threads = 256;
+  fill_tile_lists<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
+      reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), int(b), int(n), tiles_x, tiles_y, offsets_p,
+      reinterpret_cast<unsigned long long*>(cursor.data_ptr<int64_t>()), lists.data_ptr<int>(), capacity);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  keep = {offsets, lists};
+  return {offsets_p, counts_p, lists.data_ptr<int>(), capacity, true};
 }
 
 }  // namespace cuda_detail
@@ -664,108 +559,51 @@ RenderForwardOut render_forward_cuda(
   const bool lists_on = binning && n > 0 && use_tile_lists(n, int64_t(tiles_x) * tiles_y);
   // Heavy first: tiles ranked by their kernel counts (from the binning's counting pass; on the
   // scan path that pass runs for the ranking alone).
-  const bool warp_units = forward_warp_units(lists_on);  // render_warps
   const bool heavy_first = forward_ranks_tiles(b, n, tiles_x, tiles_y, binning);
-  auto lopts = opts.dtype(at::kLong);
-  at::Tensor counts, offsets, cursor, lists, perm;
-  unsigned long long *counts_p = nullptr, *offsets_p = nullptr;
-  long long capacity = 0;
-  if (lists_on || heavy_first) {
-    counts = at::zeros({tiles}, lopts);
-    counts_p = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
-  }
-  if (lists_on) {
-    offsets = at::empty({tiles}, lopts), cursor = at::zeros({tiles}, lopts);
-    offsets_p = reinterpret_cast<unsigned long long*>(offsets.data_ptr<int64_t>());
-    capacity = list_capacity(b, n, tiles);
-    lists = at::empty({capacity}, opts.dtype(at::kInt));
-  }
-  // Depth order pays where tiles hold many kernels (the lists path, e.g. 550 a tile at W-scale:
-  // 3.6 -> 1.9 ms forward on an H200); at the 3DNBF body (scan path) the sort cost more than it
-  // saved (0.259 vs 0.240 ms). NBF_CUDA_DEPTH_ORDER=1 forces it on, 0 off. The bound needs l > 0.
-  const char* order_env = std::getenv("NBF_CUDA_DEPTH_ORDER");
-  const bool depth_order = near >= 0.0 && (order_env ? order_env[0] != '0' : lists_on);
+  at::Tensor counts, perm;
+  if (lists_on || heavy_first) counts = at::zeros({tiles}, opts.dtype(at::kLong));
+  auto* counts_p = counts.defined() ? reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>()) : nullptr;
+  // Depth order pays where tiles hold many kernels (the lists path); on the scan path (few
+  // kernels a tile) its sort costs more than it saves. Its bound needs l > 0.
+  const bool depth_order = near >= 0.0 && lists_on;
   const Packed p = pack_cuda(means, precisions, intrinsics, H, W, tiles_x, tiles_y, float(cutoff), binning, true,
-                             depth_order && !warp_units, counts_p, stream);
-  // Handed to the backward (registration.cpp): the packed kernels, and the tile order, which is
-  // the identity where the forward ranks no tiles (forward_ranks_tiles false: the backward then
-  // ranks its own slot counts, or runs in block order).
-  const at::Tensor packed_out = p.kernels.view({b, n, kPackedFloats});
-  auto identity_order = [&] { return at::arange(tiles, opts.dtype(at::kInt)); };
-  if (lists_on) {
-    size_t bytes = 0;
-    cub::DeviceScan::ExclusiveSum(nullptr, bytes, counts_p, offsets_p, int(tiles), stream);
-    at::Tensor temp = at::empty({int64_t(bytes) + 1}, opts.dtype(at::kByte));
-    C10_CUDA_CHECK(cub::DeviceScan::ExclusiveSum(temp.data_ptr(), bytes, counts_p, offsets_p, int(tiles), stream));
-    const int threads = 256;
-    fill_tile_lists<<<int((b * n + threads - 1) / threads), threads, 0, stream>>>(
-        reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), int(b), int(n), tiles_x, tiles_y, offsets_p,
-        reinterpret_cast<unsigned long long*>(cursor.data_ptr<int64_t>()), lists.data_ptr<int>(), capacity);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  }
-  if (warp_units) {
-    const GatherLayout gl = gather_layout(dim, {features.data_ptr()}, forward_max_lanes());
-    const int blocks_x = (W + kWarpCols - 1) / kWarpCols, blocks_y = (H + kWarpRows - 1) / kWarpRows;
-    const long long units = b * (long long)blocks_x * blocks_y;
-    const size_t smem = size_t(kUnitWarps) * 32 * (1 + 2 * K) * sizeof(int);
-    dispatch_cap(K, [&](auto cap) {
-      constexpr int CAP = decltype(cap)::value;
-      allow_smem(render_warps<CAP>, smem);
-      render_warps<CAP><<<int((units + kUnitWarps - 1) / kUnitWarps), kUnitWarps * 32, smem, stream>>>(
-          reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
-          reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), intrinsics.data_ptr<float>(),
-          features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, blocks_x, blocks_x * blocks_y, units,
-          float(cutoff), float(near), float(absorptivity), gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
-          out_i.data_ptr<int>());
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
-    return {out_f, out_w, out_i, packed_out, identity_order()};
-  }
+                             depth_order, counts_p, stream);
+  std::vector<at::Tensor> list_buffers;
+  const TileLists tl = lists_on ? build_tile_lists(p, b, n, tiles_x, tiles_y, counts, list_buffers, stream)
+                                : TileLists{nullptr, nullptr, nullptr, 0, false};
   if (heavy_first) {
     perm = at::empty({tiles}, opts.dtype(at::kInt));
     launch_rank_tiles(counts_p, int(tiles), perm.data_ptr<int>(), stream);
   }
-  const TileLists tl = {offsets_p, counts_p, lists_on ? lists.data_ptr<int>() : nullptr, capacity, lists_on};
-  const GatherLayout gl = gather_layout(dim, {features.data_ptr()}, forward_max_lanes());
+  const GatherLayout gl = gather_layout(dim, {features.data_ptr()});
   const dim3 grid(tiles_x, tiles_y, int(b));
-  const bool cull = switched_on("NBF_CUDA_WARP_CULL");
-  // Slot outputs from the staged columns (write_staged_slots; W-fit D = 128 forward 0.189 ms graph
-  // against 0.193 per thread, H100, 4feb893); NBF_CUDA_FWD_STAGE_SLOTS=0: each thread its own.
-  const bool stage_slots = switched_on("NBF_CUDA_FWD_STAGE_SLOTS");
   // The slot counts, then the depth sort's keys or (afterwards) the columns sw, sid, sp.
   const size_t smem = kThreads * sizeof(int) + std::max(size_t(kThreads) * K * (2 * sizeof(float) + sizeof(int)),
                                                         depth_order ? size_t(kSortMax) * sizeof(unsigned long long) : 0);
-  // Register bound (ptxas, sm_90; the slot selection sets the peak with the column compositing):
-  // CAP 10 at three CTAs an SM by default (80 registers, no spill; 112 unbounded), which evens out
-  // tiles of unequal work; CAP 16 at three too (80, 64 bytes of spill; W-scale forward + backward
-  // 2.80 ms against 2.92 at two CTAs, H200, ab98f74; 2.98 against 2.88 on an H100, f455a6f).
-  // NBF_CUDA_FWD_MIN_BLOCKS=1 lifts both bounds, =2 bounds CAP 16 to two and leaves CAP 10
-  // unbounded (W-fit 0.251 against 0.255 ms, H100, f455a6f), =4 tightens CAP 10 (64 registers,
-  // 32 bytes of spill).
-  const char* min_blocks_env = std::getenv("NBF_CUDA_FWD_MIN_BLOCKS");
-  const int min_blocks = min_blocks_env ? std::atoi(min_blocks_env) : 0;  // 0: the defaults above
   auto launch = [&](auto kernel) {
     allow_smem(kernel, smem, /*max_carveout=*/true);
     kernel<<<grid, kThreads, smem, stream>>>(
         reinterpret_cast<const GpuKernel*>(p.kernels.data_ptr<float>()),
         reinterpret_cast<const int4*>(p.rects.data_ptr<int>()), tl, intrinsics.data_ptr<float>(),
         features.data_ptr<float>(), features.dim() == 2, int(n), H, W, D, K, tiles_x, float(cutoff), float(near),
-        float(absorptivity), cull, depth_order, stage_slots, gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
+        float(absorptivity), depth_order, gl, out_f.data_ptr<float>(), out_w.data_ptr<float>(),
         out_i.data_ptr<int>(), heavy_first ? perm.data_ptr<int>() : nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
+  // Register bound (ptxas, sm_90; the slot selection sets the peak): CAP 10 and 16 at three CTAs
+  // an SM, which evens out tiles of unequal work; the rarer CAPs unbounded.
   dispatch_cap(K, [&](auto cap) {
     constexpr int CAP = decltype(cap)::value;
-    if constexpr (CAP == 10) {
-      if (min_blocks == 4) return launch(render_tiles<CAP, 4>);
-      if (min_blocks == 0 || min_blocks == 3) return launch(render_tiles<CAP, 3>);
+    if constexpr (CAP == 10 || CAP == 16) {
+      launch(render_tiles<CAP, 3>);
+    } else {
+      launch(render_tiles<CAP, 1>);
     }
-    if constexpr (CAP == 16) {
-      if (min_blocks == 2) return launch(render_tiles<CAP, 2>);
-      if (min_blocks != 1) return launch(render_tiles<CAP, 3>);
-    }
-    launch(render_tiles<CAP, 1>);
   });
-  return {out_f, out_w, out_i, packed_out, heavy_first ? perm : identity_order()};
+  // Handed to the backward (registration.cpp): the packed kernels, and the tile order (the
+  // identity where the forward ranks no tiles: the backward then ranks its own slot counts, or
+  // runs in block order).
+  const at::Tensor packed_out = p.kernels.view({b, n, kPackedFloats});
+  return {out_f, out_w, out_i, packed_out, heavy_first ? perm : at::arange(tiles, opts.dtype(at::kInt))};
 }
 }  // namespace nbf

@@ -1,7 +1,7 @@
-// The per-(ray, kernel) maths of the renderer contract (shared/design/RENDERER.md) and its
+// The per-(ray, kernel) maths of the renderer contract (docs/renderer.md) and its
 // vector-Jacobian products, written once for the CPU (g++) and CUDA (nvcc) backends.
 //
-// Notation (RENDERER.md): ray direction d (unit), kernel centre mu, symmetric precision A.
+// Notation (docs/renderer.md): ray direction d (unit), kernel centre mu, symmetric precision A.
 //   s = d^T A d,  l = mu^T A d / s,  r = mu - l d,  q = r^T A r
 // q is evaluated at the closest point r rather than as mu^T A mu - m^2/s: the two are equal, but
 // the second cancels catastrophically in float32 for far kernels (mu^T A mu ~ 5e6 for a kernel
@@ -92,19 +92,13 @@ NBF_HD ErfTerms<float> erf_terms_fast(float x) {
 }
 
 // What the compositing uses: the fast form in CUDA float32 code, erf / exp elsewhere (the CPU
-// backend and float64). Building with -DNBF_CUDA_EXACT_ERF=1 gives CUDA erff / expf too (for
-// comparisons: bench/device_run.sh exact).
+// backend and float64).
 template <typename T>
 NBF_HD ErfTerms<T> erf_terms(T x) {
-#if defined(__CUDA_ARCH__) && !NBF_CUDA_EXACT_ERF
-  if constexpr (sizeof(T) == 4) {
-    return erf_terms_fast(x);
-  } else {
-    return {T(0.5) * (T(1) + erf_saturating(x)), gauss_density(x)};
-  }
-#else
-  return {T(0.5) * (T(1) + erf_saturating(x)), gauss_density(x)};
+#if defined(__CUDA_ARCH__)
+  if constexpr (sizeof(T) == 4) return erf_terms_fast(x);
 #endif
+  return {T(0.5) * (T(1) + erf_saturating(x)), gauss_density(x)};
 }
 
 template <typename T>
@@ -268,84 +262,6 @@ NBF_HD void composite_vjp(int n, const T (&s)[CAP], const T (&l)[CAP], const T (
         }
       }
     }
-  }
-}
-
-// The same compositing and VJP with only the inner loop over slots unrolled: the outer one runs
-// as a loop and reads / updates its slot through unrolled selects. render_math's versions
-// unroll both (CAP^2 pair bodies, each with an inlined erf and exp), which made the CUDA tile
-// kernels 130-570 KB of code (the CAP 16 backward: 35k instructions), past the SM's instruction
-// caches. Per slot m the same sums in the same order, so the same values up to the compiler's
-// contraction choices and, in the VJP, the order in which g_l[m]'s terms are added (checked in
-// csrc/tests/test_render_math.cpp).
-template <typename T, int CAP>
-NBF_HD T reg_get(const T (&a)[CAP], int m) {
-  T v = T(0);
-#pragma unroll
-  for (int i = 0; i < CAP; ++i)
-    if (i == m) v = a[i];
-  return v;
-}
-
-template <typename T, int CAP>
-NBF_HD void composite_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], T absorptivity,
-                             T (&w)[CAP]) {
-  T peak[CAP], root_s[CAP];
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
-    root_s[j] = j < n ? nbf_sqrt(s[j]) : T(0);
-    w[j] = T(0);
-  }
-#pragma unroll 1
-  for (int m = 0; m < n; ++m) {
-    const T lm = reg_get(l, m);
-    T depth = T(0);
-#pragma unroll
-    for (int j = 0; j < CAP; ++j)
-      if (j < n) depth += peak[j] * erf_terms((lm - l[j]) * root_s[j]).half_1p_erf;
-    const T wm = nbf_exp(-absorptivity * depth) * reg_get(peak, m) * T(kSqrtE);
-#pragma unroll
-    for (int i = 0; i < CAP; ++i)
-      if (i == m) w[i] = wm;
-  }
-}
-
-template <typename T, int CAP>
-NBF_HD void composite_vjp_rolled(int n, const T (&s)[CAP], const T (&l)[CAP], const T (&q)[CAP], const T (&w)[CAP],
-                                 const T (&g_w)[CAP], T absorptivity, T (&g_s)[CAP], T (&g_l)[CAP], T (&g_q)[CAP]) {
-  T peak[CAP], root_s[CAP], half_inv_root_s[CAP];  // one division per slot, not per pair
-#pragma unroll
-  for (int j = 0; j < CAP; ++j) {
-    peak[j] = j < n ? nbf_exp(-q[j]) : T(0);
-    root_s[j] = j < n ? nbf_sqrt(s[j]) : T(1);
-    half_inv_root_s[j] = j < n ? T(0.5) / root_s[j] : T(0);
-    g_s[j] = T(0);
-    g_l[j] = T(0);
-    g_q[j] = j < n ? -g_w[j] * w[j] : T(0);
-  }
-#pragma unroll 1
-  for (int m = 0; m < n; ++m) {
-    const T h = -absorptivity * reg_get(g_w, m) * reg_get(w, m);
-    const T lm = reg_get(l, m);
-    T glm = T(0);
-#pragma unroll
-    for (int j = 0; j < CAP; ++j) {
-      if (j < n) {
-        const T dl = lm - l[j];
-        const T x = dl * root_s[j];
-        const ErfTerms<T> et = erf_terms(x);
-        const T dmj = peak[j] * et.half_1p_erf;
-        const T e = h * peak[j] * et.density;
-        g_q[j] -= h * dmj;
-        glm += e * root_s[j];
-        g_l[j] -= e * root_s[j];
-        g_s[j] += e * dl * half_inv_root_s[j];
-      }
-    }
-#pragma unroll
-    for (int i = 0; i < CAP; ++i)
-      if (i == m) g_l[i] += glm;
   }
 }
 

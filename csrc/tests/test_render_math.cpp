@@ -86,22 +86,20 @@ static void test_pair_vjp_matches_finite_differences() {
     const double cs = uni(-1, 1), cl = uni(-1, 1), cq = uni(-1, 1);
     const KernelGrad<double> g = ray_kernel_vjp(d, eval_ray_kernel(d, mu, a), cs, cl, cq);
     const Vec3<double> g_mu = mul(a, g.v);
-    const double analytic_mu[3] = {g_mu.x, g_mu.y, g_mu.z};
-    for (int c = 0; c < 3; ++c) {
-      Vec3<double> p = mu, m = mu;
-      (&p.x)[c] += h;
-      (&m.x)[c] -= h;
-      const double fd = (pair_loss(d, p, a, cs, cl, cq) - pair_loss(d, m, a, cs, cl, cq)) / (2 * h);
-      EXPECT(std::fabs(fd - analytic_mu[c]) < 1e-6 * (1 + std::fabs(fd)), "d/dmu[%d]: fd %.9f vs %.9f", c, fd, analytic_mu[c]);
-    }
-    // A symmetric perturbation E of entry (i, j) changes both (i, j) and (j, i): dL = g_A : E.
-    const double analytic_a[6] = {g.a.xx, 2 * g.a.xy, 2 * g.a.xz, g.a.yy, 2 * g.a.yz, g.a.zz};
-    for (int e = 0; e < 6; ++e) {
-      Sym3<double> p = a, m = a;
-      (&p.xx)[e] += h;
-      (&m.xx)[e] -= h;
-      const double fd = (pair_loss(d, mu, p, cs, cl, cq) - pair_loss(d, mu, m, cs, cl, cq)) / (2 * h);
-      EXPECT(std::fabs(fd - analytic_a[e]) < 1e-6 * (1 + std::fabs(fd)), "d/dA[%d]: fd %.9f vs %.9f", e, fd, analytic_a[e]);
+    // Central differences of L in the 3 entries of mu, then the 6 of A. A symmetric perturbation
+    // E of entry (i, j) changes both (i, j) and (j, i): dL = g_A : E.
+    const double analytic[9] = {g_mu.x, g_mu.y, g_mu.z, g.a.xx, 2 * g.a.xy, 2 * g.a.xz, g.a.yy, 2 * g.a.yz, g.a.zz};
+    for (int e = 0; e < 9; ++e) {
+      Vec3<double> mp = mu, mm = mu;
+      Sym3<double> ap = a, am = a;
+      if (e < 3) {
+        (&mp.x)[e] += h, (&mm.x)[e] -= h;
+      } else {
+        (&ap.xx)[e - 3] += h, (&am.xx)[e - 3] -= h;
+      }
+      const double fd = (pair_loss(d, mp, ap, cs, cl, cq) - pair_loss(d, mm, am, cs, cl, cq)) / (2 * h);
+      EXPECT(std::fabs(fd - analytic[e]) < 1e-6 * (1 + std::fabs(fd)), "d/d(mu, A)[%d]: fd %.9f vs %.9f", e, fd,
+             analytic[e]);
     }
   }
 }
@@ -164,39 +162,6 @@ static void random_slots(int n, int spread_kind, T (&s)[CAP], T (&l)[CAP], T (&q
     q[j] = j < n ? T(uni(0, 20)) : T(0);
     gw[j] = T(uni(-1, 1));
   }
-}
-
-// composite_rolled / composite_vjp_rolled against the fully unrolled versions: the same sums per
-// slot in the same order, so equal weights; the VJP adds g_l[m]'s terms in another order, so it
-// agrees to rounding (double: 1e-12 of the largest cotangent; float: 1e-4, sums of up to 2 x 32
-// terms with cancellation at 6e-8 each).
-template <typename T, int CAP>
-static void check_rolled(double vjp_tol) {
-  for (int it = 0; it < 300; ++it) {
-    const int n = 1 + it % CAP;
-    T s[CAP], l[CAP], q[CAP], gw[CAP], w1[CAP], w2[CAP];
-    random_slots(n, it % 3, s, l, q, gw);
-    composite<T, CAP>(n, s, l, q, T(1), w1);
-    composite_rolled<T, CAP>(n, s, l, q, T(1), w2);
-    for (int j = 0; j < CAP; ++j)
-      EXPECT(std::fabs(double(w1[j]) - double(w2[j])) <= 1e-6 * std::fabs(double(w1[j])), "rolled w[%d] %.9g vs %.9g", j,
-             double(w2[j]), double(w1[j]));
-    T a1[CAP], b1[CAP], c1[CAP], a2[CAP], b2[CAP], c2[CAP];
-    composite_vjp<T, CAP>(n, s, l, q, w1, gw, T(1), a1, b1, c1);
-    composite_vjp_rolled<T, CAP>(n, s, l, q, w1, gw, T(1), a2, b2, c2);
-    double scale = 1e-30;
-    for (int j = 0; j < CAP; ++j) scale = std::max({scale, std::fabs(double(a1[j])), std::fabs(double(b1[j])), std::fabs(double(c1[j]))});
-    for (int j = 0; j < CAP; ++j) {
-      const double err = std::max({std::fabs(double(a1[j] - a2[j])), std::fabs(double(b1[j] - b2[j])), std::fabs(double(c1[j] - c2[j]))});
-      EXPECT(err <= vjp_tol * scale, "rolled vjp slot %d of %d (CAP %d): error %.3g of scale %.3g", j, n, CAP, err, scale);
-    }
-  }
-}
-
-static void test_rolled_compositing_matches() {
-  check_rolled<double, 1>(1e-12), check_rolled<double, 4>(1e-12), check_rolled<double, 10>(1e-12);
-  check_rolled<double, 16>(1e-12), check_rolled<double, 32>(1e-12);
-  check_rolled<float, 10>(1e-4), check_rolled<float, 16>(1e-4), check_rolled<float, 32>(1e-4);
 }
 
 // composite_columns / composite_vjp_columns (slot state in strided memory, the CUDA tile kernels'
@@ -409,7 +374,6 @@ int main() {
   test_closed_form_is_the_minimum();
   test_pair_vjp_matches_finite_differences();
   test_composite_and_its_vjp();
-  test_rolled_compositing_matches();
   test_column_compositing_matches();
   test_screen_bound_contains_every_candidate_pixel();
   test_depth_bound_is_below_every_candidate();
