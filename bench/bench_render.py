@@ -212,24 +212,32 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
     return results
 
 
+_GSPLAT_INPUTS = {}
+
+
 def gsplat_render(means, precisions, features, intrinsics, size, k):
     """The same scene through gsplat's 3D Gaussian rasterizer (gsplat.rasterization): density
     exp(-(x-mu)^T A (x-mu)) is a Gaussian of covariance A^-1 / 2, here isotropic (scale
     sigma = (2 A_xx)^-1/2, identity rotation), opacity 1, colours = the features, identity
-    camera pose, the same intrinsics; one camera per image. gsplat alpha-composites (no K)."""
+    camera pose, the same intrinsics; one camera per image. gsplat alpha-composites (no K).
+    The derived inputs are made once per input set (cached), not timed."""
     import gsplat
 
     b, n = means.shape[:2]
-    scales = (2 * precisions[..., 0, 0]).rsqrt()[..., None].expand(b, n, 3)
-    quats = means.new_tensor([1.0, 0.0, 0.0, 0.0]).expand(b, n, 4)
-    ks = torch.zeros(b, 1, 3, 3, device=means.device)
-    ks[:, 0, 0, 0], ks[:, 0, 1, 1] = intrinsics[:, 0], intrinsics[:, 1]
-    ks[:, 0, 0, 2], ks[:, 0, 1, 2], ks[:, 0, 2, 2] = intrinsics[:, 2], intrinsics[:, 3], 1.0
-    view = torch.eye(4, device=means.device).expand(b, 1, 4, 4)
-    feats = features if features.dim() == 3 else features.expand(b, n, features.shape[-1])
-    colors, _, _ = gsplat.rasterization(means, quats, scales, means.new_ones(b, n), feats, view, ks, size[1], size[0])
+    key = (precisions.data_ptr(), features.data_ptr(), intrinsics.data_ptr())
+    if key not in _GSPLAT_INPUTS:
+        scales = (2 * precisions[..., 0, 0]).rsqrt()[..., None].expand(b, n, 3).contiguous()
+        quats = means.new_tensor([1.0, 0.0, 0.0, 0.0]).expand(b, n, 4).contiguous()
+        ks = torch.zeros(b, 1, 3, 3, device=means.device)
+        ks[:, 0, 0, 0], ks[:, 0, 1, 1] = intrinsics[:, 0], intrinsics[:, 1]
+        ks[:, 0, 0, 2], ks[:, 0, 1, 2], ks[:, 0, 2, 2] = intrinsics[:, 2], intrinsics[:, 3], 1.0
+        view = torch.eye(4, device=means.device).expand(b, 1, 4, 4).contiguous()
+        feats = (features if features.dim() == 3 else features.expand(b, n, features.shape[-1])).contiguous()
+        _GSPLAT_INPUTS[key] = (quats, scales, means.new_ones(b, n), feats, view, ks)
+    quats, scales, opacities, feats, view, ks = _GSPLAT_INPUTS[key]
+    colors, _, _ = gsplat.rasterization(means, quats, scales, opacities, feats, view, ks, size[1], size[0])
 
-    class Out:  # the fields run_case reads
+    class Out:  # the field run_case reads
         pass
 
     out = Out()

@@ -6,9 +6,10 @@
 #   NBF_COMMIT=<sha> bash bench/device_run.sh [all|tests|ab|peers]
 #
 # Beforehand, here (no GPU needed): bash bench/prebuild_cuda.sh new && bash bench/prebuild_cuda.sh main main
-# (-> .prebuilt/new, .prebuilt/main), and the gsplat wheel into .whl (see bench/README in the
-# commit that added --peers); carry [".whl", ".prebuilt"]. A .prebuilt/new whose sources differ
-# from the checkout's is rebuilt here (about 2 minutes).
+# (-> .prebuilt/new, .prebuilt/main), and gsplat's wheel into .whl (pip download --no-deps
+# --only-binary=:all: --python-version 3.12 -d .whl gsplat==1.5.3; its other needs are there);
+# carry [".whl", ".prebuilt"]. A .prebuilt/new whose sources differ from the checkout's is
+# rebuilt here (about 2 minutes). Budget: about 6 minutes, most of it gsplat's first compile.
 set -u -o pipefail
 what=${1:-all}
 OUT=${OUT:-/tmp/nbf_out}
@@ -20,19 +21,32 @@ if ls .whl/*.whl > /dev/null 2>&1; then
 fi
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi -L; python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
-# gsplat compiles its CUDA code on first use: start that now, beside the tests.
-if [ "$what" = all ] || [ "$what" = peers ]; then
-  (MAX_JOBS=8 timeout 420 python3 -c "from gsplat.cuda._backend import _C; assert _C is not None" \
-    > "$OUT/gsplat_build.log" 2>&1; echo "gsplat build rc=$?" >> "$OUT/gsplat_build.log") &
-  gsplat_pid=$!
-fi
 . bench/source_hash.sh
+# The modules: prebuilt here (bench/prebuild_cuda.sh) when their sources match, else built now,
+# both at once (about 2-3 minutes on 16 cores): this checkout's into nbf_ext/, the baseline's
+# from .prebuilt/main_src.tar (git archive of its commit) into .prebuilt/main/.
+build_in() {  # $1: source folder, $2: log name
+  (cd "$1" && rm -f nbf_ext/_C*.so && NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace \
+    > "$OUT/build_$2.log" 2>&1) || { tail -30 "$OUT/build_$2.log"; return 1; }
+}
 rm -f nbf_ext/_C*.so
 if [ -f .prebuilt/new/sources.sha256 ] && [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ]; then
   cp .prebuilt/new/_C*.so nbf_ext/ && echo "prebuilt module used (sources $(cut -c1-12 .prebuilt/new/sources.sha256))"
 else
   echo "no prebuilt module for these sources: building"
-  NBF_BUILD_CUDA=1 MAX_JOBS=8 python3 setup.py build_ext --inplace > "$OUT/build.log" 2>&1 || { tail -40 "$OUT/build.log"; exit 1; }
+  build_in . new &
+fi
+if ! ls .prebuilt/main/_C*.so > /dev/null 2>&1 && [ -f .prebuilt/main_src.tar ] && [ "$what" != tests ]; then
+  echo "no prebuilt baseline: building it from .prebuilt/main_src.tar"
+  rm -rf /tmp/main_src && mkdir -p /tmp/main_src && tar xf .prebuilt/main_src.tar -C /tmp/main_src
+  (build_in /tmp/main_src main && mkdir -p .prebuilt/main && cp /tmp/main_src/nbf_ext/_C*.so .prebuilt/main/) &
+fi
+wait
+# gsplat compiles its CUDA code on first use: start that now, beside the tests.
+if [ "$what" = all ] || [ "$what" = peers ]; then
+  (MAX_JOBS=14 timeout 240 python3 -c "from gsplat.cuda._backend import _C; assert _C is not None" \
+    > "$OUT/gsplat_build.log" 2>&1; echo "gsplat build rc=$?" >> "$OUT/gsplat_build.log") &
+  gsplat_pid=$!
 fi
 new=$(ls nbf_ext/_C*.so)
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'" || exit 1
@@ -44,7 +58,8 @@ if [ "$what" = all ] || [ "$what" = tests ]; then
   timeout 120 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
   echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -3 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"
 fi
-[ -n "${gsplat_pid:-}" ] && wait "$gsplat_pid"  # no compilation beside the timings
+# No compilation beside the timings: wait for gsplat's (at most 240 s from its start).
+[ -n "${gsplat_pid:-}" ] && wait "$gsplat_pid"
 if [ "$what" = all ] || [ "$what" = ab ]; then
   if ls .prebuilt/main/_C*.so > /dev/null 2>&1; then
     timeout 300 python3 bench/ab_modules.py --module main="$(ls .prebuilt/main/_C*.so)" --module new="$new" \
