@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One call on the GPU machine (Python 3.12, torch 2.11 + CUDA 13, no network): the CUDA tests and
 # compute-sanitizer on this checkout's module, then an interleaved A/B of it against a baseline
-# build, then the peers (gsplat) on the same inputs. Results (JSON, logs) land in $OUT.
+# build, then the peers (gsplat) on the same inputs. $OUT gets tests_cuda.log, res_usage.txt
+# (registers of both modules), ab.json and peers.json; the rest goes to stdout.
 #
 #   NBF_COMMIT=<sha> bash bench/device_run.sh [all|tests|ab|peers]
 #
@@ -27,7 +28,7 @@ nvidia-smi -L; python3 -c "import torch; print('torch', torch.__version__, 'cuda
 # from .prebuilt/main_src.tar (git archive of its commit) into .prebuilt/main/.
 build_in() {  # $1: source folder, $2: log name
   (cd "$1" && rm -f nbf_ext/_C*.so && NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace \
-    > "$OUT/build_$2.log" 2>&1) || { tail -30 "$OUT/build_$2.log"; return 1; }
+    > "/tmp/build_$2.log" 2>&1) || { tail -30 "/tmp/build_$2.log"; return 1; }
 }
 rm -f nbf_ext/_C*.so
 if [ -f .prebuilt/new/sources.sha256 ] && [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ]; then
@@ -45,12 +46,13 @@ wait
 # gsplat compiles its CUDA code on first use: start that now, beside the tests.
 if [ "$what" = all ] || [ "$what" = peers ]; then
   (MAX_JOBS=14 timeout 240 python3 -c "from gsplat.cuda._backend import _C; assert _C is not None" \
-    > "$OUT/gsplat_build.log" 2>&1; echo "gsplat build rc=$?" >> "$OUT/gsplat_build.log") &
+    > /tmp/gsplat_build.log 2>&1; echo "gsplat build rc=$?" >> /tmp/gsplat_build.log) &
   gsplat_pid=$!
 fi
 new=$(ls nbf_ext/_C*.so)
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels(), 'no CUDA kernels'" || exit 1
 cuobjdump -res-usage "$new" > "$OUT/res_usage.txt" 2>&1 || true
+ls .prebuilt/main/_C*.so > /dev/null 2>&1 && { echo "== baseline"; cuobjdump -res-usage .prebuilt/main/_C*.so; } >> "$OUT/res_usage.txt" 2>&1
 rc=0
 if [ "$what" = all ] || [ "$what" = tests ]; then
   timeout 240 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 \
@@ -69,7 +71,7 @@ if [ "$what" = all ] || [ "$what" = ab ]; then
   fi
 fi
 if [ "$what" = all ] || [ "$what" = peers ]; then
-  tail -2 "$OUT/gsplat_build.log"
+  tail -2 /tmp/gsplat_build.log
   timeout 200 python3 bench/bench_render.py --device cuda --no-reference --peers gsplat --repeats 50 \
     --only "W-fit D=128,W-scale,W-dense" --out "$OUT/peers.json" 2>&1 | grep -v "^done" | tail -16
 fi
