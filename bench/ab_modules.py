@@ -27,7 +27,7 @@ PASSES = ("forward", "forward_backward", "graph_forward", "graph_forward_backwar
 def run_once(name, lib, args, tmp, r):
     out = os.path.join(tmp, f"{name}_{r}.json")
     env = dict(os.environ, NBF_EXT_LIBRARY=os.path.abspath(lib))
-    cmd = [sys.executable, os.path.join(HERE, "bench_render.py"), "--device", "cuda", "--no-reference",
+    cmd = [sys.executable, os.path.join(HERE, "bench_render.py"), "--device", args.device, "--no-reference",
            "--repeats", str(args.repeats), "--out", out]
     if args.only:
         cmd += ["--only", args.only]
@@ -64,6 +64,7 @@ def summarize(runs, names):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--module", action="append", required=True, help="NAME=path/to/_C.so (the first is the baseline)")
+    ap.add_argument("--device", default="cuda")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=100)
     ap.add_argument("--only", default="W-fit D=128,W-scale,W-dense")
@@ -83,7 +84,7 @@ def main(argv=None):
                 with open(args.out, "w") as fh:
                     json.dump(report, fh, indent=2)
     meta = runs[names[0]][0]["meta"]
-    print(f"{meta.get('gpu')}, torch {meta['torch']}, {args.rounds} rounds, medians of {args.repeats} a run")
+    print(f"{meta.get('gpu', meta.get('cpu'))}, torch {meta['torch']}, {args.rounds} rounds, medians of {args.repeats} a run")
     print(f"{'workload':<14}{'pass':<24}" + "".join(f"{n + ' ms':>12}" for n in names) + f"{'ratio':>8}")
     for row in report["summary"]:
         vals = "".join(f"{row[n]['median_ms']:12.3f}" if n in row else f"{'-':>12}" for n in names)
