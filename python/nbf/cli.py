@@ -156,12 +156,40 @@ def add_train_parser(subparsers) -> None:
     tr.set_defaults(func=_cmd_train)
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from nbf.infer import main_fit
+
+    return main_fit(args)
+
+
+def add_fit_parser(subparsers) -> None:
+    fit = subparsers.add_parser(
+        "fit", help="fit 3D bodies to images (regression init, then analysis-by-synthesis)")
+    fit.add_argument("input", help="an image file or a folder of images")
+    fit.add_argument("--out", required=True, help="output folder: NAME.json + NAME.png per crop")
+    fit.add_argument("--boxes", default=None,
+                     help="JSON {image file name: [x0, y0, x1, y1] or a list of boxes} in image "
+                          "pixels (default: the whole image is the crop)")
+    fit.add_argument("--checkpoint", default=None,
+                     help="network file (export_pretrained); default: the shipped network")
+    fit.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    fit.add_argument("--batch-size", type=int, default=2, help="crops per batch (default 2)")
+    fit.add_argument("--steps-scale", type=float, default=1.0,
+                     help="multiply every fitting stage's steps (default 1: 40 + 80)")
+    fit.add_argument("--focal", type=float, default=None,
+                     help="the image's focal length in pixels (default: a virtual camera, "
+                          "f = 5000 at the 320 px crop)")
+    fit.add_argument("--quiet", action="store_true", help="no progress bar")
+    fit.set_defaults(func=_cmd_fit)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
     sub = parser.add_subparsers(dest="command", required=True)
     add_data_parser(sub)
     add_demo_parser(sub)
+    add_fit_parser(sub)
     add_train_parser(sub)
     return parser
 
@@ -172,8 +200,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         return int(args.func(args) or 0)
     except Exception as err:  # a clean one-line message for expected input errors
         from nbf.data.errors import DataFormatError
+        from nbf.infer import InputError
         from nbf.train.checkpoint import CheckpointError
-        if isinstance(err, (DataFormatError, FileNotFoundError, CheckpointError)):
+        if isinstance(err, (DataFormatError, FileNotFoundError, CheckpointError, InputError)):
             print(f"nbf: error: {err}", file=sys.stderr)
             return 2
         raise
