@@ -96,7 +96,8 @@ ext_modules, cmdclass = extensions()
 setup(
     packages=["nbf_ext"] + find_packages(where="python"),
     package_dir={"nbf_ext": "nbf_ext", "": "python"},
-    package_data={"nbf": ["body/assets/*.npz", "body/assets/*.md"]},
+    package_data={"nbf": ["body/assets/*.npz", "body/assets/*.md", "data/assets/*.npz",
+                          "data/assets/*.md", "model/assets/*.pt"]},
     include_package_data=True,
     ext_modules=ext_modules,
     cmdclass=cmdclass,

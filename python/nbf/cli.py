@@ -109,15 +109,22 @@ def add_data_parser(subparsers) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from nbf.demo import run_demo
 
-    run_demo(args.out, num=args.num, seed=args.seed)
+    run_demo(args.out, checkpoint=args.checkpoint, steps_scale=args.steps_scale,
+             device=args.device)
     return 0
 
 
 def add_demo_parser(subparsers) -> None:
-    demo = subparsers.add_parser("demo", help="synthetic people with their Neural Body Volumes drawn over them")
+    demo = subparsers.add_parser(
+        "demo", help="regression + fitting on shipped held-out people, with their errors")
     demo.add_argument("--out", default="nbf_demo", help="output folder (default nbf_demo)")
-    demo.add_argument("--num", type=int, default=4, help="number of people (default 4)")
-    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    demo.add_argument("--checkpoint", default=None,
+                      help="network file (export_pretrained); default: the shipped network, "
+                           "or, when none is shipped, the fitter alone on oracle features")
+    demo.add_argument("--steps-scale", type=float, default=None,
+                      help="multiply the fitting steps (default 0.5 for a fast CPU demo; "
+                           "1: the release's 40 + 80)")
+    demo.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     demo.set_defaults(func=_cmd_demo)
 
 
