@@ -7,8 +7,25 @@ import torch
 
 from nbf.body import load_template
 from nbf.data.synth import SynthConfig, SynthPeople
-from nbf.demo import _nbv_image, pose_nbv, run_demo
 from nbf.nbv import NeuralBodyVolume
+from nbf.nbv.export import limb_colors
+
+
+def pose_nbv(nbv, sample):
+    """The NBV posed with a synthetic sample's ground truth, batch 1."""
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
+    pose = t(sample["pose"])
+    return nbv(betas=t(sample["betas"]), global_orient=pose[:, :3], body_pose=pose[:, 3:],
+               transl=t(sample["transl"]))
+
+
+def _nbv_image(nbv, sample, size):
+    """(rgb, alpha) of the posed NBV rendered in limb colours through the sample's camera."""
+    K = np.asarray(sample["K"])
+    intr = torch.tensor([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]]], dtype=torch.float32)
+    r = nbv.render(pose_nbv(nbv, sample), limb_colors(nbv.kernel_limb), intr, (size, size))
+    alpha = r.weights.sum(-1, keepdim=True).clamp(max=1.0)[0].numpy()
+    return r.features[0].clamp(0, 1).numpy(), alpha, 0.0
 
 
 def _project(points, K):
@@ -38,10 +55,3 @@ def test_nbv_posed_with_ground_truth_lands_on_the_synthetic_person():
         # would drop the coverage far below.
         covered = alpha[..., 0] > 0.5
         assert (covered & sil).sum() / sil.sum() > 0.97, f"sample {i}"
-
-
-def test_demo_writes_its_sheet(tmp_path):
-    path = run_demo(str(tmp_path), num=1, seed=0)
-    img = cv2.imread(str(path))
-    assert img is not None and img.shape[1] == 3 * img.shape[0]
-    assert np.unique(img.reshape(-1, 3), axis=0).shape[0] > 100  # a picture, not a blank

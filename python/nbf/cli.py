@@ -110,7 +110,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from nbf.demo import run_demo
 
     run_demo(args.out, checkpoint=args.checkpoint, steps_scale=args.steps_scale,
-             device=args.device)
+             num=args.num, device=args.device)
     return 0
 
 
@@ -125,6 +125,8 @@ def add_demo_parser(subparsers) -> None:
                       help="multiply the fitting steps (default 0.5 for a fast CPU demo; "
                            "1: the release's 40 + 80)")
     demo.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    demo.add_argument("--num", type=int, default=None,
+                      help="only the first NUM shipped samples (default: all 4)")
     demo.set_defaults(func=_cmd_demo)
 
 

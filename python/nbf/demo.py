@@ -80,7 +80,8 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
             "ORACLE features - a random feature bank rendered at each person's ground-truth "
             "pose, with noise (the occluder's pixels replaced by clutter), fitted from the "
             "ground truth perturbed by "
-            f"{PERTURB_DEG:g} deg at {len(PERTURBED_JOINTS)} joints and {PERTURB_TRANSL} m.\n"
+            f"{PERTURB_DEG:g} deg at {len(PERTURBED_JOINTS)} joints and {PERTURB_TRANSL} m "
+            "(no flip check: the start faces the right way; translation free in both stages).\n"
             "This measures the fitter, not the method. Pass --checkpoint FILE (a network "
             "written by nbf.train.checkpoint.export_pretrained) for real inference.\n")
         rows, metrics = _oracle_mode(samples, scale, log)
@@ -110,7 +111,7 @@ def _oracle_mode(samples, scale, log):
     from nbf.body import load_template
     from nbf.body.rotations import axis_angle_to_matrix
     from nbf.camera import feature_map_intrinsics
-    from nbf.fit import FitConfig, Fitter
+    from nbf.fit import TRANSL_STAGES, FitConfig, Fitter
     from nbf.infer import scale_steps
     from nbf.model.unet import OUTPUT_STRIDE
     from nbf.nbv import NeuralBodyVolume
@@ -132,8 +133,11 @@ def _oracle_mode(samples, scale, log):
     feats = _oracle_features(nbv, bank, bg, go, bp, betas, transl, Kf, S // OUTPUT_STRIDE,
                              [s["patch"] for s in samples], g, OUTPUT_STRIDE)
     bp0, tr0 = _perturb(pose[:, 3:].reshape(-1, 23, 3), transl, g)
-    fitter = Fitter(nbv, bank, bg, scale_steps(FitConfig(cuda_graph=False), scale),
-                    body_model=body)
+    # the start is known to face the right way (no flip check), and the translation stays free
+    # in stage 2 (TRANSL_STAGES): with the release's choices one start flipped and one kept a
+    # depth error it could not undo (docs/fit.md)
+    cfg = FitConfig(stages=TRANSL_STAGES, flip_check=False, cuda_graph=False)
+    fitter = Fitter(nbv, bank, bg, scale_steps(cfg, scale), body_model=body)
     t0 = time.perf_counter()
     fit = fitter.fit(feats, Kf, go, bp0, betas, tr0)
     log(f"fitting {len(samples)} samples: {time.perf_counter() - t0:.1f} s on cpu")

@@ -1,0 +1,178 @@
+"""``nbf fit`` and ``nbf demo`` end to end on a tiny random network (CPU, a few steps)."""
+
+import dataclasses
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from nbf.cli import main
+from nbf.infer import InputError, load_boxes, make_crop
+from nbf.model import FeatureBank, NBFNet, NetConfig
+from nbf.model.net import PRETRAINED_FORMAT
+
+STEPS = "0.02"  # one step per stage: the files and errors are under test, not the fit
+TINY_NBV = {"num_kernels": 100, "orientation_scheme": "paper", "num_orientations": 4,
+            "precision": "spacing"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    # small tensors on a shared 2-core machine: intra-op threads only add contention
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A random network in export_pretrained's layout (bf16 floats, as exported)."""
+    torch.manual_seed(0)
+    cfg = NetConfig(feature_dim=8, encoder_stages=3, decoder_channels=(16, 16), head_hidden=32)
+    net, bank = NBFNet(cfg), FeatureBank(TINY_NBV["num_kernels"], 4, 8, queue_size=16)
+    cast = lambda sd: {k: v.to(torch.bfloat16) if v.is_floating_point() else v  # noqa: E731
+                       for k, v in sd.items()}
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    torch.save({"format": PRETRAINED_FORMAT, "net_config": dataclasses.asdict(cfg),
+                "net": cast(net.state_dict()), "bank": cast(bank.state_dict()), "step": 7,
+                "nbv": TINY_NBV}, path)
+    return path
+
+
+@pytest.fixture()
+def images(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(d / "tall.jpg"), rng.integers(0, 255, (240, 180, 3), dtype=np.uint8))
+    cv2.imwrite(str(d / "wide.png"), rng.integers(0, 255, (100, 300, 3), dtype=np.uint8))
+    (d / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    return d
+
+
+def _fit(*args):
+    return main(["fit", *map(str, args), "--steps-scale", STEPS, "--quiet"])
+
+
+def test_fit_one_image_writes_json_and_panel(checkpoint, images, tmp_path):
+    out = tmp_path / "out"
+    assert _fit(images / "tall.jpg", "--checkpoint", checkpoint, "--out", out) == 0
+    rec = json.loads((out / "tall.json").read_text())
+    for part in ("init", "fit"):
+        assert np.array(rec[part]["joints24"]).shape == (24, 3)
+        assert np.array(rec[part]["joints_lsp14"]).shape == (14, 3)
+        assert np.array(rec[part]["pose_axis_angle"]).shape == (24, 3)
+        assert np.isfinite(np.array(rec[part]["transl"])).all()
+    assert rec["fit"]["hypothesis"] in (0, 1) and len(rec["fit"]["loss_trace"]) == 3  # 40, 80 x 0.02
+    assert rec["crop_intrinsics"] == [5000.0, 5000.0, 159.5, 159.5]
+    panel = cv2.imread(str(out / "tall.png"))
+    assert panel.shape == (320, 4 * 320, 3)
+    # the first column is the input, square-padded: the 180-px-wide image leaves black bars
+    assert panel[40:, :20].max() == 0 and panel[40:, 100:200].std() > 20  # below the caption
+
+
+def test_folder_with_boxes_skips_and_reports_the_corrupt_image(checkpoint, images, tmp_path,
+                                                               capsys):
+    boxes = tmp_path / "boxes.json"
+    boxes.write_text(json.dumps({"wide.png": [[10, 10, 60, 90], [200, 0, 300, 100]]}))
+    out = tmp_path / "out"
+    code = _fit(images, "--checkpoint", checkpoint, "--out", out, "--boxes", boxes,
+                "--batch-size", 2)
+    assert code == 1  # some skipped
+    assert sorted(p.name for p in out.iterdir()) == [
+        "tall.json", "tall.png", "wide_box0.json", "wide_box0.png", "wide_box1.json",
+        "wide_box1.png"]
+    assert json.loads((out / "wide_box1.json").read_text())["box"] == [200, 0, 300, 100]
+    assert json.loads((out / "tall.json").read_text())["box"] is None  # no entry: whole image
+    err = capsys.readouterr().err
+    assert "broken.jpg" in err and "skipped" in err
+
+
+def test_crop_geometry_maps_the_box_centre_to_the_crop_centre():
+    img = np.zeros((200, 400, 3), np.uint8)
+    img[90:110, 290:310] = 255  # a white square at the box centre (299.5, 99.5)
+    c = make_crop(img, [250, 50, 350, 150])
+    centre = c.affine @ np.array([299.5, 99.5, 1.0])
+    np.testing.assert_allclose(centre, [159.5, 159.5], atol=1e-9)
+    # side 1.3 × 100 px → 320 px: the 20 px square becomes ~49 px, centred
+    ys, xs = np.nonzero(c.image[..., 0] > 127)
+    assert abs(xs.mean() - 159.5) < 1 and abs(ys.mean() - 159.5) < 1
+    assert abs((xs.max() - xs.min() + 1) - 20 * 320 / 130) < 2
+    # a given focal length scales with the crop; the principal point is the image centre's
+    c = make_crop(img, [250, 50, 350, 150], focal=1000.0)
+    np.testing.assert_allclose(c.intrinsics[0], 1000.0 * 320 / 130)
+    np.testing.assert_allclose(c.intrinsics[2:], c.affine @ np.array([199.5, 99.5, 1.0]))
+
+
+@pytest.mark.parametrize("case, pattern", [
+    ("missing_ckpt", "does not exist"),
+    ("corrupt_ckpt", "not a usable nbf network file"),
+    ("missing_image", "does not exist"),
+    ("unreadable_image", "cannot be read"),
+    ("box_outside", "outside the image"),
+    ("bad_box", r"\[x0, y0, x1, y1\]"),
+])
+def test_bad_inputs_give_a_clear_error(case, pattern, checkpoint, images, tmp_path, capsys):
+    ckpt, target, extra = checkpoint, images / "tall.jpg", []
+    if case == "missing_ckpt":
+        ckpt = tmp_path / "nope.pt"
+    elif case == "corrupt_ckpt":
+        ckpt = tmp_path / "bad.pt"
+        ckpt.write_bytes(checkpoint.read_bytes()[:5000])
+    elif case == "missing_image":
+        target = images / "nope.jpg"
+    elif case == "unreadable_image":
+        target = images / "broken.jpg"
+    elif case in ("box_outside", "bad_box"):
+        box = [100, 100, 200, 300] if case == "box_outside" else [1, 2, 3]
+        (tmp_path / "b.json").write_text(json.dumps({"tall.jpg": box}))
+        extra = ["--boxes", tmp_path / "b.json"]
+    assert _fit(target, "--checkpoint", ckpt, "--out", tmp_path / "o", *extra) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("nbf: error:")
+    import re
+    assert re.search(pattern, err), err
+
+
+def test_api_rejects_a_wrong_crop_size(checkpoint):
+    from nbf.infer import load_pipeline
+
+    pipe = load_pipeline(str(checkpoint), steps_scale=0.02)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        pipe(torch.zeros(1, 3, 300, 300), torch.tensor([[5000.0, 5000.0, 149.5, 149.5]]))
+    with pytest.raises(InputError, match="boxes file"):
+        load_boxes("/nonexistent/boxes.json")
+
+
+def test_demo_with_a_checkpoint_runs_the_network(checkpoint, tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint),
+                 "--steps-scale", STEPS, "--num", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "ORACLE" not in text and "mean" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["mode"] == "network" and len(summary["per_sample"]["fit_mpjpe"]) == 2
+    assert all(np.isfinite(summary["per_sample"]["init_pa_mpjpe"]))
+    sheet = cv2.imread(str(out / "summary.png"))
+    assert sheet.shape[1] == 4 * 320 and sheet.shape[0] > 2 * 320
+
+
+def test_demo_without_a_network_says_so_and_uses_oracle_features(tmp_path, monkeypatch, capsys):
+    import nbf.model.net as net
+
+    monkeypatch.setattr(net, "PRETRAINED_PATH", tmp_path / "none.pt")
+    from nbf.demo import run_demo
+
+    res = run_demo(str(tmp_path / "demo"), steps_scale=0.05, num=2)
+    text = capsys.readouterr().out
+    assert "NO TRAINED NETWORK IS SHIPPED" in text and "ORACLE" in text
+    assert res.mode == "oracle" and len(res.fit_mpjpe) == 2
+    assert np.isfinite(res.fit_mpjpe).all() and (res.summary.parent / "sample_1.png").is_file()
+
+
+def test_demo_names_a_missing_checkpoint(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "x.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
