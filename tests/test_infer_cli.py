@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 
 import cv2
 import numpy as np
@@ -133,7 +134,6 @@ def test_bad_inputs_give_a_clear_error(case, pattern, checkpoint, images, tmp_pa
     assert _fit(target, "--checkpoint", ckpt, "--out", tmp_path / "o", *extra) == 2
     err = capsys.readouterr().err
     assert err.startswith("nbf: error:")
-    import re
     assert re.search(pattern, err), err
 
 
