@@ -28,9 +28,10 @@ from disjoint seeds, both independent of the template's PCA samples):
 5. ``template_vertex``: each full-resolution vertex's nearest template vertex along the mesh's
    edges (multi-source Dijkstra on the neutral T-posed Anny mesh: geodesic, so a thigh vertex
    never maps onto the other thigh).
-6. β labels: the template's first 10 components fitted (with pose and translation) to each
-   body's joints and its vertices that are template vertices (``shape_fit.fit_shape``, float64,
-   one thread so that the bytes reproduce); the fit's residuals are stored.
+6. β labels: the template's first 10 components fitted in closed form (least squares with a
+   free translation, both at the T-pose) to each body's vertices that are template vertices
+   (``shape_fit.project_betas``, float64); its joint and surface residuals are stored. The
+   pose-free fits (``shape_fit.fit_shape``) are measured by ``bench/population_distance.py``.
 Rest vertices are stored once as a float32 mean plus int16 offsets in OFFSET_STEP units (error
 at most OFFSET_STEP / 2). The zip entries carry a fixed date, so two builds are byte-identical.
 """
@@ -246,22 +247,24 @@ def landmarks(verts: np.ndarray, parts: np.ndarray) -> np.ndarray:
 
 def fit_betas(rest_verts: np.ndarray, rest_joints: np.ndarray,
               anchor: np.ndarray) -> dict[str, np.ndarray]:
-    """The template's β (FIT_BETAS) fitted to each body at its rest pose, and the residuals."""
-    from .shape_fit import fit_shape
+    """The template's β (FIT_BETAS) of each body: the closed-form least-squares fit (with a
+    free translation) of the template's rest mesh to the body's rest vertices that are template
+    vertices (``shape_fit.project_betas``; both at the T-pose), and its residuals."""
+    from .shape_fit import project_betas
     from .template import load_template
 
     template = load_template(num_betas=FIT_BETAS).double()
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # one thread: the reductions, hence the bytes, reproduce
-    try:
-        fit = fit_shape(template, torch.as_tensor(rest_joints, dtype=torch.float64),
-                        torch.as_tensor(rest_verts[:, anchor], dtype=torch.float64),
-                        torch.arange(anchor.shape[0]), FIT_BETAS)
-    finally:
-        torch.set_num_threads(n)
+    verts = torch.as_tensor(rest_verts[:, anchor], dtype=torch.float64)
+    index = torch.arange(anchor.shape[0])
+    betas = project_betas(template, verts, index, FIT_BETAS)
+    with torch.no_grad():
+        out = template(betas=betas)
+    shift = (verts - out.vertices).mean(1, keepdim=True)  # the least-squares translation
+    joint_err = (out.joints + shift - torch.as_tensor(rest_joints)).norm(dim=-1)
+    vert_err = (out.vertices + shift - verts).norm(dim=-1)
     mm = lambda t: np.round(1000 * t.numpy(), 2)  # noqa: E731
-    return dict(betas=np.round(fit.betas.numpy(), 4), joint_mean=mm(fit.joint_error.mean(1)),
-                joint_max=mm(fit.joint_error.amax(1)), surface_mean=mm(fit.vertex_error.mean(1)))
+    return dict(betas=np.round(betas.numpy(), 4), joint_mean=mm(joint_err.mean(1)),
+                joint_max=mm(joint_err.amax(1)), surface_mean=mm(vert_err.mean(1)))
 
 
 def build_split(model, split: str, neutral: dict) -> tuple[dict[str, np.ndarray], dict]:
