@@ -13,7 +13,7 @@ from nbf.data.synth import SynthConfig, SynthPeople
 # far below every effect looked for here (millimetres).
 POS_TOL = 1e-5
 # a body exactly in the template's space projects onto it with a residual of float32 rounding
-# (~1e-6 m); the shipped test people measured 4.0-17.8 mm joint / 4.9-12 mm surface rest-fit error.
+# (~1e-6 m); the shipped test people measured 4.0-8.7 mm joint / 4.9-9.3 mm surface (rest fit).
 MIN_FIT_ERROR_MM = 2.0
 MIN_RESIDUAL_MM = 2.0
 

@@ -47,7 +47,7 @@ from .textures import ImageFolderTextures, ProceduralTextureConfig, ProceduralTe
 class SynthConfig:
     num_samples: int = 10000
     seed: int = 0
-    population: str = "template"
+    population: str = "train"
     crop_size: int = REFERENCE_CROP
     focal_at_reference: float = REFERENCE_FOCAL  # px at a 320-px crop; scaled with crop_size
     fill_range: Tuple[float, float] = (0.6, 0.92)  # body's larger side / crop side
