@@ -191,7 +191,7 @@ def test_the_cli_writes_shards(tmp_path, body, monkeypatch):
                      "--quiet"]) == 0
     ds = ShardDataset(out, pipeline=PipelineConfig(crop_size=CROP))
     assert len(ds) == 3 and ds.config.population == "test" and ds.config.seed == 4
-    ref = SynthPeople(ds.config, body)
+    ref = SynthPeople(ds.config)  # the test population's own people, as the CLI rendered them
     assert np.array_equal(ds.raw(2)["image"], ref.render(2)["image"])
     assert shards_mod.read_index(out)["population"] == "test"
 
