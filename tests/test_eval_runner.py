@@ -1,5 +1,5 @@
 """``nbf eval`` end to end on the CPU: a tiny random network (100-kernel NBV, 64 px crops),
-3 synthetic images, a 1 + 1-step fit, and an AdvOcc grid thinned to a few positions."""
+3 synthetic test-population images, a 1 + 1-step fit, and an AdvOcc grid thinned to a few positions."""
 
 import dataclasses
 import json
@@ -19,7 +19,7 @@ from nbf.model import FeatureBank, NBFNet, NetConfig
 from nbf.model.net import PRETRAINED_FORMAT
 
 S, NUM = 64, 3
-ARGS = ["--data", "synth:template", "--num", str(NUM), "--crop-size", str(S), "--fit-steps",
+ARGS = ["--data", "synth:test", "--num", str(NUM), "--crop-size", str(S), "--fit-steps",
         "1,1", "--batch-size", "3", "--device", "cpu", "--seed", "5", "--quiet"]
 GRID_STEP = 57  # keep every 57th AdvOcc position: 8 of 400 (advocc40), 5 of 256 (advocc80)
 
@@ -119,7 +119,7 @@ def test_shards_and_batches_do_not_change_the_result(run, tmp_path, thin_grid):
     cfg = dataclasses.replace(fit_config("1,1"), cuda_graph=False)
     model = runner.EvalModel("main", NBFPipeline.from_pretrained(
         _tiny_checkpoint(tmp_path / "t.pt", 0), "cpu", cfg))
-    data = runner.synth_data("template", NUM, 5, S)
+    data = runner.synth_data("test", NUM, 5, S)
     ec = runner.EvalConfig(settings=("advocc40",), batch_size=1, seed=5, ablations=("init",),
                            show_progress=False)
     n = 2  # the first two images, one per rank, keep it fast
@@ -157,7 +157,7 @@ def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid
 
     cfg = dataclasses.replace(fit_config("1,1"), cuda_graph=False)
     pipe = NBFPipeline.from_pretrained(_tiny_checkpoint(tmp_path / "t.pt", 0), "cpu", cfg)
-    data = runner.synth_data("template", 1, 5, S)
+    data = runner.synth_data("test", 1, 5, S)
     ec = runner.EvalConfig(settings=("advocc80",), search="fit", seed=5, show_progress=False,
                            ablations=("init",))
     res = runner.evaluate_setting([runner.EvalModel("m", pipe)], data, "advocc80", ec, [0],
