@@ -1,5 +1,6 @@
 """``nbf eval`` end to end on the CPU: a tiny random network (100-kernel NBV, 64 px crops),
-3 synthetic test-population images, a 1 + 1-step fit, and an AdvOcc grid thinned to a few positions."""
+3 synthetic test-population images, a 1 + 1-step fit, and an AdvOcc grid thinned to a few
+positions."""
 
 import dataclasses
 import json
