@@ -10,7 +10,7 @@ Conventions, stated once:
 * Weak perspective (s, tx, ty), the regression head's camera: a body point X (camera axes,
   origin at the body's translation) lands at normalized crop coordinates s·(X + tx, Y + ty)
   in [−1, 1]. Seen through a pinhole of focal length f centred on an S-pixel crop, that is the
-  translation t = (tx, ty, 2f/(S·s)) (SPIN's conversion; METHOD.md's f = 5000 at S = 320).
+  translation t = (tx, ty, 2f/(S·s)) (SPIN's conversion; docs/method.md's f = 5000 at S = 320).
 * Feature map of stride r: feature pixel i covers crop pixels r·i … r·i + r − 1, whose centre
   is r·i + (r − 1)/2; so crop coordinate u sits at (u + ½)/r − ½ in the feature map, and
   intrinsics scale as f' = f/r, c' = (c + ½)/r − ½.
@@ -27,7 +27,7 @@ import torch
 
 from .body.constants import NUM_BODY_JOINTS, SMPL_FLIP_PERMUTATION
 
-DEFAULT_FOCAL = 5000.0  # pixels at the reference crop (METHOD.md §4)
+DEFAULT_FOCAL = 5000.0  # pixels at the reference crop (docs/method.md §4)
 DEFAULT_CROP_SIZE = 320  # the network's input crop, pixels
 DEFAULT_FEATURE_STRIDE = 4  # 320-px crop → 80 × 80 feature map
 

@@ -1,4 +1,4 @@
-"""Inference by analysis-by-synthesis (METHOD.md section 6): fit a Neural Body Volume's pose
+"""Inference by analysis-by-synthesis (docs/method.md section 6): fit a Neural Body Volume's pose
 and camera to a feature map.
 
 Layering: ``likelihood`` scores a posed NBV against an observed feature map (one render call

@@ -1,6 +1,6 @@
 """``Fitter``: analysis-by-synthesis of pose and camera against an observed feature map.
 
-The schedule (METHOD.md section 6, release values): Adam, stage 1 = 40 steps on the global
+The schedule (docs/method.md section 6, release values): Adam, stage 1 = 40 steps on the global
 orientation and translation, stage 2 = 80 steps on the global orientation and body pose, lr
 0.02, β fixed, the best iterate of each sample kept. Rotations are optimised in 6D
 (``nbf.body.rotations``: first two columns). Before it, the 180° flip check (the init and the

@@ -1,6 +1,6 @@
 """Feature likelihood of a posed Neural Body Volume against an observed feature map.
 
-Scores (METHOD.md sections 3 and 6), per feature pixel i with f_i the unit observed feature:
+Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit observed feature:
 
 * object score, the release's expected score over orientations: every orientation's kernel
   features are rendered separately, each rendered map normalised per pixel (φ̂_oi), the

@@ -1,4 +1,4 @@
-"""Pose and shape priors of the fitter (METHOD.md section 6: VPoser cannot be had here).
+"""Pose and shape priors of the fitter (docs/method.md section 6: VPoser cannot be had here).
 
 * ``angle_limit_prior``: squared excess (radians²) of each joint's local Euler XYZ angles
   beyond ``nbf.body.constants.ANGLE_LIMITS_DEG``, summed over joints and axes.

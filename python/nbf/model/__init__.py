@@ -1,5 +1,5 @@
 """The network: a U-Net feature extractor on a ResNet, the regression head, and the feature
-bank (METHOD.md sections 4 and 5).
+bank (docs/method.md sections 4 and 5).
 
 Layering: ``resnet`` builds the backbone (torchvision's, or its in-package twin when
 torchvision does not import); ``unet`` the feature extractor; ``head`` the iterative

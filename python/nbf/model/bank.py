@@ -1,10 +1,10 @@
 """``FeatureBank``: the maximum-likelihood kernel features and the background queue
-(METHOD.md section 5).
+(docs/method.md section 5).
 
 Statistics. The mean image feature of each visible (kernel, orientation) is a per-id sum over
 feature pixels. It is computed with ``nbf_ext.splat`` with one slot per pixel (K = 1, weight 1,
 index kernel·O + orientation, −1 off the body or under an occluder): splat is exactly this
-scatter-sum (RENDERER.md's transpose of the renderer), runs as a compiled kernel on CPU and
+scatter-sum (docs/renderer.md's transpose of the renderer), runs as a compiled kernel on CPU and
 CUDA, is differentiable in the features (the contrastive queries need that), and takes the
 renderer's soft weights unchanged should a caller want render-weighted statistics instead of
 hard labels. The labels come from the ground truth (``nbf.nbv.labels.feature_labels``), never

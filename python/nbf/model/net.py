@@ -23,7 +23,7 @@ PRETRAINED_FORMAT = "nbf-pretrained"
 class NetConfig:
     """The network's architecture.
 
-    backbone_depth: ResNet depth, 18, 34 or 50 (METHOD.md: 50 in the paper and release).
+    backbone_depth: ResNet depth, 18, 34 or 50 (docs/method.md: 50 in the paper and release).
     feature_dim: D, channels of the unit feature map (paper 64, release 128).
     encoder_stages: 4 (layer1–layer4) or 3 (no layer4: a quarter of ResNet-18's parameters).
     decoder_channels: decoder widths, deepest first (``encoder_stages − 1``); empty: default.

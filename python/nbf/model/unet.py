@@ -1,4 +1,4 @@
-"""The feature extractor: a U-Net on a ResNet backbone (METHOD.md section 4).
+"""The feature extractor: a U-Net on a ResNet backbone (docs/method.md section 4).
 
 Encoder: the ResNet's stem and stages (strides 2, 4, 8, 16, 32). Decoder: from the deepest
 stage, per stage bilinear ×2 upsampling, concatenation with the encoder stage of that

@@ -44,7 +44,7 @@ RENDER_CUTOFF = 2.5
 
 @dataclasses.dataclass(frozen=True)
 class RenderSettings:
-    """The ``nbf_ext.render`` settings that go with a volume's kernels (RENDERER.md)."""
+    """The ``nbf_ext.render`` settings that go with a volume's kernels (docs/renderer.md)."""
 
     cutoff: float = RENDER_CUTOFF
     absorptivity: float = 1.0

@@ -1,5 +1,5 @@
 """Training: losses, the configuration, checkpoints and the trainer behind ``nbf train``
-(METHOD.md section 5).
+(docs/method.md section 5).
 
 Layering: ``config`` (typed dataclasses, file loading), ``losses`` (stateless terms),
 ``checkpoint`` (atomic, checksummed files), ``labels`` (per-pixel labels of a batch),

@@ -64,14 +64,14 @@ class DataSettings:
 
 @dataclass(frozen=True)
 class LossSettings:
-    """Loss terms and weights (METHOD.md section 5; regression weights are the release's).
+    """Loss terms and weights (docs/method.md section 5; regression weights are the release's).
 
     contrastive: False trains without the contrastive term (the paper's ablation).
     contrastive_weight: weight of the contrastive cross-entropy.
     temperature: softmax temperature of the contrastive term (0.07).
     background_weight: exp-space weight of the background rows in its softmax (0.005).
     repulsion_weight: weight of the background-repulsion term (mean cosine of background
-        features to every kernel feature); METHOD.md gives no value, 1 is this project's.
+        features to every kernel feature); docs/method.md gives no value, 1 is this project's.
     joints3d, joints2d, pose, betas, cam_scale: regression weights (300, 150, 60, 0.06, 1).
     momentum: bank momentum m in φ ← normalize(m φ + (1 − m) x̄) (0.9).
     queue_size: background queue length (2160).

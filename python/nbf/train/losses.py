@@ -1,4 +1,4 @@
-"""Training losses (METHOD.md section 5).
+"""Training losses (docs/method.md section 5).
 
 * Contrastive (the release's form of the paper's L_FG, L_3D, L_BG): for each visible kernel of
   each image, the query is the mean of its unit pixel features (one feature per visible kernel
@@ -23,7 +23,7 @@ from typing import Dict
 import torch
 import torch.nn.functional as F
 
-REFERENCE_FOCAL = 5000.0  # px at a 320-px crop (METHOD.md section 4)
+REFERENCE_FOCAL = 5000.0  # px at a 320-px crop (docs/method.md section 4)
 REFERENCE_CROP = 320.0
 CAM_PRIOR_SHARPNESS = 10.0  # SPIN / PARE: exp(−10 s) penalises scales near and below 0
 MIN_CAM_SCALE = 1e-2  # keeps t_z = 2f/(S s) finite while the head is untrained

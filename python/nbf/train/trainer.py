@@ -1,5 +1,5 @@
 """``nbf train``: 3D-aware contrastive training of the feature extractor with the regression
-head (METHOD.md section 5), on one device or under torchrun (DDP: NCCL on GPUs, gloo on CPUs).
+head (docs/method.md section 5), on one device or under torchrun (DDP: NCCL on GPUs, gloo on CPUs).
 
 Per optimiser step and micro-batch: labels at feature resolution (``labels.batch_labels``),
 the network's forward, the losses against the current bank, backward (DDP averages the
