@@ -7,7 +7,7 @@ A = 4000·I and a grid of settings.
         --out bench/results/nbv_fit_quality.json [--grid full] [--device cuda]
 
 The settings were chosen on seed 100; report on another seed (default 1). ``--population``
-takes any population of ``SynthConfig`` (``template`` today; ``test`` once populations land:
+takes any population of ``SynthConfig`` (``template``, ``train``, ``test``:
 the NBV is then the template posed with the sample's pose and β, and the surface map names
 template vertices through the population's vertex map).
 """
@@ -51,13 +51,8 @@ GRIDS = {
 
 
 def load_samples(population: str, num: int, seed: int, device: str) -> dict:
-    fields = {f.name for f in dataclasses.fields(SynthConfig)}
-    cfg = SynthConfig(num_samples=num, seed=seed)
-    if "population" in fields:
-        cfg = dataclasses.replace(cfg, population=population)
-    elif population != "template":
-        raise SystemExit(f"this checkout's SynthConfig has no populations; got {population!r}")
-    synth = SynthPeople(cfg, load_template())
+    # the population's own people (a body_model argument would render the template instead)
+    synth = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population))
     rs = [synth.render(i) for i in range(num)]
     return {k: torch.from_numpy(np.stack([r[k] for r in rs])).to(device)
             for k in ("pose", "betas", "transl", "K", "surface_map")}
