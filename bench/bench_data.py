@@ -21,14 +21,9 @@ It writes its own shard set into a temporary folder first (the GPU machine holds
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
-import subprocess
 import tempfile
 import time
-from pathlib import Path
 
 import cv2
 import torch
@@ -39,30 +34,9 @@ from nbf.data import (AugmentConfig, OcclusionConfig, PipelineConfig, ShardDatas
                       SynthPeople, write_shards)
 from nbf.data.pipeline import normalize_batch
 
+import _meta
+
 BATCH = 64
-
-
-def _cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
-                                       text=True, stderr=subprocess.DEVNULL).strip()
-        dirty = subprocess.check_output(
-            ["git", "-C", str(root), "status", "--porcelain", "--", "python", "bench/*.py"],
-            text=True, stderr=subprocess.DEVNULL).strip()
-    except Exception:
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
 
 
 def _stats(rates, per_run: int) -> dict:
@@ -169,16 +143,13 @@ def main() -> None:
     report = {
         "benchmark": "training data path: synthetic engine vs shards", "crop_size": 320,
         "batch_size": BATCH, "augment": "AugmentConfig() + occlusion patch p=0.5",
-        "device": (torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"),
+        "device": _meta.device_name(device),
         "pinned_memory": device.type == "cuda", "workers": args.workers, "results": results,
-        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "platform": platform.platform(),
-                    "python": platform.python_version(),
-                    "load_average_at_end": list(os.getloadavg())},
-        "torch": torch.__version__, "git_commit": _commit(),
+        "machine": _meta.machine(),
+        "torch": torch.__version__, "git_commit": _meta.git_commit(),
         "wall_s": time.perf_counter() - t_start,
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    _meta.write_json(args.out, report)
     for name, r in results.items():
         cpu = (f"; {r['images_per_cpu_s_median']:.1f} per CPU-s"
                if "images_per_cpu_s_median" in r else "")

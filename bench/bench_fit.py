@@ -19,10 +19,7 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections import defaultdict
@@ -36,6 +33,8 @@ from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.fit import FitConfig, Fitter
 from nbf.nbv import NeuralBodyVolume
+
+import _meta
 
 SIZE, DIM = 80, 64
 FOCAL, CROP, STRIDE = 5000.0, 320, 4
@@ -218,27 +217,6 @@ def _row(label, stats):
           flush=True)
 
 
-def metadata(device):
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
-                                         stderr=subprocess.DEVNULL).strip()
-        dirty = subprocess.check_output(["git", "status", "--porcelain", "--untracked-files=no"],
-                                        text=True, stderr=subprocess.DEVNULL).strip()
-        commit += "+dirty" if dirty else ""
-    except Exception:
-        commit = os.environ.get("NBF_COMMIT", "unknown")
-    info = {"commit": commit, "torch": torch.__version__, "python": platform.python_version(),
-            "device": device.type, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "threads": torch.get_num_threads(), "extension": nbf_ext.has_extension()}
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-        info["cuda"] = torch.version.cuda
-    else:
-        info["cpu"] = platform.processor() or platform.machine()
-        info["cores"] = os.cpu_count()
-    return info
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -260,7 +238,7 @@ def main(argv=None):
     batch = args.batch or (32 if device.type == "cuda" else 2)
     repeats = args.repeats or (5 if device.type == "cuda" else 1)
     nbv, bank, bg, feats, K, init = scene(batch, device, args.num_kernels, args.dim, args.size)
-    result = {"meta": metadata(device), "batch": batch, "steps": FitConfig().num_steps,
+    result = {"meta": _meta.run_info(device), "batch": batch, "steps": FitConfig().num_steps,
               "num_kernels": nbv.num_kernels, "dim": args.dim, "size": args.size, "fits": {}}
     modes = (True, False) if device.type == "cuda" else (False,)
     for two in (False, True):
@@ -296,9 +274,7 @@ def main(argv=None):
         ms = {k: round(v["median_s"] * 1e3, 2) for k, v in net.items()}
         print("network forward ms", json.dumps(ms))
     out = args.out or f"bench/results/fit_{device.type}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as fh:
-        json.dump(result, fh, indent=1)
+    _meta.write_json(out, result, indent=1)
     print("wrote", out)
 
 

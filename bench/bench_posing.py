@@ -25,9 +25,7 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 
@@ -38,6 +36,8 @@ import nbf_ext
 from nbf import camera
 from nbf.body import load_template
 from nbf.nbv import NeuralBodyVolume
+
+import _meta
 
 FEATURE_DIM, MAP_SIZE, SLOTS = 64, 80, 10
 NUM_INPUT_SETS = 3  # eager calls rotate among these, so no call reuses the last one's buffers
@@ -172,22 +172,7 @@ def agreement(fn, replay, graph_out, static, inputs):
 
 
 def metadata(device, batch):
-    commit = os.environ.get("NBF_COMMIT")
-    if not commit:
-        try:
-            commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
-                                             stderr=subprocess.DEVNULL).strip()
-        except Exception:
-            commit = "unknown"
-    info = {"commit": commit, "torch": torch.__version__, "python": platform.python_version(),
-            "device": device.type, "batch": batch, "threads": torch.get_num_threads(),
-            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "extension": nbf_ext.has_extension()}
-    if device.type == "cuda":
-        info["gpu"], info["cuda"] = torch.cuda.get_device_name(device), torch.version.cuda
-    else:
-        info["cpu"], info["cores"] = platform.processor() or platform.machine(), os.cpu_count()
-    return info
+    return {**_meta.run_info(device), "batch": batch}
 
 
 def main(argv=None):
@@ -208,12 +193,10 @@ def main(argv=None):
     report = {"meta": metadata(device, args.batch), "workloads": {}}
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                    f"posing_{device.type}.json")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     for name in names:
         report["workloads"][name] = run(name, work, timer, cuda)
         print(f"done {name}: {json.dumps(report['workloads'][name])}", file=sys.stderr, flush=True)
-        with open(out, "w") as fh:  # after every workload: a run cut short keeps what it measured
-            json.dump(report, fh, indent=2)
+        _meta.write_json(out, report)  # after every workload: a run cut short keeps what it measured
     meta = report["meta"]
     print(f"\n{meta.get('gpu', meta.get('cpu'))}, torch {torch.__version__}, commit {meta['commit'][:10]}, B = {args.batch}")
     print(f"{'workload':<24}{'eager ms':>10}{'graph ms':>10}{'speed-up':>10}  graph = eager")

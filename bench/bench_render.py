@@ -16,10 +16,8 @@ import argparse
 import json
 import math
 import os
-import platform
 import resource
 import statistics
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -27,6 +25,8 @@ from dataclasses import dataclass, field
 import torch
 
 import nbf_ext
+
+import _meta
 
 # ---------------------------------------------------------------------------- workloads
 
@@ -253,44 +253,8 @@ def check_isotropic(inputs):
             raise ValueError("the gsplat mapping here takes isotropic kernels only")
 
 
-def _cpu_name():
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def metadata(device):
-    commit = os.environ.get("NBF_COMMIT")
-    if not commit:
-        try:
-            commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL).strip()
-            dirty = subprocess.check_output(["git", "status", "--porcelain", "--untracked-files=no"], text=True,
-                                            stderr=subprocess.DEVNULL).strip()
-            commit += "+dirty" if dirty else ""
-        except Exception:
-            commit = "unknown"
-    info = {
-        "commit": commit,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "device": device.type,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "threads": torch.get_num_threads(),
-        "extension": nbf_ext.has_extension(),
-        "module": os.environ.get("NBF_EXT_LIBRARY") or "nbf_ext._C",
-    }
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-        info["cuda"] = torch.version.cuda
-    else:
-        info["cpu"] = _cpu_name()
-        info["cores"] = os.cpu_count()
-    return info
+    return {**_meta.run_info(device), "module": os.environ.get("NBF_EXT_LIBRARY") or "nbf_ext._C"}
 
 
 def workloads(device, quick):
@@ -312,10 +276,7 @@ def write_report(report, path, device):
     """Written after every workload, so a run cut short keeps what it measured."""
     report["meta"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = path or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"render_{device.type}.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as fh:
-        json.dump(report, fh, indent=2)
-    return out
+    return _meta.write_json(out, report)
 
 
 def main(argv=None):

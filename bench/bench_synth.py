@@ -13,11 +13,7 @@ Writes bench/results/synth_cpu.json (machine, torch version, git commit, load av
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
@@ -26,31 +22,9 @@ import torch
 from nbf.body import load_template
 from nbf.data import SynthConfig, SynthPeople
 
+import _meta
+
 OUT = Path(__file__).resolve().parent / "results" / "synth_cpu.json"
-
-
-def _cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _commit() -> str:
-    """HEAD, with "+dirty" when the package or bench sources differ from it."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
-                                       text=True).strip()
-        dirty = subprocess.check_output(
-            ["git", "-C", str(root), "status", "--porcelain", "--", "python", "bench/*.py"],
-            text=True).strip()
-    except Exception:
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
 
 
 def _time(fn, n: int, repeats: int) -> dict:
@@ -98,17 +72,14 @@ def main() -> None:
     report = {
         "benchmark": "synthetic people engine, CPU", "crop_size": cfg.crop_size,
         "results": results,
-        "machine": {"cpu": _cpu_model(), "cores": os.cpu_count(), "platform": platform.platform(),
-                    "python": platform.python_version(),
-                    "load_average_at_end": list(os.getloadavg())},
+        "machine": _meta.machine(),
         "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-        "git_commit": _commit(),
+        "git_commit": _meta.git_commit(),
         "mesh": {"vertices": int(body.num_vertices), "faces": int(body.faces.shape[0])},
         "note": "single-process labels run torch single-threaded inside render (see "
                 "nbf.data.synth.single_threaded); the machine may be shared, see load average",
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    _meta.write_json(args.out, report)
     for name, r in results.items():
         print(f"{name:16s} {r['images_per_s_median']:7.1f} img/s "
               f"(min {r['images_per_s_min']:.1f}, max {r['images_per_s_max']:.1f})")

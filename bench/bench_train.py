@@ -19,7 +19,6 @@ import dataclasses
 import json
 import os
 import statistics
-import subprocess
 import tempfile
 import time
 import warnings
@@ -32,16 +31,7 @@ from nbf.train import TrainConfig, Trainer
 from nbf.train.config import DataSettings, NBVSettings, OptimSettings
 from nbf.train.data import collate
 
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"], text=True).strip()
-        dirty = subprocess.check_output(["git", "-C", str(root), "status", "--porcelain", "--",
-                                         "python", "bench/*.py"], text=True).strip()
-    except Exception:
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
+import _meta
 
 
 def _spread(xs):
@@ -104,16 +94,15 @@ def main() -> None:
         mo = model_only(tr, args.model_steps)
     dev = tr.device
     res = {
-        "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
-        "torch": torch.__version__, "commit": _commit(), "config": dataclasses.asdict(cfg),
+        "device": _meta.device_name(dev),
+        "torch": torch.__version__, "commit": _meta.git_commit(), "config": dataclasses.asdict(cfg),
         "cpu_count": os.cpu_count(), "workers": args.workers,
         "train_images_per_s": _spread([r["images_per_s"] for r in recs]),
         "data_wait_share": _spread([r["data_wait_share"] for r in recs]),
         "model_only_images_per_s": _spread(mo), "peak_memory_bytes": peak,
         "wall_s": wall,
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(res, indent=2))
+    _meta.write_json(args.out, res)
     print(f"{'label':<12} {'images/s median':>16} {'min':>8} {'max':>8}   data wait")
     t, w = res["train_images_per_s"], res["data_wait_share"]
     print(f"{'train':<12} {t['median']:>16.1f} {t['min']:>8.1f} {t['max']:>8.1f}   {w['median']:.0%}")

@@ -14,11 +14,7 @@ pose and β, the truth the test body's own skeleton).
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import subprocess
 import time
-from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
@@ -31,14 +27,7 @@ from nbf.model import kernel_identification, load_pretrained
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 from nbf.nbv.labels import feature_labels
 
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        return subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
-                                       text=True).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+import _meta
 
 
 def _nbv(settings: dict, device) -> NeuralBodyVolume:
@@ -99,10 +88,9 @@ def main() -> None:
     res = evaluate(a.weights, a.num, a.seed, dev, workers=a.workers)
     res.update(population="test", seed=a.seed, num_images=a.num, occluders="none",
                protocol="standard", seconds=round(time.perf_counter() - t0, 1),
-               device=torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor(),
-               torch=torch.__version__, commit=_commit())
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(res, indent=1))
+               device=_meta.device_name(dev) if dev.type == "cuda" else _meta.cpu_model(),
+               torch=torch.__version__, commit=_meta.git_commit())
+    _meta.write_json(a.out, res, indent=1)
     ki, rg = res["kernel_identification"], res["regression"]
     print(f"kernel id top1 {ki['top1']:.3f}  own kernel {ki['top1_kernel']:.3f}  "
           f"1-ring {ki['ring1']:.3f}  ({ki['pixels']} px) | regression MPJPE "

@@ -17,10 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
-import json
-import subprocess
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,6 +28,8 @@ from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.quality import fit_quality
 from nbf.nbv import volume as V
 from nbf.nbv.volume import RenderSettings
+
+import _meta
 
 # name → (from_body_model kwargs, render settings)
 NAMED = {
@@ -70,14 +69,6 @@ def measure(bm, samples: dict, device: str, model: dict, render: dict) -> dict:
     return row
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--population", default="template")
@@ -101,14 +92,13 @@ def main() -> None:
     result = dict(
         what="NBV fit to the mesh at the 80x80 feature map, ground-truth pose (fit_quality)",
         population=args.population, num_samples=args.num, seed=args.seed,
-        device=str(torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"),
-        torch=torch.__version__, commit=_commit(),
+        device=_meta.device_name(args.device),
+        torch=torch.__version__, commit=_meta.git_commit(),
         chosen=dict(spacing_scale=V.DEFAULT_SPACING_SCALE, flatten=V.DEFAULT_FLATTEN,
                     inset=V.DEFAULT_INSET, render=dataclasses.asdict(RenderSettings()),
                     foreground="weights.sum(-1) > 0.5", chosen_on="seed 100, 32 samples"),
         named=named, grid=grid)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
+    _meta.write_json(args.out, result, indent=1)
     keys = ("iou", "coverage", "hard_iou", "front_ring", "heaviest_exact", "heaviest_ring",
             "background_weight_share")
     print(f"{'setting':58s} " + " ".join(f"{k[:12]:>12s}" for k in keys))

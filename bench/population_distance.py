@@ -17,9 +17,7 @@ Writes JSON (machine, torch version, git commit, per-body numbers and summaries)
 from __future__ import annotations
 
 import argparse
-import json
 import platform
-import subprocess
 import time
 from pathlib import Path
 
@@ -31,33 +29,12 @@ from nbf.body.population import load_population
 from nbf.body.shape_fit import fit_shape, project_betas
 from nbf.data.pose_sampler import PoseSampler
 
+import _meta
+
 OUT = Path(__file__).resolve().parent / "results" / "population_distance.json"
 SEED = 0
 SAMPLE_GRID = 4  # barycentric samples per face edge for the chamfer distance
 FIT_STRIDE = 3  # fit to every 3rd correspondence (errors are reported over all)
-
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
-                                       text=True).strip()
-        dirty = subprocess.check_output(
-            ["git", "-C", str(root), "status", "--porcelain", "--", "python", "bench/*.py"],
-            text=True).strip()
-    except Exception:
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
-
-
-def _cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def _bary_grid(n: int) -> np.ndarray:
@@ -163,18 +140,17 @@ def main() -> None:
         print(f"{key:24s} " + "  ".join(f"{m} {s['mean']:6.2f} (max {s['max']:6.2f})"
                                         for m, s in results[key]["summary"].items()))
     report = {"benchmark": "population_distance", "device": str(dev),
-              "device_name": (torch.cuda.get_device_name(dev) if dev.type == "cuda"
-                              else _cpu_model()),
+              "device_name": (_meta.device_name(dev) if dev.type == "cuda"
+                              else _meta.cpu_model()),
               "torch": torch.__version__, "python": platform.python_version(),
-              "git_commit": _commit(), "seconds": round(time.time() - t0, 1),
+              "git_commit": _meta.git_commit(), "seconds": round(time.time() - t0, 1),
               "poses": "rest (T-pose) and random poses of nbf.data.PoseSampler (zero root)",
               "fit": "Adam on beta, pose (axis-angle), translation; pose starts at the truth, "
                      "beta at the least-squares projection of the rest body; fitted to every "
                      f"{FIT_STRIDE}rd correspondence, errors over all",
               "steps": args.steps, "train_bodies": args.train_bodies,
               "results": results}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(report, indent=1))
+    _meta.write_json(args.out, report, indent=1)
     print(f"wrote {args.out}")
 
 
