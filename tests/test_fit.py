@@ -26,13 +26,7 @@ PERTURB_DEG = 20.0
 PERTURBED_JOINTS = (0, 1, 3, 4, 15, 16, 17, 18)  # hips, knees, shoulders, elbows (body_pose)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # tiny tensors: on a shared 2-core machine intra-op threads only add contention
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -19,13 +19,7 @@ TINY_NBV = {"num_kernels": 100, "orientation_scheme": "paper", "num_orientations
             "precision": "spacing"}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # small tensors on a shared 2-core machine: intra-op threads only add contention
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
