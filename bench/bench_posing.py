@@ -10,7 +10,7 @@ Workloads at B = 32 (default), template NBV (858 kernels), axis-angle pose, β o
 * ``nbv_forward_backward``: forward and the VJP of a fixed cotangent on means and precisions
   back to β, global orientation, body pose and translation (no loss kernels timed);
 * ``body_forward``: ``BodyModel.forward`` (4,816 vertices), no grad;
-* ``fit_step``: NBV forward + ``nbf_ext.render`` (D = 64, 80 × 80, K = 10, the NBV's cutoff) + a
+* ``fit_step``: NBV forward + ``NeuralBodyVolume.render`` (D = 64, 80 × 80, K = 10) + a
   scalar loss + backward to the four parameter tensors: one fitting iteration without the
   optimizer.
 
@@ -32,7 +32,6 @@ import time
 import torch
 import torch.nn.functional as F
 
-import nbf_ext
 from nbf import camera
 from nbf.body import load_template
 from nbf.nbv import NeuralBodyVolume
@@ -127,8 +126,7 @@ class Workloads:
 
     def fit_step(self, leaves):
         out = self._pose(leaves)
-        r = nbf_ext.render(out.means, out.precisions, self.features, self.intrinsics,
-                           (MAP_SIZE, MAP_SIZE), SLOTS, cutoff=self.nbv.render_cutoff)
+        r = self.nbv.render(out, self.features, self.intrinsics, (MAP_SIZE, MAP_SIZE), SLOTS)
         loss = 1.0 - (r.features * self.target).sum(-1).mean() + 0.1 * r.weights.sum(-1).mean()
         return torch.autograd.grad(loss, leaves)
 

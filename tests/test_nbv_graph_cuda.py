@@ -22,12 +22,6 @@ pytestmark = [
 B, D, SIZE, K = 4, 16, 80, 10  # batch, feature dimension, feature map (80 × 80), slots
 
 
-def _render(nbv, out, features, intrinsics):
-    """The step's only render call (a one-line swap to ``nbv.render`` once it lands)."""
-    return nbf_ext.render(out.means, out.precisions, features, intrinsics, (SIZE, SIZE), K,
-                          cutoff=nbv.render_cutoff)
-
-
 @pytest.fixture(scope="module")
 def scene():
     nbv = NeuralBodyVolume.from_body_model(load_template()).cuda()
@@ -53,7 +47,7 @@ def _step(scene, leaves):
     nbv, features, target, intrinsics = scene
     betas, go, bp, transl = leaves
     out = nbv(betas=betas, global_orient=go, body_pose=bp, transl=transl)
-    r = _render(nbv, out, features, intrinsics)
+    r = nbv.render(out, features, intrinsics, (SIZE, SIZE), K)
     # both outputs carry gradient: feature agreement plus a silhouette-like weight term
     loss = 1.0 - (r.features * target).sum(-1).mean() + 0.1 * r.weights.sum(-1).mean()
     return loss.detach(), torch.autograd.grad(loss, leaves)

@@ -362,8 +362,7 @@ def test_a_whole_fitting_step_causes_no_host_traffic(bm):
 
     def step():
         out = meta(**x)
-        r = nbf_ext.render(out.means, out.precisions, features, intrinsics, (80, 80), 10,
-                           cutoff=meta.render_cutoff)
+        r = meta.render(out, features, intrinsics, (80, 80), 10)
         loss = 1.0 - (r.features * target).sum(-1).mean() + 0.1 * r.weights.sum(-1).mean()
         return torch.autograd.grad(loss, list(x.values()))
 
