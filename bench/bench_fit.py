@@ -29,6 +29,7 @@ import torch.nn.functional as F
 
 import nbf_ext
 import nbf.fit.likelihood as L
+from nbf import camera
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.fit import FitConfig, Fitter
@@ -37,7 +38,7 @@ from nbf.nbv import NeuralBodyVolume
 import _meta
 
 SIZE, DIM = 80, 64
-FOCAL, CROP, STRIDE = 5000.0, 320, 4
+FOCAL, CROP = camera.DEFAULT_FOCAL, camera.DEFAULT_CROP_SIZE
 
 
 def scene(batch, device, num_kernels, dim, size=SIZE):
@@ -46,10 +47,8 @@ def scene(batch, device, num_kernels, dim, size=SIZE):
     N, O = nbv.num_kernels, nbv.num_orientations
     bank = F.normalize(torch.randn(N, O, dim), dim=-1).to(device)
     bg = F.normalize(torch.randn(dim), dim=0).to(device)
-    stride = CROP / size
-    f = FOCAL / stride
-    c = (CROP / 2 + 0.5) / stride - 0.5
-    K = torch.tensor([[f, f, c, c]], device=device).repeat(batch, 1)
+    K = camera.feature_map_intrinsics(camera.crop_intrinsics(batch, FOCAL, CROP, device=device),
+                                      CROP / size)
     go = axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]])).repeat(batch, 1, 1)
     aa = torch.randn(batch, 23, 3) * 0.15
     aa[:, 15, 2] -= 1.0
