@@ -23,8 +23,8 @@ from typing import Dict
 import torch
 import torch.nn.functional as F
 
-REFERENCE_FOCAL = 5000.0  # px at a 320-px crop (docs/method.md section 4)
-REFERENCE_CROP = 320.0
+from ..camera import DEFAULT_CROP_SIZE, DEFAULT_FOCAL, weak_perspective_to_translation
+
 CAM_PRIOR_SHARPNESS = 10.0  # SPIN / PARE: exp(−10 s) penalises scales near and below 0
 MIN_CAM_SCALE = 1e-2  # keeps t_z = 2f/(S s) finite while the head is untrained
 PELVIS = 0
@@ -62,9 +62,9 @@ def project_weak_perspective(joints: torch.Tensor, cam: torch.Tensor) -> torch.T
     """joints [B, J, 3] (body frame, rooted anywhere) and cam [B, 3] (s, tx, ty) → 2D [B, J, 2]
     in units of half the crop around its centre, through the perspective camera the weak-
     perspective one stands for: t = (tx, ty, 2 f / (S s)), f / S = 5000 / 320."""
-    s = cam[:, 0].clamp(min=MIN_CAM_SCALE)
-    f_half = 2.0 * REFERENCE_FOCAL / REFERENCE_CROP  # focal in units of half the crop
-    t = torch.stack([cam[:, 1], cam[:, 2], f_half / s], dim=-1)  # B x 3
+    s = cam[:, :1].clamp(min=MIN_CAM_SCALE)
+    t = weak_perspective_to_translation(torch.cat([s, cam[:, 1:]], dim=-1))  # B x 3
+    f_half = 2.0 * DEFAULT_FOCAL / DEFAULT_CROP_SIZE  # focal in units of half the crop
     p = joints + t[:, None]
     return f_half * p[..., :2] / p[..., 2:3]
 
