@@ -29,8 +29,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-CROP_SIZE = 320
-DEFAULT_FOCAL_AT_320 = 5000.0  # the training crops' camera (docs/method.md)
+from nbf.camera import DEFAULT_CROP_SIZE, DEFAULT_FOCAL
+
+CROP_SIZE = DEFAULT_CROP_SIZE
 BOX_SCALE = 1.3  # square side / longer box side: a tight box fills ~0.77 of the crop
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 
@@ -141,7 +142,7 @@ def make_crop(image: np.ndarray, box=None, focal: Optional[float] = None,
     crop = cv2.warpAffine(image, A, (crop_size, crop_size), flags=cv2.INTER_AREA
                           if s < 1 else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     if focal is None:
-        f = DEFAULT_FOCAL_AT_320 * crop_size / CROP_SIZE
+        f = DEFAULT_FOCAL * crop_size / DEFAULT_CROP_SIZE  # the training crops' camera
         c = ((crop_size - 1) / 2.0, (crop_size - 1) / 2.0)
     else:
         if not focal > 0:
