@@ -157,7 +157,7 @@ def report_markdown(results: dict, meta: dict) -> str:
               f"* commit: `{meta.get('commit', '?')}`",
               f"* device: {meta.get('device', '?')} (torch {meta.get('torch', '?')}, "
               f"{meta.get('world_size', 1)} process(es))",
-              f"* models: " + ", ".join(f"{k} = `{v}`" for k, v in meta.get("models", {}).items()),
+              "* models: " + ", ".join(f"{k} = `{v}`" for k, v in meta.get("models", {}).items()),
               f"* AdvOcc search: {meta.get('search', 'regression')}; textures: "
               f"{meta.get('textures', 'procedural test families')}; seed {meta.get('seed', '?')}",
               "* seconds per setting: " + ", ".join(f"{s} {secs[s]:.0f}" for s in results), "",
