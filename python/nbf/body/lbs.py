@@ -46,6 +46,7 @@ def parent_index(parents: Sequence[int], device=None) -> torch.Tensor:
 
 def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
                        parents: Sequence[int], parent_idx: torch.Tensor | None = None,
+                       transl: torch.Tensor | None = None,
                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose the kinematic tree.
 
@@ -55,6 +56,7 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
         parents: parent index of each joint, -1 for the root; parents precede children
         parent_idx: ``parent_index(parents)`` on the device of rest_joints [J] (optional: built
             here when left out, which copies it from the host on every call)
+        transl: a global translation [B, 3] (optional), included in both outputs
     Returns:
         posed joint locations [B, J, 3] and the skinning transforms [B, J, 4, 4], i.e. the maps
         from rest-pose space to posed space of each joint's rigid part (G_j · G_j,rest⁻¹).
@@ -71,6 +73,8 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
         chain.append(chain[parents[j]] @ local[j])
     world = torch.stack(chain, dim=1)  # B x J x 4 x 4: joint frames in posed space
     posed_joints = world[..., :3, 3]
+    if transl is not None:
+        posed_joints = posed_joints + transl[:, None]
     # G_j · G_j,rest⁻¹ with G_j,rest a pure translation by the rest joint: t' = t − R j_rest
     t = posed_joints - (world[..., :3, :3] @ rest_joints[..., None])[..., 0]
     return posed_joints, rigid_transform(world[..., :3, :3], t)

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from . import constants as C
-from .lbs import rigid_transform, skin_points
+from .lbs import forward_kinematics, parent_index, skin_points
 from .model import BodyModel, BodyOutput, pose_to_rotmats
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets")
@@ -113,8 +113,7 @@ class TemplatePopulation(nn.Module):
 class MeshPopulation(nn.Module):
     """P bodies of one mesh topology (V vertices), each with its own rest mesh and skeleton.
 
-    Buffers: rest_vertices [P, V, 3], rest_joints [P, 24, 3], bone_offsets [P, 24, 3] (each
-    joint minus its parent's; the root's own position), weights [V, 24], faces [F, 3],
+    Buffers: rest_vertices [P, V, 3], rest_joints [P, 24, 3], weights [V, 24], faces [F, 3],
     vertex_parts [V], template_vertex [V], betas_fit [P, 10], garment_sleeve / garment_leg [P],
     h36m_joint_weights [17, 24], landmark_index / landmark_weight [P, 2, K] (nose, head top:
     mean of those vertices), h36m_to_lsp [14].
@@ -129,15 +128,14 @@ class MeshPopulation(nn.Module):
         joints = data["rest_joints"].astype(np.float32)
         parents = np.asarray(data["kintree_table"])[0].astype(np.int64)
         self.parents = tuple(int(p) if i else -1 for i, p in enumerate(parents))
-        offsets = joints.copy()
-        offsets[:, 1:] -= joints[:, parents[1:]]
         marks = data["landmark_vertices"].astype(np.int64)
         valid = marks >= 0
         f32 = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
         i64 = lambda a: torch.as_tensor(np.asarray(a, np.int64))  # noqa: E731
         self.register_buffer("rest_vertices", f32(rest))
         self.register_buffer("rest_joints", f32(joints))
-        self.register_buffer("bone_offsets", f32(offsets))
+        # forward's parent gather as a device buffer (see lbs.parent_index); not persistent
+        self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
         self.register_buffer("weights", f32(data["weights"]))
         self.register_buffer("faces", i64(data["faces"]))
         self.register_buffer("vertex_parts", self.weights.argmax(1))
@@ -196,16 +194,8 @@ class MeshPopulation(nn.Module):
                          .expand(B, -1, -1, -1)], dim=1)  # B x 24 x 3 x 3
         rest_v = self.rest_vertices[body_index]
         rest_j = self.rest_joints[body_index]
-        local = rigid_transform(rot, self.bone_offsets[body_index])
-        chain = [local[:, 0]]
-        for j in range(1, C.NUM_JOINTS):
-            chain.append(chain[self.parents[j]] @ local[:, j])
-        world = torch.stack(chain, dim=1)  # B x 24 x 4 x 4
-        joints = world[..., :3, 3]
-        if transl is not None:
-            joints = joints + transl[:, None]
-        t = joints - (world[..., :3, :3] @ rest_j[..., None])[..., 0]
-        transforms = rigid_transform(world[..., :3, :3], t)
+        joints, transforms = forward_kinematics(rot, rest_j, self.parents, self.parent_idx,
+                                                transl)
         vertices = skin_points(rest_v, self.weights, transforms)
         marks = (vertices[torch.arange(B, device=vertices.device)[:, None, None],
                           self.landmark_index[body_index]]
