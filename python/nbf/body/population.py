@@ -34,7 +34,6 @@ from .model import BodyModel, BodyOutput, pose_to_rotmats
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets")
 POPULATION_NAMES = ("train", "test", "template")
 BUILD_COMMAND = "python -m nbf.body.build_population"
-NUM_LABEL_BETAS = 10
 TEMPLATE_BETAS_STD = 1.0   # β ~ N(0, σ²) clipped, as the engine has always drawn them
 TEMPLATE_BETAS_CLIP = 2.5
 

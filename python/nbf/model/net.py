@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -114,7 +113,3 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location="cpu"):
                          for k, v in blob["net"].items()}, strict=True)
     bank = FeatureBank.from_state_dict(blob["bank"])
     return net.eval(), bank.eval()
-
-
-def net_config_dict(config: NetConfig) -> dict:
-    return dataclasses.asdict(config)
