@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Tuple
 
+from ..model.bank import DEFAULT_BACKGROUND_PER_IMAGE, DEFAULT_MOMENTUM, DEFAULT_QUEUE_SIZE
 from ..model.net import NetConfig
 
 
@@ -88,9 +89,9 @@ class LossSettings:
     pose: float = 60.0
     betas: float = 0.06
     cam_scale: float = 1.0
-    momentum: float = 0.9
-    queue_size: int = 2160
-    background_per_image: int = 10
+    momentum: float = DEFAULT_MOMENTUM
+    queue_size: int = DEFAULT_QUEUE_SIZE
+    background_per_image: int = DEFAULT_BACKGROUND_PER_IMAGE
 
 
 @dataclass(frozen=True)
