@@ -28,7 +28,6 @@ import torch
 import torch.nn.functional as F
 
 import nbf_ext
-import nbf.fit.likelihood as L
 from nbf import camera
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
@@ -58,8 +57,8 @@ def scene(batch, device, num_kernels, dim, size=SIZE):
     go, bp, tr = to(go), to(axis_angle_to_matrix(aa)), to(tr)
     with torch.no_grad():
         out = nbv(global_orient=go, body_pose=bp, transl=tr)
-        r = L.render_nbv(nbv, out, torch.einsum("bno,nod->bnd", out.orientation_weights, bank),
-                         K, (size, size))
+        r = nbv.render(out, torch.einsum("bno,nod->bnd", out.orientation_weights, bank),
+                       K, (size, size))
         m = r.weights.sum(-1, keepdim=True).clamp(0, 1)
         feats = m * F.normalize(r.features, dim=-1, eps=1e-6) + (1 - m) * bg
         feats = F.normalize(feats + 0.3 / math.sqrt(dim) * torch.randn_like(feats), dim=-1)
@@ -142,12 +141,13 @@ class _Mark(torch.autograd.Function):
         return (None, None, *grads)
 
 
-def instrumented_render(timer):
-    def render(nbv, out, features, intrinsics, image_size, max_kernels_per_pixel=10):
+def instrumented_render(timer, render_fn):
+    """``render_fn`` (a volume's bound ``render``) with timer marks around it."""
+    def render(out, features, intrinsics, image_size, max_kernels_per_pixel=10):
         m, p, f = _Mark.apply(timer, "render_bwd_end", out.means, out.precisions, features)
         timer("render_fwd_start")
-        r = nbv.render(dataclasses.replace(out, means=m, precisions=p), f, intrinsics,
-                       image_size, max_kernels_per_pixel)
+        r = render_fn(dataclasses.replace(out, means=m, precisions=p), f, intrinsics,
+                      image_size, max_kernels_per_pixel)
         timer("render_fwd_end")
         feats, w = _Mark.apply(timer, "lik_bwd_end", r.features, r.weights)
         return nbf_ext.RenderOutput(feats, w, r.indices)
@@ -158,15 +158,14 @@ def breakdown(nbv, bank, bg, feats, K, init, device, two):
     """Median ms per step of each part in an eager run."""
     timer = PartTimer(device)
     fitter = Fitter(nbv, bank, bg, FitConfig(cuda_graph=False, two_hypotheses=two))
-    saved = L.render_nbv
-    L.render_nbv = instrumented_render(timer)
+    nbv.render = instrumented_render(timer, nbv.render)  # shadows the method, this nbv only
     try:
         fitter.fit(feats, K, **init)  # warm-up
         timer.marks.clear()
         fitter.timer = timer
         fitter.fit(feats, K, **init)
     finally:
-        L.render_nbv = saved
+        del nbv.render
     seg = {k: statistics.median(v) for k, v in timer.parts().items()}
     g = lambda *ks: sum(seg.get(k, 0.0) for k in ks)  # noqa: E731
     parts = {

@@ -17,7 +17,7 @@ from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_m
 from nbf.camera import flip_180
 from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
-from nbf.fit.likelihood import render_nbv, scores_to_loss
+from nbf.fit.likelihood import scores_to_loss
 from nbf.nbv import NeuralBodyVolume
 
 S, D, B = 40, 16, 2
@@ -53,7 +53,7 @@ def observe(sc, go, bp, tr):
     with torch.no_grad():
         out = nbv(global_orient=go, body_pose=bp, transl=tr)
         feats = torch.einsum("bno,nod->bnd", out.orientation_weights, bank)
-        r = render_nbv(nbv, out, feats, sc["K"], (S, S))
+        r = nbv.render(out, feats, sc["K"], (S, S))
         m = r.weights.sum(-1, keepdim=True).clamp(0, 1)
         f = m * F.normalize(r.features, dim=-1, eps=1e-6) + (1 - m) * sc["bg"]
         noise = torch.randn(f.shape, generator=sc["g"]) * (NOISE / math.sqrt(D))

@@ -61,12 +61,6 @@ def kernel_channels(bank: torch.Tensor, orientation_weights: torch.Tensor) -> to
     return torch.cat([flat, orientation_weights.to(bank.dtype)], dim=-1)
 
 
-def render_nbv(nbv, out, features: torch.Tensor, intrinsics: torch.Tensor, image_size,
-               max_kernels_per_pixel: int = 10) -> nbf_ext.RenderOutput:
-    """The NBV rendered with its own settings (``NeuralBodyVolume.render``)."""
-    return nbv.render(out, features, intrinsics, image_size, max_kernels_per_pixel)
-
-
 class _ObjectScore(torch.autograd.Function):
     """s = Σ_o p_o ⟨Φ_o, f⟩ / |Φ_o| with p = π / (Σπ + ε), written out so that the rendered
     block is read once forward and once backward and its gradient written once, into one
@@ -140,10 +134,10 @@ def _render_blocks(nbv, out, bank, intrinsics, size, k, mode):
     N, O, D = bank.shape
     w = out.orientation_weights.to(bank.dtype)
     if mode == "split":
-        r = render_nbv(nbv, out, bank.reshape(N, O * D), intrinsics, size, k)
-        rw = render_nbv(nbv, out, w.contiguous(), intrinsics, size, k)
+        r = nbv.render(out, bank.reshape(N, O * D), intrinsics, size, k)
+        rw = nbv.render(out, w.contiguous(), intrinsics, size, k)
         return r, rw.features
-    r = render_nbv(nbv, out, kernel_channels(bank, w.detach() if mode == "detached" else w),
+    r = nbv.render(out, kernel_channels(bank, w.detach() if mode == "detached" else w),
                    intrinsics, size, k)
     return r, None
 
