@@ -24,18 +24,10 @@ from nbf.body.rotations import rot6d_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
 from nbf.model import kernel_identification, load_pretrained
-from nbf.nbv import NeuralBodyVolume, OrientationConfig
+from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.labels import feature_labels
 
 import _meta
-
-
-def _nbv(settings: dict, device) -> NeuralBodyVolume:
-    orient = OrientationConfig(scheme=settings["orientation_scheme"],
-                               num_bins=settings["num_orientations"])
-    return NeuralBodyVolume.from_body_model(load_template(), num_kernels=settings["num_kernels"],
-                                            precision=settings["precision"],
-                                            orientation=orient).to(device)
 
 
 @torch.no_grad()
@@ -44,7 +36,7 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
     net, bank = load_pretrained(weights, map_location=device)
     net, bank = net.to(device), bank.to(device)
     blob = torch.load(weights, map_location="cpu", weights_only=True)
-    nbv = _nbv(blob["nbv"], device)
+    nbv = NeuralBodyVolume.from_settings(load_template(), blob["nbv"]).to(device)
     body = load_template().to(device)
     adjacency = nbv.adjacency_matrix()
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",

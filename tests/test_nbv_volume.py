@@ -191,3 +191,15 @@ def test_an_asymmetric_user_mesh_gets_plain_fps(tmp_path):
     assert torch.equal(nbv.flip_permutation, torch.arange(50))
     out = nbv(betas=torch.zeros(2, 10), body_pose=0.1 * torch.ones(2, 69))
     assert out.means.shape == (2, 50, 3) and torch.isfinite(out.precisions).all()
+
+
+def test_from_settings_builds_the_recorded_volume(bm):
+    # the settings dict a checkpoint records (nbf.train.config.NBVSettings as a dict)
+    s = {"num_kernels": 60, "precision": "constant", "orientation_scheme": "release",
+         "num_orientations": 3}
+    got = NeuralBodyVolume.from_settings(bm, s)
+    assert got.num_kernels == 60 and got.num_orientations == 3
+    assert got.orientation.scheme == "release"
+    # constant precision: the release's isotropic A for every kernel, centres on the vertices
+    assert torch.equal(got.rest_precisions, got.rest_precisions[:1].expand_as(got.rest_precisions))
+    assert torch.equal(got.rest_means, bm.v_template[got.kernel_vertex].float())

@@ -19,7 +19,7 @@ import torch
 from ..body.rotations import rot6d_to_matrix
 from ..camera import feature_map_intrinsics, weak_perspective_to_translation
 from ..model.unet import OUTPUT_STRIDE
-from ..nbv import NeuralBodyVolume, OrientationConfig
+from ..nbv import NeuralBodyVolume
 from .fitter import FitConfig, Fitter, FitResult
 
 
@@ -72,12 +72,8 @@ class NBFPipeline:
 
         net, bank = load_pretrained(path, map_location="cpu")
         blob = torch.load(path or PRETRAINED_PATH, map_location="cpu", weights_only=True)
-        s = blob["nbv"]
         body = load_template()
-        nbv = NeuralBodyVolume.from_body_model(
-            body, num_kernels=s["num_kernels"], precision=s["precision"],
-            orientation=OrientationConfig(scheme=s["orientation_scheme"],
-                                          num_bins=s["num_orientations"]))
+        nbv = NeuralBodyVolume.from_settings(body, blob["nbv"])
         dev = torch.device(device)
         return cls(net.to(dev), bank.to(dev), nbv.to(dev), body.to(dev), config)
 

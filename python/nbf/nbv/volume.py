@@ -160,6 +160,16 @@ class NeuralBodyVolume(nn.Module):
         return cls(arrays, bm.parents, orientation or OrientationConfig(), bm.num_betas,
                    render_settings)
 
+    @classmethod
+    def from_settings(cls, bm: BodyModel, settings: dict) -> "NeuralBodyVolume":
+        """``from_body_model`` with the settings a trained network records (``nbv`` of a
+        checkpoint, ``nbf.train.config.NBVSettings`` as a dict): ``num_kernels``,
+        ``precision``, ``orientation_scheme`` and ``num_orientations``; the rest default."""
+        orientation = OrientationConfig(scheme=settings["orientation_scheme"],
+                                        num_bins=settings["num_orientations"])
+        return cls.from_body_model(bm, num_kernels=settings["num_kernels"],
+                                   precision=settings["precision"], orientation=orientation)
+
     @property
     def render_cutoff(self) -> float:
         """The renderer cutoff of these kernels (``render_settings.cutoff``)."""

@@ -16,6 +16,7 @@ when the tensorboard package is installed.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -35,7 +36,7 @@ from ..body.rotations import rot6d_to_matrix
 from ..model import FeatureBank, NBFNet
 from ..model.bank import id_sums, label_ids, sample_background
 from ..model.unet import OUTPUT_STRIDE
-from ..nbv import NeuralBodyVolume, OrientationConfig
+from ..nbv import NeuralBodyVolume
 from . import losses as L
 from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .config import TrainConfig, config_to_dict
@@ -94,10 +95,8 @@ class Trainer:
         self.show_progress = show_progress and self.rank == 0
         torch.manual_seed(config.seed)  # the same initial weights and bank on every rank
         n = config.nbv
-        self.nbv = NeuralBodyVolume.from_body_model(
-            load_template(), num_kernels=n.num_kernels, precision=n.precision,
-            orientation=OrientationConfig(scheme=n.orientation_scheme,
-                                          num_bins=n.num_orientations)).to(self.device)
+        self.nbv = NeuralBodyVolume.from_settings(load_template(),
+                                                  dataclasses.asdict(n)).to(self.device)
         self.adjacency = self.nbv.adjacency_matrix()
         self.net = NBFNet(config.model).to(self.device)
         self.net.use_autocast = config.amp
