@@ -25,9 +25,7 @@ import argparse
 import json
 import math
 import os
-import statistics
 import sys
-import time
 
 import torch
 import torch.nn.functional as F
@@ -37,6 +35,7 @@ from nbf.body import load_template
 from nbf.nbv import NeuralBodyVolume
 
 import _meta
+import _timing
 
 FEATURE_DIM, MAP_SIZE, SLOTS = 64, 80, 10
 NUM_INPUT_SETS = 3  # eager calls rotate among these, so no call reuses the last one's buffers
@@ -56,39 +55,7 @@ class Timer:
         self.cuda, self.repeats, self.warmup = device.type == "cuda", repeats, warmup
 
     def __call__(self, fn):
-        for _ in range(self.warmup):
-            fn()
-        times = []
-        for _ in range(self.repeats):
-            if self.cuda:
-                start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                start.record()
-                fn()
-                end.record()
-                end.synchronize()
-                times.append(start.elapsed_time(end))
-            else:
-                t0 = time.perf_counter()
-                fn()
-                times.append((time.perf_counter() - t0) * 1e3)
-        times.sort()
-        q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
-        return {"median_ms": statistics.median(times), "p25_ms": q[0], "p75_ms": q[2],
-                "min_ms": times[0], "repeats": len(times)}
-
-
-def capture(fn):
-    """fn captured in a CUDA graph after a side-stream warm-up; returns (replay, fn's outputs)."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        out = fn()
-    return graph.replay, out
+        return _timing.time_ms(fn, self.cuda, self.repeats, self.warmup)
 
 
 class Workloads:
@@ -147,7 +114,7 @@ def run(name, work, timer, cuda):
     result = {"eager": timer(eager)}
     if cuda:
         static = [t.clone().requires_grad_(grad) for t in work.sets[0]]
-        replay, out = capture(lambda: fn(static))
+        replay, out = _timing.capture(lambda: fn(static))
         result["graph"] = timer(replay)
         result["speedup"] = result["eager"]["median_ms"] / result["graph"]["median_ms"]
         result["graph_vs_eager"] = agreement(fn, replay, out, static, work.sets[1])

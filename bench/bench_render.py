@@ -17,9 +17,7 @@ import json
 import math
 import os
 import resource
-import statistics
 import sys
-import time
 from dataclasses import dataclass, field
 
 import torch
@@ -27,6 +25,7 @@ import torch
 import nbf_ext
 
 import _meta
+import _timing
 
 # ---------------------------------------------------------------------------- workloads
 
@@ -125,38 +124,7 @@ class Timer:
         self.cuda = device.type == "cuda"
 
     def __call__(self, fn, repeats, warmup):
-        for _ in range(warmup):
-            fn()
-        times = []
-        for _ in range(repeats):
-            if self.cuda:
-                start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                start.record()
-                fn()
-                end.record()
-                end.synchronize()
-                times.append(start.elapsed_time(end))
-            else:
-                t0 = time.perf_counter()
-                fn()
-                times.append((time.perf_counter() - t0) * 1e3)
-        times.sort()
-        q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
-        return {"median_ms": statistics.median(times), "p25_ms": q[0], "p75_ms": q[2], "min_ms": times[0], "repeats": repeats}
-
-
-def capture(fn):
-    """A CUDA graph of fn (warmed up on a side stream first); returns its replay."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        fn()
-    return graph.replay
+        return _timing.time_ms(fn, self.cuda, repeats, warmup)
 
 
 def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
@@ -202,7 +170,7 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
         for label, fn in (("graph_forward", fwd), ("graph_forward_backward", fwd_bwd)):
             if label == "graph_forward_backward" and w.splat:
                 continue
-            results[label] = timer(capture(fn), repeats, warmup)
+            results[label] = timer(_timing.capture(fn)[0], repeats, warmup)
     if "forward_backward" in results:
         # Backward alone: the difference of medians (autograd cannot run it without a forward).
         # Omitted when noise makes it meaningless (the reference's forward alone can time slower).
