@@ -102,7 +102,7 @@ def _network_mode(samples, path, scale, device, log):
     log(f"network + fitting of {len(crops)} crops: {time.perf_counter() - t0:.1f} s on {device}")
     gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).float()
     metrics = _metrics(res.init.joints_lsp.cpu(), res.fit.joints_lsp.cpu(), gt)
-    return _with_notes(fit_panel(pipe, crops, res), crops, pipe.nbv, res, metrics), metrics
+    return _with_notes(fit_panel(pipe, crops, res), crops, metrics), metrics
 
 
 def _oracle_mode(samples, scale, log):
@@ -209,7 +209,7 @@ def _metrics(init_lsp, fit_lsp, gt) -> dict:
                 fit_mpjpe=L(b.per_sample_mpjpe), fit_pa_mpjpe=L(b.per_sample_pa_mpjpe))
 
 
-def _with_notes(rows, crops, nbv, res, metrics):
+def _with_notes(rows, crops, metrics):
     from nbf.panels import label
 
     S = crops[0].image.shape[0]
