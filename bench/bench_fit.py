@@ -19,10 +19,7 @@ import argparse
 import dataclasses
 import json
 import math
-import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections import defaultdict
@@ -31,14 +28,16 @@ import torch
 import torch.nn.functional as F
 
 import nbf_ext
-import nbf.fit.likelihood as L
+from nbf import camera
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.fit import FitConfig, Fitter
 from nbf.nbv import NeuralBodyVolume
 
+import _meta
+
 SIZE, DIM = 80, 64
-FOCAL, CROP, STRIDE = 5000.0, 320, 4
+FOCAL, CROP = camera.DEFAULT_FOCAL, camera.DEFAULT_CROP_SIZE
 
 
 def scene(batch, device, num_kernels, dim, size=SIZE):
@@ -47,10 +46,8 @@ def scene(batch, device, num_kernels, dim, size=SIZE):
     N, O = nbv.num_kernels, nbv.num_orientations
     bank = F.normalize(torch.randn(N, O, dim), dim=-1).to(device)
     bg = F.normalize(torch.randn(dim), dim=0).to(device)
-    stride = CROP / size
-    f = FOCAL / stride
-    c = (CROP / 2 + 0.5) / stride - 0.5
-    K = torch.tensor([[f, f, c, c]], device=device).repeat(batch, 1)
+    K = camera.feature_map_intrinsics(camera.crop_intrinsics(batch, FOCAL, CROP, device=device),
+                                      CROP / size)
     go = axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]])).repeat(batch, 1, 1)
     aa = torch.randn(batch, 23, 3) * 0.15
     aa[:, 15, 2] -= 1.0
@@ -60,8 +57,8 @@ def scene(batch, device, num_kernels, dim, size=SIZE):
     go, bp, tr = to(go), to(axis_angle_to_matrix(aa)), to(tr)
     with torch.no_grad():
         out = nbv(global_orient=go, body_pose=bp, transl=tr)
-        r = L.render_nbv(nbv, out, torch.einsum("bno,nod->bnd", out.orientation_weights, bank),
-                         K, (size, size))
+        r = nbv.render(out, torch.einsum("bno,nod->bnd", out.orientation_weights, bank),
+                       K, (size, size))
         m = r.weights.sum(-1, keepdim=True).clamp(0, 1)
         feats = m * F.normalize(r.features, dim=-1, eps=1e-6) + (1 - m) * bg
         feats = F.normalize(feats + 0.3 / math.sqrt(dim) * torch.randn_like(feats), dim=-1)
@@ -144,12 +141,13 @@ class _Mark(torch.autograd.Function):
         return (None, None, *grads)
 
 
-def instrumented_render(timer):
-    def render(nbv, out, features, intrinsics, image_size, max_kernels_per_pixel=10):
+def instrumented_render(timer, render_fn):
+    """``render_fn`` (a volume's bound ``render``) with timer marks around it."""
+    def render(out, features, intrinsics, image_size, max_kernels_per_pixel=10):
         m, p, f = _Mark.apply(timer, "render_bwd_end", out.means, out.precisions, features)
         timer("render_fwd_start")
-        r = nbv.render(dataclasses.replace(out, means=m, precisions=p), f, intrinsics,
-                       image_size, max_kernels_per_pixel)
+        r = render_fn(dataclasses.replace(out, means=m, precisions=p), f, intrinsics,
+                      image_size, max_kernels_per_pixel)
         timer("render_fwd_end")
         feats, w = _Mark.apply(timer, "lik_bwd_end", r.features, r.weights)
         return nbf_ext.RenderOutput(feats, w, r.indices)
@@ -160,15 +158,14 @@ def breakdown(nbv, bank, bg, feats, K, init, device, two):
     """Median ms per step of each part in an eager run."""
     timer = PartTimer(device)
     fitter = Fitter(nbv, bank, bg, FitConfig(cuda_graph=False, two_hypotheses=two))
-    saved = L.render_nbv
-    L.render_nbv = instrumented_render(timer)
+    nbv.render = instrumented_render(timer, nbv.render)  # shadows the method, this nbv only
     try:
         fitter.fit(feats, K, **init)  # warm-up
         timer.marks.clear()
         fitter.timer = timer
         fitter.fit(feats, K, **init)
     finally:
-        L.render_nbv = saved
+        del nbv.render
     seg = {k: statistics.median(v) for k, v in timer.parts().items()}
     g = lambda *ks: sum(seg.get(k, 0.0) for k in ks)  # noqa: E731
     parts = {
@@ -218,27 +215,6 @@ def _row(label, stats):
           flush=True)
 
 
-def metadata(device):
-    try:
-        commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
-                                         stderr=subprocess.DEVNULL).strip()
-        dirty = subprocess.check_output(["git", "status", "--porcelain", "--untracked-files=no"],
-                                        text=True, stderr=subprocess.DEVNULL).strip()
-        commit += "+dirty" if dirty else ""
-    except Exception:
-        commit = os.environ.get("NBF_COMMIT", "unknown")
-    info = {"commit": commit, "torch": torch.__version__, "python": platform.python_version(),
-            "device": device.type, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "threads": torch.get_num_threads(), "extension": nbf_ext.has_extension()}
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-        info["cuda"] = torch.version.cuda
-    else:
-        info["cpu"] = platform.processor() or platform.machine()
-        info["cores"] = os.cpu_count()
-    return info
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -260,7 +236,7 @@ def main(argv=None):
     batch = args.batch or (32 if device.type == "cuda" else 2)
     repeats = args.repeats or (5 if device.type == "cuda" else 1)
     nbv, bank, bg, feats, K, init = scene(batch, device, args.num_kernels, args.dim, args.size)
-    result = {"meta": metadata(device), "batch": batch, "steps": FitConfig().num_steps,
+    result = {"meta": _meta.run_info(device), "batch": batch, "steps": FitConfig().num_steps,
               "num_kernels": nbv.num_kernels, "dim": args.dim, "size": args.size, "fits": {}}
     modes = (True, False) if device.type == "cuda" else (False,)
     for two in (False, True):
@@ -296,9 +272,7 @@ def main(argv=None):
         ms = {k: round(v["median_s"] * 1e3, 2) for k, v in net.items()}
         print("network forward ms", json.dumps(ms))
     out = args.out or f"bench/results/fit_{device.type}.json"
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as fh:
-        json.dump(result, fh, indent=1)
+    _meta.write_json(out, result, indent=1)
     print("wrote", out)
 
 

@@ -10,7 +10,7 @@ Workloads at B = 32 (default), template NBV (858 kernels), axis-angle pose, β o
 * ``nbv_forward_backward``: forward and the VJP of a fixed cotangent on means and precisions
   back to β, global orientation, body pose and translation (no loss kernels timed);
 * ``body_forward``: ``BodyModel.forward`` (4,816 vertices), no grad;
-* ``fit_step``: NBV forward + ``nbf_ext.render`` (D = 64, 80 × 80, K = 10, the NBV's cutoff) + a
+* ``fit_step``: NBV forward + ``NeuralBodyVolume.render`` (D = 64, 80 × 80, K = 10) + a
   scalar loss + backward to the four parameter tensors: one fitting iteration without the
   optimizer.
 
@@ -25,19 +25,17 @@ import argparse
 import json
 import math
 import os
-import platform
-import statistics
-import subprocess
 import sys
-import time
 
 import torch
 import torch.nn.functional as F
 
-import nbf_ext
 from nbf import camera
 from nbf.body import load_template
 from nbf.nbv import NeuralBodyVolume
+
+import _meta
+import _timing
 
 FEATURE_DIM, MAP_SIZE, SLOTS = 64, 80, 10
 NUM_INPUT_SETS = 3  # eager calls rotate among these, so no call reuses the last one's buffers
@@ -57,39 +55,7 @@ class Timer:
         self.cuda, self.repeats, self.warmup = device.type == "cuda", repeats, warmup
 
     def __call__(self, fn):
-        for _ in range(self.warmup):
-            fn()
-        times = []
-        for _ in range(self.repeats):
-            if self.cuda:
-                start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                start.record()
-                fn()
-                end.record()
-                end.synchronize()
-                times.append(start.elapsed_time(end))
-            else:
-                t0 = time.perf_counter()
-                fn()
-                times.append((time.perf_counter() - t0) * 1e3)
-        times.sort()
-        q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
-        return {"median_ms": statistics.median(times), "p25_ms": q[0], "p75_ms": q[2],
-                "min_ms": times[0], "repeats": len(times)}
-
-
-def capture(fn):
-    """fn captured in a CUDA graph after a side-stream warm-up; returns (replay, fn's outputs)."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        out = fn()
-    return graph.replay, out
+        return _timing.time_ms(fn, self.cuda, self.repeats, self.warmup)
 
 
 class Workloads:
@@ -127,8 +93,7 @@ class Workloads:
 
     def fit_step(self, leaves):
         out = self._pose(leaves)
-        r = nbf_ext.render(out.means, out.precisions, self.features, self.intrinsics,
-                           (MAP_SIZE, MAP_SIZE), SLOTS, cutoff=self.nbv.render_cutoff)
+        r = self.nbv.render(out, self.features, self.intrinsics, (MAP_SIZE, MAP_SIZE), SLOTS)
         loss = 1.0 - (r.features * self.target).sum(-1).mean() + 0.1 * r.weights.sum(-1).mean()
         return torch.autograd.grad(loss, leaves)
 
@@ -149,7 +114,7 @@ def run(name, work, timer, cuda):
     result = {"eager": timer(eager)}
     if cuda:
         static = [t.clone().requires_grad_(grad) for t in work.sets[0]]
-        replay, out = capture(lambda: fn(static))
+        replay, out = _timing.capture(lambda: fn(static))
         result["graph"] = timer(replay)
         result["speedup"] = result["eager"]["median_ms"] / result["graph"]["median_ms"]
         result["graph_vs_eager"] = agreement(fn, replay, out, static, work.sets[1])
@@ -172,22 +137,7 @@ def agreement(fn, replay, graph_out, static, inputs):
 
 
 def metadata(device, batch):
-    commit = os.environ.get("NBF_COMMIT")
-    if not commit:
-        try:
-            commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True,
-                                             stderr=subprocess.DEVNULL).strip()
-        except Exception:
-            commit = "unknown"
-    info = {"commit": commit, "torch": torch.__version__, "python": platform.python_version(),
-            "device": device.type, "batch": batch, "threads": torch.get_num_threads(),
-            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "extension": nbf_ext.has_extension()}
-    if device.type == "cuda":
-        info["gpu"], info["cuda"] = torch.cuda.get_device_name(device), torch.version.cuda
-    else:
-        info["cpu"], info["cores"] = platform.processor() or platform.machine(), os.cpu_count()
-    return info
+    return {**_meta.run_info(device), "batch": batch}
 
 
 def main(argv=None):
@@ -208,12 +158,10 @@ def main(argv=None):
     report = {"meta": metadata(device, args.batch), "workloads": {}}
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                    f"posing_{device.type}.json")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     for name in names:
         report["workloads"][name] = run(name, work, timer, cuda)
         print(f"done {name}: {json.dumps(report['workloads'][name])}", file=sys.stderr, flush=True)
-        with open(out, "w") as fh:  # after every workload: a run cut short keeps what it measured
-            json.dump(report, fh, indent=2)
+        _meta.write_json(out, report)  # after every workload: a run cut short keeps what it measured
     meta = report["meta"]
     print(f"\n{meta.get('gpu', meta.get('cpu'))}, torch {torch.__version__}, commit {meta['commit'][:10]}, B = {args.batch}")
     print(f"{'workload':<24}{'eager ms':>10}{'graph ms':>10}{'speed-up':>10}  graph = eager")

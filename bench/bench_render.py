@@ -16,17 +16,16 @@ import argparse
 import json
 import math
 import os
-import platform
 import resource
-import statistics
-import subprocess
 import sys
-import time
 from dataclasses import dataclass, field
 
 import torch
 
 import nbf_ext
+
+import _meta
+import _timing
 
 # ---------------------------------------------------------------------------- workloads
 
@@ -125,38 +124,7 @@ class Timer:
         self.cuda = device.type == "cuda"
 
     def __call__(self, fn, repeats, warmup):
-        for _ in range(warmup):
-            fn()
-        times = []
-        for _ in range(repeats):
-            if self.cuda:
-                start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                start.record()
-                fn()
-                end.record()
-                end.synchronize()
-                times.append(start.elapsed_time(end))
-            else:
-                t0 = time.perf_counter()
-                fn()
-                times.append((time.perf_counter() - t0) * 1e3)
-        times.sort()
-        q = statistics.quantiles(times, n=4) if len(times) >= 2 else [times[0]] * 3
-        return {"median_ms": statistics.median(times), "p25_ms": q[0], "p75_ms": q[2], "min_ms": times[0], "repeats": repeats}
-
-
-def capture(fn):
-    """A CUDA graph of fn (warmed up on a side stream first); returns its replay."""
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        fn()
-    return graph.replay
+        return _timing.time_ms(fn, self.cuda, repeats, warmup)
 
 
 def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
@@ -202,7 +170,7 @@ def run_case(fn_render, w: Workload, inputs, timer, repeats, warmup, device):
         for label, fn in (("graph_forward", fwd), ("graph_forward_backward", fwd_bwd)):
             if label == "graph_forward_backward" and w.splat:
                 continue
-            results[label] = timer(capture(fn), repeats, warmup)
+            results[label] = timer(_timing.capture(fn)[0], repeats, warmup)
     if "forward_backward" in results:
         # Backward alone: the difference of medians (autograd cannot run it without a forward).
         # Omitted when noise makes it meaningless (the reference's forward alone can time slower).
@@ -253,44 +221,8 @@ def check_isotropic(inputs):
             raise ValueError("the gsplat mapping here takes isotropic kernels only")
 
 
-def _cpu_name():
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def metadata(device):
-    commit = os.environ.get("NBF_COMMIT")
-    if not commit:
-        try:
-            commit = subprocess.check_output(["git", "rev-parse", "HEAD"], text=True, stderr=subprocess.DEVNULL).strip()
-            dirty = subprocess.check_output(["git", "status", "--porcelain", "--untracked-files=no"], text=True,
-                                            stderr=subprocess.DEVNULL).strip()
-            commit += "+dirty" if dirty else ""
-        except Exception:
-            commit = "unknown"
-    info = {
-        "commit": commit,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "device": device.type,
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "threads": torch.get_num_threads(),
-        "extension": nbf_ext.has_extension(),
-        "module": os.environ.get("NBF_EXT_LIBRARY") or "nbf_ext._C",
-    }
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-        info["cuda"] = torch.version.cuda
-    else:
-        info["cpu"] = _cpu_name()
-        info["cores"] = os.cpu_count()
-    return info
+    return {**_meta.run_info(device), "module": os.environ.get("NBF_EXT_LIBRARY") or "nbf_ext._C"}
 
 
 def workloads(device, quick):
@@ -312,10 +244,7 @@ def write_report(report, path, device):
     """Written after every workload, so a run cut short keeps what it measured."""
     report["meta"]["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = path or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"render_{device.type}.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as fh:
-        json.dump(report, fh, indent=2)
-    return out
+    return _meta.write_json(out, report)
 
 
 def main(argv=None):

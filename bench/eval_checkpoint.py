@@ -14,11 +14,7 @@ pose and β, the truth the test body's own skeleton).
 from __future__ import annotations
 
 import argparse
-import json
-import platform
-import subprocess
 import time
-from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
@@ -28,25 +24,10 @@ from nbf.body.rotations import rot6d_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
 from nbf.model import kernel_identification, load_pretrained
-from nbf.nbv import NeuralBodyVolume, OrientationConfig
+from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.labels import feature_labels
 
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        return subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
-                                       text=True).strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def _nbv(settings: dict, device) -> NeuralBodyVolume:
-    orient = OrientationConfig(scheme=settings["orientation_scheme"],
-                               num_bins=settings["num_orientations"])
-    return NeuralBodyVolume.from_body_model(load_template(), num_kernels=settings["num_kernels"],
-                                            precision=settings["precision"],
-                                            orientation=orient).to(device)
+import _meta
 
 
 @torch.no_grad()
@@ -55,7 +36,7 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
     net, bank = load_pretrained(weights, map_location=device)
     net, bank = net.to(device), bank.to(device)
     blob = torch.load(weights, map_location="cpu", weights_only=True)
-    nbv = _nbv(blob["nbv"], device)
+    nbv = NeuralBodyVolume.from_settings(load_template(), blob["nbv"]).to(device)
     body = load_template().to(device)
     adjacency = nbv.adjacency_matrix()
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
@@ -99,10 +80,9 @@ def main() -> None:
     res = evaluate(a.weights, a.num, a.seed, dev, workers=a.workers)
     res.update(population="test", seed=a.seed, num_images=a.num, occluders="none",
                protocol="standard", seconds=round(time.perf_counter() - t0, 1),
-               device=torch.cuda.get_device_name(dev) if dev.type == "cuda" else platform.processor(),
-               torch=torch.__version__, commit=_commit())
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(res, indent=1))
+               device=_meta.device_name(dev) if dev.type == "cuda" else _meta.cpu_model(),
+               torch=torch.__version__, commit=_meta.git_commit())
+    _meta.write_json(a.out, res, indent=1)
     ki, rg = res["kernel_identification"], res["regression"]
     print(f"kernel id top1 {ki['top1']:.3f}  own kernel {ki['top1_kernel']:.3f}  "
           f"1-ring {ki['ring1']:.3f}  ({ki['pixels']} px) | regression MPJPE "

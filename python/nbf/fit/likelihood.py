@@ -11,7 +11,7 @@ Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit 
 * foreground mask m_i: ``"soft"`` (default) the soft silhouette Σ_slots w clamped to [0, 1]
   (differentiable: the body is pulled onto pixels it explains better than the background),
   or ``"hard"``, the release's render mask (first slot occupied; no gradient through it).
-  Which one matches the body best is being measured on the NBV side; it is one argument here.
+  At the ground-truth pose the soft one matches the mesh silhouette better (docs/nbv-fit.md).
 
 Plain loss: 1 − mean_i [m_i s_obj(i) + (1 − m_i) s_bg(i)].
 Robust loss (the outlier process): with a_i = ½ (m_i s_obj + (1 − m_i) s_bg) + ½ (the pixel
@@ -59,12 +59,6 @@ def kernel_channels(bank: torch.Tensor, orientation_weights: torch.Tensor) -> to
     B = orientation_weights.shape[0]
     flat = bank.reshape(1, N, O * D).expand(B, N, O * D)
     return torch.cat([flat, orientation_weights.to(bank.dtype)], dim=-1)
-
-
-def render_nbv(nbv, out, features: torch.Tensor, intrinsics: torch.Tensor, image_size,
-               max_kernels_per_pixel: int = 10) -> nbf_ext.RenderOutput:
-    """The NBV rendered with its own settings (``NeuralBodyVolume.render``)."""
-    return nbv.render(out, features, intrinsics, image_size, max_kernels_per_pixel)
 
 
 class _ObjectScore(torch.autograd.Function):
@@ -140,10 +134,10 @@ def _render_blocks(nbv, out, bank, intrinsics, size, k, mode):
     N, O, D = bank.shape
     w = out.orientation_weights.to(bank.dtype)
     if mode == "split":
-        r = render_nbv(nbv, out, bank.reshape(N, O * D), intrinsics, size, k)
-        rw = render_nbv(nbv, out, w.contiguous(), intrinsics, size, k)
+        r = nbv.render(out, bank.reshape(N, O * D), intrinsics, size, k)
+        rw = nbv.render(out, w.contiguous(), intrinsics, size, k)
         return r, rw.features
-    r = render_nbv(nbv, out, kernel_channels(bank, w.detach() if mode == "detached" else w),
+    r = nbv.render(out, kernel_channels(bank, w.detach() if mode == "detached" else w),
                    intrinsics, size, k)
     return r, None
 
