@@ -18,12 +18,14 @@ if [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ]; then cp .pr
 else echo "building"; (NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > $OUT/build.log 2>&1) || { tail -20 $OUT/build.log; exit 1; }; fi
 python3 -c "import cv2, nbf_ext; assert nbf_ext.has_cuda_kernels(); print('cv2', cv2.__version__)" || exit 1
 R=runs/nbf_net
-(timeout ${NBF_TRAIN_SECONDS:-240} python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet > $OUT/train_stdout.log 2>&1; echo "train rc=$?" >> $OUT/train_stdout.log) &
+# the time budget shrinks the config's 2000 steps to what fits, so the cosine still ends
+B=${NBF_TRAIN_SECONDS:-320}
+(timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet --time-budget $B > $OUT/train_stdout.log 2>&1; echo "train rc=$?" >> $OUT/train_stdout.log) &
 tr=$!
 timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py tests/test_render_input_checks.py tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_fit.py tests/test_fit_pipeline.py tests/test_nbv_labels.py 2>&1 | tee $OUT/tests_cuda.log | tail -8
 date; wait $tr; tail -4 $OUT/train_stdout.log; tail -1 $R/log.jsonl
 python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '$OUT/nbf_net.pt'))" && cp $R/log.jsonl $R/loss_curve.png $OUT/
-date; timeout 50 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $OUT/checkpoint_eval.json 2>&1 | tail -2
-date; timeout 50 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $OUT/data_cuda.json 2>&1 | tail -10
-date; timeout 55 python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --out $OUT/fit_cuda.json 2>&1 | tail -14
+date; timeout 70 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $OUT/checkpoint_eval.json 2>&1 | tail -2
+date; timeout 40 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $OUT/data_cuda.json 2>&1 | tail -10
+date; timeout 50 python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --out $OUT/fit_cuda.json 2>&1 | tail -14
 date

@@ -71,3 +71,41 @@ def test_cuda_steps_and_bf16_forward(tmp_path):
     assert torch.allclose(out.features.norm(dim=1), torch.ones_like(out.features[:, 0]), atol=1e-4)
     rec = [json.loads(r) for r in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert len(rec) == 2 and all(math.isfinite(r["total"]) for r in rec)
+
+
+def test_time_budget_shrinks_the_schedule(tmp_path, monkeypatch):
+    """A run given a time budget trains to the step that fits, ends its cosine there and leaves
+    a checkpoint of that step. The clock is simulated (0.25 s a reading), so the steps the rate
+    probe sees are deterministic and the test does not depend on this machine's speed."""
+    import nbf.train.trainer as T
+
+    clock = {"t": 0.0}
+
+    def fake_perf_counter():
+        clock["t"] += 0.25
+        return clock["t"]
+
+    monkeypatch.setattr(T, "BUDGET_SKIP", 2)
+    monkeypatch.setattr(T, "BUDGET_PROBE", 3)
+    monkeypatch.setattr(T.time, "perf_counter", fake_perf_counter)
+    cfg = tiny_config(steps=1000, checkpoint_every=1000, time_budget_s=30.0,
+                      optim=OptimSettings(lr=1e-3, warmup_steps=2, schedule="cosine"))
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(32, 2), show_progress=False)
+    reached = tr.run()
+    assert 5 < reached < 1000, reached
+    assert clock["t"] <= 30.0 + 1.0, clock["t"]  # the last step may start just inside the budget
+    assert tr.config.steps == reached
+    assert json.loads((tmp_path / "config.json").read_text())["steps"] == reached
+    # the cosine reached its end: lr · min_lr_ratio at the last step
+    assert tr.scheduler.get_last_lr()[0] == pytest.approx(1e-3 * tr.config.optim.min_lr_ratio)
+    from nbf.train.checkpoint import load_checkpoint
+    assert load_checkpoint(tmp_path / "last.ckpt")["step"] == reached
+    # a resumption with the original config and no budget is accepted (steps may change)
+    more = Trainer(dataclasses.replace(cfg, time_budget_s=0.0), tmp_path, resume=True,
+                   dataset=CachedSamples(32, 2), show_progress=False)
+    assert more.step == reached
+
+
+def test_time_budget_flag():
+    args = build_parser().parse_args(["train", "--time-budget", "90"])
+    assert args.time_budget == 90.0

@@ -139,6 +139,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from nbf.train import TrainConfig, load_config, train
 
     cfg = load_config(args.config) if args.config else TrainConfig()
+    if args.time_budget is not None:
+        cfg = dataclasses.replace(cfg, time_budget_s=args.time_budget)
     if args.backbone_weights:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(
             cfg.model, backbone_weights=args.backbone_weights))
@@ -162,6 +164,9 @@ def add_train_parser(subparsers) -> None:
     tr.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     tr.add_argument("--backbone-weights", default=None,
                     help="torchvision-format ResNet state dict (e.g. ImageNet weights) for the backbone")
+    tr.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+                    help="wall-clock limit of this run: the steps shrink to what fits, so the "
+                         "schedule still ends (overrides the config's time_budget_s)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
 

@@ -134,6 +134,9 @@ class TrainConfig:
     log_every: steps between log lines (JSON lines, progress bar, TensorBoard).
     checkpoint_every: steps between checkpoints (also written at the end).
     keep_checkpoints: step checkpoints kept besides ``last.ckpt`` (0: only the last).
+    time_budget_s: wall-clock seconds one run (or one resumption) may take (0: no limit). Once
+        the step rate is measured, ``steps`` shrinks to what fits, so that the learning-rate
+        schedule still ends; the run stops, checkpointed, when the budget is spent.
     """
 
     model: NetConfig = field(default_factory=NetConfig)
@@ -149,6 +152,7 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     keep_checkpoints: int = 0
+    time_budget_s: float = 0.0
 
     def __post_init__(self):
         _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, ("paper", "release"))
@@ -164,6 +168,8 @@ class TrainConfig:
                         ("nbv.num_orientations", self.nbv.num_orientations)):
             if v < 1:
                 raise ValueError(f"{name} must be >= 1, got {v}")
+        if self.time_budget_s < 0:
+            raise ValueError(f"time_budget_s must be >= 0, got {self.time_budget_s}")
         if self.data.source == "spin" and not self.data.path:
             raise ValueError("data.path is required for data.source = 'spin'")
 

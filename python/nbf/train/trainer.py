@@ -23,7 +23,7 @@ import os
 import random
 import time
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Callable, Dict, Optional
 
 import numpy as np
 import torch
@@ -45,8 +45,8 @@ from .labels import batch_labels
 from .plot import draw_loss_curve
 
 # Config fields a resumed run may change (they do not alter what is computed).
-RESUMABLE_CHANGES = {"steps", "log_every", "checkpoint_every", "keep_checkpoints", "device",
-                     "data.workers", "data.prefetch"}
+RESUMABLE_CHANGES = {"steps", "time_budget_s", "log_every", "checkpoint_every", "keep_checkpoints",
+                     "device", "data.workers", "data.prefetch"}
 REGRESSION_TERMS = ("joints3d", "joints2d", "pose", "betas", "cam_scale")
 
 
@@ -60,14 +60,24 @@ def setup_distributed(device_kind: str) -> tuple[int, int, int]:
     return 0, 1, 0
 
 
-def _lr_lambda(cfg: TrainConfig):
+# A time budget (TrainConfig.time_budget_s) measures the step rate from the step BUDGET_SKIP
+# (after the data workers start and cuDNN chooses its algorithms) and, BUDGET_PROBE steps later
+# and at every log step after, sets ``steps`` to what fits at the mean rate since then, never
+# above the configured steps. BUDGET_MARGIN leaves room for the checkpoints and the last log.
+BUDGET_SKIP, BUDGET_PROBE, BUDGET_MARGIN = 20, 30, 0.95
+
+
+def _lr_lambda(cfg: TrainConfig, total_steps: Optional[Callable[[], int]] = None):
+    """The learning-rate factor at a step; ``total_steps`` (default: cfg.steps) is read at every
+    call, so a run whose time budget shrinks its steps still ends its cosine."""
     o = cfg.optim
+    total_steps = total_steps or (lambda: cfg.steps)
 
     def factor(step: int) -> float:
         if o.warmup_steps and step < o.warmup_steps:
             return (step + 1) / o.warmup_steps
         if o.schedule == "cosine":
-            t = min(1.0, (step - o.warmup_steps) / max(1, cfg.steps - o.warmup_steps))
+            t = min(1.0, (step - o.warmup_steps) / max(1, total_steps() - o.warmup_steps))
             return o.min_lr_ratio + (1 - o.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * t))
         if o.schedule == "step":
             return 0.1 ** sum(step >= m for m in o.step_milestones)
@@ -110,7 +120,8 @@ class Trainer:
         opt = torch.optim.AdamW if config.optim.optimizer == "adamw" else torch.optim.Adam
         self.optimizer = opt(self.net.parameters(), lr=config.optim.lr,
                              weight_decay=config.optim.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(config))
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, _lr_lambda(config, lambda: self.config.steps))
         # per-rank streams: background sampling here, anything global elsewhere
         self.sample_gen = torch.Generator().manual_seed(config.seed * 7919 + 1 + self.rank)
         random.seed(config.seed + self.rank)
@@ -191,8 +202,10 @@ class Trainer:
         bar = self._progress(end)
         sums: Dict[str, torch.Tensor] = {}
         wait = 0.0
-        t_log = time.perf_counter()
+        t_log = t_run = time.perf_counter()
         steps_logged = 0
+        start, probe = self.step, None  # probe: (step, seconds) where the rate probe began
+        planned = c.steps
         while self.step < end:
             self.optimizer.zero_grad(set_to_none=True)
             for a in range(acc):
@@ -214,6 +227,18 @@ class Trainer:
             self.scheduler.step()
             self.step += 1
             steps_logged += 1
+            if c.time_budget_s > 0:
+                now = time.perf_counter() - t_run
+                if self.step == start + BUDGET_SKIP:
+                    probe = (self.step, now)
+                elif probe is not None and (self.step == probe[0] + BUDGET_PROBE or (
+                        self.step > probe[0] + BUDGET_PROBE and self.step % c.log_every == 0)):
+                    rate = (self.step - probe[0]) / max(now - probe[1], 1e-9)
+                    end = self._fit_budget(planned, stop_at, now, rate)
+                c = self.config
+                if bar is not None and bar.total != end:
+                    bar.total = end
+                    bar.refresh()
             if self.step % c.log_every == 0 or self.step == end:
                 elapsed = time.perf_counter() - t_log
                 self._log(sums, steps_logged, elapsed, wait, bar)
@@ -223,6 +248,34 @@ class Trainer:
         if bar is not None:
             bar.close()
         return self.step
+
+    def _fit_budget(self, planned: int, stop_at: Optional[int], elapsed: float,
+                    rate: float) -> int:
+        """Set ``config.steps`` to the steps that fit in what is left of the time budget at
+        ``rate`` steps/s, at most ``planned``; rank 0 decides for every rank. Returns the new
+        end of the loop."""
+        c = self.config
+        fit = self.step + int(max(c.time_budget_s - elapsed, 0.0) * rate * BUDGET_MARGIN)
+        if self.world > 1:
+            t = torch.tensor([fit], device=self.device)
+            dist.broadcast(t, 0)
+            fit = int(t.item())
+        fit = min(max(fit, self.step), planned)
+        end = fit if stop_at is None else min(stop_at, fit)
+        if fit == c.steps:
+            return end
+        self.config = dataclasses.replace(c, steps=fit)
+        self._write_config()
+        # a few percent either way is the rate's noise; say only the first and larger changes
+        if self.rank == 0 and (c.steps == planned or abs(fit - c.steps) > 0.05 * fit):
+            msg = (f"time budget {c.time_budget_s:.0f} s: {rate:.2f} steps/s, "
+                   f"training to step {fit} of {planned}")
+            if self.show_progress:
+                from tqdm import tqdm
+                tqdm.write(msg)
+            else:
+                print(msg, flush=True)
+        return min(end, fit)
 
     @torch.no_grad()
     def _update_bank(self, terms) -> None:
