@@ -179,3 +179,25 @@ def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid
     np.testing.assert_array_equal(res["records"]["corner"][0], positions[score.argmax()])
     # float32 fits in both: the recomputed error agrees to a few µm over metre-scale joints
     assert res["records"]["search_error"][0] == pytest.approx(1000 * score.max(), abs=0.05)
+
+
+def test_a_report_is_written_after_each_setting(tmp_path, monkeypatch):
+    """A long evaluation that is stopped keeps the settings it finished: the report is
+    rewritten after each one, marked unfinished until the last."""
+    import nbf.eval.report as report
+
+    calls = []
+    real = report.write_report
+
+    def spy(out_dir, results, meta):
+        paths = real(out_dir, results, meta)
+        calls.append((list(results), meta.get("unfinished"),
+                      "Unfinished run" in paths["report"].read_text()))
+        return paths
+
+    monkeypatch.setattr(report, "write_report", spy)
+    ck = _tiny_checkpoint(tmp_path / "tiny.pt", 0)
+    rc = main(["eval", "--checkpoint", str(ck), "--protocol", "clean", "random",
+               "--ablation", "init", "--out", str(tmp_path / "out")] + ARGS)
+    assert rc == 0
+    assert calls == [(["clean"], ["random"], True), (["clean", "random"], None, False)], calls

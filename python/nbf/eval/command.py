@@ -101,9 +101,6 @@ def eval_command(args) -> int:
                      seed=args.seed, num_workers=args.workers,
                      show_progress=not args.quiet and rank == 0)
     t0 = time.perf_counter()
-    results = run_evaluation(models, data, cfg, device, rank, world)
-    if rank != 0:
-        return 0
     prefix = f"torchrun --nproc_per_node {world} -m nbf" if world > 1 else "nbf"
     meta = dict(command=f"{prefix} " + shlex.join(getattr(args, "argv", [])),
                 commit=git_commit(), device=device_name(device), torch=torch.__version__,
@@ -112,8 +109,18 @@ def eval_command(args) -> int:
                 search=args.search, ablations=list(cfg.ablations),
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
-                models={n: p or "shipped network" for n, p in ckpts},
-                total_seconds=round(time.perf_counter() - t0, 1))
+                models={n: p or "shipped network" for n, p in ckpts})
+
+    def write_partial(done: dict) -> None:  # after each setting but the last
+        if len(done) < len(cfg.settings):
+            write_report(args.out, done, dict(meta, total_seconds=round(
+                time.perf_counter() - t0, 1), unfinished=[s for s in cfg.settings
+                                                          if s not in done]))
+
+    results = run_evaluation(models, data, cfg, device, rank, world, on_setting=write_partial)
+    if rank != 0:
+        return 0
+    meta["total_seconds"] = round(time.perf_counter() - t0, 1)
     paths = write_report(args.out, results, meta)
     from .report import markdown_table
     print("\n".join(markdown_table(results)))

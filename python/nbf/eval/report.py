@@ -151,6 +151,9 @@ def report_markdown(results: dict, meta: dict) -> str:
              f"{meta.get('metric_protocol', 'standard')} protocol; MPJPE and PA-MPJPE in mm on "
              "the 14 LSP joints, PCKh@0.5 (%) on the 2D projections; images per setting: "
              + ", ".join(f"{SETTING_TITLE.get(s, s)} {n[s]}" for s in results) + ".", ""]
+    if meta.get("unfinished"):
+        lines += [f"**Unfinished run**: the settings {', '.join(meta['unfinished'])} had not "
+                  "finished when this report was written.", ""]
     lines += markdown_table(results)
     lines += ["", "## What the numbers say", ""] + claims(results)
     lines += ["", "## Run", "", "```", meta.get("command", "?"), "```", "",

@@ -447,9 +447,12 @@ def _merge_ranks(results: List[dict], num_worst: int) -> dict:
 
 
 def run_evaluation(models: Sequence[EvalModel], data: EvalData, config: EvalConfig,
-                   device="cpu", rank: int = 0, world: int = 1) -> Optional[dict]:
+                   device="cpu", rank: int = 0, world: int = 1,
+                   on_setting: Optional[Callable[[dict], None]] = None) -> Optional[dict]:
     """Every setting of ``config`` on ``data`` with ``models`` (this rank's strided shard);
-    on rank 0 → {setting: {records, worst, seconds, metrics}}, elsewhere None."""
+    on rank 0 → {setting: {records, worst, seconds, metrics}}, elsewhere None.
+    ``on_setting`` (rank 0) gets the results so far after each setting, so a long run that is
+    stopped keeps the settings it finished."""
     if not models:
         raise ValueError("models must hold at least one EvalModel")
     indices = list(range(rank, data.num_samples, world))
@@ -461,4 +464,6 @@ def run_evaluation(models: Sequence[EvalModel], data: EvalData, config: EvalConf
             merged = _merge_ranks(got, config.num_worst)
             merged["metrics"] = setting_metrics(merged["records"], config.metric_protocol)
             out[setting] = merged
+            if on_setting is not None:
+                on_setting(out)
     return out if rank == 0 else None
