@@ -24,7 +24,7 @@ else echo "building"; (NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext -
 python3 -c "import cv2, nbf_ext; assert nbf_ext.has_cuda_kernels(); print('cv2', cv2.__version__)" || exit 1
 R=runs/nbf_net
 # the time budget shrinks the config's 2000 steps to what fits, so the cosine still ends
-B=${NBF_TRAIN_SECONDS:-270}
+B=${NBF_TRAIN_SECONDS:-$(( LIMIT > 420 ? LIMIT - 300 : 120 ))}
 (timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet --time-budget $B > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
 tr=$!
 timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py tests/test_render_input_checks.py tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_fit.py tests/test_fit_pipeline.py tests/test_nbv_labels.py tests/test_train_run.py 2>&1 | tee $RES/tests_cuda.log | tail -8
