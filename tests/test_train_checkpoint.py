@@ -84,5 +84,7 @@ def test_export_and_load_pretrained(tmp_path):
     x = data[0]["image"][None]
     with torch.no_grad():
         assert torch.equal(net(x).features, tr.net.eval()(x).features)
+    blob = torch.load(f, weights_only=True)
+    assert blob["train_config"]["steps"] == 1 and blob["train_config"]["data"]["crop_size"] == 32
     with pytest.raises(FileNotFoundError, match="no pretrained network"):
         load_pretrained(tmp_path / "missing.pt")

@@ -117,14 +117,16 @@ def _to_tuple(x):
 def export_pretrained(checkpoint: str | os.PathLike, out: str | os.PathLike,
                       dtype: torch.dtype = torch.bfloat16) -> Path:
     """Write the network and bank of a training checkpoint as an inference file (what
-    ``nbf.model.load_pretrained`` reads), floating tensors stored as ``dtype``."""
+    ``nbf.model.load_pretrained`` reads), floating tensors stored as ``dtype``; the whole
+    training configuration travels with it under ``train_config``."""
     from ..model.net import PRETRAINED_FORMAT
 
     state = load_checkpoint(checkpoint)
     cast = lambda sd: {k: v.to(dtype) if v.is_floating_point() else v for k, v in sd.items()}  # noqa
     blob = {"format": PRETRAINED_FORMAT, "net_config": state["config"]["model"],
             "net": cast(state["model"]), "bank": cast(state["bank"]), "step": state["step"],
-            "nbv": state["config"]["nbv"]}
+            "nbv": state["config"]["nbv"],
+            "train_config": state["config"]}  # provenance: how the network was trained
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
