@@ -84,3 +84,28 @@ def test_twin_matches_torchvision():
     twin = ResNet(50).state_dict()
     assert list(tv) == list(twin)
     assert all(torch.equal(tv[k], twin[k]) for k in tv)
+
+
+def test_the_shipped_network_loads_and_says_how_it_was_trained():
+    """The file in the package is a complete network: it loads by default, its bank has the
+    shape its NBV settings name, it maps a shipped demo crop to unit features on the 80 × 80
+    map, and it carries its training configuration."""
+    from nbf.data.demo_samples import load_samples
+    from nbf.model import load_pretrained
+    from nbf.model.net import PRETRAINED_PATH
+
+    if not PRETRAINED_PATH.is_file():
+        pytest.skip("this checkout ships no network")
+    blob = torch.load(PRETRAINED_PATH, weights_only=True)
+    net, bank = load_pretrained()
+    nbv = blob["nbv"]
+    assert bank.features.shape == (nbv["num_kernels"], nbv["num_orientations"],
+                                   blob["net_config"]["feature_dim"])
+    assert blob["train_config"]["steps"] == blob["step"] > 0
+    image = torch.from_numpy(load_samples()[0]["image"]).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        out = net.eval()(image)
+    assert out.features.shape[-2:] == (80, 80)
+    # bf16 weights, float32 normalisation: unit norm to float32 rounding
+    assert torch.allclose(out.features.norm(dim=1), torch.ones(1, 80, 80), atol=1e-4)
+    assert torch.isfinite(out.pose6d).all() and torch.isfinite(out.betas).all()
