@@ -189,14 +189,14 @@ def _nice_max(v: float) -> float:
     return float(np.ceil(v / step * 1.05) * step)
 
 
-def figure_error_vs_occluder(results: dict, W: int = 640, H: int = 420) -> Optional[np.ndarray]:
+def figure_error_vs_occluder(results: dict, W: int = 720, H: int = 420) -> Optional[np.ndarray]:
     """MPJPE per method against the AdvOcc patch side (0 = clean, 40, 80 at 224 px)."""
     settings = [s for s in ("clean", "advocc40", "advocc80") if s in results]
     if not settings:
         return None
     methods = list(results[settings[0]]["metrics"])
     img = np.full((H, W, 3), 255, np.uint8)
-    x0, y0, x1, y1 = 70, 40, W - 190, H - 60
+    x0, y0, x1, y1 = 70, 40, W - 270, H - 60  # room for the longest legend label
     vmax = _nice_max(max(results[s]["metrics"][m]["summary"]["mpjpe"]
                          for s in settings for m in methods))
     X = lambda size: x0 + (x1 - x0) * size / 80.0  # noqa: E731
