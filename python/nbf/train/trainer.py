@@ -275,7 +275,7 @@ class Trainer:
                 tqdm.write(msg)
             else:
                 print(msg, flush=True)
-        return min(end, fit)
+        return end
 
     @torch.no_grad()
     def _update_bank(self, terms) -> None:
