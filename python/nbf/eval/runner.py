@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from ..camera import feature_map_intrinsics, intrinsics_from_matrix
 from ..data.pipeline import denormalize_image, normalize_batch
 from ..data.progress import progress
+from ..fit.priors import project
 from ..model.unet import OUTPUT_STRIDE
 from .advocc import ADVOCC_SETTINGS, advocc_grid, paste_patches, patch_masks, \
     visible_under_patches, worst_positions
@@ -185,13 +186,6 @@ class _WithTextures(Dataset):
         return sample
 
 
-def _project(joints: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
-    """Camera-frame points [B, J, 3] → crop pixels [B, J, 2] with (fx, fy, cx, cy) [B, 4]."""
-    z = joints[..., 2:].clamp_min(1e-6)
-    f, c = intrinsics[:, None, :2], intrinsics[:, None, 2:]
-    return joints[..., :2] / z * f + c
-
-
 def _to(batch: dict, device) -> dict:
     return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -288,7 +282,7 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig
             fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
             out[prefix + "fit_plain"] = dict(joints3d=fp.joints_lsp, occlusion=fp.occlusion)
     for v in out.values():
-        v["joints2d"] = _project(v["joints3d"], batch.intrinsics)
+        v["joints2d"] = project(v["joints3d"], batch.intrinsics)
     return out
 
 
