@@ -1,0 +1,54 @@
+"""bench/ablation_config.py: an ablation changes only what it names and keeps the main budget."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from nbf.train.config import TrainConfig, config_from_dict, config_to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("ablation_config",
+                                                  ROOT / "bench" / "ablation_config.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+    return out
+
+
+@pytest.mark.parametrize("name,changed", [
+    ("o1", {"nbv.num_orientations": 1}),
+    ("o3", {"nbv.orientation_scheme": "release", "nbv.num_orientations": 3}),
+    ("nocontrast", {"loss.contrastive": False}),
+])
+def test_ablation_changes_only_its_keys_and_drops_the_budget(name, changed):
+    mod = _module()
+    # a main run that a time budget stopped at 482 of its configured steps
+    main = config_to_dict(TrainConfig(steps=482, batch_size=32, time_budget_s=6000.0))
+    before = json.dumps(main, sort_keys=True)
+    abl = mod.ablation_config(main, name, workers=3)
+    cfg = config_from_dict(abl)  # loads as a TrainConfig
+    assert cfg.steps == 482 and cfg.batch_size == 32 and cfg.time_budget_s == 0.0
+    diff = {k: v for k, v in _flat(abl).items() if _flat(main)[k] != v}
+    assert diff == {**changed, "time_budget_s": 0.0, "data.workers": 3}
+    assert json.dumps(main, sort_keys=True) == before  # the main record is left as it was
+
+
+def test_unknown_ablation_and_foreign_records_are_refused():
+    mod = _module()
+    main = config_to_dict(TrainConfig())
+    with pytest.raises(ValueError, match="ablation must be one of"):
+        mod.ablation_config(main, "o2")
+    del main["nbv"]["num_orientations"]
+    with pytest.raises(ValueError, match="nbv.num_orientations"):
+        mod.ablation_config(main, "o1")
