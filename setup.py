@@ -97,7 +97,7 @@ setup(
     packages=["nbf_ext"] + find_packages(where="python"),
     package_dir={"nbf_ext": "nbf_ext", "": "python"},
     package_data={"nbf": ["body/assets/*.npz", "body/assets/*.md", "data/assets/*.npz",
-                          "data/assets/*.md", "model/assets/*.pt"]},
+                          "data/assets/*.md", "model/assets/*.pt", "model/assets/*.toml"]},
     include_package_data=True,
     ext_modules=ext_modules,
     cmdclass=cmdclass,
