@@ -36,7 +36,7 @@ from nbf.eval import evaluate_joints
 from nbf.fit.pipeline import NBFPipeline
 from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
-from nbf.nbv.labels import feature_labels
+from nbf.train.labels import batch_labels
 
 import _meta
 
@@ -77,8 +77,7 @@ def run(pipe: NBFPipeline, num: int, seed: int, device, batch: int, workers: int
             images = b["image"].float()
             K = intrinsics_from_matrix(b["K"].float())
             res = pipe(images, K)
-            lab = feature_labels(pipe.nbv, b["surface_map"], b["occlusion_mask"],
-                                 b["smpl_joints3d"][..., :3].float(), stride=OUTPUT_STRIDE)
+            lab = batch_labels(pipe.nbv, b, res.features.shape[-2:], OUTPUT_STRIDE)
             feats = oracle_features(pipe, lab, res.features)
             r = res.init
             Kf = feature_map_intrinsics(K, stride=OUTPUT_STRIDE)
