@@ -4,7 +4,7 @@
 
 For every test body and the first ``--train-bodies`` train bodies, at the rest pose and at
 ``--poses`` random poses (the synthetic engine's pose sampler, seeded): the template's β (10 and
-16 components), pose and translation are fitted (``nbf.body.shape_fit.fit_shape``, Adam, pose
+16 components), pose and translation are fitted (``nbf.body.shape_fit.fit_shape``, L-BFGS, pose
 started at the truth) to the body's 24 ground-truth joints and to its vertices that are template
 vertices (exact correspondences: the template is a vertex subset of the same Anny mesh). Then
 joint error (24 joints, mm), surface error at those correspondences (mm), and the symmetric
@@ -100,7 +100,7 @@ def main() -> None:
     p.add_argument("--train-bodies", type=int, default=6)
     p.add_argument("--poses", type=int, default=2, help="random poses besides the rest pose")
     p.add_argument("--betas", type=int, nargs="+", default=[10, 16], help="components fitted")
-    p.add_argument("--steps", type=int, default=None, help="Adam steps (default: fit_shape's)")
+    p.add_argument("--steps", type=int, default=None, help="L-BFGS iterations (default: fit_shape's)")
     p.add_argument("--out", default=str(OUT))
     args = p.parse_args()
     dev = torch.device(args.device)
@@ -145,7 +145,7 @@ def main() -> None:
               "torch": torch.__version__, "python": platform.python_version(),
               "git_commit": _meta.git_commit(), "seconds": round(time.time() - t0, 1),
               "poses": "rest (T-pose) and random poses of nbf.data.PoseSampler (zero root)",
-              "fit": "Adam on beta, pose (axis-angle), translation; pose starts at the truth, "
+              "fit": "L-BFGS on beta, pose (axis-angle), translation; pose starts at the truth, "
                      "beta at the least-squares projection of the rest body; fitted to every "
                      f"{FIT_STRIDE}rd correspondence, errors over all",
               "steps": args.steps, "train_bodies": args.train_bodies,
