@@ -123,8 +123,8 @@ def add_demo_parser(subparsers) -> None:
                       help="network file (export_pretrained); default: the shipped network, "
                            "or, when none is shipped, the fitter alone on oracle features")
     demo.add_argument("--steps-scale", type=float, default=None,
-                      help="multiply the fitting steps (default 0.5 for a fast CPU demo; "
-                           "1: the release's 40 + 80)")
+                      help="multiply the fitting steps (default: 0.5 on the CPU for a fast demo, "
+                           "1 on a GPU: the release's 40 + 80)")
     demo.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     demo.add_argument("--num", type=int, default=None,
                       help="only the first NUM shipped samples (default: all 4)")

@@ -58,7 +58,9 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
     from nbf.model.net import PRETRAINED_PATH
 
     start = time.perf_counter()
-    scale = DEMO_STEPS_SCALE if steps_scale is None else steps_scale
+    if steps_scale is None:  # the GPU runs the release's schedule in seconds
+        steps_scale = DEMO_STEPS_SCALE if str(device).startswith("cpu") else 1.0
+    scale = steps_scale
     samples = load_samples()[:num]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
