@@ -16,6 +16,7 @@ release's orientation scheme, O = 3), ``nocontrast`` (no contrastive term).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 from pathlib import Path
 
@@ -30,7 +31,7 @@ def ablation_config(main: dict, ablation: str, workers: int | None = None) -> di
     """The main run's config dict with ``ablation``'s changes, its final steps, no budget."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {sorted(ABLATIONS)}, got {ablation!r}")
-    cfg = json.loads(json.dumps(main))
+    cfg = copy.deepcopy(main)
     for section, changes in ABLATIONS[ablation].items():
         for key, value in changes.items():
             if key not in cfg.get(section, {}):

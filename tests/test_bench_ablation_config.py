@@ -39,7 +39,8 @@ def test_ablation_changes_only_its_keys_and_drops_the_budget(name, changed):
     abl = mod.ablation_config(main, name, workers=3)
     cfg = config_from_dict(abl)  # loads as a TrainConfig
     assert cfg.steps == 482 and cfg.batch_size == 32 and cfg.time_budget_s == 0.0
-    diff = {k: v for k, v in _flat(abl).items() if _flat(main)[k] != v}
+    flat_main = _flat(main)
+    diff = {k: v for k, v in _flat(abl).items() if flat_main[k] != v}
     assert diff == {**changed, "time_budget_s": 0.0, "data.workers": 3}
     assert json.dumps(main, sort_keys=True) == before  # the main record is left as it was
 

@@ -58,9 +58,9 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
     from nbf.model.net import PRETRAINED_PATH
 
     start = time.perf_counter()
-    if steps_scale is None:  # two CPU cores need the cut; a GPU does not
-        steps_scale = DEMO_STEPS_SCALE if str(device).startswith("cpu") else 1.0
     scale = steps_scale
+    if scale is None:  # two CPU cores need the cut; a GPU does not
+        scale = DEMO_STEPS_SCALE if str(device).startswith("cpu") else 1.0
     samples = load_samples()[:num]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
