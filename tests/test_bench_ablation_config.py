@@ -53,3 +53,17 @@ def test_unknown_ablation_and_foreign_records_are_refused():
     del main["nbv"]["num_orientations"]
     with pytest.raises(ValueError, match="nbv.num_orientations"):
         mod.ablation_config(main, "o1")
+
+
+@pytest.mark.parametrize("name", ["o1", "o3", "nocontrast"])
+def test_committed_ablation_records_are_the_main_record_with_one_change(name):
+    """Each committed ablation run trained what ablation_config makes from the shipped
+    network's record, and its train.toml is that config (so the docs' commands remake it)."""
+    from nbf.train.config import load_config
+    mod = _module()
+    results = ROOT / "bench" / "results"
+    main = json.loads((results / "nbf_net" / "config.json").read_text())
+    ran = json.loads((results / f"nbf_net_{name}" / "config.json").read_text())
+    assert _flat(ran) == _flat(mod.ablation_config(main, name))
+    toml = config_to_dict(load_config(results / f"nbf_net_{name}" / "train.toml"))
+    assert _flat(json.loads(json.dumps(toml))) == _flat(ran)
