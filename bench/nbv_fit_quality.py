@@ -100,7 +100,7 @@ def main() -> None:
         named=named, grid=grid)
     _meta.write_json(args.out, result, indent=1)
     keys = ("iou", "coverage", "hard_iou", "front_ring", "heaviest_exact", "heaviest_ring",
-            "background_weight_share")
+            "heaviest_ring_uniform", "heaviest_ring_mixed", "background_weight_share")
     print(f"{'setting':58s} " + " ".join(f"{k[:12]:>12s}" for k in keys))
     for name, row in list(named.items()) + [(f"{r['model']} cutoff {r['render']['cutoff']}", r)
                                             for r in grid]:

@@ -52,3 +52,15 @@ def test_release_precision_stays_an_option(bm):
     assert torch.equal(nbv.rest_precisions, 4000.0 * torch.eye(3).expand(858, 3, 3))
     # on the vertices, as the release
     assert torch.equal(nbv.rest_means, bm.v_template[nbv.kernel_vertex].double().float())
+
+
+def test_correspondence_split_partitions_the_silhouette(bm, samples):
+    """Uniform and mixed pixels partition the silhouette, so their shares recombine to the
+    pooled figure; the mixed ones (outlines, a limb over the torso) are the harder ones."""
+    q = _quality(NeuralBodyVolume.from_body_model(bm), samples)
+    assert 0.3 < q.uniform_share < 0.95, q
+    pooled = q.uniform_share * q.heaviest_ring_uniform \
+        + (1 - q.uniform_share) * q.heaviest_ring_mixed
+    # the three shares are float32 ratios of pixel counts (~10⁴ pixels): 1e-5 is rounding
+    assert abs(pooled - q.heaviest_ring) < 1e-5, (pooled, q)
+    assert q.heaviest_ring_mixed < q.heaviest_ring_uniform, q

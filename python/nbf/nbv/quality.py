@@ -12,7 +12,10 @@ labels of the same sample (``labels.py``):
   plain likelihood used);
 * correspondence over silhouette pixels: the front slot's kernel and the heaviest slot's
   kernel, equal to the labelled kernel (exact) or in its 1-ring, self included (ring); a
-  pixel the volume leaves empty counts as a miss;
+  pixel the volume leaves empty counts as a miss; the heaviest slot's ring share is also split
+  into uniform pixels (all of the block's crop pixels see the labelled kernel or its 1-ring)
+  and mixed ones (the block holds background or a surface that is not a neighbour: the outline,
+  or a limb in front of the torso);
 * background weight share: the render weight that falls outside the silhouette, of all the
   weight (what an unmasked splat would learn from background pixels).
 
@@ -42,6 +45,9 @@ class FitQuality:
     front_ring: float
     heaviest_exact: float
     heaviest_ring: float
+    uniform_share: float  # of silhouette pixels, the uniform ones
+    heaviest_ring_uniform: float
+    heaviest_ring_mixed: float
     background_weight_share: float
     per_sample_iou: list
 
@@ -77,8 +83,8 @@ def fit_quality(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: torch.Tens
     B, S, _ = surface_map.shape
     with torch.no_grad():
         r = render_ground_truth(nbv, pose, betas, transl, K, S, stride)
-    kernel_map = L.block_mode(L.surface_kernels(nbv.vertex_kernel, surface_map), stride,
-                              nbv.num_kernels)
+    seen = L.surface_kernels(nbv.vertex_kernel, surface_map)
+    kernel_map = L.block_mode(seen, stride, nbv.num_kernels)
     sil = kernel_map >= 0
     fg = foreground_mask(r)
     hard = r.indices[..., 0] >= 0
@@ -89,14 +95,17 @@ def fit_quality(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: torch.Tens
     heavy = idx.gather(-1, r.weights.argmax(-1, keepdim=True)).squeeze(-1)
     heavy = torch.where(r.weights.amax(-1) > 0, heavy, torch.full_like(heavy, -1))
     n_sil = sil.sum().clamp_min(1)
+    block = L.blocks(seen, stride)  # B x h x w x s²
+    uniform = sil & ((block >= 0) & ring[kernel_map.clamp_min(0)[..., None],
+                                         block.clamp_min(0)]).all(-1)
 
-    def share(pred: torch.Tensor, within_ring: bool) -> float:
-        ok = (pred >= 0) & sil
+    def share(pred: torch.Tensor, within_ring: bool, where: torch.Tensor = sil) -> float:
+        ok = (pred >= 0) & where
         if within_ring:
             hit = ring[kernel_map.clamp_min(0), pred.clamp_min(0)]
         else:
             hit = pred == kernel_map
-        return float((ok & hit).sum() / n_sil)
+        return float((ok & hit).sum() / where.sum().clamp_min(1))
 
     def iou(a: torch.Tensor) -> float:
         return float((a & sil).sum() / (a | sil).sum().clamp_min(1))
@@ -107,5 +116,8 @@ def fit_quality(nbv, pose: torch.Tensor, betas: torch.Tensor, transl: torch.Tens
         iou=iou(fg), coverage=float((fg & sil).sum() / n_sil), hard_iou=iou(hard),
         front_exact=share(front, False), front_ring=share(front, True),
         heaviest_exact=share(heavy, False), heaviest_ring=share(heavy, True),
+        uniform_share=float(uniform.sum() / n_sil),
+        heaviest_ring_uniform=share(heavy, True, uniform),
+        heaviest_ring_mixed=share(heavy, True, sil & ~uniform),
         background_weight_share=float(wsum[~sil].sum() / wsum.sum().clamp_min(1e-12)),
         per_sample_iou=[round(float(v), 4) for v in per])
