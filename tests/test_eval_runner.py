@@ -149,6 +149,21 @@ def test_bad_arguments_are_named():
         (runner.SETTINGS, runner.SEARCHES, runner.ABLATIONS)
 
 
+def test_fit_schedule_and_steps_make_the_stages():
+    from nbf.eval.command import fit_config
+    from nbf.fit import RELEASE_STAGES, TRANSL_STAGES
+    assert fit_config(None).stages == RELEASE_STAGES
+    assert fit_config(None, "transl").stages == TRANSL_STAGES
+    short = fit_config("3,5", "transl").stages
+    assert [s.steps for s in short] == [3, 5]
+    assert [s.params for s in short] == [s.params for s in TRANSL_STAGES]
+    assert "transl" in short[1].params and "transl" not in fit_config("3,5").stages[1].params
+    with pytest.raises(ValueError, match="--fit-schedule"):
+        fit_config(None, "vposer")
+    with pytest.raises(ValueError, match="--fit-steps"):
+        fit_config("40", "transl")
+
+
 def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid):
     """--search fit: the chosen corner is the argmax over positions of the fit's MPJPE on the
     joints left visible, recomputed here from fits of all the pasted crops."""

@@ -242,6 +242,9 @@ def add_eval_parser(subparsers) -> None:
     ev.add_argument("--crop-size", type=int, default=320, help="crop side (default 320)")
     ev.add_argument("--fit-steps", default=None, metavar="N1,N2",
                     help="fitter stage lengths (default the release's 40,80)")
+    ev.add_argument("--fit-schedule", choices=("release", "transl"), default="release",
+                    help="release: translation frozen in stage 2 (default); transl: free in "
+                         "both stages (nbf.fit.TRANSL_STAGES)")
     ev.add_argument("--workers", type=int, default=0, help="data loader workers (default 0)")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.add_argument("--out", required=True, help="output folder")

@@ -38,17 +38,24 @@ def parse_checkpoints(entries: Optional[Sequence[str]]) -> List[Tuple[str, Optio
     return out
 
 
-def fit_config(steps: Optional[str]):
-    """The release's FitConfig, optionally with other stage lengths ("40,80")."""
-    from ..fit.fitter import RELEASE_STAGES, FitConfig, Stage
+FIT_SCHEDULES = ("release", "transl")  # RELEASE_STAGES; TRANSL_STAGES (translation free in both)
 
+
+def fit_config(steps: Optional[str], schedule: str = "release"):
+    """The release's FitConfig, optionally with other stage lengths ("40,80") and the
+    ``transl`` schedule (``TRANSL_STAGES``) in place of the release's."""
+    from ..fit.fitter import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Stage
+
+    if schedule not in FIT_SCHEDULES:
+        raise ValueError(f"--fit-schedule must be one of {FIT_SCHEDULES}, got {schedule!r}")
+    stages = RELEASE_STAGES if schedule == "release" else TRANSL_STAGES
     if not steps:
-        return FitConfig()
+        return FitConfig(stages=stages)
     n = [int(s) for s in steps.split(",")]
-    if len(n) != len(RELEASE_STAGES) or min(n) < 0:
-        raise ValueError(f"--fit-steps must be {len(RELEASE_STAGES)} comma-separated counts "
+    if len(n) != len(stages) or min(n) < 0:
+        raise ValueError(f"--fit-steps must be {len(stages)} comma-separated counts "
                          f">= 0, got {steps!r}")
-    return FitConfig(stages=tuple(Stage(k, s.params) for k, s in zip(n, RELEASE_STAGES)))
+    return FitConfig(stages=tuple(Stage(k, s.params) for k, s in zip(n, stages)))
 
 
 def load_data(spec: str, num: Optional[int], seed: int, crop_size: int,
@@ -89,7 +96,7 @@ def eval_command(args) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
-    fcfg = fit_config(args.fit_steps)
+    fcfg = fit_config(args.fit_steps, getattr(args, "fit_schedule", "release"))
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
@@ -109,6 +116,7 @@ def eval_command(args) -> int:
                 search=args.search, ablations=list(cfg.ablations),
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
+                fit_stages=[list(s.params) for s in fcfg.stages],
                 models={n: p or "shipped network" for n, p in ckpts})
 
     def write_partial(done: dict) -> None:  # after each setting but the last
