@@ -20,16 +20,10 @@ import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from nbf import demo as D
-from nbf.body import load_template
-from nbf.body.rotations import axis_angle_to_matrix
-from nbf.camera import feature_map_intrinsics
 from nbf.data.demo_samples import load_samples
+from nbf.demo import _metrics, oracle_problem
 from nbf.fit import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Fitter
-from nbf.model.unet import OUTPUT_STRIDE
-from nbf.nbv import NeuralBodyVolume
 
 import _meta
 
@@ -42,43 +36,25 @@ def main() -> None:
     p.add_argument("--out", required=True)
     a = p.parse_args()
     samples = load_samples()
-    g = torch.Generator().manual_seed(D.ORACLE_SEED)
-    body = load_template()
-    nbv = NeuralBodyVolume.from_body_model(body)
-    bank = F.normalize(torch.randn(nbv.num_kernels, nbv.num_orientations, D.ORACLE_DIM,
-                                   generator=g), dim=-1)
-    bg = F.normalize(torch.randn(D.ORACLE_DIM, generator=g), dim=0)
-    t = lambda k: torch.from_numpy(np.stack([s[k] for s in samples])).float()  # noqa: E731
-    pose, transl = t("pose"), t("transl")
-    betas = t("betas") if t("betas").shape[1] == nbv.num_betas else None
-    go = axis_angle_to_matrix(pose[:, :3])
-    bp = axis_angle_to_matrix(pose[:, 3:].reshape(-1, 23, 3))
-    S = samples[0]["image"].shape[0]
-    K = torch.from_numpy(np.stack([D._intrinsics(s["K"]) for s in samples])).float()
-    Kf = feature_map_intrinsics(K, stride=OUTPUT_STRIDE)
-    feats = D._oracle_features(nbv, bank, bg, go, bp, betas, transl, Kf, S // OUTPUT_STRIDE,
-                               [s["patch"] for s in samples], g, OUTPUT_STRIDE)
-    bp0, tr0 = D._perturb(pose[:, 3:].reshape(-1, 23, 3), transl, g)
-    with torch.no_grad():
-        init_lsp = body(betas=betas, global_orient=go[:, None], body_pose=bp0,
-                        transl=tr0).joints_lsp
-    centre = t("keypoints3d").mean(1)[:, 2]
+    o = oracle_problem(samples)
+    gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).float()
+    centre = gt.mean(1)[:, 2]
     rows = {}
     for name, stages in SCHEDULES.items():
         cfg = FitConfig(stages=stages, flip_check=False, cuda_graph=False)
-        fitter = Fitter(nbv, bank, bg, cfg, body_model=body)
+        fitter = Fitter(o.nbv, o.bank, o.bg, cfg, body_model=o.body)
         t0 = time.perf_counter()
-        fit = fitter.fit(feats, Kf, go, bp0, betas, tr0)
-        m = D._metrics(init_lsp, fit.joints_lsp, t("keypoints3d"))
+        fit = fitter.fit(o.features, o.Kf, o.global_orient, o.body_pose0, o.betas, o.transl0)
+        m = _metrics(o.init_lsp, fit.joints_lsp, gt)
         depth = (fit.joints_lsp.mean(1)[:, 2] - centre).abs()
         rows[name] = dict(mpjpe_mm=[round(v, 1) for v in m["fit_mpjpe"]],
                           pa_mpjpe_mm=[round(v, 1) for v in m["fit_pa_mpjpe"]],
                           depth_error_m=[round(float(v), 3) for v in depth],
                           seconds=round(time.perf_counter() - t0, 1))
-        init = dict(mpjpe_mm=[round(v, 1) for v in m["init_mpjpe"]],
-                    depth_error_m=[round(float(v), 3)
-                                   for v in (init_lsp.mean(1)[:, 2] - centre).abs()],
-                    distance_m=[round(float(v), 2) for v in centre])
+    init = dict(mpjpe_mm=[round(v, 1) for v in m["init_mpjpe"]],
+                depth_error_m=[round(float(v), 3)
+                               for v in (o.init_lsp.mean(1)[:, 2] - centre).abs()],
+                distance_m=[round(float(v), 2) for v in centre])
     result = dict(what=__doc__.splitlines()[0], provenance=samples[0]["provenance"],
                   num_samples=len(samples), init=init, schedules=rows, device="cpu",
                   torch=torch.__version__, commit=_meta.git_commit())

@@ -107,17 +107,34 @@ def _network_mode(samples, path, scale, device, log):
     return _with_notes(fit_panel(pipe, crops, res), crops, metrics), metrics
 
 
-def _oracle_mode(samples, scale, log):
+@dataclass
+class OracleProblem:
+    """The oracle mode's fitting problem on the demo samples (``oracle_problem``)."""
+
+    body: object
+    nbv: object
+    bank: torch.Tensor  # [N, O, ORACLE_DIM]
+    bg: torch.Tensor  # [ORACLE_DIM]
+    global_orient: torch.Tensor  # [B, 3, 3], the truth (the start faces the right way)
+    betas: Optional[torch.Tensor]  # None where the samples' β are not the template's
+    K: torch.Tensor  # [B, 4] crop intrinsics
+    Kf: torch.Tensor  # [B, 4] feature-map intrinsics
+    features: torch.Tensor  # [B, ORACLE_DIM, h, h]
+    body_pose0: torch.Tensor  # [B, 23, 3, 3], the perturbed start
+    transl0: torch.Tensor  # [B, 3]
+    init_lsp: torch.Tensor  # [B, 14, 3], the start's evaluation joints
+
+
+def oracle_problem(samples) -> OracleProblem:
+    """A random bank rendered at each sample's truth with noise (``_oracle_features``) and the
+    start ``_perturb`` makes, all from ``ORACLE_SEED``: what the oracle mode fits."""
     import torch.nn.functional as F
 
     from nbf.body import load_template
     from nbf.body.rotations import axis_angle_to_matrix
     from nbf.camera import feature_map_intrinsics
-    from nbf.fit import TRANSL_STAGES, FitConfig, Fitter
-    from nbf.infer import scale_steps
     from nbf.model.unet import OUTPUT_STRIDE
     from nbf.nbv import NeuralBodyVolume
-    from nbf.panels import panel
 
     g = torch.Generator().manual_seed(ORACLE_SEED)
     body = load_template()
@@ -135,18 +152,30 @@ def _oracle_mode(samples, scale, log):
     feats = _oracle_features(nbv, bank, bg, go, bp, betas, transl, Kf, S // OUTPUT_STRIDE,
                              [s["patch"] for s in samples], g, OUTPUT_STRIDE)
     bp0, tr0 = _perturb(pose[:, 3:].reshape(-1, 23, 3), transl, g)
-    # the start is known to face the right way (no flip check), and the translation stays free
-    # in stage 2 (TRANSL_STAGES): with the release's choices one start flipped and one kept a
-    # depth error it could not undo (docs/fit.md)
-    cfg = FitConfig(stages=TRANSL_STAGES, flip_check=False, cuda_graph=False)
-    fitter = Fitter(nbv, bank, bg, scale_steps(cfg, scale), body_model=body)
-    t0 = time.perf_counter()
-    fit = fitter.fit(feats, Kf, go, bp0, betas, tr0)
-    log(f"fitting {len(samples)} samples: {time.perf_counter() - t0:.1f} s on cpu")
     with torch.no_grad():
         init_lsp = body(betas=betas, global_orient=go[:, None], body_pose=bp0,
                         transl=tr0).joints_lsp
-    metrics = _metrics(init_lsp, fit.joints_lsp, t("keypoints3d"))
+    return OracleProblem(body, nbv, bank, bg, go, betas, K, Kf, feats, bp0, tr0, init_lsp)
+
+
+def _oracle_mode(samples, scale, log):
+    from nbf.fit import TRANSL_STAGES, FitConfig, Fitter
+    from nbf.infer import scale_steps
+    from nbf.panels import panel
+
+    o = oracle_problem(samples)
+    body, nbv, go, betas, K, bp0, tr0 = o.body, o.nbv, o.global_orient, o.betas, o.K, \
+        o.body_pose0, o.transl0
+    # the start is known to face the right way (no flip check), and the translation stays free
+    # in stage 2 (TRANSL_STAGES): from these starts the release's frozen translation ends
+    # worse (bench/fit_schedule_oracle.py, docs/fit.md)
+    cfg = FitConfig(stages=TRANSL_STAGES, flip_check=False, cuda_graph=False)
+    fitter = Fitter(nbv, o.bank, o.bg, scale_steps(cfg, scale), body_model=body)
+    t0 = time.perf_counter()
+    fit = fitter.fit(o.features, o.Kf, go, bp0, betas, tr0)
+    log(f"fitting {len(samples)} samples: {time.perf_counter() - t0:.1f} s on cpu")
+    gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).float()
+    metrics = _metrics(o.init_lsp, fit.joints_lsp, gt)
     zero = torch.zeros(len(samples), nbv.num_betas) if betas is None else betas
     rows = []
     for n, s in enumerate(samples):

@@ -96,7 +96,7 @@ def eval_command(args) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
-    fcfg = fit_config(args.fit_steps, getattr(args, "fit_schedule", "release"))
+    fcfg = fit_config(args.fit_steps, args.fit_schedule)
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
