@@ -162,6 +162,9 @@ def test_fit_schedule_and_steps_make_the_stages():
         fit_config(None, "vposer")
     with pytest.raises(ValueError, match="--fit-steps"):
         fit_config("40", "transl")
+    from nbf import cli
+    from nbf.fit import FIT_SCHEDULES
+    assert cli.FIT_SCHEDULES == tuple(FIT_SCHEDULES)
 
 
 def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid):

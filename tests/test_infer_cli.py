@@ -141,6 +141,28 @@ def test_api_rejects_a_wrong_crop_size(checkpoint):
         load_boxes("/nonexistent/boxes.json")
 
 
+def test_fit_schedule_reaches_the_pipeline(checkpoint, images, tmp_path, monkeypatch):
+    import nbf.infer as infer
+    from nbf.fit import TRANSL_STAGES
+
+    seen = []
+    real = infer.load_pipeline
+
+    def spy(*a, **kw):
+        pipe = real(*a, **kw)
+        seen.append(pipe.config.stages)
+        return pipe
+
+    monkeypatch.setattr(infer, "load_pipeline", spy)
+    assert _fit(images / "tall.jpg", "--checkpoint", checkpoint, "--out", tmp_path / "o",
+                "--fit-schedule", "transl") == 0
+    # scaled to one step a stage, but the transl schedule's free parameters
+    assert [s.params for s in seen[0]] == [s.params for s in TRANSL_STAGES]
+    assert [s.steps for s in seen[0]] == [1, 2]
+    with pytest.raises(InputError, match="--fit-schedule"):
+        infer.load_pipeline(str(checkpoint), schedule="vposer")
+
+
 def test_demo_with_a_checkpoint_runs_the_network(checkpoint, tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint),

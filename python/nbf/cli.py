@@ -171,6 +171,10 @@ def add_train_parser(subparsers) -> None:
     tr.set_defaults(func=_cmd_train)
 
 
+# nbf.fit.FIT_SCHEDULES' names, spelt out so `nbf --help` imports no torch (a test checks them)
+FIT_SCHEDULES = ("release", "transl")
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from nbf.infer import main_fit
 
@@ -191,6 +195,9 @@ def add_fit_parser(subparsers) -> None:
     fit.add_argument("--batch-size", type=int, default=2, help="crops per batch (default 2)")
     fit.add_argument("--steps-scale", type=float, default=1.0,
                      help="multiply every fitting stage's steps (default 1: 40 + 80)")
+    fit.add_argument("--fit-schedule", choices=FIT_SCHEDULES, default="release",
+                     help="release: translation frozen in stage 2 (default); transl: free in "
+                          "both stages (nbf.fit.TRANSL_STAGES)")
     fit.add_argument("--focal", type=float, default=None,
                      help="the image's focal length in pixels (default: a virtual camera, "
                           "f = 5000 at the 320 px crop)")
@@ -242,7 +249,7 @@ def add_eval_parser(subparsers) -> None:
     ev.add_argument("--crop-size", type=int, default=320, help="crop side (default 320)")
     ev.add_argument("--fit-steps", default=None, metavar="N1,N2",
                     help="fitter stage lengths (default the release's 40,80)")
-    ev.add_argument("--fit-schedule", choices=("release", "transl"), default="release",
+    ev.add_argument("--fit-schedule", choices=FIT_SCHEDULES, default="release",
                     help="release: translation frozen in stage 2 (default); transl: free in "
                          "both stages (nbf.fit.TRANSL_STAGES)")
     ev.add_argument("--workers", type=int, default=0, help="data loader workers (default 0)")

@@ -43,11 +43,12 @@ class InputError(ValueError):
 # ---------------------------------------------------------------------------- the network
 
 def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_scale: float = 1.0,
-                  config=None):
+                  config=None, schedule: str = "release"):
     """``NBFPipeline`` of a file written by ``export_pretrained`` (default: the shipped one),
-    its fitting schedule scaled by ``steps_scale``. Raises InputError naming a missing, corrupt
-    or foreign file, or an unavailable device."""
-    from nbf.fit import FitConfig
+    fitting with the named schedule (``nbf.fit.FIT_SCHEDULES``; ignored when ``config`` is
+    given) scaled by ``steps_scale``. Raises InputError naming a missing, corrupt or foreign
+    file, an unknown schedule or an unavailable device."""
+    from nbf.fit import FIT_SCHEDULES, FitConfig
     from nbf.fit.pipeline import NBFPipeline
     from nbf.model.net import PRETRAINED_PATH
 
@@ -55,6 +56,9 @@ def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_s
         raise InputError(f"--device must be cpu or cuda, got {device!r}")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise InputError(f"--device {device}: no CUDA device is available")
+    if schedule not in FIT_SCHEDULES:
+        raise InputError(f"--fit-schedule must be one of {tuple(FIT_SCHEDULES)}, "
+                         f"got {schedule!r}")
     path = Path(checkpoint) if checkpoint else PRETRAINED_PATH
     if not path.is_file():
         if checkpoint:
@@ -62,7 +66,9 @@ def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_s
         raise InputError(f"no trained network is shipped with this nbf ({path} is missing): "
                          "pass --checkpoint FILE (a file written by "
                          "nbf.train.checkpoint.export_pretrained)")
-    cfg = scale_steps(config or FitConfig(cuda_graph=device.startswith("cuda")), steps_scale)
+    cfg = config or FitConfig(stages=FIT_SCHEDULES[schedule],
+                              cuda_graph=device.startswith("cuda"))
+    cfg = scale_steps(cfg, steps_scale)
     try:
         return NBFPipeline.from_pretrained(str(path), device=device, config=cfg)
     except Exception as err:  # torch.load / state-dict errors: all mean "not a usable file"
@@ -252,7 +258,8 @@ def result_records(crops: Sequence[Crop], out) -> List[dict]:
 
 
 def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", batch_size=2,
-              steps_scale=1.0, focal=None, show_progress=True, log=print) -> Tuple[int, int]:
+              steps_scale=1.0, focal=None, show_progress=True, log=print,
+              schedule="release") -> Tuple[int, int]:
     """``nbf fit``: fit every image of ``target`` (a file or folder), write ``NAME.json`` and
     ``NAME.png`` per crop into ``out_dir``. An unreadable image (or a bad box) in a folder is
     reported and skipped. Returns (images done, images skipped)."""
@@ -269,7 +276,7 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
         for k in boxes:
             if k not in names:
                 log(f"nbf fit: warning: boxes file names {k!r}, which is not among the images")
-    pipeline = load_pipeline(checkpoint, device, steps_scale)
+    pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     single = len(files) == 1 and not Path(target).is_dir()
@@ -318,7 +325,8 @@ def main_fit(args) -> int:
     done, skipped = fit_paths(args.input, args.out, args.checkpoint, args.boxes, args.device,
                               args.batch_size, args.steps_scale, args.focal,
                               show_progress=not args.quiet,
-                              log=lambda m: print(m, file=sys.stderr))
+                              log=lambda m: print(m, file=sys.stderr),
+                              schedule=args.fit_schedule)
     print(f"fitted {done} image(s) into {args.out}" +
           (f"; skipped {skipped} (see above)" if skipped else ""))
     if done == 0:

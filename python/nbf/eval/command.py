@@ -38,17 +38,15 @@ def parse_checkpoints(entries: Optional[Sequence[str]]) -> List[Tuple[str, Optio
     return out
 
 
-FIT_SCHEDULES = ("release", "transl")  # RELEASE_STAGES; TRANSL_STAGES (translation free in both)
-
-
 def fit_config(steps: Optional[str], schedule: str = "release"):
     """The release's FitConfig, optionally with other stage lengths ("40,80") and the
     ``transl`` schedule (``TRANSL_STAGES``) in place of the release's."""
-    from ..fit.fitter import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Stage
+    from ..fit.fitter import FIT_SCHEDULES, FitConfig, Stage
 
     if schedule not in FIT_SCHEDULES:
-        raise ValueError(f"--fit-schedule must be one of {FIT_SCHEDULES}, got {schedule!r}")
-    stages = RELEASE_STAGES if schedule == "release" else TRANSL_STAGES
+        raise ValueError(f"--fit-schedule must be one of {tuple(FIT_SCHEDULES)}, "
+                         f"got {schedule!r}")
+    stages = FIT_SCHEDULES[schedule]
     if not steps:
         return FitConfig(stages=stages)
     n = [int(s) for s in steps.split(",")]

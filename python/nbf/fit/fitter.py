@@ -49,6 +49,8 @@ RELEASE_STAGES = (Stage(40, ("global_orient", "transl")), Stage(80, ("global_ori
 # the translation free in stage 2 as well (bench/fit_schedule_oracle.py compares the two).
 TRANSL_STAGES = (Stage(40, ("global_orient", "transl")),
                  Stage(80, ("global_orient", "body_pose", "transl")))
+# the names `nbf fit` and `nbf eval` take for them (--fit-schedule)
+FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 
 
 @dataclass(frozen=True)
@@ -451,4 +453,4 @@ def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
 
 
 __all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_STAGES", "TRANSL_STAGES",
-           "PARAM_NAMES"]
+           "FIT_SCHEDULES", "PARAM_NAMES"]
