@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from nbf.body.rotations import axis_angle_to_matrix
-from nbf.eval import evaluate_joints, pckh, procrustes_align
+from nbf.eval import evaluate_joints, pckh, procrustes_align, procrustes_rotation_deg
 from nbf.eval.metrics import LSP_HEAD_TOP, LSP_HIPS, LSP_NECK
 
 
@@ -26,6 +26,24 @@ def test_procrustes_recovers_a_known_similarity():
     aligned = procrustes_align(x, y)
     # float64 SVD of a well-conditioned 3 x 3 covariance: exact to ~1e-12
     assert torch.allclose(aligned, y, atol=1e-10)
+
+
+def test_procrustes_rotation_is_the_angle_of_the_applied_turn():
+    # x is y turned by a known angle about a known axis, then scaled, moved and jittered
+    y = _skeleton(4, seed=1)
+    angles = torch.tensor([0.0, 30.0, 100.0, 179.0], dtype=torch.float64)
+    axes = torch.nn.functional.normalize(torch.tensor(
+        [[0.0, 0.0, 1.0], [1.0, 2.0, -0.5], [0.0, 1.0, 0.0], [-1.0, 0.3, 0.2]],
+        dtype=torch.float64), dim=1)
+    R = axis_angle_to_matrix(axes * torch.deg2rad(angles)[:, None])
+    x = 1.7 * y @ R.transpose(1, 2) + torch.tensor([0.4, -2.0, 9.0], dtype=torch.float64)
+    got = procrustes_rotation_deg(x, y)
+    # exact data: float64 SVD, arccos loses precision only near 0° (sqrt of ~1e-16 → ~1e-6°)
+    assert torch.allclose(got, angles, atol=1e-5)
+    noisy = x + 0.002 * torch.randn(x.shape, generator=torch.Generator().manual_seed(2),
+                                    dtype=torch.float64)
+    # 2 mm of noise on a ~0.5 m skeleton turns the best fit by a fraction of a degree
+    assert torch.allclose(procrustes_rotation_deg(noisy, y), angles, atol=1.0)
 
 
 def test_procrustes_never_reflects():

@@ -47,14 +47,9 @@ def mid_hip(joints: torch.Tensor) -> torch.Tensor:
     return joints[:, list(LSP_HIPS)].mean(1)
 
 
-def procrustes_align(pred: torch.Tensor, target: torch.Tensor,
-                     weights: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """``pred`` moved by the similarity (scale, rotation, translation) that best fits it to
-    ``target`` in the weighted least-squares sense (Umeyama; reflections excluded).
-
-    pred, target [B, J, 3]; weights [B, J] ≥ 0 (None: all 1; a sample needs ≥ 3 joints of
-    positive weight for a unique rotation). → [B, J, 3] in pred's dtype.
-    """
+def _umeyama(pred: torch.Tensor, target: torch.Tensor, weights: Optional[torch.Tensor]):
+    """The weighted least-squares similarity target ≈ s · R (pred − mx) + my, in float64:
+    (s [B], R [B, 3, 3] a rotation, mx [B, 1, 3], my [B, 1, 3])."""
     x, y = pred.double(), target.double()
     w = torch.ones(x.shape[:2], dtype=x.dtype, device=x.device) if weights is None \
         else weights.to(x)
@@ -70,9 +65,30 @@ def procrustes_align(pred: torch.Tensor, target: torch.Tensor,
     D[:, -1] = d
     R = U @ torch.diag_embed(D) @ Vh
     var_x = (w * (xc ** 2).sum(-1)).sum(1).clamp_min(1e-24)
-    s = (S * D).sum(1) / var_x
-    aligned = s[:, None, None] * xc @ R.transpose(1, 2) + my
+    return (S * D).sum(1) / var_x, R, mx, my
+
+
+def procrustes_align(pred: torch.Tensor, target: torch.Tensor,
+                     weights: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """``pred`` moved by the similarity (scale, rotation, translation) that best fits it to
+    ``target`` in the weighted least-squares sense (Umeyama; reflections excluded).
+
+    pred, target [B, J, 3]; weights [B, J] ≥ 0 (None: all 1; a sample needs ≥ 3 joints of
+    positive weight for a unique rotation). → [B, J, 3] in pred's dtype.
+    """
+    s, R, mx, my = _umeyama(pred, target, weights)
+    aligned = s[:, None, None] * (pred.double() - mx) @ R.transpose(1, 2) + my
     return aligned.to(pred.dtype)
+
+
+def procrustes_rotation_deg(pred: torch.Tensor, target: torch.Tensor,
+                            weights: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The angle (degrees, [B] float64) of the rotation ``procrustes_align`` applies: how far
+    the predicted skeleton is turned as a whole from the truth. PA-MPJPE forgives this part
+    of the error and MPJPE does not; near 180° it is a front/back confusion."""
+    R = _umeyama(pred, target, weights)[1]
+    cos = ((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.arccos(cos))
 
 
 def joint_errors(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
