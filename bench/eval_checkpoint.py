@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from nbf.body import load_template
 from nbf.body.rotations import rot6d_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
-from nbf.eval import evaluate_joints
+from nbf.eval import evaluate_joints, procrustes_rotation_deg
 from nbf.model import kernel_identification, load_pretrained
 from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.labels import feature_labels
@@ -59,9 +59,13 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
     ident = {k: sum(h[k] * h["pixels"] for h in feats_hits) / max(pixels, 1)
              for k in ("top1", "top1_kernel", "ring1")}
     m = evaluate_joints(torch.cat(preds), torch.cat(truths))
+    # how far the skeleton is turned as a whole: the error PA-MPJPE forgives
+    turn = procrustes_rotation_deg(torch.cat(preds), torch.cat(truths))
     return {"kernel_identification": dict(ident, pixels=pixels),
             "regression": {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh3d": m.pckh,
-                           "n": m.num_samples},
+                           "n": m.num_samples,
+                           "rotation_median_deg": float(turn.median()),
+                           "rotation_over_90_share": float((turn > 90).double().mean())},
             "checkpoint_step": int(blob.get("step", -1)),
             "nbv": blob["nbv"], "bank_rows": int(bank.num_rows)}
 
@@ -86,7 +90,8 @@ def main() -> None:
     ki, rg = res["kernel_identification"], res["regression"]
     print(f"kernel id top1 {ki['top1']:.3f}  own kernel {ki['top1_kernel']:.3f}  "
           f"1-ring {ki['ring1']:.3f}  ({ki['pixels']} px) | regression MPJPE "
-          f"{rg['mpjpe_mm']:.1f} PA-MPJPE {rg['pa_mpjpe_mm']:.1f} mm on {rg['n']} images")
+          f"{rg['mpjpe_mm']:.1f} PA-MPJPE {rg['pa_mpjpe_mm']:.1f} mm, turned by a median "
+          f"{rg['rotation_median_deg']:.0f}° on {rg['n']} images")
 
 
 if __name__ == "__main__":
