@@ -14,7 +14,9 @@ The labels come from the test person's own surface (not the template), so the or
 gap between the template's kernels and a person who is not the template. ``fit_oracle`` minus
 ``fit`` is what better features could buy; ``fit_oracle`` against ``init`` shows whether the fitter
 itself improves a regression start. Settings: ``clean`` and ``random`` (the engine's random
-occluder on every image).
+occluder on every image). ``--yaw-hypotheses N`` fits with ``FitConfig.yaw_hypotheses`` (both
+fits); each row also gives how far the skeleton is turned as a whole from the truth
+(``nbf.eval.procrustes_rotation_deg``).
 
     PYTHONPATH=python:. python bench/fit_oracle.py --num 16 --out bench/results/fit_oracle_cpu.json
 """
@@ -32,7 +34,8 @@ from torch.utils.data import DataLoader
 from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
-from nbf.eval import evaluate_joints
+from nbf.eval import evaluate_joints, procrustes_rotation_deg
+from nbf.fit import FitConfig
 from nbf.fit.pipeline import NBFPipeline
 from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
@@ -61,13 +64,18 @@ def oracle_features(pipe: NBFPipeline, labels, net_features: torch.Tensor) -> to
 def metrics(pred: torch.Tensor, gt3d: torch.Tensor, gt2d: torch.Tensor, K: torch.Tensor) -> dict:
     m = evaluate_joints(pred.double(), gt3d.double(), pred_2d=project(pred, K).double(),
                         target_2d=gt2d[..., :2].double())
-    return {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh": m.pckh, "n": m.num_samples}
+    turn = procrustes_rotation_deg(pred, gt3d)
+    return {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh": m.pckh, "n": m.num_samples,
+            "rotation_median_deg": float(turn.median()),
+            "rotation_over_90_share": float((turn > 90).double().mean())}
 
 
-def run(pipe: NBFPipeline, num: int, seed: int, device, batch: int, workers: int) -> dict:
+def run(pipe: NBFPipeline, num: int, seed: int, device, batch: int, workers: int,
+        settings=tuple(SETTINGS)) -> dict:
     out = {}
     base = SynthConfig(num_samples=num, seed=seed, population="test")
-    for setting, prob in SETTINGS.items():
+    for setting in settings:
+        prob = SETTINGS[setting]
         data = SynthPeople(replace(base, occluder_prob=prob))
         loader = DataLoader(data, batch_size=batch, num_workers=workers)
         preds = {"init": [], "fit": [], "fit_oracle": []}
@@ -103,14 +111,18 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--settings", nargs="+", choices=tuple(SETTINGS), default=list(SETTINGS))
+    p.add_argument("--yaw-hypotheses", type=int, default=1)
     p.add_argument("--out", required=True)
     a = p.parse_args()
     dev = torch.device(a.device)
-    pipe = NBFPipeline.from_pretrained(a.weights, device=dev)
+    cfg = FitConfig(yaw_hypotheses=a.yaw_hypotheses, cuda_graph=dev.type == "cuda")
+    pipe = NBFPipeline.from_pretrained(a.weights, device=dev, config=cfg)
     t0 = time.perf_counter()
-    res = run(pipe, a.num, a.seed, dev, a.batch, a.workers)
+    res = run(pipe, a.num, a.seed, dev, a.batch, a.workers, tuple(a.settings))
     report = {"population": "test", "seed": a.seed, "num_images": a.num,
-              "weights": a.weights or "shipped", "protocol": "standard", "settings": res,
+              "weights": a.weights or "shipped", "protocol": "standard",
+              "yaw_hypotheses": a.yaw_hypotheses, "settings": res,
               "seconds": round(time.perf_counter() - t0, 1), **_meta.run_info(dev)}
     _meta.write_json(a.out, report, indent=1)
     for s, r in res.items():
