@@ -14,9 +14,8 @@ The labels come from the test person's own surface (not the template), so the or
 gap between the template's kernels and a person who is not the template. ``fit_oracle`` minus
 ``fit`` is what better features could buy; ``fit_oracle`` against ``init`` shows whether the fitter
 itself improves a regression start. Settings: ``clean`` and ``random`` (the engine's random
-occluder on every image). ``--yaw-hypotheses N`` fits with ``FitConfig.yaw_hypotheses`` (both
-fits); each row also gives how far the skeleton is turned as a whole from the truth
-(``nbf.eval.procrustes_rotation_deg``).
+occluder on every image). Each row also gives how far the skeleton is turned as a whole from
+the truth (``nbf.eval.procrustes_rotation_deg``).
 
     PYTHONPATH=python:. python bench/fit_oracle.py --num 16 --out bench/results/fit_oracle_cpu.json
 """
@@ -35,7 +34,6 @@ from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
-from nbf.fit import FitConfig
 from nbf.fit.pipeline import NBFPipeline
 from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
@@ -112,17 +110,15 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--settings", nargs="+", choices=tuple(SETTINGS), default=list(SETTINGS))
-    p.add_argument("--yaw-hypotheses", type=int, default=1)
     p.add_argument("--out", required=True)
     a = p.parse_args()
     dev = torch.device(a.device)
-    cfg = FitConfig(yaw_hypotheses=a.yaw_hypotheses, cuda_graph=dev.type == "cuda")
-    pipe = NBFPipeline.from_pretrained(a.weights, device=dev, config=cfg)
+    pipe = NBFPipeline.from_pretrained(a.weights, device=dev)
     t0 = time.perf_counter()
     res = run(pipe, a.num, a.seed, dev, a.batch, a.workers, tuple(a.settings))
     report = {"population": "test", "seed": a.seed, "num_images": a.num,
               "weights": a.weights or "shipped", "protocol": "standard",
-              "yaw_hypotheses": a.yaw_hypotheses, "settings": res,
+              "settings": res,
               "seconds": round(time.perf_counter() - t0, 1), **_meta.run_info(dev)}
     _meta.write_json(a.out, report, indent=1)
     for s, r in res.items():

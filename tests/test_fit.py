@@ -149,45 +149,6 @@ def test_two_hypotheses_keep_the_better_one(scene):
     assert joint_error(res.joints, truth).max() < 0.05
 
 
-def _turned(go, deg):
-    """Root rotations turned by ``deg`` about the camera's y axis (the body's vertical here)."""
-    a = math.radians(deg)
-    ry = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0],
-                       [-math.sin(a), 0.0, math.cos(a)]])
-    return ry @ go
-
-
-def test_yaw_hypotheses_undo_a_sideways_init(scene):
-    feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
-    nbv = scene["nbv"]
-    go90 = _turned(scene["go"], -90.0)  # the truth turned a quarter to one side
-    check = (Stage(0, ("global_orient",)),)  # the pre-fit checks alone, no steps
-    # the body model turns about the root joint: a turned init keeps it in place
-    root = lambda go: nbv(global_orient=go, body_pose=scene["bp"],  # noqa: E731
-                          transl=scene["tr"]).joints[:, 0]
-    # float32 posing a few metres from the camera: ~1e-6 m
-    assert (root(go90) - root(scene["go"])).abs().max() < 1e-5
-    release = Fitter(nbv, scene["bank"], scene["bg"], FitConfig(stages=check)).fit(
-        feats, scene["K"], go90, scene["bp"], None, scene["tr"])
-    four = Fitter(nbv, scene["bank"], scene["bg"],
-                  FitConfig(stages=check, yaw_hypotheses=4)).fit(
-        feats, scene["K"], go90, scene["bp"], None, scene["tr"])
-    assert (release.turn_deg == 0).all()
-    # the front/back flip cannot undo a sideways turn; the turn by 90° more does
-    assert joint_error(release.joints, truth).min() > 0.05
-    assert torch.equal(four.turn_deg, torch.full((B,), 90.0))
-    assert (four.hypothesis == 0).all()
-    # two float32 rotations composed: ~1e-6 m on joints a few metres away
-    assert joint_error(four.joints, truth).max() < 1e-4
-    assert (four.loss < release.loss).all()
-    # on the truth itself no turn wins over the init
-    same = Fitter(nbv, scene["bank"], scene["bg"], FitConfig(stages=check, yaw_hypotheses=4)).fit(
-        feats, scene["K"], scene["go"], scene["bp"], None, scene["tr"])
-    assert (same.turn_deg == 0).all() and (same.hypothesis == 0).all()
-    with pytest.raises(ValueError, match="yaw_hypotheses"):
-        FitConfig(yaw_hypotheses=0)
-
-
 def test_likelihood_scores_and_occlusion_posterior():
     s_obj = torch.tensor([[[1.0, -0.5, 0.2]]])
     s_bg = torch.tensor([[[0.0, 0.8, 0.9]]])

@@ -198,9 +198,6 @@ def add_fit_parser(subparsers) -> None:
     fit.add_argument("--fit-schedule", choices=FIT_SCHEDULES, default="release",
                      help="release: translation frozen in stage 2 (default); transl: free in "
                           "both stages (nbf.fit.TRANSL_STAGES)")
-    fit.add_argument("--yaw-hypotheses", type=int, default=1, metavar="N",
-                     help="also score the init turned by k*360/N degrees about the vertical "
-                          "axis and start from the best turn (default 1: the release)")
     fit.add_argument("--focal", type=float, default=None,
                      help="the image's focal length in pixels (default: a virtual camera, "
                           "f = 5000 at the 320 px crop)")
@@ -255,9 +252,6 @@ def add_eval_parser(subparsers) -> None:
     ev.add_argument("--fit-schedule", choices=FIT_SCHEDULES, default="release",
                     help="release: translation frozen in stage 2 (default); transl: free in "
                          "both stages (nbf.fit.TRANSL_STAGES)")
-    ev.add_argument("--yaw-hypotheses", type=int, default=1, metavar="N",
-                    help="also score the init turned by k*360/N degrees about the vertical "
-                         "axis and start from the best turn (default 1: the release)")
     ev.add_argument("--workers", type=int, default=0, help="data loader workers (default 0)")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.add_argument("--out", required=True, help="output folder")

@@ -43,10 +43,10 @@ class InputError(ValueError):
 # ---------------------------------------------------------------------------- the network
 
 def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_scale: float = 1.0,
-                  config=None, schedule: str = "release", yaw_hypotheses: int = 1):
+                  config=None, schedule: str = "release"):
     """``NBFPipeline`` of a file written by ``export_pretrained`` (default: the shipped one),
-    fitting with the named schedule (``nbf.fit.FIT_SCHEDULES``) and ``yaw_hypotheses`` turns
-    of the init (both ignored when ``config`` is given), scaled by ``steps_scale``. Raises InputError naming a missing, corrupt or foreign
+    fitting with the named schedule (``nbf.fit.FIT_SCHEDULES``; ignored when ``config`` is
+    given) scaled by ``steps_scale``. Raises InputError naming a missing, corrupt or foreign
     file, an unknown schedule or an unavailable device."""
     from nbf.fit import FIT_SCHEDULES, FitConfig
     from nbf.fit.pipeline import NBFPipeline
@@ -66,11 +66,8 @@ def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_s
         raise InputError(f"no trained network is shipped with this nbf ({path} is missing): "
                          "pass --checkpoint FILE (a file written by "
                          "nbf.train.checkpoint.export_pretrained)")
-    try:
-        cfg = config or FitConfig(stages=FIT_SCHEDULES[schedule], yaw_hypotheses=yaw_hypotheses,
-                                  cuda_graph=device.startswith("cuda"))
-    except ValueError as err:
-        raise InputError(f"--yaw-hypotheses: {err}") from None
+    cfg = config or FitConfig(stages=FIT_SCHEDULES[schedule],
+                              cuda_graph=device.startswith("cuda"))
     cfg = scale_steps(cfg, steps_scale)
     try:
         return NBFPipeline.from_pretrained(str(path), device=device, config=cfg)
@@ -255,7 +252,6 @@ def result_records(crops: Sequence[Crop], out) -> List[dict]:
             rec["fit"] = _pose_dict(fit.global_orient[i], fit.body_pose[i], fit.betas[i],
                                     fit.transl[i], fit.joints[i], fit.joints_lsp[i], f, S)
             rec["fit"].update(loss=float(fit.loss[i]), hypothesis=int(fit.hypothesis[i]),
-                              yaw_turn_deg=float(fit.turn_deg[i]),
                               loss_trace=np.round(fit.loss_trace[:, i].cpu().numpy(), 6).tolist())
         recs.append(rec)
     return recs
@@ -263,7 +259,7 @@ def result_records(crops: Sequence[Crop], out) -> List[dict]:
 
 def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", batch_size=2,
               steps_scale=1.0, focal=None, show_progress=True, log=print,
-              schedule="release", yaw_hypotheses=1) -> Tuple[int, int]:
+              schedule="release") -> Tuple[int, int]:
     """``nbf fit``: fit every image of ``target`` (a file or folder), write ``NAME.json`` and
     ``NAME.png`` per crop into ``out_dir``. An unreadable image (or a bad box) in a folder is
     reported and skipped. Returns (images done, images skipped)."""
@@ -280,8 +276,7 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
         for k in boxes:
             if k not in names:
                 log(f"nbf fit: warning: boxes file names {k!r}, which is not among the images")
-    pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
-                             yaw_hypotheses=yaw_hypotheses)
+    pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     single = len(files) == 1 and not Path(target).is_dir()
@@ -331,8 +326,7 @@ def main_fit(args) -> int:
                               args.batch_size, args.steps_scale, args.focal,
                               show_progress=not args.quiet,
                               log=lambda m: print(m, file=sys.stderr),
-                              schedule=args.fit_schedule,
-                              yaw_hypotheses=args.yaw_hypotheses)
+                              schedule=args.fit_schedule)
     print(f"fitted {done} image(s) into {args.out}" +
           (f"; skipped {skipped} (see above)" if skipped else ""))
     if done == 0:

@@ -5,10 +5,7 @@ orientation and translation, stage 2 = 80 steps on the global orientation and bo
 0.02, β fixed, the best iterate of each sample kept. Rotations are optimised in 6D
 (``nbf.body.rotations``: first two columns). Before it, the 180° flip check (the init and the
 init turned about the camera's y axis with the pose mirrored: start from the better), or, with
-``two_hypotheses``, both optimised side by side and the better kept per sample. With
-``yaw_hypotheses`` n > 1 the init is first also turned about the camera's vertical axis by
-360°/n steps and the turn whose better flip scores best is kept (not in the release: its flip
-check only covers front/back, so a regression init that faces the wrong way sideways stays so).
+``two_hypotheses``, both optimised side by side and the better kept per sample.
 
 Batched throughout: B samples (2B with two hypotheses) are one batch of every call, and
 Adam acts per element, so samples never interact. One optimisation step (NBV forward, render,
@@ -65,10 +62,6 @@ class FitConfig:
     elbow/knee term (4 at the zero pose), ``betas_weight`` × Σβ², ``gmm_weight`` × the GMM
     prior (when the Fitter has one), ``keypoint_weight`` × the Geman–McClure keypoint term
     (when keypoints are passed; ``keypoint_sigma`` in pixels of the feature map).
-
-    ``yaw_hypotheses`` n ≥ 1: the init and its turns by k·360°/n (k < n) about the camera's
-    vertical axis through the root joint are scored before fitting (each with its flip when
-    ``flip_check`` or ``two_hypotheses`` is on) and the best turn is kept; 1 is the release.
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
@@ -82,7 +75,6 @@ class FitConfig:
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
-    yaw_hypotheses: int = 1
     keep_best: bool = True
     angle_limit_weight: float = 1.0
     bend_weight: float = 1e-3
@@ -106,8 +98,6 @@ class FitConfig:
                              f"got {self.orientation_render!r}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not (isinstance(self.yaw_hypotheses, int) and self.yaw_hypotheses >= 1):
-            raise ValueError(f"yaw_hypotheses must be an int >= 1, got {self.yaw_hypotheses!r}")
 
     @property
     def num_steps(self) -> int:
@@ -128,8 +118,7 @@ class FitResult:
     kernel_means [B, N, 3]; occlusion [B, h, w] (posterior of "occluded" on the body; zeros for
     the plain likelihood); loss [B] at the returned pose; loss_trace [steps, B] the loss at each
     step's starting point (of the kept hypothesis); hypothesis [B] int64 (0: the init, 1: its
-    180° flip) — what the flip check or the two-hypothesis run chose; turn_deg [B] the yaw turn
-    (k·360°/``yaw_hypotheses``, about the camera's y axis) applied before that (0 with one).
+    180° flip) — what the flip check or the two-hypothesis run chose.
     """
 
     global_orient: torch.Tensor
@@ -143,7 +132,6 @@ class FitResult:
     loss: torch.Tensor
     loss_trace: torch.Tensor
     hypothesis: torch.Tensor
-    turn_deg: torch.Tensor
 
 
 class _State:
@@ -358,7 +346,6 @@ class Fitter:
         obs, s_bg, K, go, bp, be, tr, kp = self._inputs(features, intrinsics, global_orient,
                                                         body_pose, betas, transl, keypoints)
         B, h, w, D = obs.shape
-        go, turn_deg = self._turn_check(go, bp, tr, be, obs, s_bg, K, kp)
         flipped = self._flip(go, bp, tr, be)
         two = cfg.two_hypotheses
         if two:
@@ -377,7 +364,7 @@ class Fitter:
         if kp is not None:
             s.keypoints.copy_(kp)
         self._run(s, init6)
-        return self._finish(s, B, choice, turn_deg)
+        return self._finish(s, B, choice)
 
     def _inputs(self, features, intrinsics, go, bp, betas, transl, keypoints):
         if features.dim() != 4 or features.shape[1] != self.bank.shape[-1]:
@@ -414,41 +401,6 @@ class Fitter:
         fgo, fbp, ftr = flip_180(go, bp, tr, root)
         return fgo, fbp, ftr, be
 
-    @torch.no_grad()
-    def _turn_check(self, go, bp, tr, be, obs, s_bg, K, kp):
-        """The init's root rotation turned by the best k·360°/n about the camera's y axis
-        (through the root joint, which the body model rotates about, so ``transl`` stays),
-        scored with its flip where the flip check or two hypotheses will consider it; and the
-        turn in degrees [B]."""
-        cfg = self.config
-        n, B = cfg.yaw_hypotheses, go.shape[0]
-        if n == 1:
-            return go, go.new_zeros(B)
-        with_flip = cfg.flip_check or cfg.two_hypotheses
-        cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
-        scores, turned = [], []
-        for k in range(n):  # one batch of 2B per turn: memory as the flip check's
-            a = 2.0 * math.pi * k / n
-            c, s_ = math.cos(a), math.sin(a)
-            ry = go.new_tensor([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
-            gk = ry @ go
-            if with_flip:
-                f = self._flip(gk, bp, tr, be)
-                both = [cat(x, y) for x, y in zip((gk, bp, tr, be), f)]
-                loss, _, _ = self._evaluate(
-                    [matrix_to_rot6d(both[0]), matrix_to_rot6d(both[1]), both[2], both[3]],
-                    cat(obs, obs), cat(s_bg, s_bg), cat(K, K),
-                    cat(kp, kp) if kp is not None else None)
-                loss = torch.minimum(loss[:B], loss[B:])
-            else:
-                loss, _, _ = self._evaluate([matrix_to_rot6d(gk), matrix_to_rot6d(bp), tr, be],
-                                            obs, s_bg, K, kp)
-            scores.append(loss)
-            turned.append(gk)
-        k = torch.stack(scores).argmin(0)  # first of equal scores: the init itself on ties
-        best = torch.stack(turned)[k, torch.arange(B, device=go.device)]
-        return best, k.to(go.dtype) * (360.0 / n)
-
     def _flip_check(self, init, flipped, obs, s_bg, K, kp):
         """Per sample the better of init and flip (by the total loss), and the choice [B]."""
         B = obs.shape[0]
@@ -464,7 +416,7 @@ class Fitter:
         return chosen, use_flip.long()
 
     @torch.no_grad()
-    def _finish(self, s: _State, B: int, choice, turn_deg: torch.Tensor) -> FitResult:
+    def _finish(self, s: _State, B: int, choice) -> FitResult:
         """The final iterate's loss, the best iterate per sample, the better hypothesis."""
         final_loss, _, _ = self._evaluate(s.params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
         if self.config.keep_best:
@@ -492,7 +444,7 @@ class Fitter:
         return FitResult(global_orient=go, body_pose=bp, betas=params[3].clone(),
                          transl=params[2].clone(), joints=joints, joints_lsp=lsp,
                          kernel_means=means, occlusion=occ, loss=loss, loss_trace=trace,
-                         hypothesis=choice, turn_deg=turn_deg)
+                         hypothesis=choice)
 
 
 def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
