@@ -1,5 +1,6 @@
 """A tiny training run on one batch lowers the contrastive loss and raises kernel
-identification on that batch; ``nbf train`` is registered."""
+identification on that batch, and fits the bodies' global orientation; ``nbf train`` is
+registered."""
 
 import dataclasses
 import json
@@ -9,7 +10,9 @@ import warnings
 import pytest
 import torch
 
+from nbf.body.rotations import rot6d_to_matrix
 from nbf.cli import build_parser
+from nbf.eval import procrustes_rotation_deg
 from nbf.model import kernel_identification
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.train import Trainer
@@ -52,6 +55,37 @@ def test_tiny_run_learns_its_batch(tmp_path):
     print(f"contrastive {first:.3f} -> {last:.3f}, top-1 kernel {acc0:.3f} -> {acc1:.3f}")
     assert last < 0.8 * first, (first, last)
     assert acc1 > acc0 + 0.1, (acc0, acc1)
+
+
+def test_tiny_run_fits_the_global_orientation_of_its_batch(tmp_path):
+    # The CPU-trained network predicts one facing direction for every image (docs/eval.md);
+    # this checks that the regression terms can turn the head's global orientation at all
+    # (gradient path, 6D parametrisation, label frames agreeing) on eight memorised images.
+    torch.manual_seed(0)
+    n = 8
+    cfg = tiny_config(crop=64, batch_size=n,
+                      optim=OptimSettings(lr=3e-3, warmup_steps=0, schedule="constant"))
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, n), show_progress=False)
+    batch = collate([tr.dataset[i] for i in range(n)])
+
+    def turn():  # degrees by which each predicted skeleton is turned from the truth
+        with torch.no_grad():
+            out = tr.model(batch["image"])
+            rot = rot6d_to_matrix(out.pose6d)
+            joints = tr.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
+        return procrustes_rotation_deg(joints, batch["smpl_joints3d"][..., :3].float())
+
+    before = turn()
+    for _ in range(30):
+        tr.optimizer.zero_grad()
+        tr.losses(batch)["total"].backward()
+        tr.optimizer.step()
+    after = turn()
+    print(f"turn median {before.median():.1f} -> {after.median():.1f}, max {after.max():.1f}")
+    # yaw over the full circle: an untrained head is ~100° off; 30 steps bring every image
+    # within ~12° (measured), so 25° leaves room for other CPUs' float order
+    assert before.median() > 60
+    assert after.max() < 25, after
 
 
 def test_train_command_is_registered():
