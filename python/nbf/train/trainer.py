@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..body import load_template
 from ..body.rotations import rot6d_to_matrix
+from ..eval.metrics import procrustes_rotation_deg
 from ..model import FeatureBank, NBFNet
 from ..model.bank import id_sums, label_ids, sample_background
 from ..model.unet import OUTPUT_STRIDE
@@ -160,6 +161,13 @@ class Trainer:
         joints = self.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
         terms.update(L.regression_losses(rot, out.betas, out.cam, joints, batch,
                                          cfg.data.crop_size))
+        # logged, not a loss: how far the predicted skeletons are turned as a whole from the
+        # truth (degrees, mean over the samples with SMPL joints), the error PA-MPJPE forgives
+        with torch.no_grad():
+            turn = procrustes_rotation_deg(joints.detach().float(),
+                                           batch["smpl_joints3d"][..., :3].float())
+            has_j = batch["has_smpl_joints"].to(turn)
+            terms["turn_deg"] = ((turn * has_j).sum() / has_j.sum().clamp_min(1)).float()
         total = zero
         if lc.contrastive:
             total = total + lc.contrastive_weight * terms["contrastive"] \
@@ -306,6 +314,7 @@ class Trainer:
         if bar is not None:
             bar.update(self.step - bar.n)
             bar.set_postfix(loss=f"{rec['total']:.3g}", con=f"{rec.get('contrastive', 0):.3g}",
+                            turn=f"{rec.get('turn_deg', 0):.0f}",
                             img_s=f"{rec['images_per_s']:.1f}", wait=f"{rec['data_wait_share']:.0%}")
         self._tensorboard(rec)
 
