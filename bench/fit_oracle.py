@@ -117,8 +117,7 @@ def main() -> None:
     t0 = time.perf_counter()
     res = run(pipe, a.num, a.seed, dev, a.batch, a.workers, tuple(a.settings))
     report = {"population": "test", "seed": a.seed, "num_images": a.num,
-              "weights": a.weights or "shipped", "protocol": "standard",
-              "settings": res,
+              "weights": a.weights or "shipped", "protocol": "standard", "settings": res,
               "seconds": round(time.perf_counter() - t0, 1), **_meta.run_info(dev)}
     _meta.write_json(a.out, report, indent=1)
     for s, r in res.items():
