@@ -86,9 +86,11 @@ def test_tiny_run_fits_the_global_orientation_of_its_batch(tmp_path):
     # within ~12° (measured), so 25° leaves room for other CPUs' float order
     assert before.median() > 60
     assert after.max() < 25, after
-    # the trainer logs the same angle (mean over the batch) as turn_deg; same forward pass in
-    # train mode, so only float32 summation order differs
-    logged = tr.losses(batch)["turn_deg"].item()
+    # the trainer logs the same angle (mean over the batch) as turn_deg: one more step over
+    # the same eight images, logged before its update; same forward pass in train mode, so
+    # only float32 summation order differs
+    tr.run(stop_at=tr.step + 1)
+    logged = tr.history[-1]["turn_deg"]
     assert abs(logged - after.mean().item()) < 1e-3, (logged, after.mean())
 
 

@@ -161,13 +161,9 @@ class Trainer:
         joints = self.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
         terms.update(L.regression_losses(rot, out.betas, out.cam, joints, batch,
                                          cfg.data.crop_size))
-        # logged, not a loss: how far the predicted skeletons are turned as a whole from the
-        # truth (degrees, mean over the samples with SMPL joints), the error PA-MPJPE forgives
-        with torch.no_grad():
-            turn = procrustes_rotation_deg(joints.detach().float(),
-                                           batch["smpl_joints3d"][..., :3].float())
-            has_j = batch["has_smpl_joints"].to(turn)
-            terms["turn_deg"] = ((turn * has_j).sum() / has_j.sum().clamp_min(1)).float()
+        # for the log's turn_deg (mean_turn_deg), computed at log steps only: its SVD
+        # synchronises a CUDA device with the host, which the steps in between never do
+        terms["_turn"] = (joints.detach(), batch["smpl_joints3d"], batch["has_smpl_joints"])
         total = zero
         if lc.contrastive:
             total = total + lc.contrastive_weight * terms["contrastive"] \
@@ -249,7 +245,8 @@ class Trainer:
                     bar.refresh()
             if self.step % c.log_every == 0 or self.step == end:
                 elapsed = time.perf_counter() - t_log
-                self._log(sums, steps_logged, elapsed, wait, bar)
+                self._log(sums, steps_logged, elapsed, wait, bar,
+                          turn_deg=float(mean_turn_deg(*terms["_turn"])))
                 sums, wait, steps_logged, t_log = {}, 0.0, 0, time.perf_counter()
             if self.step % c.checkpoint_every == 0 or self.step == end:
                 self.save()
@@ -299,13 +296,13 @@ class Trainer:
         from tqdm import tqdm
         return tqdm(total=end, initial=self.step, desc="nbf train", unit="step", dynamic_ncols=True)
 
-    def _log(self, sums, n: int, elapsed: float, wait: float, bar) -> None:
+    def _log(self, sums, n: int, elapsed: float, wait: float, bar, turn_deg: float) -> None:
         if self.rank != 0:
             return
         c = self.config
         images = n * c.batch_size * c.optim.accumulation * self.world
         rec = {"step": self.step, "lr": self.scheduler.get_last_lr()[0],
-               **{k: float(v) / n for k, v in sums.items()},
+               **{k: float(v) / n for k, v in sums.items()}, "turn_deg": turn_deg,
                "images_per_s": images / max(elapsed, 1e-9),
                "data_wait_share": wait / max(elapsed, 1e-9), "time": time.time()}
         self.history.append(rec)
@@ -314,7 +311,7 @@ class Trainer:
         if bar is not None:
             bar.update(self.step - bar.n)
             bar.set_postfix(loss=f"{rec['total']:.3g}", con=f"{rec.get('contrastive', 0):.3g}",
-                            turn=f"{rec.get('turn_deg', 0):.0f}",
+                            turn=f"{turn_deg:.0f}",
                             img_s=f"{rec['images_per_s']:.1f}", wait=f"{rec['data_wait_share']:.0%}")
         self._tensorboard(rec)
 
@@ -407,6 +404,17 @@ def _config_diff(old: dict, new: dict, prefix: str = "") -> Dict[str, tuple]:
         elif a != b:
             out[prefix + k] = (a, b)
     return out
+
+
+@torch.no_grad()
+def mean_turn_deg(joints: torch.Tensor, smpl_joints3d: torch.Tensor,
+                  has_smpl_joints: torch.Tensor) -> torch.Tensor:
+    """Logged, not a loss: by how many degrees the predicted skeletons (joints [B, 24, 3]) are
+    turned as a whole from the truth, the error PA-MPJPE forgives; mean over the samples with
+    SMPL joints (0 when none has them)."""
+    turn = procrustes_rotation_deg(joints.float(), smpl_joints3d[..., :3].float())
+    has = has_smpl_joints.to(turn)
+    return (turn * has).sum() / has.sum().clamp_min(1)
 
 
 def train(config: TrainConfig, out_dir, resume: bool = False, show_progress: bool = True,
