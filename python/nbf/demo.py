@@ -164,13 +164,12 @@ def _oracle_mode(samples, scale, log):
     from nbf.panels import panel
 
     o = oracle_problem(samples)
-    body, nbv, go, betas, K, bp0, tr0 = o.body, o.nbv, o.global_orient, o.betas, o.K, \
-        o.body_pose0, o.transl0
+    nbv, go, bp0, tr0, betas = o.nbv, o.global_orient, o.body_pose0, o.transl0, o.betas
     # the start is known to face the right way (no flip check), and the translation stays free
     # in stage 2 (TRANSL_STAGES): from these starts the release's frozen translation ends
     # worse (bench/fit_schedule_oracle.py, docs/fit.md)
     cfg = FitConfig(stages=TRANSL_STAGES, flip_check=False, cuda_graph=False)
-    fitter = Fitter(nbv, o.bank, o.bg, scale_steps(cfg, scale), body_model=body)
+    fitter = Fitter(nbv, o.bank, o.bg, scale_steps(cfg, scale), body_model=o.body)
     t0 = time.perf_counter()
     fit = fitter.fit(o.features, o.Kf, go, bp0, betas, tr0)
     log(f"fitting {len(samples)} samples: {time.perf_counter() - t0:.1f} s on cpu")
@@ -184,7 +183,7 @@ def _oracle_mode(samples, scale, log):
                       transl=fit.transl[n])
         notes = {0: "ORACLE features", 1: f"perturbed GT {metrics['init_mpjpe'][n]:.0f} mm",
                  2: f"fit {metrics['fit_mpjpe'][n]:.0f} mm"}
-        rows.append(panel(nbv, s["image"], K[n].numpy(), init, fitted,
+        rows.append(panel(nbv, s["image"], o.K[n].numpy(), init, fitted,
                           fit.occlusion[n].numpy(), notes))
     return rows, metrics
 
