@@ -146,6 +146,57 @@ def test_time_budget_shrinks_the_schedule(tmp_path, monkeypatch):
     assert more.step == reached
 
 
-def test_time_budget_flag():
-    args = build_parser().parse_args(["train", "--time-budget", "90"])
-    assert args.time_budget == 90.0
+def test_a_budgeted_run_in_chunks_spends_one_budget(tmp_path, monkeypatch):
+    """--stop-after ends a chunk, checkpointed, with the schedule untouched; the resumed chunk
+    refits the steps to what is left of the whole run's budget and ends the cosine there. The
+    clock is simulated as above (0.25 s a reading)."""
+    import nbf.train.trainer as T
+    from nbf.train.checkpoint import load_checkpoint
+
+    clock = {"t": 0.0}
+
+    def fake_perf_counter():
+        clock["t"] += 0.25
+        return clock["t"]
+
+    monkeypatch.setattr(T, "BUDGET_SKIP", 2)
+    monkeypatch.setattr(T, "BUDGET_PROBE", 3)
+    monkeypatch.setattr(T.time, "perf_counter", fake_perf_counter)
+    cfg = tiny_config(steps=1000, checkpoint_every=1000, time_budget_s=30.0,
+                      optim=OptimSettings(lr=1e-3, warmup_steps=2, schedule="cosine"))
+    first = Trainer(cfg, tmp_path, dataset=CachedSamples(32, 2), show_progress=False)
+    t0 = clock["t"]
+    stopped = first.run(stop_after_s=10.0)
+    chunk1 = clock["t"] - t0
+    planned = first.config.steps
+    assert 5 < stopped < planned < 1000, (stopped, planned)
+    # ends at the first step past 10 s: a step here costs a few readings, well under 2 s
+    assert 10.0 <= chunk1 < 12.0, chunk1
+    assert first.scheduler.get_last_lr()[0] > 2 * 1e-3 * cfg.optim.min_lr_ratio  # not ended
+    state = load_checkpoint(tmp_path / "last.ckpt")
+    assert state["step"] == stopped
+    assert 9.0 < state["train_seconds"] <= chunk1, state["train_seconds"]
+
+    second = Trainer(cfg, tmp_path, resume=True, dataset=CachedSamples(32, 2),
+                     show_progress=False)
+    # the shrunk schedule goes on (the configured 1000 steps would jump the learning rate up)
+    assert second.step == stopped and second.config.steps == planned
+    assert second.train_seconds == pytest.approx(state["train_seconds"])
+    t1 = clock["t"]
+    reached = second.run()
+    chunk2 = clock["t"] - t1
+    assert reached == second.config.steps and reached > stopped
+    # both chunks together stay within the one budget (the last step may start just inside)
+    assert state["train_seconds"] + chunk2 <= 30.0 + 1.0, (state["train_seconds"], chunk2)
+    assert second.scheduler.get_last_lr()[0] == pytest.approx(1e-3 * cfg.optim.min_lr_ratio)
+    assert load_checkpoint(tmp_path / "last.ckpt")["step"] == reached
+    with pytest.raises(ValueError, match="stop_after_s"):
+        Trainer(dataclasses.replace(cfg, time_budget_s=0.0, steps=reached + 5), tmp_path,
+                resume=True, dataset=CachedSamples(32, 2), show_progress=False
+                ).run(stop_after_s=0.0)
+
+
+def test_time_budget_and_stop_after_flags():
+    args = build_parser().parse_args(["train", "--time-budget", "90", "--stop-after", "40"])
+    assert args.time_budget == 90.0 and args.stop_after == 40.0
+    assert build_parser().parse_args(["train"]).stop_after is None

@@ -145,9 +145,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(
             cfg.model, backbone_weights=args.backbone_weights))
     try:
-        trainer = train(cfg, args.out, resume=args.resume, show_progress=not args.quiet)
+        trainer = train(cfg, args.out, resume=args.resume, show_progress=not args.quiet,
+                        stop_after_s=args.stop_after)
         if trainer.rank == 0:
-            print(f"trained to step {trainer.step}: {args.out}")
+            more = trainer.step < trainer.config.steps
+            print(f"trained to step {trainer.step} of {trainer.config.steps}: {args.out}"
+                  + (" (continue with --resume)" if more else ""))
     finally:
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
@@ -166,7 +169,11 @@ def add_train_parser(subparsers) -> None:
                     help="torchvision-format ResNet state dict (e.g. ImageNet weights) for the backbone")
     tr.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
                     help="wall-clock limit of this run: the steps shrink to what fits, so the "
-                         "schedule still ends (overrides the config's time_budget_s)")
+                         "schedule still ends; summed over --resume's (overrides the "
+                         "config's time_budget_s)")
+    tr.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
+                    help="end this invocation after SECONDS with a checkpoint, the schedule "
+                         "unchanged: a chunk of a longer run that --resume continues")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
 

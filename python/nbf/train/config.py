@@ -134,9 +134,10 @@ class TrainConfig:
     log_every: steps between log lines (JSON lines, progress bar, TensorBoard).
     checkpoint_every: steps between checkpoints (also written at the end).
     keep_checkpoints: step checkpoints kept besides ``last.ckpt`` (0: only the last).
-    time_budget_s: wall-clock seconds one run (or one resumption) may take (0: no limit). Once
-        the step rate is measured, ``steps`` shrinks to what fits, so that the learning-rate
-        schedule still ends; the run stops, checkpointed, when the budget is spent.
+    time_budget_s: wall-clock seconds of training the run may take, summed over its
+        resumptions (the checkpoint keeps the seconds spent; 0: no limit). Once the step rate
+        is measured, ``steps`` shrinks to what fits, so that the learning-rate schedule still
+        ends; the run stops, checkpointed, when the budget is spent.
     """
 
     model: NetConfig = field(default_factory=NetConfig)

@@ -129,6 +129,12 @@ class Trainer:
         np.random.seed(config.seed + self.rank)
         torch.manual_seed(config.seed + 1 + self.rank)
         self.step = 0
+        # the configured steps: a time budget may shrink config.steps, never raise it above this
+        self.planned_steps = config.steps
+        # seconds spent in run() before this one, summed over the resumptions (the time budget
+        # is the whole run's); _t_run: when the current run() began (None outside run())
+        self.train_seconds = 0.0
+        self._t_run: Optional[float] = None
         self.history: list[dict] = []
         if resume:
             self._resume(self.out / "last.ckpt")
@@ -180,7 +186,9 @@ class Trainer:
         c = self.config
         acc = c.optim.accumulation
         sampler = StepSampler(len(self.dataset), c.batch_size, self.rank, self.world, c.data.seed,
-                              self.step * acc, c.steps * acc, shuffle=c.data.source != "synth",
+                              # to the configured steps: a budget's refit may raise c.steps
+                              self.step * acc, max(c.steps, self.planned_steps) * acc,
+                              shuffle=c.data.source != "synth",
                               epoch_indexed=getattr(self.dataset, "epoch_indexed", False))
         kw = {}
         if c.data.workers > 0:
@@ -192,9 +200,17 @@ class Trainer:
     def _to_device(self, batch):
         return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
-    def run(self, stop_at: Optional[int] = None) -> int:
+    def run(self, stop_at: Optional[int] = None, stop_after_s: Optional[float] = None) -> int:
         """Train from the current step to ``config.steps`` (or to ``stop_at``, for tests that
-        simulate an interruption); returns the step reached."""
+        simulate an interruption); returns the step reached.
+
+        stop_after_s: end this call, with a checkpoint, at the first step that ends after this
+        many seconds, leaving the schedule as it is: one chunk of a run that a later
+        ``Trainer(..., resume=True)`` continues (a GPU lease of a few minutes). Under DDP the
+        clock is read at log steps, by rank 0 for every rank.
+        """
+        if stop_after_s is not None and stop_after_s <= 0:
+            raise ValueError(f"stop_after_s must be > 0, got {stop_after_s}")
         c = self.config
         end = c.steps if stop_at is None else min(stop_at, c.steps)
         if self.step >= end:
@@ -206,10 +222,10 @@ class Trainer:
         bar = self._progress(end)
         sums: Dict[str, torch.Tensor] = {}
         wait = 0.0
-        t_log = t_run = time.perf_counter()
+        t_log = t_run = self._t_run = time.perf_counter()
         steps_logged = 0
         start, probe = self.step, None  # probe: (step, seconds) where the rate probe began
-        planned = c.steps
+        planned = self.planned_steps
         while self.step < end:
             self.optimizer.zero_grad(set_to_none=True)
             for a in range(acc):
@@ -238,11 +254,14 @@ class Trainer:
                 elif probe is not None and (self.step == probe[0] + BUDGET_PROBE or (
                         self.step > probe[0] + BUDGET_PROBE and self.step % c.log_every == 0)):
                     rate = (self.step - probe[0]) / max(now - probe[1], 1e-9)
-                    end = self._fit_budget(planned, stop_at, now, rate)
+                    end = self._fit_budget(planned, stop_at, self.train_seconds + now, rate)
                 c = self.config
                 if bar is not None and bar.total != end:
                     bar.total = end
                     bar.refresh()
+            if stop_after_s is not None and self.step < end and self._past(
+                    time.perf_counter() - t_run >= stop_after_s, self.step % c.log_every == 0):
+                end = self.step  # this chunk ends here: log and checkpoint below
             if self.step % c.log_every == 0 or self.step == end:
                 elapsed = time.perf_counter() - t_log
                 self._log(sums, steps_logged, elapsed, wait, bar,
@@ -250,9 +269,22 @@ class Trainer:
                 sums, wait, steps_logged, t_log = {}, 0.0, 0, time.perf_counter()
             if self.step % c.checkpoint_every == 0 or self.step == end:
                 self.save()
+        self.train_seconds += time.perf_counter() - t_run
+        self._t_run = None
         if bar is not None:
             bar.close()
         return self.step
+
+    def _past(self, late: bool, log_step: bool) -> bool:
+        """Whether the chunk's time is up: this process's clock alone, or under DDP rank 0's,
+        broadcast at log steps (every rank must stop at the same step)."""
+        if self.world == 1:
+            return late
+        if not log_step:
+            return False
+        t = torch.tensor([int(late)], device=self.device)
+        dist.broadcast(t, 0)
+        return bool(t.item())
 
     def _fit_budget(self, planned: int, stop_at: Optional[int], elapsed: float,
                     rate: float) -> int:
@@ -341,8 +373,11 @@ class Trainer:
             rngs = [None] * self.world
             dist.all_gather_object(rngs, {"global": rng_state(),
                                           "sample": self.sample_gen.get_state()})
+        seconds = self.train_seconds
+        if self._t_run is not None:
+            seconds += time.perf_counter() - self._t_run
         return {"config": config_to_dict(self.config), "step": self.step,
-                "world_size": self.world, "model": self.net.state_dict(),
+                "train_seconds": seconds, "world_size": self.world, "model": self.net.state_dict(),
                 "bank": self.bank.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "rng": rngs}
 
@@ -387,6 +422,12 @@ class Trainer:
         set_rng_state(mine["global"])
         self.sample_gen.set_state(mine["sample"])
         self.step = int(state["step"])
+        self.train_seconds = float(state.get("train_seconds", 0.0))
+        # a run whose budget shrank its steps goes on with that schedule (the next rate probe
+        # refits it to what is left of the budget) rather than jump back to the configured one
+        old_steps = int(state["config"].get("steps", self.config.steps))
+        if self.config.time_budget_s > 0 and old_steps < self.config.steps:
+            self.config = dataclasses.replace(self.config, steps=max(old_steps, self.step))
         if self.rank == 0 and (self.out / "log.jsonl").is_file():
             self.history = [r for r in self._read_log() if r["step"] <= self.step]
 
@@ -418,12 +459,13 @@ def mean_turn_deg(joints: torch.Tensor, smpl_joints3d: torch.Tensor,
 
 
 def train(config: TrainConfig, out_dir, resume: bool = False, show_progress: bool = True,
-          dataset: Optional[Dataset] = None) -> Trainer:
-    """Build a Trainer, run it to ``config.steps``, return it (the ``nbf train`` command)."""
+          dataset: Optional[Dataset] = None, stop_after_s: Optional[float] = None) -> Trainer:
+    """Build a Trainer, run it to ``config.steps`` (or for ``stop_after_s`` seconds, see
+    :meth:`Trainer.run`), return it (the ``nbf train`` command)."""
     trainer = Trainer(config, out_dir, resume=resume, dataset=dataset,
                       show_progress=show_progress)
     try:
-        trainer.run()
+        trainer.run(stop_after_s=stop_after_s)
     finally:
         trainer.close()
     return trainer
