@@ -5,7 +5,8 @@
 # [".whl", ".cv2", ".prebuilt/new"]: pytest wheels, OpenCV as an xz tarball of its wheel (not in
 # the image's package list; the wheel is too big for the 64 MiB a call carries), the module from
 # bench/prebuild_cuda.sh new. $OUT gets nbf_net.pt and results.tar (logs, JSON, figures; re-made
-# after every stage, so a call stopped at its limit keeps what finished).
+# after every stage, so a call stopped at its limit keeps what finished). A run longer than one
+# call: NBF_TRAIN_TOTAL_SECONDS=900 on two or more calls in a row (below).
 # (.cv2/cv2_4.10.tar.xz: pip download --no-deps --only-binary=:all: --python-version 3.12
 # opencv-python-headless==4.10.0.84, unzip it, tar cJf the contents; 30 MB.)
 set -u -o pipefail
@@ -25,7 +26,16 @@ python3 -c "import cv2, nbf_ext; assert nbf_ext.has_cuda_kernels(); print('cv2',
 R=runs/nbf_net
 # the time budget shrinks the config's 2000 steps to what fits, so the cosine still ends
 B=${NBF_TRAIN_SECONDS:-$(( LIMIT > 420 ? LIMIT - 300 : 120 ))}
-(timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet --time-budget $B > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
+# Chunks: with NBF_TRAIN_TOTAL_SECONDS set, the run's budget is that total and this call trains
+# B seconds of it (--stop-after), resuming $R when the machine still holds it from the last
+# call (runs/ is ignored by git, so a warm machine keeps it; it stays warm 30 s after a call).
+# Without it, one fresh run of B seconds.
+TRAIN_ARGS="--time-budget $B"
+if [ -n "${NBF_TRAIN_TOTAL_SECONDS:-}" ]; then
+  TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B"
+  [ -f $R/last.ckpt ] && TRAIN_ARGS="$TRAIN_ARGS --resume" && echo "resuming $R"
+else rm -rf $R; fi
+(timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet $TRAIN_ARGS > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
 tr=$!
 timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py tests/test_render_input_checks.py tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_fit.py tests/test_fit_pipeline.py tests/test_nbv_labels.py tests/test_train_run.py 2>&1 | tee $RES/tests_cuda.log | tail -8
 pack; date; wait $tr; tail -4 $RES/train_stdout.log; tail -1 $R/log.jsonl
