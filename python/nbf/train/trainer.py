@@ -187,7 +187,7 @@ class Trainer:
         acc = c.optim.accumulation
         sampler = StepSampler(len(self.dataset), c.batch_size, self.rank, self.world, c.data.seed,
                               # to the configured steps: a budget's refit may raise c.steps
-                              self.step * acc, max(c.steps, self.planned_steps) * acc,
+                              self.step * acc, self.planned_steps * acc,
                               shuffle=c.data.source != "synth",
                               epoch_indexed=getattr(self.dataset, "epoch_indexed", False))
         kw = {}
@@ -427,7 +427,7 @@ class Trainer:
         # refits it to what is left of the budget) rather than jump back to the configured one
         old_steps = int(state["config"].get("steps", self.config.steps))
         if self.config.time_budget_s > 0 and old_steps < self.config.steps:
-            self.config = dataclasses.replace(self.config, steps=max(old_steps, self.step))
+            self.config = dataclasses.replace(self.config, steps=old_steps)
         if self.rank == 0 and (self.out / "log.jsonl").is_file():
             self.history = [r for r in self._read_log() if r["step"] <= self.step]
 
