@@ -1,5 +1,6 @@
 """Checkpoints: corrupt files refused, atomic writes, and an exact resume."""
 
+import dataclasses
 import warnings
 
 import pytest
@@ -88,3 +89,42 @@ def test_export_and_load_pretrained(tmp_path):
     assert blob["train_config"]["steps"] == 1 and blob["train_config"]["data"]["crop_size"] == 32
     with pytest.raises(FileNotFoundError, match="no pretrained network"):
         load_pretrained(tmp_path / "missing.pt")
+
+
+def test_init_starts_from_a_pretrained_file(tmp_path):
+    from nbf.model.net import PRETRAINED_PATH
+    from nbf.train import export_pretrained
+
+    data = CachedSamples(32, 8)
+    first = Trainer(tiny_config(steps=2), tmp_path / "a", dataset=data, show_progress=False)
+    first.run()
+    f = export_pretrained(tmp_path / "a" / "last.ckpt", tmp_path / "net.pt", torch.float32)
+    # another seed: without init its initial weights and bank would differ from the file's
+    tuned = Trainer(tiny_config(steps=2, seed=3, init=str(f)), tmp_path / "b", dataset=data,
+                    show_progress=False)
+    assert torch.equal(tuned.bank.features, first.bank.features)
+    for k, v in first.net.state_dict().items():
+        assert torch.equal(tuned.net.state_dict()[k], v), k
+    assert tuned.step == 0 and tuned.optimizer.state_dict()["state"] == {}  # a fresh optimiser
+    tuned.run()
+    assert tuned.step == 2
+
+    wide = tiny_config(steps=2, init=str(f))
+    wide = dataclasses.replace(wide, model=dataclasses.replace(wide.model, feature_dim=16))
+    with pytest.raises(CheckpointError, match=r"model.feature_dim: 8 \(file\) vs 16"):
+        Trainer(wide, tmp_path / "c", dataset=data, show_progress=False)
+    with pytest.raises(FileNotFoundError, match="init: no pretrained network file"):
+        Trainer(tiny_config(init=str(tmp_path / "none.pt")), tmp_path / "d", dataset=data,
+                show_progress=False)
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match="is not readable"):
+        Trainer(tiny_config(init=str(tmp_path / "junk.pt")), tmp_path / "e", dataset=data,
+                show_progress=False)
+    # "shipped" names the package's network, whose architecture the tiny config is not
+    if PRETRAINED_PATH.is_file():
+        with pytest.raises(CheckpointError, match="another architecture"):
+            Trainer(tiny_config(init="shipped"), tmp_path / "f", dataset=data,
+                    show_progress=False)
+    with pytest.raises(ValueError, match="exclusive"):
+        cfg = tiny_config(init=str(f))
+        dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, backbone_weights="w.pt"))

@@ -97,6 +97,7 @@ def test_tiny_run_fits_the_global_orientation_of_its_batch(tmp_path):
 def test_train_command_is_registered():
     args = build_parser().parse_args(["train", "--config", "x.toml", "--resume", "--out", "d"])
     assert args.command == "train" and args.resume and args.out == "d"
+    assert build_parser().parse_args(["train", "--init", "shipped"]).init == "shipped"
 
 
 @pytest.mark.cuda

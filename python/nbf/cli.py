@@ -141,6 +141,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     cfg = load_config(args.config) if args.config else TrainConfig()
     if args.time_budget is not None:
         cfg = dataclasses.replace(cfg, time_budget_s=args.time_budget)
+    if args.init:
+        cfg = dataclasses.replace(cfg, init=args.init)
     if args.backbone_weights:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(
             cfg.model, backbone_weights=args.backbone_weights))
@@ -167,6 +169,10 @@ def add_train_parser(subparsers) -> None:
     tr.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     tr.add_argument("--backbone-weights", default=None,
                     help="torchvision-format ResNet state dict (e.g. ImageNet weights) for the backbone")
+    tr.add_argument("--init", default=None, metavar="FILE",
+                    help="start from a pretrained network file (export_pretrained; 'shipped': "
+                         "the package's own) to fine-tune it: network and bank from the file, "
+                         "optimiser and schedule afresh (overrides the config's init)")
     tr.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
                     help="wall-clock limit of this run: the steps shrink to what fits, so the "
                          "schedule still ends; summed over --resume's (overrides the "

@@ -138,6 +138,10 @@ class TrainConfig:
         resumptions (the checkpoint keeps the seconds spent; 0: no limit). Once the step rate
         is measured, ``steps`` shrinks to what fits, so that the learning-rate schedule still
         ends; the run stops, checkpointed, when the budget is spent.
+    init: a pretrained network file (``nbf.train.checkpoint.export_pretrained``; "shipped":
+        the network inside the package) whose network and bank start the run, to fine-tune
+        it on other data or for longer; ``model`` and ``nbv`` must be the file's. The
+        optimiser and the schedule start afresh. Ignored by a resumed run.
     """
 
     model: NetConfig = field(default_factory=NetConfig)
@@ -154,6 +158,7 @@ class TrainConfig:
     checkpoint_every: int = 500
     keep_checkpoints: int = 0
     time_budget_s: float = 0.0
+    init: Optional[str] = None
 
     def __post_init__(self):
         _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, ("paper", "release"))
@@ -171,6 +176,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {v}")
         if self.time_budget_s < 0:
             raise ValueError(f"time_budget_s must be >= 0, got {self.time_budget_s}")
+        if self.init and self.model.backbone_weights:
+            raise ValueError("init and model.backbone_weights are exclusive: the init file "
+                             "holds the backbone already")
         if self.data.source == "spin" and not self.data.path:
             raise ValueError("data.path is required for data.source = 'spin'")
 
