@@ -108,6 +108,10 @@ def test_init_starts_from_a_pretrained_file(tmp_path):
     assert tuned.step == 0 and tuned.optimizer.state_dict()["state"] == {}  # a fresh optimiser
     tuned.run()
     assert tuned.step == 2
+    # resuming a fine-tune reads its checkpoint, whether or not init is given again
+    more = Trainer(tiny_config(steps=3, seed=3), tmp_path / "b", resume=True, dataset=data,
+                   show_progress=False)
+    assert more.step == 2 and torch.equal(more.bank.features, tuned.bank.features)
 
     wide = tiny_config(steps=2, init=str(f))
     wide = dataclasses.replace(wide, model=dataclasses.replace(wide.model, feature_dim=16))

@@ -45,9 +45,10 @@ from .data import StepSampler, build_dataset, collate
 from .labels import batch_labels
 from .plot import draw_loss_curve
 
-# Config fields a resumed run may change (they do not alter what is computed).
+# Config fields a resumed run may change (they do not alter what is computed; init is read only
+# by a fresh run, the checkpoint holds what it started from).
 RESUMABLE_CHANGES = {"steps", "time_budget_s", "log_every", "checkpoint_every", "keep_checkpoints",
-                     "device", "data.workers", "data.prefetch"}
+                     "device", "data.workers", "data.prefetch", "init"}
 REGRESSION_TERMS = ("joints3d", "joints2d", "pose", "betas", "cam_scale")
 
 
