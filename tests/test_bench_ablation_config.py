@@ -62,8 +62,13 @@ def test_committed_ablation_records_are_the_main_record_with_one_change(name):
     from nbf.train.config import load_config
     mod = _module()
     results = ROOT / "bench" / "results"
-    main = json.loads((results / "nbf_net" / "config.json").read_text())
-    ran = json.loads((results / f"nbf_net_{name}" / "config.json").read_text())
+    # records loaded as configs: a field added since they were written takes its default
+    def record(path):
+        return json.loads(json.dumps(config_to_dict(config_from_dict(
+            json.loads(path.read_text())))))
+
+    main = record(results / "nbf_net" / "config.json")
+    ran = record(results / f"nbf_net_{name}" / "config.json")
     assert _flat(ran) == _flat(mod.ablation_config(main, name))
     toml = config_to_dict(load_config(results / f"nbf_net_{name}" / "train.toml"))
     assert _flat(json.loads(json.dumps(toml))) == _flat(ran)
