@@ -14,7 +14,6 @@ pose and β, the truth the test body's own skeleton).
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import torch
@@ -23,7 +22,7 @@ from torch.utils.data import DataLoader
 from nbf.body import load_template
 from nbf.body.rotations import rot6d_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
-from nbf.eval import evaluate_joints, procrustes_rotation_deg
+from nbf.eval import evaluate_joints, facing_spread_deg, procrustes_rotation_deg
 from nbf.model import kernel_identification, load_pretrained
 from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.labels import feature_labels
@@ -43,7 +42,7 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
                                    occluder_prob=0.0))
     loader = DataLoader(data, batch_size=batch, num_workers=workers)
-    feats_hits, preds, truths, yaws = [], [], [], []
+    feats_hits, preds, truths, roots = [], [], [], []
     for b in loader:
         b = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
         out = net(b["image"].float())
@@ -55,8 +54,7 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
         R = rot6d_to_matrix(out.pose6d.float())
         posed = body(betas=out.betas.float(), global_orient=R[:, :1], body_pose=R[:, 1:])
         preds.append(posed.joints_lsp)
-        fwd = R[:, 0, :, 2]  # the root frame's forward axis in the camera frame
-        yaws.append(torch.atan2(fwd[:, 0], fwd[:, 2]))
+        roots.append(R[:, 0])
         truths.append(b["keypoints3d"][..., :3].float())
     pixels = sum(h["pixels"] for h in feats_hits)
     ident = {k: sum(h[k] * h["pixels"] for h in feats_hits) / max(pixels, 1)
@@ -64,16 +62,12 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
     m = evaluate_joints(torch.cat(preds), torch.cat(truths))
     # how far the skeleton is turned as a whole: the error PA-MPJPE forgives
     turn = procrustes_rotation_deg(torch.cat(preds), torch.cat(truths))
-    # circular spread of the predicted facing direction: near 0 while the head answers one
-    # direction for every image
-    yaw = torch.cat(yaws)
-    r = float(torch.stack([yaw.cos().mean(), yaw.sin().mean()]).norm().clamp(1e-12, 1.0))
     return {"kernel_identification": dict(ident, pixels=pixels),
             "regression": {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh3d": m.pckh,
                            "n": m.num_samples,
                            "rotation_median_deg": float(turn.median()),
                            "rotation_over_90_share": float((turn > 90).double().mean()),
-                           "facing_spread_deg": math.degrees(math.sqrt(max(0.0, -2 * math.log(r))))},
+                           "facing_spread_deg": facing_spread_deg(torch.cat(roots))},
             "checkpoint_step": int(blob.get("step", -1)),
             "nbv": blob["nbv"], "bank_rows": int(bank.num_rows)}
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import tempfile
 import time
 
@@ -25,7 +24,7 @@ import torch
 
 from nbf.body.rotations import rot6d_to_matrix
 from nbf.data import AugmentConfig, PipelineConfig, SynthConfig, SynthPeople
-from nbf.eval import procrustes_rotation_deg
+from nbf.eval import facing_spread_deg, procrustes_rotation_deg
 from nbf.model.net import PRETRAINED_PATH
 from nbf.train import Trainer
 from nbf.train.config import load_config
@@ -43,15 +42,10 @@ def score(tr: Trainer, batch) -> dict:
         rot = rot6d_to_matrix(out.pose6d)
         joints = tr.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
         turn = procrustes_rotation_deg(joints, batch["smpl_joints3d"][..., :3].float())
-        fwd = rot[:, 0][:, :, 2]  # the root frame's forward axis in the camera frame
-        yaw = torch.atan2(fwd[:, 0], fwd[:, 2])
-        # circular spread of the facing direction (degrees; 0 when all agree)
-        r = torch.stack([yaw.cos().mean(), yaw.sin().mean()]).norm().clamp(1e-12, 1.0)
-        spread = math.degrees(math.sqrt(max(0.0, -2.0 * math.log(float(r)))))
     tr.model.train()
     return {"turn_median_deg": float(turn.median()),
             "turn_over_90_share": float((turn > 90).double().mean()),
-            "facing_spread_deg": spread}
+            "facing_spread_deg": facing_spread_deg(rot[:, 0])}
 
 
 def main() -> None:

@@ -64,8 +64,7 @@ def test_committed_ablation_records_are_the_main_record_with_one_change(name):
     results = ROOT / "bench" / "results"
     # records loaded as configs: a field added since they were written takes its default
     def record(path):
-        return json.loads(json.dumps(config_to_dict(config_from_dict(
-            json.loads(path.read_text())))))
+        return config_to_dict(config_from_dict(json.loads(path.read_text())))
 
     main = record(results / "nbf_net" / "config.json")
     ran = record(results / f"nbf_net_{name}" / "config.json")

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from nbf.body.rotations import axis_angle_to_matrix
-from nbf.eval import evaluate_joints, pckh, procrustes_align, procrustes_rotation_deg
+from nbf.eval import (evaluate_joints, facing_spread_deg, pckh, procrustes_align,
+                      procrustes_rotation_deg)
 from nbf.eval.metrics import LSP_HEAD_TOP, LSP_HIPS, LSP_NECK
 
 
@@ -44,6 +45,19 @@ def test_procrustes_rotation_is_the_angle_of_the_applied_turn():
                                     dtype=torch.float64)
     # 2 mm of noise on a ~0.5 m skeleton turns the best fit by a fraction of a degree
     assert torch.allclose(procrustes_rotation_deg(noisy, y), angles, atol=1.0)
+
+
+def test_facing_spread_by_hand():
+    def turned(deg):  # bodies turned about the camera's vertical axis
+        return axis_angle_to_matrix(torch.tensor([[0.0, math.radians(d), 0.0] for d in deg]))
+
+    # one direction for all: no spread (float32 rotations, hence the 1e-3 degrees)
+    assert facing_spread_deg(turned([40.0] * 5)) == pytest.approx(0.0, abs=1e-3)
+    # ±30° about any common direction: mean resultant length cos 30°, so the circular
+    # standard deviation is sqrt(-2 ln cos 30°) radians (30.7°)
+    want = math.degrees(math.sqrt(-2 * math.log(math.cos(math.radians(30)))))
+    assert facing_spread_deg(turned([-30.0, 30.0])) == pytest.approx(want, rel=1e-5)
+    assert facing_spread_deg(turned([150.0, 210.0])) == pytest.approx(want, rel=1e-5)
 
 
 def test_procrustes_never_reflects():

@@ -7,9 +7,9 @@ image's worst position with a caller's predictor (the grid comes from ``nbf.data
 
 from .advocc import WorstPositions, advocc_grid, paste_patches, visible_under_patches, \
     worst_positions
-from .metrics import (JointMetrics, evaluate_joints, mid_hip, pckh, procrustes_align,
-                      procrustes_rotation_deg)
+from .metrics import (JointMetrics, evaluate_joints, facing_spread_deg, mid_hip, pckh,
+                      procrustes_align, procrustes_rotation_deg)
 
-__all__ = ["JointMetrics", "WorstPositions", "advocc_grid", "evaluate_joints", "mid_hip",
-           "paste_patches", "pckh", "procrustes_align", "procrustes_rotation_deg",
+__all__ = ["JointMetrics", "WorstPositions", "advocc_grid", "evaluate_joints", "facing_spread_deg",
+           "mid_hip", "paste_patches", "pckh", "procrustes_align", "procrustes_rotation_deg",
            "visible_under_patches", "worst_positions"]

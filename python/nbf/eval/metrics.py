@@ -20,6 +20,7 @@ joint is correct when its error is below 0.5 × the ground-truth head segment (n
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -89,6 +90,16 @@ def procrustes_rotation_deg(pred: torch.Tensor, target: torch.Tensor,
     R = _umeyama(pred, target, weights)[1]
     cos = ((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
     return torch.rad2deg(torch.arccos(cos))
+
+
+def facing_spread_deg(global_orient: torch.Tensor) -> float:
+    """Circular standard deviation (degrees) of the horizontal facing direction of a batch of
+    root rotations [B, 3, 3] (camera frame, OpenCV axes; the root frame's z axis is where the
+    body faces): near 0 while a regressor answers one direction for every image."""
+    fwd = global_orient[:, :, 2].double()
+    yaw = torch.atan2(fwd[:, 0], fwd[:, 2])
+    r = float(torch.stack([yaw.cos().mean(), yaw.sin().mean()]).norm().clamp(1e-12, 1.0))
+    return math.degrees(math.sqrt(max(0.0, -2.0 * math.log(r))))
 
 
 def joint_errors(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -93,6 +93,22 @@ def net_config_from_dict(d: dict) -> NetConfig:
     return NetConfig(**d)
 
 
+def read_pretrained(path: str | os.PathLike | None = None, map_location="cpu") -> dict:
+    """The contents of a file written by ``nbf.train.checkpoint.export_pretrained`` (default:
+    the one inside the package), its ``net`` and ``bank`` tensors in float32. Raises
+    FileNotFoundError when there is none, ValueError when it is another kind of file."""
+    path = Path(path) if path is not None else PRETRAINED_PATH
+    if not path.is_file():
+        raise FileNotFoundError(f"no pretrained network at {path}: train one with `nbf train` "
+                                "and export it (nbf.train.checkpoint.export_pretrained)")
+    blob = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != PRETRAINED_FORMAT:
+        raise ValueError(f"{path} is not an nbf pretrained network file")
+    for part in ("net", "bank"):
+        blob[part] = {k: v.float() if v.is_floating_point() else v for k, v in blob[part].items()}
+    return blob
+
+
 def load_pretrained(path: str | os.PathLike | None = None, map_location="cpu"):
     """The shipped network and feature bank: ``(NBFNet, FeatureBank)`` in eval mode.
 
@@ -101,15 +117,8 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location="cpu"):
     """
     from .bank import FeatureBank
 
-    path = Path(path) if path is not None else PRETRAINED_PATH
-    if not path.is_file():
-        raise FileNotFoundError(f"no pretrained network at {path}: train one with `nbf train` "
-                                "and export it (nbf.train.checkpoint.export_pretrained)")
-    blob = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(blob, dict) or blob.get("format") != PRETRAINED_FORMAT:
-        raise ValueError(f"{path} is not an nbf pretrained network file")
+    blob = read_pretrained(path, map_location)
     net = NBFNet(net_config_from_dict(blob["net_config"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v
-                         for k, v in blob["net"].items()}, strict=True)
+    net.load_state_dict(blob["net"], strict=True)
     bank = FeatureBank.from_state_dict(blob["bank"])
     return net.eval(), bank.eval()

@@ -405,17 +405,17 @@ class Trainer:
     def _init_from(self, name: str) -> None:
         """Network and bank from a pretrained file (config.init); every rank reads the same
         file, so DDP starts from one set of weights."""
-        from ..model.net import PRETRAINED_FORMAT, PRETRAINED_PATH
+        from ..model.net import PRETRAINED_PATH, read_pretrained
 
         path = PRETRAINED_PATH if name == "shipped" else Path(name)
         if not path.is_file():
             raise FileNotFoundError(f"init: no pretrained network file at {path}")
         try:
-            blob = torch.load(path, map_location="cpu", weights_only=True)
+            blob = read_pretrained(path)
+        except ValueError as err:  # read, but not a pretrained network file
+            raise CheckpointError(f"init: {err}") from None
         except Exception as err:  # a truncated or foreign file: name it
             raise CheckpointError(f"init: {path} is not readable: {err}") from None
-        if not isinstance(blob, dict) or blob.get("format") != PRETRAINED_FORMAT:
-            raise CheckpointError(f"init: {path} is not an nbf pretrained network file")
         mine = config_to_dict(self.config)
         diff = {**_config_diff({k: v for k, v in blob["net_config"].items()
                                 if k != "backbone_weights"},
@@ -426,11 +426,9 @@ class Trainer:
             raise CheckpointError(f"init: {path} has another architecture or NBV: "
                                   + "; ".join(f"{k}: {a!r} (file) vs {b!r} (config)"
                                               for k, (a, b) in sorted(diff.items())[:8]))
-        as_float = lambda sd: {k: v.float() if v.is_floating_point() else v  # noqa: E731
-                               for k, v in sd.items()}
         try:
-            self.net.load_state_dict(as_float(blob["net"]), strict=True)
-            self.bank.load_state_dict(as_float(blob["bank"]), strict=True)
+            self.net.load_state_dict(blob["net"], strict=True)
+            self.bank.load_state_dict(blob["bank"], strict=True)
         except (RuntimeError, KeyError) as err:
             raise CheckpointError(f"init: {path} does not fit this model: {err}") from None
         self.bank.to(self.device)
