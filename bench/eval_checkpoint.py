@@ -8,7 +8,10 @@ PCKh (standard protocol, LSP-14; the prediction is the template posed with the p
 pose and β, the truth the test body's own skeleton).
 
     PYTHONPATH=python:. python bench/eval_checkpoint.py --weights FILE --out F.json \
-        [--num 256] [--seed 1000] [--device cuda]
+        [--num 256] [--seed 1000] [--device cuda] [--crop 320]
+
+``--crop`` evaluates at another crop size than the shipped 320 px (a network trained at a
+smaller crop, such as the first stage of bench/results/nbf_net_cur).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from torch.utils.data import DataLoader
 
 from nbf.body import load_template
 from nbf.body.rotations import rot6d_to_matrix
+from nbf.data.pipeline import REFERENCE_CROP, PipelineConfig
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, facing_spread_deg, procrustes_rotation_deg
 from nbf.model import kernel_identification, load_pretrained
@@ -32,7 +36,7 @@ import _meta
 
 @torch.no_grad()
 def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int = 32,
-             workers: int = 4) -> dict:
+             workers: int = 4, crop: int = REFERENCE_CROP) -> dict:
     net, bank = load_pretrained(weights, map_location=device)
     net, bank = net.to(device), bank.to(device)
     blob = torch.load(weights, map_location="cpu", weights_only=True)
@@ -40,7 +44,8 @@ def evaluate(weights: str, num: int, seed: int, device: torch.device, batch: int
     body = load_template().to(device)
     adjacency = nbv.adjacency_matrix()
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
-                                   occluder_prob=0.0))
+                                   occluder_prob=0.0, crop_size=crop,
+                                   pipeline=PipelineConfig(crop_size=crop)))
     loader = DataLoader(data, batch_size=batch, num_workers=workers)
     feats_hits, preds, truths, roots = [], [], [], []
     for b in loader:
@@ -79,12 +84,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--workers", type=int, default=4)
+    p.add_argument("--crop", type=int, default=REFERENCE_CROP, help="crop size, px")
     p.add_argument("--out", required=True)
     a = p.parse_args()
     dev = torch.device(a.device)
     t0 = time.perf_counter()
-    res = evaluate(a.weights, a.num, a.seed, dev, workers=a.workers)
-    res.update(population="test", seed=a.seed, num_images=a.num, occluders="none",
+    res = evaluate(a.weights, a.num, a.seed, dev, workers=a.workers, crop=a.crop)
+    res.update(population="test", seed=a.seed, num_images=a.num, occluders="none", crop=a.crop,
                protocol="standard", seconds=round(time.perf_counter() - t0, 1),
                device=_meta.device_name(dev) if dev.type == "cuda" else _meta.cpu_model(),
                torch=torch.__version__, commit=_meta.git_commit())
