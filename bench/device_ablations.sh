@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # One GPU call per ablation (H100 / H200, Python 3.12 + torch 2.11, no network): the paper's
 # ablation model NAME (o1: one orientation bin; nocontrast: no contrastive term; o3: the
-# release's O = 3) trained with the shipped network's exact budget (bench/ablation_config.py:
-# its config, seed and final step count from bench/results/nbf_net/config.json), exported,
-# measured like the shipped one (kernel identification, regression), then both networks scored
+# release's O = 3) trained with the main run's exact budget (bench/ablation_config.py: its
+# config, seed and final step count from bench/results/nbf_net/config.json), exported,
+# measured like the main one (kernel identification, regression), then both networks scored
 # by `nbf eval` on the same AdvOcc@80 crops (searched with the shipped network). Carry
 # [".whl", ".cv2", ".prebuilt/new"] as for bench/device_train.sh; run that one first, and
 # commit its network and record, so that the budget copied here is the GPU run's.
