@@ -3,9 +3,9 @@
 An ablation model must see what the main model saw: the same network, data, seed, batch and
 number of steps. This takes the ``config.json`` a run wrote (``nbf train`` writes it beside its
 log; the default, ``bench/results/nbf_net/config.json``, is the main run's record: the first
-CPU network's until the GPU run of bench/device_train.sh is committed there), changes only what the
-ablation names, and fixes the step count to the one the main run finished with (its time budget,
-if it had one, is dropped: the ablation trains exactly those steps).
+CPU network's until the GPU run of bench/device_train.sh is committed there), changes only
+what the ablation names, and fixes the step count to the one the main run finished with (its
+time budget, if it had one, is dropped: the ablation trains exactly those steps).
 
     python bench/ablation_config.py --ablation o1 --out o1.json [--from config.json] [--workers N]
     nbf train --config o1.json --out runs/o1
