@@ -147,6 +147,20 @@ def test_time_budget_shrinks_the_schedule(tmp_path, monkeypatch):
     assert more.step == reached
 
 
+def test_time_budget_reports_a_plan_that_drifts(tmp_path, capsys):
+    """The budget message names the first plan and then any plan more than 5 % from the last
+    one it named, also when the plan moves by less than that at each re-fit."""
+    cfg = tiny_config(steps=1000, checkpoint_every=1000, time_budget_s=100.0)
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(4, 2), show_progress=False)
+    # at step 0 with nothing spent, the plan is 100 s · rate · BUDGET_MARGIN (0.95) steps
+    plans = [tr._fit_budget(1000, None, 0.0, rate) for rate in (4.0, 4.08, 4.16, 4.24)]
+    assert plans == [380, 387, 395, 402]
+    said = [line for line in capsys.readouterr().out.splitlines() if "time budget" in line]
+    # 387 and 395 are within 5 % of 380; 402 is 5.5 % from it
+    assert [line.split("training to step ")[1] for line in said] == ["380 of 1000", "402 of 1000"]
+    assert tr.config.steps == 402
+
+
 def test_a_budgeted_run_in_chunks_spends_one_budget(tmp_path, monkeypatch):
     """--stop-after ends a chunk, checkpointed, with the schedule untouched; the resumed chunk
     refits the steps to what is left of the whole run's budget and ends the cosine there. The

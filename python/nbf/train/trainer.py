@@ -136,6 +136,7 @@ class Trainer:
         # is the whole run's); _t_run: when the current run() began (None outside run())
         self.train_seconds = 0.0
         self._t_run: Optional[float] = None
+        self._budget_said: Optional[int] = None  # the end step the last budget message named
         self.history: list[dict] = []
         if resume:
             self._resume(self.out / "last.ckpt")
@@ -306,8 +307,11 @@ class Trainer:
             return end
         self.config = dataclasses.replace(c, steps=fit)
         self._write_config()
-        # a few percent either way is the rate's noise; say only the first and larger changes
-        if self.rank == 0 and (c.steps == planned or abs(fit - c.steps) > 0.05 * fit):
+        # a few percent either way is the rate's noise: say the first plan, then a plan that has
+        # moved more than that from the last one said (the plan drifts a little at every log)
+        said = self._budget_said
+        if self.rank == 0 and (said is None or abs(fit - said) > 0.05 * fit):
+            self._budget_said = fit
             msg = (f"time budget {c.time_budget_s:.0f} s: {rate:.2f} steps/s, "
                    f"training to step {fit} of {planned}")
             if self.show_progress:
