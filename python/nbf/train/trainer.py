@@ -412,10 +412,10 @@ class Trainer:
         from ..model.net import PRETRAINED_PATH, read_pretrained
 
         path = PRETRAINED_PATH if name == "shipped" else Path(name)
-        if not path.is_file():
-            raise FileNotFoundError(f"init: no pretrained network file at {path}")
         try:
             blob = read_pretrained(path)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"init: no pretrained network file at {path}") from None
         except ValueError as err:  # read, but not a pretrained network file
             raise CheckpointError(f"init: {err}") from None
         except Exception as err:  # a truncated or foreign file: name it
