@@ -29,11 +29,13 @@ B=${NBF_TRAIN_SECONDS:-$(( LIMIT > 420 ? LIMIT - 300 : 120 ))}
 # Chunks: with NBF_TRAIN_TOTAL_SECONDS set, the run's budget is that total and this call trains
 # B seconds of it (--stop-after), resuming $R when the machine still holds it from the last
 # call (runs/ is ignored by git, so a warm machine keeps it; it stays warm 30 s after a call).
-# Without it, one fresh run of B seconds.
-TRAIN_ARGS="--time-budget $B"
+# Without it, one fresh run of B seconds. NBF_TRAIN_INIT=shipped|FILE starts the weights from a
+# network (`nbf train --init`) instead of from scratch.
+INIT="${NBF_TRAIN_INIT:+--init $NBF_TRAIN_INIT}"
+TRAIN_ARGS="--time-budget $B $INIT"
 if [ -n "${NBF_TRAIN_TOTAL_SECONDS:-}" ]; then
-  TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B"
-  [ -f $R/last.ckpt ] && TRAIN_ARGS="$TRAIN_ARGS --resume" && echo "resuming $R"
+  TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B $INIT"
+  [ -f $R/last.ckpt ] && TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B --resume" && echo "resuming $R"
 else rm -rf $R; fi
 (timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet $TRAIN_ARGS > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
 tr=$!
