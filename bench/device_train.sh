@@ -34,8 +34,10 @@ B=${NBF_TRAIN_SECONDS:-$(( LIMIT > 420 ? LIMIT - 300 : 120 ))}
 INIT="${NBF_TRAIN_INIT:+--init $NBF_TRAIN_INIT}"
 TRAIN_ARGS="--time-budget $B $INIT"
 if [ -n "${NBF_TRAIN_TOTAL_SECONDS:-}" ]; then
-  TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B $INIT"
-  [ -f $R/last.ckpt ] && TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B --resume" && echo "resuming $R"
+  TRAIN_ARGS="--time-budget $NBF_TRAIN_TOTAL_SECONDS --stop-after $B"
+  # a resumed chunk takes its weights from the checkpoint, the first one from INIT
+  if [ -f $R/last.ckpt ]; then TRAIN_ARGS="$TRAIN_ARGS --resume"; echo "resuming $R"
+  else TRAIN_ARGS="$TRAIN_ARGS $INIT"; fi
 else rm -rf $R; fi
 (timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet $TRAIN_ARGS > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
 tr=$!

@@ -28,7 +28,7 @@ import time
 import torch
 from torch.utils.data import DataLoader
 
-from nbf.body.rotations import matrix_to_rot6d
+from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d
 from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
@@ -47,9 +47,8 @@ def yaw(deg: float, like: torch.Tensor) -> torch.Tensor:
     """Rotation by ``deg`` about the camera's y axis [3, 3]. Left-multiplied onto the global
     orientation it turns the body about its root joint, which the translation keeps in place
     (the body model rotates about the rest root)."""
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=like.dtype,
-                        device=like.device)
+    aa = torch.tensor([0.0, math.radians(deg), 0.0], dtype=like.dtype, device=like.device)
+    return axis_angle_to_matrix(aa)
 
 
 def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
