@@ -8,6 +8,9 @@ scores) the pipeline regresses and fits as ``nbf eval`` does; then, per image:
   labelled (kernel, orientation) bank row, and the best cosine over all bank rows; the
   body-like region, where the best row beats the background (its pixels and IoU with the body);
   the same against another background model, the best match over the whole background queue;
+  where the off-body pixels lie: the background score and the body-like share within
+  ``HALO_PX`` feature pixels of the person's silhouette (the halo a stride-4 network's receptive
+  field smears the body into) and beyond it;
 * the soft silhouette (> 0.5) of the regression init and of the fit against the labelled body:
   pixels and IoU; on the pixels the fit covers off the body, the rendered object score against
   the background score (what covering background pays or costs);
@@ -41,6 +44,15 @@ from nbf.train.labels import batch_labels
 import _meta
 
 TURNS_DEG = (-90, -45, 45, 90, 180)
+HALO_PX = 2  # feature pixels (8 image pixels at stride 4) around the silhouette
+
+
+def dilate(mask: torch.Tensor, px: int) -> torch.Tensor:
+    """Boolean [B, h, w] mask grown by ``px`` pixels (3 x 3 steps: the chessboard distance)."""
+    m = mask[:, None].float()
+    for _ in range(px):
+        m = torch.nn.functional.max_pool2d(m, 3, stride=1, padding=1)
+    return m[:, 0] > 0
 
 
 def yaw(deg: float, like: torch.Tensor) -> torch.Tensor:
@@ -61,6 +73,9 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
     s_bg = background_score(fit.background, obs)
     body = (lab.kernel_map >= 0) & ~lab.occluded_map
     off = lab.kernel_map < 0
+    # off-body pixels near the person (kernel_map covers its occluded parts too) and far from it
+    halo = dilate(~off, HALO_PX) & off
+    far = off & ~halo
     bank = fit.bank  # N x O x D
     s_lab = (obs * bank[lab.kernel_map.clamp_min(0), lab.orientation_map.clamp_min(0)]).sum(-1)
     s_max = torch.einsum("bhwd,nod->bhwno", obs, bank).flatten(-2).amax(-1)
@@ -88,6 +103,8 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
         bi, oi = body[i], off[i]
         iou = lambda m: float((m & bi).sum() / (m | bi).sum().clamp_min(1))  # noqa: E731
         cover = m_f[i] & oi  # background the fitted body covers
+        hi, fi = halo[i], far[i]
+        mean_or_none = lambda v, m: float(v[m].float().mean()) if m.any() else None  # noqa: E731
         rows.append({
             "bg_score_body": float(s_bg[i][bi].mean()), "bg_score_off": float(s_bg[i][oi].mean()),
             "label_score_body": float(s_lab[i][bi].mean()),
@@ -97,6 +114,11 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
             "best_row_beats_bg_off": float((s_max[i][oi] > s_bg[i][oi]).float().mean()),
             # where the features look more like some kernel than like the background
             "body_like_px": int(body_like[i].sum()), "body_like_iou": iou(body_like[i]),
+            "bg_score_halo": mean_or_none(s_bg[i], hi), "bg_score_far": mean_or_none(s_bg[i], fi),
+            "best_row_beats_bg_halo": mean_or_none(s_max[i] > s_bg[i], hi),
+            "best_row_beats_bg_far": mean_or_none(s_max[i] > s_bg[i], fi),
+            "body_like_far_px": int((body_like[i] & fi).sum()),
+            "fit_covered_halo_share": mean_or_none(hi, cover),
             "queue_max_score_body": float(s_q[i][bi].mean()),
             "label_beats_queue_max_body": float((s_lab[i][bi] > s_q[i][bi]).float().mean()),
             "queue_max_beats_best_row_off": float((s_q[i][oi] > s_max[i][oi]).float().mean()),
