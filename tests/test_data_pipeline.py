@@ -59,7 +59,13 @@ def test_flip_mirrors_the_crop_exactly(body):
     raw = _raw(body)
     a = _forced(raw, 17.0, False)
     b = _forced(raw, 17.0, True)
-    assert np.array_equal(b["image"], a["image"][:, ::-1])
+    # The flip is part of the one affine warp, so "exact" is up to OpenCV's fixed-point source
+    # coordinates (1/32 px): the negated matrix row can round to the neighbouring step, which
+    # moves a bilinear sample by at most 1/32 of the step between two source pixels (<= 8 of
+    # 255 levels). Measured on an AVX-512 Intel CPU: bitwise equal with OpenCV 5.1; with 4.14
+    # 1.4 % of the values differ, by at most 7 (4.10 and 4.11 differ too).
+    d = np.abs(b["image"].astype(np.int16) - a["image"][:, ::-1].astype(np.int16))
+    assert d.max() <= 8 and (d > 0).mean() < 0.05
     assert np.allclose(b["smpl_joints2d"], flip_keypoints_2d(a["smpl_joints2d"], 64,
                                                              SMPL_FLIP_PERM), atol=1e-4)
     assert np.allclose(b["keypoints2d"], flip_keypoints_2d(a["keypoints2d"], 64, LSP_FLIP_PERM),
