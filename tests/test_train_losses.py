@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from nbf.train import TrainConfig, load_config
-from nbf.train.losses import contrastive_loss, project_weak_perspective, repulsion_loss
+from nbf.train.losses import (contrastive_loss, halo_map, nearest_repulsion_loss,
+                              project_weak_perspective, repulsion_loss)
 
 
 def test_contrastive_matches_the_formula():
@@ -67,6 +68,9 @@ def test_config_files(tmp_path):
     (tmp_path / "d.json").write_text(json.dumps({"optim": {"schedule": "linear"}}))
     with pytest.raises(ValueError, match="optim.schedule must be one of"):
         load_config(tmp_path / "d.json")
+    (tmp_path / "e.json").write_text(json.dumps({"loss": {"repulsion_form": "max"}}))
+    with pytest.raises(ValueError, match="loss.repulsion_form must be one of"):
+        load_config(tmp_path / "e.json")
     assert TrainConfig().batch_size == 64
 
 
@@ -83,3 +87,25 @@ def test_step_sampler_streams():
     enc = list(StepSampler(5, 2, 0, 1, seed=3, start_step=0, end_step=4, shuffle=False,
                            epoch_indexed=True))
     assert enc[2] == [4, 5]  # row 4 of epoch 0, then row 0 of epoch 1 (5 = 1·5 + 0)
+
+
+def test_nearest_repulsion_is_a_soft_maximum_over_the_rows():
+    x = torch.tensor([[3.0, 4.0], [0.0, 1.0], [7.0, 7.0]])
+    rows = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    got = nearest_repulsion_loss(x, torch.tensor([True, True, False]), rows, temperature=0.1)
+    # hand-computed: the cosines of (0.6, 0.8) are 0.6, 0.8, -0.6; of (0, 1) 0, 1, 0
+    soft = [0.1 * math.log(sum(math.exp(c / 0.1) for c in cs))
+            for cs in ((0.6, 0.8, -0.6), (0.0, 1.0, 0.0))]
+    assert got.item() == pytest.approx(np.mean(soft), rel=1e-5)
+    # at a low temperature it is the best row's cosine, the mean's blind spot
+    cold = nearest_repulsion_loss(x[:1], torch.tensor([True]), rows, temperature=1e-3)
+    assert cold.item() == pytest.approx(0.8, abs=1e-3)
+    assert nearest_repulsion_loss(x, torch.zeros(3, dtype=torch.bool), rows).item() == 0.0
+
+
+def test_halo_is_the_background_ring_around_the_person():
+    km = torch.full((1, 9, 9), -1)
+    km[0, 4, 4] = 7  # a one-pixel person
+    halo = halo_map(km, 2)
+    assert halo.sum() == 5 * 5 - 1 and not halo[0, 4, 4]
+    assert halo[0, 2:7, 2:7].sum() == 24 and not halo[0, 1].any() and not halo[0, :, 7].any()

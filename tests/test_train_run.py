@@ -57,6 +57,37 @@ def test_tiny_run_learns_its_batch(tmp_path):
     assert acc1 > acc0 + 0.1, (acc0, acc1)
 
 
+def test_the_halo_repulsion_option_feeds_the_term_and_keeps_the_queue(tmp_path, monkeypatch):
+    import nbf.train.trainer as T
+    from nbf.train.losses import halo_map, nearest_repulsion_loss
+    cfg = tiny_config(crop=64)
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(
+        cfg.loss, repulsion_form="nearest", repulsion_halo_per_image=5))
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, 2), show_progress=False)
+    batch = collate([tr.dataset[0], tr.dataset[1]])
+    maps, seen = [], {}
+    real_sample = T.sample_background
+
+    def sample(features, kernel_map, per_image, gen):
+        maps.append((kernel_map.clone(), per_image))
+        return real_sample(features, kernel_map, per_image, gen)
+
+    def nearest(x, valid, rows, temperature):
+        seen.update(n=x.shape[0], value=nearest_repulsion_loss(x, valid, rows, temperature))
+        return seen["value"]
+
+    monkeypatch.setattr(T, "sample_background", sample)
+    monkeypatch.setattr(T.L, "nearest_repulsion_loss", nearest)
+    terms = tr.losses(batch)
+    (km, n_bg), (hmap, n_halo) = maps
+    assert n_bg == cfg.loss.background_per_image and n_halo == 5
+    # the second draw is from exactly the halo of the labels' person
+    assert torch.equal(hmap < 0, halo_map(km, cfg.loss.repulsion_halo_px)) and (hmap < 0).any()
+    # the queue still gets only the release's samples; the term sees both sets
+    assert terms["_bg"][0].shape[0] == 2 * n_bg and seen["n"] == 2 * (n_bg + n_halo)
+    assert terms["repulsion"] is seen["value"]
+
+
 def test_tiny_run_fits_the_global_orientation_of_its_batch(tmp_path):
     # The CPU-trained network predicts one facing direction for every image (docs/eval.md);
     # this checks that the regression terms can turn the head's global orientation at all

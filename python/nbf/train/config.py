@@ -77,6 +77,12 @@ class LossSettings:
     momentum: bank momentum m in φ ← normalize(m φ + (1 − m) x̄) (0.9).
     queue_size: background queue length (2160).
     background_per_image: background features pushed per image (10).
+    repulsion_form: ``"mean"`` (the release: mean cosine to every bank row) or ``"nearest"``
+        (τ · logsumexp(cos / τ) over the rows at the contrastive temperature: the rows a
+        background feature matches get the gradient).
+    repulsion_halo_per_image: background features per image added to the repulsion term only,
+        drawn from the off-body pixels within ``repulsion_halo_px`` feature pixels of the
+        person, where a stride-4 network smears the body (0: none, the release).
     """
 
     contrastive: bool = True
@@ -92,6 +98,9 @@ class LossSettings:
     momentum: float = DEFAULT_MOMENTUM
     queue_size: int = DEFAULT_QUEUE_SIZE
     background_per_image: int = DEFAULT_BACKGROUND_PER_IMAGE
+    repulsion_form: str = "mean"
+    repulsion_halo_per_image: int = 0
+    repulsion_halo_px: int = 2
 
 
 @dataclass(frozen=True)
@@ -167,6 +176,10 @@ class TrainConfig:
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        _check_choice("loss.repulsion_form", self.loss.repulsion_form, ("mean", "nearest"))
+        if self.loss.repulsion_halo_per_image < 0 or self.loss.repulsion_halo_px < 1:
+            raise ValueError("loss.repulsion_halo_per_image must be >= 0 and "
+                             "loss.repulsion_halo_px >= 1")
         for name, v in (("steps", self.steps), ("batch_size", self.batch_size),
                         ("log_every", self.log_every), ("checkpoint_every", self.checkpoint_every),
                         ("optim.accumulation", self.optim.accumulation),

@@ -8,7 +8,8 @@
   removed from the negatives; background rows count with weight w_bg in exp-space (log w_bg
   added to their logits); the same kernel's other orientations stay negatives (L_3D).
 * Background repulsion: the mean cosine between sampled background features and every kernel
-  row, minimised.
+  row, minimised (the release); or, as an option, its soft maximum over the rows,
+  τ · logsumexp(cos / τ), which puts the gradient on the rows a background feature matches.
 * Regression (release weights): 3D joints (pelvis-rooted, squared error), 2D joints (projected
   with the weak-perspective camera as a perspective one at f = 5000 px per 320 px, squared
   error in units of half the crop, weighted by visibility), pose rotation matrices (squared
@@ -56,6 +57,26 @@ def repulsion_loss(background_features: torch.Tensor, valid: torch.Tensor,
     if x.shape[0] == 0:
         return background_features.sum() * 0.0
     return (x @ bank_rows.T).mean()
+
+
+def nearest_repulsion_loss(background_features: torch.Tensor, valid: torch.Tensor,
+                           bank_rows: torch.Tensor, temperature: float = 0.07) -> torch.Tensor:
+    """Mean over the valid background features [P, D] of τ · logsumexp_r(cos(x, row_r) / τ), a
+    soft maximum of the cosine to the bank rows [N·O, D] (scalar; 0 when none is valid)."""
+    x = F.normalize(background_features[valid], dim=-1)
+    if x.shape[0] == 0:
+        return background_features.sum() * 0.0
+    return (temperature * torch.logsumexp(x @ bank_rows.T / temperature, dim=1)).mean()
+
+
+def halo_map(kernel_map: torch.Tensor, px: int) -> torch.Tensor:
+    """Boolean [B, h, w]: the off-body pixels (``kernel_map`` < 0) within ``px`` pixels
+    (chessboard distance) of the person."""
+    off = kernel_map < 0
+    m = (~off)[:, None].float()
+    for _ in range(px):
+        m = F.max_pool2d(m, 3, stride=1, padding=1)
+    return (m[:, 0] > 0) & off
 
 
 def project_weak_perspective(joints: torch.Tensor, cam: torch.Tensor) -> torch.Tensor:

@@ -166,7 +166,18 @@ class Trainer:
             terms["contrastive"] = L.contrastive_loss(
                 q, rows, self.bank.rows(), self.bank.background, self.adjacency, O,
                 lc.temperature, lc.background_weight)
-            terms["repulsion"] = L.repulsion_loss(bg_x, bg_ok, self.bank.rows())
+            rx, rok = bg_x, bg_ok
+            if lc.repulsion_halo_per_image > 0:
+                # sample_background draws where its map is < 0: hand it the halo so
+                halo = L.halo_map(lab.kernel_map, lc.repulsion_halo_px)
+                hx, hok = sample_background(feats, torch.where(halo, -1, 0),
+                                            lc.repulsion_halo_per_image, self.sample_gen)
+                rx, rok = torch.cat([rx, hx]), torch.cat([rok, hok])
+            if lc.repulsion_form == "nearest":
+                terms["repulsion"] = L.nearest_repulsion_loss(rx, rok, self.bank.rows(),
+                                                              lc.temperature)
+            else:
+                terms["repulsion"] = L.repulsion_loss(rx, rok, self.bank.rows())
         rot = rot6d_to_matrix(out.pose6d)
         joints = self.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
         terms.update(L.regression_losses(rot, out.betas, out.cam, joints, batch,
