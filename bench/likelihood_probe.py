@@ -40,19 +40,12 @@ from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.train.labels import batch_labels
+from nbf.train.losses import halo_map
 
 import _meta
 
 TURNS_DEG = (-90, -45, 45, 90, 180)
 HALO_PX = 2  # feature pixels (8 image pixels at stride 4) around the silhouette
-
-
-def dilate(mask: torch.Tensor, px: int) -> torch.Tensor:
-    """Boolean [B, h, w] mask grown by ``px`` pixels (3 x 3 steps: the chessboard distance)."""
-    m = mask[:, None].float()
-    for _ in range(px):
-        m = torch.nn.functional.max_pool2d(m, 3, stride=1, padding=1)
-    return m[:, 0] > 0
 
 
 def yaw(deg: float, like: torch.Tensor) -> torch.Tensor:
@@ -74,7 +67,7 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
     body = (lab.kernel_map >= 0) & ~lab.occluded_map
     off = lab.kernel_map < 0
     # off-body pixels near the person (kernel_map covers its occluded parts too) and far from it
-    halo = dilate(~off, HALO_PX) & off
+    halo = halo_map(lab.kernel_map, HALO_PX)
     far = off & ~halo
     bank = fit.bank  # N x O x D
     s_lab = (obs * bank[lab.kernel_map.clamp_min(0), lab.orientation_map.clamp_min(0)]).sum(-1)
