@@ -48,6 +48,11 @@ TURNS_DEG = (-90, -45, 45, 90, 180)
 HALO_PX = 2  # feature pixels (8 image pixels at stride 4) around the silhouette
 
 
+def mean_or_none(values: torch.Tensor, mask: torch.Tensor) -> float | None:
+    """Mean of ``values`` (bool counts as 0/1) where ``mask``; None where it is empty."""
+    return float(values[mask].float().mean()) if mask.any() else None
+
+
 def yaw(deg: float, like: torch.Tensor) -> torch.Tensor:
     """Rotation by ``deg`` about the camera's y axis [3, 3]. Left-multiplied onto the global
     orientation it turns the body about its root joint, which the translation keeps in place
@@ -97,7 +102,6 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
         iou = lambda m: float((m & bi).sum() / (m | bi).sum().clamp_min(1))  # noqa: E731
         cover = m_f[i] & oi  # background the fitted body covers
         hi, fi = halo[i], far[i]
-        mean_or_none = lambda v, m: float(v[m].float().mean()) if m.any() else None  # noqa: E731
         rows.append({
             "bg_score_body": float(s_bg[i][bi].mean()), "bg_score_off": float(s_bg[i][oi].mean()),
             "label_score_body": float(s_lab[i][bi].mean()),
@@ -108,8 +112,8 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
             # where the features look more like some kernel than like the background
             "body_like_px": int(body_like[i].sum()), "body_like_iou": iou(body_like[i]),
             "bg_score_halo": mean_or_none(s_bg[i], hi), "bg_score_far": mean_or_none(s_bg[i], fi),
-            "best_row_beats_bg_halo": mean_or_none(s_max[i] > s_bg[i], hi),
-            "best_row_beats_bg_far": mean_or_none(s_max[i] > s_bg[i], fi),
+            "best_row_beats_bg_halo": mean_or_none(body_like[i], hi),
+            "best_row_beats_bg_far": mean_or_none(body_like[i], fi),
             "body_like_far_px": int((body_like[i] & fi).sum()),
             "fit_covered_halo_share": mean_or_none(hi, cover),
             "queue_max_score_body": float(s_q[i][bi].mean()),
@@ -118,8 +122,8 @@ def probe_batch(pipe: NBFPipeline, b: dict) -> list[dict]:
             "body_px": int(bi.sum()), "init_px": int(m_i[i].sum()), "fit_px": int(m_f[i].sum()),
             "iou_init": iou(m_i[i]), "iou_fit": iou(m_f[i]),
             "fit_covered_off_px": int(cover.sum()),
-            "fit_covered_obj_score": float(s_obj_f[i][cover].mean()) if cover.any() else None,
-            "fit_covered_bg_score": float(s_bg[i][cover].mean()) if cover.any() else None,
+            "fit_covered_obj_score": mean_or_none(s_obj_f[i], cover),
+            "fit_covered_bg_score": mean_or_none(s_bg[i], cover),
             "loss_init": float(loss_i[i]), "loss_fit": float(loss_f[i]),
             **{f"loss_init_turned_{d}": float(v[i]) for d, v in turned.items()},
             "turn_init_deg": float(turn_init[i]), "turn_fit_deg": float(turn_fit[i]),
