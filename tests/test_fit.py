@@ -219,6 +219,73 @@ def test_keypoint_prior_is_zero_at_the_projection_and_saturates():
     assert abs(P.keypoint_prior(joints, far, K, 5.0).item() - 1.0) < 1e-3
 
 
+def test_rotation_anchor_prior_is_the_chordal_distance():
+    # ‖R − R₀‖²_F = 4 (1 − cos θ) for two rotations θ apart, whatever the axis
+    g = torch.Generator().manual_seed(4)
+    R0 = axis_angle_to_matrix(torch.randn(6, 3, generator=g))
+    axis = F.normalize(torch.randn(6, 3, generator=g), dim=-1)
+    theta = torch.linspace(0.0, math.pi, 6)
+    R = R0 @ axis_angle_to_matrix(axis * theta[:, None])
+    got = P.rotation_anchor_prior(R[:, None], R0[:, None])  # [B, 1, 3, 3]: one rotation each
+    assert torch.allclose(got, 4 * (1 - torch.cos(theta)), atol=1e-5)  # float32 round-off
+
+
+def test_anchor_holds_the_orientation_where_the_likelihood_pulls(scene):
+    """The init turned 25° about the vertical axis: the plain fit turns it back towards the
+    truth; with a heavy orientation anchor it stays near where it started."""
+    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    turn = axis_angle_to_matrix(torch.tensor([[0.0, math.radians(25.0), 0.0]]))
+    go0 = turn @ scene["go"]
+    stages = (Stage(30, ("global_orient", "transl")),)
+
+    def moved_deg(w):
+        cfg = FitConfig(stages=stages, flip_check=False, anchor_orient_weight=w)
+        res = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg).fit(
+            feats, scene["K"], go0, scene["bp"], None, scene["tr"])
+        rel = res.global_orient @ go0.transpose(1, 2)
+        return torch.rad2deg(torch.acos(((rel.diagonal(0, 1, 2).sum(-1) - 1) / 2).clamp(-1, 1)))
+
+    free, held = moved_deg(0.0), moved_deg(100.0)
+    assert (free > 10.0).all(), free
+    # the anchor's pull grows with the distance while the likelihood's stays bounded, so a
+    # heavy one stops the turn near the start; Adam's step (~lr = 0.02 in 6D, about 1°) bounds
+    # how far it can overshoot
+    assert (held < 4.0).all(), held
+
+
+def test_anchor_is_the_chosen_hypothesis_start(scene):
+    """Zero steps: the anchor adds nothing at the start, also when the flip check took the
+    flip (an anchor at the unflipped init would add 8 · weight there)."""
+    nbv = scene["nbv"]
+    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
+    go_f, bp_f, tr_f = flip_180(scene["go"], scene["bp"], scene["tr"], root)
+    loss = {}
+    for w in (0.0, 1.0):
+        cfg = FitConfig(stages=(Stage(0, ("global_orient",)),), anchor_orient_weight=w,
+                        anchor_pose_weight=w)
+        res = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(feats, scene["K"], go_f, bp_f,
+                                                               None, tr_f)
+        assert (res.hypothesis == 1).all()
+        loss[w] = res.loss
+    # 6D → matrix → 6D round trip of the start: ~1e-7 per entry
+    assert torch.allclose(loss[0.0], loss[1.0], atol=1e-5)
+
+
+def test_fit_options_parse_to_config_fields():
+    from nbf.fit import parse_fit_option
+
+    assert parse_fit_option("anchor_orient_weight=0.5") == ("anchor_orient_weight", 0.5)
+    assert parse_fit_option("flip_check=false") == ("flip_check", False)
+    assert parse_fit_option("two_hypotheses=1") == ("two_hypotheses", True)
+    assert parse_fit_option("max_kernels_per_pixel=8") == ("max_kernels_per_pixel", 8)
+    assert parse_fit_option(" mask = hard ") == ("mask", "hard")
+    for bad, match in (("stages=3", "one of"), ("lr", "KEY=VALUE"), ("nope=1", "one of"),
+                       ("flip_check=maybe", "bool"), ("lr=fast", "float")):
+        with pytest.raises(ValueError, match=match):
+            parse_fit_option(bad)
+
+
 def test_bad_inputs_name_the_argument(scene):
     fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"])
     feats = torch.zeros(B, D, S, S)

@@ -163,6 +163,29 @@ def test_fit_schedule_reaches_the_pipeline(checkpoint, images, tmp_path, monkeyp
         infer.load_pipeline(str(checkpoint), schedule="vposer")
 
 
+def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatch, capsys):
+    import nbf.infer as infer
+
+    seen = []
+    real = infer.load_pipeline
+
+    def spy(*a, **kw):
+        pipe = real(*a, **kw)
+        seen.append(pipe.config)
+        return pipe
+
+    monkeypatch.setattr(infer, "load_pipeline", spy)
+    assert _fit(images / "tall.jpg", "--checkpoint", checkpoint, "--out", tmp_path / "o",
+                "--fit-option", "anchor_orient_weight=0.25", "--fit-option",
+                "flip_check=false") == 0
+    assert seen[0].anchor_orient_weight == 0.25 and seen[0].flip_check is False
+    with pytest.raises(SystemExit):  # argparse: a usage error naming the keys
+        _fit(images / "tall.jpg", "--out", tmp_path / "o", "--fit-option", "stages=3")
+    assert "anchor_pose_weight" in capsys.readouterr().err
+    with pytest.raises(InputError, match="--fit-option.*mask"):  # FitConfig checks the value
+        infer.load_pipeline(str(checkpoint), options=[("mask", "alpha")])
+
+
 def test_demo_with_a_checkpoint_runs_the_network(checkpoint, tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint),

@@ -194,6 +194,22 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return main_fit(args)
 
 
+def _fit_option(text: str):
+    from nbf.fit import parse_fit_option
+
+    try:
+        return parse_fit_option(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _add_fit_option(parser) -> None:
+    parser.add_argument("--fit-option", type=_fit_option, action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="set a scalar field of nbf.fit.FitConfig, e.g. "
+                             "anchor_orient_weight=0.1 or flip_check=false (repeatable)")
+
+
 def add_fit_parser(subparsers) -> None:
     fit = subparsers.add_parser(
         "fit", help="fit 3D bodies to images (regression init, then analysis-by-synthesis)")
@@ -211,6 +227,7 @@ def add_fit_parser(subparsers) -> None:
     fit.add_argument("--fit-schedule", choices=FIT_SCHEDULES, default="release",
                      help="release: translation frozen in stage 2 (default); transl: free in "
                           "both stages (nbf.fit.TRANSL_STAGES)")
+    _add_fit_option(fit)
     fit.add_argument("--focal", type=float, default=None,
                      help="the image's focal length in pixels (default: a virtual camera, "
                           "f = 5000 at the 320 px crop)")
@@ -265,6 +282,7 @@ def add_eval_parser(subparsers) -> None:
     ev.add_argument("--fit-schedule", choices=FIT_SCHEDULES, default="release",
                     help="release: translation frozen in stage 2 (default); transl: free in "
                          "both stages (nbf.fit.TRANSL_STAGES)")
+    _add_fit_option(ev)
     ev.add_argument("--workers", type=int, default=0, help="data loader workers (default 0)")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.add_argument("--out", required=True, help="output folder")

@@ -43,10 +43,11 @@ class InputError(ValueError):
 # ---------------------------------------------------------------------------- the network
 
 def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_scale: float = 1.0,
-                  config=None, schedule: str = "release"):
+                  config=None, schedule: str = "release", options=()):
     """``NBFPipeline`` of a file written by ``export_pretrained`` (default: the shipped one),
     fitting with the named schedule (``nbf.fit.FIT_SCHEDULES``; ignored when ``config`` is
-    given) scaled by ``steps_scale``. Raises InputError naming a missing, corrupt or foreign
+    given) scaled by ``steps_scale``, with ``options`` ((FitConfig field, value) pairs, as
+    ``--fit-option`` gives them) applied. Raises InputError naming a missing, corrupt or foreign
     file, an unknown schedule or an unavailable device."""
     from nbf.fit import FIT_SCHEDULES, FitConfig
     from nbf.fit.pipeline import NBFPipeline
@@ -68,6 +69,10 @@ def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_s
                          "nbf.train.checkpoint.export_pretrained)")
     cfg = config or FitConfig(stages=FIT_SCHEDULES[schedule],
                               cuda_graph=device.startswith("cuda"))
+    try:
+        cfg = replace(cfg, **dict(options))
+    except (TypeError, ValueError) as err:
+        raise InputError(f"--fit-option: {err}") from None
     cfg = scale_steps(cfg, steps_scale)
     try:
         return NBFPipeline.from_pretrained(str(path), device=device, config=cfg)
@@ -259,7 +264,7 @@ def result_records(crops: Sequence[Crop], out) -> List[dict]:
 
 def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", batch_size=2,
               steps_scale=1.0, focal=None, show_progress=True, log=print,
-              schedule="release") -> Tuple[int, int]:
+              schedule="release", options=()) -> Tuple[int, int]:
     """``nbf fit``: fit every image of ``target`` (a file or folder), write ``NAME.json`` and
     ``NAME.png`` per crop into ``out_dir``. An unreadable image (or a bad box) in a folder is
     reported and skipped. Returns (images done, images skipped)."""
@@ -276,7 +281,8 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
         for k in boxes:
             if k not in names:
                 log(f"nbf fit: warning: boxes file names {k!r}, which is not among the images")
-    pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule)
+    pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
+                             options=options)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     single = len(files) == 1 and not Path(target).is_dir()
@@ -326,7 +332,7 @@ def main_fit(args) -> int:
                               args.batch_size, args.steps_scale, args.focal,
                               show_progress=not args.quiet,
                               log=lambda m: print(m, file=sys.stderr),
-                              schedule=args.fit_schedule)
+                              schedule=args.fit_schedule, options=args.fit_option)
     print(f"fitted {done} image(s) into {args.out}" +
           (f"; skipped {skipped} (see above)" if skipped else ""))
     if done == 0:

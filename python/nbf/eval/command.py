@@ -94,7 +94,8 @@ def eval_command(args) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
-    fcfg = fit_config(args.fit_steps, args.fit_schedule)
+    fcfg = replace(fit_config(args.fit_steps, args.fit_schedule),
+                   **dict(getattr(args, "fit_option", None) or ()))
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
@@ -115,6 +116,7 @@ def eval_command(args) -> int:
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
                 fit_stages=[list(s.params) for s in fcfg.stages],
+                fit_options=dict(getattr(args, "fit_option", None) or ()),
                 models={n: p or "shipped network" for n, p in ckpts})
 
     def write_partial(done: dict) -> None:  # after each setting but the last

@@ -17,6 +17,7 @@ device counter. On the CPU (or with ``cuda_graph=False``) the same step runs eag
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -62,6 +63,10 @@ class FitConfig:
     elbow/knee term (4 at the zero pose), ``betas_weight`` × Σβ², ``gmm_weight`` × the GMM
     prior (when the Fitter has one), ``keypoint_weight`` × the Geman–McClure keypoint term
     (when keypoints are passed; ``keypoint_sigma`` in pixels of the feature map).
+    ``anchor_orient_weight`` / ``anchor_pose_weight`` × Σ ‖R − R₀‖²_F of the global
+    orientation / the 23 body joints against the hypothesis's starting point (the init, or its
+    flip): 0 in the release, which has VPoser instead; they hold the fit where the likelihood
+    is flat (docs/fit.md).
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
@@ -82,6 +87,8 @@ class FitConfig:
     gmm_weight: float = 1e-4
     keypoint_weight: float = 0.1
     keypoint_sigma: float = 25.0
+    anchor_orient_weight: float = 0.0
+    anchor_pose_weight: float = 0.0
     cuda_graph: bool = True
 
     def __post_init__(self):
@@ -144,6 +151,7 @@ class _State:
         self.m = [torch.zeros_like(p) for p in self.params]
         self.v = [torch.zeros_like(p) for p in self.params]
         self.best = [torch.zeros_like(p) for p in self.params]
+        self.anchor = [z(Be, 6), z(Be, BC.NUM_BODY_JOINTS, 6)]  # the start's rotations (6D)
         self.best_loss = torch.full((Be,), math.inf, device=device, dtype=dtype)
         self.trace = z(max(T, 1), Be)
         self.t = torch.zeros(1, device=device, dtype=torch.long)
@@ -188,8 +196,9 @@ class Fitter:
     # ------------------------------------------------------------------ objective
 
     def objective(self, go6, bp6, transl, betas, observed, s_bg, intrinsics, keypoints=None,
-                  robust: Optional[bool] = None):
-        """Total loss [B] and the likelihood output at 6D parameters (module doc)."""
+                  robust: Optional[bool] = None, anchor=None):
+        """Total loss [B] and the likelihood output at 6D parameters (module doc); anchor:
+        the starting rotations (go6, bp6) the anchor priors pull toward (None: no anchor)."""
         cfg = self.config
         mark = self.timer or (lambda name: None)
         go, bp = rot6d_to_matrix(go6), rot6d_to_matrix(bp6)
@@ -212,6 +221,12 @@ class Fitter:
         if keypoints is not None and cfg.keypoint_weight:
             total = total + cfg.keypoint_weight * P.keypoint_prior(
                 out.joints, keypoints, intrinsics, cfg.keypoint_sigma)
+        if anchor is not None and cfg.anchor_orient_weight:
+            total = total + cfg.anchor_orient_weight * P.rotation_anchor_prior(
+                go, rot6d_to_matrix(anchor[0]))
+        if anchor is not None and cfg.anchor_pose_weight:
+            total = total + cfg.anchor_pose_weight * P.rotation_anchor_prior(
+                bp, rot6d_to_matrix(anchor[1]))
         mark("prior")
         return total, lk, out
 
@@ -225,7 +240,8 @@ class Fitter:
         b1, b2 = cfg.adam_betas
         opt = [_PARAM_INDEX[n] for n in cfg.optimised]
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
-        loss, _, _ = self.objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
+        loss, _, _ = self.objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
+                                    anchor=s.anchor)
         grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
         mark("backward")
         with torch.no_grad():
@@ -285,6 +301,9 @@ class Fitter:
                 b.copy_(x)
                 m.zero_()
                 v.zero_()
+        with torch.no_grad():
+            for a, x in zip(s.anchor, init):
+                a.copy_(x)
         s.best_loss.fill_(math.inf)
         s.trace.zero_()
         s.t.zero_()
@@ -322,8 +341,9 @@ class Fitter:
         s.graph = g
 
     @torch.no_grad()
-    def _evaluate(self, params, observed, s_bg, intrinsics, keypoints):
-        loss, lk, out = self.objective(*params, observed, s_bg, intrinsics, keypoints)
+    def _evaluate(self, params, observed, s_bg, intrinsics, keypoints, anchor=None):
+        loss, lk, out = self.objective(*params, observed, s_bg, intrinsics, keypoints,
+                                       anchor=anchor)
         return loss, lk, out
 
     def fit(self, features: torch.Tensor, intrinsics: torch.Tensor, global_orient: torch.Tensor,
@@ -418,13 +438,15 @@ class Fitter:
     @torch.no_grad()
     def _finish(self, s: _State, B: int, choice) -> FitResult:
         """The final iterate's loss, the best iterate per sample, the better hypothesis."""
-        final_loss, _, _ = self._evaluate(s.params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
+        final_loss, _, _ = self._evaluate(s.params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
+                                          s.anchor)
         if self.config.keep_best:
             better = final_loss < s.best_loss
             params = [_where(better, p, b) for p, b in zip(s.params, s.best)]
         else:
             params = list(s.params)
-        loss, lk, out = self._evaluate(params, s.observed, s.s_bg, s.intrinsics, s.keypoints)
+        loss, lk, out = self._evaluate(params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
+                                       s.anchor)
         trace = s.trace[:self.config.num_steps].clone()
         if choice is None:  # two hypotheses: keep the better per sample
             use_flip = loss[B:] < loss[:B]
@@ -447,10 +469,34 @@ class Fitter:
                          hypothesis=choice)
 
 
+def parse_fit_option(text: str) -> tuple:
+    """``"KEY=VALUE"`` → (key, value) for a scalar ``FitConfig`` field, the value converted to
+    the field's type (booleans: true/false/1/0). Raises ValueError naming the allowed keys.
+    What the command lines' ``--fit-option`` takes; ``dataclasses.replace`` applies it (and
+    FitConfig checks the value)."""
+    defaults = FitConfig()
+    scalar = [f.name for f in dataclasses.fields(FitConfig)
+              if isinstance(getattr(defaults, f.name), (bool, int, float, str))]
+    key, sep, value = text.partition("=")
+    key, value = key.strip(), value.strip()
+    if not sep or key not in scalar:
+        raise ValueError(f"fit option must be KEY=VALUE with KEY one of {', '.join(scalar)}; "
+                         f"got {text!r}")
+    kind = type(getattr(defaults, key))
+    try:
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return key, value.lower() in ("true", "1")
+        return key, kind(value)
+    except ValueError:
+        raise ValueError(f"fit option {key} takes a {kind.__name__}, got {value!r}") from None
+
+
 def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Per-sample select: cond [B] over tensors [B, ...]."""
     return torch.where(cond.view(-1, *[1] * (a.dim() - 1)), a, b)
 
 
 __all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_STAGES", "TRANSL_STAGES",
-           "FIT_SCHEDULES", "PARAM_NAMES"]
+           "FIT_SCHEDULES", "PARAM_NAMES", "parse_fit_option"]

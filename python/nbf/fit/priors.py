@@ -9,6 +9,9 @@
   axis-angle numbers, in its "max mixture" form: min_k ½ (x − μ_k)ᵀ Σ_k⁻¹ (x − μ_k) −
   log(w_k / ((2π)^{d/2} √det Σ_k)). File layout of ``gmm_08.pkl``: a pickled dict with
   ``means`` [K, 69], ``covars`` [K, 69, 69], ``weights`` [K].
+* ``rotation_anchor_prior``: Σ ‖R − R₀‖²_F over a set of rotations (4 (1 − cos θ) each, θ the
+  angle between them; 2θ² for small θ): keeps a fit near its starting point where the
+  likelihood says little (a stand-in for the paper's VPoser, which cannot be had here).
 * ``keypoint_prior``: Geman–McClure ρ(r) = σ² r² / (σ² + r²) per coordinate of the residual
   between projected joints and given 2D keypoints, weighted by their confidences, divided by
   σ² (so each coordinate costs at most 1) and averaged over the confident ones.
@@ -52,6 +55,11 @@ def matrix_to_euler_xyz(R: torch.Tensor) -> torch.Tensor:
     x = torch.atan2(-R[..., 1, 2], R[..., 2, 2] + _ATAN_EPS)
     z = torch.atan2(-R[..., 0, 1], R[..., 0, 0] + _ATAN_EPS)
     return torch.stack([x, y, z], dim=-1)
+
+
+def rotation_anchor_prior(R: torch.Tensor, R0: torch.Tensor) -> torch.Tensor:
+    """Σ ‖R − R₀‖²_F over all but the batch dimension. R, R0 [B, ..., 3, 3] → [B]."""
+    return (R - R0).pow(2).flatten(1).sum(1)
 
 
 def angle_limit_prior(body_pose_mats: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
