@@ -167,6 +167,15 @@ def test_fit_schedule_and_steps_make_the_stages():
     assert cli.FIT_SCHEDULES == tuple(FIT_SCHEDULES)
 
 
+def test_a_bad_fit_option_value_is_a_clean_error(tmp_path, capsys):
+    from nbf import cli
+    # caught before any data or network is loaded: exit 2 and a message naming the option
+    assert cli.main(["eval", "--out", str(tmp_path / "e"), "--num", "1",
+                     "--fit-option", "mask=alpha"]) == 2
+    assert "--fit-option: mask must be one of" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
 def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid):
     """--search fit: the chosen corner is the argmax over positions of the fit's MPJPE on the
     joints left visible, recomputed here from fits of all the pasted crops."""

@@ -94,8 +94,12 @@ def eval_command(args) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
-    fcfg = replace(fit_config(args.fit_steps, args.fit_schedule),
-                   **dict(getattr(args, "fit_option", None) or ()))
+    fcfg = fit_config(args.fit_steps, args.fit_schedule)
+    try:
+        fcfg = replace(fcfg, **dict(getattr(args, "fit_option", None) or ()))
+    except ValueError as err:  # FitConfig's own checks (e.g. mask=alpha): a clean message
+        from ..infer import InputError
+        raise InputError(f"--fit-option: {err}") from None
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
