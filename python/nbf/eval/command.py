@@ -95,8 +95,9 @@ def eval_command(args) -> int:
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
     fcfg = fit_config(args.fit_steps, args.fit_schedule)
+    fit_options = dict(getattr(args, "fit_option", None) or ())
     try:
-        fcfg = replace(fcfg, **dict(getattr(args, "fit_option", None) or ()))
+        fcfg = replace(fcfg, **fit_options)
     except ValueError as err:  # FitConfig's own checks (e.g. mask=alpha): a clean message
         from ..infer import InputError
         raise InputError(f"--fit-option: {err}") from None
@@ -120,7 +121,7 @@ def eval_command(args) -> int:
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
                 fit_stages=[list(s.params) for s in fcfg.stages],
-                fit_options=dict(getattr(args, "fit_option", None) or ()),
+                fit_options=fit_options,
                 models={n: p or "shipped network" for n, p in ckpts})
 
     def write_partial(done: dict) -> None:  # after each setting but the last

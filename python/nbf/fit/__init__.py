@@ -14,4 +14,5 @@ from .likelihood import LikelihoodOutput, background_score
 from .priors import GMMPrior, load_gmm_prior
 
 __all__ = ["Fitter", "FitConfig", "FitResult", "Stage", "RELEASE_STAGES", "TRANSL_STAGES",
-           "FIT_SCHEDULES", "parse_fit_option", "LikelihoodOutput", "background_score", "GMMPrior", "load_gmm_prior"]
+           "FIT_SCHEDULES", "parse_fit_option", "LikelihoodOutput", "background_score",
+           "GMMPrior", "load_gmm_prior"]

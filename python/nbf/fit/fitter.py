@@ -295,14 +295,13 @@ class Fitter:
         s.stage_step.copy_(stage_step)
 
     def _reset(self, s: _State, init: list) -> None:
-        for p, b, m, v, x in zip(s.params, s.best, s.m, s.v, init):
-            with torch.no_grad():
+        with torch.no_grad():
+            for p, b, m, v, x in zip(s.params, s.best, s.m, s.v, init):
                 p.copy_(x)
                 b.copy_(x)
                 m.zero_()
                 v.zero_()
-        with torch.no_grad():
-            for a, x in zip(s.anchor, init):
+            for a, x in zip(s.anchor, init):  # the rotations' start (zip stops after two)
                 a.copy_(x)
         s.best_loss.fill_(math.inf)
         s.trace.zero_()
