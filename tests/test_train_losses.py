@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from nbf.train import TrainConfig, load_config
-from nbf.train.losses import (contrastive_loss, halo_map, nearest_repulsion_loss,
-                              project_weak_perspective, repulsion_loss)
+from nbf.train.losses import (background_classification_loss, contrastive_loss, halo_map,
+                              nearest_repulsion_loss, project_weak_perspective, repulsion_loss)
 
 
 def test_contrastive_matches_the_formula():
@@ -101,6 +101,27 @@ def test_nearest_repulsion_is_a_soft_maximum_over_the_rows():
     cold = nearest_repulsion_loss(x[:1], torch.tensor([True]), rows, temperature=1e-3)
     assert cold.item() == pytest.approx(0.8, abs=1e-3)
     assert nearest_repulsion_loss(x, torch.zeros(3, dtype=torch.bool), rows).item() == 0.0
+
+
+def test_background_classification_is_the_fitters_decision_as_a_cross_entropy():
+    x = torch.tensor([[3.0, 4.0], [0.0, 1.0], [7.0, 7.0]])
+    rows = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    b = torch.tensor([0.0, -1.0])
+    got = background_classification_loss(x, torch.tensor([True, True, False]), rows, b, 0.1)
+    # hand-computed cosines to (b, rows): of (0.6, 0.8) -0.8, 0.6, 0.8, -0.6; of (0, 1) -1, 0, 1, 0
+    ce = [0.1 * (math.log(sum(math.exp(c / 0.1) for c in cs)) - cs[0] / 0.1)
+          for cs in ((-0.8, 0.6, 0.8, -0.6), (-1.0, 0.0, 1.0, 0.0))]
+    assert got.item() == pytest.approx(np.mean(ce), rel=1e-5)
+    # a feature the background model already wins by 10 τ has (almost) no loss left, where
+    # the nearest repulsion would keep pushing it away from the rows
+    far = torch.tensor([[0.0, -1.0]])
+    assert background_classification_loss(far, torch.tensor([True]), rows, b, 0.1).item() < 1e-4
+    x.requires_grad_(True)
+    background_classification_loss(x, torch.tensor([True, False, False]), rows, b, 0.1).backward()
+    # the gradient step (−grad) turns (0.6, 0.8) towards b = (0, −1), away from row (0, 1)
+    assert x.grad[0, 1] > 0 and x.grad[1:].abs().sum() == 0
+    none = torch.zeros(3, dtype=torch.bool)
+    assert background_classification_loss(x, none, rows, b).item() == 0.0
 
 
 def test_halo_is_the_background_ring_around_the_person():

@@ -88,6 +88,30 @@ def test_the_halo_repulsion_option_feeds_the_term_and_keeps_the_queue(tmp_path, 
     assert terms["repulsion"] is seen["value"]
 
 
+def test_the_classify_form_scores_against_the_banks_background_model(tmp_path, monkeypatch):
+    import nbf.train.trainer as T
+    from nbf.train.losses import background_classification_loss
+    cfg = tiny_config(crop=64)
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(
+        cfg.loss, repulsion_form="classify", repulsion_halo_per_image=3))
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(64, 2), show_progress=False)
+    batch = collate([tr.dataset[0], tr.dataset[1]])
+    seen = {}
+
+    def classify(x, valid, rows, model, temperature):
+        seen.update(n=x.shape[0], model=model.clone(), tau=temperature,
+                    value=background_classification_loss(x, valid, rows, model, temperature))
+        return seen["value"]
+
+    monkeypatch.setattr(T.L, "background_classification_loss", classify)
+    terms = tr.losses(batch)
+    # the fitter's background model (bank.background_feature()), the halo samples included
+    assert torch.equal(seen["model"], tr.bank.background_feature())
+    assert seen["n"] == 2 * (cfg.loss.background_per_image + 3)
+    assert seen["tau"] == cfg.loss.temperature and terms["repulsion"] is seen["value"]
+    assert terms["total"].requires_grad
+
+
 def test_tiny_run_fits_the_global_orientation_of_its_batch(tmp_path):
     # The CPU-trained network predicts one facing direction for every image (docs/eval.md);
     # this checks that the regression terms can turn the head's global orientation at all

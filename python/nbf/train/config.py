@@ -79,7 +79,10 @@ class LossSettings:
     background_per_image: background features pushed per image (10).
     repulsion_form: ``"mean"`` (the release: mean cosine to every bank row) or ``"nearest"``
         (τ · logsumexp(cos / τ) over the rows at the contrastive temperature: the rows a
-        background feature matches get the gradient).
+        background feature matches get the gradient) or ``"classify"`` (τ times the
+        cross-entropy of the background model, the fitter's background score, against the
+        rows: ``"nearest"`` with the background model as one more class, so the pixel is also
+        pulled towards it).
     repulsion_halo_per_image: background features per image added to the repulsion term only,
         drawn from the off-body pixels within ``repulsion_halo_px`` feature pixels of the
         person, where a stride-4 network smears the body (0: none, the release).
@@ -176,7 +179,8 @@ class TrainConfig:
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))
-        _check_choice("loss.repulsion_form", self.loss.repulsion_form, ("mean", "nearest"))
+        _check_choice("loss.repulsion_form", self.loss.repulsion_form,
+                      ("mean", "nearest", "classify"))
         if self.loss.repulsion_halo_per_image < 0 or self.loss.repulsion_halo_px < 1:
             raise ValueError("loss.repulsion_halo_per_image must be >= 0 and "
                              "loss.repulsion_halo_px >= 1")

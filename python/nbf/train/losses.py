@@ -9,7 +9,11 @@
   added to their logits); the same kernel's other orientations stay negatives (L_3D).
 * Background repulsion: the mean cosine between sampled background features and every kernel
   row, minimised (the release); or, as an option, its soft maximum over the rows,
-  τ · logsumexp(cos / τ), which puts the gradient on the rows a background feature matches.
+  τ · logsumexp(cos / τ), which puts the gradient on the rows a background feature matches;
+  or the fitter's own decision, τ times the cross-entropy of "background" against every row,
+  with the background model (the queue's normalised mean, as the fitter scores it) as one more
+  class: the nearest form plus a pull towards the background model, which stops once the
+  background model wins the pixel by a margin of a few τ.
 * Regression (release weights): 3D joints (pelvis-rooted, squared error), 2D joints (projected
   with the weak-perspective camera as a perspective one at f = 5000 px per 320 px, squared
   error in units of half the crop, weighted by visibility), pose rotation matrices (squared
@@ -67,6 +71,22 @@ def nearest_repulsion_loss(background_features: torch.Tensor, valid: torch.Tenso
     if x.shape[0] == 0:
         return background_features.sum() * 0.0
     return (temperature * torch.logsumexp(x @ bank_rows.T / temperature, dim=1)).mean()
+
+
+def background_classification_loss(background_features: torch.Tensor, valid: torch.Tensor,
+                                   bank_rows: torch.Tensor, background_model: torch.Tensor,
+                                   temperature: float = 0.07) -> torch.Tensor:
+    """Mean over the valid background features [P, D] of τ · CE: the cross-entropy, at
+    temperature τ, of the background model b [D] (unit) as the target among the classes
+    (b, the bank rows [N·O, D]), i.e. τ · logsumexp_c(cos(x, c) / τ) − cos(x, b) (scalar; 0
+    when none is valid). Its gradient vanishes once b scores above every row by a few τ."""
+    x = F.normalize(background_features[valid], dim=-1)
+    if x.shape[0] == 0:
+        return background_features.sum() * 0.0
+    classes = torch.cat([background_model[None].to(x.dtype), bank_rows.to(x.dtype)])
+    logits = x @ classes.T / temperature
+    target = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+    return temperature * F.cross_entropy(logits, target)
 
 
 def halo_map(kernel_map: torch.Tensor, px: int) -> torch.Tensor:

@@ -173,7 +173,10 @@ class Trainer:
                 hx, hok = sample_background(feats, torch.where(halo, -1, 0),
                                             lc.repulsion_halo_per_image, self.sample_gen)
                 rx, rok = torch.cat([rx, hx]), torch.cat([rok, hok])
-            if lc.repulsion_form == "nearest":
+            if lc.repulsion_form == "classify":
+                terms["repulsion"] = L.background_classification_loss(
+                    rx, rok, self.bank.rows(), self.bank.background_feature(), lc.temperature)
+            elif lc.repulsion_form == "nearest":
                 terms["repulsion"] = L.nearest_repulsion_loss(rx, rok, self.bank.rows(),
                                                               lc.temperature)
             else:
