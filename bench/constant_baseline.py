@@ -1,0 +1,88 @@
+"""What a method must beat: one constant skeleton, whatever the image.
+
+The prediction for every test image is the mean of the training draws' root-relative LSP-14
+joints (camera frame; mid-hip root) and, for PCKh, the mean of their 2D keypoints in the
+crop. Per coordinate this is the constant with the least squared error on the training
+distribution, so an image-based estimate that does not beat it has learnt nothing of the
+pose from the image. The mean is taken over ``--train-num`` draws of the ``train``
+population (``--train-seed``; a seed no evaluation uses) and scored on ``--num`` draws of
+the ``test`` population (``--seed``) with the standard protocol, as ``nbf eval`` and
+bench/eval_checkpoint.py score theirs. Also written: the error of the medoid, the training
+skeleton closest on average to the others (a real pose rather than a blurred one).
+
+    PYTHONPATH=python:. python bench/constant_baseline.py --out F.json \
+        [--num 128] [--seed 7000] [--train-num 512] [--train-seed 500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torch.utils.data import DataLoader
+
+from nbf.data.synth import SynthConfig, SynthPeople
+from nbf.eval import evaluate_joints
+from nbf.eval.metrics import mid_hip
+
+import _meta
+
+
+def joints(population: str, num: int, seed: int, workers: int):
+    """Root-relative 3D joints [n, 14, 3] (m), the raw 3D joints and 2D keypoints [n, 14, 3]
+    (x, y, visibility; crop px) of ``num`` clean draws."""
+    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population,
+                                   occluder_prob=0.0))
+    j3, j2 = [], []
+    for b in DataLoader(data, batch_size=16, num_workers=workers):
+        j3.append(b["keypoints3d"][..., :3].double())
+        j2.append(b["keypoints2d"].double())
+    j3, j2 = torch.cat(j3), torch.cat(j2)
+    return j3 - mid_hip(j3)[:, None], j3, j2
+
+
+def score(pred3d: torch.Tensor, pred2d: torch.Tensor, gt3d: torch.Tensor,
+          gt2d: torch.Tensor) -> dict:
+    n = gt3d.shape[0]
+    m = evaluate_joints(pred3d.expand(n, -1, -1), gt3d, pred_2d=pred2d.expand(n, -1, -1),
+                        target_2d=gt2d[..., :2])
+    return {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh": m.pckh, "n": n}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--num", type=int, default=128)
+    p.add_argument("--seed", type=int, default=7000)
+    p.add_argument("--train-num", type=int, default=512)
+    p.add_argument("--train-seed", type=int, default=500)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", required=True)
+    a = p.parse_args()
+    if a.train_seed == a.seed:
+        raise SystemExit("--train-seed must differ from --seed: the mean would see the test draws")
+    t0 = time.perf_counter()
+    tr_rel, _, tr2d = joints("train", a.train_num, a.train_seed, a.workers)
+    _, gt3d, gt2d = joints("test", a.num, a.seed, a.workers)
+    mean3d = tr_rel.mean(0, keepdim=True)
+    mean2d = tr2d[..., :2].mean(0, keepdim=True)
+    # medoid: the training skeleton with the least mean joint error to all the others
+    d = (tr_rel[:, None] - tr_rel[None]).norm(dim=-1).mean(-1)
+    k = int(d.mean(1).argmin())
+    res = {"mean": score(mean3d, mean2d, gt3d, gt2d),
+           "medoid": dict(score(tr_rel[k:k + 1], tr2d[k:k + 1, :, :2], gt3d, gt2d),
+                          train_index=k),
+           "test": {"population": "test", "seed": a.seed, "num_images": a.num},
+           "train": {"population": "train", "seed": a.train_seed, "num_images": a.train_num},
+           "protocol": "standard", "occluders": "none",
+           "seconds": round(time.perf_counter() - t0, 1), "device": _meta.cpu_model(),
+           "torch": torch.__version__, "commit": _meta.git_commit()}
+    _meta.write_json(a.out, res, indent=1)
+    for name in ("mean", "medoid"):
+        r = res[name]
+        print(f"{name:6s} MPJPE {r['mpjpe_mm']:.1f}  PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm  "
+              f"PCKh {r['pckh']:.1f} %  ({r['n']} test images)")
+
+
+if __name__ == "__main__":
+    main()
