@@ -47,7 +47,10 @@ def score(pred3d: torch.Tensor, pred2d: torch.Tensor, gt3d: torch.Tensor,
     n = gt3d.shape[0]
     m = evaluate_joints(pred3d.expand(n, -1, -1), gt3d, pred_2d=pred2d.expand(n, -1, -1),
                         target_2d=gt2d[..., :2])
-    return {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh": m.pckh, "n": n}
+    # per image, in the order of the draw: for paired comparisons with nbf eval's samples.npz
+    return {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh": m.pckh, "n": n,
+            "per_sample_mpjpe_mm": [round(float(v), 2) for v in m.per_sample_mpjpe],
+            "per_sample_pa_mpjpe_mm": [round(float(v), 2) for v in m.per_sample_pa_mpjpe]}
 
 
 def main() -> None:
