@@ -33,6 +33,17 @@ def test_same_seed_same_sample_other_seed_other_sample(body, synth):
     assert not np.array_equal(a["image"], synth.render(6)["image"])
 
 
+def test_joints_without_rendering_are_the_rendered_ones(synth):
+    people = SynthPeople(SynthConfig(num_samples=4, seed=3, population="test", crop_size=64))
+    for data, i in ((synth, 7), (people, 2)):
+        ref = data.render(i)["keypoints3d"][:, :3]
+        # the same float32 draw, the homogeneous column dropped: bit for bit
+        np.testing.assert_array_equal(data.joints3d(i), ref)
+    assert not np.array_equal(people.joints3d(0), people.joints3d(1))
+    with pytest.raises(IndexError):
+        people.joints3d(4)
+
+
 def test_labels_agree_with_each_other(body, synth):
     inside_frac = []
     for i in range(12):
