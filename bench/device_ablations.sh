@@ -39,6 +39,6 @@ pack; date
 left=$((LIMIT - SECONDS - 10))
 echo "nbf eval with ${left} s left"
 timeout $left python3 -m nbf eval --checkpoint main=python/nbf/model/assets/nbf_net.pt --checkpoint $NAME=$OUT/nbf_net_$NAME.pt \
-  --data synth:test --num ${NBF_ABL_EVAL_NUM:-128} --seed 1000 --protocol advocc80 --batch-size 16 \
+  --data synth:test --num ${NBF_ABL_EVAL_NUM:-128} --seed 1000 --protocol advocc80 --baseline --batch-size 16 \
   --search-chunk 128 --workers 12 --device cuda --quiet --out $RES/eval 2>&1 | tail -12
 pack; date

@@ -16,6 +16,6 @@ if [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ]; then cp .pr
 else echo "building"; (NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > /tmp/build.log 2>&1) || { tail -20 /tmp/build.log; exit 1; }; fi
 test -f python/nbf/model/assets/nbf_net.pt || { echo "no shipped network: run bench/device_train.sh first"; exit 1; }
 timeout ${NBF_EVAL_SECONDS:-540} python3 -m nbf eval --data synth:test --num ${NBF_EVAL_NUM:-500} --seed 1000 \
-  --protocol clean advocc80 advocc40 --ablation plain --batch-size 16 --search-chunk 128 \
+  --protocol clean advocc80 advocc40 --ablation plain --baseline --batch-size 16 --search-chunk 128 \
   --workers 12 --device cuda --out $OUT/eval 2>&1 | tr '\r' '\n' | grep -v "^\s*$" | tee $OUT/eval_stdout.log | tail -30
 date

@@ -53,7 +53,7 @@ if [ $left -gt 60 ] && [ -f $OUT/nbf_net.pt ]; then
   echo "nbf eval with ${left} s left"
   cp $OUT/nbf_net.pt python/nbf/model/assets/nbf_net.pt  # evaluated as the shipped network
   timeout $left python3 -m nbf eval --data synth:test --num 500 --seed 1000 \
-    --protocol clean advocc80 advocc40 --ablation plain --batch-size 16 --search-chunk 128 \
+    --protocol clean advocc80 advocc40 --ablation plain --baseline --batch-size 16 --search-chunk 128 \
     --workers 12 --device cuda --quiet --out $RES/eval 2>&1 | tail -12
 fi
 pack; date

@@ -228,3 +228,43 @@ def test_a_report_is_written_after_each_setting(tmp_path, monkeypatch):
                "--ablation", "init", "--out", str(tmp_path / "out")] + ARGS)
     assert rc == 0
     assert calls == [(["clean"], ["random"], True), (["clean", "random"], None, False)], calls
+
+
+def test_the_constant_baseline_is_one_skeleton_the_occluder_cannot_move(tmp_path, thin_grid):
+    from nbf.eval.baseline import constant_skeleton
+
+    ck = _tiny_checkpoint(tmp_path / "tiny.pt", 0)
+    out = tmp_path / "out"
+    rc = main(["eval", "--checkpoint", str(ck), "--protocol", "clean", "advocc40",
+               "--baseline", "--out", str(out)] + ARGS)
+    assert rc == 0
+    d = np.load(out / "samples.npz")
+    skel = constant_skeleton().numpy()
+    for s in ("clean", "advocc40"):
+        pred = d[f"{s}/constant/joints3d"]
+        # the float64 mean stored as float32 by the records: at the engine's 32 m depth one
+        # float32 step is 3.8 µm
+        np.testing.assert_allclose(pred, np.broadcast_to(skel, pred.shape), rtol=0, atol=4e-6)
+        gt = d[f"{s}/gt3d"].astype(np.float64)
+        root = lambda x: x - x[:, [2, 3]].mean(1, keepdims=True)  # noqa: E731
+        mine = 1000 * np.linalg.norm(root(pred.astype(np.float64)) - root(gt), axis=-1).mean(1)
+        np.testing.assert_allclose(d[f"{s}/constant/mpjpe"], mine, rtol=1e-6)
+    # the constant ignores the image: the patch that moves every other method leaves it
+    np.testing.assert_array_equal(d["advocc40/constant/mpjpe"], d["clean/constant/mpjpe"])
+    md = (out / "report.md").read_text()
+    assert "| constant skeleton (training mean) |" in md
+    assert "relative to constant skeleton (training mean)" in md
+    assert json.loads((out / "results.json").read_text())["baseline"] is True
+
+
+def test_the_constant_skeleton_is_the_mean_of_rendered_draws():
+    from nbf.data import SynthConfig, SynthPeople
+    from nbf.eval.baseline import constant_skeleton
+
+    data = SynthPeople(SynthConfig(num_samples=3, seed=21, population="train", crop_size=64,
+                                   occluder_prob=0.0))
+    ref = np.mean([data.render(i)["keypoints3d"][:, :3] for i in range(3)], axis=0)
+    # float32 joints averaged in float64 (ours) and float32 (numpy here): µm apart on 30 m
+    np.testing.assert_allclose(constant_skeleton(3, 21).numpy(), ref, atol=1e-5)
+    with pytest.raises(ValueError, match="num"):
+        constant_skeleton(0)

@@ -110,14 +110,15 @@ def eval_command(args) -> int:
                      batch_size=args.batch_size, search=args.search,
                      search_chunk=args.search_chunk, ablations=tuple(args.ablation or ()),
                      seed=args.seed, num_workers=args.workers,
-                     show_progress=not args.quiet and rank == 0)
+                     show_progress=not args.quiet and rank == 0,
+                     baseline=bool(getattr(args, "baseline", False)))
     t0 = time.perf_counter()
     prefix = f"torchrun --nproc_per_node {world} -m nbf" if world > 1 else "nbf"
     meta = dict(command=f"{prefix} " + shlex.join(getattr(args, "argv", [])),
                 commit=git_commit(), device=device_name(device), torch=torch.__version__,
                 world_size=world, data=data.name, num_images=data.num_samples, seed=args.seed,
                 crop_size=data.crop_size, metric_protocol=args.metric_protocol,
-                search=args.search, ablations=list(cfg.ablations),
+                search=args.search, ablations=list(cfg.ablations), baseline=cfg.baseline,
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
                 fit_stages=[list(s.params) for s in fcfg.stages],

@@ -18,7 +18,7 @@ import numpy as np
 from ..body.constants import LSP_JOINT_NAMES
 from ..data.preview import LSP_BONES
 from ..data.skeleton import LSP_INDEX
-from .runner import OCCLUDER_REF_SIZE
+from .runner import CONSTANT, OCCLUDER_REF_SIZE
 
 RESULTS_FILE, SAMPLES_FILE, REPORT_FILE = "results.json", "samples.npz", "report.md"
 FIG_OCCLUDER, FIG_JOINTS, FIG_WORST = "error_vs_occluder.png", "per_joint.png", "worst_cases.png"
@@ -29,14 +29,15 @@ PAPER_ADVOCC80 = {"init": 171.4, "fit": 140.7}
 BOOTSTRAP_DRAWS = 2000
 # BGR colours of the methods in the figures: truth, regression init, fits
 _COLOURS = {"gt": (60, 200, 60), "init": (40, 40, 230), "fit": (230, 120, 30),
-            "fit_plain": (200, 60, 200)}
+            "fit_plain": (200, 60, 200), CONSTANT: (150, 150, 150)}
 _OTHER = [(0, 170, 230), (130, 130, 0), (90, 90, 90), (180, 180, 40)]
 
 
 def method_title(method: str) -> str:
     model, _, m = method.rpartition(":")
     base = {"init": "regression init", "fit": "3DNBF fitting",
-            "fit_plain": "3DNBF fitting, plain likelihood"}.get(m, m)
+            "fit_plain": "3DNBF fitting, plain likelihood",
+            CONSTANT: "constant skeleton (training mean)"}.get(m, m)
     return f"{model}: {base}" if model else base
 
 
@@ -120,13 +121,15 @@ def _claim(setting: str, r: dict, a: str, b: str) -> Optional[str]:
 
 def claims(results: dict) -> List[str]:
     """The honest-claims lines: per occluded setting, does fitting beat its own regression
-    start, and (where present) plain vs robust and each other model against the reference."""
+    start, and (where present) plain vs robust, each other model against the reference and
+    the reference's init and fit against the constant skeleton."""
     lines = []
     occluded = [s for s in results if s != "clean"] + (["clean"] if "clean" in results else [])
     for s in occluded:
         r = results[s]
         for a, b in [("init", "fit"), ("fit_plain", "fit")] + [
-                ("fit", m) for m in r["metrics"] if m.endswith(":fit")]:
+                ("fit", m) for m in r["metrics"] if m.endswith(":fit")] + [
+                (CONSTANT, "init"), (CONSTANT, "fit")]:
             line = _claim(s, r, a, b)
             if line:
                 lines.append(line)
@@ -139,7 +142,7 @@ def claims(results: dict) -> List[str]:
                      f"here {ours[0]:.1f} → {ours[1]:.1f} mm "
                      f"({100 * (ours[1] - ours[0]) / ours[0]:+.1f} %). Different data: compare "
                      f"the direction and relative size, not the millimetres.")
-    if not lines:
+    if not any("fit" in r["metrics"] for r in results.values()):
         lines.append("* Only the regression was run (ablation `init`): no fitting claim to test.")
     return lines
 

@@ -6,8 +6,9 @@ with the regression head or the full fit, then the full method runs on that crop
 
 Methods: for every model, ``init`` (the regression) and ``fit`` (3DNBF fitting from it), both
 from one ``NBFPipeline`` call; ablations add ``fit_plain`` (the plain instead of the robust
-likelihood) or drop fitting (``init`` only). The first model is the reference: the AdvOcc
-positions are searched with it once, so every model is scored on the same occluded crops.
+likelihood) or drop fitting (``init`` only); ``baseline`` adds ``constant``, one skeleton
+for every image. The first model is the reference: the AdvOcc positions are searched with it
+once, so every model is scored on the same occluded crops.
 
 Sharding: under ``torchrun`` each rank takes a strided shard of the images and rank 0 gathers
 the per-sample arrays (gloo, CPU objects) before the metrics, so the numbers do not depend on
@@ -42,6 +43,8 @@ OCCLUDER_REF_SIZE = {"clean": 0, "advocc40": 40, "advocc80": 80}
 #: Stream tags of the AdvOcc texture generator: one draw per (seed, image, setting).
 _TEXTURE_STREAM = {"advocc40": 40, "advocc80": 80}
 NUM_WORST = 8
+#: The method name of the constant-skeleton baseline (``EvalConfig.baseline``).
+CONSTANT = "constant"
 
 
 @dataclass(frozen=True)
@@ -52,7 +55,8 @@ class EvalConfig:
     search: how the AdvOcc position is chosen ("regression": the release's; "fit": the full
     fit per position, ~120 fitter steps × positions, slow); search_chunk: positions per
     forward pass; ablations: from ``ABLATIONS``; seed: the AdvOcc texture draws;
-    num_worst: worst cases per setting kept for the report's grid.
+    num_worst: worst cases per setting kept for the report's grid; baseline: add the method
+    ``constant``, one skeleton for every image (``baseline.constant_skeleton``).
     """
 
     settings: tuple = ("clean",)
@@ -65,6 +69,7 @@ class EvalConfig:
     num_workers: int = 0
     num_worst: int = NUM_WORST
     show_progress: bool = True
+    baseline: bool = False
 
     def __post_init__(self):
         bad = [s for s in self.settings if s not in SETTINGS]
@@ -262,11 +267,12 @@ def apply_advocc(batch: _Batch, textures: torch.Tensor, model: EvalModel, settin
     return batch
 
 
-def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig
-                ) -> Dict[str, dict]:
+def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
+                constant: Optional[torch.Tensor] = None) -> Dict[str, dict]:
     """Every method's prediction on the batch: name → {joints3d [B, 14, 3], joints2d
     [B, 14, 2], occlusion [B, h, w] (fits only)}. Names: ``init``, ``fit``, ``fit_plain`` for
-    the reference model, ``<model>:init`` / ``<model>:fit`` for the others."""
+    the reference model, ``<model>:init`` / ``<model>:fit`` for the others, ``constant``
+    (the skeleton [14, 3] ``constant`` for every image) when given."""
     out: Dict[str, dict] = {}
     for k, model in enumerate(models):
         pipe = model.pipeline
@@ -281,6 +287,9 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig
             r = res.init
             fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
             out[prefix + "fit_plain"] = dict(joints3d=fp.joints_lsp, occlusion=fp.occlusion)
+    if constant is not None:
+        B = batch.images.shape[0]
+        out[CONSTANT] = dict(joints3d=constant.to(batch.gt3d).expand(B, -1, -1).contiguous())
     for v in out.values():
         v["joints2d"] = project(v["joints3d"], batch.intrinsics)
     return out
@@ -317,10 +326,10 @@ def _worst_cases(batch: _Batch, preds: Dict[str, dict], method: str, count: int)
             posterior=None if occ is None else occ[b].float().cpu().numpy(),
             gt2d=batch.gt2d[b].cpu().numpy(),
             pred2d={m: v["joints2d"][b].cpu().numpy() for m, v in preds.items()
-                    if ":" not in m},
+                    if ":" not in m and m != CONSTANT},
             errors={m: float(e) for m, e in
                     ((m, _quick_mpjpe(v["joints3d"][b:b + 1], batch.gt3d[b:b + 1])[0])
-                     for m, v in preds.items() if ":" not in m)}))
+                     for m, v in preds.items() if ":" not in m and m != CONSTANT)}))
     return out
 
 
@@ -348,9 +357,10 @@ def _sync(device) -> None:
 
 
 def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
-                     config: EvalConfig, indices: Sequence[int], device) -> dict:
+                     config: EvalConfig, indices: Sequence[int], device,
+                     constant: Optional[torch.Tensor] = None) -> dict:
     """One setting on this rank's ``indices``: records (per-sample arrays), worst cases and
-    seconds spent (data, search, methods)."""
+    seconds spent (data, search, methods); ``constant``: the baseline's skeleton [14, 3]."""
     base = data.dataset(setting)
     if setting in ADVOCC_SETTINGS:
         base = _WithTextures(base, data, setting, config.seed)
@@ -372,7 +382,7 @@ def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
         _sync(device)
         t2 = time.perf_counter()
         times["search"] += t2 - t1
-        preds = run_methods(batch, models, config)
+        preds = run_methods(batch, models, config, constant)
         _sync(device)
         t0 = time.perf_counter()
         times["methods"] += t0 - t2
@@ -450,9 +460,13 @@ def run_evaluation(models: Sequence[EvalModel], data: EvalData, config: EvalConf
     if not models:
         raise ValueError("models must hold at least one EvalModel")
     indices = list(range(rank, data.num_samples, world))
+    constant = None
+    if config.baseline:
+        from .baseline import constant_skeleton
+        constant = constant_skeleton()
     out = {}
     for setting in config.settings:
-        res = evaluate_setting(models, data, setting, config, indices, device)
+        res = evaluate_setting(models, data, setting, config, indices, device, constant)
         got = _gather(res, rank, world)
         if rank == 0:
             merged = _merge_ranks(got, config.num_worst)
