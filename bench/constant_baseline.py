@@ -8,7 +8,10 @@ pose from the image. The mean is taken over ``--train-num`` draws of the ``train
 population (``--train-seed``; a seed no evaluation uses) and scored on ``--num`` draws of
 the ``test`` population (``--seed``) with the standard protocol, as ``nbf eval`` and
 bench/eval_checkpoint.py score theirs. Also written: the error of the medoid, the training
-skeleton closest on average to the others (a real pose rather than a blurred one).
+skeleton closest on average to the others (a real pose rather than a blurred one), and of an
+oracle that knows each test image's true global orientation and nothing else: the mean
+training skeleton in the body's own frame, turned by that orientation. The gap between the
+mean and the oracle is what reading the orientation alone can gain.
 
     PYTHONPATH=python:. python bench/constant_baseline.py --out F.json \
         [--num 128] [--seed 7000] [--train-num 512] [--train-seed 500]
@@ -22,6 +25,7 @@ import time
 import torch
 from torch.utils.data import DataLoader
 
+from nbf.body.rotations import axis_angle_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
 from nbf.eval.metrics import mid_hip
@@ -30,20 +34,22 @@ import _meta
 
 
 def joints(population: str, num: int, seed: int, workers: int):
-    """Root-relative 3D joints [n, 14, 3] (m), the raw 3D joints and 2D keypoints [n, 14, 3]
-    (x, y, visibility; crop px) of ``num`` clean draws."""
+    """Root-relative 3D joints [n, 14, 3] (m), the raw 3D joints, 2D keypoints [n, 14, 3]
+    (x, y, visibility; crop px) and global orientations [n, 3, 3] of ``num`` clean draws."""
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population,
                                    occluder_prob=0.0))
-    j3, j2 = [], []
+    j3, j2, rot = [], [], []
     for b in DataLoader(data, batch_size=16, num_workers=workers):
         j3.append(b["keypoints3d"][..., :3].double())
         j2.append(b["keypoints2d"].double())
+        rot.append(axis_angle_to_matrix(b["pose"][:, :3].double()))
     j3, j2 = torch.cat(j3), torch.cat(j2)
-    return j3 - mid_hip(j3)[:, None], j3, j2
+    return j3 - mid_hip(j3)[:, None], j3, j2, torch.cat(rot)
 
 
 def score(pred3d: torch.Tensor, pred2d: torch.Tensor, gt3d: torch.Tensor,
           gt2d: torch.Tensor) -> dict:
+    """Metrics of predictions [1 or n, 14, 3] and [1 or n, 14, 2] against the test draws."""
     n = gt3d.shape[0]
     m = evaluate_joints(pred3d.expand(n, -1, -1), gt3d, pred_2d=pred2d.expand(n, -1, -1),
                         target_2d=gt2d[..., :2])
@@ -65,23 +71,29 @@ def main() -> None:
     if a.train_seed == a.seed:
         raise SystemExit("--train-seed must differ from --seed: the mean would see the test draws")
     t0 = time.perf_counter()
-    tr_rel, _, tr2d = joints("train", a.train_num, a.train_seed, a.workers)
-    _, gt3d, gt2d = joints("test", a.num, a.seed, a.workers)
+    tr_rel, _, tr2d, tr_rot = joints("train", a.train_num, a.train_seed, a.workers)
+    _, gt3d, gt2d, gt_rot = joints("test", a.num, a.seed, a.workers)
     mean3d = tr_rel.mean(0, keepdim=True)
     mean2d = tr2d[..., :2].mean(0, keepdim=True)
     # medoid: the training skeleton with the least mean joint error to all the others
     d = (tr_rel[:, None] - tr_rel[None]).norm(dim=-1).mean(-1)
     k = int(d.mean(1).argmin())
+    # the body's own frame: the global orientation rotates the root-relative skeleton as a
+    # whole (row vectors: x_body = x_cam R)
+    body_mean = (tr_rel @ tr_rot).mean(0)
+    oracle = body_mean[None] @ gt_rot.transpose(1, 2)
     res = {"mean": score(mean3d, mean2d, gt3d, gt2d),
            "medoid": dict(score(tr_rel[k:k + 1], tr2d[k:k + 1, :, :2], gt3d, gt2d),
                           train_index=k),
+           # 3D only: its 2D keypoints are the mean's, so its PCKh is the mean's
+           "oracle_orientation": score(oracle, mean2d, gt3d, gt2d),
            "test": {"population": "test", "seed": a.seed, "num_images": a.num},
            "train": {"population": "train", "seed": a.train_seed, "num_images": a.train_num},
            "protocol": "standard", "occluders": "none",
            "seconds": round(time.perf_counter() - t0, 1), "device": _meta.cpu_model(),
            "torch": torch.__version__, "commit": _meta.git_commit()}
     _meta.write_json(a.out, res, indent=1)
-    for name in ("mean", "medoid"):
+    for name in ("mean", "medoid", "oracle_orientation"):
         r = res[name]
         print(f"{name:6s} MPJPE {r['mpjpe_mm']:.1f}  PA-MPJPE {r['pa_mpjpe_mm']:.1f} mm  "
               f"PCKh {r['pckh']:.1f} %  ({r['n']} test images)")
