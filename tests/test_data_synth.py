@@ -36,12 +36,14 @@ def test_same_seed_same_sample_other_seed_other_sample(body, synth):
 def test_joints_without_rendering_are_the_rendered_ones(synth):
     people = SynthPeople(SynthConfig(num_samples=4, seed=3, population="test", crop_size=64))
     for data, i in ((synth, 7), (people, 2)):
-        ref = data.render(i)["keypoints3d"][:, :3]
+        ref = data.render(i)
+        joints, orient = data.skeleton(i)
         # the same float32 draw, the homogeneous column dropped: bit for bit
-        np.testing.assert_array_equal(data.joints3d(i), ref)
-    assert not np.array_equal(people.joints3d(0), people.joints3d(1))
+        np.testing.assert_array_equal(joints, ref["keypoints3d"][:, :3])
+        np.testing.assert_array_equal(orient, ref["pose"][:3])
+    assert not np.array_equal(people.skeleton(0)[0], people.skeleton(1)[0])
     with pytest.raises(IndexError):
-        people.joints3d(4)
+        people.skeleton(4)
 
 
 def test_labels_agree_with_each_other(body, synth):

@@ -234,14 +234,16 @@ class SynthPeople(Dataset):
         with single_threaded(), torch.no_grad():
             return self._render(index)
 
-    def joints3d(self, index: int) -> np.ndarray:
-        """LSP-14 joints [14, 3] (camera frame, m) of sample ``index`` without rendering it:
-        the same draw as ``render(index)["keypoints3d"]`` (the body is drawn first from the
-        sample's generator), at a small fraction of the cost."""
+    def skeleton(self, index: int) -> Tuple[np.ndarray, np.ndarray]:
+        """LSP-14 joints [14, 3] (camera frame, m) and global orientation [3] (axis-angle) of
+        sample ``index`` without rendering it: the same draw as ``render(index)``'s
+        ``keypoints3d`` and ``pose[:3]`` (the body is drawn first from the sample's
+        generator), at a small fraction of the cost."""
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
         with torch.no_grad():
-            return self._sample_body(np.random.default_rng([self.config.seed, index]))["lsp"]
+            body = self._sample_body(np.random.default_rng([self.config.seed, index]))
+        return body["lsp"], body["pose"][:3]
 
     def _render(self, index: int) -> Dict[str, np.ndarray]:
         rng = np.random.default_rng([self.config.seed, index])
