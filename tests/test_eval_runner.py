@@ -230,8 +230,8 @@ def test_a_report_is_written_after_each_setting(tmp_path, monkeypatch):
     assert calls == [(["clean"], ["random"], True), (["clean", "random"], None, False)], calls
 
 
-def test_the_constant_baseline_is_one_skeleton_the_occluder_cannot_move(tmp_path, thin_grid):
-    from nbf.eval.baseline import constant_skeleton
+def test_the_baselines_are_one_skeleton_each_the_occluder_cannot_move(tmp_path, thin_grid):
+    from nbf.eval.baseline import constant_pose, constant_skeleton
 
     ck = _tiny_checkpoint(tmp_path / "tiny.pt", 0)
     out = tmp_path / "out"
@@ -239,32 +239,51 @@ def test_the_constant_baseline_is_one_skeleton_the_occluder_cannot_move(tmp_path
                "--baseline", "--out", str(out)] + ARGS)
     assert rc == 0
     d = np.load(out / "samples.npz")
-    skel = constant_skeleton().numpy()
-    for s in ("clean", "advocc40"):
-        pred = d[f"{s}/constant/joints3d"]
-        # the float64 mean stored as float32 by the records: at the engine's 32 m depth one
-        # float32 step is 3.8 µm
-        np.testing.assert_allclose(pred, np.broadcast_to(skel, pred.shape), rtol=0, atol=4e-6)
-        gt = d[f"{s}/gt3d"].astype(np.float64)
-        root = lambda x: x - x[:, [2, 3]].mean(1, keepdims=True)  # noqa: E731
-        mine = 1000 * np.linalg.norm(root(pred.astype(np.float64)) - root(gt), axis=-1).mean(1)
-        np.testing.assert_allclose(d[f"{s}/constant/mpjpe"], mine, rtol=1e-6)
-    # the constant ignores the image: the patch that moves every other method leaves it
-    np.testing.assert_array_equal(d["advocc40/constant/mpjpe"], d["clean/constant/mpjpe"])
+    root = lambda x: x - x[:, [2, 3]].mean(1, keepdims=True)  # noqa: E731
+    for name, skel in (("constant", constant_skeleton()), ("constant_pose", constant_pose())):
+        for s in ("clean", "advocc40"):
+            pred = d[f"{s}/{name}/joints3d"]
+            # the float64 mean stored as float32 by the records: at the engine's 32 m depth
+            # one float32 step is 3.8 µm
+            np.testing.assert_allclose(pred, np.broadcast_to(skel.numpy(), pred.shape), rtol=0,
+                                       atol=4e-6)
+            gt = d[f"{s}/gt3d"].astype(np.float64)
+            mine = 1000 * np.linalg.norm(root(pred.astype(np.float64)) - root(gt),
+                                         axis=-1).mean(1)
+            np.testing.assert_allclose(d[f"{s}/{name}/mpjpe"], mine, rtol=1e-6)
+        # a constant ignores the image: the patch that moves every other method leaves it
+        np.testing.assert_array_equal(d[f"advocc40/{name}/mpjpe"], d[f"clean/{name}/mpjpe"])
     md = (out / "report.md").read_text()
     assert "| constant skeleton (training mean) |" in md
-    assert "relative to constant skeleton (training mean)" in md
+    assert "| constant pose (body-frame mean) |" in md
+    assert "MPJPE relative to constant skeleton (training mean)" in md
+    assert "PA-MPJPE relative to constant pose (body-frame mean)" in md
     assert json.loads((out / "results.json").read_text())["baseline"] is True
 
 
-def test_the_constant_skeleton_is_the_mean_of_rendered_draws():
+def test_the_baselines_are_the_means_of_rendered_draws():
     from nbf.data import SynthConfig, SynthPeople
-    from nbf.eval.baseline import constant_skeleton
+    from nbf.eval.baseline import constant_pose, constant_skeleton
 
-    data = SynthPeople(SynthConfig(num_samples=3, seed=21, population="train", crop_size=64,
+    n = 4
+    data = SynthPeople(SynthConfig(num_samples=n, seed=21, population="train", crop_size=64,
                                    occluder_prob=0.0))
-    ref = np.mean([data.render(i)["keypoints3d"][:, :3] for i in range(3)], axis=0)
-    # float32 joints averaged in float64 (ours) and float32 (numpy here): µm apart on 30 m
-    np.testing.assert_allclose(constant_skeleton(3, 21).numpy(), ref, atol=1e-5)
+    draws = [data.render(i) for i in range(n)]
+    cam = np.stack([r["keypoints3d"][:, :3] for r in draws]).astype(np.float64)
+    # float32 joints averaged in float64 (both): sub-µm apart on 30 m
+    np.testing.assert_allclose(constant_skeleton(n, 21).numpy(), cam.mean(0), rtol=0, atol=1e-6)
+    # the body frame, independently: OpenCV's Rodrigues for the global orientation
+    hip = lambda x: x[..., [2, 3], :].mean(-2, keepdims=True)  # noqa: E731
+    body = np.mean([(j - hip(j)) @ cv2.Rodrigues(r["pose"][:3].astype(np.float64))[0]
+                    for j, r in zip(cam, draws)], axis=0)
+    pose = constant_pose(n, 21).numpy()
+    # placed at the camera-frame mean's root, its shape the body-frame mean's: equal pairwise
+    # joint distances (any rotation keeps them)
+    np.testing.assert_allclose(hip(pose), hip(cam.mean(0)), rtol=0, atol=1e-6)
+    dist = lambda x: np.linalg.norm(x[:, None] - x[None], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(dist(pose), dist(body), rtol=0, atol=1e-6)
+    # and turned onto the camera-frame mean: closer to it than the unturned pose
+    rel = cam.mean(0) - hip(cam.mean(0))
+    assert np.linalg.norm(pose - hip(pose) - rel) < np.linalg.norm(body - rel)
     with pytest.raises(ValueError, match="num"):
         constant_skeleton(0)

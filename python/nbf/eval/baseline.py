@@ -1,38 +1,79 @@
-"""The reference every estimate must beat: one constant skeleton, whatever the image.
+"""The references every estimate must beat: predictions that ignore the image.
 
-``constant_skeleton()`` is the mean LSP-14 skeleton (camera frame) of draws of the synthetic
-engine's train population. Root-relative, its mean is per coordinate the constant with the
-least squared error on the training distribution, so a method that does not beat it on test
-images has read nothing of the pose from them. ``nbf eval --baseline`` adds it to a report as
-the method ``constant`` (its 2D keypoints are its projection with each image's intrinsics).
+Both come from draws of the synthetic engine's train population (no images rendered):
+
+* ``constant_skeleton()``: the mean LSP-14 skeleton in the camera frame. Root-relative it is,
+  per coordinate, the constant with the least squared error on the training distribution: the
+  MPJPE to beat. Its limbs shrink where the bodies' orientations average out, so its PA-MPJPE
+  is a weak reference.
+* ``constant_pose()``: the mean root-relative skeleton in the body's own frame (each draw
+  turned back by its global orientation), the mean articulated pose. PA-MPJPE forgives any
+  rotation, so its PA-MPJPE is that of one constant pose: the PA-MPJPE to beat. It is placed
+  turned onto the camera-frame mean and at its root, so its MPJPE and 2D keypoints are those of
+  a constant too.
+
+``nbf eval --baseline`` adds them to a report as the methods ``constant`` and
+``constant_pose`` (2D keypoints: their projection with each image's intrinsics).
 """
 
 from __future__ import annotations
 
 import functools
+from typing import Tuple
 
 import numpy as np
 import torch
 
-#: Draws and seed of the mean: no training run or evaluation in this repository uses seed 500.
+#: Draws and seed of the means: no training run or evaluation in this repository uses seed 500.
 BASELINE_DRAWS, BASELINE_SEED = 1024, 500
 
 
+def _root(joints: np.ndarray) -> np.ndarray:
+    """Mid-hip (LSP 2, 3) of joints [..., 14, 3], the evaluation's root."""
+    return joints[..., [2, 3], :].mean(-2)
+
+
 @functools.lru_cache(maxsize=4)
-def _mean(num: int, seed: int, population: str) -> np.ndarray:
+def _means(num: int, seed: int, population: str) -> Tuple[np.ndarray, np.ndarray]:
+    from ..body.rotations import axis_angle_to_matrix
     from ..data.synth import SynthConfig, SynthPeople
 
     # the engine frames people by a fill fraction of the crop with a focal length that grows
     # with it, so the camera-frame joints do not depend on the crop size
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population,
                                    occluder_prob=0.0))
-    return np.mean([data.joints3d(i).astype(np.float64) for i in range(num)], axis=0)
+    joints, orient = zip(*(data.skeleton(i) for i in range(num)))
+    joints = np.stack(joints).astype(np.float64)
+    R = axis_angle_to_matrix(torch.from_numpy(np.stack(orient)).double()).numpy()
+    rel = joints - _root(joints)[:, None]
+    # the global orientation turns the root-relative skeleton as a whole: x_body = x_cam R
+    body = np.einsum("nji,nik->njk", rel, R).mean(0)
+    return joints.mean(0), body
+
+
+def _check(num: int) -> None:
+    if num < 1:
+        raise ValueError(f"num must be >= 1, got {num}")
 
 
 def constant_skeleton(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
                       population: str = "train") -> torch.Tensor:
     """Mean LSP-14 joints [14, 3] (m, camera frame, float64) of ``num`` draws of
-    ``population`` (no images rendered; a few seconds for the default 1,024)."""
-    if num < 1:
-        raise ValueError(f"num must be >= 1, got {num}")
-    return torch.from_numpy(_mean(int(num), int(seed), population).copy())
+    ``population`` (a few seconds for the default 1,024)."""
+    _check(num)
+    return torch.from_numpy(_means(int(num), int(seed), population)[0].copy())
+
+
+def constant_pose(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
+                  population: str = "train") -> torch.Tensor:
+    """The mean body-frame pose [14, 3] (m, float64) of the same draws, turned by the rotation
+    that best aligns it with ``constant_skeleton`` (least squares about the root) and placed
+    at that skeleton's root."""
+    _check(num)
+    cam, body = _means(int(num), int(seed), population)
+    root = _root(cam)
+    # Kabsch: the rotation R minimising ‖body Rᵀ − (cam − root)‖ (row vectors)
+    u, _, vt = np.linalg.svd((cam - root).T @ body)
+    d = np.sign(np.linalg.det(u @ vt))
+    R = u @ np.diag([1.0, 1.0, d]) @ vt
+    return torch.from_numpy(body @ R.T + root)

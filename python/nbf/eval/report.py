@@ -18,7 +18,7 @@ import numpy as np
 from ..body.constants import LSP_JOINT_NAMES
 from ..data.preview import LSP_BONES
 from ..data.skeleton import LSP_INDEX
-from .runner import CONSTANT, OCCLUDER_REF_SIZE
+from .runner import CONSTANT, CONSTANT_POSE, OCCLUDER_REF_SIZE
 
 RESULTS_FILE, SAMPLES_FILE, REPORT_FILE = "results.json", "samples.npz", "report.md"
 FIG_OCCLUDER, FIG_JOINTS, FIG_WORST = "error_vs_occluder.png", "per_joint.png", "worst_cases.png"
@@ -29,7 +29,8 @@ PAPER_ADVOCC80 = {"init": 171.4, "fit": 140.7}
 BOOTSTRAP_DRAWS = 2000
 # BGR colours of the methods in the figures: truth, regression init, fits
 _COLOURS = {"gt": (60, 200, 60), "init": (40, 40, 230), "fit": (230, 120, 30),
-            "fit_plain": (200, 60, 200), CONSTANT: (150, 150, 150)}
+            "fit_plain": (200, 60, 200), CONSTANT: (150, 150, 150),
+            CONSTANT_POSE: (110, 110, 110)}
 _OTHER = [(0, 170, 230), (130, 130, 0), (90, 90, 90), (180, 180, 40)]
 
 
@@ -37,7 +38,8 @@ def method_title(method: str) -> str:
     model, _, m = method.rpartition(":")
     base = {"init": "regression init", "fit": "3DNBF fitting",
             "fit_plain": "3DNBF fitting, plain likelihood",
-            CONSTANT: "constant skeleton (training mean)"}.get(m, m)
+            CONSTANT: "constant skeleton (training mean)",
+            CONSTANT_POSE: "constant pose (body-frame mean)"}.get(m, m)
     return f"{model}: {base}" if model else base
 
 
@@ -104,16 +106,17 @@ def markdown_table(results: dict) -> List[str]:
     return lines
 
 
-def _claim(setting: str, r: dict, a: str, b: str) -> Optional[str]:
+def _claim(setting: str, r: dict, a: str, b: str, metric: str = "mpjpe") -> Optional[str]:
     ma, mb = r["metrics"].get(a), r["metrics"].get(b)
     if ma is None or mb is None:
         return None
-    va, vb = ma["summary"]["mpjpe"], mb["summary"]["mpjpe"]
-    d = paired_difference(ma["mpjpe"], mb["mpjpe"])
+    va, vb = ma["summary"][metric], mb["summary"][metric]
+    d = paired_difference(ma[metric], mb[metric])
     verdict = "lowers" if d["high"] < 0 else "raises" if d["low"] > 0 else \
         "does not significantly change"
     rel = 100.0 * (vb - va) / va if va else float("nan")
-    return (f"* {SETTING_TITLE.get(setting, setting)}: {method_title(b)} {verdict} MPJPE "
+    name = {"mpjpe": "MPJPE", "pa_mpjpe": "PA-MPJPE"}[metric]
+    return (f"* {SETTING_TITLE.get(setting, setting)}: {method_title(b)} {verdict} {name} "
             f"relative to {method_title(a)}: {va:.1f} → {vb:.1f} mm ({vb - va:+.1f} mm, "
             f"{rel:+.1f} %; paired 95 % interval {d['low']:+.1f} … {d['high']:+.1f} mm; "
             f"better on {d['wins']} of {d['n']} images).")
@@ -122,15 +125,17 @@ def _claim(setting: str, r: dict, a: str, b: str) -> Optional[str]:
 def claims(results: dict) -> List[str]:
     """The honest-claims lines: per occluded setting, does fitting beat its own regression
     start, and (where present) plain vs robust, each other model against the reference and
-    the reference's init and fit against the constant skeleton."""
+    the reference's init and fit against the baselines (MPJPE against the constant skeleton,
+    PA-MPJPE against the constant pose)."""
     lines = []
     occluded = [s for s in results if s != "clean"] + (["clean"] if "clean" in results else [])
     for s in occluded:
         r = results[s]
-        for a, b in [("init", "fit"), ("fit_plain", "fit")] + [
-                ("fit", m) for m in r["metrics"] if m.endswith(":fit")] + [
-                (CONSTANT, "init"), (CONSTANT, "fit")]:
-            line = _claim(s, r, a, b)
+        for a, b, metric in [("init", "fit", "mpjpe"), ("fit_plain", "fit", "mpjpe")] + [
+                ("fit", m, "mpjpe") for m in r["metrics"] if m.endswith(":fit")] + [
+                (CONSTANT, m, "mpjpe") for m in ("init", "fit")] + [
+                (CONSTANT_POSE, m, "pa_mpjpe") for m in ("init", "fit")]:
+            line = _claim(s, r, a, b, metric)
             if line:
                 lines.append(line)
     if "advocc80" in results and "fit" in results["advocc80"]["metrics"]:

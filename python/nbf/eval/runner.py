@@ -6,8 +6,8 @@ with the regression head or the full fit, then the full method runs on that crop
 
 Methods: for every model, ``init`` (the regression) and ``fit`` (3DNBF fitting from it), both
 from one ``NBFPipeline`` call; ablations add ``fit_plain`` (the plain instead of the robust
-likelihood) or drop fitting (``init`` only); ``baseline`` adds ``constant``, one skeleton
-for every image. The first model is the reference: the AdvOcc positions are searched with it
+likelihood) or drop fitting (``init`` only); ``baseline`` adds ``constant`` and
+``constant_pose``, one skeleton for every image (``baseline``). The first model is the reference: the AdvOcc positions are searched with it
 once, so every model is scored on the same occluded crops.
 
 Sharding: under ``torchrun`` each rank takes a strided shard of the images and rank 0 gathers
@@ -43,8 +43,10 @@ OCCLUDER_REF_SIZE = {"clean": 0, "advocc40": 40, "advocc80": 80}
 #: Stream tags of the AdvOcc texture generator: one draw per (seed, image, setting).
 _TEXTURE_STREAM = {"advocc40": 40, "advocc80": 80}
 NUM_WORST = 8
-#: The method name of the constant-skeleton baseline (``EvalConfig.baseline``).
-CONSTANT = "constant"
+#: The method names of the baselines (``EvalConfig.baseline``): the mean camera-frame
+#: skeleton and the mean body-frame pose (``baseline.constant_skeleton`` / ``constant_pose``).
+CONSTANT, CONSTANT_POSE = "constant", "constant_pose"
+BASELINES = (CONSTANT, CONSTANT_POSE)
 
 
 @dataclass(frozen=True)
@@ -55,8 +57,8 @@ class EvalConfig:
     search: how the AdvOcc position is chosen ("regression": the release's; "fit": the full
     fit per position, ~120 fitter steps × positions, slow); search_chunk: positions per
     forward pass; ablations: from ``ABLATIONS``; seed: the AdvOcc texture draws;
-    num_worst: worst cases per setting kept for the report's grid; baseline: add the method
-    ``constant``, one skeleton for every image (``baseline.constant_skeleton``).
+    num_worst: worst cases per setting kept for the report's grid; baseline: add the methods
+    ``constant`` and ``constant_pose``, one skeleton each for every image (``baseline``).
     """
 
     settings: tuple = ("clean",)
@@ -268,11 +270,11 @@ def apply_advocc(batch: _Batch, textures: torch.Tensor, model: EvalModel, settin
 
 
 def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
-                constant: Optional[torch.Tensor] = None) -> Dict[str, dict]:
+                constants: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, dict]:
     """Every method's prediction on the batch: name → {joints3d [B, 14, 3], joints2d
     [B, 14, 2], occlusion [B, h, w] (fits only)}. Names: ``init``, ``fit``, ``fit_plain`` for
-    the reference model, ``<model>:init`` / ``<model>:fit`` for the others, ``constant``
-    (the skeleton [14, 3] ``constant`` for every image) when given."""
+    the reference model, ``<model>:init`` / ``<model>:fit`` for the others, and each of
+    ``constants`` (name → one skeleton [14, 3] for every image)."""
     out: Dict[str, dict] = {}
     for k, model in enumerate(models):
         pipe = model.pipeline
@@ -287,9 +289,9 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
             r = res.init
             fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
             out[prefix + "fit_plain"] = dict(joints3d=fp.joints_lsp, occlusion=fp.occlusion)
-    if constant is not None:
-        B = batch.images.shape[0]
-        out[CONSTANT] = dict(joints3d=constant.to(batch.gt3d).expand(B, -1, -1).contiguous())
+    B = batch.images.shape[0]
+    for name, joints in (constants or {}).items():
+        out[name] = dict(joints3d=joints.to(batch.gt3d).expand(B, -1, -1).contiguous())
     for v in out.values():
         v["joints2d"] = project(v["joints3d"], batch.intrinsics)
     return out
@@ -326,10 +328,10 @@ def _worst_cases(batch: _Batch, preds: Dict[str, dict], method: str, count: int)
             posterior=None if occ is None else occ[b].float().cpu().numpy(),
             gt2d=batch.gt2d[b].cpu().numpy(),
             pred2d={m: v["joints2d"][b].cpu().numpy() for m, v in preds.items()
-                    if ":" not in m and m != CONSTANT},
+                    if ":" not in m and m not in BASELINES},
             errors={m: float(e) for m, e in
                     ((m, _quick_mpjpe(v["joints3d"][b:b + 1], batch.gt3d[b:b + 1])[0])
-                     for m, v in preds.items() if ":" not in m and m != CONSTANT)}))
+                     for m, v in preds.items() if ":" not in m and m not in BASELINES)}))
     return out
 
 
@@ -358,9 +360,9 @@ def _sync(device) -> None:
 
 def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
                      config: EvalConfig, indices: Sequence[int], device,
-                     constant: Optional[torch.Tensor] = None) -> dict:
+                     constants: Optional[Dict[str, torch.Tensor]] = None) -> dict:
     """One setting on this rank's ``indices``: records (per-sample arrays), worst cases and
-    seconds spent (data, search, methods); ``constant``: the baseline's skeleton [14, 3]."""
+    seconds spent (data, search, methods); ``constants``: the baselines' skeletons [14, 3]."""
     base = data.dataset(setting)
     if setting in ADVOCC_SETTINGS:
         base = _WithTextures(base, data, setting, config.seed)
@@ -382,7 +384,7 @@ def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
         _sync(device)
         t2 = time.perf_counter()
         times["search"] += t2 - t1
-        preds = run_methods(batch, models, config, constant)
+        preds = run_methods(batch, models, config, constants)
         _sync(device)
         t0 = time.perf_counter()
         times["methods"] += t0 - t2
@@ -460,13 +462,13 @@ def run_evaluation(models: Sequence[EvalModel], data: EvalData, config: EvalConf
     if not models:
         raise ValueError("models must hold at least one EvalModel")
     indices = list(range(rank, data.num_samples, world))
-    constant = None
+    constants = None
     if config.baseline:
-        from .baseline import constant_skeleton
-        constant = constant_skeleton()
+        from .baseline import constant_pose, constant_skeleton
+        constants = {CONSTANT: constant_skeleton(), CONSTANT_POSE: constant_pose()}
     out = {}
     for setting in config.settings:
-        res = evaluate_setting(models, data, setting, config, indices, device, constant)
+        res = evaluate_setting(models, data, setting, config, indices, device, constants)
         got = _gather(res, rank, world)
         if rank == 0:
             merged = _merge_ranks(got, config.num_worst)
