@@ -14,7 +14,7 @@ training skeleton in the body's own frame, turned by that orientation. The gap b
 mean and the oracle is what reading the orientation alone can gain.
 
     PYTHONPATH=python:. python bench/constant_baseline.py --out F.json \
-        [--num 128] [--seed 7000] [--train-num 512] [--train-seed 500]
+        [--num 128] [--seed 7000] [--train-num 1024] [--train-seed 500]
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
+from nbf.eval.baseline import BASELINE_DRAWS, BASELINE_SEED
 from nbf.eval.metrics import mid_hip
 
 import _meta
@@ -63,8 +64,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--num", type=int, default=128)
     p.add_argument("--seed", type=int, default=7000)
-    p.add_argument("--train-num", type=int, default=512)
-    p.add_argument("--train-seed", type=int, default=500)
+    # the draws nbf eval --baseline averages
+    p.add_argument("--train-num", type=int, default=BASELINE_DRAWS)
+    p.add_argument("--train-seed", type=int, default=BASELINE_SEED)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", required=True)
     a = p.parse_args()
