@@ -7,8 +7,9 @@ with the regression head or the full fit, then the full method runs on that crop
 Methods: for every model, ``init`` (the regression) and ``fit`` (3DNBF fitting from it), both
 from one ``NBFPipeline`` call; ablations add ``fit_plain`` (the plain instead of the robust
 likelihood) or drop fitting (``init`` only); ``baseline`` adds ``constant`` and
-``constant_pose``, one skeleton for every image (``baseline``). The first model is the reference: the AdvOcc positions are searched with it
-once, so every model is scored on the same occluded crops.
+``constant_pose``, one skeleton for every image (``baseline``). The first model is the
+reference: the AdvOcc positions are searched with it once, so every model is scored on the
+same occluded crops.
 
 Sharding: under ``torchrun`` each rank takes a strided shard of the images and rank 0 gathers
 the per-sample arrays (gloo, CPU objects) before the metrics, so the numbers do not depend on
