@@ -10,6 +10,8 @@ import pytest
 import torch
 
 from nbf.cli import main
+from nbf.data.demo_samples import load_samples
+from nbf.eval.baseline import constant_pose, constant_skeleton
 from nbf.infer import InputError, load_boxes, make_crop
 from nbf.model import FeatureBank, NBFNet, NetConfig
 from nbf.model.net import PRETRAINED_FORMAT
@@ -195,6 +197,22 @@ def test_demo_with_a_checkpoint_runs_the_network(checkpoint, tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["mode"] == "network" and len(summary["per_sample"]["fit_mpjpe"]) == 2
     assert all(np.isfinite(summary["per_sample"]["init_pa_mpjpe"]))
+    # the image-free references on the same two people, printed and recorded
+    gt = np.stack([s["keypoints3d"] for s in load_samples()[:2]]).astype(np.float64)
+    root = lambda x: x - x[..., [2, 3], :].mean(-2, keepdims=True)  # noqa: E731
+    skel = constant_skeleton().numpy()
+    mine = 1000 * np.linalg.norm(root(skel)[None] - root(gt), axis=-1).mean()
+    assert summary["baseline"]["constant_mpjpe"] == pytest.approx(mine, rel=1e-9)
+    # PA-MPJPE by hand: Umeyama's similarity alignment of the rooted constant pose to each truth
+    pose, pa = root(constant_pose().numpy()), []
+    for t in root(gt):
+        p0, t0 = pose - pose.mean(0), t - t.mean(0)
+        u, sv, vt = np.linalg.svd(t0.T @ p0)
+        d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+        R, k = u @ d @ vt, (sv * np.diag(d)).sum() / (p0 ** 2).sum()
+        pa.append(1000 * np.linalg.norm(k * p0 @ R.T + t.mean(0) - t, axis=-1).mean())
+    assert summary["baseline"]["constant_pose_pa_mpjpe"] == pytest.approx(np.mean(pa), rel=1e-6)
+    assert "ignores the image" in text
     sheet = cv2.imread(str(out / "summary.png"))
     assert sheet.shape[1] == 4 * 320 and sheet.shape[0] > 2 * 320
 

@@ -3,7 +3,10 @@
 Samples: four synthetic ``test``-population people with ground truth, one under an AdvOcc@80
 patch (``nbf.data.demo_samples``). With a trained network (the shipped file or
 ``--checkpoint``) the demo runs what ``nbf fit`` runs — the network once, the regression init,
-the fitting — and prints MPJPE / PA-MPJPE (standard protocol, LSP-14) of init and fit.
+the fitting — and prints MPJPE / PA-MPJPE (standard protocol, LSP-14) of init and fit, and
+beside them what predictions that ignore the image score on the same people (the mean
+training skeleton's MPJPE and the mean pose's PA-MPJPE, ``nbf.eval.baseline``): the errors to
+beat.
 
 Without a trained network nothing here can estimate a pose from an image, and the demo says so.
 It then shows the fitter alone on ORACLE features: a random feature bank rendered at each
@@ -239,6 +242,19 @@ def _metrics(init_lsp, fit_lsp, gt) -> dict:
                 fit_mpjpe=L(b.per_sample_mpjpe), fit_pa_mpjpe=L(b.per_sample_pa_mpjpe))
 
 
+def _baseline(samples) -> dict:
+    """Mean errors (mm) of the image-free references on the samples: the constant skeleton's
+    MPJPE and the constant pose's PA-MPJPE."""
+    from nbf.eval import evaluate_joints
+    from nbf.eval.baseline import constant_pose, constant_skeleton
+
+    gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).double()
+    n = len(samples)
+    skel = evaluate_joints(constant_skeleton().expand(n, -1, -1), gt)
+    pose = evaluate_joints(constant_pose().expand(n, -1, -1), gt)
+    return dict(constant_mpjpe=skel.mpjpe, constant_pose_pa_mpjpe=pose.pa_mpjpe)
+
+
 def _with_notes(rows, crops, metrics):
     from nbf.panels import label
 
@@ -269,6 +285,10 @@ def _report(samples, metrics, mode, header, rows, out, start, log) -> DemoResult
     log(f"{'mean':<22}{mean['init_mpjpe']:>11.1f}{mean['init_pa_mpjpe']:>7.1f}"
         f"{mean['fit_mpjpe']:>11.1f}{mean['fit_pa_mpjpe']:>7.1f}"
         + ("   <- ORACLE features: the fitter alone, not the method" if mode == "oracle" else ""))
+    baseline = _baseline(samples)
+    log(f"{'constant':<22}{baseline['constant_mpjpe']:>11.1f}"
+        f"{baseline['constant_pose_pa_mpjpe']:>7.1f}"
+        "   <- ignores the image (mean training skeleton / pose): the errors to beat")
     for n, row in enumerate(rows):
         cv2.imwrite(str(out / f"sample_{n}.png"), row)
     sheet = np.concatenate(rows, 0)
@@ -280,7 +300,8 @@ def _report(samples, metrics, mode, header, rows, out, start, log) -> DemoResult
     seconds = time.perf_counter() - start
     (out / "summary.json").write_text(json.dumps(
         dict(mode=mode, header=header, provenance=samples[0]["provenance"], protocol="standard",
-             units="mm", per_sample=metrics, mean=mean, seconds=round(seconds, 1)), indent=1))
+             units="mm", per_sample=metrics, mean=mean, baseline=baseline,
+             seconds=round(seconds, 1)), indent=1))
     log(f"wrote {summary} and sample_*.png (columns: input | init | fit | occlusion map) "
         f"in {seconds:.1f} s")
     return DemoResult(mode=mode, seconds=seconds, summary=summary, **metrics)
