@@ -22,30 +22,28 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
-from nbf.eval.baseline import BASELINE_DRAWS, BASELINE_SEED
+from nbf.eval.baseline import BASELINE_DRAWS, BASELINE_SEED, training_means
 from nbf.eval.metrics import mid_hip
 
 import _meta
 
 
-def joints(population: str, num: int, seed: int, workers: int):
-    """Root-relative 3D joints [n, 14, 3] (m), the raw 3D joints, 2D keypoints [n, 14, 3]
-    (x, y, visibility; crop px) and global orientations [n, 3, 3] of ``num`` clean draws."""
-    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population,
-                                   occluder_prob=0.0))
-    j3, j2, rot = [], [], []
-    for b in DataLoader(data, batch_size=16, num_workers=workers):
-        j3.append(b["keypoints3d"][..., :3].double())
-        j2.append(b["keypoints2d"].double())
-        rot.append(axis_angle_to_matrix(b["pose"][:, :3].double()))
-    j3, j2 = torch.cat(j3), torch.cat(j2)
-    return j3 - mid_hip(j3)[:, None], j3, j2, torch.cat(rot)
+def joints(population: str, num: int, seed: int):
+    """Root-relative 3D joints [n, 14, 3] (m), the raw 3D joints, their 2D projections
+    [n, 14, 2] (crop px) and the global orientations [n, 3, 3] of ``num`` draws (the engine's
+    skeletons, no images rendered)."""
+    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population))
+    j3, orient = zip(*(data.skeleton(i) for i in range(num)))
+    j3 = torch.from_numpy(np.stack(j3)).double()
+    uv = j3 @ torch.from_numpy(data.camera_matrix()).double().T
+    rot = axis_angle_to_matrix(torch.from_numpy(np.stack(orient)).double())
+    return j3 - mid_hip(j3)[:, None], j3, uv[..., :2] / uv[..., 2:], rot
 
 
 def score(pred3d: torch.Tensor, pred2d: torch.Tensor, gt3d: torch.Tensor,
@@ -53,7 +51,7 @@ def score(pred3d: torch.Tensor, pred2d: torch.Tensor, gt3d: torch.Tensor,
     """Metrics of predictions [1 or n, 14, 3] and [1 or n, 14, 2] against the test draws."""
     n = gt3d.shape[0]
     m = evaluate_joints(pred3d.expand(n, -1, -1), gt3d, pred_2d=pred2d.expand(n, -1, -1),
-                        target_2d=gt2d[..., :2])
+                        target_2d=gt2d)
     # per image, in the order of the draw: for paired comparisons with nbf eval's samples.npz
     return {"mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe, "pckh": m.pckh, "n": n,
             "per_sample_mpjpe_mm": [round(float(v), 2) for v in m.per_sample_mpjpe],
@@ -67,25 +65,25 @@ def main() -> None:
     # the draws nbf eval --baseline averages
     p.add_argument("--train-num", type=int, default=BASELINE_DRAWS)
     p.add_argument("--train-seed", type=int, default=BASELINE_SEED)
-    p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", required=True)
     a = p.parse_args()
     if a.train_seed == a.seed:
         raise SystemExit("--train-seed must differ from --seed: the mean would see the test draws")
     t0 = time.perf_counter()
-    tr_rel, _, tr2d, tr_rot = joints("train", a.train_num, a.train_seed, a.workers)
-    _, gt3d, gt2d, gt_rot = joints("test", a.num, a.seed, a.workers)
-    mean3d = tr_rel.mean(0, keepdim=True)
-    mean2d = tr2d[..., :2].mean(0, keepdim=True)
+    tr_rel, _, tr2d, _ = joints("train", a.train_num, a.train_seed)
+    _, gt3d, gt2d, gt_rot = joints("test", a.num, a.seed)
+    # nbf eval --baseline's means: the camera-frame skeleton and the body-frame pose
+    cam_mean, body_mean = (torch.from_numpy(m) for m in
+                           training_means(a.train_num, a.train_seed, "train"))
+    mean3d = cam_mean - mid_hip(cam_mean[None])[:, None]
+    mean2d = tr2d.mean(0, keepdim=True)
     # medoid: the training skeleton with the least mean joint error to all the others
     d = (tr_rel[:, None] - tr_rel[None]).norm(dim=-1).mean(-1)
     k = int(d.mean(1).argmin())
-    # the body's own frame: the global orientation rotates the root-relative skeleton as a
-    # whole (row vectors: x_body = x_cam R)
-    body_mean = (tr_rel @ tr_rot).mean(0)
+    # the mean pose turned by each test body's orientation (row vectors: x_cam = x_body Rᵀ)
     oracle = body_mean[None] @ gt_rot.transpose(1, 2)
     res = {"mean": score(mean3d, mean2d, gt3d, gt2d),
-           "medoid": dict(score(tr_rel[k:k + 1], tr2d[k:k + 1, :, :2], gt3d, gt2d),
+           "medoid": dict(score(tr_rel[k:k + 1], tr2d[k:k + 1], gt3d, gt2d),
                           train_index=k),
            # 3D only: its 2D keypoints are the mean's, so its PCKh is the mean's
            "oracle_orientation": score(oracle, mean2d, gt3d, gt2d),

@@ -34,7 +34,10 @@ def _root(joints: np.ndarray) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _means(num: int, seed: int, population: str) -> Tuple[np.ndarray, np.ndarray]:
+def training_means(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
+                   population: str = "train") -> Tuple[np.ndarray, np.ndarray]:
+    """The mean LSP-14 skeleton [14, 3] in the camera frame and the mean root-relative
+    skeleton [14, 3] in the body's own frame of ``num`` draws (float64, m; cached)."""
     from ..body.rotations import axis_angle_to_matrix
     from ..data.synth import SynthConfig, SynthPeople
 
@@ -61,7 +64,7 @@ def constant_skeleton(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
     """Mean LSP-14 joints [14, 3] (m, camera frame, float64) of ``num`` draws of
     ``population`` (a few seconds for the default 1,024)."""
     _check(num)
-    return torch.from_numpy(_means(int(num), int(seed), population)[0].copy())
+    return torch.from_numpy(training_means(int(num), int(seed), population)[0].copy())
 
 
 def constant_pose(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
@@ -70,7 +73,7 @@ def constant_pose(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
     that best aligns it with ``constant_skeleton`` (least squares about the root) and placed
     at that skeleton's root."""
     _check(num)
-    cam, body = _means(int(num), int(seed), population)
+    cam, body = training_means(int(num), int(seed), population)
     root = _root(cam)
     # Kabsch: the rotation R minimising ‖body Rᵀ − (cam − root)‖ (row vectors)
     u, _, vt = np.linalg.svd((cam - root).T @ body)
