@@ -37,6 +37,44 @@ def test_forward_shapes_and_unit_features(stages):
     assert torch.allclose(out.cam[:, 0], torch.full((2,), MEAN_CAM_SCALE), atol=0.2)
 
 
+def test_head_grid_pools_cells_in_channel_major_order():
+    from nbf.model.head import IterativeRegressor
+
+    torch.manual_seed(3)
+    maps = [torch.randn(2, 5, 8, 8), torch.randn(2, 3, 16, 16)]
+    one = IterativeRegressor((5, 3), hidden=16, grid=1)
+    # grid 1 is the global mean, the input of every network trained before head_grid
+    assert torch.allclose(one.pool(maps), torch.cat([m.mean(dim=(2, 3)) for m in maps], 1))
+    two = IterativeRegressor((5, 3), hidden=16, grid=2)
+    got = two.pool(maps)
+    assert got.shape == (2, (5 + 3) * 4)
+    # independent reference: quadrant means by slicing, cells row-major within each channel
+    want = []
+    for m in maps:
+        h = m.shape[-1] // 2
+        q = [m[..., :h, :h], m[..., :h, h:], m[..., h:, :h], m[..., h:, h:]]
+        want.append(torch.stack([c.mean(dim=(2, 3)) for c in q], dim=-1).flatten(1))
+    # float32 means of 16–64 values: rounding ~1e-7
+    assert torch.allclose(got, torch.cat(want, 1), atol=1e-6)
+    assert two.mlp[0].in_features == (5 + 3) * 4 + 24 * 6 + 10 + 3
+    with pytest.raises(ValueError, match="grid"):
+        IterativeRegressor((5,), grid=0)
+
+
+def test_head_grid_survives_the_file_config():
+    from dataclasses import asdict
+
+    from nbf.model.net import net_config_from_dict
+
+    cfg = NetConfig(feature_dim=8, encoder_stages=3, head_hidden=16, head_grid=2)
+    back = net_config_from_dict(asdict(cfg))
+    assert back.head_grid == 2 and NBFNet(back).head.grid == 2
+    # files written before the field existed read as the global pool
+    old = asdict(cfg)
+    del old["head_grid"]
+    assert net_config_from_dict(old).head_grid == 1
+
+
 def test_input_size_checked():
     net = NBFNet(NetConfig(feature_dim=4, head_hidden=16))
     with pytest.raises(ValueError, match="multiples of 32"):

@@ -113,6 +113,17 @@ def test_init_starts_from_a_pretrained_file(tmp_path):
                    show_progress=False)
     assert more.step == 2 and torch.equal(more.bank.features, tuned.bank.features)
 
+    # a file written before a NetConfig field existed reads as that field's default
+    blob = torch.load(f, weights_only=True)
+    del blob["net_config"]["head_grid"]
+    torch.save(blob, tmp_path / "old.pt")
+    Trainer(tiny_config(steps=2, init=str(tmp_path / "old.pt")), tmp_path / "g", dataset=data,
+            show_progress=False)
+    grid = tiny_config(steps=2, init=str(tmp_path / "old.pt"))
+    grid = dataclasses.replace(grid, model=dataclasses.replace(grid.model, head_grid=2))
+    with pytest.raises(CheckpointError, match=r"model.head_grid: 1 \(file\) vs 2"):
+        Trainer(grid, tmp_path / "h", dataset=data, show_progress=False)
+
     wide = tiny_config(steps=2, init=str(f))
     wide = dataclasses.replace(wide, model=dataclasses.replace(wide.model, feature_dim=16))
     with pytest.raises(CheckpointError, match=r"model.feature_dim: 8 \(file\) vs 16"):

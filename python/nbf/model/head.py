@@ -8,9 +8,13 @@ layers on pooled features, small enough for a checkpoint shipped inside the pack
 attention buys comes here from the feature fitting with its outlier process; (3) it needs no
 labels beyond the pose, shape and joints that every training source has.
 
-Input: the globally pooled bottleneck and decoder stages (features of every scale, one
-vector per image). Parameters start at a mean (upright body facing the camera, rest pose,
-β = 0, s = 0.9) and are refined ``iterations`` times: θ ← θ + MLP([pooled, θ]).
+Input: the bottleneck and decoder stages (features of every scale), each average-pooled to
+``grid`` × ``grid`` cells and flattened into one vector per image. ``grid = 1`` is HMR's
+global pool; it keeps which channels fire but not where, and a small from-scratch backbone
+then holds little of the articulation in it (docs/training.md, "The head"), so 2 × 2
+cells keep a coarse layout (upper / lower, left / right half) at four times the input width.
+Parameters start at a mean (upright body facing the camera, rest pose, β = 0, s = 0.9) and are
+refined ``iterations`` times: θ ← θ + MLP([pooled, θ]).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Sequence
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from ..body.rotations import matrix_to_rot6d
 
@@ -46,21 +51,31 @@ def mean_parameters() -> torch.Tensor:
 class IterativeRegressor(nn.Module):
     """Pooled multi-scale features → (pose6d [B, 24, 6], betas [B, 10], cam [B, 3])."""
 
-    def __init__(self, in_channels: Sequence[int], hidden: int = 1024, iterations: int = 3):
+    def __init__(self, in_channels: Sequence[int], hidden: int = 1024, iterations: int = 3,
+                 grid: int = 1):
         super().__init__()
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
-        self.iterations = iterations
+        if grid < 1:
+            raise ValueError(f"grid must be >= 1, got {grid}")
+        self.iterations, self.grid = iterations, grid
         n_par = POSE_DIM + NUM_BETAS + NUM_CAM
         self.register_buffer("mean", mean_parameters(), persistent=False)
-        self.mlp = nn.Sequential(nn.Linear(sum(in_channels) + n_par, hidden), nn.ReLU(inplace=True),
+        n_in = sum(in_channels) * grid * grid
+        self.mlp = nn.Sequential(nn.Linear(n_in + n_par, hidden), nn.ReLU(inplace=True),
                                  nn.Linear(hidden, hidden), nn.ReLU(inplace=True))
         self.out = nn.Linear(hidden, n_par)
         nn.init.xavier_uniform_(self.out.weight, gain=OUTPUT_INIT_GAIN)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, maps: Sequence[torch.Tensor]):
-        pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)
+    def pool(self, maps: Sequence[torch.Tensor]) -> torch.Tensor:
+        """[B, sum(C) · grid²]: each map's cells, channel-major, maps in order."""
+        if self.grid == 1:
+            return torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)
+        return torch.cat([F.adaptive_avg_pool2d(m, self.grid).flatten(1) for m in maps], dim=1)
+
+    def regress(self, pooled: torch.Tensor):
+        """The iterations from the pooled vector [B, n_in] → (pose6d, betas, cam)."""
         theta = self.mean.to(pooled.dtype).expand(pooled.shape[0], -1)
         for _ in range(self.iterations):
             theta = theta + self.out(self.mlp(torch.cat([pooled, theta], dim=1)))
@@ -68,3 +83,6 @@ class IterativeRegressor(nn.Module):
         pose = theta[:, :POSE_DIM].reshape(-1, NUM_JOINTS, 6)
         betas = theta[:, POSE_DIM:POSE_DIM + NUM_BETAS]
         return pose, betas, theta[:, POSE_DIM + NUM_BETAS:]
+
+    def forward(self, maps: Sequence[torch.Tensor]):
+        return self.regress(self.pool(maps))

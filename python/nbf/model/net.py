@@ -28,6 +28,7 @@ class NetConfig:
     decoder_channels: decoder widths, deepest first (``encoder_stages − 1``); empty: default.
     head_hidden: width of the regressor's two hidden layers.
     head_iterations: refinement iterations of the regressor.
+    head_grid: cells a side each map is average-pooled to for the regressor (1: global pool).
     backbone_weights: optional torchvision-format ImageNet state dict for the backbone.
     """
 
@@ -37,6 +38,7 @@ class NetConfig:
     decoder_channels: Tuple[int, ...] = ()
     head_hidden: int = 1024
     head_iterations: int = 3
+    head_grid: int = 1
     backbone_weights: Optional[str] = None
 
 
@@ -66,7 +68,8 @@ class NBFNet(nn.Module):
         self.unet = UNet(config.backbone_depth, config.feature_dim, config.encoder_stages,
                          config.decoder_channels or None)
         maps = (self.unet.bottleneck_channels,) + tuple(self.unet.decoder_channels)
-        self.head = IterativeRegressor(maps, config.head_hidden, config.head_iterations)
+        self.head = IterativeRegressor(maps, config.head_hidden, config.head_iterations,
+                                       config.head_grid)
         if config.backbone_weights:
             load_backbone_weights(self.unet, config.backbone_weights)
 

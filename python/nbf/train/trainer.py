@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..body import load_template
 from ..body.rotations import rot6d_to_matrix
 from ..eval.metrics import procrustes_rotation_deg
-from ..model import FeatureBank, NBFNet
+from ..model import FeatureBank, NBFNet, NetConfig
 from ..model.bank import id_sums, label_ids, sample_background
 from ..model.unet import OUTPUT_STRIDE
 from ..nbv import NeuralBodyVolume
@@ -435,7 +435,7 @@ class Trainer:
         except Exception as err:  # a truncated or foreign file: name it
             raise CheckpointError(f"init: {path} is not readable: {err}") from None
         mine = config_to_dict(self.config)
-        diff = {**_config_diff({k: v for k, v in blob["net_config"].items()
+        diff = {**_config_diff({k: v for k, v in _with_net_defaults(blob["net_config"]).items()
                                 if k != "backbone_weights"},
                                {k: v for k, v in mine["model"].items()
                                 if k != "backbone_weights"}, "model."),
@@ -453,7 +453,8 @@ class Trainer:
 
     def _resume(self, path: Path) -> None:
         state = load_checkpoint(path)
-        diff = _config_diff(state["config"], config_to_dict(self.config))
+        old = dict(state["config"], model=_with_net_defaults(state["config"].get("model", {})))
+        diff = _config_diff(old, config_to_dict(self.config))
         bad = sorted(k for k in diff if k not in RESUMABLE_CHANGES)
         if bad:
             raise CheckpointError(f"checkpoint {path} was trained with another configuration: "
@@ -486,6 +487,12 @@ class Trainer:
     def close(self) -> None:
         if self._tb:
             self._tb.close()
+
+
+def _with_net_defaults(model: dict) -> dict:
+    """A file's architecture with the NetConfig fields it predates at their defaults (which
+    are what it was built with: a field is added with the old behaviour as its default)."""
+    return {**config_to_dict(NetConfig()), **model}
 
 
 def _config_diff(old: dict, new: dict, prefix: str = "") -> Dict[str, tuple]:
