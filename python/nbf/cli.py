@@ -273,8 +273,9 @@ def add_eval_parser(subparsers) -> None:
     ev.add_argument("--ablation", nargs="*", choices=EVAL_ABLATIONS, default=[],
                     help="init: regression only; plain: also fit with the plain likelihood")
     ev.add_argument("--baseline", action="store_true",
-                    help="add the method 'constant': the mean training skeleton (synthetic "
-                         "train people) for every image, the error to beat")
+                    help="add the methods 'constant' (the mean training skeleton, the MPJPE "
+                         "to beat) and 'constant_pose' (the mean pose, the PA-MPJPE to beat), "
+                         "one skeleton of synthetic train people for every image")
     ev.add_argument("--metric-protocol", choices=("standard", "release"), default="standard")
     ev.add_argument("--textures", default=None, metavar="DTD_ROOT",
                     help="AdvOcc / occluder textures from DTD's test categories "

@@ -24,13 +24,15 @@ from typing import Tuple
 import numpy as np
 import torch
 
+from .metrics import LSP_HIPS
+
 #: Draws and seed of the means: no training run or evaluation in this repository uses seed 500.
 BASELINE_DRAWS, BASELINE_SEED = 1024, 500
 
 
 def _root(joints: np.ndarray) -> np.ndarray:
-    """Mid-hip (LSP 2, 3) of joints [..., 14, 3], the evaluation's root."""
-    return joints[..., [2, 3], :].mean(-2)
+    """Mid-hip of joints [..., 14, 3], the evaluation's root (``metrics.mid_hip`` in numpy)."""
+    return joints[..., list(LSP_HIPS), :].mean(-2)
 
 
 @functools.lru_cache(maxsize=4)
