@@ -2,6 +2,7 @@
 
     python bench/bench_fit.py --device cuda --batch 32 --out bench/results/fit_cuda.json
     python bench/bench_fit.py --device cpu --batch 2 --out bench/results/fit_cpu.json
+    python bench/bench_fit.py --device cuda --batch 32 --compile --out bench/results/fit_cuda_compiled.json
 
 Scene: the shipped template's NBV (858 kernels, O = 4), D = 64, 80 x 80 feature maps with
 the feature-map intrinsics of a 320 px crop at f = 5000 (f' = 1250), the body about 35 m
@@ -11,6 +12,7 @@ outputs) after a warm-up call that captures the graph; images/s = batch / median
 The per-part split (NBV, render, likelihood, prior + optimiser, forward and backward) comes
 from CUDA events in an eager run, wall clock on the CPU. With ``nbf.model`` importable, a
 random-weight network forward is timed too (full inference = network + fit).
+``--compile`` times the ``torch.compile``d step against the plain one in the same process.
 """
 
 from __future__ import annotations
@@ -226,6 +228,10 @@ def main(argv=None):
     ap.add_argument("--orientation-renders", default="split,detached",
                     help="extra FitConfig.orientation_render modes timed (one hypothesis, "
                          "graph on CUDA); empty: none")
+    ap.add_argument("--compile", action="store_true",
+                    help="time FitConfig(compile=True) beside the plain step (graph on CUDA), "
+                         "one and two hypotheses, and nothing else; the warm-up call's time, "
+                         "compilation included, is recorded as compile_call_s")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's)")
     ap.add_argument("--out", default=None)
@@ -240,7 +246,7 @@ def main(argv=None):
               "num_kernels": nbv.num_kernels, "dim": args.dim, "size": args.size, "fits": {}}
     modes = (True, False) if device.type == "cuda" else (False,)
     for two in (False, True):
-        for graph in modes:
+        for graph in modes[:1] if args.compile else modes:
             label = f"{'two' if two else 'one'}_hypothesis_{'graph' if graph else 'eager'}"
             fitter = Fitter(nbv, bank, bg, FitConfig(two_hypotheses=two, cuda_graph=graph))
             if device.type == "cuda":
@@ -251,14 +257,29 @@ def main(argv=None):
                 stats["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
             result["fits"][label] = stats
             _row(label, stats)
-    for mode in filter(None, args.orientation_renders.split(",")):
+    renders = "" if args.compile else args.orientation_renders
+    for mode in filter(None, renders.split(",")):
         label = f"one_hypothesis_{'graph' if modes[0] else 'eager'}_orientation_{mode}"
         fitter = Fitter(nbv, bank, bg, FitConfig(orientation_render=mode, cuda_graph=modes[0]))
         stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
         result["fits"][label] = stats
         _row(label, stats)
-    for two in (False, True):
+    for two in (False, True) if args.compile else ():
+        label = f"{'two' if two else 'one'}_hypothesis_{'graph' if modes[0] else 'eager'}_compiled"
+        fitter = Fitter(nbv, bank, bg, FitConfig(two_hypotheses=two, cuda_graph=modes[0],
+                                                 compile=True))
+        sync(device)
+        t0 = time.perf_counter()
+        fitter.fit(feats, K, **init)  # compiles, then (CUDA) captures
+        sync(device)
+        first = time.perf_counter() - t0
+        stats, _ = time_fit(fitter, feats, K, init, repeats, device)
+        stats["images_per_s"] = batch / stats["median_s"]
+        stats["compile_call_s"] = first
+        result["fits"][label] = stats
+        _row(label, stats)
+    for two in () if args.compile else (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"
         result[key] = breakdown(nbv, bank, bg, feats, K, init, device, two)
         print(key, json.dumps({k: round(v, 3) for k, v in result[key]["per_step_ms"].items()}))

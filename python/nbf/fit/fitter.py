@@ -67,6 +67,10 @@ class FitConfig:
     orientation / the 23 body joints against the hypothesis's starting point (the init, or its
     flip): 0 in the release, which has VPoser instead; they hold the fit where the likelihood
     is flat (docs/fit.md).
+    ``compile``: the step's objective (with its backward) and its Adam update go through
+    ``torch.compile``, which fuses the step's several hundred small operations into a few
+    kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
+    on disk), and the values equal the eager step's up to float32 rounding.
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
@@ -90,6 +94,7 @@ class FitConfig:
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
     cuda_graph: bool = True
+    compile: bool = False
 
     def __post_init__(self):
         if self.mask not in MASK_RULES:
@@ -189,6 +194,11 @@ class Fitter:
         dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
         self.limits = P.angle_limits_radians(dt, dev)
         self._states: dict = {}
+        # the step's two halves; _evaluate (flip check, outputs: a few calls a fit) stays eager
+        self._step_objective, self._step_update = self.objective, self._update
+        if config.compile:
+            self._step_objective = torch.compile(self.objective, dynamic=False)
+            self._step_update = torch.compile(self._update, dynamic=False)
         # bench hook: called with "start", "nbv", "likelihood", "prior", "backward", "optimizer"
         # at the ends of a step's parts (eager only: a set hook turns graph capture off)
         self.timer: Optional[Callable[[str], None]] = None
@@ -237,15 +247,21 @@ class Fitter:
         cfg = self.config
         mark = self.timer or (lambda name: None)
         mark("start")
-        b1, b2 = cfg.adam_betas
         opt = [_PARAM_INDEX[n] for n in cfg.optimised]
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
-        loss, _, _ = self.objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
-                                    anchor=s.anchor)
+        loss, _, _ = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
+                                          anchor=s.anchor)
         grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
         mark("backward")
+        self._step_update(s, loss.detach(), grads)
+        mark("optimizer")
+
+    def _update(self, s: _State, loss: torch.Tensor, grads) -> None:
+        """Trace, best iterate and the Adam update of the optimised parameters, in place."""
+        cfg = self.config
+        b1, b2 = cfg.adam_betas
+        opt = [_PARAM_INDEX[n] for n in cfg.optimised]
         with torch.no_grad():
-            loss = loss.detach()
             s.trace.index_copy_(0, s.t, loss[None])
             if cfg.keep_best:
                 better = loss < s.best_loss
@@ -263,7 +279,6 @@ class Fitter:
                 step = (m / c1) / ((v / c2).sqrt() + cfg.adam_eps)
                 p.sub_(cfg.lr * active[i] * step)
             s.t.add_(1)
-        mark("optimizer")
 
     # ------------------------------------------------------------------ fit
 

@@ -119,7 +119,22 @@ def object_score(R: torch.Tensor, Rw: torch.Tensor | None, observed: torch.Tenso
     """s_obj [B, h, w] from the render R [B, h, w, C] (first O·D channels: the orientation
     blocks), the rendered orientation weights Rw [B, h, w, O] (None: R's last O channels) and
     the observed features f [B, h, w, D] (unit)."""
+    if torch.compiler.is_compiling():
+        # traced: the plain expression, whose temporaries inductor fuses away (the Function's
+        # backward writes into a strided view, which Dynamo cannot trace)
+        return _object_score_expression(R, Rw, observed, O)
     return _ObjectScore.apply(R, Rw, observed, O)
+
+
+def _object_score_expression(R, Rw, observed, O):
+    """``object_score`` in autograd-differentiated operations (same value)."""
+    B, h, w, C = R.shape
+    D = observed.shape[-1]
+    phi = R[..., :O * D].reshape(B, h, w, O, D)
+    pi = R[..., C - O:] if Rw is None else Rw
+    dots = (phi * observed.unsqueeze(-2)).sum(-1)
+    u = dots / torch.linalg.vector_norm(phi, dim=-1).clamp_min(_NORM_EPS)
+    return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
 
 
 def _render_blocks(nbv, out, bank, intrinsics, size, k, mode):

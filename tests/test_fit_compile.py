@@ -1,0 +1,54 @@
+"""FitConfig(compile=True): the torch.compile'd step against the eager one, on test_fit's
+oracle scene (a 200-kernel NBV, 40 x 40 feature maps, D = 16, B = 2). Its own file: the CPU
+compile takes about a minute, and the GPU call runs it apart from the other CUDA tests."""
+
+import pytest
+import torch
+
+from nbf.body import load_template
+from nbf.body.rotations import matrix_to_rot6d
+from nbf.fit import FitConfig, Fitter, Stage
+from nbf.nbv import NeuralBodyVolume
+from test_fit import observe, perturbed_init, scene  # noqa: F401  (scene: the fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _compiled_against_eager(scene, dev, graph):
+    """Traces and fits of a short schedule, FitConfig(compile=True) vs the eager step."""
+    from torch._dynamo.utils import counters
+
+    nbv = NeuralBodyVolume.from_body_model(load_template(), num_kernels=200).to(dev)
+    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    bp0, tr0 = perturbed_init(scene)
+    args = [t.to(dev) for t in (feats, scene["K"], scene["go"], bp0)]
+    stages = (Stage(2, ("global_orient", "transl")), Stage(3, ("global_orient", "body_pose")))
+    out = {}
+    counters.clear()
+    for compiled in (False, True):
+        cfg = FitConfig(stages=stages, cuda_graph=graph, compile=compiled)
+        fitter = Fitter(nbv, scene["bank"].to(dev), scene["bg"].to(dev), cfg)
+        out[compiled] = fitter.fit(*args, None, tr0.to(dev))
+    # the objective (NBV, render, likelihood, priors) and the update each trace as one graph:
+    # a graph break would leave the step's operations unfused, one kernel each, as eager
+    assert not counters["graph_break"], dict(counters["graph_break"])
+    assert counters["stats"]["unique_graphs"] >= 2
+    # fused kernels sum in another order: float32 rounding, ~1e-6 relative per step,
+    # compounded over 5 Adam steps (the same bound as the graph-captured test)
+    assert torch.allclose(out[True].loss_trace, out[False].loss_trace, atol=1e-4)
+    assert torch.allclose(matrix_to_rot6d(out[True].body_pose),
+                          matrix_to_rot6d(out[False].body_pose), atol=1e-4)
+    assert torch.allclose(out[True].transl, out[False].transl, atol=1e-4)
+    return out
+
+
+def test_compiled_steps_equal_eager_steps(scene):
+    out = _compiled_against_eager(scene, torch.device("cpu"), graph=False)
+    # and they moved: a compiled step that did nothing would match a zero-step fit
+    assert not torch.allclose(out[True].loss_trace[0], out[True].loss_trace[-1], atol=1e-4)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_compiled_graph_captured_steps_equal_eager_steps(scene):
+    _compiled_against_eager(scene, torch.device("cuda"), graph=True)
