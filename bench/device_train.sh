@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One GPU call (H100 / H200, Python 3.12 + torch 2.11, no network): the shipped network's
 # training in the background beside the CUDA tests, then its export and evaluation on held-out
-# test people, the data-path bench, the fit bench and, in the time left, `nbf eval`. Carry
+# test people, the truth probe (does its likelihood prefer the true pose?), the data-path bench,
+# the fit bench and, in the time left, `nbf eval`. Carry
 # [".whl", ".cv2", ".prebuilt/new"]: pytest wheels, OpenCV as an xz tarball of its wheel (not in
 # the image's package list; the wheel is too big for the 64 MiB a call carries), the module from
 # bench/prebuild_cuda.sh new. $OUT gets nbf_net.pt and results.tar (logs, JSON, figures; re-made
@@ -45,6 +46,7 @@ timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py t
 pack; date; wait $tr; tail -4 $RES/train_stdout.log; tail -1 $R/log.jsonl
 python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '$OUT/nbf_net.pt'))" && cp $R/log.jsonl $R/loss_curve.png $R/config.json $RES/
 pack; date; timeout 70 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
+pack; date; timeout 60 python3 bench/truth_probe.py --weights $OUT/nbf_net.pt --num 64 --device cuda --out $RES/truth_probe.json 2>&1 | tail -13
 pack; date; timeout 40 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $RES/data_cuda.json 2>&1 | tail -10
 pack; date; timeout 50 python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --out $RES/fit_cuda.json 2>&1 | tail -14
 pack; date
