@@ -38,7 +38,7 @@ from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
 from nbf.eval.report import paired_difference
-from nbf.fit import Fitter
+from nbf.fit import FitConfig, Fitter, parse_fit_option
 from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
@@ -131,11 +131,15 @@ def main() -> None:
     p.add_argument("--oracle", action="store_true",
                    help="fit and score the oracle features of bench/fit_oracle.py instead of "
                         "the network's (the probe's floor: the template is not the person)")
+    p.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a FitConfig field for both fits, as nbf eval takes it (repeatable)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", required=True)
     a = p.parse_args()
     dev = torch.device(a.device)
-    pipe = NBFPipeline.from_pretrained(a.weights, device=dev)
+    options = dict(parse_fit_option(o) for o in a.fit_option)
+    pipe = NBFPipeline.from_pretrained(a.weights, device=dev,
+                                       config=dataclasses.replace(FitConfig(), **options))
     f = pipe.fitter
     from_truth = Fitter(f.nbv, f.bank, f.background,
                         dataclasses.replace(f.config, flip_check=False, two_hypotheses=False),
@@ -156,6 +160,7 @@ def main() -> None:
     _meta.write_json(a.out, {"population": "test", "seed": a.seed, "num_images": a.num,
                              "weights": a.weights or "shipped", "protocol": "standard",
                              "features": "oracle" if a.oracle else "network",
+                             "fit_options": options,
                              "summary": summary, "images": images,
                              "seconds": round(time.perf_counter() - t0, 1),
                              **_meta.run_info(dev)}, indent=1)
