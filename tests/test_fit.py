@@ -161,16 +161,6 @@ def test_likelihood_scores_and_occlusion_posterior():
     ref = 0.1 * torch.log(0.5 * torch.exp(a / 0.1) + 0.5 * torch.exp(c / 0.1))
     assert torch.allclose(robust, 1 - ref.mean()[None], atol=1e-6)
     assert occ[0, 0, 0] < 0.01 and occ[0, 0, 1] > 0.99 and occ[0, 0, 2] == 0
-    # a background offset δ = 0.3 raises only the uncovered pixel's term (the third): plain by
-    # δ/3 of the mean; robust a = 0.95 + δ/2 there, c unchanged, the covered pixels as before
-    off, _ = scores_to_loss(s_obj, s_bg, mask, robust=False, background_offset=0.3)
-    assert torch.allclose(off, plain - 0.1, atol=1e-6)
-    off, occ_off = scores_to_loss(s_obj, s_bg, mask, robust=True, temperature=0.1,
-                                  background_offset=0.3)
-    a_off = torch.tensor([1.0, 0.25, 1.1])
-    ref = 0.1 * torch.log(0.5 * torch.exp(a_off / 0.1) + 0.5 * torch.exp(c / 0.1))
-    assert torch.allclose(off, 1 - ref.mean()[None], atol=1e-6)
-    assert torch.equal(occ_off, occ)  # occlusion is a statement about covered pixels only
 
 
 def test_euler_and_angle_limit_prior():

@@ -67,8 +67,6 @@ class FitConfig:
     orientation / the 23 body joints against the hypothesis's starting point (the init, or its
     flip): 0 in the release, which has VPoser instead; they hold the fit where the likelihood
     is flat (docs/fit.md).
-    ``background_offset``: δ added to the background score of the pixels the body leaves
-    uncovered (``nbf.fit.likelihood``; 0 in the release).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -81,7 +79,6 @@ class FitConfig:
     adam_eps: float = 1e-8
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
-    background_offset: float = 0.0
     mask: str = "soft"
     orientation_render: str = "one_call"
     max_kernels_per_pixel: int = 10
@@ -219,8 +216,7 @@ class Fitter:
         mark("nbv")
         lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
                         cfg.robust if robust is None else robust, cfg.mask,
-                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render,
-                        cfg.background_offset)
+                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render)
         mark("likelihood")
         total = lk.loss
         if cfg.angle_limit_weight:

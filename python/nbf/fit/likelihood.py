@@ -20,11 +20,6 @@ background model: an occluder), 1 − mean_i τ log(½ e^{a_i/τ} + ½ e^{c_i/τ
 soft maximum of the two (a mixture with equal priors; off the body a = c and the pixel adds
 c). The posterior of "occluded", σ((c_i − a_i)/τ), times m_i (occlusion is a statement about
 body pixels) is the occlusion map.
-
-Background offset δ (0 in the release): the uncovered pixels' term is s_bg + δ instead of s_bg,
-in both losses (a = ½ (m s_obj + (1 − m)(s_bg + δ)) + ½; c keeps s_bg). Covering a pixel then
-pays only where the body explains it by more than δ over the background model: a cost per
-claimed pixel, against features that call a halo around the person body as well.
 """
 
 from __future__ import annotations
@@ -180,11 +175,9 @@ def background_score(background: torch.Tensor, observed: torch.Tensor) -> torch.
 
 
 def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, robust: bool,
-                   temperature: float = ROBUST_TEMPERATURE, background_offset: float = 0.0
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(loss [B], occlusion [B, h, w]) from per-pixel scores [B, h, w] (module doc);
-    ``background_offset`` δ: the pixels the body leaves uncovered score s_bg + δ (module doc)."""
-    fg = mask * s_obj + (1.0 - mask) * (s_bg + background_offset if background_offset else s_bg)
+                   temperature: float = ROBUST_TEMPERATURE) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss [B], occlusion [B, h, w]) from per-pixel scores [B, h, w] (module doc)."""
+    fg = mask * s_obj + (1.0 - mask) * s_bg
     if not robust:
         return 1.0 - fg.mean((1, 2)), torch.zeros_like(fg)
     a = 0.5 * fg + 0.5
@@ -198,8 +191,7 @@ def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, 
 def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch.Tensor,
                intrinsics: torch.Tensor, robust: bool, mask: str = "soft",
                max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE,
-               orientation_render: str = "one_call", background_offset: float = 0.0
-               ) -> LikelihoodOutput:
+               orientation_render: str = "one_call") -> LikelihoodOutput:
     """Score a posed NBV against an observed feature map.
 
     Args:
@@ -215,8 +207,6 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
             ``"split"`` (the shared bank blocks without a feature gradient, the weights in a
             second, O-channel render) or ``"detached"`` (one call, no gradient through the
             orientation weights): same values, different costs (see ``_render_blocks``)
-        background_offset: δ added to the background score of the pixels the body leaves
-            uncovered (0: the release)
     """
     if mask not in MASK_RULES:
         raise ValueError(f"mask must be one of {MASK_RULES}, got {mask!r}")
@@ -231,5 +221,5 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
                            orientation_render)
     s_obj = object_score(r.features, rw, observed, O)
     m = foreground_mask(r, mask)
-    loss, occ = scores_to_loss(s_obj, s_bg, m, robust, temperature, background_offset)
+    loss, occ = scores_to_loss(s_obj, s_bg, m, robust, temperature)
     return LikelihoodOutput(loss=loss, s_obj=s_obj, s_bg=s_bg, mask=m, occlusion=occ, render=r)
