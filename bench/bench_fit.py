@@ -244,6 +244,13 @@ def main(argv=None):
     nbv, bank, bg, feats, K, init = scene(batch, device, args.num_kernels, args.dim, args.size)
     result = {"meta": _meta.run_info(device), "batch": batch, "steps": FitConfig().num_steps,
               "num_kernels": nbv.num_kernels, "dim": args.dim, "size": args.size, "fits": {}}
+    out = args.out or f"bench/results/fit_{device.type}.json"
+
+    def row(label, stats):  # written after every row: a run stopped at its limit keeps them
+        result["fits"][label] = stats
+        _row(label, stats)
+        _meta.write_json(out, result, indent=1)
+
     modes = (True, False) if device.type == "cuda" else (False,)
     for two in (False, True):
         for graph in modes[:1] if args.compile else modes:
@@ -255,16 +262,14 @@ def main(argv=None):
             stats["images_per_s"] = batch / stats["median_s"]
             if device.type == "cuda":
                 stats["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
-            result["fits"][label] = stats
-            _row(label, stats)
+            row(label, stats)
     renders = "" if args.compile else args.orientation_renders
     for mode in filter(None, renders.split(",")):
         label = f"one_hypothesis_{'graph' if modes[0] else 'eager'}_orientation_{mode}"
         fitter = Fitter(nbv, bank, bg, FitConfig(orientation_render=mode, cuda_graph=modes[0]))
         stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
-        result["fits"][label] = stats
-        _row(label, stats)
+        row(label, stats)
     for two in (False, True) if args.compile else ():
         label = f"{'two' if two else 'one'}_hypothesis_{'graph' if modes[0] else 'eager'}_compiled"
         fitter = Fitter(nbv, bank, bg, FitConfig(two_hypotheses=two, cuda_graph=modes[0],
@@ -277,8 +282,7 @@ def main(argv=None):
         stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
         stats["compile_call_s"] = first
-        result["fits"][label] = stats
-        _row(label, stats)
+        row(label, stats)
     for two in () if args.compile else (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"
         result[key] = breakdown(nbv, bank, bg, feats, K, init, device, two)
@@ -292,7 +296,6 @@ def main(argv=None):
             result[f"full_inference_one_hypothesis_{depth}_images_per_s"] = batch / t
         ms = {k: round(v["median_s"] * 1e3, 2) for k, v in net.items()}
         print("network forward ms", json.dumps(ms))
-    out = args.out or f"bench/results/fit_{device.type}.json"
     _meta.write_json(out, result, indent=1)
     print("wrote", out)
 
