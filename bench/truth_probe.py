@@ -29,6 +29,7 @@ import dataclasses
 import statistics
 import time
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -133,6 +134,8 @@ def main() -> None:
                         "the network's (the probe's floor: the template is not the person)")
     p.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
                    help="a FitConfig field for both fits, as nbf eval takes it (repeatable)")
+    p.add_argument("--save-joints", default=None, metavar="FILE.npz",
+                   help="also write every row's 14 joints [n, 14, 3] (camera frame, m) and gt")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", required=True)
     a = p.parse_args()
@@ -156,6 +159,10 @@ def main() -> None:
     joints, loss = cat("joints"), cat("loss")
     gt = torch.cat([q["gt"] for q in parts]).cpu()
     summary = summarise(joints, loss, gt)
+    if a.save_joints:
+        np.savez_compressed(a.save_joints, gt=gt.numpy(),
+                            **{n: joints[n].numpy() for n in ROWS},
+                            **{f"loss_{n}": loss[n].numpy() for n in ROWS})
     images = [{f"loss_{n}": float(loss[n][i]) for n in ROWS} for i in range(gt.shape[0])]
     _meta.write_json(a.out, {"population": "test", "seed": a.seed, "num_images": a.num,
                              "weights": a.weights or "shipped", "protocol": "standard",
