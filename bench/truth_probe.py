@@ -11,6 +11,9 @@ the floor of every row). Per image, with the fitter's total loss (likelihood and
 * ``from_truth``: the fitter's 120 steps started at the truth (no flip check: the truth faces
   the right way); where they end (MPJPE, PA-MPJPE) and at what loss.
 
+Every row's error, and the walk from the truth, is also split along the camera's axes (mean
+absolute root-relative error in x, y and depth z): what the image shows and what it hides.
+
 ``--oracle`` does the same on bench/fit_oracle.py's perfect features (the init's fit re-run on
 them): how far the fit walks from the truth when only the template's difference from the person
 moves it.
@@ -38,6 +41,7 @@ from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
+from nbf.eval.metrics import mid_hip
 from nbf.eval.report import paired_difference
 from nbf.fit import FitConfig, Fitter, parse_fit_option
 from nbf.fit.likelihood import background_score
@@ -100,6 +104,13 @@ def probe_batch(pipe: NBFPipeline, from_truth: Fitter, b: dict, oracle: bool) ->
     }
 
 
+def axis_errors_mm(pred: torch.Tensor, target: torch.Tensor) -> dict:
+    """Mean absolute root-relative error (mm) along the camera's x, y (image plane) and z
+    (depth) axes, both rooted at their mid-hip: how much of an error the image could show."""
+    e = (pred - mid_hip(pred)[:, None]) - (target - mid_hip(target)[:, None])
+    return {f"abs_{a}_mm": float(e[..., i].abs().mean() * 1000) for i, a in enumerate("xyz")}
+
+
 def summarise(joints: dict, loss: dict, gt: torch.Tensor) -> dict:
     out = {"rows": {}}
     per = {}
@@ -109,7 +120,10 @@ def summarise(joints: dict, loss: dict, gt: torch.Tensor) -> dict:
         out["rows"][name] = {
             "mpjpe_mm": m.mpjpe, "pa_mpjpe_mm": m.pa_mpjpe,
             "rotation_median_deg": float(procrustes_rotation_deg(joints[name], gt).median()),
-            "loss_median": float(loss[name].median()), "loss_mean": float(loss[name].mean())}
+            "loss_median": float(loss[name].median()), "loss_mean": float(loss[name].mean()),
+            **axis_errors_mm(joints[name], gt)}
+    # where the fit from the truth went: along the image plane or in depth
+    out["from_truth_walk"] = axis_errors_mm(joints["from_truth"], joints["truth"])
     n = gt.shape[0]
     for other in ("init", "fit", "from_truth"):
         d = (loss["truth"] - loss[other]).tolist()
