@@ -43,7 +43,7 @@ from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
 from nbf.eval.metrics import mid_hip
 from nbf.eval.report import paired_difference
-from nbf.fit import FitConfig, Fitter, parse_fit_option
+from nbf.fit import FitConfig, Fitter, load_gmm_prior, parse_fit_option
 from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
@@ -148,6 +148,9 @@ def main() -> None:
                         "the network's (the probe's floor: the template is not the person)")
     p.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
                    help="a FitConfig field for both fits, as nbf eval takes it (repeatable)")
+    p.add_argument("--gmm", default=None, metavar="FILE.pkl",
+                   help="an SMPLify-format GMM pose prior for both fits (weight: "
+                        "--fit-option gmm_weight=W)")
     p.add_argument("--save-joints", default=None, metavar="FILE.npz",
                    help="also write every row's 14 joints [n, 14, 3] (camera frame, m) and gt")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -158,6 +161,8 @@ def main() -> None:
     pipe = NBFPipeline.from_pretrained(a.weights, device=dev,
                                        config=dataclasses.replace(FitConfig(), **options))
     f = pipe.fitter
+    if a.gmm:
+        f.gmm = load_gmm_prior(a.gmm).to(dev)
     from_truth = Fitter(f.nbv, f.bank, f.background,
                         dataclasses.replace(f.config, flip_check=False, two_hypotheses=False),
                         body_model=f.body_model, gmm=f.gmm)
@@ -181,7 +186,7 @@ def main() -> None:
     _meta.write_json(a.out, {"population": "test", "seed": a.seed, "num_images": a.num,
                              "weights": a.weights or "shipped", "protocol": "standard",
                              "features": "oracle" if a.oracle else "network",
-                             "fit_options": options,
+                             "fit_options": options, "gmm": a.gmm,
                              "summary": summary, "images": images,
                              "seconds": round(time.perf_counter() - t0, 1),
                              **_meta.run_info(dev)}, indent=1)
