@@ -151,6 +151,10 @@ def main() -> None:
     p.add_argument("--gmm", default=None, metavar="FILE.pkl",
                    help="an SMPLify-format GMM pose prior for both fits (weight: "
                         "--fit-option gmm_weight=W)")
+    p.add_argument("--kappa", type=float, default=None,
+                   help="fit (and score) with this vMF concentration of the paper scheme's "
+                        "orientation weights instead of the network's NBV's (the labels, an "
+                        "argmax, do not change)")
     p.add_argument("--save-joints", default=None, metavar="FILE.npz",
                    help="also write every row's 14 joints [n, 14, 3] (camera frame, m) and gt")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -161,6 +165,8 @@ def main() -> None:
     pipe = NBFPipeline.from_pretrained(a.weights, device=dev,
                                        config=dataclasses.replace(FitConfig(), **options))
     f = pipe.fitter
+    if a.kappa is not None:  # the pipeline's and the fitters' NBV are one object
+        pipe.nbv.orientation = dataclasses.replace(pipe.nbv.orientation, kappa=a.kappa)
     if a.gmm:
         f.gmm = load_gmm_prior(a.gmm).to(dev)
     from_truth = Fitter(f.nbv, f.bank, f.background,
@@ -187,6 +193,7 @@ def main() -> None:
                              "weights": a.weights or "shipped", "protocol": "standard",
                              "features": "oracle" if a.oracle else "network",
                              "fit_options": options, "gmm": a.gmm,
+                             "kappa": pipe.nbv.orientation.resolved_kappa,
                              "summary": summary, "images": images,
                              "seconds": round(time.perf_counter() - t0, 1),
                              **_meta.run_info(dev)}, indent=1)
