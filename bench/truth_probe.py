@@ -22,7 +22,9 @@ If the fit from the truth stays there and the truth scores below the fit, the op
 not the features, loses the pose; if the fit walks away from the truth to a lower loss, the
 features' optimum is elsewhere and no schedule finds the truth on them.
 
-    PYTHONPATH=python:bench:. python bench/truth_probe.py --num 64 --out bench/results/truth_probe_cpu.json
+    PYTHONPATH=python:bench:. python bench/truth_probe.py --num 64 [--oracle] \
+        --save-joints bench/results/truth_probe/network_seed7000_n64_joints.npz \
+        --out bench/results/truth_probe/network_seed7000_n64_cpu.json
 """
 
 from __future__ import annotations
