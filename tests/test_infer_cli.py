@@ -188,6 +188,37 @@ def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatc
         infer.load_pipeline(str(checkpoint), options=[("mask", "alpha")])
 
 
+def test_gmm_file_reaches_the_fitter(checkpoint, images, tmp_path, monkeypatch):
+    import pickle
+
+    import nbf.infer as infer
+
+    means = np.zeros((2, 69))
+    means[1, 5] = 1.0
+    path = tmp_path / "gmm_02.pkl"
+    path.write_bytes(pickle.dumps({"means": means, "covars": np.stack([np.eye(69)] * 2),
+                                   "weights": np.array([0.5, 0.5])}))
+    seen = []
+    real = infer.load_pipeline
+
+    def spy(*a, **kw):
+        pipe = real(*a, **kw)
+        seen.append(pipe.fitter.gmm)
+        return pipe
+
+    monkeypatch.setattr(infer, "load_pipeline", spy)
+    assert _fit(images / "tall.jpg", "--checkpoint", checkpoint, "--out", tmp_path / "o",
+                "--gmm", path) == 0
+    # the file's prior, not a default: its two means, at the zero pose the first one's value
+    assert torch.equal(seen[0].means[1, 5], torch.tensor(1.0))
+    assert torch.allclose(seen[0](torch.zeros(1, 69)), -seen[0].log_norm.max())
+    with pytest.raises(InputError, match="--gmm .*missing.pkl"):
+        infer.load_pipeline(str(checkpoint), gmm=str(tmp_path / "missing.pkl"))
+    (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(InputError, match="--gmm .*bad.pkl"):
+        infer.load_pipeline(str(checkpoint), gmm=str(tmp_path / "bad.pkl"))
+
+
 def test_demo_with_a_checkpoint_runs_the_network(checkpoint, tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint),

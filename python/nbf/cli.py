@@ -208,6 +208,9 @@ def _add_fit_option(parser) -> None:
                         metavar="KEY=VALUE",
                         help="set a scalar field of nbf.fit.FitConfig, e.g. "
                              "anchor_orient_weight=0.1 or flip_check=false (repeatable)")
+    parser.add_argument("--gmm", default=None, metavar="FILE.pkl",
+                        help="an SMPLify-format GMM pose prior (gmm_08.pkl: means, covars, "
+                             "weights) added to the fit with weight gmm_weight (--fit-option)")
 
 
 def add_fit_parser(subparsers) -> None:

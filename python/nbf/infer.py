@@ -43,12 +43,13 @@ class InputError(ValueError):
 # ---------------------------------------------------------------------------- the network
 
 def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_scale: float = 1.0,
-                  config=None, schedule: str = "release", options=()):
+                  config=None, schedule: str = "release", options=(), gmm: Optional[str] = None):
     """``NBFPipeline`` of a file written by ``export_pretrained`` (default: the shipped one),
     fitting with the named schedule (``nbf.fit.FIT_SCHEDULES``; ignored when ``config`` is
     given) scaled by ``steps_scale``, with ``options`` ((FitConfig field, value) pairs, as
-    ``--fit-option`` gives them) applied. Raises InputError naming a missing, corrupt or foreign
-    file, an unknown schedule or an unavailable device."""
+    ``--fit-option`` gives them) applied, and ``gmm`` (an SMPLify-format pose prior file) added
+    to the fitter. Raises InputError naming a missing, corrupt or foreign file, an unknown
+    schedule or an unavailable device."""
     from nbf.fit import FIT_SCHEDULES, FitConfig
     from nbf.fit.pipeline import NBFPipeline
     from nbf.model.net import PRETRAINED_PATH
@@ -74,11 +75,22 @@ def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_s
     except (TypeError, ValueError) as err:
         raise InputError(f"--fit-option: {err}") from None
     cfg = scale_steps(cfg, steps_scale)
+    prior = load_gmm(gmm, device) if gmm else None
     try:
-        return NBFPipeline.from_pretrained(str(path), device=device, config=cfg)
+        return NBFPipeline.from_pretrained(str(path), device=device, config=cfg, gmm=prior)
     except Exception as err:  # torch.load / state-dict errors: all mean "not a usable file"
         raise InputError(f"checkpoint {path} is not a usable nbf network file "
                          f"(corrupt, truncated or another format): {err}") from None
+
+
+def load_gmm(path: str, device="cpu"):
+    """The GMM pose prior of an SMPLify-format file; InputError names a missing or bad one."""
+    from nbf.fit import load_gmm_prior
+
+    try:
+        return load_gmm_prior(path).to(device)
+    except Exception as err:  # missing, not a pickle, wrong arrays: all mean "not usable"
+        raise InputError(f"--gmm {path}: not a usable SMPLify-format GMM file ({err})") from None
 
 
 def scale_steps(config, factor: float):
@@ -264,7 +276,7 @@ def result_records(crops: Sequence[Crop], out) -> List[dict]:
 
 def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", batch_size=2,
               steps_scale=1.0, focal=None, show_progress=True, log=print,
-              schedule="release", options=()) -> Tuple[int, int]:
+              schedule="release", options=(), gmm=None) -> Tuple[int, int]:
     """``nbf fit``: fit every image of ``target`` (a file or folder), write ``NAME.json`` and
     ``NAME.png`` per crop into ``out_dir``. An unreadable image (or a bad box) in a folder is
     reported and skipped. Returns (images done, images skipped)."""
@@ -282,7 +294,7 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
             if k not in names:
                 log(f"nbf fit: warning: boxes file names {k!r}, which is not among the images")
     pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
-                             options=options)
+                             options=options, gmm=gmm)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     single = len(files) == 1 and not Path(target).is_dir()
@@ -332,7 +344,8 @@ def main_fit(args) -> int:
                               args.batch_size, args.steps_scale, args.focal,
                               show_progress=not args.quiet,
                               log=lambda m: print(m, file=sys.stderr),
-                              schedule=args.fit_schedule, options=args.fit_option)
+                              schedule=args.fit_schedule, options=args.fit_option,
+                              gmm=args.gmm)
     print(f"fitted {done} image(s) into {args.out}" +
           (f"; skipped {skipped} (see above)" if skipped else ""))
     if done == 0:

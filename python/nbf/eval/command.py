@@ -104,7 +104,13 @@ def eval_command(args) -> int:
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
-    models = [EvalModel(n, NBFPipeline.from_pretrained(p, device, fcfg)) for n, p in ckpts]
+    gmm_path = getattr(args, "gmm", None)
+    if gmm_path:
+        from ..infer import load_gmm
+        gmm = load_gmm(gmm_path, device)
+    else:
+        gmm = None
+    models = [EvalModel(n, NBFPipeline.from_pretrained(p, device, fcfg, gmm)) for n, p in ckpts]
     data = load_data(args.data, args.num, args.seed, args.crop_size, args.textures)
     cfg = EvalConfig(settings=tuple(args.protocol), metric_protocol=args.metric_protocol,
                      batch_size=args.batch_size, search=args.search,
@@ -122,7 +128,7 @@ def eval_command(args) -> int:
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
                 fit_stages=[list(s.params) for s in fcfg.stages],
-                fit_options=fit_options,
+                fit_options=fit_options, gmm=gmm_path,
                 models={n: p or "shipped network" for n, p in ckpts})
 
     def write_partial(done: dict) -> None:  # after each setting but the last

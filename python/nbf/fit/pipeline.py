@@ -49,21 +49,26 @@ class PipelineOutput:
 class NBFPipeline:
     """Network + fitter. ``bank`` is the trained ``nbf.model.FeatureBank``; ``nbv`` must be the
     volume it was trained with (same kernels and orientation bins); ``body_model`` gives the
-    14 evaluation joints."""
+    14 evaluation joints; ``gmm``: an optional ``nbf.fit.priors.GMMPrior`` (or the path of an
+    SMPLify-format file) the fitter adds with ``config.gmm_weight``."""
 
     def __init__(self, net, bank, nbv: NeuralBodyVolume, body_model,
-                 config: FitConfig = FitConfig()):
+                 config: FitConfig = FitConfig(), gmm=None):
         if bank.features.shape[:2] != (nbv.num_kernels, nbv.num_orientations):
             raise ValueError(f"the bank holds {tuple(bank.features.shape[:2])} (kernels, bins), "
                              f"the NBV {nbv.num_kernels} x {nbv.num_orientations}")
         self.net, self.bank, self.nbv, self.body_model = net.eval(), bank, nbv, body_model
         self.config = config
+        if gmm is not None and not isinstance(gmm, torch.nn.Module):
+            from .priors import load_gmm_prior
+            gmm = load_gmm_prior(gmm)
         self.fitter = Fitter(nbv, bank.features.float(), bank.background_feature().float(),
-                             config, body_model=body_model)
+                             config, body_model=body_model,
+                             gmm=gmm.to(nbv.rest_means.device) if gmm is not None else None)
 
     @classmethod
-    def from_pretrained(cls, path=None, device="cpu", config: FitConfig = FitConfig()
-                        ) -> "NBFPipeline":
+    def from_pretrained(cls, path=None, device="cpu", config: FitConfig = FitConfig(),
+                        gmm=None) -> "NBFPipeline":
         """The pipeline of a file written by ``nbf.train.checkpoint.export_pretrained`` (default:
         the network shipped in the package); the NBV is rebuilt from the settings it records."""
         from ..body import load_template
@@ -75,7 +80,7 @@ class NBFPipeline:
         body = load_template()
         nbv = NeuralBodyVolume.from_settings(body, blob["nbv"])
         dev = torch.device(device)
-        return cls(net.to(dev), bank.to(dev), nbv.to(dev), body.to(dev), config)
+        return cls(net.to(dev), bank.to(dev), nbv.to(dev), body.to(dev), config, gmm)
 
     @property
     def device(self) -> torch.device:
