@@ -165,12 +165,11 @@ def main() -> None:
     dev = torch.device(a.device)
     options = dict(parse_fit_option(o) for o in a.fit_option)
     pipe = NBFPipeline.from_pretrained(a.weights, device=dev,
-                                       config=dataclasses.replace(FitConfig(), **options))
+                                       config=dataclasses.replace(FitConfig(), **options),
+                                       gmm=load_gmm_prior(a.gmm) if a.gmm else None)
     f = pipe.fitter
     if a.kappa is not None:  # the pipeline's and the fitters' NBV are one object
         pipe.nbv.orientation = dataclasses.replace(pipe.nbv.orientation, kappa=a.kappa)
-    if a.gmm:
-        f.gmm = load_gmm_prior(a.gmm).to(dev)
     from_truth = Fitter(f.nbv, f.bank, f.background,
                         dataclasses.replace(f.config, flip_check=False, two_hypotheses=False),
                         body_model=f.body_model, gmm=f.gmm)

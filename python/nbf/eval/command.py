@@ -104,12 +104,9 @@ def eval_command(args) -> int:
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
+    from ..infer import load_gmm
     gmm_path = getattr(args, "gmm", None)
-    if gmm_path:
-        from ..infer import load_gmm
-        gmm = load_gmm(gmm_path, device)
-    else:
-        gmm = None
+    gmm = load_gmm(gmm_path, device) if gmm_path else None
     models = [EvalModel(n, NBFPipeline.from_pretrained(p, device, fcfg, gmm)) for n, p in ckpts]
     data = load_data(args.data, args.num, args.seed, args.crop_size, args.textures)
     cfg = EvalConfig(settings=tuple(args.protocol), metric_protocol=args.metric_protocol,

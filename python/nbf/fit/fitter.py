@@ -194,6 +194,7 @@ class Fitter:
         dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
         self.limits = P.angle_limits_radians(dt, dev)
         self._states: dict = {}
+        self._opt = [_PARAM_INDEX[n] for n in config.optimised]  # indices of PARAM_NAMES
         # the step's two halves; _evaluate (flip check, outputs: a few calls a fit) stays eager
         self._step_objective, self._step_update = self.objective, self._update
         if config.compile:
@@ -244,10 +245,9 @@ class Fitter:
 
     def _step(self, s: _State) -> None:
         """One Adam step on the static state: no host reads, so it can be captured."""
-        cfg = self.config
         mark = self.timer or (lambda name: None)
         mark("start")
-        opt = [_PARAM_INDEX[n] for n in cfg.optimised]
+        opt = self._opt
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
         loss, _, _ = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
                                           anchor=s.anchor)
@@ -260,7 +260,6 @@ class Fitter:
         """Trace, best iterate and the Adam update of the optimised parameters, in place."""
         cfg = self.config
         b1, b2 = cfg.adam_betas
-        opt = [_PARAM_INDEX[n] for n in cfg.optimised]
         with torch.no_grad():
             s.trace.index_copy_(0, s.t, loss[None])
             if cfg.keep_best:
@@ -272,7 +271,7 @@ class Fitter:
             keep = 1.0 - s.reset.index_select(0, s.t)
             n = s.stage_step.index_select(0, s.t)
             c1, c2 = 1.0 - torch.pow(b1, n), 1.0 - torch.pow(b2, n)
-            for i, g in zip(opt, grads):
+            for i, g in zip(self._opt, grads):
                 p, m, v = s.params[i], s.m[i], s.v[i]
                 m.mul_(keep * b1).add_(g, alpha=1.0 - b1)
                 v.mul_(keep * b2).addcmul_(g, g, value=1.0 - b2)

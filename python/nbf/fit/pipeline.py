@@ -49,8 +49,8 @@ class PipelineOutput:
 class NBFPipeline:
     """Network + fitter. ``bank`` is the trained ``nbf.model.FeatureBank``; ``nbv`` must be the
     volume it was trained with (same kernels and orientation bins); ``body_model`` gives the
-    14 evaluation joints; ``gmm``: an optional ``nbf.fit.priors.GMMPrior`` (or the path of an
-    SMPLify-format file) the fitter adds with ``config.gmm_weight``."""
+    14 evaluation joints; ``gmm``: an optional ``nbf.fit.priors.GMMPrior``
+    (``nbf.fit.load_gmm_prior``) the fitter adds with ``config.gmm_weight``."""
 
     def __init__(self, net, bank, nbv: NeuralBodyVolume, body_model,
                  config: FitConfig = FitConfig(), gmm=None):
@@ -59,9 +59,6 @@ class NBFPipeline:
                              f"the NBV {nbv.num_kernels} x {nbv.num_orientations}")
         self.net, self.bank, self.nbv, self.body_model = net.eval(), bank, nbv, body_model
         self.config = config
-        if gmm is not None and not isinstance(gmm, torch.nn.Module):
-            from .priors import load_gmm_prior
-            gmm = load_gmm_prior(gmm)
         self.fitter = Fitter(nbv, bank.features.float(), bank.background_feature().float(),
                              config, body_model=body_model,
                              gmm=gmm.to(nbv.rest_means.device) if gmm is not None else None)
