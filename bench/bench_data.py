@@ -59,13 +59,18 @@ def _time(fn, n: int, repeats: int) -> dict:
 def _loader_rate(ds, workers: int, device: torch.device, batches: int, repeats: int,
                  normalize_on_device: bool = False) -> dict:
     cuda = device.type == "cuda"
-    warm = 2 * max(workers, 1)
+    prefetch = 2
+    # Steady state, not the queue: the workers keep workers * prefetch batches in flight, so the
+    # warm-up takes those (the queue the workers filled while the loop started) and one more
+    # round, and a timed run takes at least two rounds of the workers.
+    warm = (prefetch + 1) * max(workers, 1)
+    batches = max(batches, 2 * workers)
     total = (warm + repeats * batches) * BATCH
     loader = DataLoader(ds, batch_size=BATCH, num_workers=workers, pin_memory=cuda,
                         sampler=RandomSampler(ds, replacement=True, num_samples=total,
                                               generator=torch.Generator().manual_seed(0)),
                         persistent_workers=workers > 0,
-                        prefetch_factor=4 if workers > 0 else None)
+                        prefetch_factor=prefetch if workers > 0 else None)
     it = iter(loader)
 
     def take(n: int) -> None:

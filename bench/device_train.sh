@@ -47,7 +47,7 @@ python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pre
 # NBF_EVAL_NUM=0 / NBF_FIT_SECONDS=0 skip the checkpoint evaluation / the fit bench (a short call)
 pack; date; [ "${NBF_EVAL_NUM:-256}" -gt 0 ] && timeout 70 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
 pack; date; timeout 60 python3 bench/truth_probe.py --weights $OUT/nbf_net.pt --num 64 --device cuda --out $RES/truth_probe.json 2>&1 | tail -13
-pack; date; timeout 40 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $RES/data_cuda.json 2>&1 | tail -10
+pack; date; timeout 70 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $RES/data_cuda.json 2>&1 | tail -10
 # the fit's throughput, plain graph and torch.compile'd (Triton compiles each batch shape once)
 pack; date; [ "${NBF_FIT_SECONDS:-100}" -gt 0 ] && timeout ${NBF_FIT_SECONDS:-100} python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --compile \
   --out $RES/fit_cuda_compiled.json 2>&1 | tail -8
