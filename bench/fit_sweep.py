@@ -1,0 +1,132 @@
+"""Which fit settings help on the selection draw? Several fitter configurations side by side on
+the same crops, the same network and the same AdvOcc positions.
+
+The selection draw (test population, seed 7000; the report's draw is seed 1000) is rendered once
+per setting; AdvOcc positions are searched once with the first variant's pipeline (the
+regression head decides them, as in the release, so every variant sees the same patch); the
+network runs once per variant and batch (a few ms on a GPU); each variant fits from the same
+regression init. Per setting and variant: MPJPE / PA-MPJPE / PCKh, and the paired difference of
+its MPJPE from the init's (mean, 95 % interval, images where the fit is better).
+
+A variant is a list of ``nbf eval`` arguments (``--fit-option K=V``, ``--fit-steps A,B``,
+``--fit-schedule NAME``), so the one chosen runs unchanged in ``nbf eval``. ``--best FILE`` writes
+the arguments of the variant with the lowest MPJPE averaged over the settings (ties: the first),
+one per line, for a shell to pass on.
+
+    PYTHONPATH=python:bench:. python bench/fit_sweep.py --num 128 --settings clean advocc80 \
+        --out bench/results/fit_sweep/selection_seed7000.json --best /tmp/best_args.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import time
+
+import numpy as np
+import torch
+
+from nbf.eval.command import fit_config
+from nbf.eval.report import paired_difference
+from nbf.eval.runner import EvalConfig, EvalModel, evaluate_setting, setting_metrics, synth_data
+from nbf.fit import parse_fit_option
+from nbf.fit.pipeline import NBFPipeline
+
+import _meta
+
+# name -> nbf eval arguments. The release first: every other row is read against it.
+VARIANTS = {
+    "release": [],
+    "anchor_0.1_0.01": ["--fit-option", "anchor_orient_weight=0.1",
+                        "--fit-option", "anchor_pose_weight=0.01"],
+    "anchor_1_0.1": ["--fit-option", "anchor_orient_weight=1", "--fit-option",
+                     "anchor_pose_weight=0.1"],
+    "anchor_10_1": ["--fit-option", "anchor_orient_weight=10", "--fit-option",
+                    "anchor_pose_weight=1"],
+    "lr_0.005": ["--fit-option", "lr=0.005"],
+    "steps_20_40": ["--fit-steps", "20,40"],
+    "orient_transl_only": ["--fit-steps", "40,0"],
+    "transl_schedule": ["--fit-schedule", "transl"],
+    "no_flip_check": ["--fit-option", "flip_check=false"],
+    "two_hypotheses": ["--fit-option", "two_hypotheses=true"],
+    "temperature_0.05": ["--fit-option", "temperature=0.05"],
+}
+
+
+def variant_config(args: list, device: torch.device):
+    """The FitConfig the nbf eval arguments ``args`` give (and the options as a dict)."""
+    p = argparse.ArgumentParser(prog="variant", add_help=False)
+    p.add_argument("--fit-option", action="append", default=[])
+    p.add_argument("--fit-steps", default=None)
+    p.add_argument("--fit-schedule", default="release")
+    a = p.parse_args(args)
+    options = dict(parse_fit_option(o) for o in a.fit_option)
+    cfg = dataclasses.replace(fit_config(a.fit_steps, a.fit_schedule), **options)
+    if device.type != "cuda":
+        cfg = dataclasses.replace(cfg, cuda_graph=False)
+    return cfg
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--weights", default=None, help="export_pretrained file (default: shipped)")
+    p.add_argument("--num", type=int, default=128)
+    p.add_argument("--seed", type=int, default=7000, help="the selection draw (not the report's)")
+    p.add_argument("--settings", nargs="+", default=["clean", "advocc80"])
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--best", default=None, metavar="FILE",
+                   help="write the best variant's nbf eval arguments here, one per line")
+    p.add_argument("--out", required=True)
+    a = p.parse_args()
+    dev = torch.device(a.device)
+    base = NBFPipeline.from_pretrained(a.weights, device=dev)
+    models = []
+    for name in a.variants:  # one network and bank, one fitter per variant
+        cfg = variant_config(VARIANTS[name], dev)
+        models.append(EvalModel(name, NBFPipeline(base.net, base.bank, base.nbv,
+                                                  base.body_model, cfg)))
+    data = synth_data("test", a.num, a.seed)
+    ecfg = EvalConfig(settings=tuple(a.settings), batch_size=a.batch_size, seed=a.seed,
+                      num_workers=a.workers)
+    t0 = time.perf_counter()
+    table = {}
+    for setting in a.settings:
+        res = evaluate_setting(models, data, setting, ecfg, range(data.num_samples), dev)
+        met = setting_metrics(res["records"], "standard")
+        init = met["init"]
+        rows = {"init": dict(init["summary"])}
+        for k, m in enumerate(models):
+            key = "fit" if k == 0 else f"{m.name}:fit"
+            r = met[key]
+            d = paired_difference(init["mpjpe"], r["mpjpe"])
+            rows[m.name] = dict(r["summary"], fit_minus_init_mpjpe_mm=d)
+        table[setting] = rows
+        print(f"== {setting} ({res['seconds']['methods']:.0f} s fitting)")
+        for name, r in rows.items():
+            d = r.get("fit_minus_init_mpjpe_mm")
+            extra = "" if d is None else \
+                f"  fit-init {d['mean']:+6.1f} [{d['low']:+.1f}, {d['high']:+.1f}] " \
+                f"better on {d['wins']}/{d['n']}"
+            print(f"{name:20s} MPJPE {r['mpjpe']:6.1f}  PA {r['pa_mpjpe']:6.1f}  "
+                  f"PCKh {r['pckh']:5.1f}{extra}")
+    score = {n: float(np.mean([table[s][n]["mpjpe"] for s in a.settings])) for n in a.variants}
+    best = min(a.variants, key=lambda n: score[n])  # min keeps the first of equals
+    _meta.write_json(a.out, {
+        "population": "test", "seed": a.seed, "num_images": a.num, "settings": a.settings,
+        "weights": a.weights or "shipped", "protocol": "standard",
+        "variants": {n: shlex.join(VARIANTS[n]) for n in a.variants},
+        "mean_mpjpe_over_settings": score, "best": best, "table": table,
+        "seconds": round(time.perf_counter() - t0, 1), **_meta.run_info(dev)}, indent=1)
+    print(f"best: {best} ({score[best]:.1f} mm averaged over {', '.join(a.settings)}; "
+          f"release {score[a.variants[0]]:.1f})")
+    if a.best:
+        with open(a.best, "w") as f:
+            f.write("".join(t + "\n" for t in VARIANTS[best]))
+
+
+if __name__ == "__main__":
+    main()
