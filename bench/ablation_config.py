@@ -32,6 +32,14 @@ def ablation_config(main: dict, ablation: str, workers: int | None = None) -> di
     """The main run's config dict with ``ablation``'s changes, its final steps, no budget."""
     if ablation not in ABLATIONS:
         raise ValueError(f"ablation must be one of {sorted(ABLATIONS)}, got {ablation!r}")
+    if main.get("init"):
+        # A fine-tune's budget is its own steps plus everything that trained its init network;
+        # an ablation trained from scratch for those steps alone would see less, and one started
+        # from the same network would inherit what it ablates (its orientation bins, its
+        # contrastive features). Ablate against a main run that started from scratch.
+        raise ValueError(f"the main run fine-tuned init={main['init']!r}: its budget includes "
+                         "that network's training, so no ablation can match it; ablate against "
+                         "a run from scratch (a config without init)")
     cfg = copy.deepcopy(main)
     for section, changes in ABLATIONS[ablation].items():
         for key, value in changes.items():

@@ -55,6 +55,17 @@ def test_unknown_ablation_and_foreign_records_are_refused():
         mod.ablation_config(main, "o1")
 
 
+def test_a_fine_tuned_main_run_is_refused():
+    """A main run that started from a network (nbf train --init) cannot be matched by an
+    ablation: its record names the init, and ablation_config refuses it before any training."""
+    mod = _module()
+    main = config_to_dict(TrainConfig(steps=482, init="shipped"))
+    with pytest.raises(ValueError, match="fine-tuned init='shipped'"):
+        mod.ablation_config(main, "o1")
+    main["init"] = None  # the same record from scratch is accepted
+    assert mod.ablation_config(main, "o1")["nbv"]["num_orientations"] == 1
+
+
 @pytest.mark.parametrize("name", ["o1", "o3", "nocontrast"])
 def test_committed_ablation_records_are_the_main_record_with_one_change(name):
     """Each committed ablation run trained what ablation_config makes from the shipped
