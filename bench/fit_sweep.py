@@ -51,7 +51,6 @@ VARIANTS = {
     "no_flip_check": ["--fit-option", "flip_check=false"],
     "two_hypotheses": ["--fit-option", "two_hypotheses=true"],
     "temperature_0.05": ["--fit-option", "temperature=0.05"],
-    "background_max": ["--fit-option", "background=max"],
 }
 
 

@@ -280,7 +280,6 @@ def test_fit_options_parse_to_config_fields():
     assert parse_fit_option("two_hypotheses=1") == ("two_hypotheses", True)
     assert parse_fit_option("max_kernels_per_pixel=8") == ("max_kernels_per_pixel", 8)
     assert parse_fit_option(" mask = hard ") == ("mask", "hard")
-    assert parse_fit_option("background=max") == ("background", "max")
     for bad, match in (("stages=3", "one of"), ("lr", "KEY=VALUE"), ("nope=1", "one of"),
                        ("flip_check=maybe", "bool"), ("lr=fast", "float")):
         with pytest.raises(ValueError, match=match):
@@ -374,64 +373,3 @@ def test_orientation_render_modes_agree(scene):
     assert torch.allclose(grads["one_call"], grads["split"], atol=1e-5, rtol=1e-4)
     # the orientation weights carry a pose gradient of their own
     assert not torch.allclose(grads["one_call"], grads["detached"], atol=1e-5, rtol=1e-4)
-
-
-def test_background_max_is_the_best_queue_cosine():
-    from nbf.fit.likelihood import background_score_max
-    g = torch.Generator().manual_seed(5)
-    queue = torch.randn(7, D, generator=g) * 3.0  # not unit: the rule normalises the rows
-    obs = F.normalize(torch.randn(5, 4, 3, D, generator=g), dim=-1)
-    brute = torch.full((5, 4, 3), -2.0)
-    for m in range(7):  # one queue entry at a time
-        brute = torch.maximum(brute, (obs * F.normalize(queue[m], dim=0)).sum(-1))
-    for chunk in (1, 2, 5):  # chunking only bounds memory
-        assert torch.allclose(background_score_max(queue, obs, chunk), brute, atol=1e-6)
-
-
-def test_background_rule_scores_each_background_by_its_own_texture(scene):
-    """Two background textures (orthogonal features q1, q2) in the two halves of the map: the
-    release's rule scores both against their mean (cos 1/√2), "max" each against itself (1)."""
-    g = torch.Generator().manual_seed(6)
-    q = torch.linalg.qr(torch.randn(D, 2, generator=g))[0].T  # [2, D] orthonormal
-    feats = torch.empty(B, D, S, S)
-    feats[..., : S // 2] = q[0][None, :, None, None]
-    feats[..., S // 2:] = q[1][None, :, None, None]
-    args = (feats, scene["K"], scene["go"], scene["bp"], None, scene["tr"], None)
-    s_mean = Fitter(scene["nbv"], scene["bank"], q, FitConfig())._inputs(*args)[1]
-    s_max = Fitter(scene["nbv"], scene["bank"], q, FitConfig(background="max"))._inputs(*args)[1]
-    # float32 dot products of unit vectors
-    assert torch.allclose(s_mean, torch.full_like(s_mean, 2 ** -0.5), atol=1e-5)
-    assert torch.allclose(s_max, torch.ones_like(s_max), atol=1e-5)
-    # the release's rule with the queue is the rule with its normalised mean
-    s_vec = Fitter(scene["nbv"], scene["bank"], F.normalize(q.mean(0), dim=0),
-                   FitConfig())._inputs(*args)[1]
-    assert torch.allclose(s_mean, s_vec, atol=1e-6)
-
-
-def test_background_max_fit_cuts_the_joint_error(scene):
-    """The "max" rule through a whole fit: a background of two textures, the queue holding
-    both and the scene's own background feature."""
-    feats, m, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
-    g = torch.Generator().manual_seed(7)
-    other = F.normalize(torch.randn(D, generator=g), dim=0)
-    off = (m < 0.5)[:, None] & (torch.arange(S) < S // 2)[None, None, None, :]
-    feats = torch.where(off, other[None, :, None, None], feats)  # left background: texture 2
-    queue = torch.stack([scene["bg"], other])
-    bp0, tr0 = perturbed_init(scene)
-    fitter = Fitter(scene["nbv"], scene["bank"], queue,
-                    FitConfig(stages=TRANSL_STAGES, background="max"))
-    with torch.no_grad():
-        before = joint_error(scene["nbv"](global_orient=scene["go"], body_pose=bp0,
-                                          transl=tr0).joints, truth)
-    res = fitter.fit(feats, scene["K"], scene["go"], bp0, None, tr0)
-    assert (joint_error(res.joints, truth) <= 0.3 * before).all()
-
-
-def test_background_rule_errors():
-    with pytest.raises(ValueError, match="background must be one of"):
-        FitConfig(background="median")
-    bm = load_template()
-    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
-    bank = F.normalize(torch.randn(200, nbv.num_orientations, D), dim=-1)
-    with pytest.raises(ValueError, match="pass it as \\[M, D\\]"):
-        Fitter(nbv, bank, F.normalize(torch.randn(D), dim=0), FitConfig(background="max"))

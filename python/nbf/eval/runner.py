@@ -304,8 +304,8 @@ def _plain_fitter(pipe):
     if cached is None:
         from ..fit.fitter import Fitter
         cfg = replace(pipe.config, robust=False)
-        cached = Fitter(pipe.nbv, pipe.bank.features.float(), pipe.bank.background.float(),
-                        cfg, body_model=pipe.body_model)
+        cached = Fitter(pipe.nbv, pipe.bank.features.float(),
+                        pipe.bank.background_feature().float(), cfg, body_model=pipe.body_model)
         pipe._plain_fitter = cached
     return cached
 

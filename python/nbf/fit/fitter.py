@@ -29,8 +29,8 @@ from ..body.model import pose_to_rotmats
 from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..camera import flip_180
 from . import priors as P
-from .likelihood import (BACKGROUND_RULES, MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE,
-                         background_score, background_score_max, likelihood)
+from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
+                         likelihood)
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
@@ -67,9 +67,6 @@ class FitConfig:
     orientation / the 23 body joints against the hypothesis's starting point (the init, or its
     flip): 0 in the release, which has VPoser instead; they hold the fit where the likelihood
     is flat (docs/fit.md).
-    ``background``: how a pixel's background score is taken from the Fitter's background
-    model: ``"mean"``, the cosine to its normalised mean (the release), or ``"max"``, the best
-    cosine over the queue's entries (the Fitter needs the queue [M, D]; docs/fit.md).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -83,7 +80,6 @@ class FitConfig:
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
     mask: str = "soft"
-    background: str = "mean"
     orientation_render: str = "one_call"
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
@@ -103,9 +99,6 @@ class FitConfig:
     def __post_init__(self):
         if self.mask not in MASK_RULES:
             raise ValueError(f"mask must be one of {MASK_RULES}, got {self.mask!r}")
-        if self.background not in BACKGROUND_RULES:
-            raise ValueError(f"background must be one of {BACKGROUND_RULES}, "
-                             f"got {self.background!r}")
         if not self.stages:
             raise ValueError("stages must not be empty")
         for s in self.stages:
@@ -181,8 +174,7 @@ class Fitter:
     """Fits pose and camera of a Neural Body Volume to feature maps.
 
     nbv: the NeuralBodyVolume; bank: kernel features [N, O, D] (unit); background: the
-    background model, [D] or a queue [M, D] (its normalised mean, or with
-    ``config.background="max"`` its entries); config: FitConfig;
+    background model, [D] or a queue [M, D] (its normalised mean is used); config: FitConfig;
     body_model: the BodyModel the NBV was built from (optional; gives ``joints_lsp``);
     gmm: a ``priors.GMMPrior`` (optional).
     """
@@ -197,11 +189,7 @@ class Fitter:
                              f"got {tuple(background.shape)}")
         self.nbv, self.config = nbv, config
         self.bank = bank.detach()
-        if config.background == "max" and background.dim() != 2:
-            raise ValueError("FitConfig(background='max') scores against the background queue: "
-                             f"pass it as [M, D], got {tuple(background.shape)}")
         self.background = (background.mean(0) if background.dim() == 2 else background).detach()
-        self.background_queue = background.detach() if config.background == "max" else None
         self.body_model, self.gmm = body_model, gmm
         dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
         self.limits = P.angle_limits_radians(dt, dev)
@@ -433,8 +421,7 @@ class Fitter:
         if keypoints is not None and keypoints.shape != (B, BC.NUM_JOINTS, 3):
             raise ValueError(f"keypoints must be [B, 24, 3], got {tuple(keypoints.shape)}")
         obs = features.to(dev, dt).permute(0, 2, 3, 1).contiguous()
-        s_bg = (background_score(self.background, obs) if self.background_queue is None
-                else background_score_max(self.background_queue.to(dev, dt), obs))
+        s_bg = background_score(self.background, obs)
         kp = keypoints.to(dev, dt) if keypoints is not None else None
         return (obs, s_bg, intrinsics.to(dev, dt), go, bp, betas.to(dev, dt), transl.to(dev, dt),
                 kp)

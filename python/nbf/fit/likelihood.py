@@ -7,9 +7,7 @@ Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit 
   per-kernel orientation weights rendered the same way and normalised over o (π_oi), and
   s_obj(i) = Σ_o π_oi ⟨φ̂_oi, f_i⟩. All of it is ONE render call: the kernel features are
   the O feature blocks and the O weights side by side, [B, N, O·D + O].
-* background score s_bg(i) = ⟨b, f_i⟩, b the normalised mean background feature (the
-  release), or with ``background="max"`` the best cosine over the background queue's entries,
-  max_m ⟨q_m, f_i⟩ (a background pixel is scored by the stored background it resembles most).
+* background score s_bg(i) = ⟨b, f_i⟩, b the normalised mean background feature.
 * foreground mask m_i: ``"soft"`` (default) the soft silhouette Σ_slots w clamped to [0, 1]
   (differentiable: the body is pulled onto pixels it explains better than the background),
   or ``"hard"``, the release's render mask (first slot occupied; no gradient through it).
@@ -36,7 +34,6 @@ import nbf_ext
 
 ROBUST_TEMPERATURE = 0.1  # release
 MASK_RULES = ("soft", "hard")
-BACKGROUND_RULES = ("mean", "max")
 ORIENTATION_RENDERS = ("one_call", "split", "detached")
 _NORM_EPS = 1e-6  # per-pixel normalisation of rendered maps; empty pixels stay 0
 
@@ -175,14 +172,6 @@ def background_score(background: torch.Tensor, observed: torch.Tensor) -> torch.
     if b.dim() == 1:
         return observed @ b
     return torch.einsum("bhwd,bd->bhw", observed, b)
-
-
-def background_score_max(queue: torch.Tensor, observed: torch.Tensor,
-                         chunk: int = 4) -> torch.Tensor:
-    """s_bg [B, h, w] = max_m ⟨q_m, f_i⟩ over the queue [M, D] (rows normalised here).
-    ``chunk`` images at a time bound the [chunk, h, w, M] scores in memory."""
-    q = F.normalize(queue, dim=-1)
-    return torch.cat([(o @ q.T).amax(-1) for o in observed.split(chunk)])
 
 
 def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, robust: bool,

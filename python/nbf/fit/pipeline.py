@@ -59,7 +59,7 @@ class NBFPipeline:
                              f"the NBV {nbv.num_kernels} x {nbv.num_orientations}")
         self.net, self.bank, self.nbv, self.body_model = net.eval(), bank, nbv, body_model
         self.config = config
-        self.fitter = Fitter(nbv, bank.features.float(), bank.background.float(),
+        self.fitter = Fitter(nbv, bank.features.float(), bank.background_feature().float(),
                              config, body_model=body_model,
                              gmm=gmm.to(nbv.rest_means.device) if gmm is not None else None)
 
