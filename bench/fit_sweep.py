@@ -55,7 +55,7 @@ VARIANTS = {
 
 
 def variant_config(args: list, device: torch.device):
-    """The FitConfig the nbf eval arguments ``args`` give (and the options as a dict)."""
+    """The FitConfig that `nbf eval` builds from the arguments ``args`` on ``device``."""
     p = argparse.ArgumentParser(prog="variant", add_help=False)
     p.add_argument("--fit-option", action="append", default=[])
     p.add_argument("--fit-steps", default=None)
