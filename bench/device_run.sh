@@ -6,17 +6,17 @@
 #
 #   NBF_COMMIT=<sha> bash bench/device_run.sh [all|tests|ab|peers]
 #
-# Beforehand, here (no GPU needed): bash bench/prebuild_cuda.sh new && bash bench/prebuild_cuda.sh main main
-# (-> .prebuilt/new, .prebuilt/main), and gsplat's wheels into .whl_peers (pip download --no-deps
-# --only-binary=:all: --python-version 3.12 -d .whl_peers gsplat==1.5.3 jaxtyping wadler_lindig
-# rich markdown-it-py mdurl); carry [".whl", ".whl_peers", ".prebuilt"]. A .prebuilt/new whose sources differ from the checkout's is
-# rebuilt here (about 2 minutes). Budget: about 6 minutes, most of it gsplat's first compile.
+# Beforehand, here (no GPU needed): bash bench/device_prep.sh main, which makes .whl, .whl_peers
+# (gsplat 1.5.3; the image has its needs), .prebuilt/new and .prebuilt/main (the baseline, the
+# module before the cleanup at db7ab4f); carry [".whl", ".whl_peers", ".prebuilt"]. A
+# .prebuilt/new whose sources differ from the checkout's is rebuilt there (about 2 minutes).
+# Budget: about 6 minutes, most of it gsplat's first compile.
 set -u -o pipefail
 what=${1:-all}
 OUT=${OUT:-/tmp/nbf_out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
-# .whl: pytest and its needs; .whl_peers: gsplat and its needs (jaxtyping, rich, ...)
+# .whl: trimesh (the image has pytest); .whl_peers: gsplat
 wheels=$(ls .whl/*.whl .whl_peers/*.whl 2> /dev/null)
 if [ -n "$wheels" ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site $wheels \

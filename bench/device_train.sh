@@ -8,7 +8,8 @@
 # gets nbf_net.pt and results.tar (logs, JSON, figures; re-made after every stage, so a call
 # stopped at its limit keeps what finished). A run longer than one call:
 # NBF_TRAIN_TOTAL_SECONDS=900 on two or more calls in a row (below).
-# (.whl: pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl trimesh.)
+# (.whl: pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl trimesh;
+# bash bench/device_prep.sh makes it and .prebuilt/new in one go.)
 # (.cv2/cv2_4.10.tar.xz: pip download --no-deps --only-binary=:all: --python-version 3.12
 # opencv-python-headless==4.10.0.84, unzip it, tar cJf the contents; 30 MB, half a call's carry.)
 set -u -o pipefail

@@ -5,7 +5,7 @@
 # Usage (repo root): bash bench/prebuild_cuda.sh [NAME [COMMIT]]   -> .prebuilt/NAME/_C*.so
 #   NAME    output folder under .prebuilt (default: new)
 #   COMMIT  build that commit's sources (git archive) instead of the working tree, e.g. the
-#           baseline of an A/B: bash bench/prebuild_cuda.sh main main
+#           baseline of an A/B: bash bench/prebuild_cuda.sh main db7ab4f
 # Needs CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), the package index
 # once (torch 2.11.0 with its CUDA libraries, ~3 GB, into $VENV). About 3 minutes on 2 cores.
 # .prebuilt/NAME/sources.sha256 records the sources' hash (bench/source_hash.sh).
