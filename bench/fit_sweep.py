@@ -51,6 +51,7 @@ VARIANTS = {
     "no_flip_check": ["--fit-option", "flip_check=false"],
     "two_hypotheses": ["--fit-option", "two_hypotheses=true"],
     "temperature_0.05": ["--fit-option", "temperature=0.05"],
+    "flip_check_only": ["--fit-steps", "0,0"],
 }
 
 
