@@ -22,10 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from nbf.body import load_template
 from nbf.data.synth import SynthConfig, SynthPeople
-from nbf.model import load_pretrained
-from nbf.nbv import NeuralBodyVolume
+from nbf.fit.pipeline import NBFPipeline
 from nbf.nbv.labels import feature_labels
 
 import _meta
@@ -36,11 +34,8 @@ TOPK = (16, 128)
 @torch.no_grad()
 def probe(weights, num: int, seed: int, device: torch.device, batch: int = 8,
           workers: int = 2) -> dict:
-    net, bank = load_pretrained(weights, map_location=device)
-    net, bank = net.to(device).eval(), bank.to(device)
-    from nbf.model.net import PRETRAINED_PATH
-    blob = torch.load(weights or PRETRAINED_PATH, map_location="cpu", weights_only=True)
-    nbv = NeuralBodyVolume.from_settings(load_template(), blob["nbv"]).to(device)
+    pipe = NBFPipeline.from_pretrained(weights, device=device)  # the network with its NBV
+    net, bank, nbv = pipe.net, pipe.bank, pipe.nbv
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
                                    occluder_prob=0.0))
     rows = bank.rows().float()

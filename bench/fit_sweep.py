@@ -20,17 +20,16 @@ one per line, for a shell to pass on.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import shlex
 import time
 
 import numpy as np
 import torch
 
-from nbf.eval.command import fit_config
+from nbf.cli import build_parser
+from nbf.eval.command import eval_fit_config
 from nbf.eval.report import paired_difference
 from nbf.eval.runner import EvalConfig, EvalModel, evaluate_setting, setting_metrics, synth_data
-from nbf.fit import parse_fit_option
 from nbf.fit.pipeline import NBFPipeline
 
 import _meta
@@ -57,16 +56,7 @@ VARIANTS = {
 
 def variant_config(args: list, device: torch.device):
     """The FitConfig that `nbf eval` builds from the arguments ``args`` on ``device``."""
-    p = argparse.ArgumentParser(prog="variant", add_help=False)
-    p.add_argument("--fit-option", action="append", default=[])
-    p.add_argument("--fit-steps", default=None)
-    p.add_argument("--fit-schedule", default="release")
-    a = p.parse_args(args)
-    options = dict(parse_fit_option(o) for o in a.fit_option)
-    cfg = dataclasses.replace(fit_config(a.fit_steps, a.fit_schedule), **options)
-    if device.type != "cuda":
-        cfg = dataclasses.replace(cfg, cuda_graph=False)
-    return cfg
+    return eval_fit_config(build_parser().parse_args(["eval", "--out", "-"] + args), device)
 
 
 def main() -> None:

@@ -86,6 +86,20 @@ def device_name(device: torch.device) -> str:
     return f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
 
 
+def eval_fit_config(args, device: torch.device):
+    """The FitConfig of parsed ``nbf eval`` arguments (--fit-steps, --fit-schedule,
+    --fit-option) on ``device`` (no CUDA graphs off CUDA)."""
+    fcfg = fit_config(args.fit_steps, args.fit_schedule)
+    try:
+        fcfg = replace(fcfg, **dict(getattr(args, "fit_option", None) or ()))
+    except ValueError as err:  # FitConfig's own checks (e.g. mask=alpha): a clean message
+        from ..infer import InputError
+        raise InputError(f"--fit-option: {err}") from None
+    if device.type != "cuda":
+        fcfg = replace(fcfg, cuda_graph=False)
+    return fcfg
+
+
 def eval_command(args) -> int:
     from ..fit.pipeline import NBFPipeline
     from .report import write_report
@@ -94,15 +108,8 @@ def eval_command(args) -> int:
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
-    fcfg = fit_config(args.fit_steps, args.fit_schedule)
+    fcfg = eval_fit_config(args, device)
     fit_options = dict(getattr(args, "fit_option", None) or ())
-    try:
-        fcfg = replace(fcfg, **fit_options)
-    except ValueError as err:  # FitConfig's own checks (e.g. mask=alpha): a clean message
-        from ..infer import InputError
-        raise InputError(f"--fit-option: {err}") from None
-    if device.type != "cuda":
-        fcfg = replace(fcfg, cuda_graph=False)
     ckpts = parse_checkpoints(args.checkpoint)
     from ..infer import load_gmm
     gmm_path = getattr(args, "gmm", None)
