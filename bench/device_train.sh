@@ -44,13 +44,14 @@ if [ -n "${NBF_TRAIN_TOTAL_SECONDS:-}" ]; then
 else rm -rf $R; fi
 (timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet $TRAIN_ARGS > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
 tr=$!
-timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py tests/test_render_input_checks.py tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_fit.py tests/test_fit_pipeline.py tests/test_nbv_labels.py tests/test_train_run.py 2>&1 | tee $RES/tests_cuda.log | tail -8
+# NBF_TESTS=0 / NBF_DATA_BENCH=0 skip the CUDA tests / the data bench (a call that repeats a run)
+[ "${NBF_TESTS:-1}" = 1 ] && timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py tests/test_render_input_checks.py tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_fit.py tests/test_fit_pipeline.py tests/test_nbv_labels.py tests/test_train_run.py 2>&1 | tee $RES/tests_cuda.log | tail -8
 pack; date; wait $tr; tail -4 $RES/train_stdout.log; tail -1 $R/log.jsonl
 python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '$OUT/nbf_net.pt'))" && cp $R/log.jsonl $R/loss_curve.png $R/config.json $RES/
 # NBF_EVAL_NUM=0 / NBF_FIT_SECONDS=0 skip the checkpoint evaluation / the fit bench (a short call)
 pack; date; [ "${NBF_EVAL_NUM:-256}" -gt 0 ] && timeout 70 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
 pack; date; timeout 60 python3 bench/truth_probe.py --weights $OUT/nbf_net.pt --num 64 --device cuda --out $RES/truth_probe.json 2>&1 | tail -13
-pack; date; timeout 70 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $RES/data_cuda.json 2>&1 | tail -10
+pack; date; [ "${NBF_DATA_BENCH:-1}" = 1 ] && timeout 70 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $RES/data_cuda.json 2>&1 | tail -10
 # the fit's throughput, plain graph and torch.compile'd (Triton compiles each batch shape once)
 pack; date; [ "${NBF_FIT_SECONDS:-100}" -gt 0 ] && timeout ${NBF_FIT_SECONDS:-100} python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --compile \
   --out $RES/fit_cuda_compiled.json 2>&1 | tail -8
