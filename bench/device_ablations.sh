@@ -4,13 +4,14 @@
 # release's O = 3) trained with the main run's exact budget (bench/ablation_config.py: its
 # config, seed and final step count from bench/results/nbf_net/config.json), exported,
 # measured like the main one (kernel identification, regression), then both networks scored
-# by `nbf eval` on the same AdvOcc@80 crops (searched with the shipped network). Carry
+# by `nbf eval` on the same AdvOcc@80 crops (searched with the main network's regression). Carry
 # [".whl", ".prebuilt/new"] as for bench/device_train.sh. The main record must be a run from
 # scratch (ablation_config refuses a fine-tune: its budget includes its init network's
 # training): the first CPU network's (bench/results/nbf_net/) by default, or NBF_ABL_FROM=FILE, a
 # from-scratch GPU run of bench/device_train.sh (without NBF_TRAIN_INIT), committed first;
 # then NBF_ABL_MAIN=FILE names the network that record trained, scored beside the ablation
-# (default: the shipped network, which matches no record since it is a fine-tune).
+# (default: the shipped network, which matches no record since it is a fine-tune; carry the
+# file, e.g. runs/abl, since network weights other than the shipped one are not committed).
 #   bash bench/device_ablations.sh o1   ->  $OUT/nbf_net_o1.pt, $OUT/results.tar
 set -u -o pipefail
 NAME=${1:?usage: device_ablations.sh o1|nocontrast|o3}
