@@ -122,20 +122,50 @@ def _claim(setting: str, r: dict, a: str, b: str, metric: str = "mpjpe") -> Opti
             f"better on {d['wins']} of {d['n']} images).")
 
 
+def _gain_claim(setting: str, r: dict, model: str) -> Optional[str]:
+    """Does fitting gain more on ``model``'s features than on the reference's? The paired
+    difference of the two gains (fit − init MPJPE per image). Every model fits from its own
+    init on the same crops, so this comparison holds whichever model the AdvOcc search used,
+    where one of final MPJPE favours the models the search was not aimed at."""
+    m = r["metrics"]
+    keys = ("init", "fit", f"{model}:init", f"{model}:fit")
+    if any(k not in m for k in keys):
+        return None
+    ref = np.asarray(m["fit"]["mpjpe"]) - np.asarray(m["init"]["mpjpe"])
+    other = np.asarray(m[f"{model}:fit"]["mpjpe"]) - np.asarray(m[f"{model}:init"]["mpjpe"])
+    ok = np.isfinite(ref) & np.isfinite(other)
+    d = paired_difference(ref, other)
+    verdict = "gains more" if d["high"] < 0 else "gains less" if d["low"] > 0 else \
+        "gains about as much"
+    return (f"* {SETTING_TITLE.get(setting, setting)}: fitting on {model}'s features {verdict} "
+            f"than on the main network's: fit − init MPJPE {other[ok].mean():+.1f} against "
+            f"{ref[ok].mean():+.1f} mm (difference {d['mean']:+.1f} mm; paired 95 % interval "
+            f"{d['low']:+.1f} … {d['high']:+.1f} mm; {d['n']} images). Each fit starts from its "
+            f"own network's init on the same crops, so this holds whichever network the "
+            f"AdvOcc search used.")
+
+
 def claims(results: dict) -> List[str]:
     """The honest-claims lines: per occluded setting, does fitting beat its own regression
-    start, and (where present) plain vs robust, each other model against the reference and
+    start, and (where present) plain vs robust, each other model against the reference (its
+    fit against the reference's, its fit against its own init, and the two fits' gains), and
     the reference's init and fit against the baselines (MPJPE against the constant skeleton,
     PA-MPJPE against the constant pose)."""
     lines = []
     occluded = [s for s in results if s != "clean"] + (["clean"] if "clean" in results else [])
     for s in occluded:
         r = results[s]
+        others = [m[:-len(":fit")] for m in r["metrics"] if m.endswith(":fit")]
         for a, b, metric in [("init", "fit", "mpjpe"), ("fit_plain", "fit", "mpjpe")] + [
-                ("fit", m, "mpjpe") for m in r["metrics"] if m.endswith(":fit")] + [
+                ("fit", f"{o}:fit", "mpjpe") for o in others] + [
+                (f"{o}:init", f"{o}:fit", "mpjpe") for o in others] + [
                 (CONSTANT, m, "mpjpe") for m in ("init", "fit")] + [
                 (CONSTANT_POSE, m, "pa_mpjpe") for m in ("init", "fit")]:
             line = _claim(s, r, a, b, metric)
+            if line:
+                lines.append(line)
+        for o in others:
+            line = _gain_claim(s, r, o)
             if line:
                 lines.append(line)
     if "advocc80" in results and "fit" in results["advocc80"]["metrics"]:
