@@ -42,7 +42,7 @@ def probe(weights, num: int, seed: int, device: torch.device, batch: int = 8,
     queue = F.normalize(bank.background.float(), dim=-1)
     mean = F.normalize(bank.background.float().mean(0), dim=0)
     names = ["mean", "max"] + [f"top{k}" for k in TOPK]
-    counts = {n: dict(inter=0, union=0, bg_called_body=0, body_called_body=0) for n in names}
+    counts = {n: dict(inter=0, union=0, bg_called_body=0) for n in names}
     body_px = bg_px = 0
     for b in DataLoader(data, batch_size=batch, num_workers=workers):
         b = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()}
@@ -62,10 +62,9 @@ def probe(weights, num: int, seed: int, device: torch.device, batch: int = 8,
             c["inter"] += int((called & body).sum())
             c["union"] += int((called | body).sum())
             c["bg_called_body"] += int((called & ~body).sum())
-            c["body_called_body"] += int((called & body).sum())
     return {n: {"iou": c["inter"] / c["union"],
                 "background_called_body": c["bg_called_body"] / bg_px,
-                "body_called_body": c["body_called_body"] / body_px} for n, c in counts.items()}
+                "body_called_body": c["inter"] / body_px} for n, c in counts.items()}
 
 
 def main() -> None:
