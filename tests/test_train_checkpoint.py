@@ -1,6 +1,7 @@
 """Checkpoints: corrupt files refused, atomic writes, and an exact resume."""
 
 import dataclasses
+import json
 import warnings
 
 import pytest
@@ -55,6 +56,11 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     part = Trainer(cfg, tmp_path / "part", dataset=data, show_progress=False)
     part.run(stop_at=1)  # the "interruption": the process ends after the step-1 checkpoint
     del part
+    # ... and, killed later, had logged a step past that checkpoint, which the resumed run redoes
+    log_file = tmp_path / "part" / "log.jsonl"
+    last = json.loads(log_file.read_text().splitlines()[-1])
+    with open(log_file, "a") as f:
+        f.write(json.dumps({**last, "step": 2, "total": -1.0}) + "\n")
     resumed = Trainer(cfg, tmp_path / "part", resume=True, dataset=data, show_progress=False)
     assert resumed.step == 1
     resumed.run()
@@ -65,7 +71,9 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     sa, sb = full.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
     assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
     log = (tmp_path / "part" / "log.jsonl").read_text().splitlines()
-    assert len(log) == 2 and (tmp_path / "part" / "loss_curve.png").stat().st_size > 0
+    assert [json.loads(x)["step"] for x in log] == [1, 2]
+    assert json.loads(log[-1])["total"] != -1.0  # the redone step's own line, not the stale one
+    assert (tmp_path / "part" / "loss_curve.png").stat().st_size > 0
 
     other = tiny_config(steps=2, seed=1)
     with pytest.raises(CheckpointError, match="another configuration: seed: 0 → 1"):

@@ -483,6 +483,11 @@ class Trainer:
             self.config = dataclasses.replace(self.config, steps=old_steps)
         if self.rank == 0 and (self.out / "log.jsonl").is_file():
             self.history = [r for r in self._read_log() if r["step"] <= self.step]
+            # a run killed between a log line and its next checkpoint logged steps it will now
+            # train again: drop them from the file too, so that its steps stay increasing
+            tmp = self.out / "log.jsonl.tmp"
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in self.history))
+            os.replace(tmp, self.out / "log.jsonl")
 
     def close(self) -> None:
         if self._tb:
