@@ -32,7 +32,9 @@ python3 bench/ablation_config.py --ablation $NAME --workers 15 ${NBF_ABL_FROM:+-
   --out $RES/train_$NAME.json || exit 1
 R=runs/$NAME
 # no time budget: the ablation trains the main run's steps; the timeout only guards the call
-timeout $((LIMIT - 200)) python3 -m nbf train --config $RES/train_$NAME.json --out $R --quiet > $RES/train_stdout.log 2>&1
+# a warm machine keeps runs/: a call cut short continues from its last checkpoint
+RESUME=; [ -f $R/last.ckpt ] && RESUME=--resume && echo "resuming $R"
+timeout $((LIMIT - 200)) python3 -m nbf train --config $RES/train_$NAME.json --out $R --quiet $RESUME > $RES/train_stdout.log 2>&1
 echo "train rc=$?" >> $RES/train_stdout.log; tail -3 $RES/train_stdout.log; tail -1 $R/log.jsonl
 python3 -c "
 import json, sys
