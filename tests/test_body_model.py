@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from nbf.body import TEMPLATE_PATH, constants as C, load_template
-from nbf.body.lbs import forward_kinematics
+from nbf.body.lbs import forward_kinematics, kinematic_plan
 from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
 # float32 positions of order 1 m: a handful of 3x3 products and 24-term blends keep the rounding
@@ -93,6 +93,46 @@ def test_forward_kinematics_chain_composes(bm):
     rest = (bm.J_regressor @ bm.v_template)[None]
     _, T = forward_kinematics(rot, rest, bm.parents)
     assert torch.allclose(T[0, 4, :3, :3], rot[0, 0] @ rot[0, 1] @ rot[0, 4], atol=1e-6)
+
+
+def _planned_against_chain(bm, fk):
+    """Joints, transforms and their gradients from ``fk`` with the level plan, against the
+    per-joint chain, on a random pose of the template (batch 3)."""
+    g = torch.Generator().manual_seed(5)
+    rest = (bm.J_regressor @ bm.v_template)[None].repeat(3, 1, 1)
+    out = {}
+    for planned in (False, True):
+        rot = axis_angle_to_matrix(0.6 * torch.randn(3, 24, 3, generator=g.manual_seed(5)))
+        rot.requires_grad_(True)
+        if planned:
+            j, T = fk(rot, rest, bm.parents, plan=kinematic_plan(bm.parents))
+        else:
+            j, T = forward_kinematics(rot, rest, bm.parents)  # eager, per joint
+        w = torch.randn(T.shape, generator=g.manual_seed(6))  # a random linear read-out
+        (j.square().sum() + (w * T).sum()).backward()
+        out[planned] = (j, T, rot.grad)
+    for a, b in zip(out[False], out[True]):
+        # the same products of the same factors: float32 rounding only (a few ulps of
+        # values of order 1 through 8 compositions)
+        assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+
+
+def test_levelled_forward_kinematics_equals_the_chain(bm):
+    order, parent_pos, inverse = kinematic_plan(bm.parents).tolist()
+    assert sorted(order) == list(range(24)) and [order[i] for i in inverse] == list(range(24))
+    # SMPL's tree: 9 depth levels, the root alone on the first and the hands on the last
+    assert order[0] == 0 and order[-2:] == [22, 23]
+    _planned_against_chain(bm, forward_kinematics)
+    with pytest.raises(ValueError, match="does not precede"):
+        kinematic_plan([-1, 2, 0])
+    with pytest.raises(ValueError, match="second root"):
+        kinematic_plan([-1, 0, -1])
+
+
+def test_levelled_forward_kinematics_compiled(bm):
+    # traced, each level is written as products and sums for inductor to fuse
+    torch._dynamo.reset()
+    _planned_against_chain(bm, torch.compile(forward_kinematics, dynamic=False))
 
 
 def test_template_sanity(bm):

@@ -46,7 +46,7 @@ def parent_index(parents: Sequence[int], device=None) -> torch.Tensor:
 
 def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
                        parents: Sequence[int], parent_idx: torch.Tensor | None = None,
-                       transl: torch.Tensor | None = None,
+                       transl: torch.Tensor | None = None, plan: torch.Tensor | None = None,
                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose the kinematic tree.
 
@@ -57,6 +57,11 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
         parent_idx: ``parent_index(parents)`` on the device of rest_joints [J] (optional: built
             here when left out, which copies it from the host on every call)
         transl: a global translation [B, 3] (optional), included in both outputs
+        plan: ``kinematic_plan(parents)`` on the device (optional): compose the tree a depth
+            level at a time (8 compositions for SMPL's 24 joints instead of 23), each written
+            out as products and sums when traced by torch.compile so that inductor fuses it
+            (a [B, 4, 4] matmul per joint goes to cuBLAS, one launch each, forward and
+            backward); the same products either way
     Returns:
         posed joint locations [B, J, 3] and the skinning transforms [B, J, 4, 4], i.e. the maps
         from rest-pose space to posed space of each joint's rigid part (G_j · G_j,rest⁻¹).
@@ -65,19 +70,78 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
     rel = rest_joints.clone()
     par = parent_index(parents, rest_joints.device) if parent_idx is None else parent_idx
     rel[:, 1:] = rest_joints[:, 1:] - rest_joints[:, par[1:]]
-    local = rigid_transform(rot_mats, rel).unbind(1)  # J x (B x 4 x 4)
-    # one unbind rather than J selects: its backward is one stack, where J selects would each
-    # scatter into a zero [B, J, 4, 4] and then be summed (2J more kernels, same values)
-    chain = [local[0]]
-    for j in range(1, J):
-        chain.append(chain[parents[j]] @ local[j])
-    world = torch.stack(chain, dim=1)  # B x J x 4 x 4: joint frames in posed space
+    if plan is not None:
+        world = _levelled_chain(rigid_transform(rot_mats, rel), parents, plan)
+    else:
+        local = rigid_transform(rot_mats, rel).unbind(1)  # J x (B x 4 x 4)
+        # one unbind rather than J selects: its backward is one stack, where J selects would
+        # each scatter into a zero [B, J, 4, 4] and then be summed (2J more kernels)
+        chain = [local[0]]
+        for j in range(1, J):
+            chain.append(chain[parents[j]] @ local[j])
+        world = torch.stack(chain, dim=1)  # B x J x 4 x 4: joint frames in posed space
     posed_joints = world[..., :3, 3]
     if transl is not None:
         posed_joints = posed_joints + transl[:, None]
     # G_j · G_j,rest⁻¹ with G_j,rest a pure translation by the rest joint: t' = t − R j_rest
     t = posed_joints - (world[..., :3, :3] @ rest_joints[..., None])[..., 0]
     return posed_joints, rigid_transform(world[..., :3, :3], t)
+
+
+def _depth_levels(parents: Sequence[int]) -> tuple[list, list]:
+    """(joints ordered by depth in the tree, then index; the number of joints at each depth).
+    Plain Python on a few dozen joints: cheap per call, and folded away when traced."""
+    depth = [0] * len(parents)
+    for j, p in enumerate(parents):
+        if j and p < 0:
+            raise ValueError(f"joint {j} is a second root")
+        if p >= j:
+            raise ValueError(f"joint {j}'s parent {p} does not precede it")
+        depth[j] = depth[p] + 1 if j else 0
+    order = sorted(range(len(parents)), key=lambda j: (depth[j], j))
+    sizes = [depth.count(d) for d in range(max(depth) + 1)]
+    return order, sizes
+
+
+def kinematic_plan(parents: Sequence[int], device=None) -> torch.Tensor:
+    """The level-at-a-time schedule of :func:`forward_kinematics` as an int64 tensor [3, J]:
+    the joints by depth, each one's parent as a position within the level above, and the
+    inverse order. Modules keep it as a buffer, like ``parent_index``."""
+    order, sizes = _depth_levels(parents)
+    pos = [0] * len(order)
+    start = 0
+    for n in sizes:  # a joint's position within its own level
+        for i, j in enumerate(order[start:start + n]):
+            pos[j] = i
+        start += n
+    parent_pos = [pos[parents[j]] if parents[j] >= 0 else 0 for j in order]
+    inverse = [0] * len(order)
+    for i, j in enumerate(order):
+        inverse[j] = i
+    return torch.as_tensor([order, parent_pos, inverse], dtype=torch.int64, device=device)
+
+
+def _compose(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b for stacks of small matrices; when traced, as a broadcast product and a sum (see
+    ``plan`` in forward_kinematics)."""
+    if torch.compiler.is_compiling():
+        return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    return a @ b
+
+
+def _levelled_chain(local: torch.Tensor, parents: Sequence[int], plan: torch.Tensor
+                    ) -> torch.Tensor:
+    """World frames [B, J, 4, 4] from local ones [B, J, 4, 4], a depth level at a time."""
+    _, sizes = _depth_levels(parents)
+    order, parent_pos, inverse = plan.unbind(0)
+    local = local.index_select(1, order)
+    levels = [local[:, :1]]
+    start = 1
+    for n in sizes[1:]:
+        up = levels[-1].index_select(1, parent_pos[start:start + n])
+        levels.append(_compose(up, local[:, start:start + n]))
+        start += n
+    return torch.cat(levels, dim=1).index_select(1, inverse)
 
 
 def skin_points(points: torch.Tensor, weights: torch.Tensor,

@@ -16,7 +16,8 @@ from torch import nn
 import nbf_ext
 
 from ..body import constants as BC
-from ..body.lbs import blend_shapes, forward_kinematics, parent_index, skin_points
+from ..body.lbs import (blend_shapes, forward_kinematics, kinematic_plan, parent_index,
+                        skin_points)
 from ..body.model import BodyModel, pose_to_rotmats
 from . import kernels as K
 from .limbs import JOINT_TO_LIMB, LIMB_FLIP_PERMUTATION, NUM_LIMBS, limb_directions
@@ -103,6 +104,8 @@ class NeuralBodyVolume(nn.Module):
         self.num_betas = min(num_betas, self.shapedirs.shape[-1])
         # forward's parent gather as a device buffer (see lbs.parent_index); not persistent
         self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
+        # the tree a depth level at a time (lbs.forward_kinematics: fewer, fusable launches)
+        self.register_buffer("fk_plan", kinematic_plan(self.parents), persistent=False)
 
     @classmethod
     def from_body_model(cls, bm: BodyModel, num_kernels: int = DEFAULT_NUM_KERNELS,
@@ -241,7 +244,8 @@ class NeuralBodyVolume(nn.Module):
         betas = betas.expand(B, -1)
         rest_means = self.rest_means[None] + blend_shapes(betas, self.shapedirs)
         rest_joints = self.joint_template[None] + blend_shapes(betas, self.joint_shapedirs)
-        joints, T = forward_kinematics(rot, rest_joints, self.parents, self.parent_idx)
+        joints, T = forward_kinematics(rot, rest_joints, self.parents, self.parent_idx,
+                                       plan=self.fk_plan)
         if transl is not None:
             joints = joints + transl[:, None]
             T = T.clone()
