@@ -232,6 +232,9 @@ def main(argv=None):
                     help="time FitConfig(compile=True) beside the plain step (graph on CUDA), "
                          "one and two hypotheses, and nothing else; the warm-up call's time, "
                          "compilation included, is recorded as compile_call_s")
+    ap.add_argument("--compiled-renders", default="",
+                    help="with --compile: FitConfig.orientation_render modes timed compiled as "
+                         "well (one hypothesis, graph on CUDA), e.g. slots; empty: none")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's)")
     ap.add_argument("--out", default=None)
@@ -282,6 +285,23 @@ def main(argv=None):
         stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
         stats["compile_call_s"] = first
+        row(label, stats)
+    for mode in filter(None, args.compiled_renders.split(",") if args.compile else ()):
+        label = f"one_hypothesis_{'graph' if modes[0] else 'eager'}_compiled_orientation_{mode}"
+        fitter = Fitter(nbv, bank, bg, FitConfig(orientation_render=mode, cuda_graph=modes[0],
+                                                 compile=True))
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        sync(device)
+        t0 = time.perf_counter()
+        fitter.fit(feats, K, **init)
+        sync(device)
+        first = time.perf_counter() - t0
+        stats, _ = time_fit(fitter, feats, K, init, repeats, device)
+        stats["images_per_s"] = batch / stats["median_s"]
+        stats["compile_call_s"] = first
+        if device.type == "cuda":
+            stats["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
         row(label, stats)
     for two in () if args.compile else (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"

@@ -352,6 +352,30 @@ def test_object_score_value_and_gradient(joint):
     assert torch.autograd.gradcheck(fn, inputs)
 
 
+def test_slot_object_score_equals_the_rendered_blocks_score():
+    from nbf.fit.likelihood import bank_gram, object_score, slot_object_score
+
+    g = torch.Generator().manual_seed(8)
+    b, h, w, k, n, o, d = 2, 3, 4, 5, 7, 3, 6
+    bank = F.normalize(torch.randn(n, o, d, generator=g, dtype=torch.double), dim=-1)
+    f = F.normalize(torch.randn(b, h, w, d, generator=g, dtype=torch.double), dim=-1)
+    idx = torch.randint(-1, n, (b, h, w, k), generator=g, dtype=torch.int32)
+    idx[0, 0, 0] = -1  # a pixel no kernel reaches
+    wts = torch.rand(b, h, w, k, generator=g, dtype=torch.double) * (idx >= 0)
+    pi = torch.rand(b, h, w, o, generator=g, dtype=torch.double)
+    # the blocks as the renderer forms them: Φ_o = Σ_s w_s φ_{k_s o}, built slot by slot
+    phi = torch.zeros(b, h, w, o, d, dtype=torch.double)
+    for s in range(k):
+        phi += wts[..., s, None, None] * bank[idx[..., s].long().clamp_min(0)]
+    ref = object_score(phi.reshape(b, h, w, o * d), pi, f, o)
+    gram = bank_gram(bank)
+    got = slot_object_score(idx, wts, pi, f, bank, gram)
+    assert torch.allclose(got, ref, atol=1e-12) and got[0, 0, 0] == 0
+    assert torch.autograd.gradcheck(
+        lambda w_, p_: slot_object_score(idx, w_, p_, f, bank, gram),
+        (wts.requires_grad_(), pi.requires_grad_()))
+
+
 def test_orientation_render_modes_agree(scene):
     from nbf.fit.likelihood import background_score, likelihood
 
@@ -360,7 +384,7 @@ def test_orientation_render_modes_agree(scene):
     s_bg = background_score(scene["bg"], obs)
     bp0, tr0 = perturbed_init(scene)
     losses, grads = {}, {}
-    for mode in ("one_call", "split", "detached"):
+    for mode in ("one_call", "split", "detached", "slots"):
         bp6 = matrix_to_rot6d(bp0).requires_grad_(True)
         out = scene["nbv"](global_orient=scene["go"], body_pose=rot6d_to_matrix(bp6), transl=tr0)
         lk = likelihood(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"], robust=True,
@@ -371,5 +395,9 @@ def test_orientation_render_modes_agree(scene):
     assert torch.allclose(losses["one_call"], losses["split"], atol=1e-6)
     assert torch.allclose(losses["one_call"], losses["detached"], atol=1e-6)
     assert torch.allclose(grads["one_call"], grads["split"], atol=1e-5, rtol=1e-4)
+    # the slots' score: the same dot products and norms, summed in another order (the norm
+    # from Gram entries instead of the rendered block's components)
+    assert torch.allclose(losses["one_call"], losses["slots"], atol=1e-6)
+    assert torch.allclose(grads["one_call"], grads["slots"], atol=1e-5, rtol=1e-4)
     # the orientation weights carry a pose gradient of their own
     assert not torch.allclose(grads["one_call"], grads["detached"], atol=1e-5, rtol=1e-4)

@@ -14,7 +14,7 @@ from test_fit import observe, perturbed_init, scene  # noqa: F401  (scene: the f
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _compiled_against_eager(scene, dev, graph):
+def _compiled_against_eager(scene, dev, graph, orientation_render="one_call"):
     """Traces and fits of a short schedule, FitConfig(compile=True) vs the eager step."""
     from torch._dynamo.utils import counters
 
@@ -26,7 +26,8 @@ def _compiled_against_eager(scene, dev, graph):
     out = {}
     counters.clear()
     for compiled in (False, True):
-        cfg = FitConfig(stages=stages, cuda_graph=graph, compile=compiled)
+        cfg = FitConfig(stages=stages, cuda_graph=graph, compile=compiled,
+                        orientation_render=orientation_render)
         fitter = Fitter(nbv, scene["bank"].to(dev), scene["bg"].to(dev), cfg)
         out[compiled] = fitter.fit(*args, None, tr0.to(dev))
     # the objective (NBV, render, likelihood, priors) and the update each trace as one graph:
@@ -48,7 +49,15 @@ def test_compiled_steps_equal_eager_steps(scene):
     assert not torch.allclose(out[True].loss_trace[0], out[True].loss_trace[-1], atol=1e-4)
 
 
+def test_compiled_slot_score_steps_equal_eager_steps(scene):
+    # the score from the render's slots: its gathers must trace without a graph break too
+    torch._dynamo.reset()
+    _compiled_against_eager(scene, torch.device("cpu"), graph=False, orientation_render="slots")
+
+
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_compiled_graph_captured_steps_equal_eager_steps(scene):
-    _compiled_against_eager(scene, torch.device("cuda"), graph=True)
+@pytest.mark.parametrize("orientation_render", ["one_call", "slots"])
+def test_compiled_graph_captured_steps_equal_eager_steps(scene, orientation_render):
+    _compiled_against_eager(scene, torch.device("cuda"), graph=True,
+                            orientation_render=orientation_render)
