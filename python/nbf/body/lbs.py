@@ -84,7 +84,12 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
     if transl is not None:
         posed_joints = posed_joints + transl[:, None]
     # G_j · G_j,rest⁻¹ with G_j,rest a pure translation by the rest joint: t' = t − R j_rest
-    t = posed_joints - (world[..., :3, :3] @ rest_joints[..., None])[..., 0]
+    # (traced: as products and sums, since cuBLAS runs this [B·J] batch of 3 × 3 matrix-vector
+    # products as a batched gemv of tens of µs, forward and backward)
+    if torch.compiler.is_compiling():
+        t = posed_joints - (world[..., :3, :3] * rest_joints[..., None, :]).sum(-1)
+    else:
+        t = posed_joints - (world[..., :3, :3] @ rest_joints[..., None])[..., 0]
     return posed_joints, rigid_transform(world[..., :3, :3], t)
 
 
