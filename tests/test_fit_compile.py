@@ -49,6 +49,26 @@ def test_compiled_steps_equal_eager_steps(scene):
     assert not torch.allclose(out[True].loss_trace[0], out[True].loss_trace[-1], atol=1e-4)
 
 
+def test_the_compiled_step_graph_returns_the_loss_alone(scene):
+    # Every differentiable output of a compiled graph gets a gradient in its backward, zeros
+    # when unused: the step's graph must not return the render or the likelihood's maps
+    outputs = []
+
+    def record(gm, example_inputs):
+        out = next(n for n in gm.graph.nodes if n.op == "output")
+        outputs.append(len(torch.utils._pytree.tree_leaves(out.args)))
+        return gm.forward
+
+    nbv = NeuralBodyVolume.from_body_model(load_template(), num_kernels=200)
+    fitter = Fitter(nbv, scene["bank"], scene["bg"], FitConfig(stages=(Stage(1, ("transl",)),)))
+    fitter._step_objective = torch.compile(fitter.step_loss, backend=record, dynamic=False)
+    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    bp0, tr0 = perturbed_init(scene)
+    torch._dynamo.reset()
+    fitter.fit(feats, scene["K"], scene["go"], bp0, None, tr0)
+    assert outputs == [1]
+
+
 def test_compiled_slot_score_steps_equal_eager_steps(scene):
     # the score from the render's slots: its gathers must trace without a graph break too
     torch._dynamo.reset()

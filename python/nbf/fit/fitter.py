@@ -198,9 +198,9 @@ class Fitter:
         self._states: dict = {}
         self._opt = [_PARAM_INDEX[n] for n in config.optimised]  # indices of PARAM_NAMES
         # the step's two halves; _evaluate (flip check, outputs: a few calls a fit) stays eager
-        self._step_objective, self._step_update = self.objective, self._update
+        self._step_objective, self._step_update = self.step_loss, self._update
         if config.compile:
-            self._step_objective = torch.compile(self.objective, dynamic=False)
+            self._step_objective = torch.compile(self.step_loss, dynamic=False)
             self._step_update = torch.compile(self._update, dynamic=False)
         # bench hook: called with "start", "nbv", "likelihood", "prior", "backward", "optimizer"
         # at the ends of a step's parts (eager only: a set hook turns graph capture off)
@@ -244,6 +244,13 @@ class Fitter:
         mark("prior")
         return total, lk, out
 
+    def step_loss(self, *args, **kwargs) -> torch.Tensor:
+        """``objective``'s total loss [B] alone: what a step differentiates. Compiled, its graph
+        then has one output; with the likelihood's maps and the posed volume as outputs too,
+        autograd would hand the compiled backward a zero gradient for each of them (a fill of
+        the [B, h, w, O·D + O] render among them), and the backward would read them all."""
+        return self.objective(*args, **kwargs)[0]
+
     # ------------------------------------------------------------------ one step
 
     def _step(self, s: _State) -> None:
@@ -252,7 +259,7 @@ class Fitter:
         mark("start")
         opt = self._opt
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
-        loss, _, _ = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
+        loss = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
                                           anchor=s.anchor)
         grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
         mark("backward")
