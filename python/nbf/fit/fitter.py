@@ -260,7 +260,7 @@ class Fitter:
         opt = self._opt
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
         loss = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
-                                          anchor=s.anchor)
+                                    anchor=s.anchor)
         grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
         mark("backward")
         self._step_update(s, loss.detach(), grads)

@@ -261,7 +261,7 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
         mask: the foreground rule, ``"soft"`` or ``"hard"``
         orientation_render: ``"one_call"`` (features and weights in one render),
             ``"split"`` (the shared bank blocks without a feature gradient, the weights in a
-            second, O-channel render) or ``"detached"`` (one call, no gradient through the
+            second, O-channel render), ``"detached"`` (one call, no gradient through the
             orientation weights) or ``"slots"`` (the weights rendered alone, the blocks'
             score from the render's slots: ``slot_object_score``): same values, different
             costs (see ``_render_blocks``)
