@@ -203,3 +203,45 @@ def test_from_settings_builds_the_recorded_volume(bm):
     # constant precision: the release's isotropic A for every kernel, centres on the vertices
     assert torch.equal(got.rest_precisions, got.rest_precisions[:1].expand_as(got.rest_precisions))
     assert torch.equal(got.rest_means, bm.v_template[got.kernel_vertex].float())
+
+
+def test_sparse_skinning_equals_the_dense_blends(nbv):
+    from nbf.body.lbs import skin_points
+    from nbf.nbv.volume import posed_precisions_sparse, skin_points_sparse, sparse_skinning
+
+    idx, w = nbv.skin_idx, nbv.skin_w
+    # every nonzero weight kept, in its row, and nothing else
+    dense = torch.zeros_like(nbv.skin_weights).scatter_add_(1, idx, w)
+    assert torch.equal(dense, nbv.skin_weights) and idx.shape[1] <= 8
+    g = torch.Generator().manual_seed(4)
+    B, J = 2, nbv.skin_weights.shape[1]
+    R = axis_angle_to_matrix(0.7 * torch.randn(B, J, 3, generator=g)).requires_grad_(True)
+    T = torch.cat([torch.cat([R, torch.randn(B, J, 3, 1, generator=g)], -1),
+                   torch.tensor([0.0, 0, 0, 1]).expand(B, J, 1, 4)], -2)
+    pts = nbv.rest_means.expand(B, -1, -1)
+    got = (skin_points_sparse(pts, idx, w, T),
+           posed_precisions_sparse(nbv.rest_precisions, idx, w, R))
+    ref = (skin_points(pts, nbv.skin_weights, T), posed_precisions(nbv.rest_precisions,
+                                                                  nbv.skin_weights, R))
+    assert torch.allclose(got[0], ref[0], atol=POS_TOL)
+    assert torch.allclose(got[1], ref[1], rtol=PREC_RTOL, atol=PREC_ATOL)
+    r = torch.randn(got[1].shape, generator=g)
+    ga = torch.autograd.grad((got[0].sum() + (r * got[1]).sum()), R)[0]
+    gb = torch.autograd.grad((ref[0].sum() + (r * ref[1]).sum()), R)[0]
+    # sums over ~2,000 precisions of order 1e3 in another order: float32 rounding, relative to
+    # the largest entry
+    assert torch.allclose(ga, gb, rtol=1e-4, atol=1e-5 * gb.abs().max().item())
+    # a row of weight zero everywhere still gets one (zero) entry
+    i0, w0 = sparse_skinning(torch.zeros(3, 5))
+    assert i0.shape == (3, 1) and not w0.any()
+
+
+def test_compiled_posing_equals_eager(nbv):
+    # traced, posing takes the levelled tree and the sparse skinning (products and sums)
+    torch._dynamo.reset()
+    args = _args(2, seed=3)
+    eager = nbv(**args)
+    traced = torch.compile(nbv, dynamic=False)(**args)
+    assert torch.allclose(traced.means, eager.means, atol=POS_TOL)
+    assert torch.allclose(traced.precisions, eager.precisions, rtol=PREC_RTOL, atol=PREC_ATOL)
+    assert torch.allclose(traced.joints, eager.joints, atol=POS_TOL)

@@ -106,6 +106,10 @@ class NeuralBodyVolume(nn.Module):
         self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
         # the tree a depth level at a time (lbs.forward_kinematics: fewer, fusable launches)
         self.register_buffer("fk_plan", kinematic_plan(self.parents), persistent=False)
+        # each kernel's few nonzero skinning weights, for the traced forward (sparse_skinning)
+        skin_idx, skin_w = sparse_skinning(self.skin_weights)
+        self.register_buffer("skin_idx", skin_idx, persistent=False)
+        self.register_buffer("skin_w", skin_w, persistent=False)
 
     @classmethod
     def from_body_model(cls, bm: BodyModel, num_kernels: int = DEFAULT_NUM_KERNELS,
@@ -250,8 +254,16 @@ class NeuralBodyVolume(nn.Module):
             joints = joints + transl[:, None]
             T = T.clone()
             T[..., :3, 3] = T[..., :3, 3] + transl.expand(B, 3)[:, None]
-        means = skin_points(rest_means, self.skin_weights, T)
-        precisions = posed_precisions(self.rest_precisions, self.skin_weights, T[..., :3, :3])
+        if torch.compiler.is_compiling():
+            # products and sums over each kernel's few joints, which inductor fuses, where the
+            # dense blends over all 24 joints are cuBLAS GEMMs (one launch each, both ways)
+            means = skin_points_sparse(rest_means, self.skin_idx, self.skin_w, T)
+            precisions = posed_precisions_sparse(self.rest_precisions, self.skin_idx,
+                                                 self.skin_w, T[..., :3, :3])
+        else:
+            means = skin_points(rest_means, self.skin_weights, T)
+            precisions = posed_precisions(self.rest_precisions, self.skin_weights,
+                                          T[..., :3, :3])
         dirs = limb_directions(joints, camera_rotation)
         w = limb_orientation_weights(dirs, self.orientation)[:, self.kernel_limb]
         labels = limb_orientation_labels(dirs, self.orientation)[:, self.kernel_limb]
@@ -284,6 +296,33 @@ def posed_precisions(rest: torch.Tensor, weights: torch.Tensor, R: torch.Tensor)
     blended = torch.einsum("nj,bjpq->bnpq", weights, kron)  # B x N x 9 x 9
     N = rest.shape[0]
     return (blended @ rest.reshape(N, 9, 1)).reshape(B, N, 3, 3)
+
+
+def sparse_skinning(weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Skinning weights [N, J] as each row's nonzero entries: joint indices [N, M] (int64) and
+    weights [N, M], M the most nonzeros of any row, shorter rows padded with weight 0 (at a
+    joint of weight 0). The same blends as the dense weights, term for term."""
+    m = max(int((weights != 0).sum(1).max()), 1)
+    idx = weights.abs().topk(m, dim=1).indices
+    return idx, weights.gather(1, idx)
+
+
+def skin_points_sparse(points: torch.Tensor, idx: torch.Tensor, w: torch.Tensor,
+                       transforms: torch.Tensor) -> torch.Tensor:
+    """``skin_points`` with ``sparse_skinning`` weights: points [B, P, 3], idx and w [P, M],
+    transforms [B, J, 4, 4] → [B, P, 3]."""
+    T = (w[None, :, :, None, None] * transforms[:, idx]).sum(2)  # B x P x 4 x 4
+    return (T[..., :3, :3] * points[..., None, :]).sum(-1) + T[..., :3, 3]
+
+
+def posed_precisions_sparse(rest: torch.Tensor, idx: torch.Tensor, w: torch.Tensor,
+                            R: torch.Tensor) -> torch.Tensor:
+    """``posed_precisions`` with ``sparse_skinning`` weights: A_k = Σ_m w_km R_m Ā_k R_mᵀ over
+    kernel k's joints m. rest [N, 3, 3], idx and w [N, M], R [B, J, 3, 3] → [B, N, 3, 3]."""
+    Rg = R[:, idx]  # B x N x M x 3 x 3
+    RA = (Rg[..., :, :, None] * rest[None, :, None, None, :, :]).sum(-2)  # R Ā
+    RAR = (RA[..., :, None, :] * Rg[..., None, :, :]).sum(-1)  # (R Ā) Rᵀ
+    return (w[None, :, :, None, None] * RAR).sum(2)
 
 
 def _batch(*tensors) -> int:
