@@ -19,6 +19,8 @@ def blend_shapes(betas: torch.Tensor, shapedirs: torch.Tensor) -> torch.Tensor:
     if n > shapedirs.shape[-1]:
         raise ValueError(
             f"betas has {n} components but the model has {shapedirs.shape[-1]}")
+    if torch.compiler.is_compiling():  # a sum over the L components, fused by inductor
+        return (betas[:, None, None, :] * shapedirs[..., :n]).sum(-1)
     return torch.einsum("bl,vcl->bvc", betas, shapedirs[..., :n])
 
 
