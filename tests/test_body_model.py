@@ -117,12 +117,15 @@ def _planned_against_chain(bm, fk):
         assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
 
 
-def test_levelled_forward_kinematics_equals_the_chain(bm):
+def test_levelled_forward_kinematics_equals_the_chain(bm, monkeypatch):
     order, parent_pos, inverse = kinematic_plan(bm.parents).tolist()
     assert sorted(order) == list(range(24)) and [order[i] for i in inverse] == list(range(24))
     # SMPL's tree: 9 depth levels, the root alone on the first and the hands on the last
     assert order[0] == 0 and order[-2:] == [22, 23]
-    _planned_against_chain(bm, forward_kinematics)
+    # the traced formulation (levels, products and sums), evaluated eagerly
+    with monkeypatch.context() as m:
+        m.setattr(torch.compiler, "is_compiling", lambda: True)
+        _planned_against_chain(bm, forward_kinematics)
     with pytest.raises(ValueError, match="does not precede"):
         kinematic_plan([-1, 2, 0])
     with pytest.raises(ValueError, match="second root"):

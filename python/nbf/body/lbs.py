@@ -59,11 +59,13 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
         parent_idx: ``parent_index(parents)`` on the device of rest_joints [J] (optional: built
             here when left out, which copies it from the host on every call)
         transl: a global translation [B, 3] (optional), included in both outputs
-        plan: ``kinematic_plan(parents)`` on the device (optional): compose the tree a depth
-            level at a time (8 compositions for SMPL's 24 joints instead of 23), each written
-            out as products and sums when traced by torch.compile so that inductor fuses it
-            (a [B, 4, 4] matmul per joint goes to cuBLAS, one launch each, forward and
-            backward); the same products either way
+        plan: ``kinematic_plan(parents)`` on the device (optional): when traced by
+            torch.compile, compose the tree a depth level at a time (8 compositions for SMPL's
+            24 joints instead of 23), each written out as products and sums that inductor
+            fuses (a [B, 4, 4] matmul per joint goes to cuBLAS, one launch each, forward and
+            backward). Eager calls keep the per-joint chain: the same products, but fits
+            started alike diverge from float32 rounding alone (the renderer's K-nearest
+            selection is discontinuous), so eager results stay those of earlier versions
     Returns:
         posed joint locations [B, J, 3] and the skinning transforms [B, J, 4, 4], i.e. the maps
         from rest-pose space to posed space of each joint's rigid part (G_j · G_j,rest⁻¹).
@@ -72,7 +74,7 @@ def forward_kinematics(rot_mats: torch.Tensor, rest_joints: torch.Tensor,
     rel = rest_joints.clone()
     par = parent_index(parents, rest_joints.device) if parent_idx is None else parent_idx
     rel[:, 1:] = rest_joints[:, 1:] - rest_joints[:, par[1:]]
-    if plan is not None:
+    if plan is not None and torch.compiler.is_compiling():
         world = _levelled_chain(rigid_transform(rot_mats, rel), parents, plan)
     else:
         local = rigid_transform(rot_mats, rel).unbind(1)  # J x (B x 4 x 4)
