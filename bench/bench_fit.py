@@ -292,12 +292,17 @@ def main(argv=None):
                                                  compile=True))
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        sync(device)
-        t0 = time.perf_counter()
-        fitter.fit(feats, K, **init)
-        sync(device)
-        first = time.perf_counter() - t0
-        stats, _ = time_fit(fitter, feats, K, init, repeats, device)
+        try:  # an experimental mode that fails is recorded, and the next one still runs
+            sync(device)
+            t0 = time.perf_counter()
+            fitter.fit(feats, K, **init)
+            sync(device)
+            first = time.perf_counter() - t0
+            stats, _ = time_fit(fitter, feats, K, init, repeats, device)
+        except Exception as exc:  # noqa: BLE001
+            result["fits"][label] = {"error": f"{type(exc).__name__}: {exc}"[:500]}
+            print(label, "failed:", result["fits"][label]["error"], flush=True)
+            continue
         stats["images_per_s"] = batch / stats["median_s"]
         stats["compile_call_s"] = first
         if device.type == "cuda":
