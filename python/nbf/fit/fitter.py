@@ -70,7 +70,10 @@ class FitConfig:
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
-    on disk), and the values equal the eager step's up to float32 rounding.
+    on disk), and the values equal the eager step's up to float32 rounding. Over a whole fit
+    that rounding can still move a single sample's result: the renderer's choice of the K
+    nearest kernels is discontinuous (another summation order in posing moved the demo's four
+    fits by 8 mm on average), so compare compiled and eager fits on means over many images.
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
