@@ -72,8 +72,9 @@ class FitConfig:
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
     on disk), and the values equal the eager step's up to float32 rounding. Over a whole fit
     that rounding can still move a single sample's result: the renderer's choice of the K
-    nearest kernels is discontinuous (another summation order in posing moved the demo's four
-    fits by 8 mm on average), so compare compiled and eager fits on means over many images.
+    nearest kernels is discontinuous (on 32 test images, CPU, the compiled and eager fits end
+    8 mm apart for the median image and their means 2.5 mm apart, not significantly;
+    docs/fit.md), so compare them on means over many images.
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
