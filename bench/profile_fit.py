@@ -27,9 +27,10 @@ from bench_fit import scene, sync
 
 # name fragments -> part of the step (first match wins; inductor names its fused kernels after
 # the operations they hold)
-PARTS = (("render_backward", "render"), ("render_forward", "render"), ("render", "render"),
-         ("tile", "sort"), ("sort", "sort"), ("radix", "sort"), ("scan", "sort"),
-         ("bmm", "matmul"), ("gemm", "matmul"), ("gemv", "matmul"), ("sm90", "matmul"),
+# (cuBLAS names carry "tilesize": the matrix products are matched before the tile binning)
+PARTS = (("gemm", "matmul"), ("gemv", "matmul"), ("bmm", "matmul"), ("sm90", "matmul"),
+         ("render_backward", "render"), ("render_forward", "render"), ("render", "render"),
+         ("rank_tiles", "sort"), ("sort", "sort"), ("radix", "sort"), ("scan", "sort"),
          ("memcpy", "copy"), ("memset", "copy"), ("copy", "copy"),
          ("triton", "fused (inductor)"))
 
