@@ -273,41 +273,39 @@ def main(argv=None):
         stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
         row(label, stats)
-    for two in (False, True) if args.compile else ():
-        label = f"{'two' if two else 'one'}_hypothesis_{'graph' if modes[0] else 'eager'}_compiled"
-        fitter = Fitter(nbv, bank, bg, FitConfig(two_hypotheses=two, cuda_graph=modes[0],
-                                                 compile=True))
-        sync(device)
-        t0 = time.perf_counter()
-        fitter.fit(feats, K, **init)  # compiles, then (CUDA) captures
-        sync(device)
-        first = time.perf_counter() - t0
-        stats, _ = time_fit(fitter, feats, K, init, repeats, device)
-        stats["images_per_s"] = batch / stats["median_s"]
-        stats["compile_call_s"] = first
-        row(label, stats)
-    for mode in filter(None, args.compiled_renders.split(",") if args.compile else ()):
-        label = f"one_hypothesis_{'graph' if modes[0] else 'eager'}_compiled_orientation_{mode}"
-        fitter = Fitter(nbv, bank, bg, FitConfig(orientation_render=mode, cuda_graph=modes[0],
-                                                 compile=True))
+    def compiled_row(label, cfg, tolerate=False):
+        """Time a compiled fitter: the first call (compiling) and then the steady calls."""
+        fitter = Fitter(nbv, bank, bg, cfg)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        try:  # an experimental mode that fails is recorded, and the next one still runs
+        try:
             sync(device)
             t0 = time.perf_counter()
-            fitter.fit(feats, K, **init)
+            fitter.fit(feats, K, **init)  # compiles, then (CUDA) captures
             sync(device)
             first = time.perf_counter() - t0
             stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         except Exception as exc:  # noqa: BLE001
+            if not tolerate:
+                raise
+            # an experimental mode that fails is recorded, and the next one still runs
             result["fits"][label] = {"error": f"{type(exc).__name__}: {exc}"[:500]}
             print(label, "failed:", result["fits"][label]["error"], flush=True)
-            continue
+            return
         stats["images_per_s"] = batch / stats["median_s"]
         stats["compile_call_s"] = first
         if device.type == "cuda":
             stats["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
         row(label, stats)
+
+    graph = "graph" if modes[0] else "eager"
+    for two in (False, True) if args.compile else ():
+        compiled_row(f"{'two' if two else 'one'}_hypothesis_{graph}_compiled",
+                     FitConfig(two_hypotheses=two, cuda_graph=modes[0], compile=True))
+    for mode in filter(None, args.compiled_renders.split(",") if args.compile else ()):
+        compiled_row(f"one_hypothesis_{graph}_compiled_orientation_{mode}",
+                     FitConfig(orientation_render=mode, cuda_graph=modes[0], compile=True),
+                     tolerate=True)
     for two in () if args.compile else (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"
         result[key] = breakdown(nbv, bank, bg, feats, K, init, device, two)
