@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The fit-speed call (issue 16, about 6 minutes on one H100): the compiled fit bench with the
 # orientation-render variants, a kernel profile of the default and of each variant, then the
-# CUDA tests of the compiled fit. Carry [".whl", ".prebuilt/new"] (bash bench/device_prep.sh);
+# CUDA tests of the moments op and of the compiled fit. Carry [".whl", ".prebuilt/new"] (bash bench/device_prep.sh);
 # NBF_COMMIT names the commit in the JSONs (the device copy has no history).
 #   bash bench/device_fit_speed.sh   ->  $OUT/fit_cuda_compiled_h100.json, $OUT/profile_*.json
 set -u -o pipefail
@@ -20,6 +20,6 @@ for mode in one_call ${VARIANTS//,/ }; do
   date; timeout 60 python3 bench/profile_fit.py --batch 32 --compile --orientation-render $mode --top 60 \
     --out $OUT/profile_fit_compiled_b32_$mode.json 2>&1 | grep -A7 "^wall"
 done
-date; timeout ${NBF_TESTS_SECONDS:-150} python3 -m pytest -q -p no:cacheprovider tests/test_fit_compile.py \
-  tests/test_fit.py 2>&1 | tee $OUT/tests_fit_cuda.log | tail -3
+date; timeout ${NBF_TESTS_SECONDS:-200} python3 -m pytest -q -p no:cacheprovider tests/test_feature_moments.py \
+  tests/test_ops.py tests/test_fit_compile.py tests/test_fit.py 2>&1 | tee $OUT/tests_fit_cuda.log | tail -3
 date

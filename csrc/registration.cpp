@@ -27,6 +27,10 @@ TORCH_LIBRARY(nbf, m) {
       "Tensor weights, Tensor? grad_features_out, Tensor? grad_weights, float absorptivity, bool features_grad, bool means_grad, "
       "bool precisions_grad, bool deterministic, Tensor? packed=None, Tensor? tile_order=None) -> (Tensor, Tensor, Tensor)");
   m.def("splat_forward(Tensor indices, Tensor weights, Tensor image_features, int num_kernels) -> (Tensor, Tensor)");
+  m.def("feature_moments_forward(Tensor indices, Tensor weights, Tensor features, Tensor target) -> (Tensor, Tensor)");
+  m.def(
+      "feature_moments_backward(Tensor indices, Tensor weights, Tensor features, Tensor target, Tensor? grad_dot, "
+      "Tensor? grad_sqnorm) -> Tensor");
   m.def("built_with_cuda() -> bool", &built_with_cuda);
 }
 

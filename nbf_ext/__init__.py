@@ -7,6 +7,8 @@ Public functions:
   pixel's ray with closed-form (erf) transmittance over the K nearest kernels.
 * :func:`splat` / :func:`splat_reference` -- its transpose: per-kernel weighted sums of an
   image feature map, for maximum-likelihood kernel features.
+* :func:`feature_moments` / :func:`feature_moments_reference` -- <Phi, f> and |Phi|^2 of
+  rendered feature blocks Phi against a target map, from the render's slots.
 
 Layering: this package knows nothing about bodies. ``render``/``splat`` validate their inputs,
 then call the compiled ops ``torch.ops.nbf.*`` (CPU and CUDA kernels, ``csrc/``) through
@@ -265,6 +267,34 @@ def _check_splat_args(indices, weights, image_features, num_kernels):
     return indices.to(torch.int32), weights, image_features, num_kernels
 
 
+def _check_moments_args(indices, weights, features, target):
+    indices = _check_tensor("indices", indices, (torch.int32, torch.int64))
+    weights = _check_tensor("weights", weights)
+    features = _check_tensor("features", features)
+    target = _check_tensor("target", target)
+    if indices.dim() != 4:
+        raise _shape_error("indices", "(B, H, W, K)", indices)
+    if weights.shape != indices.shape:
+        raise _shape_error("weights", f"{tuple(indices.shape)} (the shape of indices)", weights)
+    b, h, w, k = indices.shape
+    if not 1 <= k <= MAX_KERNELS_PER_PIXEL:
+        raise _shape_error("indices", f"(B, H, W, K) with K in 1..{MAX_KERNELS_PER_PIXEL}", indices)
+    if features.dim() != 3:
+        raise _shape_error("features", "(N, O, D)", features)
+    d = features.shape[-1]
+    if target.dim() != 4 or target.shape != (b, h, w, d):
+        raise _shape_error("target", f"(B, H, W, D) = ({b}, {h}, {w}, {d})", target)
+    for name, t in (("features", features), ("target", target)):
+        if t.dtype != weights.dtype:
+            raise ValueError(f"{name} must have the dtype of weights ({weights.dtype}), got {t.dtype}")
+    if len({indices.device, weights.device, features.device, target.device}) != 1:
+        raise ValueError("indices, weights, features and target must be on one device")
+    if torch.is_grad_enabled() and (features.requires_grad or target.requires_grad):
+        # the kernels differentiate the weights only: say so rather than leave .grad empty
+        raise ValueError("feature_moments is differentiable in weights only: pass features and target .detach()ed")
+    return indices.to(torch.int32), weights, features, target
+
+
 # --------------------------------------------------------------------------- autograd wrappers
 
 
@@ -337,6 +367,27 @@ class _SplatFunction(torch.autograd.Function):
                 g_img = (rows * weights[..., None]).sum(3)
         g_w = g_w * occupied
         return None, (g_w if ctx.needs_input_grad[1] else None), g_img, None
+
+
+class _MomentsFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, indices, weights, features, target):
+        dot, sq = torch.ops.nbf.feature_moments_forward(indices, weights, features, target)
+        ctx.save_for_backward(indices, weights, features, target)
+        ctx.set_materialize_grads(False)
+        return dot, sq
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_dot, g_sq):
+        indices, weights, features, target = ctx.saved_tensors
+        g_w = None
+        if ctx.needs_input_grad[1]:
+            g_w = torch.ops.nbf.feature_moments_backward(
+                indices, weights, features, target,
+                g_dot.contiguous() if g_dot is not None else None,
+                g_sq.contiguous() if g_sq is not None else None)
+        return None, g_w, None, None
 
 
 # --------------------------------------------------------------------------- public API
@@ -423,7 +474,36 @@ def splat(
     return _SplatFunction.apply(indices.contiguous(), weights.contiguous(), image_features.contiguous(), num_kernels)
 
 
-from ._reference import render_reference, splat_reference  # noqa: E402
+def feature_moments(
+    indices: torch.Tensor, weights: torch.Tensor, features: torch.Tensor, target: torch.Tensor
+) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Inner product with a target and squared norm of rendered feature blocks, from the slots.
+
+    With a bank of O feature blocks per kernel, features [N, O, D], rendering block o gives
+    Phi_o = sum_s w_s features[idx_s, o] per pixel. Many scores need only <Phi_o, f> and
+    |Phi_o|^2 (a cosine similarity, for one); this computes both from the render's slots, so
+    the [B, H, W, O * D] image is never formed (docs/renderer.md, "Moments").
+
+    Args:
+        indices: slot kernel indices from :func:`render`, -1 where empty [B, H, W, K]
+        weights: slot weights [B, H, W, K] (differentiable)
+        features: the bank [N, O, D] (held fixed: no gradient)
+        target: a feature map, channel-last [B, H, W, D] (held fixed: no gradient)
+
+    Returns:
+        (dot, sqnorm), each [B, H, W, O]. Slots with an index outside 0..N-1 take no part (the
+        CPU kernels raise ValueError for an index >= N, as splat does).
+    """
+    indices, weights, features, target = _check_moments_args(indices, weights, features, target)
+    if not _use_extension(weights.device):
+        from ._reference import feature_moments_reference as _ref
+
+        return _ref(indices, weights, features, target)
+    return _MomentsFunction.apply(indices.contiguous(), weights.contiguous(), features.contiguous(),
+                                  target.contiguous())
+
+
+from ._reference import feature_moments_reference, render_reference, splat_reference  # noqa: E402
 
 if _HAS_EXT:
     from . import _fake  # noqa: E402,F401  (meta kernels for torch.compile / opcheck)
@@ -434,6 +514,8 @@ __all__ = [
     "render_reference",
     "splat",
     "splat_reference",
+    "feature_moments",
+    "feature_moments_reference",
     "has_extension",
     "has_cuda_kernels",
     "DEFAULT_CUTOFF",

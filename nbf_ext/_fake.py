@@ -39,3 +39,14 @@ def _splat_forward_fake(indices, weights, image_features, num_kernels):
     b = indices.shape[0]
     dim = image_features.shape[-1]
     return weights.new_empty((b, num_kernels, dim)), weights.new_empty((b, num_kernels))
+
+
+@torch.library.register_fake("nbf::feature_moments_forward")
+def _feature_moments_forward_fake(indices, weights, features, target):
+    shape = (*indices.shape[:3], features.shape[1])
+    return weights.new_empty(shape), weights.new_empty(shape)
+
+
+@torch.library.register_fake("nbf::feature_moments_backward")
+def _feature_moments_backward_fake(indices, weights, features, target, grad_dot, grad_sqnorm):
+    return torch.empty_like(weights)

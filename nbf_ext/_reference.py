@@ -177,3 +177,16 @@ def splat_reference(indices: torch.Tensor, weights: torch.Tensor, image_features
     wsum = torch.zeros(b * num_kernels, dtype=weights.dtype, device=weights.device)
     wsum.index_add_(0, flat, wsel)
     return sums.reshape(b, num_kernels, dim), wsum.reshape(b, num_kernels)
+
+
+def feature_moments_reference(indices: torch.Tensor, weights: torch.Tensor, features: torch.Tensor,
+                              target: torch.Tensor):
+    """Pure-PyTorch ``feature_moments``: the rendered blocks formed outright ([B, H, W, O, D]),
+    then their dot with the target and squared norm, each [B, H, W, O]."""
+    from . import _check_moments_args
+
+    indices, weights, features, target = _check_moments_args(indices, weights, features, target)
+    used = (indices >= 0) & (indices < features.shape[0])
+    rows = features[torch.where(used, indices, 0).long()]  # B x H x W x K x O x D
+    blocks = ((weights * used)[..., None, None] * rows).sum(3)
+    return (blocks * target[..., None, :]).sum(-1), (blocks * blocks).sum(-1)

@@ -353,7 +353,7 @@ def test_object_score_value_and_gradient(joint):
 
 
 def test_slot_object_score_equals_the_rendered_blocks_score():
-    from nbf.fit.likelihood import bank_gram, object_score, slot_object_score
+    from nbf.fit.likelihood import object_score, slot_object_score
 
     g = torch.Generator().manual_seed(8)
     b, h, w, k, n, o, d = 2, 3, 4, 5, 7, 3, 6
@@ -368,11 +368,10 @@ def test_slot_object_score_equals_the_rendered_blocks_score():
     for s in range(k):
         phi += wts[..., s, None, None] * bank[idx[..., s].long().clamp_min(0)]
     ref = object_score(phi.reshape(b, h, w, o * d), pi, f, o)
-    gram = bank_gram(bank)
-    got = slot_object_score(idx, wts, pi, f, bank, gram)
+    got = slot_object_score(idx, wts, pi, f, bank)
     assert torch.allclose(got, ref, atol=1e-12) and got[0, 0, 0] == 0
     assert torch.autograd.gradcheck(
-        lambda w_, p_: slot_object_score(idx, w_, p_, f, bank, gram),
+        lambda w_, p_: slot_object_score(idx, w_, p_, f, bank),
         (wts.requires_grad_(), pi.requires_grad_()))
 
 
@@ -395,8 +394,7 @@ def test_orientation_render_modes_agree(scene):
     assert torch.allclose(losses["one_call"], losses["split"], atol=1e-6)
     assert torch.allclose(losses["one_call"], losses["detached"], atol=1e-6)
     assert torch.allclose(grads["one_call"], grads["split"], atol=1e-5, rtol=1e-4)
-    # the slots' score: the same dot products and norms, summed in another order (the norm
-    # from Gram entries instead of the rendered block's components)
+    # the slots' score: the same dot products and norms, summed per pixel in another order
     assert torch.allclose(losses["one_call"], losses["slots"], atol=1e-6)
     assert torch.allclose(grads["one_call"], grads["slots"], atol=1e-5, rtol=1e-4)
     # the orientation weights carry a pose gradient of their own

@@ -9,6 +9,7 @@
 
 #include <optional>
 #include <utility>
+#include <vector>
 
 #define NBF_CHECK_FLOAT(x) \
   TORCH_CHECK_VALUE((x).scalar_type() == at::kFloat || (x).scalar_type() == at::kDouble, #x " must be float32 or float64, got ", (x).scalar_type())
@@ -106,6 +107,46 @@ inline void check_splat_inputs(const at::Tensor& indices, const at::Tensor& weig
   NBF_CHECK_CONTIGUOUS(weights);
   NBF_CHECK_CONTIGUOUS(image_features);
   TORCH_CHECK_VALUE(num_kernels >= 0, "num_kernels must be >= 0");
+}
+
+// feature_moments' inputs: indices [B, H, W, K] int32, weights [B, H, W, K], features [N, O, D]
+// (the bank: O blocks of D per kernel), target [B, H, W, D], one dtype and device.
+inline void check_moments_inputs(const at::Tensor& indices, const at::Tensor& weights, const at::Tensor& features,
+                                 const at::Tensor& target) {
+  TORCH_CHECK_VALUE(indices.dim() == 4, "indices must be [B, H, W, K], got ", indices.sizes());
+  check_slots(indices, indices.size(0), indices.size(1), indices.size(2), weights.device());
+  NBF_CHECK_FLOAT(weights);
+  TORCH_CHECK_VALUE(weights.sizes() == indices.sizes(), "weights must have the shape of indices, got ", weights.sizes());
+  TORCH_CHECK_VALUE(features.dim() == 3, "features must be [N, O, D], got ", features.sizes());
+  TORCH_CHECK_VALUE(target.dim() == 4 && target.size(0) == indices.size(0) && target.size(1) == indices.size(1) &&
+                        target.size(2) == indices.size(2) && target.size(3) == features.size(2),
+                    "target must be [B, H, W, D] with D = ", features.size(2), ", got ", target.sizes());
+  for (const at::Tensor* t : {&features, &target}) {
+    TORCH_CHECK_VALUE(t->scalar_type() == weights.scalar_type() && t->device() == weights.device(),
+                      "features and target must share the dtype and device of weights");
+    NBF_CHECK_CONTIGUOUS(*t);
+  }
+  NBF_CHECK_CONTIGUOUS(weights);
+}
+
+// feature_moments' optional cotangents [B, H, W, O]; returns which are given.
+inline std::pair<bool, bool> check_moments_cotangents(const std::optional<at::Tensor>& grad_dot,
+                                                      const std::optional<at::Tensor>& grad_sq,
+                                                      const at::Tensor& indices, int64_t blocks,
+                                                      const at::Tensor& reference) {
+  const std::vector<int64_t> want{indices.size(0), indices.size(1), indices.size(2), blocks};
+  bool given[2] = {false, false};
+  const std::optional<at::Tensor>* gs[2] = {&grad_dot, &grad_sq};
+  for (int i = 0; i < 2; ++i) {
+    const std::optional<at::Tensor>& g = *gs[i];
+    if (!(g.has_value() && g->defined())) continue;
+    TORCH_CHECK_VALUE(g->sizes() == at::IntArrayRef(want), "moment cotangents must be [B, H, W, O], got ", g->sizes());
+    TORCH_CHECK_VALUE(g->device() == reference.device() && g->scalar_type() == reference.scalar_type(),
+                      "moment cotangents must be ", reference.scalar_type(), " on ", reference.device());
+    NBF_CHECK_CONTIGUOUS(*g);
+    given[i] = true;
+  }
+  return {given[0], given[1]};
 }
 
 }  // namespace nbf

@@ -48,4 +48,20 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> render_backward_cuda(
 std::tuple<at::Tensor, at::Tensor> splat_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,
                                                       const at::Tensor& image_features, int64_t num_kernels);
 
+// feature_moments (moments_cpu.cpp, moments_cuda.cu): indices, weights [B, H, W, K] (a render's
+// slots), features [N, O, D], target [B, H, W, D] -> dot, sqnorm [B, H, W, O] of the rendered
+// blocks Φ_o = Σ_s w_s features[k_s, o]; the backward gives the gradient of the weights alone.
+std::tuple<at::Tensor, at::Tensor> feature_moments_forward_cpu(const at::Tensor& indices, const at::Tensor& weights,
+                                                               const at::Tensor& features, const at::Tensor& target);
+at::Tensor feature_moments_backward_cpu(const at::Tensor& indices, const at::Tensor& weights,
+                                        const at::Tensor& features, const at::Tensor& target,
+                                        const std::optional<at::Tensor>& grad_dot,
+                                        const std::optional<at::Tensor>& grad_sq);
+std::tuple<at::Tensor, at::Tensor> feature_moments_forward_cuda(const at::Tensor& indices, const at::Tensor& weights,
+                                                                const at::Tensor& features, const at::Tensor& target);
+at::Tensor feature_moments_backward_cuda(const at::Tensor& indices, const at::Tensor& weights,
+                                         const at::Tensor& features, const at::Tensor& target,
+                                         const std::optional<at::Tensor>& grad_dot,
+                                         const std::optional<at::Tensor>& grad_sq);
+
 }  // namespace nbf

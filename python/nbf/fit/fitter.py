@@ -30,7 +30,7 @@ from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..camera import flip_180
 from . import priors as P
 from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
-                         bank_gram, likelihood)
+                         likelihood)
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
@@ -195,8 +195,6 @@ class Fitter:
         self.bank = bank.detach()
         self.background = (background.mean(0) if background.dim() == 2 else background).detach()
         self.body_model, self.gmm = body_model, gmm
-        # the bank is fixed: its Gram matrices once, for orientation_render="slots"
-        self._gram = bank_gram(self.bank) if config.orientation_render == "slots" else None
         dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
         self.limits = P.angle_limits_radians(dt, dev)
         self._states: dict = {}
@@ -223,8 +221,7 @@ class Fitter:
         mark("nbv")
         lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
                         cfg.robust if robust is None else robust, cfg.mask,
-                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render,
-                        self._gram)
+                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render)
         mark("likelihood")
         total = lk.loss
         if cfg.angle_limit_weight:

@@ -137,53 +137,17 @@ def _object_score_expression(R, Rw, observed, O):
     return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
 
 
-def bank_gram(bank: torch.Tensor) -> torch.Tensor:
-    """⟨φ_ko, φ_lo⟩ for every kernel pair and orientation: [N, N, O] (``"slots"`` mode)."""
-    return torch.einsum("kod,lod->klo", bank, bank)
-
-
-class _SlotTerms(torch.autograd.Function):
-    """(⟨Φ_o, f⟩, |Φ_o|²) [B, h, w, O] from the slot weights w [B, h, w, K] (the only input
-    with a gradient), with Φ_o = Σ_s w_s φ_{k_s o}.
-
-    Per slot it keeps d_so = ⟨φ_{k_s o}, f⟩ and c_so = Σ_t w_t ⟨φ_{k_s o}, φ_{k_t o}⟩ ([B, h, w,
-    K, O] each), so that ⟨Φ_o, f⟩ = Σ_s w_s d_so, |Φ_o|² = Σ_s w_s c_so and the backward is
-    ∂/∂w_s = g_dot d_so + 2 g_sq c_so (the Gram matrices are symmetric). Autograd of the plain
-    expression would keep the gathered Gram entries instead, K times as many.
-    """
-
-    @staticmethod
-    def forward(ctx, weights, idx, observed, bank, gram):
-        d = (bank[idx] * observed[:, :, :, None, None, :]).sum(-1)  # B x h x w x K x O
-        c = (weights[..., None, :, None] * gram[idx.unsqueeze(-1), idx.unsqueeze(-2)]).sum(-2)
-        w = weights.unsqueeze(-1)
-        ctx.save_for_backward(d, c)
-        return (w * d).sum(3), (w * c).sum(3)
-
-    @staticmethod
-    def backward(ctx, g_dot, g_sq):
-        d, c = ctx.saved_tensors
-        g = (g_dot.unsqueeze(3) * d + 2.0 * g_sq.unsqueeze(3) * c).sum(-1)
-        return g, None, None, None, None
-
-
 def slot_object_score(indices: torch.Tensor, weights: torch.Tensor, pi: torch.Tensor,
-                      observed: torch.Tensor, bank: torch.Tensor, gram: torch.Tensor
-                      ) -> torch.Tensor:
+                      observed: torch.Tensor, bank: torch.Tensor) -> torch.Tensor:
     """s_obj [B, h, w] from the render's slots instead of its feature image.
 
-    The rendered block Φ_o = Σ_s w_s φ_{k_s o} enters the score only through ⟨Φ_o, f⟩ =
-    Σ_s w_s ⟨φ_{k_s o}, f⟩ and |Φ_o|² = Σ_s Σ_t w_s w_t ⟨φ_{k_s o}, φ_{k_t o}⟩, so both come from
-    the K slots (indices, weights [B, h, w, K], empty slots weighted 0), the bank [N, O, D] and
-    its Gram matrices (``bank_gram``, [N, N, O]), and the O·D-channel image is never formed.
-    pi [B, h, w, O]: the rendered orientation weights; observed [B, h, w, D] (unit). Written
-    as gathers, products and sums, which torch.compile fuses into reductions that read the bank
-    and the Gram matrices from cache; run eagerly it materialises the gathered [B, h, w, K, O, D]
-    bank rows (fine for small batches, heavy at 32 × 80 × 80). The bank and the observed
-    features get no gradient (fitting holds them fixed).
+    The rendered block Φ_o = Σ_s w_s φ_{k_s o} enters the score only through ⟨Φ_o, f⟩ and
+    |Φ_o|², which ``nbf_ext.feature_moments`` forms from the K slots (indices, weights
+    [B, h, w, K]) and the bank [N, O, D], pixel by pixel, so the O·D-channel image is never
+    written or read. pi [B, h, w, O]: the rendered orientation weights; observed [B, h, w, D]
+    (unit). The bank and the observed features get no gradient (fitting holds them fixed).
     """
-    idx = indices.long().clamp_min(0)
-    dot, sq = _SlotTerms.apply(weights, idx, observed.detach(), bank.detach(), gram.detach())
+    dot, sq = nbf_ext.feature_moments(indices, weights, bank.detach(), observed.detach())
     u = dot / sq.clamp_min(_NORM_EPS ** 2).sqrt()  # the norm clamped as in object_score
     return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
 
@@ -246,8 +210,7 @@ def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, 
 def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch.Tensor,
                intrinsics: torch.Tensor, robust: bool, mask: str = "soft",
                max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE,
-               orientation_render: str = "one_call", gram: torch.Tensor | None = None
-               ) -> LikelihoodOutput:
+               orientation_render: str = "one_call") -> LikelihoodOutput:
     """Score a posed NBV against an observed feature map.
 
     Args:
@@ -265,8 +228,6 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
             orientation weights) or ``"slots"`` (the weights rendered alone, the blocks'
             score from the render's slots: ``slot_object_score``): same values, different
             costs (see ``_render_blocks``)
-        gram: ``bank_gram(bank)`` for ``"slots"`` (computed here when left out; a fitter
-            passes it, since the bank is fixed)
     """
     if mask not in MASK_RULES:
         raise ValueError(f"mask must be one of {MASK_RULES}, got {mask!r}")
@@ -280,8 +241,7 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
     r, rw = _render_blocks(nbv, out, bank, intrinsics, (h, w), max_kernels_per_pixel,
                            orientation_render)
     if orientation_render == "slots":
-        s_obj = slot_object_score(r.indices, r.weights, rw, observed, bank,
-                                  bank_gram(bank) if gram is None else gram)
+        s_obj = slot_object_score(r.indices, r.weights, rw, observed, bank)
     else:
         s_obj = object_score(r.features, rw, observed, O)
     m = foreground_mask(r, mask)
