@@ -225,7 +225,7 @@ def main(argv=None):
     ap.add_argument("--num-kernels", type=int, default=858)
     ap.add_argument("--dim", type=int, default=DIM)
     ap.add_argument("--size", type=int, default=SIZE, help="feature map side (80: a 320 crop)")
-    ap.add_argument("--orientation-renders", default="split,detached",
+    ap.add_argument("--orientation-renders", default="one_call",
                     help="extra FitConfig.orientation_render modes timed (one hypothesis, "
                          "graph on CUDA); empty: none")
     ap.add_argument("--compile", action="store_true",
@@ -234,7 +234,7 @@ def main(argv=None):
                          "compilation included, is recorded as compile_call_s")
     ap.add_argument("--compiled-renders", default="",
                     help="with --compile: FitConfig.orientation_render modes timed compiled as "
-                         "well (one hypothesis, graph on CUDA), e.g. slots; empty: none")
+                         "well (one hypothesis, graph on CUDA), e.g. one_call; empty: none")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's)")
     ap.add_argument("--out", default=None)
@@ -313,10 +313,14 @@ def main(argv=None):
     result["network_forward"] = network_forward(batch, device, repeats)
     net = result["network_forward"]
     if "resnet18" in net:
+        plain = "one_hypothesis_graph" if device.type == "cuda" else "one_hypothesis_eager"
         for depth in ("resnet18", "resnet50"):
-            best = "one_hypothesis_graph" if device.type == "cuda" else "one_hypothesis_eager"
-            t = net[depth]["median_s"] + result["fits"][best]["median_s"]
-            result[f"full_inference_one_hypothesis_{depth}_images_per_s"] = batch / t
+            # the plain step, and (with --compile) the compiled one, of the default config
+            for suffix, fit in (("", plain), ("_compiled", plain + "_compiled")):
+                if "median_s" not in result["fits"].get(fit, {}):
+                    continue
+                t = net[depth]["median_s"] + result["fits"][fit]["median_s"]
+                result[f"full_inference_one_hypothesis_{depth}{suffix}_images_per_s"] = batch / t
         ms = {k: round(v["median_s"] * 1e3, 2) for k, v in net.items()}
         print("network forward ms", json.dumps(ms))
     _meta.write_json(out, result, indent=1)

@@ -48,8 +48,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--compile", action="store_true", help="FitConfig(compile=True)")
     ap.add_argument("--two-hypotheses", action="store_true")
-    ap.add_argument("--orientation-render", default="one_call",
-                    help="FitConfig.orientation_render (e.g. slots)")
+    ap.add_argument("--orientation-render", default=FitConfig.orientation_render,
+                    help="FitConfig.orientation_render (default: FitConfig's)")
     ap.add_argument("--top", type=int, default=40)
     ap.add_argument("--device", default="cuda",
                     help="cpu: the operators by self time instead of kernels (a smoke test)")

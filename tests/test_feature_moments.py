@@ -109,6 +109,7 @@ def test_torch_compile_traces_it_and_its_backward():
     assert torch.equal(got[0][0], got[1][0]) and torch.equal(got[0][1], got[1][1])
 
 
+@pytest.mark.cuda
 @pytest.mark.skipif(not CUDA, reason="needs CUDA kernels and a GPU")
 @pytest.mark.parametrize("k", [1, 10, 32])
 @pytest.mark.parametrize("d", [6, 64, 70, 130])

@@ -383,17 +383,14 @@ def test_orientation_render_modes_agree(scene):
     s_bg = background_score(scene["bg"], obs)
     bp0, tr0 = perturbed_init(scene)
     losses, grads = {}, {}
-    for mode in ("one_call", "split", "detached", "slots"):
+    for mode in ("one_call", "detached", "slots"):
         bp6 = matrix_to_rot6d(bp0).requires_grad_(True)
         out = scene["nbv"](global_orient=scene["go"], body_pose=rot6d_to_matrix(bp6), transl=tr0)
         lk = likelihood(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"], robust=True,
                         orientation_render=mode)
         losses[mode] = lk.loss.detach()
         grads[mode] = torch.autograd.grad(lk.loss.sum(), bp6)[0]
-    # same renders up to float32 summation order (the split renders composite the same slots)
-    assert torch.allclose(losses["one_call"], losses["split"], atol=1e-6)
     assert torch.allclose(losses["one_call"], losses["detached"], atol=1e-6)
-    assert torch.allclose(grads["one_call"], grads["split"], atol=1e-5, rtol=1e-4)
     # the slots' score: the same dot products and norms, summed per pixel in another order
     assert torch.allclose(losses["one_call"], losses["slots"], atol=1e-6)
     assert torch.allclose(grads["one_call"], grads["slots"], atol=1e-5, rtol=1e-4)

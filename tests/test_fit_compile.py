@@ -14,7 +14,7 @@ from test_fit import observe, perturbed_init, scene  # noqa: F401  (scene: the f
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _compiled_against_eager(scene, dev, graph, orientation_render="one_call"):
+def _compiled_against_eager(scene, dev, graph, orientation_render="slots"):
     """Traces and fits of a short schedule, FitConfig(compile=True) vs the eager step."""
     from torch._dynamo.utils import counters
 
@@ -69,10 +69,10 @@ def test_the_compiled_step_graph_returns_the_loss_alone(scene):
     assert outputs == [1]
 
 
-def test_compiled_slot_score_steps_equal_eager_steps(scene):
-    # the score from the render's slots: its gathers must trace without a graph break too
+def test_compiled_one_call_steps_equal_eager_steps(scene):
+    # the score from the rendered blocks (the non-default render): no graph break either
     torch._dynamo.reset()
-    _compiled_against_eager(scene, torch.device("cpu"), graph=False, orientation_render="slots")
+    _compiled_against_eager(scene, torch.device("cpu"), graph=False, orientation_render="one_call")
 
 
 @pytest.mark.cuda

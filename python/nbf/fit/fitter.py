@@ -84,7 +84,7 @@ class FitConfig:
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
     mask: str = "soft"
-    orientation_render: str = "one_call"
+    orientation_render: str = "slots"
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False

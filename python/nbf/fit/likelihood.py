@@ -3,10 +3,12 @@
 Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit observed feature:
 
 * object score, the release's expected score over orientations: every orientation's kernel
-  features are rendered separately, each rendered map normalised per pixel (φ̂_oi), the
-  per-kernel orientation weights rendered the same way and normalised over o (π_oi), and
-  s_obj(i) = Σ_o π_oi ⟨φ̂_oi, f_i⟩. All of it is ONE render call: the kernel features are
-  the O feature blocks and the O weights side by side, [B, N, O·D + O].
+  features rendered separately (Φ_oi, the block of orientation o), each normalised per pixel,
+  the per-kernel orientation weights rendered the same way and normalised over o (π_oi), and
+  s_obj(i) = Σ_o π_oi ⟨Φ_oi, f_i⟩ / |Φ_oi|. By default (``"slots"``) only the O weights are
+  rendered, and ⟨Φ_oi, f_i⟩ and |Φ_oi|² come from the render's slots
+  (``nbf_ext.feature_moments``), so the O·D-channel image is never formed; ``"one_call"``
+  renders the blocks and the weights side by side, [B, N, O·D + O], in one call.
 * background score s_bg(i) = ⟨b, f_i⟩, b the normalised mean background feature.
 * foreground mask m_i: ``"soft"`` (default) the soft silhouette Σ_slots w clamped to [0, 1]
   (differentiable: the body is pulled onto pixels it explains better than the background),
@@ -34,7 +36,7 @@ import nbf_ext
 
 ROBUST_TEMPERATURE = 0.1  # release
 MASK_RULES = ("soft", "hard")
-ORIENTATION_RENDERS = ("one_call", "split", "detached", "slots")
+ORIENTATION_RENDERS = ("slots", "one_call", "detached")
 _NORM_EPS = 1e-6  # per-pixel normalisation of rendered maps; empty pixels stay 0
 
 
@@ -153,24 +155,18 @@ def slot_object_score(indices: torch.Tensor, weights: torch.Tensor, pi: torch.Te
 
 
 def _render_blocks(nbv, out, bank, intrinsics, size, k, mode):
-    """(RenderOutput with the orientation blocks first, rendered weights [B, h, w, O] or None
-    when they are the render's last O channels).
+    """(RenderOutput, rendered weights [B, h, w, O] or None when they are the render's last O
+    channels).
 
-    The renderer's backward scatters a feature gradient to every channel once any kernel
-    feature needs one; the orientation weights depend on the pose, so in ``"one_call"`` all
-    O·D + O channels get it. ``"split"`` renders the shared bank blocks (no gradient) and the
-    weights (O channels) in two calls; ``"detached"`` drops the weights' pose gradient;
-    ``"slots"`` renders the weights only (the blocks' score comes from the slots).
+    ``"slots"`` renders the weights only (the blocks' score comes from the slots). The
+    renderer's backward scatters a feature gradient to every channel once any kernel feature
+    needs one; the orientation weights depend on the pose, so in ``"one_call"`` all O·D + O
+    channels get it; ``"detached"`` drops the weights' pose gradient.
     """
-    N, O, D = bank.shape
     w = out.orientation_weights.to(bank.dtype)
     if mode == "slots":
         r = nbv.render(out, w.contiguous(), intrinsics, size, k)
         return r, r.features
-    if mode == "split":
-        r = nbv.render(out, bank.reshape(N, O * D), intrinsics, size, k)
-        rw = nbv.render(out, w.contiguous(), intrinsics, size, k)
-        return r, rw.features
     r = nbv.render(out, kernel_channels(bank, w.detach() if mode == "detached" else w),
                    intrinsics, size, k)
     return r, None
@@ -210,7 +206,7 @@ def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, 
 def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch.Tensor,
                intrinsics: torch.Tensor, robust: bool, mask: str = "soft",
                max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE,
-               orientation_render: str = "one_call") -> LikelihoodOutput:
+               orientation_render: str = "slots") -> LikelihoodOutput:
     """Score a posed NBV against an observed feature map.
 
     Args:
@@ -222,12 +218,10 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
         intrinsics: of the feature map [B, 4]
         robust: the outlier process on (True) or the plain loss
         mask: the foreground rule, ``"soft"`` or ``"hard"``
-        orientation_render: ``"one_call"`` (features and weights in one render),
-            ``"split"`` (the shared bank blocks without a feature gradient, the weights in a
-            second, O-channel render), ``"detached"`` (one call, no gradient through the
-            orientation weights) or ``"slots"`` (the weights rendered alone, the blocks'
-            score from the render's slots: ``slot_object_score``): same values, different
-            costs (see ``_render_blocks``)
+        orientation_render: ``"slots"`` (the weights rendered alone, the blocks' score from
+            the render's slots: ``slot_object_score``), ``"one_call"`` (blocks and weights in
+            one render) or ``"detached"`` (one call, no gradient through the orientation
+            weights): the same values up to float32 rounding, different costs
     """
     if mask not in MASK_RULES:
         raise ValueError(f"mask must be one of {MASK_RULES}, got {mask!r}")
