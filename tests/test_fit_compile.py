@@ -24,6 +24,9 @@ def _compiled_against_eager(scene, dev, graph, orientation_render="slots"):
     args = [t.to(dev) for t in (feats, scene["K"], scene["go"], bp0)]
     stages = (Stage(2, ("global_orient", "transl")), Stage(3, ("global_orient", "body_pose")))
     out = {}
+    # a fresh cache: an earlier test's compiled update of the same shapes would be reused and
+    # leave this one's graphs uncounted
+    torch._dynamo.reset()
     counters.clear()
     for compiled in (False, True):
         cfg = FitConfig(stages=stages, cuda_graph=graph, compile=compiled,
