@@ -245,17 +245,24 @@ def _check_render_args(means, precisions, features, intrinsics, image_size, k, c
     return means, precisions, features, intrinsics.to(means.dtype), (h, w), k, cutoff, near, absorptivity
 
 
-def _check_splat_args(indices, weights, image_features, num_kernels):
+def _check_slot_args(indices, weights):
+    """A render's slots as splat and feature_moments take them: indices [B, H, W, K] int32 or
+    int64, weights of the same shape, K in 1..32."""
     indices = _check_tensor("indices", indices, (torch.int32, torch.int64))
     weights = _check_tensor("weights", weights)
-    image_features = _check_tensor("image_features", image_features)
     if indices.dim() != 4:
         raise _shape_error("indices", "(B, H, W, K)", indices)
     if weights.shape != indices.shape:
         raise _shape_error("weights", f"{tuple(indices.shape)} (the shape of indices)", weights)
-    b, h, w, k = indices.shape
-    if not 1 <= k <= MAX_KERNELS_PER_PIXEL:
+    if not 1 <= indices.shape[-1] <= MAX_KERNELS_PER_PIXEL:
         raise _shape_error("indices", f"(B, H, W, K) with K in 1..{MAX_KERNELS_PER_PIXEL}", indices)
+    return indices, weights
+
+
+def _check_splat_args(indices, weights, image_features, num_kernels):
+    indices, weights = _check_slot_args(indices, weights)
+    image_features = _check_tensor("image_features", image_features)
+    b, h, w, _ = indices.shape
     if image_features.dim() != 4 or image_features.shape[:3] != (b, h, w):
         raise _shape_error("image_features", f"(B, H, W, D) with B, H, W = {b}, {h}, {w}", image_features)
     if image_features.dtype != weights.dtype:
@@ -268,17 +275,10 @@ def _check_splat_args(indices, weights, image_features, num_kernels):
 
 
 def _check_moments_args(indices, weights, features, target):
-    indices = _check_tensor("indices", indices, (torch.int32, torch.int64))
-    weights = _check_tensor("weights", weights)
+    indices, weights = _check_slot_args(indices, weights)
     features = _check_tensor("features", features)
     target = _check_tensor("target", target)
-    if indices.dim() != 4:
-        raise _shape_error("indices", "(B, H, W, K)", indices)
-    if weights.shape != indices.shape:
-        raise _shape_error("weights", f"{tuple(indices.shape)} (the shape of indices)", weights)
-    b, h, w, k = indices.shape
-    if not 1 <= k <= MAX_KERNELS_PER_PIXEL:
-        raise _shape_error("indices", f"(B, H, W, K) with K in 1..{MAX_KERNELS_PER_PIXEL}", indices)
+    b, h, w, _ = indices.shape
     if features.dim() != 3:
         raise _shape_error("features", "(N, O, D)", features)
     d = features.shape[-1]
