@@ -27,8 +27,7 @@ from pathlib import Path
 import torch
 
 from nbf.model import NetConfig
-from nbf.train import TrainConfig, Trainer
-from nbf.train.config import DataSettings, NBVSettings, OptimSettings
+from nbf.train import DataSettings, NBVSettings, OptimSettings, TrainConfig, Trainer
 from nbf.train.data import collate
 
 import _meta

@@ -1,4 +1,4 @@
-"""bench/ablation_config.py: an ablation changes only what it names and keeps the main budget."""
+"""experiments/ablation_config.py: an ablation changes only what it names and keeps the main budget."""
 
 import importlib.util
 import json
@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _module():
     spec = importlib.util.spec_from_file_location("ablation_config",
-                                                  ROOT / "bench" / "ablation_config.py")
+                                                  ROOT / "experiments" / "ablation_config.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -72,7 +72,7 @@ def test_committed_ablation_records_are_the_main_record_with_one_change(name):
     network's record, and its train.toml is that config (so the docs' commands remake it)."""
     from nbf.train.config import load_config
     mod = _module()
-    results = ROOT / "bench" / "results"
+    results = ROOT / "experiments" / "results"
     # records loaded as configs: a field added since they were written takes its default
     def record(path):
         return config_to_dict(config_from_dict(json.loads(path.read_text())))

@@ -1,4 +1,4 @@
-"""bench/fit_sweep.py: every variant is a valid `nbf eval` argument list, its FitConfig is the
+"""experiments/fit_sweep.py: every variant is a valid `nbf eval` argument list, its FitConfig is the
 one `nbf eval` builds from those arguments, and only the release row is the release."""
 
 import dataclasses
@@ -17,13 +17,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _module():
-    sys.path.insert(0, str(ROOT / "bench"))  # the script imports bench/_meta.py
+    saved = list(sys.path)  # the script puts bench/ on the path for bench/_meta.py
     try:
-        spec = importlib.util.spec_from_file_location("fit_sweep", ROOT / "bench" / "fit_sweep.py")
+        spec = importlib.util.spec_from_file_location("fit_sweep", ROOT / "experiments" / "fit_sweep.py")
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
     finally:
-        sys.path.remove(str(ROOT / "bench"))
+        sys.path[:] = saved
     return mod
 
 

@@ -1,5 +1,5 @@
 """The CUDA kernels against the CPU kernels, the reference and the contract. Skipped without a
-CUDA device (CI has none); run on the GPU machine, see bench/device_run.sh."""
+CUDA device (CI has none); run on the GPU machine, see experiments/device_run.sh."""
 
 
 import pytest

@@ -1,6 +1,6 @@
 """Where the GPU time of one render goes: per-kernel CUDA times from torch.profiler.
 
-    python bench/profile_kernels.py [--iters 20] [--out table.txt]
+    python experiments/profile_kernels.py [--iters 20] [--out table.txt]
 
 Profiles forward+backward (gradients to means) of the W-fit (D=128) and W-scale workloads of
 bench_render.py and prints, per workload, the CUDA kernels sorted by total device time (divide
@@ -11,12 +11,12 @@ bench_render.py.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
+from pathlib import Path
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
 from bench_render import Workload, make_inputs, workloads  # noqa: E402
 
 import nbf_ext  # noqa: E402

@@ -3,8 +3,8 @@ the 80 x 80 feature map, on synthetic people at their ground-truth pose
 (``nbf.nbv.quality.fit_quality``), for the defaults, the previous defaults, the release's
 A = 4000·I and a grid of settings.
 
-    python bench/nbv_fit_quality.py --population template --num 32 --seed 1 \
-        --out bench/results/nbv_fit_quality.json [--grid full] [--device cuda]
+    python experiments/nbv_fit_quality.py --population template --num 32 --seed 1 \
+        --out experiments/results/nbv_fit_quality.json [--grid full] [--device cuda]
 
 The settings were chosen on seed 100; report on another seed (default 1). ``--population``
 takes any population of ``SynthConfig`` (``template``, ``train``, ``test``:
@@ -17,7 +17,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -29,7 +31,8 @@ from nbf.nbv.quality import fit_quality
 from nbf.nbv import volume as V
 from nbf.nbv.volume import RenderSettings
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 # name → (from_body_model kwargs, render settings)
 NAMED = {
@@ -76,7 +79,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--grid", choices=sorted(GRIDS) + ["none"], default="small")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--out", default="bench/results/nbv_fit_quality.json")
+    ap.add_argument("--out", default="experiments/results/nbv_fit_quality.json")
     args = ap.parse_args()
     torch.manual_seed(0)
     bm = load_template()

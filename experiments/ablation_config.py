@@ -2,12 +2,12 @@
 
 An ablation model must see what the main model saw: the same network, data, seed, batch and
 number of steps. This takes the ``config.json`` a run wrote (``nbf train`` writes it beside its
-log; the default, ``bench/results/nbf_net/config.json``, is the main run's record: the first
-CPU network's until the GPU run of bench/device_train.sh is committed there), changes only
+log; the default, ``experiments/results/nbf_net/config.json``, is the main run's record: the first
+CPU network's until the GPU run of experiments/device_train.sh is committed there), changes only
 what the ablation names, and fixes the step count to the one the main run finished with (its
 time budget, if it had one, is dropped: the ablation trains exactly those steps).
 
-    python bench/ablation_config.py --ablation o1 --out o1.json [--from config.json] [--workers N]
+    python experiments/ablation_config.py --ablation o1 --out o1.json [--from config.json] [--workers N]
     nbf train --config o1.json --out runs/o1
 
 Ablations: ``o1`` (one orientation bin: features without 3D-aware orientation), ``o3`` (the
@@ -55,7 +55,7 @@ def ablation_config(main: dict, ablation: str, workers: int | None = None) -> di
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ablation", required=True, choices=sorted(ABLATIONS))
-    p.add_argument("--from", dest="source", default="bench/results/nbf_net/config.json")
+    p.add_argument("--from", dest="source", default="experiments/results/nbf_net/config.json")
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--out", required=True)
     a = p.parse_args()

@@ -7,17 +7,19 @@ pixels, labels from the engine's z-buffer) and the regression head's MPJPE / PA-
 PCKh (standard protocol, LSP-14; the prediction is the template posed with the predicted
 pose and β, the truth the test body's own skeleton).
 
-    PYTHONPATH=python:. python bench/eval_checkpoint.py --weights FILE --out F.json \
+    PYTHONPATH=python:. python experiments/eval_checkpoint.py --weights FILE --out F.json \
         [--num 256] [--seed 1000] [--device cuda] [--crop 320]
 
 ``--crop`` evaluates at another crop size than the shipped 320 px (a network trained at a
-smaller crop, such as the first stage of bench/results/nbf_net_cur).
+smaller crop, such as the first stage of experiments/results/nbf_net_cur).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
@@ -31,7 +33,8 @@ from nbf.model import kernel_identification, load_pretrained
 from nbf.nbv import NeuralBodyVolume
 from nbf.nbv.labels import feature_labels
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 
 @torch.no_grad()

@@ -10,13 +10,15 @@ no flip check, the full 40 + 80 steps. Reported per sample: MPJPE, PA-MPJPE (bot
 blind to depth) and the depth error of the body's centre (the mean of the 14 joints; the
 demo's people stand 27 to 38 m from a long-lens camera, so 0.3 m is about 1 %).
 
-    PYTHONPATH=python:. python bench/fit_schedule_oracle.py --out bench/results/fit_schedule_oracle_cpu.json
+    PYTHONPATH=python:. python experiments/fit_schedule_oracle.py --out experiments/results/fit_schedule_oracle_cpu.json
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,7 +27,8 @@ from nbf.data.demo_samples import load_samples
 from nbf.demo import _metrics, oracle_problem
 from nbf.fit import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Fitter
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 SCHEDULES = {"release (transl frozen in stage 2)": RELEASE_STAGES,
              "TRANSL_STAGES (transl free in both)": TRANSL_STAGES}

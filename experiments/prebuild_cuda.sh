@@ -2,13 +2,13 @@
 # Build the CUDA extension HERE (no GPU needed) for the GPU machine (Python 3.12, PyPI's torch
 # 2.11.0+cu130, sm_90), so that a device call need not build: carry .prebuilt with it.
 #
-# Usage (repo root): bash bench/prebuild_cuda.sh [NAME [COMMIT]]   -> .prebuilt/NAME/_C*.so
+# Usage (repo root): bash experiments/prebuild_cuda.sh [NAME [COMMIT]]   -> .prebuilt/NAME/_C*.so
 #   NAME    output folder under .prebuilt (default: new)
 #   COMMIT  build that commit's sources (git archive) instead of the working tree, e.g. the
-#           baseline of an A/B: bash bench/prebuild_cuda.sh main db7ab4f
+#           baseline of an A/B: bash experiments/prebuild_cuda.sh main db7ab4f
 # Needs CPython 3.12 (PY312=...), nvcc (CUDA_HOME, default /usr/local/cuda), the package index
 # once (torch 2.11.0 with its CUDA libraries, ~3 GB, into $VENV). About 3 minutes on 2 cores.
-# .prebuilt/NAME/sources.sha256 records the sources' hash (bench/source_hash.sh).
+# .prebuilt/NAME/sources.sha256 records the sources' hash (experiments/source_hash.sh).
 set -eu -o pipefail
 name=${1:-new}
 commit=${2:-}
@@ -40,7 +40,7 @@ t0=$SECONDS
 mkdir -p "$out"
 rm -f "$out"/*.so
 cp "$scratch"/nbf_ext/_C*.so "$out/"
-# shellcheck source=bench/source_hash.sh
-(cd "$scratch" && . "$root/bench/source_hash.sh" && nbf_source_hash) > "$out/sources.sha256"
+# shellcheck source=experiments/source_hash.sh
+(cd "$scratch" && . "$root/experiments/source_hash.sh" && nbf_source_hash) > "$out/sources.sha256"
 echo "${commit:-working tree}" > "$out/built_from.txt"
 echo "$name: $((SECONDS - t0)) s, $(du -h "$out"/_C*.so | cut -f1), sources $(cut -c1-12 "$out/sources.sha256")"

@@ -7,20 +7,22 @@ distribution, so an image-based estimate that does not beat it has learnt nothin
 pose from the image. The mean is taken over ``--train-num`` draws of the ``train``
 population (``--train-seed``; a seed no evaluation uses) and scored on ``--num`` draws of
 the ``test`` population (``--seed``) with the standard protocol, as ``nbf eval`` and
-bench/eval_checkpoint.py score theirs. Also written: the error of the medoid, the training
+experiments/eval_checkpoint.py score theirs. Also written: the error of the medoid, the training
 skeleton closest on average to the others (a real pose rather than a blurred one), and of an
 oracle that knows each test image's true global orientation and nothing else: the mean
 training skeleton in the body's own frame, turned by that orientation. The gap between the
 mean and the oracle is what reading the orientation alone can gain.
 
-    PYTHONPATH=python:. python bench/constant_baseline.py --out F.json \
+    PYTHONPATH=python:. python experiments/constant_baseline.py --out F.json \
         [--num 128] [--seed 7000] [--train-num 1024] [--train-seed 500]
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -31,7 +33,8 @@ from nbf.eval import evaluate_joints
 from nbf.eval.baseline import BASELINE_DRAWS, BASELINE_SEED, training_means
 from nbf.eval.metrics import mid_hip
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 
 def joints(population: str, num: int, seed: int):

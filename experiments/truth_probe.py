@@ -14,7 +14,7 @@ the floor of every row). Per image, with the fitter's total loss (likelihood and
 Every row's error, and the walk from the truth, is also split along the camera's axes (mean
 absolute root-relative error in x, y and depth z): what the image shows and what it hides.
 
-``--oracle`` does the same on bench/fit_oracle.py's perfect features (the init's fit re-run on
+``--oracle`` does the same on experiments/fit_oracle.py's perfect features (the init's fit re-run on
 them): how far the fit walks from the truth when only the template's difference from the person
 moves it.
 
@@ -22,9 +22,9 @@ If the fit from the truth stays there and the truth scores below the fit, the op
 not the features, loses the pose; if the fit walks away from the truth to a lower loss, the
 features' optimum is elsewhere and no schedule finds the truth on them.
 
-    PYTHONPATH=python:bench:. python bench/truth_probe.py --num 64 [--oracle] \
-        --save-joints bench/results/truth_probe/network_seed7000_n64_joints.npz \
-        --out bench/results/truth_probe/network_seed7000_n64_cpu.json
+    PYTHONPATH=python:. python experiments/truth_probe.py --num 64 [--oracle] \
+        --save-joints experiments/results/truth_probe/network_seed7000_n64_joints.npz \
+        --out experiments/results/truth_probe/network_seed7000_n64_cpu.json
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -51,8 +53,9 @@ from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.train.labels import batch_labels
 
-import _meta
-from fit_oracle import oracle_features
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
+from fit_oracle import oracle_features  # noqa: E402
 
 ROWS = ("truth", "init", "fit", "from_truth")
 
@@ -146,7 +149,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=7000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--oracle", action="store_true",
-                   help="fit and score the oracle features of bench/fit_oracle.py instead of "
+                   help="fit and score the oracle features of experiments/fit_oracle.py instead of "
                         "the network's (the probe's floor: the template is not the person)")
     p.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
                    help="a FitConfig field for both fits, as nbf eval takes it (repeatable)")

@@ -21,7 +21,7 @@ vectors carry one augmentation per image, so the training error shows the overfi
 ``--export FILE`` writes ``--weights`` with the new head in place of its own (``head_grid``
 in its config, the recipe under ``head_refit``).
 
-    PYTHONPATH=python:. python bench/head_probe.py --out F.json [--grid 2] [--init mean] \
+    PYTHONPATH=python:. python experiments/head_probe.py --out F.json [--grid 2] [--init mean] \
         [--train-chunks 3] [--steps 6000] [--cache DIR] [--export FILE]
 """
 
@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -52,7 +53,8 @@ from nbf.train import losses as L
 from nbf.train.config import LossSettings
 from nbf.train.trainer import REGRESSION_TERMS
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 TRAIN_KEYS = ("pose", "betas", "smpl_joints3d", "smpl_joints2d", "has_smpl", "has_smpl_joints")
 CACHED_TRAIN_KEYS = TRAIN_KEYS + ("keypoints3d",)  # the last for the training error only
@@ -135,7 +137,7 @@ def export_with_head(head: IterativeRegressor, a) -> None:
     out["net"] = {k: v for k, v in raw["net"].items() if not k.startswith("head.")}
     out["net"].update({f"head.{k}": v.detach().to(dtype) for k, v in head.state_dict().items()})
     out["net_config"] = dict(raw["net_config"], head_grid=a.grid)
-    out["head_refit"] = {"script": "bench/head_probe.py", "grid": a.grid, "init": a.init,
+    out["head_refit"] = {"script": "experiments/head_probe.py", "grid": a.grid, "init": a.init,
                          "train_population": "train", "train_seed": a.train_seed,
                          "train_images": a.train_num * a.train_chunks, "steps": a.steps,
                          "batch": a.batch, "lr": a.lr, "weight_decay": a.weight_decay,

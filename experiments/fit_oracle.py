@@ -17,14 +17,16 @@ itself improves a regression start. Settings: ``clean`` and ``random`` (the engi
 occluder on every image). Each row also gives how far the skeleton is turned as a whole from
 the truth (``nbf.eval.procrustes_rotation_deg``).
 
-    PYTHONPATH=python:. python bench/fit_oracle.py --num 16 --out bench/results/fit_oracle_cpu.json
+    PYTHONPATH=python:. python experiments/fit_oracle.py --num 16 --out experiments/results/fit_oracle_cpu.json
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -39,7 +41,8 @@ from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.train.labels import batch_labels
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 SETTINGS = {"clean": 0.0, "random": 1.0}  # occluder probability of the data engine
 

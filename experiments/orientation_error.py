@@ -5,14 +5,15 @@ This reads the per-image joints an eval run keeps (``samples.npz``) and reports,
 setting and method, the angle of that rotation (``nbf.eval.procrustes_rotation_deg``): its
 median, quartiles and the share of images turned by more than 45° and 90°, beside the MPJPE.
 
-    PYTHONPATH=python:. python bench/orientation_error.py bench/results/eval_cpu \\
-        --out bench/results/orientation_error_cpu.json
+    PYTHONPATH=python:. python experiments/orientation_error.py experiments/results/eval_cpu \\
+        --out experiments/results/orientation_error_cpu.json
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,8 @@ import torch
 
 from nbf.eval import procrustes_rotation_deg
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 THRESHOLDS = (45.0, 90.0)
 

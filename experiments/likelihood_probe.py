@@ -18,7 +18,7 @@ scores) the pipeline regresses and fits as ``nbf eval`` does; then, per image:
   axis through the root joint by ±45°, ±90° and 180° (pose and translation kept): how much the
   likelihood says about the body's yaw.
 
-    PYTHONPATH=python:. python bench/likelihood_probe.py --num 16 --out bench/results/likelihood_probe_cpu.json
+    PYTHONPATH=python:. python experiments/likelihood_probe.py --num 16 --out experiments/results/likelihood_probe_cpu.json
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
@@ -42,7 +44,8 @@ from nbf.model.unet import OUTPUT_STRIDE
 from nbf.train.labels import batch_labels
 from nbf.train.losses import halo_map
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 TURNS_DEG = (-90, -45, 45, 90, 180)
 HALO_PX = 2  # feature pixels (8 image pixels at stride 4) around the silhouette

@@ -1,18 +1,18 @@
 #!/usr/bin/env bash
 # One GPU call per ablation (H100 / H200, Python 3.12 + torch 2.11, no network): the paper's
 # ablation model NAME (o1: one orientation bin; nocontrast: no contrastive term; o3: the
-# release's O = 3) trained with the main run's exact budget (bench/ablation_config.py: its
-# config, seed and final step count from bench/results/nbf_net/config.json), exported,
+# release's O = 3) trained with the main run's exact budget (experiments/ablation_config.py: its
+# config, seed and final step count from experiments/results/nbf_net/config.json), exported,
 # measured like the main one (kernel identification, regression), then both networks scored
 # by `nbf eval` on the same AdvOcc@80 crops (searched with the main network's regression). Carry
-# [".whl", ".prebuilt/new"] as for bench/device_train.sh. The main record must be a run from
+# [".whl", ".prebuilt/new"] as for experiments/device_train.sh. The main record must be a run from
 # scratch (ablation_config refuses a fine-tune: its budget includes its init network's
-# training): the first CPU network's (bench/results/nbf_net/) by default, or NBF_ABL_FROM=FILE, a
-# from-scratch GPU run of bench/device_train.sh (without NBF_TRAIN_INIT), committed first;
+# training): the first CPU network's (experiments/results/nbf_net/) by default, or NBF_ABL_FROM=FILE, a
+# from-scratch GPU run of experiments/device_train.sh (without NBF_TRAIN_INIT), committed first;
 # then NBF_ABL_MAIN=FILE names the network that record trained, scored beside the ablation
 # (default: the shipped network, which matches no record since it is a fine-tune; carry the
 # file, e.g. runs/abl, since network weights other than the shipped one are not committed).
-#   bash bench/device_ablations.sh o1   ->  $OUT/nbf_net_o1.pt, $OUT/results.tar
+#   bash experiments/device_ablations.sh o1   ->  $OUT/nbf_net_o1.pt, $OUT/results.tar
 set -u -o pipefail
 NAME=${1:?usage: device_ablations.sh o1|nocontrast|o3}
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
@@ -23,12 +23,12 @@ export PYTHONPATH=$PWD:$PWD/python:/tmp/site:/tmp/cv
 RES=/tmp/res; mkdir -p $RES
 pack() { tar cf $OUT/results.tar -C $RES . 2> /dev/null; }
 nvidia-smi -L; date
-. bench/source_hash.sh
+. experiments/source_hash.sh
 rm -f nbf_ext/_C*.so
 if [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ]; then cp .prebuilt/new/_C*.so nbf_ext/ && echo "prebuilt new"
 else echo "building"; (NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > $RES/build.log 2>&1) || { tail -20 $RES/build.log; pack; exit 1; }; fi
 python3 -c "import cv2, nbf_ext; assert nbf_ext.has_cuda_kernels()" || exit 1
-python3 bench/ablation_config.py --ablation $NAME --workers 15 ${NBF_ABL_FROM:+--from $NBF_ABL_FROM} \
+python3 experiments/ablation_config.py --ablation $NAME --workers 15 ${NBF_ABL_FROM:+--from $NBF_ABL_FROM} \
   --out $RES/train_$NAME.json || exit 1
 R=runs/$NAME
 # no time budget: the ablation trains the main run's steps; the timeout only guards the call
@@ -42,7 +42,7 @@ steps = json.load(open('$RES/train_$NAME.json'))['steps']
 last = [json.loads(l) for l in open('$R/log.jsonl')][-1]['step']
 sys.exit(0 if last == steps else f'{last} of {steps} steps: not the main run budget')" || { pack; exit 1; }
 python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '$OUT/nbf_net_$NAME.pt'))" && cp $R/log.jsonl $R/loss_curve.png $R/config.json $RES/
-pack; date; timeout 60 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net_$NAME.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
+pack; date; timeout 60 python3 experiments/eval_checkpoint.py --weights $OUT/nbf_net_$NAME.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
 pack; date
 left=$((LIMIT - SECONDS - 10))
 echo "nbf eval with ${left} s left"

@@ -4,12 +4,12 @@
 # test people, the truth probe (does its likelihood prefer the true pose?), the data-path bench,
 # the fit bench and, in the time left, `nbf eval`. Carry
 # [".whl", ".prebuilt/new"]: trimesh's wheel (the image lacks it) and the module from
-# bench/prebuild_cuda.sh new; ".cv2" too only where the image's OpenCV does not import. $OUT
+# experiments/prebuild_cuda.sh new; ".cv2" too only where the image's OpenCV does not import. $OUT
 # gets nbf_net.pt and results.tar (logs, JSON, figures; re-made after every stage, so a call
 # stopped at its limit keeps what finished). A run longer than one call:
 # NBF_TRAIN_TOTAL_SECONDS=900 on two or more calls in a row (below).
 # (.whl: pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl trimesh;
-# bash bench/device_prep.sh makes it and .prebuilt/new in one go.)
+# bash experiments/device_prep.sh makes it and .prebuilt/new in one go.)
 # (.cv2/cv2_4.10.tar.xz: pip download --no-deps --only-binary=:all: --python-version 3.12
 # opencv-python-headless==4.10.0.84, unzip it, tar cJf the contents; 30 MB, half a call's carry.)
 set -u -o pipefail
@@ -21,7 +21,7 @@ export PYTHONPATH=$PWD:$PWD/python:/tmp/site:/tmp/cv
 RES=/tmp/res; mkdir -p $RES
 pack() { tar cf $OUT/results.tar -C $RES . 2> /dev/null; }
 nvidia-smi -L; nproc; date
-. bench/source_hash.sh
+. experiments/source_hash.sh
 rm -f nbf_ext/_C*.so
 if [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ]; then cp .prebuilt/new/_C*.so nbf_ext/ && echo "prebuilt new"
 else echo "building"; (NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > $RES/build.log 2>&1) || { tail -20 $RES/build.log; pack; exit 1; }; fi
@@ -49,8 +49,8 @@ tr=$!
 pack; date; wait $tr; tail -4 $RES/train_stdout.log; tail -1 $R/log.jsonl
 python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '$OUT/nbf_net.pt'))" && cp $R/log.jsonl $R/loss_curve.png $R/config.json $RES/
 # NBF_EVAL_NUM=0 / NBF_FIT_SECONDS=0 skip the checkpoint evaluation / the fit bench (a short call)
-pack; date; [ "${NBF_EVAL_NUM:-256}" -gt 0 ] && timeout 70 python3 bench/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
-pack; date; timeout 60 python3 bench/truth_probe.py --weights $OUT/nbf_net.pt --num 64 --device cuda --out $RES/truth_probe.json 2>&1 | tail -13
+pack; date; [ "${NBF_EVAL_NUM:-256}" -gt 0 ] && timeout 70 python3 experiments/eval_checkpoint.py --weights $OUT/nbf_net.pt --num ${NBF_EVAL_NUM:-256} --workers 15 --out $RES/checkpoint_eval.json 2>&1 | tail -2
+pack; date; timeout 60 python3 experiments/truth_probe.py --weights $OUT/nbf_net.pt --num 64 --device cuda --out $RES/truth_probe.json 2>&1 | tail -13
 pack; date; [ "${NBF_DATA_BENCH:-1}" = 1 ] && timeout 70 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --out $RES/data_cuda.json 2>&1 | tail -10
 # the fit's throughput, plain graph and torch.compile'd (Triton compiles each batch shape once)
 pack; date; [ "${NBF_FIT_SECONDS:-100}" -gt 0 ] && timeout ${NBF_FIT_SECONDS:-100} python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --compile \

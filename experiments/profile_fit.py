@@ -1,6 +1,6 @@
 """Where a fit's GPU time goes: the kernels of one whole ``Fitter.fit`` call, by total time.
 
-    python bench/profile_fit.py --batch 32 --compile --out bench/results/logs/profile_fit.json
+    python experiments/profile_fit.py --batch 32 --compile --out experiments/results/logs/profile_fit.json
 
 The scene is bench_fit's (858 kernels, O = 4, D = 64, 80 x 80 maps, oracle features). After a
 warm-up call (compilation, graph capture), one call runs under ``torch.profiler`` with CUDA
@@ -16,14 +16,16 @@ import argparse
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import torch
 from torch.profiler import ProfilerActivity, profile
 
 from nbf.fit import FitConfig, Fitter
 
-import _meta
-from bench_fit import scene, sync
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
+from bench_fit import scene, sync  # noqa: E402
 
 # name fragments -> part of the step (first match wins; inductor names its fused kernels after
 # the operations they hold)

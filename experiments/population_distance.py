@@ -1,6 +1,6 @@
 """How far the template is from the shipped populations: fit and measure.
 
-    python bench/population_distance.py [--device cpu] [--train-bodies 6] [--poses 2]
+    python experiments/population_distance.py [--device cpu] [--train-bodies 6] [--poses 2]
 
 For every test body and the first ``--train-bodies`` train bodies, at the rest pose and at
 ``--poses`` random poses (the synthetic engine's pose sampler, seeded): the template's β (10 and
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -29,7 +30,8 @@ from nbf.body.population import load_population
 from nbf.body.shape_fit import fit_shape, project_betas
 from nbf.data.pose_sampler import PoseSampler
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "population_distance.json"
 SEED = 0

@@ -1,6 +1,6 @@
 """A/B of two builds of the compiled module on the same GPU, interleaved.
 
-    python bench/ab_modules.py --module main=.prebuilt/main/_C.so --module new=.prebuilt/new/_C.so \
+    python experiments/ab_modules.py --module main=.prebuilt/main/_C.so --module new=.prebuilt/new/_C.so \
         --rounds 2 --only "W-fit D=128,W-scale,W-dense" --out ab.json
 
 Each round runs bench/bench_render.py once per module, in turn, each in its own process (two
@@ -20,14 +20,14 @@ import subprocess
 import sys
 import tempfile
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+BENCH_RENDER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "bench", "bench_render.py")
 PASSES = ("forward", "forward_backward", "graph_forward", "graph_forward_backward")
 
 
 def run_once(name, lib, args, tmp, r):
     out = os.path.join(tmp, f"{name}_{r}.json")
     env = dict(os.environ, NBF_EXT_LIBRARY=os.path.abspath(lib))
-    cmd = [sys.executable, os.path.join(HERE, "bench_render.py"), "--device", args.device, "--no-reference",
+    cmd = [sys.executable, BENCH_RENDER, "--device", args.device, "--no-reference",
            "--repeats", str(args.repeats), "--out", out]
     if args.only:
         cmd += ["--only", args.only]

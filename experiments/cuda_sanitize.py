@@ -1,7 +1,7 @@
 """Small CUDA scenes for `compute-sanitizer --tool memcheck`: every family of the tests,
 adversarial kernels, N = 0, tile lists that overflow, forward, backward (both modes) and splat.
 
-    compute-sanitizer --tool memcheck --error-exitcode 1 python bench/cuda_sanitize.py
+    compute-sanitizer --tool memcheck --error-exitcode 1 python experiments/cuda_sanitize.py
 """
 
 import os

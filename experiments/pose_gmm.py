@@ -8,7 +8,7 @@ an optimistic prior: the test images' poses come from the same sampler (other se
 user's real images are not drawn from it, so it measures what a well-matched pose prior buys
 the fitter, not what a user should fit with (``nbf.fit.load_gmm_prior`` reads SMPLify's file).
 
-    PYTHONPATH=python python bench/pose_gmm.py --out runs/pose_gmm_08.pkl
+    PYTHONPATH=python python experiments/pose_gmm.py --out runs/pose_gmm_08.pkl
 """
 
 from __future__ import annotations

@@ -9,16 +9,18 @@ median angle by which the regression's skeleton is turned from the truth
 while the head predicts one direction for every image. ``--pose-weight`` overrides the
 rotation term's weight (the release's 60).
 
-    PYTHONPATH=python:. python bench/orientation_probe.py --crop 128 --batch 16 --steps 600 \\
-        --out bench/results/orientation_probe_cpu.json
+    PYTHONPATH=python:. python experiments/orientation_probe.py --crop 128 --batch 16 --steps 600 \\
+        --out experiments/results/orientation_probe_cpu.json
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -30,7 +32,8 @@ from nbf.train import Trainer
 from nbf.train.config import load_config
 from nbf.train.data import collate
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 CONFIG = PRETRAINED_PATH.parent / "nbf_net_train.toml"
 

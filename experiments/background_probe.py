@@ -9,14 +9,16 @@ body, and the share of body pixels called body.
 The bank's best row is an upper bound on the fitter's object score at a pixel (the fitter
 scores only the kernels rendered there), so this measures the background side alone.
 
-    PYTHONPATH=python:bench python bench/background_probe.py --num 64 --seed 7000 \\
-        --out bench/results/background_probe_cpu.json
+    PYTHONPATH=python python experiments/background_probe.py --num 64 --seed 7000 \\
+        --out experiments/results/background_probe_cpu.json
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -26,7 +28,8 @@ from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.fit.pipeline import NBFPipeline
 from nbf.nbv.labels import feature_labels
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 TOPK = (16, 128)
 

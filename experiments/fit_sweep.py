@@ -13,15 +13,17 @@ A variant is a list of ``nbf eval`` arguments (``--fit-option K=V``, ``--fit-ste
 the arguments of the variant with the lowest MPJPE averaged over the settings (ties: the first),
 one per line, for a shell to pass on.
 
-    PYTHONPATH=python:bench:. python bench/fit_sweep.py --num 128 --settings clean advocc80 \
-        --out bench/results/fit_sweep/selection_seed7000.json --best /tmp/best_args.txt
+    PYTHONPATH=python:. python experiments/fit_sweep.py --num 128 --settings clean advocc80 \
+        --out experiments/results/fit_sweep/selection_seed7000.json --best /tmp/best_args.txt
 """
 
 from __future__ import annotations
 
 import argparse
 import shlex
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,7 +34,8 @@ from nbf.eval.report import paired_difference
 from nbf.eval.runner import EvalConfig, EvalModel, evaluate_setting, setting_metrics, synth_data
 from nbf.fit.pipeline import NBFPipeline
 
-import _meta
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
+import _meta  # noqa: E402
 
 # name -> nbf eval arguments. The release first: every other row is read against it.
 VARIANTS = {

@@ -4,9 +4,9 @@
 # build, then the peers (gsplat) on the same inputs. $OUT gets tests_cuda.log, res_usage.txt
 # (registers of both modules), ab.json and peers.json; the rest goes to stdout.
 #
-#   NBF_COMMIT=<sha> bash bench/device_run.sh [all|tests|ab|peers]
+#   NBF_COMMIT=<sha> bash experiments/device_run.sh [all|tests|ab|peers]
 #
-# Beforehand, here (no GPU needed): bash bench/device_prep.sh main, which makes .whl, .whl_peers
+# Beforehand, here (no GPU needed): bash experiments/device_prep.sh main, which makes .whl, .whl_peers
 # (gsplat 1.5.3; the image has its needs), .prebuilt/new and .prebuilt/main (the baseline, the
 # module before the cleanup at db7ab4f); carry [".whl", ".whl_peers", ".prebuilt"]. A
 # .prebuilt/new whose sources differ from the checkout's is rebuilt there (about 2 minutes).
@@ -24,8 +24,8 @@ if [ -n "$wheels" ]; then
 fi
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi -L; python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
-. bench/source_hash.sh
-# The modules: prebuilt here (bench/prebuild_cuda.sh) when their sources match, else built now,
+. experiments/source_hash.sh
+# The modules: prebuilt here (experiments/prebuild_cuda.sh) when their sources match, else built now,
 # both at once (about 2-3 minutes on 16 cores): this checkout's into nbf_ext/, the baseline's
 # from .prebuilt/main_src.tar (git archive of its commit) into .prebuilt/main/.
 build_in() {  # $1: source folder, $2: log name
@@ -59,14 +59,14 @@ rc=0
 if [ "$what" = all ] || [ "$what" = tests ]; then
   timeout 240 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 \
     | tee "$OUT/tests_cuda.log" | tail -5 || rc=1
-  timeout 120 compute-sanitizer --tool memcheck --error-exitcode 1 python3 bench/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
+  timeout 120 compute-sanitizer --tool memcheck --error-exitcode 1 python3 experiments/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
   echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -3 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"
 fi
 # No compilation beside the timings: wait for gsplat's (at most 240 s from its start).
 [ -n "${gsplat_pid:-}" ] && wait "$gsplat_pid"
 if [ "$what" = all ] || [ "$what" = ab ]; then
   if ls .prebuilt/main/_C*.so > /dev/null 2>&1; then
-    timeout 300 python3 bench/ab_modules.py --module main="$(ls .prebuilt/main/_C*.so)" --module new="$new" \
+    timeout 300 python3 experiments/ab_modules.py --module main="$(ls .prebuilt/main/_C*.so)" --module new="$new" \
       --rounds "${NBF_AB_ROUNDS:-2}" --out "$OUT/ab.json" 2>&1 | tail -16
   else
     echo "no .prebuilt/main: A/B skipped"
