@@ -170,7 +170,7 @@ def _oracle_mode(samples, scale, log):
     nbv, go, bp0, tr0, betas = o.nbv, o.global_orient, o.body_pose0, o.transl0, o.betas
     # the start is known to face the right way (no flip check), and the translation stays free
     # in stage 2 (TRANSL_STAGES): from these starts the release's frozen translation ends
-    # worse (bench/fit_schedule_oracle.py, docs/fit.md)
+    # worse (docs/fit.md, Schedule)
     cfg = FitConfig(stages=TRANSL_STAGES, flip_check=False, cuda_graph=False)
     fitter = Fitter(nbv, o.bank, o.bg, scale_steps(cfg, scale), body_model=o.body)
     t0 = time.perf_counter()

@@ -25,7 +25,7 @@ from typing import Dict, List, Optional
 import numpy as np
 
 SAMPLES_PATH = Path(__file__).parent / "assets" / "demo_samples.npz"
-SEED = 1000  # the held-out evaluation seed of bench/eval_checkpoint.py
+SEED = 1000  # the held-out evaluation seed (nbf eval's default draw)
 INDICES = (0, 1, 2, 3)
 OCCLUDED = (3,)  # which of them get the AdvOcc@80 patch
 ADVOCC_PATCH_REF = 80  # px at the protocol's 224 px reference crop: 114 px at 320

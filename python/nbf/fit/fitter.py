@@ -47,7 +47,7 @@ class Stage:
 RELEASE_STAGES = (Stage(40, ("global_orient", "transl")), Stage(80, ("global_orient", "body_pose")))
 # The release's schedule freezes the translation after stage 1, where it was fitted under the
 # init's (wrong) limb pose, so stage 2 cannot undo a depth error made there. This variant keeps
-# the translation free in stage 2 as well (bench/fit_schedule_oracle.py compares the two).
+# the translation free in stage 2 as well (docs/fit.md, Schedule, compares the two).
 TRANSL_STAGES = (Stage(40, ("global_orient", "transl")),
                  Stage(80, ("global_orient", "body_pose", "transl")))
 # the names `nbf fit` and `nbf eval` take for them (--fit-schedule)

@@ -19,7 +19,7 @@ labels of the same sample (``labels.py``):
 * background weight share: the render weight that falls outside the silhouette, of all the
   weight (what an unmasked splat would learn from background pixels).
 
-Takes tensors only (no ``nbf.data``): the bench script and the tests feed it synthetic samples.
+Takes tensors only (no ``nbf.data``): the tests feed it synthetic samples.
 """
 
 from __future__ import annotations
