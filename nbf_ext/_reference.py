@@ -18,8 +18,20 @@ second cancels catastrophically in float32 for a kernel 35 m away with A = 4000 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
+
+from ._checks import check_moments_args, check_render_args, check_splat_args
+
+
+class RenderOutput(NamedTuple):
+    """Outputs of :func:`nbf_ext.render` and :func:`render_reference` (channel-last, like gsplat's
+    ``render_colors``)."""
+
+    features: torch.Tensor  # [B, H, W, D]  sum_m w_m phi[idx_m]
+    weights: torch.Tensor  # [B, H, W, K]  w_m per slot, 0 where empty
+    indices: torch.Tensor  # [B, H, W, K]  int32 kernel index per slot, -1 where empty
 
 SQRT_E = math.exp(0.5)
 
@@ -111,9 +123,7 @@ def render_reference(
     pixel_chunk: int = 1024,
 ):
     """Pure-PyTorch ``render``: same arguments and outputs as :func:`nbf_ext.render`."""
-    from . import RenderOutput, _check_render_args
-
-    means, precisions, features, intrinsics, (h, w), k, cutoff, near, absorptivity = _check_render_args(
+    means, precisions, features, intrinsics, (h, w), k, cutoff, near, absorptivity = check_render_args(
         means, precisions, features, intrinsics, image_size, max_kernels_per_pixel, cutoff, near, absorptivity
     )
     b, n = means.shape[:2]
@@ -160,9 +170,7 @@ def render_reference(
 
 def splat_reference(indices: torch.Tensor, weights: torch.Tensor, image_features: torch.Tensor, num_kernels: int):
     """Pure-PyTorch ``splat``: sums [B, N, D] and weight_sums [B, N]."""
-    from . import _check_splat_args
-
-    indices, weights, image_features, num_kernels = _check_splat_args(indices, weights, image_features, num_kernels)
+    indices, weights, image_features, num_kernels = check_splat_args(indices, weights, image_features, num_kernels)
     b, h, w, k = indices.shape
     dim = image_features.shape[-1]
     idx = indices.reshape(b, h * w * k).long()
@@ -183,9 +191,7 @@ def feature_moments_reference(indices: torch.Tensor, weights: torch.Tensor, feat
                               target: torch.Tensor):
     """Pure-PyTorch ``feature_moments``: the rendered blocks formed outright ([B, H, W, O, D]),
     then their dot with the target and squared norm, each [B, H, W, O]."""
-    from . import _check_moments_args
-
-    indices, weights, features, target = _check_moments_args(indices, weights, features, target)
+    indices, weights, features, target = check_moments_args(indices, weights, features, target)
     used = (indices >= 0) & (indices < features.shape[0])
     rows = features[torch.where(used, indices, 0).long()]  # B x H x W x K x O x D
     blocks = ((weights * used)[..., None, None] * rows).sum(3)
