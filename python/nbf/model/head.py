@@ -11,8 +11,8 @@ labels beyond the pose, shape and joints that every training source has.
 Input: the bottleneck and decoder stages (features of every scale), each average-pooled to
 ``grid`` × ``grid`` cells and flattened into one vector per image. ``grid = 1`` is HMR's
 global pool; it keeps which channels fire but not where, and a small from-scratch backbone
-then holds little of the articulation in it (docs/training.md, "The head"), so 2 × 2
-cells keep a coarse layout (upper / lower, left / right half) at four times the input width.
+then holds little of the articulation in it (measured with a head refit on a frozen U-Net), so
+2 × 2 cells keep a coarse layout (upper / lower, left / right half) at four times the input width.
 Parameters start at a mean (upright body facing the camera, rest pose, β = 0, s = 0.9) and are
 refined ``iterations`` times: θ ← θ + MLP([pooled, θ]).
 """
