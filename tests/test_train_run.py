@@ -113,9 +113,10 @@ def test_the_classify_form_scores_against_the_banks_background_model(tmp_path, m
 
 
 def test_tiny_run_fits_the_global_orientation_of_its_batch(tmp_path):
-    # The CPU-trained network predicts one facing direction for every image (docs/eval.md);
-    # this checks that the regression terms can turn the head's global orientation at all
-    # (gradient path, 6D parametrisation, label frames agreeing) on eight memorised images.
+    # The CPU-trained network predicts one facing direction for every image
+    # (experiments/notes/eval.md); this checks that the regression terms can turn the head's
+    # global orientation at all (gradient path, 6D parametrisation, label frames agreeing) on
+    # eight memorised images.
     torch.manual_seed(0)
     n = 8
     cfg = tiny_config(crop=64, batch_size=n,
