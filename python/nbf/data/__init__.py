@@ -22,6 +22,7 @@ from .occlusion import (OcclusionConfig, Patch, advocc_grid_size, advocc_patch_s
                         advocc_patches, advocc_positions)
 from .pipeline import AugmentConfig, PipelineConfig, denormalize_image, process
 from .pose_sampler import ANGLE_LIMITS_DEG, PoseSampler, PoseSamplerConfig
+from . import imgops
 from .raster import Fragments, rasterize
 from .shards import ShardDataset, write_shards
 from .synth import SynthConfig, SynthPeople

@@ -83,12 +83,15 @@ def _face_table(tri: torch.Tensor, height: int, width: int):
     return coef, torch.stack([x0, y0, bw.clamp_min(1)], dim=1), count
 
 
-def _covered(coef: torch.Tensor, box: torch.Tensor, count: torch.Tensor, width: int):
+def _covered(coef: torch.Tensor, box: torch.Tensor, count: torch.Tensor, width: int,
+             base: torch.Tensor):
     """All (face, pixel) pairs with the pixel centre inside the face: face t [C], flat pixel
-    [C] and the barycentrics over depth, w_i = l_i / z_i [C, 3]."""
-    t = torch.repeat_interleave(torch.arange(len(count)), count)
+    [C] (``base`` [F] + row · width + column: faces of several images index one buffer) and the
+    barycentrics over depth, w_i = l_i / z_i [C, 3]."""
+    dev = count.device
+    t = torch.repeat_interleave(torch.arange(len(count), device=dev), count)
     start = torch.cumsum(count, 0) - count
-    o = torch.arange(len(t)) - start.index_select(0, t)  # offset inside the face's box
+    o = torch.arange(len(t), device=dev) - start.index_select(0, t)  # offset inside the box
     b = box.index_select(0, t)
     row = torch.div(o, b[:, 2], rounding_mode="floor")
     px = b[:, 0] + (o - row * b[:, 2])
@@ -100,7 +103,8 @@ def _covered(coef: torch.Tensor, box: torch.Tensor, count: torch.Tensor, width: 
     l2 = 1.0 - l0 - l1
     keep = torch.nonzero((l0 >= 0) & (l1 >= 0) & (l2 >= 0)).squeeze(1)
     w = torch.stack([l0, l1, l2], dim=1).index_select(0, keep) * c[:, 6:].index_select(0, keep)
-    return t.index_select(0, keep), (py * width + px).index_select(0, keep), w
+    pix = base.index_select(0, t) + py * width + px
+    return t.index_select(0, keep), pix.index_select(0, keep), w
 
 
 def rasterize(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: int,
@@ -113,29 +117,46 @@ def rasterize(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: i
         height, width: output size in pixels.
         face_mask: optional [F] bool, faces to consider (e.g. back-face culling).
     """
-    tri = verts_px.to(torch.float32)[faces]  # F x 3 x 3
+    face, bary, depth = rasterize_batch(verts_px[None], faces, height, width,
+                                        None if face_mask is None else face_mask[None])
+    return Fragments(face[0], bary[0], depth[0])
+
+
+def rasterize_batch(verts_px: torch.Tensor, faces: torch.Tensor, height: int, width: int,
+                    face_mask: torch.Tensor | None = None):
+    """:func:`rasterize` of B meshes of one topology at once, on any device: the same
+    candidates, depth test and ties per image (images never compete for a pixel).
+
+    Args:
+        verts_px: [B, V, 3]; faces [F, 3] int64; face_mask: optional [B, F] bool.
+    Returns: face [B, H, W] int64 (−1 background), bary [B, H, W, 3], depth [B, H, W].
+    """
+    B, dev = verts_px.shape[0], verts_px.device
+    F_ = faces.shape[0]
+    tri = verts_px.to(torch.float32)[:, faces].reshape(B * F_, 3, 3)  # BF x 3 x 3
     keep = (tri[:, :, 2] > _NEAR).all(dim=1)
     if face_mask is not None:
-        keep &= face_mask
-    fids = torch.nonzero(keep).squeeze(1)
+        keep &= face_mask.reshape(B * F_)
+    fids = torch.nonzero(keep).squeeze(1)  # global ids b · F + f
     coef, box, count = _face_table(tri[fids], height, width)
-
-    face_buf = torch.full((height * width,), -1, dtype=torch.int64)
-    bary_buf = torch.zeros((height * width, 3), dtype=torch.float32)
-    depth_buf = torch.full((height * width,), float("inf"), dtype=torch.float32)
+    n = B * height * width
+    face_buf = torch.full((n,), -1, dtype=torch.int64, device=dev)
+    bary_buf = torch.zeros((n, 3), dtype=torch.float32, device=dev)
+    depth_buf = torch.full((n,), float("inf"), dtype=torch.float32, device=dev)
     if int(count.sum()) > 0:
-        t, pix, w = _covered(coef, box, count, width)
+        base = torch.div(fids, F_, rounding_mode="floor") * (height * width)
+        t, pix, w = _covered(coef, box, count, width, base)
         iz = w.sum(1)  # inverse depth at the pixel, linear in screen space
-        best = torch.zeros(height * width, dtype=torch.float32).scatter_reduce(
+        best = torch.zeros(n, dtype=torch.float32, device=dev).scatter_reduce(
             0, pix, iz, reduce="amax", include_self=True)
         win = iz >= best.index_select(0, pix)
         # Ties (shared edges at equal depth): keep the highest face index, deterministically.
-        tie = torch.full((height * width,), -1, dtype=torch.int64).scatter_reduce(
+        tie = torch.full((n,), -1, dtype=torch.int64, device=dev).scatter_reduce(
             0, pix[win], t[win], reduce="amax", include_self=True)
         win = torch.nonzero(win & (t == tie.index_select(0, pix))).squeeze(1)
         pw, izw = pix.index_select(0, win), iz.index_select(0, win)
-        face_buf[pw] = fids.index_select(0, t.index_select(0, win))
+        face_buf[pw] = fids.index_select(0, t.index_select(0, win)) % F_
         bary_buf[pw] = w.index_select(0, win) / izw[:, None]
         depth_buf[pw] = 1.0 / izw
-    return Fragments(face_buf.view(height, width), bary_buf.view(height, width, 3),
-                     depth_buf.view(height, width))
+    return (face_buf.view(B, height, width), bary_buf.view(B, height, width, 3),
+            depth_buf.view(B, height, width))

@@ -219,18 +219,25 @@ def procedural_texture(rng: np.random.Generator, size: int = 256,
     return np.clip(img * shade + grain, 0, 255).astype(np.uint8)
 
 
-def _random_crop(rng: np.random.Generator, img: np.ndarray, height: int,
-                 width: int) -> np.ndarray:
-    """A random crop of ``img`` at a random scale, resized to [height, width, 3]."""
-    h, w = img.shape[:2]
+def crop_window(rng: np.random.Generator, h: int, w: int, height: int,
+                width: int) -> Tuple[int, int, int, int, bool]:
+    """The random window of :func:`_random_crop` on an [h, w] image for a [height, width]
+    output: (y, x, crop height, crop width, mirrored). The GPU engine draws the same."""
     scale = rng.uniform(0.5, 1.0)
     ch = max(2, int(min(h, w * height / width) * scale))
     cw = max(2, int(ch * width / height))
     cw, ch = min(cw, w), min(ch, h)
     y = int(rng.integers(0, h - ch + 1))
     x = int(rng.integers(0, w - cw + 1))
+    return y, x, ch, cw, bool(rng.uniform() < 0.5)
+
+
+def _random_crop(rng: np.random.Generator, img: np.ndarray, height: int,
+                 width: int) -> np.ndarray:
+    """A random crop of ``img`` at a random scale, resized to [height, width, 3]."""
+    y, x, ch, cw, flip = crop_window(rng, img.shape[0], img.shape[1], height, width)
     crop = img[y:y + ch, x:x + cw]
-    if rng.uniform() < 0.5:
+    if flip:
         crop = crop[:, ::-1]
     return cv2.resize(np.ascontiguousarray(crop), (width, height), interpolation=cv2.INTER_LINEAR)
 

@@ -1,0 +1,538 @@
+"""The synthetic people engine on the GPU: the CPU engine's samples, made in batches on a device.
+
+:class:`SynthPeople` (``synth.py``) renders one sample at a time with NumPy and OpenCV. This
+module makes the same samples for a batch of indices at once on any torch device, in two
+stages:
+
+* **plan** (host, cheap): every random draw of sample (seed, index) and of its augmentation
+  (seed, epoch, index), in the CPU engine's order from the same generators — pose, person,
+  rotation, framing, outfit, background and occluder texture windows, occluder outlines, crop
+  parameters, colour gains — as a few small arrays (:meth:`SynthPeopleGPU.plan`). No pixels.
+* **paint** (device, batched): posing, framing, projection, the z-buffer rasterization
+  (:func:`nbf.data.raster.rasterize_batch`), shading, backgrounds, occluders, the labels,
+  then the crop pipeline's warp, fill, colour and normalization
+  (:meth:`SynthPeopleGPU.paint`), with OpenCV's calls replaced by their tensor twins
+  (:mod:`nbf.data.imgops`).
+
+For a (seed, index) the two engines differ only by float rounding: the mesh is posed and
+projected on another device (a pixel whose centre lies on a triangle edge may change face),
+and a few OpenCV calls round differently (:mod:`nbf.data.imgops` says which and by how much).
+:func:`device_batches` feeds the trainer: plans from DataLoader workers, paint on a side CUDA
+stream one batch ahead, batches handed over on the device.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+from typing import Dict, Iterator, List, Optional, Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nbf.body.population import MeshPopulation
+
+from . import imgops
+from .appearance import (HAIR, SHOES, SKIN, TOP, BOTTOM, sample_outfit, cloth_pattern_mask)
+from .geometry import matrix_to_axis_angle
+from .pipeline import (CropParams, _camera, _rot3, crop_matrix, normalize_batch,
+                       sample_crop_params, transform_body)
+from .raster import front_facing, rasterize_batch
+from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX
+from .synth import SynthConfig, SynthPeople, augmentation_rng, global_rotation
+from .textures import ProceduralTextures, crop_window
+
+#: Most outline vertices of an occluder (cv2.ellipse2Poly at its finest step: 360 / 5 + 1).
+MAX_OUTLINE = 73
+MAX_OCCLUDERS = 2
+_TEX_FIELDS = 6  # texture window: bank index, y, x, height, width, mirrored
+_BLUR_SIGMA_MAX = 3.0  # the CPU engine's background blur: σ ~ U(1, 3)
+
+
+def ellipse_outline(center, axes, angle: float) -> np.ndarray:
+    """The polygon cv2.ellipse fills for a filled ellipse (integer centre and semi-axes, angle in
+    degrees, rounded as OpenCV does): [N, 2] float vertices, every ``delta`` degrees."""
+    r = max(axes)
+    delta = 90 if r < 3 else 30 if r < 10 else 18 if r < 15 else 5
+    a = np.deg2rad(int(np.rint(angle)) % 360)
+    t = np.deg2rad(np.minimum(np.arange(0, 360 + delta, delta), 360))
+    x, y = axes[0] * np.cos(t), axes[1] * np.sin(t)
+    return np.stack([center[0] + x * np.cos(a) - y * np.sin(a),
+                     center[1] + x * np.sin(a) + y * np.cos(a)], 1)
+
+
+class _Draws:
+    """Texture-window draws of one sample, recorded in the order the CPU engine makes them."""
+
+    def __init__(self, bank_len: int, bank_hw):
+        self.n, (self.h, self.w) = bank_len, bank_hw
+
+    def window(self, rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+        tex = int(rng.integers(0, self.n))  # ProceduralTextures._choose
+        y, x, ch, cw, flip = crop_window(rng, self.h, self.w, height, width)
+        return np.array([tex, y, x, ch, cw, flip], np.int64)
+
+
+class SynthPeopleGPU:
+    """The samples of ``SynthPeople(config)`` made in batches on ``device``.
+
+    ``plan(indices)`` draws them on the host; ``paint(plan)`` returns the batch dict of
+    ``collate([SynthPeople(config)[i] for i in indices])`` on the device (same keys, dtypes
+    and shapes). Needs a population of people ("train" / "test") and procedural textures.
+    """
+
+    def __init__(self, config: SynthConfig = SynthConfig(), device="cpu"):
+        self.cpu = SynthPeople(config)
+        if not isinstance(self.cpu.population, MeshPopulation):
+            raise ValueError(f"the GPU engine renders a population of people (train / test), "
+                             f"got population={config.population!r}")
+        if not isinstance(self.cpu.textures, ProceduralTextures):
+            raise ValueError("the GPU engine needs procedural textures (background_dir=None)")
+        if config.pipeline.crop_size != config.crop_size:
+            raise ValueError(f"the GPU engine needs pipeline.crop_size == crop_size, got "
+                             f"{config.pipeline.crop_size} and {config.crop_size}")
+        self.config = config
+        self.device = torch.device(device)
+        self.epoch = 0
+        bank = np.stack(self.cpu.textures.bank)
+        self._draws = _Draws(len(bank), bank.shape[1:3])
+        self.bank = torch.from_numpy(bank).to(self.device)
+        pop = self.cpu.population
+        self.population = MeshPopulation.__new__(MeshPopulation)
+        self.population.__dict__.update(pop.__dict__)
+        self.population = self.population.to(self.device)
+        self.faces = self.population.faces
+        self.vertex_parts = self.population.vertex_parts
+        self.template_vertex = self.population.template_vertex
+        self.mirror = torch.from_numpy(np.array(self.cpu.surface_mirror, np.int64)).to(
+            self.device)
+        self.K = torch.from_numpy(self.cpu.camera_matrix()).to(self.device)
+
+    def __len__(self) -> int:
+        return len(self.cpu)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    # ------------------------------------------------------------------ plan (host)
+
+    def plan_one(self, index: int, epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
+        """Every draw of sample ``index`` (and of its augmentation in ``epoch``), as arrays."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        cfg, ds = self.config, self.cpu
+        S = cfg.crop_size
+        rng = np.random.default_rng([cfg.seed, index])
+        _, body_pose = ds.sampler.sample(rng)
+        person = ds.population.sample(rng)
+        R, _ = global_rotation(rng, cfg.tilt_deg)
+        orient = matrix_to_axis_angle(R).astype(np.float32)
+        fill = rng.uniform(*cfg.fill_range)
+        offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0
+        outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)
+        if person.sleeve is not None:
+            outfit = dataclasses.replace(outfit, sleeve=person.sleeve, leg=person.leg)
+        # background (SynthPeople._background)
+        keep = rng.uniform(0.3, 1.0)
+        mix = keep * np.eye(3) + (1.0 - keep) / 3.0
+        bg_tex = self._draws.window(rng, S, S)
+        bg_mat = rng.uniform(0.7, 1.3, 3)[:, None] * mix
+        sigma = rng.uniform(1.0, 3.0) if rng.uniform() < 0.3 else 0.0
+        # occluders (SynthPeople._occluders)
+        outline = np.zeros((MAX_OCCLUDERS, MAX_OUTLINE, 2), np.float32)
+        n_outline = np.zeros(MAX_OCCLUDERS, np.int64)
+        occ_tex = np.zeros((MAX_OCCLUDERS, _TEX_FIELDS), np.int64)
+        if rng.uniform() < cfg.occluder_prob:
+            for k in range(int(rng.integers(1, 3))):
+                w, h = (rng.uniform(*cfg.occluder_size, 2) * S).astype(int)
+                cx, cy = rng.uniform(0, S, 2)
+                if rng.uniform() < 0.5:
+                    box = ((float(cx), float(cy)), (float(w), float(h)),
+                           float(rng.uniform(0, 180)))
+                    pts = cv2.boxPoints(box).astype(np.int32)
+                else:
+                    axes = (int(w // 2), int(h // 2))
+                    angle = float(rng.uniform(0, 180))
+                    pts = ellipse_outline((int(cx), int(cy)), axes, angle)
+                outline[k, :len(pts)] = pts
+                n_outline[k] = len(pts)
+                occ_tex[k] = self._draws.window(rng, S, S)
+        aug = self._plan_augment(index, self.epoch if epoch is None else epoch)
+        # pipeline.transform_body's pose: all of it is drawn here
+        raw = dict(pose=np.concatenate([orient, body_pose]), keypoints3d=np.zeros((14, 4)),
+                   smpl_joints3d=np.zeros((24, 4)), transl=np.zeros(3))
+        aug["pose_out"] = transform_body(raw, CropParams((0.0, 0.0), 1.0, float(aug["rot_deg"]),
+                                                         bool(aug["flip"])))["pose"]
+        return dict(index=np.int64(index), body=np.int64(person.index), orient=orient,
+                    body_pose=body_pose, betas=person.betas.astype(np.float32),
+                    fill=np.float64(fill), offset=offset,
+                    sleeve=np.float32(outfit.sleeve), leg=np.float32(outfit.leg),
+                    colors=outfit.colors.astype(np.float32),
+                    second=outfit.second.astype(np.float32),
+                    pattern=outfit.pattern.astype(np.int64),
+                    period=outfit.period.astype(np.float32),
+                    light=outfit.light_dir.astype(np.float32),
+                    ambient=np.float32(outfit.ambient), diffuse=np.float32(outfit.diffuse),
+                    bg_tex=bg_tex, bg_mat=bg_mat, sigma=np.float64(sigma), outline=outline,
+                    n_outline=n_outline, occ_tex=occ_tex, **aug)
+
+    def _plan_augment(self, index: int, epoch: int) -> Dict[str, np.ndarray]:
+        """The crop pipeline's draws (``pipeline.process``) and what follows from them alone."""
+        cfg = self.config
+        pc, S = cfg.pipeline, cfg.crop_size
+        aug = pc.augment
+        rng = augmentation_rng(cfg.seed, epoch, index)
+        centre = ((S - 1) / 2.0, (S - 1) / 2.0)
+        params = sample_crop_params(rng, centre, float(S), aug)
+        m = crop_matrix(params, S)
+        identity = np.allclose(m, [[1, 0, 0], [0, 1, 0]])
+        fill_tex = np.full(_TEX_FIELDS, -1, np.int64)
+        gain = np.ones(3)
+        if aug is not None:
+            if not identity and rng.uniform() < aug.background_fill_prob:
+                fill_tex = self._draws.window(rng, S, S)
+            if aug.color_noise > 0:
+                gain = rng.uniform(1 - aug.color_noise, 1 + aug.color_noise, size=3)
+        patch = np.array([0, 0, 0], np.int64)
+        patch_tex = np.full(_TEX_FIELDS, -1, np.int64)
+        if pc.occlusion.prob > 0 and rng.uniform() < pc.occlusion.prob:
+            from .occlusion import random_patch
+
+            p = random_patch(rng, S, pc.occlusion.size_range)
+            patch = np.array([p.x, p.y, p.size], np.int64)
+            patch_tex = self._draws.window(rng, p.size, p.size)
+        K = self.cpu.camera_matrix()
+        raw_cam = dict(focal=np.array([K[0, 0], K[1, 1]], np.float64),
+                       principal_point=K[:2, 2].astype(np.float64))
+        return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
+                    K_out=_camera(raw_cam, m, params),
+                    L=_rot3(params.rotation, params.flip), rot_deg=np.float64(params.rotation),
+                    flip=np.bool_(params.flip), box_size=np.float32(params.box_size),
+                    augmented=np.bool_(aug is not None))
+
+    def plan(self, indices: Sequence[int], epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
+        """The plans of ``indices`` stacked: each key [B, ...]."""
+        plans = [self.plan_one(int(i), epoch) for i in indices]
+        return {k: np.stack([p[k] for p in plans]) for k in plans[0]}
+
+    # ------------------------------------------------------------------ paint (device)
+
+    @torch.no_grad()
+    def paint(self, plan: Dict, normalize: Optional[bool] = None) -> Dict[str, torch.Tensor]:
+        """The batch of ``plan`` on this engine's device (see the class docstring)."""
+        dev = self.device
+        p = {k: (v if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))).to(
+            dev, non_blocking=True) for k, v in plan.items()}
+        body = self._pose(p)
+        frag = self._rasterize(body["verts"])
+        image, labels = self._paint_people(p, body, frag)
+        return self._crop(p, plan, body, image, labels, normalize)
+
+    def _pose(self, p) -> Dict[str, torch.Tensor]:
+        cfg = self.config
+        out = self.population(p["body"], p["orient"], p["body_pose"])
+        verts, joints, lsp = out.vertices, out.joints, out.joints_lsp
+        # weak-perspective framing → perspective translation, as SynthPeople._sample_body
+        lo, hi = verts[..., :2].amin(1), verts[..., :2].amax(1)
+        s = 2.0 * p["fill"] / (hi - lo).amax(-1).double()
+        txy = (-(lo + hi) / 2.0).double() + p["offset"] / s[:, None]
+        tz = 2.0 * self.cpu.focal / (cfg.crop_size * s)
+        transl = torch.cat([txy, tz[:, None]], 1).float()
+        return dict(verts=verts + transl[:, None], joints=joints + transl[:, None],
+                    lsp=lsp + transl[:, None], transl=transl,
+                    rest_verts=self.population.rest_vertices[p["body"]],
+                    rest_joints=self.population.rest_joints[p["body"]])
+
+    def _rasterize(self, verts: torch.Tensor, chunk: int = 64):
+        S = self.config.crop_size
+        z = verts[..., 2:3]
+        uv = (verts @ self.K.T)[..., :2] / z.clamp_min(1e-6)
+        vpx = torch.cat([uv, z], -1)
+        faces, ccw = self.faces, self.cpu.outward_ccw
+        mask = torch.stack([front_facing(v, faces, ccw) for v in verts])
+        frags = [rasterize_batch(vpx[i:i + chunk], faces, S, S, mask[i:i + chunk])
+                 for i in range(0, len(verts), chunk)]
+        return tuple(torch.cat(t) for t in zip(*frags))  # face, bary [B, S, S(, 3)]
+
+    def _textures(self, win: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        """Texture windows [B, 6] → uint8 [B, height, width, 3] (ProceduralTextures.sample)."""
+        w = win.long()
+        return imgops.resize_crops(self.bank, w[:, 0], w[:, 1], w[:, 2], w[:, 3], w[:, 4],
+                                   w[:, 5].bool(), height, width)
+
+    def _background(self, p) -> torch.Tensor:
+        S = self.config.crop_size
+        img = imgops.transform3(self._textures(p["bg_tex"], S, S), p["bg_mat"])
+        blur = (p["sigma"] > 0).nonzero().squeeze(1)
+        if len(blur):
+            size = imgops.gaussian_kernel_size(_BLUR_SIGMA_MAX)
+            img[blur] = imgops.gaussian_blur(img[blur], p["sigma"][blur], size)
+        return img
+
+    def _paint_people(self, p, body, frag):
+        S = self.config.crop_size
+        face, bary, _ = frag
+        B = face.shape[0]
+        m = face >= 0
+        b, _, _ = m.nonzero(as_tuple=True)
+        f = face[m]
+        tri = self.faces[f]  # P x 3
+        w = bary[m]
+        verts = body["verts"]
+        normals = _vertex_normals(verts, self.faces) * (1.0 if self.cpu.outward_ccw else -1.0)
+        n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
+        rest_px = (body["rest_verts"][b[:, None], tri] * w[..., None]).sum(1)
+        near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
+        part_px = self.vertex_parts[near]
+        region = _surface_regions(part_px, rest_px, body["rest_joints"][b], p["sleeve"][b],
+                                  p["leg"][b])
+        color = _shade(region, rest_px, n_px, p, b)
+        image = self._background(p)
+        image[m] = color.round().to(torch.uint8)
+        occ = torch.zeros(B, S, S, dtype=torch.bool, device=self.device)
+        for k in range(MAX_OCCLUDERS):
+            rows = (p["n_outline"][:, k] > 0).nonzero().squeeze(1)
+            if not len(rows):
+                continue
+            shape = imgops.fill_convex(p["outline"][rows, k], p["n_outline"][rows, k], S, S)
+            tex = self._textures(p["occ_tex"][rows, k], S, S)
+            image[rows] = torch.where(shape[..., None], tex, image[rows])
+            occ[rows] |= shape
+        part_map = torch.zeros(B, S, S, dtype=torch.uint8, device=self.device)
+        part_map[m] = (part_px + 1).to(torch.uint8)
+        surface = torch.full((B, S, S), -1, dtype=torch.int16, device=self.device)
+        surface[m] = self.template_vertex[near].to(torch.int16)
+        labels = dict(silhouette=m.to(torch.uint8), part_map=part_map,
+                      occlusion_mask=occ.to(torch.uint8), surface_map=surface,
+                      keypoints2d=self._to2d(body["lsp"], occ),
+                      smpl_joints2d=self._to2d(body["joints"], occ))
+        return image, labels
+
+    def _to2d(self, pts: torch.Tensor, occ: torch.Tensor) -> torch.Tensor:
+        """SynthPeople._labels' to2d: [B, J, 3] pixels and visibility (0 outside / occluded)."""
+        S = self.config.crop_size
+        uv = pts @ self.K.T
+        xy = uv[..., :2] / uv[..., 2:3]
+        ix = torch.round(xy).long().clamp(0, S - 1)
+        inside = (xy[..., 0] >= -0.5) & (xy[..., 0] < S - 0.5) & (xy[..., 1] >= -0.5) \
+            & (xy[..., 1] < S - 0.5)
+        hit = occ[torch.arange(len(occ), device=occ.device)[:, None], ix[..., 1], ix[..., 0]]
+        vis = (inside & ~hit).float()
+        return torch.cat([xy, vis[..., None]], -1)
+
+    def _crop(self, p, plan, body, image, labels, normalize) -> Dict[str, torch.Tensor]:
+        """pipeline.process for the batch: warp, fill, colour, patch, labels through the crop."""
+        cfg = self.config
+        S = cfg.crop_size
+        m = plan["m"] if not isinstance(plan["m"], torch.Tensor) else plan["m"].cpu().numpy()
+        out: Dict[str, torch.Tensor] = {}
+        crop = imgops.warp_affine(image, m, S)
+        for key in ("silhouette", "part_map", "occlusion_mask"):
+            out[key] = imgops.warp_affine(labels[key], m, S, nearest=True)
+        surface = imgops.warp_affine(labels["surface_map"], m, S, nearest=True, border=-1)
+        flip = p["flip"]
+        mirrored = torch.where(surface >= 0, self.mirror[surface.long().clamp_min(0)].to(
+            torch.int16), surface)
+        out["surface_map"] = torch.where(flip[:, None, None], mirrored, surface)
+        fill = (p["fill_tex"][:, 0] >= 0).nonzero().squeeze(1)
+        if len(fill):
+            ones = torch.ones(len(fill), image.shape[1], image.shape[2], dtype=torch.uint8,
+                              device=self.device)
+            inside = imgops.warp_affine(ones, m[fill.cpu().numpy()], S, nearest=True)
+            tex = self._textures(p["fill_tex"][fill], S, S)
+            crop[fill] = torch.where(inside[..., None] > 0, crop[fill], tex)
+        # colour: clip(v · gain) truncated, per channel (pipeline._color_and_fill's table)
+        lut = (torch.arange(256, dtype=torch.float32, device=self.device).double()[None, :, None]
+               * p["lut_gain"][:, None, :]).clamp(0, 255).to(torch.uint8)  # B x 256 x 3
+        aug = p["augmented"]
+        bidx = torch.arange(len(crop), device=self.device)[:, None, None, None]
+        cidx = torch.arange(3, device=self.device)[None, None, None, :]
+        recoloured = lut[bidx, crop.long(), cidx]
+        crop = torch.where(aug[:, None, None, None], recoloured, crop)
+        occ = out["occlusion_mask"]
+        patch = (p["patch"][:, 2] > 0).nonzero().squeeze(1)
+        for r in patch.tolist():
+            x, y, size = (int(v) for v in plan["patch"][r])
+            tex = self._textures(p["patch_tex"][r:r + 1], size, size)[0]
+            x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + size, S), min(y + size, S)
+            if x1 > x0 and y1 > y0:
+                crop[r, y0:y1, x0:x1] = tex[y0 - y:y1 - y, x0 - x:x1 - x]
+                occ[r, y0:y1, x0:x1] = 1
+        out["occlusion_mask"] = occ
+        md = torch.from_numpy(np.asarray(m, np.float64)).to(self.device)
+        for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
+            kp = labels[key]
+            xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
+            kp = torch.cat([xy, kp[..., 2:]], -1)
+            kp = torch.where(flip[:, None, None], kp[:, list(perm)], kp)
+            out[key] = _visibility(kp, S, p["patch"])
+        out.update(self._body_labels(p, body))
+        out["K"] = p["K_out"].float()
+        norm = cfg.pipeline.normalize if normalize is None else normalize
+        out["image"] = normalize_batch(crop) if norm else crop
+        one = torch.ones(len(crop), device=self.device)
+        out["betas"] = p["betas"].float()
+        for key in ("has_smpl", "has_keypoints3d", "has_smpl_joints", "has_transl",
+                    "has_camera", "has_silhouette"):
+            out[key] = one
+        out["center"] = torch.full((len(crop), 2), (S - 1) / 2.0, device=self.device)
+        out["box_size"] = p["box_size"].float()
+        out["rotation"] = p["rot_deg"].float()
+        out["flipped"] = flip.float()
+        out["index"] = p["index"].long()
+        return out
+
+    def _body_labels(self, p, body) -> Dict[str, torch.Tensor]:
+        """pipeline.transform_body: the pose from the plan, joints and translation through
+        L = flip ∘ Q on the device."""
+        flip, L = p["flip"], p["L"]
+        out = dict(pose=p["pose_out"].float())
+        for key, pts, perm in (("keypoints3d", body["lsp"], LSP_FLIP_PERM),
+                               ("smpl_joints3d", body["joints"], SMPL_FLIP_PERM)):
+            j = pts.double() @ L.transpose(1, 2)
+            j = torch.where(flip[:, None, None], j[:, list(perm)], j)
+            out[key] = torch.cat([j, torch.ones_like(j[..., :1])], -1).float()
+        root, t = body["joints"][:, 0].double(), body["transl"].double()
+        out["transl"] = ((L @ root[..., None])[..., 0] - (root - t)).float()
+        return out
+
+
+def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
+    """occlusion.visibility_after_occlusion for a batch; patch [B, 3] (x, y, side; side 0 =
+    none)."""
+    x, y = kp[..., 0], kp[..., 1]
+    hidden = (x < -0.5) | (x >= S - 0.5) | (y < -0.5) | (y >= S - 0.5)
+    px, py, size = (patch[:, i, None].float() for i in range(3))
+    under = (size > 0) & (x >= px - 0.5) & (x < px + size - 0.5) & (y >= py - 0.5) \
+        & (y < py + size - 0.5)
+    return torch.cat([kp[..., :2], torch.where(hidden | under, 0.0, kp[..., 2])[..., None]], -1)
+
+
+def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """appearance.vertex_normals for a batch [B, V, 3]."""
+    v0, v1, v2 = verts[:, faces[:, 0]], verts[:, faces[:, 1]], verts[:, faces[:, 2]]
+    fn = torch.linalg.cross(v1 - v0, v2 - v0)
+    n = torch.zeros_like(verts)
+    for i in range(3):
+        n.index_add_(1, faces[:, i], fn)
+    return F.normalize(n, dim=-1, eps=1e-12)
+
+
+def _isin(parts: torch.Tensor, names) -> torch.Tensor:
+    ids = torch.tensor([SMPL_INDEX[n] for n in names], device=parts.device)
+    return torch.isin(parts, ids)
+
+
+def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
+    """appearance.surface_regions with per-point joints [P, 24, 3], sleeve and leg [P]."""
+    from .appearance import _ARM, _HEAD, _LEG, _TORSO
+
+    J = lambda name: joints[:, SMPL_INDEX[name]]  # noqa: E731
+    x, y, z = rest[:, 0].abs(), rest[:, 1], rest[:, 2]
+    region = torch.full_like(parts, SKIN)
+    torso = _isin(parts, _TORSO | _HEAD)
+    arm, leg_v = _isin(parts, _ARM), _isin(parts, _LEG)
+    region[torso & (y < J("neck")[:, 1] - 0.03)] = TOP
+    region[torso & (y < J("spine1")[:, 1])] = BOTTOM
+    sh, wr = J("left_shoulder")[:, 0].abs(), J("left_wrist")[:, 0].abs()
+    region[arm & (x < sh + sleeve * (wr - sh))] = TOP
+    hip, ankle = J("left_hip")[:, 1], J("left_ankle")[:, 1]
+    region[leg_v & (y > hip - leg * (hip - ankle))] = BOTTOM
+    region[leg_v & (y < ankle + 0.03)] = SHOES
+    head = parts == SMPL_INDEX["head"]
+    hj = J("head")
+    region[head & ((y > hj[:, 1] + 0.08) | ((z < hj[:, 2]) & (y > hj[:, 1] - 0.04)))] = HAIR
+    return region
+
+
+def _shade(region, rest, normal, p, b) -> torch.Tensor:
+    """appearance.shade with each point's own sample's outfit (b [P] the sample of a point)."""
+    base = p["colors"][b, region]
+    alt = p["second"][b, region]
+    pat = p["pattern"][b, region]
+    period = p["period"][b, region]
+    use_alt = cloth_pattern_mask(pat, rest[:, 0] + rest[:, 2], rest[:, 1], period)
+    albedo = torch.where(use_alt[:, None], alt, base)
+    lambert = (normal * p["light"][b]).sum(1).clamp_min(0.0)
+    return (albedo * (p["ambient"][b] + p["diffuse"][b] * lambert)[:, None]).clamp(0, 255)
+
+
+class _PlanSet(torch.utils.data.Dataset):
+    """Plans of batches of indices, for DataLoader workers (the host half of the engine)."""
+
+    def __init__(self, engine: SynthPeopleGPU, batches: List[List[int]], epoch: int):
+        self.engine, self.batches, self.epoch = engine, batches, epoch
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, i: int):
+        return self.engine.plan(self.batches[i], self.epoch)
+
+
+def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers: int = 8,
+                   prefetch: int = 2) -> Iterator[Dict[str, torch.Tensor]]:
+    """Batches of ``engine`` for lists of indices, on its device: plans drawn by ``workers``
+    DataLoader processes, painted on a side CUDA stream one batch ahead of the consumer (on
+    the CPU, in the calling thread)."""
+    batches = list(batches)
+    # the workers need a CPU-only copy of the planner: the engine's device tensors stay here
+    planner = _Planner(engine)
+    loader = torch.utils.data.DataLoader(
+        _PlanSet(planner, batches, engine.epoch), batch_size=None, shuffle=False,
+        num_workers=workers, prefetch_factor=prefetch if workers > 0 else None,
+        pin_memory=engine.device.type == "cuda")
+    if engine.device.type != "cuda":
+        for plan in loader:
+            yield engine.paint(plan)
+        return
+    stream = torch.cuda.Stream(engine.device)
+    q: "queue.Queue" = queue.Queue(maxsize=prefetch)
+    done = object()
+
+    def produce():
+        try:
+            with torch.cuda.stream(stream):
+                for plan in loader:
+                    batch = engine.paint(plan)
+                    event = torch.cuda.Event()
+                    event.record(stream)
+                    q.put((batch, event))
+        except BaseException as exc:  # handed to the consumer, which raises it
+            q.put((exc, None))
+            return
+        q.put((done, None))
+
+    thread = threading.Thread(target=produce, daemon=True)
+    thread.start()
+    current = torch.cuda.current_stream(engine.device)
+    while True:
+        batch, event = q.get()
+        if batch is done:
+            break
+        if isinstance(batch, BaseException):
+            raise batch
+        current.wait_event(event)
+        for v in batch.values():
+            v.record_stream(current)
+        yield batch
+    thread.join()
+
+
+class _Planner:
+    """The host half of :class:`SynthPeopleGPU` (no device tensors, so it pickles cheaply to
+    DataLoader workers)."""
+
+    def __init__(self, engine: SynthPeopleGPU):
+        self.config, self.cpu, self._draws = engine.config, engine.cpu, engine._draws
+        self.epoch = engine.epoch
+
+    plan_one = SynthPeopleGPU.plan_one
+    _plan_augment = SynthPeopleGPU._plan_augment
+    plan = SynthPeopleGPU.plan
+
+    def __len__(self) -> int:
+        return len(self.cpu)

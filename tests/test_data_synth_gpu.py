@@ -1,0 +1,184 @@
+"""The GPU data engine against the CPU engine: the same samples for the same (seed, index).
+
+The engine's tensor code runs on CPU tensors here (CI) and on CUDA where there is one. The
+per-pixel labels must agree on ≥ 99 % of pixels (a pixel centre on a triangle edge may change
+face when the mesh is posed on another device), 2D keypoints within 1e-3 px, everything drawn
+on the host exactly. Images: OpenCV's fixed-point steps (resize, blur) and the occluders'
+scan conversion round differently from their tensor twins, by one level on a few pixels and
+on the occluders' border pixels; the bounds below say how many.
+"""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from nbf.data import AugmentConfig, PipelineConfig, SynthConfig, SynthPeople, imgops
+from nbf.data.pipeline import CropParams, crop_matrix
+from nbf.data.raster import rasterize, rasterize_batch
+from nbf.data.synth_gpu import SynthPeopleGPU, device_batches, ellipse_outline
+from nbf.train.data import collate
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+OPENCV_FLOAT_WARP = tuple(int(v) for v in cv2.__version__.split(".")[:2]) >= (4, 11)
+S = 128  # a small crop keeps the CPU run short; the engine scales f with the crop
+
+
+def _config(**kw):
+    base = dict(num_samples=64, seed=3, crop_size=S, occluder_prob=0.6,
+                pipeline=PipelineConfig(crop_size=S, augment=AugmentConfig(), normalize=False))
+    base.update(kw)
+    return SynthConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def engines():
+    cfg = _config()
+    return SynthPeople(cfg), {d: SynthPeopleGPU(cfg, d) for d in DEVICES}
+
+
+def _image(seed, n=2, size=96):
+    rng = np.random.default_rng(seed)
+    return np.stack([cv2.GaussianBlur(rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+                                      (0, 0), 1.5) for _ in range(n)])
+
+
+def _affines(seed, n=2, size=96):
+    rng = np.random.default_rng(seed)
+    return np.stack([crop_matrix(CropParams(((size - 1) / 2, (size - 1) / 2),
+                                            size * rng.uniform(0.75, 1.25),
+                                            rng.normal(0, 30), bool(k % 2)), size)
+                     for k in range(n)])
+
+
+@pytest.mark.parametrize("nearest", [False, True])
+def test_warp_affine_matches_opencv(nearest):
+    img, m = _image(0), _affines(1)
+    src = img if not nearest else img[..., 0].astype(np.int16) * 7 - 1
+    out = imgops.warp_affine(torch.from_numpy(src), m, 96, nearest=nearest,
+                             border=-1 if nearest else 0).numpy()
+    ref = np.stack([cv2.warpAffine(s, a, (96, 96), flags=cv2.INTER_NEAREST if nearest else
+                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                   borderValue=-1 if nearest else 0) for s, a in zip(src, m)])
+    d = np.abs(out.astype(np.int64) - ref)
+    if OPENCV_FLOAT_WARP:  # the same float arithmetic: equal but for a rare rounding tie
+        assert (d == 0).mean() > 0.999
+    else:  # fixed point at 1/32 px (linear) or 1/1024 px (nearest)
+        assert (d == 0).mean() > (0.95 if not nearest else 0.99)
+    if not nearest:
+        assert d.max() <= 1
+
+
+def test_resize_crops_matches_opencv():
+    bank = _image(2, n=3, size=64)
+    tex, y, x = torch.tensor([0, 2]), torch.tensor([3, 0]), torch.tensor([1, 20])
+    ch, cw, flip = torch.tensor([50, 40]), torch.tensor([50, 40]), torch.tensor([False, True])
+    out = imgops.resize_crops(torch.from_numpy(bank), tex, y, x, ch, cw, flip, 80, 80).numpy()
+    for k in range(2):
+        c = bank[tex[k]][y[k]:y[k] + ch[k], x[k]:x[k] + cw[k]]
+        c = c[:, ::-1] if flip[k] else c
+        ref = cv2.resize(np.ascontiguousarray(c), (80, 80), interpolation=cv2.INTER_LINEAR)
+        d = np.abs(out[k].astype(np.int64) - ref)
+        # OpenCV's 11-bit coefficients, rounded by its vector path: one level on few pixels
+        assert d.max() <= 1 and (d == 0).mean() > 0.99
+
+
+def test_transform_and_blur_match_opencv():
+    img = _image(3)
+    mat = np.random.default_rng(4).uniform(0.2, 0.6, (2, 3, 3))
+    out = imgops.transform3(torch.from_numpy(img), torch.from_numpy(mat)).numpy()
+    ref = np.stack([cv2.transform(i, a) for i, a in zip(img, mat)])
+    assert np.abs(out.astype(np.int64) - ref).max() <= 1
+    sigma = np.array([1.2, 2.8])
+    blur = imgops.gaussian_blur(torch.from_numpy(ref), torch.from_numpy(sigma), 19).numpy()
+    rb = np.stack([cv2.GaussianBlur(i, (0, 0), s) for i, s in zip(ref, sigma)])
+    d = np.abs(blur.astype(np.int64) - rb)
+    # OpenCV blurs uint8 in 8.8 fixed point, the twin in float: at most one level apart
+    assert d.max() <= 1 and (d == 0).mean() > 0.95
+
+
+def test_fill_convex_matches_opencv_outlines():
+    rng = np.random.default_rng(5)
+    agree = []
+    for k in range(6):
+        w, h = rng.integers(20, 60, 2)
+        cx, cy = rng.uniform(10, 86, 2)
+        angle = rng.uniform(0, 180)
+        ref = np.zeros((96, 96), np.uint8)
+        if k % 2:
+            pts = cv2.boxPoints(((cx, cy), (float(w), float(h)), angle)).astype(np.int32)
+            cv2.fillPoly(ref, [pts], 1)
+        else:
+            axes = (int(w // 2), int(h // 2))
+            cv2.ellipse(ref, (int(cx), int(cy)), axes, angle, 0, 360, 1, -1)
+            pts = ellipse_outline((int(cx), int(cy)), axes, angle)
+        poly = np.zeros((1, 73, 2), np.float32)
+        poly[0, :len(pts)] = pts
+        mine = imgops.fill_convex(torch.from_numpy(poly), torch.tensor([len(pts)]), 96, 96)[0]
+        agree.append((mine.numpy() == ref.astype(bool)).mean())
+    # only border pixels may differ (OpenCV's scan conversion of the outline)
+    assert min(agree) > 0.99
+
+
+def test_rasterize_batch_is_rasterize_per_image():
+    rng = np.random.default_rng(6)
+    verts = torch.from_numpy(rng.uniform([5, 5, 1], [40, 40, 3], (2, 30, 3)).astype(np.float32))
+    faces = torch.from_numpy(rng.integers(0, 30, (40, 3)))
+    mask = torch.from_numpy(rng.uniform(size=(2, 40)) < 0.8)
+    face, bary, depth = rasterize_batch(verts, faces, 48, 48, mask)
+    for b in range(2):
+        ref = rasterize(verts[b], faces, 48, 48, mask[b])
+        assert torch.equal(face[b], ref.face)
+        assert torch.equal(bary[b], ref.bary) and torch.equal(depth[b], ref.depth)
+    assert (face >= 0).any()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_gpu_engine_matches_cpu_engine(engines, device):
+    cpu, gpu = engines
+    idx = [0, 1, 2, 5, 9, 12]
+    ref = collate([cpu[i] for i in idx])
+    out = {k: v.cpu() for k, v in gpu[device].paint(gpu[device].plan(idx)).items()}
+    assert set(out) == set(ref)
+    for k in ref:
+        assert out[k].dtype == ref[k].dtype and out[k].shape == ref[k].shape, k
+    # drawn on the host: exact
+    for k in ("pose", "betas", "K", "rotation", "flipped", "box_size", "index", "center"):
+        assert torch.equal(out[k], ref[k]), k
+    # posed on another device: float32 rounding of metres at ~10 m
+    for k in ("keypoints3d", "smpl_joints3d", "transl"):
+        torch.testing.assert_close(out[k], ref[k], rtol=0, atol=1e-4)
+    for k in ("keypoints2d", "smpl_joints2d"):
+        assert (out[k][..., :2] - ref[k][..., :2]).abs().max() < 1e-3
+        assert (out[k][..., 2] == ref[k][..., 2]).float().mean() > 0.98
+    for k in ("surface_map", "part_map", "silhouette"):
+        assert (out[k] == ref[k]).float().mean() >= 0.99, k
+    assert (out["occlusion_mask"] == ref["occlusion_mask"]).float().mean() >= 0.99
+    d = (out["image"].long() - ref["image"].long()).abs()
+    assert (d <= 1).float().mean() > 0.99  # one level: the fixed-point steps above
+    assert (d == 0).float().mean() > 0.9
+    assert out["silhouette"].float().mean() > 0.05  # there are people in the crops
+
+
+def test_gpu_engine_normalized_and_stream(engines):
+    cpu, gpu = engines
+    eng = SynthPeopleGPU(_config(pipeline=PipelineConfig(crop_size=S, augment=AugmentConfig())),
+                         "cpu")
+    plan = eng.plan([4, 7])
+    norm = eng.paint(plan)
+    raw = gpu["cpu"].paint(plan, normalize=False)
+    assert norm["image"].dtype == torch.float32 and norm["image"].shape == (2, 3, S, S)
+    from nbf.data.pipeline import normalize_batch
+    assert torch.equal(norm["image"], normalize_batch(raw["image"]))
+    batches = list(device_batches(eng, [[4, 7], [1, 2]], workers=0))
+    assert len(batches) == 2 and torch.equal(batches[0]["image"], norm["image"])
+    assert torch.equal(batches[1]["index"], torch.tensor([1, 2]))
+
+
+def test_gpu_engine_rejects_what_it_cannot_make():
+    with pytest.raises(ValueError, match="population"):
+        SynthPeopleGPU(_config(population="template"))
+    with pytest.raises(ValueError, match="crop_size"):
+        SynthPeopleGPU(_config(pipeline=PipelineConfig(crop_size=64)))
+    with pytest.raises(IndexError):
+        SynthPeopleGPU(_config()).plan([64])
