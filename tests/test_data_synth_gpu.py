@@ -182,3 +182,25 @@ def test_gpu_engine_rejects_what_it_cannot_make():
         SynthPeopleGPU(_config(pipeline=PipelineConfig(crop_size=64)))
     with pytest.raises(IndexError):
         SynthPeopleGPU(_config()).plan([64])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_trainer_reads_the_gpu_engine(tmp_path, device):
+    import dataclasses
+    import json
+
+    from nbf.train import Trainer
+    from train_fixtures import tiny_config
+
+    cfg = tiny_config(crop=64, steps=2)
+    cfg = dataclasses.replace(cfg, device=device, data=dataclasses.replace(
+        cfg.data, engine="gpu", num_samples=32))
+    tr = Trainer(cfg, tmp_path, show_progress=False)
+    assert tr._gpu_engine() is not None and tr._gpu_engine().device.type == device
+    batch = next(iter(tr._loader()))
+    assert batch["image"].device.type == device and batch["image"].shape == (2, 3, 64, 64)
+    ref = tr._gpu_engine().paint(tr._gpu_engine().plan([0, 1]))
+    assert torch.equal(batch["surface_map"], ref["surface_map"])
+    assert tr.run() == 2
+    rec = [json.loads(r) for r in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert len(rec) == 2 and all(0 <= r["data_wait_share"] <= 1 for r in rec)

@@ -489,6 +489,7 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
         for plan in loader:
             yield engine.paint(plan)
         return
+    plans = iter(loader)  # workers start here, in the calling thread
     stream = torch.cuda.Stream(engine.device)
     q: "queue.Queue" = queue.Queue(maxsize=prefetch)
     done = object()
@@ -496,7 +497,7 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
     def produce():
         try:
             with torch.cuda.stream(stream):
-                for plan in loader:
+                for plan in plans:
                     batch = engine.paint(plan)
                     event = torch.cuda.Event()
                     event.record(stream)

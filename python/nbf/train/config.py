@@ -49,6 +49,9 @@ class DataSettings:
     augment: flip / scale / rotation / colour augmentation.
     workers: DataLoader worker processes per rank (0: load in the training process).
     prefetch: batches each worker prepares ahead.
+    engine: who makes synthetic crops: "gpu" (``nbf.data.synth_gpu``: workers draw, the
+        training device paints), "cpu" (``SynthPeople`` in the workers), or "auto": "gpu"
+        when training on CUDA with a population of people, else "cpu".
     """
 
     source: str = "synth"
@@ -61,6 +64,7 @@ class DataSettings:
     augment: bool = True
     workers: int = 4
     prefetch: int = 4
+    engine: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,10 @@ class TrainConfig:
         _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, ("paper", "release"))
         _check_choice("nbv.precision", self.nbv.precision, ("spacing", "constant"))
         _check_choice("data.source", self.data.source, ("synth", "spin"))
+        _check_choice("data.engine", self.data.engine, ("auto", "cpu", "gpu"))
+        if self.data.engine == "gpu" and self.data.source != "synth":
+            raise ValueError("data.engine = 'gpu' makes synthetic crops: it needs "
+                             "data.source = 'synth'")
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))

@@ -200,7 +200,27 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
 
-    def _loader(self) -> DataLoader:
+    def _gpu_engine(self):
+        """The GPU data engine of this run, or None where the CPU engine makes the crops
+        (``DataSettings.engine``)."""
+        from ..body.population import MeshPopulation
+
+        d = self.config.data
+        people = isinstance(getattr(self.dataset, "population", None), MeshPopulation)
+        use = d.engine == "gpu" or (d.engine == "auto" and self.device.type == "cuda"
+                                    and people)
+        if not use:
+            return None
+        if not people:
+            raise ValueError("data.engine = 'gpu' needs a population of people "
+                             "(data.population = 'train' or 'test')")
+        if getattr(self, "_engine", None) is None:
+            from ..data.synth_gpu import SynthPeopleGPU
+
+            self._engine = SynthPeopleGPU(self.dataset.config, self.device)
+        return self._engine
+
+    def _loader(self):
         c = self.config
         acc = c.optim.accumulation
         sampler = StepSampler(len(self.dataset), c.batch_size, self.rank, self.world, c.data.seed,
@@ -208,6 +228,12 @@ class Trainer:
                               self.step * acc, self.planned_steps * acc,
                               shuffle=c.data.source != "synth",
                               epoch_indexed=getattr(self.dataset, "epoch_indexed", False))
+        engine = self._gpu_engine()
+        if engine is not None:
+            from ..data.synth_gpu import device_batches
+
+            return device_batches(engine, iter(sampler), workers=c.data.workers,
+                                  prefetch=c.data.prefetch)
         kw = {}
         if c.data.workers > 0:
             kw = dict(num_workers=c.data.workers, prefetch_factor=c.data.prefetch,
