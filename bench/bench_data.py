@@ -12,7 +12,15 @@ Labels, each warmed up and timed over ``--repeats`` runs (median, min, max):
 * ``shard_loader_uint8_w{N}`` — the same with uint8 HWC images out of the workers
   (``normalize=False``), normalized on the device: 4x fewer bytes through the queues.
 
+* ``gpu_engine_paint_b{B}`` — with ``--device cuda``: the GPU engine (``nbf.data.synth_gpu``)
+  painting batches of B labelled crops on the device from plans drawn beforehand
+  (synchronized), at the trainer's configuration (population "train", occluders p = 0.25,
+  training augmentation, normalized images);
+* ``gpu_engine_stream_w{N}_b{B}`` — the same engine end to end as the trainer reads it:
+  plans from N DataLoader workers, painted on a side stream, every batch waited for.
+
 It writes its own shard set into a temporary folder first (the GPU machine holds none).
+``--gpu-engine-only`` times the GPU engine alone.
 
     PYTHONPATH=python python bench/bench_data.py --device cpu --workers 2 \\
         --out bench/results/data_cpu.json
@@ -92,6 +100,44 @@ def _loader_rate(ds, workers: int, device: torch.device, batches: int, repeats: 
     return _stats(rates, batches * BATCH)
 
 
+def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: int,
+                      repeats: int) -> dict:
+    """The GPU engine's labelled crops per second: paint alone, and the whole stream."""
+    from nbf.data.synth_gpu import SynthPeopleGPU, device_batches
+
+    cfg = SynthConfig(num_samples=10**7, seed=0, population="train", occluder_prob=0.25,
+                      pipeline=PipelineConfig(augment=AugmentConfig()))
+    engine = SynthPeopleGPU(cfg, device)
+    plans = [engine.plan(range(i * batch, (i + 1) * batch)) for i in range(batches)]
+    out = {}
+    for p in plans[:2]:  # warm-up: allocator, kernels
+        engine.paint(p)
+    torch.cuda.synchronize()
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for p in plans:
+            engine.paint(p)
+        torch.cuda.synchronize()
+        rates.append(batches * batch / (time.perf_counter() - t0))
+    out[f"gpu_engine_paint_b{batch}"] = _stats(rates, batches * batch)
+    steps = (2 + repeats) * 4 * batches
+    it = device_batches(engine, ([j * batch + k for k in range(batch)] for j in range(steps)),
+                        workers=workers, prefetch=4)
+    rates = []
+    for r in range(2 + repeats):
+        t0 = time.perf_counter()
+        for _ in range(4 * batches):
+            b = next(it)
+        torch.cuda.synchronize()
+        if r >= 2:  # the first rounds fill the workers' queues
+            rates.append(4 * batches * batch / (time.perf_counter() - t0))
+    assert b["image"].shape == (batch, 3, 320, 320)
+    out[f"gpu_engine_stream_w{workers}_b{batch}"] = _stats(rates, 4 * batches * batch)
+    out["gpu_engine_peak_memory_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
@@ -101,6 +147,8 @@ def main() -> None:
     p.add_argument("--engine-images", type=int, default=30, help="per single-process run")
     p.add_argument("--batches", type=int, default=20, help="batches of 64 per loader run")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--gpu-engine-only", action="store_true")
+    p.add_argument("--gpu-batch", type=int, default=256, help="the GPU engine's batch")
     p.add_argument("--out", required=True)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -110,10 +158,16 @@ def main() -> None:
     cv2.setNumThreads(1)  # inherited by the forked workers: one thread per worker process
     torch.set_num_threads(1)
 
+    results = {}
+    if device.type == "cuda":
+        results.update(_gpu_engine_rates(device, args.workers, args.gpu_batch,
+                                         max(2, args.batches // 2), args.repeats))
+    if args.gpu_engine_only:
+        _report(args, device, results, t_start)
+        return
     body = load_template()
     pipe = PipelineConfig(augment=AugmentConfig(), occlusion=OcclusionConfig(prob=0.5))
     cfg = SynthConfig(num_samples=args.num, seed=0, population="train", pipeline=pipe)
-    results = {}
     engine = SynthPeople(cfg, body)
     for i in range(3):
         engine[i]
@@ -145,9 +199,15 @@ def main() -> None:
                                                          normalize=False))
         results[f"shard_loader_uint8_w{w}"] = _loader_rate(raw8, w, device, args.batches,
                                                            args.repeats, normalize_on_device=True)
+    _report(args, device, results, t_start)
+
+
+def _report(args, device, results, t_start) -> None:
     report = {
-        "benchmark": "training data path: synthetic engine vs shards", "crop_size": 320,
-        "batch_size": BATCH, "augment": "AugmentConfig() + occlusion patch p=0.5",
+        "benchmark": "training data path: synthetic engine vs shards vs the GPU engine",
+        "crop_size": 320, "batch_size": BATCH, "gpu_engine_batch": args.gpu_batch,
+        "augment": "AugmentConfig() + occlusion patch p=0.5 (CPU engine, shards); the "
+                   "trainer's configuration (GPU engine)",
         "device": _meta.device_name(device),
         "pinned_memory": device.type == "cuda", "workers": args.workers, "results": results,
         "machine": _meta.machine(),
@@ -156,6 +216,9 @@ def main() -> None:
     }
     _meta.write_json(args.out, report)
     for name, r in results.items():
+        if not isinstance(r, dict):
+            print(f"{name:24s} {r:8.1f}")
+            continue
         cpu = (f"; {r['images_per_cpu_s_median']:.1f} per CPU-s"
                if "images_per_cpu_s_median" in r else "")
         print(f"{name:24s} {r['images_per_s_median']:8.1f} img/s "
