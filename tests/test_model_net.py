@@ -147,3 +147,63 @@ def test_the_shipped_network_loads_and_says_how_it_was_trained():
     # bf16 weights, float32 normalisation: unit norm to float32 rounding
     assert torch.allclose(out.features.norm(dim=1), torch.ones(1, 80, 80), atol=1e-4)
     assert torch.isfinite(out.pose6d).all() and torch.isfinite(out.betas).all()
+
+
+def test_context_stage_lets_every_cell_see_every_other():
+    """The global-context stage: shapes kept, and a cell's output depends on the farthest
+    cell's input (a 1 × 1 or 3 × 3 layer would give exactly zero there)."""
+    from nbf.model.context import GlobalContext
+
+    torch.manual_seed(4)
+    ctx = GlobalContext(channels=16, dim=8, layers=1, heads=2)
+    x = torch.randn(2, 16, 5, 6, requires_grad=True)
+    y = ctx(x)
+    assert y.shape == x.shape
+    y[:, :, 0, 0].sum().backward()
+    assert x.grad[:, :, 4, 5].abs().sum() > 0
+    # each image's tokens attend only within the image
+    x2 = x.detach().clone()
+    x2[1] += 1.0
+    assert torch.equal(ctx(x2)[0], ctx(x.detach())[0])
+    with pytest.raises(ValueError, match="multiple of 4"):
+        GlobalContext(16, dim=6, heads=2)
+    with pytest.raises(ValueError, match="context heads"):
+        GlobalContext(16, dim=8, heads=3)
+
+
+def test_sinusoidal_position_tells_cells_apart():
+    from nbf.model.context import sinusoidal_position
+
+    p = sinusoidal_position(4, 5, 16)
+    assert p.shape == (20, 16)
+    # row half and column half are (sin, cos) pairs: each pair has norm 1
+    pairs = torch.stack([p[:, :4], p[:, 4:8]], -1)
+    assert torch.allclose(pairs.norm(dim=-1), torch.ones(20, 4), atol=1e-6)  # float32 sin/cos
+    # no two cells share an encoding
+    d = torch.cdist(p, p) + torch.eye(20)
+    assert d.min() > 0.1
+    # row-major: cells of the same row share the row half
+    assert torch.equal(p[0, :8], p[4, :8]) and not torch.equal(p[0, :8], p[5, :8])
+
+
+def test_context_network_shapes_and_old_files_keep_their_keys():
+    from dataclasses import asdict
+
+    from nbf.model.net import net_config_from_dict
+
+    torch.manual_seed(5)
+    cfg = NetConfig(feature_dim=8, head_hidden=16, context_layers=1, context_dim=16,
+                    context_heads=2)
+    net = NBFNet(cfg).eval()
+    with torch.no_grad():
+        out = net(torch.randn(1, 3, 64, 64))
+    assert out.features.shape == (1, 8, 16, 16)
+    assert any(k.startswith("unet.context.") for k in net.state_dict())
+    # a network without the stage has no context keys, so files written before it load strictly
+    plain = NBFNet(NetConfig(feature_dim=8, head_hidden=16))
+    assert not any("context" in k for k in plain.state_dict())
+    old = asdict(NetConfig(feature_dim=8, head_hidden=16))
+    for k in ("context_layers", "context_dim", "context_heads"):
+        del old[k]
+    assert net_config_from_dict(old).context_layers == 0
+    assert net_config_from_dict(asdict(cfg)) == cfg

@@ -30,6 +30,10 @@ class NetConfig:
     head_iterations: refinement iterations of the regressor.
     head_grid: cells a side each map is average-pooled to for the regressor (1: global pool).
     backbone_weights: optional torchvision-format ImageNet state dict for the backbone.
+    context_layers: transformer blocks of the global-context stage on the bottleneck
+        (``nbf.model.context``; 0: none, the convolutional U-Net alone).
+    context_dim: token width of the context stage (a multiple of 4 and of context_heads).
+    context_heads: attention heads of the context stage.
     """
 
     backbone_depth: int = 18
@@ -40,6 +44,9 @@ class NetConfig:
     head_iterations: int = 3
     head_grid: int = 1
     backbone_weights: Optional[str] = None
+    context_layers: int = 0
+    context_dim: int = 256
+    context_heads: int = 8
 
 
 @dataclass(frozen=True)
@@ -66,7 +73,8 @@ class NBFNet(nn.Module):
         self.config = config
         self.use_autocast = True
         self.unet = UNet(config.backbone_depth, config.feature_dim, config.encoder_stages,
-                         config.decoder_channels or None)
+                         config.decoder_channels or None, config.context_layers,
+                         config.context_dim, config.context_heads)
         maps = (self.unet.bottleneck_channels,) + tuple(self.unet.decoder_channels)
         self.head = IterativeRegressor(maps, config.head_hidden, config.head_iterations,
                                        config.head_grid)

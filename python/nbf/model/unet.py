@@ -1,6 +1,8 @@
 """The feature extractor: a U-Net on a ResNet backbone (docs/method.md section 4).
 
-Encoder: the ResNet's stem and stages (strides 2, 4, 8, 16, 32). Decoder: from the deepest
+Encoder: the ResNet's stem and stages (strides 2, 4, 8, 16, 32), optionally followed by a
+global-context stage on the deepest one (``context.GlobalContext``: self-attention over its
+cells, so that every feature pixel can see the whole person). Decoder: from the deepest
 stage, per stage bilinear ×2 upsampling, concatenation with the encoder stage of that
 resolution (skip connection) and two 3×3 conv–BN–ReLU, down to stride 4; a final 1×1
 convolution to D channels, unit-normalised per pixel. A 320 × 320 crop gives an 80 × 80 map.
@@ -16,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .context import GlobalContext
 from .resnet import build_resnet, stage_channels
 
 OUTPUT_STRIDE = 4
@@ -44,16 +47,21 @@ class UNet(nn.Module):
 
     encoder_stages: 4 uses layer1–layer4 (bottleneck at stride 32); 3 drops layer4 (bottleneck
     at stride 16; a ResNet-18 then has a quarter of the parameters). decoder_channels: one
-    width per decoder stage, deepest first (``encoder_stages − 1`` of them).
+    width per decoder stage, deepest first (``encoder_stages − 1`` of them). context_layers:
+    transformer blocks of the global-context stage on the bottleneck (0: none), of width
+    ``context_dim`` with ``context_heads`` heads.
     """
 
     def __init__(self, depth: int = 18, feature_dim: int = 64, encoder_stages: int = 4,
-                 decoder_channels: Optional[Tuple[int, ...]] = None):
+                 decoder_channels: Optional[Tuple[int, ...]] = None, context_layers: int = 0,
+                 context_dim: int = 256, context_heads: int = 8):
         super().__init__()
         if encoder_stages not in (3, 4):
             raise ValueError(f"encoder_stages must be 3 or 4, got {encoder_stages}")
         if feature_dim < 1:
             raise ValueError(f"feature_dim must be >= 1, got {feature_dim}")
+        if context_layers < 0:
+            raise ValueError(f"context_layers must be >= 0, got {context_layers}")
         n_up = encoder_stages - 1
         decoder_channels = tuple(decoder_channels or (256, 128, 64)[-n_up:])
         if len(decoder_channels) != n_up:
@@ -67,6 +75,11 @@ class UNet(nn.Module):
             self.backbone.layer4 = nn.Identity()
         chans = stage_channels(depth)[1:1 + encoder_stages]  # layer1 .. deepest
         cin = chans[-1]
+        # only when used: a state dict of a network without it has no ``context.*`` keys
+        if context_layers:
+            self.context = GlobalContext(cin, context_dim, context_layers, context_heads)
+        else:
+            self.context = None
         stages = []
         for skip, cout in zip(reversed(chans[:-1]), decoder_channels):
             stages.append(nn.Sequential(conv_bn_relu(cin + skip, cout), conv_bn_relu(cout, cout)))
@@ -88,6 +101,8 @@ class UNet(nn.Module):
         for layer in (b.layer1, b.layer2, b.layer3, b.layer4)[:self.encoder_stages]:
             x = layer(x)
             skips.append(x)
+        if self.context is not None:
+            skips[-1] = self.context(skips[-1])
         return skips
 
     def forward(self, image: torch.Tensor) -> UNetOutput:
