@@ -142,6 +142,10 @@ class TrainConfig:
         processes × accumulation).
     seed: seed of the initial weights, the bank and each rank's sampling streams.
     amp: bf16 autocast on CUDA (ignored on the CPU, which trains in float32).
+    compile: ``torch.compile`` the network's forward on CUDA (its backward with it); ignored
+        on the CPU, and where compiling fails at the first step the run goes on eagerly with a
+        warning. It changes the speed, not what is computed (to rounding); a resumed run may
+        turn it on or off.
     device: "auto" (CUDA when available), "cpu" or "cuda".
     log_every: steps between log lines (JSON lines, progress bar, TensorBoard).
     checkpoint_every: steps between checkpoints (also written at the end).
@@ -165,6 +169,7 @@ class TrainConfig:
     batch_size: int = 64
     seed: int = 0
     amp: bool = True
+    compile: bool = False
     device: str = "auto"
     log_every: int = 10
     checkpoint_every: int = 500

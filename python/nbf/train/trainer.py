@@ -22,6 +22,7 @@ import math
 import os
 import random
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Dict, Optional
 
@@ -48,7 +49,7 @@ from .plot import draw_loss_curve
 # Config fields a resumed run may change (they do not alter what is computed; init is read only
 # by a fresh run, the checkpoint holds what it started from).
 RESUMABLE_CHANGES = {"steps", "time_budget_s", "log_every", "checkpoint_every", "keep_checkpoints",
-                     "device", "data.workers", "data.prefetch", "init"}
+                     "device", "data.workers", "data.prefetch", "init", "compile"}
 REGRESSION_TERMS = ("joints3d", "joints2d", "pose", "betas", "cam_scale")
 
 
@@ -104,6 +105,8 @@ class Trainer:
         self.device = torch.device(f"cuda:{local}" if kind == "cuda" else "cpu")
         if kind == "cuda":
             torch.cuda.set_device(self.device)
+            # one input shape all run long: let cuDNN time its convolution algorithms once
+            torch.backends.cudnn.benchmark = True
         self.show_progress = show_progress and self.rank == 0
         torch.manual_seed(config.seed)  # the same initial weights and bank on every rank
         n = config.nbv
@@ -119,9 +122,12 @@ class Trainer:
                                 torch.Generator().manual_seed(config.seed)).to(self.device)
         self.model = (DistributedDataParallel(self.net, device_ids=[self.device] if kind == "cuda"
                                               else None) if self.world > 1 else self.net)
+        self._compiled = _compiled_forward(self.model, config.compile and kind == "cuda")
         opt = torch.optim.AdamW if config.optim.optimizer == "adamw" else torch.optim.Adam
+        # on CUDA the fused kernel: one launch for all parameters instead of several per tensor
         self.optimizer = opt(self.net.parameters(), lr=config.optim.lr,
-                             weight_decay=config.optim.weight_decay)
+                             weight_decay=config.optim.weight_decay,
+                             **({"fused": True} if kind == "cuda" else {}))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, _lr_lambda(config, lambda: self.config.steps))
         # per-rank streams: background sampling here, anything global elsewhere
@@ -144,6 +150,7 @@ class Trainer:
             self._init_from(config.init)
         self.dataset = dataset if dataset is not None else build_dataset(config.data)
         self._tb = None
+        self._compile_ok = False  # set at the first compiled forward that returns
 
     # ------------------------------------------------------------------ losses
 
@@ -151,7 +158,7 @@ class Trainer:
         """Forward and every loss term of one micro-batch (``total`` the weighted sum); also
         returns the tensors the bank update needs under ``_ids``, ``_features``, ``_bg``."""
         cfg, lc = self.config, self.config.loss
-        out = self.model(batch["image"])
+        out = self.forward(batch["image"])
         feats = out.features
         lab = batch_labels(self.nbv, batch, feats.shape[-2:], OUTPUT_STRIDE)
         O = self.bank.num_orientations
@@ -197,6 +204,25 @@ class Trainer:
         terms["total"] = total
         terms["_ids"], terms["_features"], terms["_bg"] = ids, feats.detach(), (bg_x, bg_ok)
         return terms
+
+    def forward(self, image: torch.Tensor):
+        """The network's forward, compiled when ``config.compile`` is on and the device is
+        CUDA. A compile that fails (no compiler, an unsupported op) is reported once and the run
+        goes on eagerly: the first call either compiles or falls back."""
+        if self._compiled is not None:
+            try:
+                out = self._compiled(image)
+            except Exception as err:
+                if self._compile_ok:
+                    raise
+                warnings.warn(f"nbf train: torch.compile failed ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else ''}); training "
+                              "eagerly", RuntimeWarning, stacklevel=2)
+                self._compiled = None
+            else:
+                self._compile_ok = True
+                return out
+        return self.model(image)
 
     # ------------------------------------------------------------------ loop
 
@@ -492,6 +518,14 @@ class Trainer:
     def close(self) -> None:
         if self._tb:
             self._tb.close()
+
+
+def _compiled_forward(model: torch.nn.Module, enabled: bool):
+    """``torch.compile(model)`` (static shapes: a run's batches all have one shape), or None
+    when not enabled. Compiling is lazy; :meth:`Trainer.forward` handles a failure."""
+    if not enabled:
+        return None
+    return torch.compile(model, dynamic=False)
 
 
 def _with_net_defaults(model: dict) -> dict:
