@@ -86,6 +86,12 @@ class LossSettings:
     repulsion_halo_per_image: background features per image added to the repulsion term only,
         drawn from the off-body pixels within ``repulsion_halo_px`` feature pixels of the
         person, where a stride-4 network smears the body (0: none, the release).
+    mirror_negative_weight: w ≥ 1 weighs the rows of the query's mirror limb (left calf ↔
+        right calf) w times in the contrastive softmax (1: off, the release).
+    foreground_weight: weight of the foreground / background term (``losses.
+        foreground_background_loss``: the fitter's best-row-against-background decision as a
+        binary cross-entropy; 0: off), on ``foreground_per_image`` body pixels and as many
+        background pixels (the halo's too when ``repulsion_halo_per_image`` > 0) per image.
     """
 
     contrastive: bool = True
@@ -104,6 +110,9 @@ class LossSettings:
     repulsion_form: str = "mean"
     repulsion_halo_per_image: int = 0
     repulsion_halo_px: int = 2
+    mirror_negative_weight: float = 1.0
+    foreground_weight: float = 0.0
+    foreground_per_image: int = 64
 
 
 @dataclass(frozen=True)
@@ -186,6 +195,12 @@ class TrainConfig:
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))
         _check_choice("loss.repulsion_form", self.loss.repulsion_form,
                       ("mean", "nearest", "classify"))
+        if self.loss.mirror_negative_weight < 1.0:
+            raise ValueError("loss.mirror_negative_weight must be >= 1 (1: off), got "
+                             f"{self.loss.mirror_negative_weight}")
+        if self.loss.foreground_weight < 0 or self.loss.foreground_per_image < 1:
+            raise ValueError("loss.foreground_weight must be >= 0 and "
+                             "loss.foreground_per_image >= 1")
         if self.loss.repulsion_halo_per_image < 0 or self.loss.repulsion_halo_px < 1:
             raise ValueError("loss.repulsion_halo_per_image must be >= 0 and "
                              "loss.repulsion_halo_px >= 1")

@@ -14,6 +14,10 @@
   with the background model (the queue's normalised mean, as the fitter scores it) as one more
   class: the nearest form plus a pull towards the background model, which stops once the
   background model wins the pixel by a margin of a few τ.
+* Options, off by default: the mirror limb's rows as hard negatives of the contrastive term
+  (a left calf's query weighs the right calf's rows more in its softmax), and a
+  foreground / background term on sampled pixels that trains the fitter's own decision, a
+  soft best bank row against the background model.
 * Regression (release weights): 3D joints (pelvis-rooted, squared error), 2D joints (projected
   with the weak-perspective camera as a perspective one at f = 5000 px per 320 px, squared
   error in units of half the crop, weighted by visibility), pose rotation matrices (squared
@@ -23,12 +27,13 @@
 from __future__ import annotations
 
 import math
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 import torch.nn.functional as F
 
 from ..camera import DEFAULT_CROP_SIZE, DEFAULT_FOCAL, weak_perspective_to_translation
+from ..nbv.limbs import LIMB_FLIP_PERMUTATION
 
 CAM_PRIOR_SHARPNESS = 10.0  # SPIN / PARE: exp(−10 s) penalises scales near and below 0
 MIN_CAM_SCALE = 1e-2  # keeps t_z = 2f/(S s) finite while the head is untrained
@@ -37,16 +42,25 @@ PELVIS = 0
 
 def contrastive_loss(queries: torch.Tensor, target_rows: torch.Tensor, bank_rows: torch.Tensor,
                      background: torch.Tensor, adjacency: torch.Tensor, num_orientations: int,
-                     temperature: float = 0.07, background_weight: float = 0.005
+                     temperature: float = 0.07, background_weight: float = 0.005,
+                     mirror: Optional[torch.Tensor] = None, mirror_weight: float = 1.0
                      ) -> torch.Tensor:
     """queries [Q, D] (unit); target_rows [Q] int64 (kernel·O + orientation); bank_rows
     [N·O, D]; background [M, D]; adjacency [N, N] bool (1-ring, False on the diagonal) →
-    mean cross-entropy (scalar; 0 when Q = 0)."""
+    mean cross-entropy (scalar; 0 when Q = 0).
+
+    mirror [N, N] bool (``mirror_limb_mask``) with mirror_weight w: the rows of the kernels on
+    the query's mirror limb count w times in the softmax's denominator (log w added to their
+    logits), hard negatives for the left/right confusion; w = 1 (or no mask) is the release."""
     if queries.shape[0] == 0:
         return queries.sum() * 0.0
     O = num_orientations
     logits = queries @ bank_rows.T / temperature  # Q x N·O
-    neighbour = adjacency[target_rows // O]  # Q x N
+    kernel = target_rows // O
+    if mirror is not None and mirror_weight != 1.0:
+        hard = mirror[kernel][:, :, None].expand(-1, -1, O).reshape(logits.shape)
+        logits = logits + hard.to(logits.dtype) * math.log(mirror_weight)
+    neighbour = adjacency[kernel]  # Q x N
     masked = neighbour[:, :, None].expand(-1, -1, O).reshape(logits.shape)
     logits = logits.masked_fill(masked, float("-inf"))
     bg = queries @ background.T / temperature + math.log(background_weight)  # Q x M
@@ -87,6 +101,42 @@ def background_classification_loss(background_features: torch.Tensor, valid: tor
     logits = x @ classes.T / temperature
     target = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
     return temperature * F.cross_entropy(logits, target)
+
+
+def mirror_limb_mask(kernel_limb: torch.Tensor) -> torch.Tensor:
+    """[N, N] bool: kernel j lies on the mirror limb of kernel i's limb (left calf → the right
+    calf's kernels); a limb that is its own mirror (the torso, head included) has none.
+    kernel_limb [N] int64 (``NeuralBodyVolume.kernel_limb``)."""
+    flip = torch.as_tensor(LIMB_FLIP_PERMUTATION, device=kernel_limb.device)
+    own = kernel_limb
+    sided = flip[own] != own
+    return (flip[own][:, None] == own[None, :]) & sided[:, None]
+
+
+def foreground_background_loss(foreground: torch.Tensor, fg_valid: torch.Tensor,
+                               background: torch.Tensor, bg_valid: torch.Tensor,
+                               bank_rows: torch.Tensor, background_model: torch.Tensor,
+                               temperature: float = 0.07) -> torch.Tensor:
+    """The fitter's foreground / background decision as a binary cross-entropy on pixels.
+
+    A pixel feature x scores as the person by m(x) = logsumexp_r(cos(x, row_r) / τ) −
+    cos(x, b) / τ (a soft best bank row against the background model b [D], unit); body pixels
+    foreground [P, D] (where fg_valid [P]) are pushed to m > 0, background pixels background
+    [P', D] (where bg_valid) to m < 0: the mean of softplus(−m) over the first and of
+    softplus(m) over the second, averaged (either side 0 when it has no valid pixel)."""
+    b = background_model.to(bank_rows.dtype)
+
+    def margin(x):
+        x = F.normalize(x, dim=-1)
+        return torch.logsumexp(x @ bank_rows.T / temperature, dim=1) - x @ b / temperature
+
+    fg, bg = foreground[fg_valid], background[bg_valid]
+    out = foreground.sum() * 0.0 + background.sum() * 0.0
+    if fg.shape[0]:
+        out = out + 0.5 * F.softplus(-margin(fg)).mean()
+    if bg.shape[0]:
+        out = out + 0.5 * F.softplus(margin(bg)).mean()
+    return out
 
 
 def halo_map(kernel_map: torch.Tensor, px: int) -> torch.Tensor:

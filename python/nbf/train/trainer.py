@@ -113,6 +113,8 @@ class Trainer:
         self.nbv = NeuralBodyVolume.from_settings(load_template(),
                                                   dataclasses.asdict(n)).to(self.device)
         self.adjacency = self.nbv.adjacency_matrix()
+        self.mirror = (L.mirror_limb_mask(self.nbv.kernel_limb)
+                       if config.loss.mirror_negative_weight != 1.0 else None)
         self.net = NBFNet(config.model).to(self.device)
         self.net.use_autocast = config.amp
         if kind == "cuda":
@@ -172,7 +174,7 @@ class Trainer:
             q, rows = L.kernel_queries(sums, counts)
             terms["contrastive"] = L.contrastive_loss(
                 q, rows, self.bank.rows(), self.bank.background, self.adjacency, O,
-                lc.temperature, lc.background_weight)
+                lc.temperature, lc.background_weight, self.mirror, lc.mirror_negative_weight)
             rx, rok = bg_x, bg_ok
             if lc.repulsion_halo_per_image > 0:
                 # sample_background draws where its map is < 0: hand it the halo so
@@ -188,6 +190,16 @@ class Trainer:
                                                               lc.temperature)
             else:
                 terms["repulsion"] = L.repulsion_loss(rx, rok, self.bank.rows())
+            if lc.foreground_weight > 0:
+                fx, fok = sample_background(feats, torch.where(ids >= 0, -1, 0),
+                                            lc.foreground_per_image, self.sample_gen)
+                bx, bok = sample_background(feats, lab.kernel_map, lc.foreground_per_image,
+                                            self.sample_gen)
+                if lc.repulsion_halo_per_image > 0:
+                    bx, bok = torch.cat([bx, hx]), torch.cat([bok, hok])
+                terms["foreground"] = L.foreground_background_loss(
+                    fx, fok, bx, bok, self.bank.rows(), self.bank.background_feature(),
+                    lc.temperature)
         rot = rot6d_to_matrix(out.pose6d)
         joints = self.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
         terms.update(L.regression_losses(rot, out.betas, out.cam, joints, batch,
@@ -199,6 +211,8 @@ class Trainer:
         if lc.contrastive:
             total = total + lc.contrastive_weight * terms["contrastive"] \
                 + lc.repulsion_weight * terms["repulsion"]
+            if lc.foreground_weight > 0:
+                total = total + lc.foreground_weight * terms["foreground"]
         for name in REGRESSION_TERMS:
             total = total + getattr(lc, name) * terms[name]
         terms["total"] = total
