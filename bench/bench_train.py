@@ -78,9 +78,11 @@ def train_step(tr: Trainer, batch) -> None:
     tr.scheduler.step()
 
 
-def model_only(tr: Trainer, steps: int, segment: int = 10, warmup: int = 2) -> dict:
+def model_only(tr: Trainer, steps: int, segment: int = 10, warmup: int = 2,
+               profile: str | None = None) -> dict:
     """images/s of the trainer's step on one batch already on the device (no data loading):
-    ``warmup`` untimed steps (the first compiles), then ``steps`` in timed segments."""
+    ``warmup`` untimed steps (the first compiles), then ``steps`` in timed segments; with
+    ``profile`` a file, then the profiler's table of 3 more steps there (top 40 kernels)."""
     c = tr.config
     batch = tr._to_device(collate([tr.dataset[i] for i in range(c.batch_size)]))
     tr.net.train()
@@ -102,6 +104,16 @@ def model_only(tr: Trainer, steps: int, segment: int = 10, warmup: int = 2) -> d
         _sync(tr.device)
         rates.append(segment * c.batch_size / (time.perf_counter() - t0))
     peak = torch.cuda.max_memory_allocated(tr.device) if tr.device.type == "cuda" else 0
+    if profile:
+        from torch.profiler import ProfilerActivity, profile as prof
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if tr.device.type == "cuda" else [])
+        with prof(activities=acts) as p:
+            for _ in range(3):
+                train_step(tr, batch)
+            _sync(tr.device)
+        key = "self_cuda_time_total" if tr.device.type == "cuda" else "self_cpu_time_total"
+        Path(profile).write_text(p.key_averages().table(sort_by=key, row_limit=40))
     return {"rates": rates, "first_step_s": first, "peak_memory_bytes": peak,
             "compiled": tr._compiled is not None}
 
@@ -125,6 +137,8 @@ def main() -> None:
                    help="time the step alone on a device batch (no DataLoader)")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps before model_only")
     p.add_argument("--compile", choices=("config", "on", "off"), default="config")
+    p.add_argument("--profile", default=None, help="write torch.profiler's table of 3 steps "
+                   "of model_only to this file")
     args = p.parse_args()
     warnings.filterwarnings("ignore", category=RuntimeWarning)
 
@@ -159,7 +173,7 @@ def main() -> None:
             res["data_wait_share"] = _spread([r["data_wait_share"] for r in recs])
             res["peak_memory_bytes"] = (torch.cuda.max_memory_allocated(tr.device)
                                         if tr.device.type == "cuda" else 0)
-        mo = model_only(tr, args.model_steps, args.segment, args.warmup)
+        mo = model_only(tr, args.model_steps, args.segment, args.warmup, args.profile)
     dev = tr.device
     params = sum(q.numel() for q in tr.net.parameters())
     res = {

@@ -16,7 +16,7 @@ A=python/nbf/model/assets
 run() {  # name, then bench_train.py arguments
   local name=$1; shift
   timeout 200 python3 bench/bench_train.py --device cuda --step-only --model-steps 40 \
-    --segment 10 --warmup 3 --workers 0 --out $OUT/$name.json "$@" 2>&1 | tail -3 | tee -a $OUT/step_bench.log
+    --segment 10 --warmup 3 --workers 0 --out $OUT/$name.json --profile $OUT/$name.prof.txt "$@" 2>&1 | tail -3 | tee -a $OUT/step_bench.log
 }
 run context_b256_compiled --config $A/nbf_net_context_train.toml --batch 256 --compile on
 run context_b256_eager --config $A/nbf_net_context_train.toml --batch 256 --compile off

@@ -105,8 +105,10 @@ class Trainer:
         self.device = torch.device(f"cuda:{local}" if kind == "cuda" else "cpu")
         if kind == "cuda":
             torch.cuda.set_device(self.device)
-            # one input shape all run long: let cuDNN time its convolution algorithms once
+            # one input shape all run long: let cuDNN time its convolution algorithms once;
+            # the losses' float32 products (queries against 3,432 bank rows) on tensor cores
             torch.backends.cudnn.benchmark = True
+            torch.backends.cuda.matmul.allow_tf32 = True
         self.show_progress = show_progress and self.rank == 0
         torch.manual_seed(config.seed)  # the same initial weights and bank on every rank
         n = config.nbv
