@@ -207,3 +207,36 @@ def test_context_network_shapes_and_old_files_keep_their_keys():
         del old[k]
     assert net_config_from_dict(old).context_layers == 0
     assert net_config_from_dict(asdict(cfg)) == cfg
+
+
+def test_the_context_network_ships_within_40_mb_and_loads_back(tmp_path):
+    """The big run's architecture, written as export_pretrained writes it (bf16), fits the
+    package's 40 MB and loads through load_pretrained with its context stage."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from nbf.model import FeatureBank, load_pretrained
+    from nbf.model.net import PRETRAINED_FORMAT
+    from nbf.train.config import NBVSettings, config_to_dict, load_config
+
+    assets = Path(__file__).resolve().parent.parent / "python/nbf/model/assets"
+    cfg = load_config(assets / "nbf_net_context_train.toml")
+    assert cfg.model.context_layers > 0 and cfg.model.encoder_stages == 4
+    torch.manual_seed(6)
+    net = NBFNet(cfg.model).eval()
+    n = cfg.nbv
+    bank = FeatureBank(n.num_kernels, n.num_orientations, cfg.model.feature_dim)
+    cast = lambda sd: {k: v.bfloat16() if v.is_floating_point() else v for k, v in sd.items()}  # noqa
+    path = tmp_path / "net.pt"
+    torch.save({"format": PRETRAINED_FORMAT, "net_config": config_to_dict(cfg)["model"],
+                "net": cast(net.state_dict()), "bank": cast(bank.state_dict()), "step": 1,
+                "nbv": asdict(NBVSettings()), "train_config": config_to_dict(cfg)}, path)
+    assert path.stat().st_size <= 40e6, path.stat().st_size
+    back, _ = load_pretrained(path)
+    assert back.config.context_layers == cfg.model.context_layers
+    ref = NBFNet(cfg.model).eval()
+    ref.load_state_dict({k: v.float() for k, v in cast(net.state_dict()).items()})
+    x = torch.randn(1, 3, 64, 64)
+    with torch.no_grad():
+        # the same bf16-rounded weights in float32 both ways: equal
+        assert torch.equal(back(x).features, ref(x).features)
