@@ -80,7 +80,8 @@ def cmd_train(args) -> None:
 
 @torch.no_grad()
 def score_network(path: Path, data, device, workers: int) -> dict:
-    """Per-image metrics of one exported network on ``data``."""
+    """Metrics of one exported network on ``data``: per image (``per_image``, their means
+    under ``mean``) and pooled over the visible pixels and images (``pooled``)."""
     net, bank = load_pretrained(path, map_location=device)
     net, bank = net.to(device).eval(), bank.to(device)
     blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -92,6 +93,7 @@ def score_network(path: Path, data, device, workers: int) -> dict:
     limb = nbv.kernel_limb
     flip = torch.as_tensor(LIMB_FLIP_PERMUTATION, device=device)
     per = {k: [] for k in METRICS}
+    pooled = {"pixels": 0, "top1": 0, "ring1": 0, "limb_pixels": 0, "mirror": 0}
     preds, truths = [], []
     for b in DataLoader(data, batch_size=16, num_workers=workers):
         b = {k: v.to(device) for k, v in b.items() if isinstance(v, torch.Tensor)}
@@ -112,6 +114,10 @@ def score_network(path: Path, data, device, workers: int) -> dict:
             mirrored = (limb[bk] == flip[limb[tk]]) & sided
             per["mirror_share"].append(float(mirrored.sum()) / max(int(sided.sum()), 1)
                                        if sided.any() else float("nan"))
+            for k, v in (("pixels", sel.sum()), ("top1", (best == t).sum()),
+                         ("ring1", near[tk, bk].sum()), ("limb_pixels", sided.sum()),
+                         ("mirror", mirrored.sum())):
+                pooled[k] += int(v)
         R = rot6d_to_matrix(out.pose6d.float())
         posed = body(betas=out.betas.float(), global_orient=R[:, :1], body_pose=R[:, 1:])
         preds.append(posed.joints_lsp)
@@ -120,7 +126,11 @@ def score_network(path: Path, data, device, workers: int) -> dict:
     per["mpjpe"] = m.per_sample_mpjpe.tolist()
     per["pa_mpjpe"] = m.per_sample_pa_mpjpe.tolist()
     per = {k: np.asarray(v, dtype=np.float64) for k, v in per.items()}
-    return {"mean": {k: float(np.nanmean(v)) for k, v in per.items()}, "per_image": per}
+    shares = {"top1": pooled["top1"] / max(pooled["pixels"], 1),
+              "ring1": pooled["ring1"] / max(pooled["pixels"], 1),
+              "mirror_share": pooled["mirror"] / max(pooled["limb_pixels"], 1)}
+    return {"mean": {k: float(np.nanmean(v)) for k, v in per.items()}, "per_image": per,
+            "pooled": {**pooled, **shares, "mpjpe": m.mpjpe, "pa_mpjpe": m.pa_mpjpe}}
 
 
 def cmd_score(args) -> None:
