@@ -90,6 +90,12 @@ class LossSettings:
     repulsion_halo_per_image: background features per image added to the repulsion term only,
         drawn from the off-body pixels within ``repulsion_halo_px`` feature pixels of the
         person, where a stride-4 network smears the body (0: none, the release).
+    mirror_negative_weight: w ≥ 1 weighs the rows of the query's mirror limb (left calf ↔
+        right calf) w times in the contrastive softmax (1: off, the release).
+    foreground_weight: weight of the foreground / background term (``losses.
+        foreground_background_loss``: the fitter's best-row-against-background decision as a
+        binary cross-entropy; 0: off), on ``foreground_per_image`` body pixels and as many
+        background pixels (the halo's too when ``repulsion_halo_per_image`` > 0) per image.
     """
 
     contrastive: bool = True
@@ -108,6 +114,9 @@ class LossSettings:
     repulsion_form: str = "mean"
     repulsion_halo_per_image: int = 0
     repulsion_halo_px: int = 2
+    mirror_negative_weight: float = 1.0
+    foreground_weight: float = 0.0
+    foreground_per_image: int = 64
 
 
 @dataclass(frozen=True)
@@ -146,6 +155,10 @@ class TrainConfig:
         processes × accumulation).
     seed: seed of the initial weights, the bank and each rank's sampling streams.
     amp: bf16 autocast on CUDA (ignored on the CPU, which trains in float32).
+    compile: ``torch.compile`` the network's forward on CUDA (its backward with it); ignored
+        on the CPU, and where compiling fails at the first step the run goes on eagerly with a
+        warning. It changes the speed, not what is computed (to rounding); a resumed run may
+        turn it on or off.
     device: "auto" (CUDA when available), "cpu" or "cuda".
     log_every: steps between log lines (JSON lines, progress bar, TensorBoard).
     checkpoint_every: steps between checkpoints (also written at the end).
@@ -169,6 +182,7 @@ class TrainConfig:
     batch_size: int = 64
     seed: int = 0
     amp: bool = True
+    compile: bool = False
     device: str = "auto"
     log_every: int = 10
     checkpoint_every: int = 500
@@ -189,6 +203,12 @@ class TrainConfig:
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))
         _check_choice("loss.repulsion_form", self.loss.repulsion_form,
                       ("mean", "nearest", "classify"))
+        if self.loss.mirror_negative_weight < 1.0:
+            raise ValueError("loss.mirror_negative_weight must be >= 1 (1: off), got "
+                             f"{self.loss.mirror_negative_weight}")
+        if self.loss.foreground_weight < 0 or self.loss.foreground_per_image < 1:
+            raise ValueError("loss.foreground_weight must be >= 0 and "
+                             "loss.foreground_per_image >= 1")
         if self.loss.repulsion_halo_per_image < 0 or self.loss.repulsion_halo_px < 1:
             raise ValueError("loss.repulsion_halo_per_image must be >= 0 and "
                              "loss.repulsion_halo_px >= 1")

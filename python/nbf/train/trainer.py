@@ -22,6 +22,7 @@ import math
 import os
 import random
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Dict, Optional
 
@@ -48,7 +49,7 @@ from .plot import draw_loss_curve
 # Config fields a resumed run may change (they do not alter what is computed; init is read only
 # by a fresh run, the checkpoint holds what it started from).
 RESUMABLE_CHANGES = {"steps", "time_budget_s", "log_every", "checkpoint_every", "keep_checkpoints",
-                     "device", "data.workers", "data.prefetch", "init"}
+                     "device", "data.workers", "data.prefetch", "init", "compile"}
 REGRESSION_TERMS = ("joints3d", "joints2d", "pose", "betas", "cam_scale")
 
 
@@ -104,12 +105,18 @@ class Trainer:
         self.device = torch.device(f"cuda:{local}" if kind == "cuda" else "cpu")
         if kind == "cuda":
             torch.cuda.set_device(self.device)
+            # one input shape all run long: let cuDNN time its convolution algorithms once;
+            # the losses' float32 products (queries against 3,432 bank rows) on tensor cores
+            torch.backends.cudnn.benchmark = True
+            torch.backends.cuda.matmul.allow_tf32 = True
         self.show_progress = show_progress and self.rank == 0
         torch.manual_seed(config.seed)  # the same initial weights and bank on every rank
         n = config.nbv
         self.nbv = NeuralBodyVolume.from_settings(load_template(),
                                                   dataclasses.asdict(n)).to(self.device)
         self.adjacency = self.nbv.adjacency_matrix()
+        self.mirror = (L.mirror_limb_mask(self.nbv.kernel_limb)
+                       if config.loss.mirror_negative_weight != 1.0 else None)
         self.net = NBFNet(config.model).to(self.device)
         self.net.use_autocast = config.amp
         if kind == "cuda":
@@ -119,9 +126,12 @@ class Trainer:
                                 torch.Generator().manual_seed(config.seed)).to(self.device)
         self.model = (DistributedDataParallel(self.net, device_ids=[self.device] if kind == "cuda"
                                               else None) if self.world > 1 else self.net)
+        self._compiled = _compiled_forward(self.model, config.compile and kind == "cuda")
         opt = torch.optim.AdamW if config.optim.optimizer == "adamw" else torch.optim.Adam
+        # on CUDA the fused kernel: one launch for all parameters instead of several per tensor
         self.optimizer = opt(self.net.parameters(), lr=config.optim.lr,
-                             weight_decay=config.optim.weight_decay)
+                             weight_decay=config.optim.weight_decay,
+                             **({"fused": True} if kind == "cuda" else {}))
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, _lr_lambda(config, lambda: self.config.steps))
         # per-rank streams: background sampling here, anything global elsewhere
@@ -144,6 +154,7 @@ class Trainer:
             self._init_from(config.init)
         self.dataset = dataset if dataset is not None else build_dataset(config.data)
         self._tb = None
+        self._compile_ok = False  # set at the first compiled forward that returns
 
     # ------------------------------------------------------------------ losses
 
@@ -151,7 +162,7 @@ class Trainer:
         """Forward and every loss term of one micro-batch (``total`` the weighted sum); also
         returns the tensors the bank update needs under ``_ids``, ``_features``, ``_bg``."""
         cfg, lc = self.config, self.config.loss
-        out = self.model(batch["image"])
+        out = self.forward(batch["image"])
         feats = out.features
         lab = batch_labels(self.nbv, batch, feats.shape[-2:], OUTPUT_STRIDE)
         O = self.bank.num_orientations
@@ -165,7 +176,7 @@ class Trainer:
             q, rows = L.kernel_queries(sums, counts)
             terms["contrastive"] = L.contrastive_loss(
                 q, rows, self.bank.rows(), self.bank.background, self.adjacency, O,
-                lc.temperature, lc.background_weight)
+                lc.temperature, lc.background_weight, self.mirror, lc.mirror_negative_weight)
             rx, rok = bg_x, bg_ok
             if lc.repulsion_halo_per_image > 0:
                 # sample_background draws where its map is < 0: hand it the halo so
@@ -181,6 +192,16 @@ class Trainer:
                                                               lc.temperature)
             else:
                 terms["repulsion"] = L.repulsion_loss(rx, rok, self.bank.rows())
+            if lc.foreground_weight > 0:
+                fx, fok = sample_background(feats, torch.where(ids >= 0, -1, 0),
+                                            lc.foreground_per_image, self.sample_gen)
+                bx, bok = sample_background(feats, lab.kernel_map, lc.foreground_per_image,
+                                            self.sample_gen)
+                if lc.repulsion_halo_per_image > 0:
+                    bx, bok = torch.cat([bx, hx]), torch.cat([bok, hok])
+                terms["foreground"] = L.foreground_background_loss(
+                    fx, fok, bx, bok, self.bank.rows(), self.bank.background_feature(),
+                    lc.temperature)
         rot = rot6d_to_matrix(out.pose6d)
         joints = self.nbv(betas=out.betas, global_orient=rot[:, 0], body_pose=rot[:, 1:]).joints
         terms.update(L.regression_losses(rot, out.betas, out.cam, joints, batch,
@@ -192,11 +213,32 @@ class Trainer:
         if lc.contrastive:
             total = total + lc.contrastive_weight * terms["contrastive"] \
                 + lc.repulsion_weight * terms["repulsion"]
+            if lc.foreground_weight > 0:
+                total = total + lc.foreground_weight * terms["foreground"]
         for name in REGRESSION_TERMS:
             total = total + getattr(lc, name) * terms[name]
         terms["total"] = total
         terms["_ids"], terms["_features"], terms["_bg"] = ids, feats.detach(), (bg_x, bg_ok)
         return terms
+
+    def forward(self, image: torch.Tensor):
+        """The network's forward, compiled when ``config.compile`` is on and the device is
+        CUDA. A compile that fails (no compiler, an unsupported op) is reported once and the run
+        goes on eagerly: the first call either compiles or falls back."""
+        if self._compiled is not None:
+            try:
+                out = self._compiled(image)
+            except Exception as err:
+                if self._compile_ok:
+                    raise
+                warnings.warn(f"nbf train: torch.compile failed ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else ''}); training "
+                              "eagerly", RuntimeWarning, stacklevel=2)
+                self._compiled = None
+            else:
+                self._compile_ok = True
+                return out
+        return self.model(image)
 
     # ------------------------------------------------------------------ loop
 
@@ -518,6 +560,14 @@ class Trainer:
     def close(self) -> None:
         if self._tb:
             self._tb.close()
+
+
+def _compiled_forward(model: torch.nn.Module, enabled: bool):
+    """``torch.compile(model)`` (static shapes: a run's batches all have one shape), or None
+    when not enabled. Compiling is lazy; :meth:`Trainer.forward` handles a failure."""
+    if not enabled:
+        return None
+    return torch.compile(model, dynamic=False)
 
 
 def _with_net_defaults(model: dict) -> dict:
