@@ -182,7 +182,7 @@ def bm():
 
 @pytest.fixture(scope="module", params=["paper", "release"])
 def nbv(request, bm):
-    cfg = OrientationConfig() if request.param == "paper" else OrientationConfig("release", 3)
+    cfg = OrientationConfig("paper") if request.param == "paper" else OrientationConfig("release", 3)
     return NeuralBodyVolume.from_body_model(bm, num_kernels=120, orientation=cfg)
 
 

@@ -128,7 +128,7 @@ class NeuralBodyVolume(nn.Module):
         (``kernels.inset_means``); None: DEFAULT_INSET for ``"spacing"``, 0 (on the vertices,
         as the release) for ``"constant"``.
         render_settings: the renderer settings ``render`` uses (default ``RenderSettings()``).
-        orientation: the bin scheme (default: paper, O = 4).
+        orientation: the bin scheme (default: depth, O = 4).
         symmetric: mirror-symmetric placement (None: if the mesh is, ``kernels.place_kernels``).
         """
         verts = bm.v_template.double().cpu().numpy()

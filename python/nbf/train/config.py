@@ -16,6 +16,7 @@ from typing import Any, Optional, Tuple
 
 from ..model.bank import DEFAULT_BACKGROUND_PER_IMAGE, DEFAULT_MOMENTUM, DEFAULT_QUEUE_SIZE
 from ..model.net import NetConfig
+from ..nbv.orientation import SCHEMES
 
 
 @dataclass(frozen=True)
@@ -23,13 +24,15 @@ class NBVSettings:
     """The Neural Body Volume whose kernels the bank holds.
 
     num_kernels: N (paper and release 858).
-    orientation_scheme: "paper" (O directions on the camera y–z circle) or "release" (O = 3).
-    num_orientations: O; 1 for the paper's "no 3D-aware features" ablation.
+    orientation_scheme: "depth" (signed sectors of the limb's depth component, O = 4 or 2),
+        "paper" (O directions on the camera y–z circle) or "release" (O = 3); see
+        ``nbf.nbv.orientation``.
+    num_orientations: O; 1 (paper scheme) for the paper's "no 3D-aware features" ablation.
     precision: "spacing" (per-kernel, from the neighbour spacing) or "constant" (release).
     """
 
     num_kernels: int = 858
-    orientation_scheme: str = "paper"
+    orientation_scheme: str = "depth"
     num_orientations: int = 4
     precision: str = "spacing"
 
@@ -173,7 +176,7 @@ class TrainConfig:
     init: Optional[str] = None
 
     def __post_init__(self):
-        _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, ("paper", "release"))
+        _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, SCHEMES)
         _check_choice("nbv.precision", self.nbv.precision, ("spacing", "constant"))
         _check_choice("data.source", self.data.source, ("synth", "spin"))
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
