@@ -114,3 +114,34 @@ def test_depth_bins_make_the_mirror_cost_several_times_what_the_paper_bins_make_
                                                         joint, limb, sign)
         assert depth_m / depth_p > 2.5 * paper_m / paper_p, (limb, depth_m, depth_p, paper_m,
                                                              paper_p)
+
+
+def test_the_depth_anchor_adds_its_weight_times_the_limbs_depth_change():
+    from nbf.body.rotations import matrix_to_rot6d
+    from nbf.fit import FitConfig, Fitter
+    from nbf.fit import priors as P
+
+    bm = load_template()
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
+    g = torch.Generator().manual_seed(2)
+    bank = F.normalize(torch.randn(200, nbv.num_orientations, 8, generator=g), dim=-1)
+    bg = F.normalize(torch.randn(8, generator=g), dim=0)
+    go = axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]]))
+    start = axis_angle_to_matrix(0.3 * torch.randn(1, 23, 3, generator=g))
+    moved = axis_angle_to_matrix(0.3 * torch.randn(1, 23, 3, generator=g))
+    tr = torch.tensor([[0.0, 0.2, 5.0]])
+    K = torch.tensor([[100.0, 100.0, 19.5, 19.5]])
+    obs = F.normalize(torch.randn(1, 40, 40, 8, generator=g), dim=-1)
+    with torch.no_grad():
+        z0 = nbv(global_orient=go, body_pose=start, transl=tr).limb_directions[..., 2]
+        d = nbv(global_orient=go, body_pose=moved, transl=tr).limb_directions
+    expected = ((d[..., 2] - z0) ** 2).sum(-1)  # the limbs' depth change, by hand
+    assert torch.allclose(P.limb_depth_prior(d, z0), expected)
+    assert expected > 0.05
+    args = (matrix_to_rot6d(go), matrix_to_rot6d(moved), tr, torch.zeros(1, 10), obs,
+            torch.zeros(1, 40, 40), K)
+    anchor = (matrix_to_rot6d(go), matrix_to_rot6d(start), z0)
+    losses = [Fitter(nbv, bank, bg, FitConfig(depth_anchor_weight=w)).objective(
+        *args, anchor=anchor)[0] for w in (0.0, 0.5)]
+    # the same likelihood and priors in both: only the anchor term differs (float32 sums)
+    assert torch.allclose(losses[1] - losses[0], 0.5 * expected, atol=1e-5)

@@ -28,6 +28,7 @@ from ..body import constants as BC
 from ..body.model import pose_to_rotmats
 from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..camera import flip_180
+from ..nbv.limbs import NUM_LIMBS
 from . import priors as P
 from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
                          likelihood)
@@ -66,7 +67,9 @@ class FitConfig:
     ``anchor_orient_weight`` / ``anchor_pose_weight`` × Σ ‖R − R₀‖²_F of the global
     orientation / the 23 body joints against the hypothesis's starting point (the init, or its
     flip): 0 in the release, which has VPoser instead; they hold the fit where the likelihood
-    is flat (docs/fit.md).
+    is flat (docs/fit.md). ``depth_anchor_weight`` × Σ_l (l_z − l_z⁰)² over the nine limbs'
+    unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
+    features barely see, the limbs' depth, and leaves the rest free.
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -97,6 +100,7 @@ class FitConfig:
     keypoint_sigma: float = 25.0
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
+    depth_anchor_weight: float = 0.0
     cuda_graph: bool = True
     compile: bool = False
 
@@ -160,7 +164,8 @@ class _State:
         self.m = [torch.zeros_like(p) for p in self.params]
         self.v = [torch.zeros_like(p) for p in self.params]
         self.best = [torch.zeros_like(p) for p in self.params]
-        self.anchor = [z(Be, 6), z(Be, BC.NUM_BODY_JOINTS, 6)]  # the start's rotations (6D)
+        # the start's rotations (6D) and its limbs' depth components
+        self.anchor = [z(Be, 6), z(Be, BC.NUM_BODY_JOINTS, 6), z(Be, NUM_LIMBS)]
         self.best_loss = torch.full((Be,), math.inf, device=device, dtype=dtype)
         self.trace = z(max(T, 1), Be)
         self.t = torch.zeros(1, device=device, dtype=torch.long)
@@ -213,7 +218,8 @@ class Fitter:
     def objective(self, go6, bp6, transl, betas, observed, s_bg, intrinsics, keypoints=None,
                   robust: Optional[bool] = None, anchor=None):
         """Total loss [B] and the likelihood output at 6D parameters (module doc); anchor:
-        the starting rotations (go6, bp6) the anchor priors pull toward (None: no anchor)."""
+        the starting point (go6, bp6, limb depth components [B, 9]) the anchor priors pull
+        toward (None: no anchor)."""
         cfg = self.config
         mark = self.timer or (lambda name: None)
         go, bp = rot6d_to_matrix(go6), rot6d_to_matrix(bp6)
@@ -242,6 +248,9 @@ class Fitter:
         if anchor is not None and cfg.anchor_pose_weight:
             total = total + cfg.anchor_pose_weight * P.rotation_anchor_prior(
                 bp, rot6d_to_matrix(anchor[1]))
+        if anchor is not None and cfg.depth_anchor_weight:
+            total = total + cfg.depth_anchor_weight * P.limb_depth_prior(out.limb_directions,
+                                                                         anchor[2])
         mark("prior")
         return total, lk, out
 
@@ -326,8 +335,11 @@ class Fitter:
                 b.copy_(x)
                 m.zero_()
                 v.zero_()
-            for a, x in zip(s.anchor, init):  # the rotations' start (zip stops after two)
+            for a, x in zip(s.anchor[:2], init):  # the rotations' start
                 a.copy_(x)
+            go, bp = rot6d_to_matrix(init[0]), rot6d_to_matrix(init[1])
+            s.anchor[2].copy_(self.nbv(betas=init[3], global_orient=go, body_pose=bp,
+                                       transl=init[2]).limb_directions[..., 2])
         s.best_loss.fill_(math.inf)
         s.trace.zero_()
         s.t.zero_()

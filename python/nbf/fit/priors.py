@@ -12,6 +12,10 @@
 * ``rotation_anchor_prior``: Σ ‖R − R₀‖²_F over a set of rotations (4 (1 − cos θ) each, θ the
   angle between them; 2θ² for small θ): keeps a fit near its starting point where the
   likelihood says little (a stand-in for the paper's VPoser, which cannot be had here).
+* ``limb_depth_prior``: Σ over the nine limbs of (l_z − l_z⁰)², the change of each limb's
+  depth component (its unit direction's camera z) from the fit's start: the one direction
+  the features barely see (a limb turned toward the camera renders almost as one turned
+  away), held where the start put it unless the likelihood pays for the move.
 * ``keypoint_prior``: Geman–McClure ρ(r) = σ² r² / (σ² + r²) per coordinate of the residual
   between projected joints and given 2D keypoints, weighted by their confidences, divided by
   σ² (so each coordinate costs at most 1) and averaged over the confident ones.
@@ -60,6 +64,12 @@ def matrix_to_euler_xyz(R: torch.Tensor) -> torch.Tensor:
 def rotation_anchor_prior(R: torch.Tensor, R0: torch.Tensor) -> torch.Tensor:
     """Σ ‖R − R₀‖²_F over all but the batch dimension. R, R0 [B, ..., 3, 3] → [B]."""
     return (R - R0).pow(2).flatten(1).sum(1)
+
+
+def limb_depth_prior(limb_directions: torch.Tensor, start_depth: torch.Tensor) -> torch.Tensor:
+    """Σ_l (l_z − l_z⁰)². limb_directions [B, 9, 3] (unit, camera frame); start_depth [B, 9]
+    → [B]."""
+    return (limb_directions[..., 2] - start_depth).pow(2).sum(-1)
 
 
 def angle_limit_prior(body_pose_mats: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
