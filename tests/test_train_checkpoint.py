@@ -132,6 +132,20 @@ def test_init_starts_from_a_pretrained_file(tmp_path):
     with pytest.raises(CheckpointError, match=r"model.head_grid: 1 \(file\) vs 2"):
         Trainer(grid, tmp_path / "h", dataset=data, show_progress=False)
 
+    # another orientation scheme with as many bins: the network from the file, each kernel's
+    # rows at the mean of its old rows (normalised)
+    rebin = tiny_config(steps=2, init=str(f))
+    rebin = dataclasses.replace(rebin, nbv=dataclasses.replace(rebin.nbv,
+                                                               orientation_scheme="paper"))
+    moved = Trainer(rebin, tmp_path / "r", dataset=data, show_progress=False)
+    for k, v in first.net.state_dict().items():
+        assert torch.equal(moved.net.state_dict()[k], v), k
+    mean = torch.nn.functional.normalize(first.bank.features.mean(1), dim=-1)
+    # float32 mean and normalisation of the same numbers: a few ulps
+    assert torch.allclose(moved.bank.features, mean[:, None].expand_as(moved.bank.features),
+                          atol=1e-6)
+    assert torch.equal(moved.bank.background, first.bank.background)
+
     wide = tiny_config(steps=2, init=str(f))
     wide = dataclasses.replace(wide, model=dataclasses.replace(wide.model, feature_dim=16))
     with pytest.raises(CheckpointError, match=r"model.feature_dim: 8 \(file\) vs 16"):

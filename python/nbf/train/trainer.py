@@ -28,6 +28,7 @@ from typing import Callable, Dict, Optional
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 
@@ -440,13 +441,21 @@ class Trainer:
                                {k: v for k, v in mine["model"].items()
                                 if k != "backbone_weights"}, "model."),
                 **_config_diff(blob["nbv"], mine["nbv"], "nbv.")}
+        # another orientation scheme with as many bins: the network still starts from the file;
+        # the bank's rows of a kernel start at their mean (the kernel without its old bins)
+        rebin = diff.pop("nbv.orientation_scheme", None) is not None
         if diff:
             raise CheckpointError(f"init: {path} has another architecture or NBV: "
                                   + "; ".join(f"{k}: {a!r} (file) vs {b!r} (config)"
                                               for k, (a, b) in sorted(diff.items())[:8]))
         try:
             self.net.load_state_dict(blob["net"], strict=True)
-            self.bank.load_state_dict(blob["bank"], strict=True)
+            bank = dict(blob["bank"])
+            if rebin:
+                f = bank["features"]
+                bank["features"] = F.normalize(f.float().mean(1, keepdim=True), dim=-1
+                                               ).expand_as(f).to(f.dtype).contiguous()
+            self.bank.load_state_dict(bank, strict=True)
         except (RuntimeError, KeyError) as err:
             raise CheckpointError(f"init: {path} does not fit this model: {err}") from None
         self.bank.to(self.device)
