@@ -2,7 +2,7 @@
 # One GPU call (H100 / H200, Python 3.12 + torch 2.11, no network) for the GPU data engine:
 # its CUDA tests, its parity with the CPU engine at 320 px (JSON + picture), its throughput
 # (bench/bench_data.py --gpu-engine-only), then `nbf train` at the shipped configuration for
-# NBF_TRAIN_SECONDS (default 120) with the GPU engine and NBF_CPU_SECONDS (default 60, 0 skips)
+# NBF_TRAIN_SECONDS (default 120; 0 ends the call before training) with the GPU engine and NBF_CPU_SECONDS (default 60, 0 skips)
 # with the CPU engine: images/s and the data-wait share from each log. Carry
 # [".whl", ".prebuilt"] (trimesh/tqdm wheels; the module from bench/prebuild_cuda.sh, used when
 # its csrc.sha256 matches this checkout's csrc/). $OUT gets results.tar.
@@ -35,6 +35,7 @@ for engine in ("gpu", "cpu"):
     json.dump(d, open(f"/tmp/train_{engine}.json", "w"))
 PY
 T=${NBF_TRAIN_SECONDS:-120}
+[ "$T" -gt 0 ] || exit 0
 timeout $((T + 120)) python3 -m nbf train --config /tmp/train_gpu.json --out $RES/train_gpu --time-budget $T --quiet > $RES/train_gpu/stdout.log 2>&1; echo "gpu train rc=$?"
 tail -3 $RES/train_gpu/stdout.log; rm -f $RES/train_gpu/*.ckpt; pack; date
 C=${NBF_CPU_SECONDS:-60}
