@@ -40,7 +40,7 @@ from .appearance import (HAIR, SHOES, SKIN, TOP, BOTTOM, sample_outfit, cloth_pa
 from .geometry import matrix_to_axis_angle
 from .pipeline import (CropParams, _camera, _rot3, crop_matrix, normalize_batch,
                        sample_crop_params, transform_body)
-from .raster import front_facing, rasterize_batch
+from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX
 from .synth import SynthConfig, SynthPeople, augmentation_rng, global_rotation
 from .textures import ProceduralTextures, crop_window
@@ -252,7 +252,9 @@ class SynthPeopleGPU:
         uv = (verts @ self.K.T)[..., :2] / z.clamp_min(1e-6)
         vpx = torch.cat([uv, z], -1)
         faces, ccw = self.faces, self.cpu.outward_ccw
-        mask = torch.stack([front_facing(v, faces, ccw) for v in verts])
+        v0, v1, v2 = verts[:, faces[:, 0]], verts[:, faces[:, 1]], verts[:, faces[:, 2]]
+        facing = (torch.linalg.cross(v1 - v0, v2 - v0) * v0).sum(-1) < 0  # raster.front_facing
+        mask = facing if ccw else ~facing
         frags = [rasterize_batch(vpx[i:i + chunk], faces, S, S, mask[i:i + chunk])
                  for i in range(0, len(verts), chunk)]
         return tuple(torch.cat(t) for t in zip(*frags))  # face, bary [B, S, S(, 3)]
