@@ -188,30 +188,35 @@ def gaussian_blur(img: torch.Tensor, sigma: torch.Tensor, max_size: int) -> torc
 
 
 def fill_convex(polys: torch.Tensor, counts: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """[B, H, W] bool: pixel centres inside (or on the border of) convex polygon b, whose
-    ``counts[b]`` vertices are polys[b, :counts[b]] [B, P, 2] (pixel units, either winding)."""
+    """[B, H, W] bool: the pixels ``cv2.fillPoly`` sets for convex polygon b, whose ``counts[b]``
+    vertices are polys[b, :counts[b]] [B, P, 2] (pixel units, either winding).
+
+    A pixel is set when its centre is inside every edge's half-plane moved out by half a pixel
+    along the edge's minor axis (OpenCV draws the outline too, one pixel per step along the
+    major axis). Per row the half-planes cut an interval of columns, so the test costs [B, H, P]
+    work and one comparison per pixel."""
     B, P, _ = polys.shape
     dev = polys.device
-    yy, xx = torch.meshgrid(torch.arange(height, device=dev, dtype=torch.float32),
-                            torch.arange(width, device=dev, dtype=torch.float32), indexing="ij")
+    a = polys.float()
     idx = torch.arange(P, device=dev)[None]
     nxt = torch.where(idx + 1 < counts[:, None], idx + 1, 0)
-    a = polys.float()
     b = torch.gather(a, 1, nxt[..., None].expand(-1, -1, 2))
-    valid = idx < counts[:, None]
-    # signed area decides the winding; inside = every edge's cross product has its sign
-    area = ((a[..., 0] * b[..., 1] - b[..., 0] * a[..., 1]) * valid).sum(1)
+    valid = (idx < counts[:, None])[:, None, :]  # B x 1 x P
+    area = ((a[..., 0] * b[..., 1] - b[..., 0] * a[..., 1]) * valid[:, 0]).sum(1)
     sign = torch.where(area >= 0, 1.0, -1.0)[:, None, None]
-    inside = torch.ones(B, height, width, dtype=torch.bool, device=dev)
-    for p in range(P):
-        ex, ey = (b[:, p, 0] - a[:, p, 0])[:, None, None], (b[:, p, 1] - a[:, p, 1])[:, None, None]
-        cross = ex * (yy - a[:, p, 1, None, None]) - ey * (xx - a[:, p, 0, None, None])
-        # OpenCV also draws the outline (one pixel per step along the edge's major axis):
-        # keep centres up to half a pixel outside, measured along the minor axis
-        major = torch.maximum(ex.abs(), ey.abs()).clamp_min(1e-6)
-        ok = (cross * sign >= -0.5 * major) | ~valid[:, p, None, None]
-        inside &= ok
-    return inside & (counts[:, None, None] >= 3)
+    ex, ey = (b[..., 0] - a[..., 0])[:, None], (b[..., 1] - a[..., 1])[:, None]  # B x 1 x P
+    major = torch.maximum(ex.abs(), ey.abs()).clamp_min(1e-6)
+    y = torch.arange(height, device=dev, dtype=torch.float32)[None, :, None]  # 1 x H x 1
+    # sign · cross(edge, centre − a) + major / 2 >= 0, written A·x + C(y) >= 0
+    A = (-sign * ey).expand(-1, height, -1)
+    C = sign * (ex * (y - a[..., 1][:, None]) + ey * a[..., 0][:, None]) + 0.5 * major
+    t = -C / torch.where(A == 0, 1.0, A)
+    inf = torch.full_like(t, float("inf"))
+    lo = torch.where(valid & (A > 0), t, -inf).amax(-1)  # B x H
+    hi = torch.where(valid & (A < 0), t, inf).amin(-1)
+    flat_ok = (~valid | (A != 0) | (C >= 0)).all(-1) & (counts[:, None] >= 3)
+    x = torch.arange(width, device=dev, dtype=torch.float32)[None, None]
+    return (x >= lo[..., None]) & (x <= hi[..., None]) & flat_ok[..., None]
 
 
 def gaussian_max_size(sigma_max: float) -> int:
