@@ -62,8 +62,9 @@ def _gather(src: torch.Tensor, ix: torch.Tensor, iy: torch.Tensor, border) -> to
                                                                 device=src.device))
 
 
-def warp_affine(src: torch.Tensor, m: np.ndarray | torch.Tensor, size: int,
-                nearest: bool = False, border: int = 0) -> torch.Tensor:
+def warp_affine(src: torch.Tensor, m: np.ndarray | torch.Tensor | None, size: int,
+                nearest: bool = False, border: int = 0,
+                inv: torch.Tensor | None = None) -> torch.Tensor:
     """``cv2.warpAffine(src, m, (size, size), INTER_LINEAR | INTER_NEAREST,
     BORDER_CONSTANT, border)`` per image, as OpenCV ≥ 4.11 computes it: the source point of
     each output pixel from the inverted affine; nearest rounds it, linear interpolates in
@@ -73,14 +74,17 @@ def warp_affine(src: torch.Tensor, m: np.ndarray | torch.Tensor, size: int,
         src: uint8 (linear or nearest) or any integer dtype (nearest) [B, H, W, C] or [B, H, W].
         m: forward affines (source → output pixels) [B, 2, 3], float64.
         size: output side S.
+        inv: their inverses as :func:`invert_affine` gives them [B, 2, 3] float64 (instead
+            of ``m``, e.g. computed where the affines are drawn).
     Returns: [B, S, S, C] (or [B, S, S]) of src's dtype.
     """
     squeeze = src.dim() == 3
     if squeeze:
         src = src[..., None]
-    m = np.asarray(m.cpu() if isinstance(m, torch.Tensor) else m, np.float64).reshape(-1, 2, 3)
-    inv = torch.from_numpy(np.stack([invert_affine(a) for a in m])).to(src.device)
-    sx, sy = _source(inv, size)
+    if inv is None:
+        m = np.asarray(m.cpu() if isinstance(m, torch.Tensor) else m, np.float64)
+        inv = torch.from_numpy(np.stack([invert_affine(a) for a in m.reshape(-1, 2, 3)]))
+    sx, sy = _source(inv.to(src.device, torch.float64), size)
     if nearest:
         out = _gather(src, torch.round(sx).long(), torch.round(sy).long(), border)
     else:

@@ -207,7 +207,7 @@ class SynthPeopleGPU:
         K = self.cpu.camera_matrix()
         raw_cam = dict(focal=np.array([K[0, 0], K[1, 1]], np.float64),
                        principal_point=K[:2, 2].astype(np.float64))
-        return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
+        return dict(m=m, m_inv=imgops.invert_affine(m), lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
                     K_out=_camera(raw_cam, m, params),
                     L=_rot3(params.rotation, params.flip), rot_deg=np.float64(params.rotation),
                     flip=np.bool_(params.flip), box_size=np.float32(params.box_size),
@@ -329,12 +329,15 @@ class SynthPeopleGPU:
         """pipeline.process for the batch: warp, fill, colour, patch, labels through the crop."""
         cfg = self.config
         S = cfg.crop_size
-        m = plan["m"] if not isinstance(plan["m"], torch.Tensor) else plan["m"].cpu().numpy()
+        inv = p["m_inv"]
         out: Dict[str, torch.Tensor] = {}
-        crop = imgops.warp_affine(image, m, S)
-        for key in ("silhouette", "part_map", "occlusion_mask"):
-            out[key] = imgops.warp_affine(labels[key], m, S, nearest=True)
-        surface = imgops.warp_affine(labels["surface_map"], m, S, nearest=True, border=-1)
+        crop = imgops.warp_affine(image, None, S, inv=inv)
+        keys = ("silhouette", "part_map", "occlusion_mask")  # one nearest warp for the three
+        maps = imgops.warp_affine(torch.stack([labels[k] for k in keys], -1), None, S,
+                                  nearest=True, inv=inv)
+        out.update({k: maps[..., i].contiguous() for i, k in enumerate(keys)})
+        surface = imgops.warp_affine(labels["surface_map"], None, S, nearest=True, border=-1,
+                                     inv=inv)
         flip = p["flip"]
         mirrored = torch.where(surface >= 0, self.mirror[surface.long().clamp_min(0)].to(
             torch.int16), surface)
@@ -343,7 +346,7 @@ class SynthPeopleGPU:
         if len(fill):
             ones = torch.ones(len(fill), image.shape[1], image.shape[2], dtype=torch.uint8,
                               device=self.device)
-            inside = imgops.warp_affine(ones, m[fill.cpu().numpy()], S, nearest=True)
+            inside = imgops.warp_affine(ones, None, S, nearest=True, inv=inv[fill])
             tex = self._textures(p["fill_tex"][fill], S, S)
             crop[fill] = torch.where(inside[..., None] > 0, crop[fill], tex)
         # colour: clip(v · gain) truncated, per channel (pipeline._color_and_fill's table)
@@ -364,7 +367,7 @@ class SynthPeopleGPU:
                 crop[r, y0:y1, x0:x1] = tex[y0 - y:y1 - y, x0 - x:x1 - x]
                 occ[r, y0:y1, x0:x1] = 1
         out["occlusion_mask"] = occ
-        md = torch.from_numpy(np.asarray(m, np.float64)).to(self.device)
+        md = p["m"].double()
         for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
             kp = labels[key]
             xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
