@@ -14,12 +14,21 @@ Both come from draws of the synthetic engine's train population (no images rende
 
 ``nbf eval --baseline`` adds them to a report as the methods ``constant`` and
 ``constant_pose`` (2D keypoints: their projection with each image's intrinsics).
+
+The means of the default draws ship with the package (``BASELINE_PATH``, JSON, float64 digits
+that read back exactly), so that ``nbf demo`` and ``nbf eval --baseline`` do not draw 1,024
+bodies on every run; other draws are computed (and cached per process). Regenerate the file
+with ``python -m nbf.eval.baseline`` after a change to the synthetic engine (a test compares
+it with a fresh computation).
 """
 
 from __future__ import annotations
 
+import argparse
 import functools
-from typing import Tuple
+import json
+from pathlib import Path
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -28,6 +37,7 @@ from .metrics import LSP_HIPS
 
 #: Draws and seed of the means: no training run or evaluation in this repository uses seed 500.
 BASELINE_DRAWS, BASELINE_SEED = 1024, 500
+BASELINE_PATH = Path(__file__).resolve().parents[1] / "data" / "assets" / "constant_baseline.json"
 
 
 def _root(joints: np.ndarray) -> np.ndarray:
@@ -39,7 +49,39 @@ def _root(joints: np.ndarray) -> np.ndarray:
 def training_means(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
                    population: str = "train") -> Tuple[np.ndarray, np.ndarray]:
     """The mean LSP-14 skeleton [14, 3] in the camera frame and the mean root-relative
-    skeleton [14, 3] in the body's own frame of ``num`` draws (float64, m; cached)."""
+    skeleton [14, 3] in the body's own frame of ``num`` draws (float64, m; the shipped file
+    for the defaults, else computed; cached)."""
+    if (num, seed, population) == (BASELINE_DRAWS, BASELINE_SEED, "train"):
+        shipped = _read_shipped(BASELINE_PATH)
+        if shipped is not None:
+            return shipped
+    return compute_training_means(num, seed, population)
+
+
+def _read_shipped(path: Path) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    if (d["draws"], d["seed"], d["population"]) != (BASELINE_DRAWS, BASELINE_SEED, "train"):
+        return None
+    return np.array(d["camera_skeleton"], np.float64), np.array(d["body_pose"], np.float64)
+
+
+def write_shipped(path: Path = BASELINE_PATH) -> Path:
+    """Compute the default means and write them where ``training_means`` reads them."""
+    cam, body = compute_training_means(BASELINE_DRAWS, BASELINE_SEED, "train")
+    d = dict(description="mean LSP-14 skeleton (camera frame) and mean root-relative pose "
+                         "(body frame) of the synthetic train population, in metres: "
+                         "nbf.eval.baseline.compute_training_means",
+             draws=BASELINE_DRAWS, seed=BASELINE_SEED, population="train",
+             camera_skeleton=cam.tolist(), body_pose=body.tolist())
+    path.write_text(json.dumps(d, indent=1) + "\n")
+    return path
+
+
+def compute_training_means(num: int, seed: int, population: str = "train"
+                           ) -> Tuple[np.ndarray, np.ndarray]:
+    """``training_means`` drawn afresh: ``num`` synthetic bodies (a few seconds for 1,024)."""
     from ..body.rotations import axis_angle_to_matrix
     from ..data.synth import SynthConfig, SynthPeople
 
@@ -64,7 +106,7 @@ def _check(num: int) -> None:
 def constant_skeleton(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
                       population: str = "train") -> torch.Tensor:
     """Mean LSP-14 joints [14, 3] (m, camera frame, float64) of ``num`` draws of
-    ``population`` (a few seconds for the default 1,024)."""
+    ``population`` (the defaults' are shipped; others take a few seconds per 1,024)."""
     _check(num)
     return torch.from_numpy(training_means(int(num), int(seed), population)[0].copy())
 
@@ -82,3 +124,13 @@ def constant_pose(num: int = BASELINE_DRAWS, seed: int = BASELINE_SEED,
     d = np.sign(np.linalg.det(u @ vt))
     R = u @ np.diag([1.0, 1.0, d]) @ vt
     return torch.from_numpy(body @ R.T + root)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description="write the shipped constant baseline")
+    parser.add_argument("--out", default=str(BASELINE_PATH))
+    print(write_shipped(Path(parser.parse_args(argv).out)))
+
+
+if __name__ == "__main__":
+    main()
