@@ -140,7 +140,7 @@ def test_bad_arguments_are_named():
         runner.EvalConfig(settings=("advocc60",))
     with pytest.raises(ValueError, match="ablations"):
         runner.EvalConfig(ablations=("O1",))
-    with pytest.raises(ValueError, match="--checkpoint names"):
+    with pytest.raises(ValueError, match="checkpoint names"):
         parse_checkpoints(["a=x.pt", "a=y.pt"])
     assert parse_checkpoints(["x.pt", "b=y.pt"]) == [("main", "x.pt"), ("b", "y.pt")]
     assert parse_checkpoints(None) == [("main", None)]
@@ -158,9 +158,9 @@ def test_fit_schedule_and_steps_make_the_stages():
     assert [s.steps for s in short] == [3, 5]
     assert [s.params for s in short] == [s.params for s in TRANSL_STAGES]
     assert "transl" in short[1].params and "transl" not in fit_config("3,5").stages[1].params
-    with pytest.raises(ValueError, match="--fit-schedule"):
+    with pytest.raises(ValueError, match="fit_schedule"):
         fit_config(None, "vposer")
-    with pytest.raises(ValueError, match="--fit-steps"):
+    with pytest.raises(ValueError, match="fit_steps"):
         fit_config("40", "transl")
     from nbf import cli
     from nbf.fit import FIT_SCHEDULES

@@ -110,6 +110,7 @@ def test_crop_geometry_maps_the_box_centre_to_the_crop_centre():
     ("missing_image", "does not exist"),
     ("unreadable_image", "cannot be read"),
     ("box_outside", "outside the image"),
+    ("tiny_image", "smaller than the 32 px"),
     ("bad_box", r"\[x0, y0, x1, y1\]"),
 ])
 def test_bad_inputs_give_a_clear_error(case, pattern, checkpoint, images, tmp_path, capsys):
@@ -123,14 +124,18 @@ def test_bad_inputs_give_a_clear_error(case, pattern, checkpoint, images, tmp_pa
         target = images / "nope.jpg"
     elif case == "unreadable_image":
         target = images / "broken.jpg"
+    elif case == "tiny_image":
+        target = tmp_path / "dot.png"
+        cv2.imwrite(str(target), np.zeros((1, 1, 3), np.uint8))
     elif case in ("box_outside", "bad_box"):
-        box = [100, 100, 200, 300] if case == "box_outside" else [1, 2, 3]
+        box = [190, 100, 250, 300] if case == "box_outside" else [1, 2, 3]  # image 180 px wide
         (tmp_path / "b.json").write_text(json.dumps({"tall.jpg": box}))
         extra = ["--boxes", tmp_path / "b.json"]
     assert _fit(target, "--checkpoint", ckpt, "--out", tmp_path / "o", *extra) == 2
     err = capsys.readouterr().err
-    assert err.startswith("nbf: error:")
+    assert err.startswith("nbf fit: ") and err.count("\n") == 1
     assert re.search(pattern, err), err
+    assert not (tmp_path / "o").exists()  # refused before any output
 
 
 def test_api_rejects_a_wrong_crop_size(checkpoint):
@@ -161,7 +166,7 @@ def test_fit_schedule_reaches_the_pipeline(checkpoint, images, tmp_path, monkeyp
     # scaled to one step a stage, but the transl schedule's free parameters
     assert [s.params for s in seen[0]] == [s.params for s in TRANSL_STAGES]
     assert [s.steps for s in seen[0]] == [1, 2]
-    with pytest.raises(InputError, match="--fit-schedule"):
+    with pytest.raises(InputError, match="^schedule must be one of"):  # the API's words
         infer.load_pipeline(str(checkpoint), schedule="vposer")
 
 
@@ -184,7 +189,7 @@ def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatc
     with pytest.raises(SystemExit):  # argparse: a usage error naming the keys
         _fit(images / "tall.jpg", "--out", tmp_path / "o", "--fit-option", "stages=3")
     assert "anchor_pose_weight" in capsys.readouterr().err
-    with pytest.raises(InputError, match="--fit-option.*mask"):  # FitConfig checks the value
+    with pytest.raises(InputError, match="^options: .*mask"):  # FitConfig checks the value
         infer.load_pipeline(str(checkpoint), options=[("mask", "alpha")])
 
 
@@ -212,10 +217,10 @@ def test_gmm_file_reaches_the_fitter(checkpoint, images, tmp_path, monkeypatch):
     # the file's prior, not a default: its two means, at the zero pose the first one's value
     assert torch.equal(seen[0].means[1, 5], torch.tensor(1.0))
     assert torch.allclose(seen[0](torch.zeros(1, 69)), -seen[0].log_norm.max())
-    with pytest.raises(InputError, match="--gmm .*missing.pkl"):
+    with pytest.raises(InputError, match="^gmm .*missing.pkl"):
         infer.load_pipeline(str(checkpoint), gmm=str(tmp_path / "missing.pkl"))
     (tmp_path / "bad.pkl").write_bytes(b"not a pickle")
-    with pytest.raises(InputError, match="--gmm .*bad.pkl"):
+    with pytest.raises(InputError, match="^gmm .*bad.pkl"):
         infer.load_pipeline(str(checkpoint), gmm=str(tmp_path / "bad.pkl"))
 
 

@@ -4,19 +4,64 @@ Each command group registers itself with one ``add_<group>_parser(subparsers)`` 
 stores its handler in ``func``; adding ``nbf demo`` / ``nbf fit`` / ``nbf train`` means adding
 such a function and one line in :func:`build_parser`. Heavy imports happen inside handlers
 so that ``nbf --help`` stays fast.
+
+Errors. A user's mistake raises one of ``nbf.errors``' exceptions (or a FileNotFoundError);
+:func:`main` prints it as one line, ``nbf <command>: <what is wrong and how to fix it>``, and
+returns 2, as it does for a usage error argparse finds. Where the exception names the Python
+parameter at fault (``err.arg``), the line names the command's flag instead. Any other
+exception is a bug and keeps its traceback. Ctrl-C prints one line and returns 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+from pathlib import Path
 from typing import List, Optional
+
+# the Python parameter names (nbf.errors.NBFError.arg) whose flag has another name
+_ARG_TO_DEST = {"schedule": "fit_schedule", "options": "fit_option", "out_dir": "out"}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors on one line (``nbf fit: ...``), exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {_one_line(message)} (see {self.prog} --help)\n")
+
+
+class _Version(argparse.Action):
+    """``nbf --version``: the package's version and the renderer's build, then exit."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="print nbf's version and the renderer's build, then exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import nbf
+        import nbf_ext
+
+        if not nbf_ext.has_extension():
+            build = "pure-PyTorch reference only (the compiled kernels did not load)"
+        elif nbf_ext.has_cuda_kernels():
+            build = "CPU and CUDA kernels"
+        else:
+            build = "CPU kernels (built without CUDA)"
+        parser.exit(0, f"nbf {nbf.__version__}; renderer: {build}\n")
 
 
 def _cmd_data_synth(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from nbf.data.synth import SynthConfig
+    from nbf.errors import InputError, check_output_folder
+
+    for flag, v, low in (("--num", args.num, 1), ("--shard-size", args.shard_size, 1),
+                         ("--workers", args.workers, 0), ("--preview", args.preview, 0)):
+        if v < low:
+            raise InputError(f"{flag} must be >= {low}, got {v}")
+    check_output_folder(args.shards or args.out, "--shards" if args.shards else "--out")
 
     cfg = replace(SynthConfig(), seed=args.seed, population=args.population,
                   crop_size=args.crop_size, occluder_prob=args.occluder_prob,
@@ -138,7 +183,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     from nbf.train import TrainConfig, load_config, train
 
-    cfg = load_config(args.config) if args.config else TrainConfig()
+    cfg = _train_config(args, load_config, TrainConfig)
     if args.time_budget is not None:
         cfg = dataclasses.replace(cfg, time_budget_s=args.time_budget)
     if args.init:
@@ -149,6 +194,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         trainer = train(cfg, args.out, resume=args.resume, show_progress=not args.quiet,
                         stop_after_s=args.stop_after)
+        if trainer.stop.signal:
+            if trainer.rank == 0:
+                print(f"nbf train: {trainer.stop.signal}: stopped at step {trainer.step} of "
+                      f"{trainer.config.steps}, saved {Path(args.out) / 'last.ckpt'}; continue "
+                      f"with: nbf train --out {args.out} --resume", file=sys.stderr)
+            return 130
         if trainer.rank == 0:
             more = trainer.step < trainer.config.steps
             print(f"trained to step {trainer.step} of {trainer.config.steps}: {args.out}"
@@ -159,6 +210,38 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_config(args, load_config, default):
+    """The run's TrainConfig: --config, else OUT/config.json for --resume, else the defaults;
+    every file the run needs checked before any work."""
+    from nbf.errors import InputError, check_network_file, check_output_folder
+
+    check_output_folder(args.out, "--out")
+    out = Path(args.out)
+    if args.resume and not (out / "last.ckpt").is_file():
+        raise InputError(f"--resume: {out / 'last.ckpt'} does not exist, nothing to resume "
+                         "(leave out --resume to start afresh)")
+    if args.config:
+        cfg = load_config(args.config)
+    elif args.resume:
+        if not (out / "config.json").is_file():
+            raise InputError(f"--resume: {out / 'config.json'} does not exist; pass the "
+                             "run's --config")
+        cfg = load_config(out / "config.json")
+    else:
+        cfg = default()
+    if args.time_budget is not None and args.time_budget < 0:
+        raise InputError(f"--time-budget must be >= 0 seconds, got {args.time_budget}")
+    if args.stop_after is not None and not args.stop_after > 0:
+        raise InputError(f"--stop-after must be > 0 seconds, got {args.stop_after}")
+    init = args.init or (None if args.resume else cfg.init)
+    if init and init != "shipped":
+        check_network_file(init, "--init" if args.init else "init")
+    weights = args.backbone_weights or cfg.model.backbone_weights
+    if weights and not Path(weights).is_file():
+        raise InputError(f"--backbone-weights {weights} does not exist")
+    return cfg
+
+
 def add_train_parser(subparsers) -> None:
     tr = subparsers.add_parser(
         "train", help="train the feature network, bank and regression head "
@@ -166,7 +249,9 @@ def add_train_parser(subparsers) -> None:
     tr.add_argument("--config", default=None,
                     help="a .toml or .json file of nbf.train.TrainConfig fields (default: defaults)")
     tr.add_argument("--out", default="nbf_train", help="output folder (default nbf_train)")
-    tr.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
+    tr.add_argument("--resume", action="store_true",
+                    help="continue from OUT/last.ckpt (with OUT/config.json unless --config "
+                         "is given); SIGINT / SIGTERM (Ctrl-C) save one at the next step")
     tr.add_argument("--backbone-weights", default=None,
                     help="torchvision-format ResNet state dict (e.g. ImageNet weights) for the backbone")
     tr.add_argument("--init", default=None, metavar="FILE",
@@ -182,6 +267,27 @@ def add_train_parser(subparsers) -> None:
                          "unchanged: a chunk of a longer run that --resume continues")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    import torch
+
+    from nbf.train.checkpoint import export_pretrained
+
+    out = export_pretrained(args.checkpoint, args.out, getattr(torch, args.dtype))
+    print(f"wrote {out}: the network file nbf fit, nbf demo and nbf eval take as --checkpoint")
+    return 0
+
+
+def add_export_parser(subparsers) -> None:
+    ex = subparsers.add_parser(
+        "export", help="write a training checkpoint's network and bank as the network file "
+                       "--checkpoint takes")
+    ex.add_argument("checkpoint", help="a training checkpoint (nbf train's OUT/last.ckpt)")
+    ex.add_argument("out", help="the network file to write (e.g. net.pt)")
+    ex.add_argument("--dtype", choices=("bfloat16", "float16", "float32"), default="bfloat16",
+                    help="storage type of the floating tensors (default bfloat16)")
+    ex.set_defaults(func=_cmd_export)
 
 
 # nbf.fit.FIT_SCHEDULES' names, spelt out so `nbf --help` imports no torch (a test checks them)
@@ -297,28 +403,62 @@ def add_eval_parser(subparsers) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
+    parser = _Parser(prog="nbf", description="3D-aware Neural Body Fitting (3DNBF) tools")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True)
     add_data_parser(sub)
     add_demo_parser(sub)
     add_fit_parser(sub)
     add_train_parser(sub)
     add_eval_parser(sub)
+    add_export_parser(sub)
     return parser
 
 
+def _one_line(text: str) -> str:
+    return re.sub(r"\s*\n\s*", " ", str(text).strip())
+
+
+def _subparser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
+    """The (sub)parser of the command ``args`` ran, e.g. ``nbf data synth``'s."""
+    for dest in ("command", "data_command"):
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        name = getattr(args, dest, None)
+        if not subs or name not in subs[0].choices:
+            break
+        parser = subs[0].choices[name]
+    return parser
+
+
+def user_message(err: BaseException, parser: argparse.ArgumentParser) -> str:
+    """``err`` on one line, the parameter it names (``err.arg``) replaced by the flag that
+    sets it in ``parser``'s command."""
+    text = _one_line(err)
+    arg = getattr(err, "arg", None)
+    if arg and text.startswith(arg):
+        dest = _ARG_TO_DEST.get(arg, arg)
+        for a in parser._actions:
+            longs = [o for o in a.option_strings if o.startswith("--")]
+            if a.dest == dest and longs:
+                return longs[0] + text[len(arg):]
+    return text
+
+
 def main(argv: Optional[List[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # for reports that quote it
+    command = _subparser(parser, args)
     try:
         return int(args.func(args) or 0)
-    except Exception as err:  # a clean one-line message for expected input errors
-        from nbf.data.errors import DataFormatError
-        from nbf.infer import InputError
-        from nbf.train.checkpoint import CheckpointError
-        if isinstance(err, (DataFormatError, FileNotFoundError, CheckpointError, InputError)):
-            print(f"nbf: error: {err}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"{command.prog}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
+        from nbf.errors import NBFError
+
+        if isinstance(err, (NBFError, FileNotFoundError)):  # the user's mistake, not a bug
+            print(f"{command.prog}: {user_message(err, command)}", file=sys.stderr)
             return 2
         raise
 

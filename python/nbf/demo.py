@@ -55,12 +55,22 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
              steps_scale: Optional[float] = None, num: Optional[int] = None,
              device: str = "cpu", log=print) -> DemoResult:
     """Run the demo (module doc); write panels, ``summary.png`` and ``summary.json`` into
-    ``out_dir``. ``checkpoint`` None: the shipped network, else the oracle mode."""
-    from nbf.data.demo_samples import load_samples
-    from nbf.infer import InputError
+    ``out_dir``. ``checkpoint`` None: the shipped network, else the oracle mode. Every
+    argument is checked (InputError, CheckpointError, OutputError) before any work."""
+    from nbf.data.demo_samples import INDICES, load_samples
+    from nbf.errors import InputError, check_device, check_network_file, check_output_folder
     from nbf.model.net import PRETRAINED_PATH
 
     start = time.perf_counter()
+    if num is not None and not 1 <= num <= len(INDICES):
+        raise InputError(f"num must be 1 to {len(INDICES)} (the shipped samples), got {num}",
+                         arg="num")
+    if steps_scale is not None and not steps_scale > 0:
+        raise InputError(f"steps_scale must be > 0, got {steps_scale}", arg="steps_scale")
+    check_device(device)
+    check_output_folder(out_dir, "out_dir")
+    if checkpoint:
+        check_network_file(checkpoint)
     scale = steps_scale
     if scale is None:  # two CPU cores need the cut; a GPU does not
         scale = DEMO_STEPS_SCALE if str(device).startswith("cpu") else 1.0
@@ -68,8 +78,6 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = Path(checkpoint) if checkpoint else PRETRAINED_PATH
-    if checkpoint and not path.is_file():
-        raise InputError(f"checkpoint {path} does not exist")
     log(f"nbf demo: {len(samples)} held-out synthetic people ({samples[0]['provenance']})")
     if scale != 1.0:
         log(f"fitting schedule cut to {scale:g} x the release's 40 + 80 steps for a fast demo "

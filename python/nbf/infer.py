@@ -30,14 +30,13 @@ import numpy as np
 import torch
 
 from nbf.camera import DEFAULT_CROP_SIZE, DEFAULT_FOCAL
+from nbf.errors import (CheckpointError, InputError, check_device, check_network_file,
+                        check_output_folder)
 
 CROP_SIZE = DEFAULT_CROP_SIZE
 BOX_SCALE = 1.3  # square side / longer box side: a tight box fills ~0.77 of the crop
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
-
-
-class InputError(ValueError):
-    """A user input nbf cannot use (checkpoint, image, box); the message names it."""
+MIN_IMAGE_SIDE = 32  # px: a smaller image (or box) holds too few pixels for a 320 px crop
 
 
 # ---------------------------------------------------------------------------- the network
@@ -48,39 +47,36 @@ def load_pipeline(checkpoint: Optional[str] = None, device: str = "cpu", steps_s
     fitting with the named schedule (``nbf.fit.FIT_SCHEDULES``; ignored when ``config`` is
     given) scaled by ``steps_scale``, with ``options`` ((FitConfig field, value) pairs, as
     ``--fit-option`` gives them) applied, and ``gmm`` (an SMPLify-format pose prior file) added
-    to the fitter. Raises InputError naming a missing, corrupt or foreign file, an unknown
-    schedule or an unavailable device."""
+    to the fitter. Raises InputError naming an unknown schedule or an unavailable device,
+    CheckpointError naming a missing, corrupt or foreign file (a training checkpoint as such)."""
     from nbf.fit import FIT_SCHEDULES, FitConfig
     from nbf.fit.pipeline import NBFPipeline
     from nbf.model.net import PRETRAINED_PATH
 
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise InputError(f"--device must be cpu or cuda, got {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"--device {device}: no CUDA device is available")
+    check_device(device)
     if schedule not in FIT_SCHEDULES:
-        raise InputError(f"--fit-schedule must be one of {tuple(FIT_SCHEDULES)}, "
-                         f"got {schedule!r}")
+        raise InputError(f"schedule must be one of {tuple(FIT_SCHEDULES)}, got {schedule!r}",
+                         arg="schedule")
     path = Path(checkpoint) if checkpoint else PRETRAINED_PATH
-    if not path.is_file():
-        if checkpoint:
-            raise InputError(f"checkpoint {path} does not exist")
-        raise InputError(f"no trained network is shipped with this nbf ({path} is missing): "
-                         "pass --checkpoint FILE (a file written by "
-                         "nbf.train.checkpoint.export_pretrained)")
+    if not checkpoint and not path.is_file():
+        raise CheckpointError(f"no trained network is shipped with this nbf ({path} is "
+                              "missing): name a network file (one written by "
+                              "nbf.train.checkpoint.export_pretrained)", arg="checkpoint")
+    check_network_file(path)
     cfg = config or FitConfig(stages=FIT_SCHEDULES[schedule],
                               cuda_graph=device.startswith("cuda"))
     try:
         cfg = replace(cfg, **dict(options))
     except (TypeError, ValueError) as err:
-        raise InputError(f"--fit-option: {err}") from None
+        raise InputError(f"options: {err}", arg="options") from None
     cfg = scale_steps(cfg, steps_scale)
     prior = load_gmm(gmm, device) if gmm else None
     try:
         return NBFPipeline.from_pretrained(str(path), device=device, config=cfg, gmm=prior)
     except Exception as err:  # torch.load / state-dict errors: all mean "not a usable file"
-        raise InputError(f"checkpoint {path} is not a usable nbf network file "
-                         f"(corrupt, truncated or another format): {err}") from None
+        raise CheckpointError(f"checkpoint {path} is not a usable nbf network file "
+                              f"(corrupt, truncated or another format): {err}",
+                              arg="checkpoint") from None
 
 
 def load_gmm(path: str, device="cpu"):
@@ -90,13 +86,14 @@ def load_gmm(path: str, device="cpu"):
     try:
         return load_gmm_prior(path).to(device)
     except Exception as err:  # missing, not a pickle, wrong arrays: all mean "not usable"
-        raise InputError(f"--gmm {path}: not a usable SMPLify-format GMM file ({err})") from None
+        raise InputError(f"gmm {path}: not a usable SMPLify-format GMM file ({err})",
+                         arg="gmm") from None
 
 
 def scale_steps(config, factor: float):
     """``config`` with every stage's step count times ``factor`` (at least 1 step a stage)."""
     if not factor > 0:
-        raise InputError(f"--steps-scale must be > 0, got {factor}")
+        raise InputError(f"steps_scale must be > 0, got {factor}", arg="steps_scale")
     if factor == 1.0:
         return config
     stages = tuple(replace(s, steps=max(1, int(round(s.steps * factor)))) for s in config.stages)
@@ -130,18 +127,22 @@ def read_image(path) -> np.ndarray:
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None or img.size == 0:
         raise InputError(f"image {path} cannot be read (not an image, or corrupt)")
+    if min(img.shape[:2]) < MIN_IMAGE_SIDE:
+        raise InputError(f"image {path} is {img.shape[1]} x {img.shape[0]} px, smaller than "
+                         f"the {MIN_IMAGE_SIDE} px a side nbf fits")
     return img
 
 
 def check_box(box, width: int, height: int, where: str) -> Tuple[float, float, float, float]:
-    """A box [x0, y0, x1, y1] inside a width × height image, else InputError naming ``where``."""
+    """A box [x0, y0, x1, y1] that overlaps a width × height image, else InputError naming
+    ``where``. Its parts outside the image are padded black, as the crop's are."""
     try:
         x0, y0, x1, y1 = (float(v) for v in box)
     except (TypeError, ValueError):
         raise InputError(f"{where}: a box must be [x0, y0, x1, y1], got {box!r}") from None
     if not all(math.isfinite(v) for v in (x0, y0, x1, y1)) or not (x0 < x1 and y0 < y1):
         raise InputError(f"{where}: box {box} needs x0 < x1 and y0 < y1")
-    if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
+    if x1 <= 0 or y1 <= 0 or x0 >= width or y0 >= height:
         raise InputError(f"{where}: box {box} lies outside the image ({width} x {height} px)")
     return x0, y0, x1, y1
 
@@ -169,7 +170,7 @@ def make_crop(image: np.ndarray, box=None, focal: Optional[float] = None,
         c = ((crop_size - 1) / 2.0, (crop_size - 1) / 2.0)
     else:
         if not focal > 0:
-            raise InputError(f"--focal must be > 0, got {focal}")
+            raise InputError(f"focal must be > 0, got {focal}", arg="focal")
         f = focal * s
         c = tuple(A[:, :2] @ np.array([(W - 1) / 2.0, (H - 1) / 2.0]) + A[:, 2])
     K = np.array([f, f, c[0], c[1]], np.float64)
@@ -216,15 +217,27 @@ def list_images(target) -> List[Path]:
     return [target]
 
 
-def crops_of(path: Path, boxes: Optional[Dict[str, list]], focal: Optional[float]
-             ) -> List[Crop]:
-    """Every crop of one image file (one per box, or the whole image)."""
+def output_names(files: Sequence[Path]) -> Dict[Path, str]:
+    """The output stem of each image: its file stem, or its whole file name where two images
+    share a stem (``person.jpg`` and ``person.png`` write ``person.jpg.json`` and
+    ``person.png.json``), so that no result overwrites another."""
+    from collections import Counter
+
+    stems = Counter(p.stem for p in files)
+    return {p: p.name if stems[p.stem] > 1 else p.stem for p in files}
+
+
+def crops_of(path: Path, boxes: Optional[Dict[str, list]], focal: Optional[float],
+             name: Optional[str] = None) -> List[Crop]:
+    """Every crop of one image file (one per box, or the whole image); ``name`` the output
+    stem (default the file's stem)."""
     img = read_image(path)
+    name = name or path.stem
     entry = None if boxes is None else boxes.get(path.name, boxes.get(str(path)))
     if entry is None:
-        return [make_crop(img, None, focal, name=path.stem, source=str(path))]
+        return [make_crop(img, None, focal, name=name, source=str(path))]
     many = len(entry) > 1
-    return [make_crop(img, b, focal, name=f"{path.stem}_box{k}" if many else path.stem,
+    return [make_crop(img, b, focal, name=f"{name}_box{k}" if many else name,
                       source=str(path)) for k, b in enumerate(entry)]
 
 
@@ -285,26 +298,32 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
     from nbf.panels import fit_panel
 
     if batch_size < 1:
-        raise InputError(f"--batch-size must be >= 1, got {batch_size}")
+        raise InputError(f"batch_size must be >= 1, got {batch_size}", arg="batch_size")
+    if focal is not None and not focal > 0:
+        raise InputError(f"focal must be > 0, got {focal}", arg="focal")
+    check_output_folder(out_dir, "out_dir")
     files = list_images(target)
+    stems = output_names(files)
     boxes = load_boxes(boxes_file) if boxes_file else None
     if boxes is not None:
         names = {p.name for p in files} | {str(p) for p in files}
         for k in boxes:
             if k not in names:
                 log(f"nbf fit: warning: boxes file names {k!r}, which is not among the images")
+    single = len(files) == 1 and not Path(target).is_dir()
+    # a single image's problems are errors: found before the network loads
+    first = crops_of(files[0], boxes, focal, stems[files[0]]) if single else None
     pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
                              options=options, gmm=gmm)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    single = len(files) == 1 and not Path(target).is_dir()
     pending: List[Crop] = []
     done = skipped = 0
-    bar_on = show_progress and not single
+    bar_on = show_progress
     bar = tqdm(files, desc="nbf fit", unit="image", disable=not bar_on)
 
     def flush():
         if pending:
+            out.mkdir(parents=True, exist_ok=True)
             res = run_crops(pipeline, pending)
             for c, rec, png in zip(pending, result_records(pending, res),
                                    fit_panel(pipeline, pending, res)):
@@ -314,10 +333,8 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
 
     for path in bar:
         try:
-            crops = crops_of(path, boxes, focal)
+            crops = first or crops_of(path, boxes, focal, stems[path])
         except InputError as err:
-            if single:
-                raise
             (bar.write if bar_on else log)(f"nbf fit: skipped: {err}")
             skipped += 1
             continue

@@ -13,6 +13,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import torch
 
+from ..errors import (InputError, check_crop_size, check_device, check_network_file,
+                      check_output_folder)
 from .runner import EvalConfig, EvalModel, dist_info, run_evaluation, synth_data, table_data
 
 DEFAULT_MODEL_NAME = "main"
@@ -29,12 +31,12 @@ def parse_checkpoints(entries: Optional[Sequence[str]]) -> List[Tuple[str, Optio
         if not sep:
             name, path = (DEFAULT_MODEL_NAME if k == 0 else Path(e).stem), e
         if not name or not path or ":" in name:
-            raise ValueError(f"--checkpoint must be FILE or NAME=FILE (NAME without ':'), "
-                             f"got {e!r}")
+            raise InputError(f"checkpoint must be FILE or NAME=FILE (NAME without ':'), "
+                             f"got {e!r}", arg="checkpoint")
         out.append((name, path))
     names = [n for n, _ in out]
     if len(set(names)) != len(names):
-        raise ValueError(f"--checkpoint names must differ, got {names}")
+        raise InputError(f"checkpoint names must differ, got {names}", arg="checkpoint")
     return out
 
 
@@ -44,27 +46,63 @@ def fit_config(steps: Optional[str], schedule: str = "release"):
     from ..fit.fitter import FIT_SCHEDULES, FitConfig, Stage
 
     if schedule not in FIT_SCHEDULES:
-        raise ValueError(f"--fit-schedule must be one of {tuple(FIT_SCHEDULES)}, "
-                         f"got {schedule!r}")
+        raise InputError(f"fit_schedule must be one of {tuple(FIT_SCHEDULES)}, "
+                         f"got {schedule!r}", arg="fit_schedule")
     stages = FIT_SCHEDULES[schedule]
     if not steps:
         return FitConfig(stages=stages)
-    n = [int(s) for s in steps.split(",")]
+    try:
+        n = [int(s) for s in steps.split(",")]
+    except ValueError:
+        n = []
     if len(n) != len(stages) or min(n) < 0:
-        raise ValueError(f"--fit-steps must be {len(stages)} comma-separated counts "
-                         f">= 0, got {steps!r}")
+        raise InputError(f"fit_steps must be {len(stages)} comma-separated counts "
+                         f">= 0, got {steps!r}", arg="fit_steps")
     return FitConfig(stages=tuple(Stage(k, s.params) for k, s in zip(n, stages)))
 
 
 def load_data(spec: str, num: Optional[int], seed: int, crop_size: int,
               textures: Optional[str]):
     """``synth:POPULATION`` or an ``.npz`` test table."""
+    check_data_spec(spec)
     if spec.startswith("synth:"):
-        return synth_data(spec.split(":", 1)[1] or "test", num or 500, seed, crop_size,
-                          textures)
-    if not Path(spec).is_file():
-        raise FileNotFoundError(f"--data {spec}: neither synth:POPULATION nor an existing file")
+        return synth_data(spec.split(":", 1)[1] or "test", 500 if num is None else num, seed,
+                          crop_size, textures)
     return table_data(spec, num, seed, crop_size, textures)
+
+
+def check_data_spec(spec: str) -> None:
+    """InputError unless ``spec`` is synth:POPULATION of a known population or a file."""
+    from ..body.population import POPULATION_NAMES
+
+    if spec.startswith("synth:"):
+        pop = spec.split(":", 1)[1] or "test"
+        if pop not in POPULATION_NAMES:
+            raise InputError(f"data {spec}: the synthetic populations are "
+                             f"{', '.join('synth:' + p for p in POPULATION_NAMES)}", arg="data")
+    elif not Path(spec).is_file():
+        raise InputError(f"data {spec}: neither synth:POPULATION nor an existing file",
+                         arg="data")
+
+
+def check_eval_args(args) -> None:
+    """Every ``nbf eval`` argument that can be checked without work, checked (InputError,
+    CheckpointError, OutputError): nothing runs, and nothing is written, for a bad one."""
+    for name, low in (("num", 1), ("batch_size", 1), ("search_chunk", 1), ("workers", 0)):
+        v = getattr(args, name, None)
+        if v is not None and v < low:
+            raise InputError(f"{name} must be >= {low}, got {v}", arg=name)
+    check_crop_size(args.crop_size)
+    check_data_spec(args.data)
+    if args.textures and not Path(args.textures).is_dir():
+        raise InputError(f"textures {args.textures} is not a folder (DTD's root)",
+                         arg="textures")
+    if args.device is not None:
+        check_device(args.device)
+    for _, path in parse_checkpoints(args.checkpoint):
+        if path is not None:
+            check_network_file(path)
+    check_output_folder(args.out)
 
 
 def git_commit() -> str:
@@ -93,17 +131,29 @@ def eval_fit_config(args, device: torch.device):
     try:
         fcfg = replace(fcfg, **dict(getattr(args, "fit_option", None) or ()))
     except ValueError as err:  # FitConfig's own checks (e.g. mask=alpha): a clean message
-        from ..infer import InputError
-        raise InputError(f"--fit-option: {err}") from None
+        raise InputError(f"fit_option: {err}", arg="fit_option") from None
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)
     return fcfg
+
+
+def _pipeline(cls, path, device, config, gmm):
+    from ..errors import CheckpointError
+
+    try:
+        return cls.from_pretrained(path, device, config, gmm)
+    except FileNotFoundError as err:  # the shipped network is missing
+        raise CheckpointError(f"checkpoint: {err}", arg="checkpoint") from None
+    except Exception as err:  # torch.load / state-dict errors: all mean "not a usable file"
+        raise CheckpointError(f"checkpoint {path} is not a usable nbf network file (corrupt, "
+                              f"truncated or another format): {err}", arg="checkpoint") from None
 
 
 def eval_command(args) -> int:
     from ..fit.pipeline import NBFPipeline
     from .report import write_report
 
+    check_eval_args(args)
     rank, world = dist_info()
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
@@ -114,7 +164,7 @@ def eval_command(args) -> int:
     from ..infer import load_gmm
     gmm_path = getattr(args, "gmm", None)
     gmm = load_gmm(gmm_path, device) if gmm_path else None
-    models = [EvalModel(n, NBFPipeline.from_pretrained(p, device, fcfg, gmm)) for n, p in ckpts]
+    models = [EvalModel(n, _pipeline(NBFPipeline, p, device, fcfg, gmm)) for n, p in ckpts]
     data = load_data(args.data, args.num, args.seed, args.crop_size, args.textures)
     cfg = EvalConfig(settings=tuple(args.protocol), metric_protocol=args.metric_protocol,
                      batch_size=args.batch_size, search=args.search,

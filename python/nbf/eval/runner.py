@@ -374,8 +374,9 @@ def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
     times = dict(data=0.0, search=0.0, methods=0.0)
     ref = "fit" if config.fits else "init"
     t0 = time.perf_counter()
-    nb = (len(ds) + config.batch_size - 1) // config.batch_size
-    for raw in progress(loader, total=nb, desc=f"{setting}", enabled=config.show_progress):
+    # the bar counts images: a batch of a slow setting can take minutes
+    for raw in progress(loader, total=len(ds), desc=f"{setting} (images)",
+                        enabled=config.show_progress, count=lambda raw: len(raw["index"])):
         batch = _prepare(raw, device)
         _sync(device)
         t1 = time.perf_counter()

@@ -18,20 +18,84 @@ import hashlib
 import io
 import os
 import random
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any, Dict
 
 import numpy as np
 import torch
 
+from ..errors import CheckpointError
+
 MAGIC = b"NBFCKPT1\n"
 FORMAT_VERSION = 1
 _DIGEST_LINE = 65  # 64 hex digits and a newline
+TMP_SUFFIX = ".tmp"  # save_checkpoint's temporary files: NAME.ckpt.<random>.tmp beside NAME
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used: unreadable, corrupt, or from another configuration."""
+def output_mode() -> int:
+    """The mode ``open()`` gives a new file under the current umask (0644 under 022)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def is_training_checkpoint(path: str | os.PathLike) -> bool:
+    """Whether ``path`` starts as a training checkpoint does (its magic line; nothing else is
+    read or checked)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list:
+    """Delete the temporary files a killed :func:`save_checkpoint` left in ``folder``
+    (``*.ckpt.*.tmp``); call it where no save can be running. Returns the paths removed."""
+    gone = []
+    for p in sorted(Path(folder).glob(f"*.ckpt.*{TMP_SUFFIX}")):
+        if p.is_file():
+            p.unlink()
+            gone.append(p)
+    return gone
+
+
+class StopOnSignal:
+    """Turns SIGINT and SIGTERM into a request that a loop stop at its next step boundary:
+    ``with stop: ... if stop.requested: save and return``. ``signal`` names the first signal
+    received (None: none). A second signal raises KeyboardInterrupt at once, for a user who
+    will not wait. Installs nothing outside the main thread; restores the old handlers on
+    exit. (Forked DataLoader workers inherit the handler, so they keep serving batches until
+    the step ends.)"""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal: str | None = None
+        self._old: dict = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
+
+    def __enter__(self) -> "StopOnSignal":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
+        self._old = {}
+        return False
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
 
 
 def save_checkpoint(path: str | os.PathLike, state: Dict[str, Any]) -> Path:
@@ -42,8 +106,9 @@ def save_checkpoint(path: str | os.PathLike, state: Dict[str, Any]) -> Path:
     torch.save(dict(state, format_version=FORMAT_VERSION), buf)
     payload = buf.getvalue()
     digest = hashlib.sha256(payload).hexdigest().encode() + b"\n"
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=TMP_SUFFIX, dir=path.parent)
     try:
+        os.fchmod(fd, output_mode())  # mkstemp's 0600 would set the checkpoint apart
         with os.fdopen(fd, "wb") as f:
             f.write(MAGIC + digest)
             f.write(payload)
@@ -65,6 +130,10 @@ def load_checkpoint(path: str | os.PathLike) -> Dict[str, Any]:
     data = path.read_bytes()
     head = len(MAGIC) + _DIGEST_LINE
     if not data.startswith(MAGIC):
+        if data.startswith(b"PK"):  # a torch.save zip: export_pretrained writes these
+            raise CheckpointError(f"{path} is not an nbf training checkpoint but a torch file, "
+                                  "e.g. a network file (export_pretrained's), which inference "
+                                  "and init take as it is")
         raise CheckpointError(f"{path} is not an nbf training checkpoint (no {MAGIC[:-1]!r} header)")
     if len(data) <= head:
         raise CheckpointError(f"checkpoint {path} is truncated ({len(data)} bytes)")
@@ -119,8 +188,12 @@ def export_pretrained(checkpoint: str | os.PathLike, out: str | os.PathLike,
     """Write the network and bank of a training checkpoint as an inference file (what
     ``nbf.model.load_pretrained`` reads), floating tensors stored as ``dtype``; the whole
     training configuration travels with it under ``train_config``."""
+    from ..errors import OutputError
     from ..model.net import PRETRAINED_FORMAT
 
+    if Path(out).is_dir():
+        raise OutputError(f"out {out} is a folder: name the network file to write, e.g. "
+                          f"{Path(out) / 'nbf_net.pt'}", arg="out")
     state = load_checkpoint(checkpoint)
     cast = lambda sd: {k: v.to(dtype) if v.is_floating_point() else v for k, v in sd.items()}  # noqa
     blob = {"format": PRETRAINED_FORMAT, "net_config": state["config"]["model"],

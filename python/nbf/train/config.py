@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Tuple
 
+from ..errors import ConfigError, check_crop_size
 from ..model.bank import DEFAULT_BACKGROUND_PER_IMAGE, DEFAULT_MOMENTUM, DEFAULT_QUEUE_SIZE
 from ..model.net import NetConfig
+from ..model.resnet import RESNET_LAYERS
 from ..nbv.orientation import SCHEMES
 
 
@@ -199,7 +201,7 @@ class TrainConfig:
         _check_choice("data.source", self.data.source, ("synth", "spin"))
         _check_choice("data.engine", self.data.engine, ("auto", "cpu", "gpu"))
         if self.data.engine == "gpu" and self.data.source != "synth":
-            raise ValueError("data.engine = 'gpu' makes synthetic crops: it needs "
+            raise ConfigError("data.engine = 'gpu' makes synthetic crops: it needs "
                              "data.source = 'synth'")
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
@@ -207,13 +209,13 @@ class TrainConfig:
         _check_choice("loss.repulsion_form", self.loss.repulsion_form,
                       ("mean", "nearest", "classify"))
         if self.loss.mirror_negative_weight < 1.0:
-            raise ValueError("loss.mirror_negative_weight must be >= 1 (1: off), got "
+            raise ConfigError("loss.mirror_negative_weight must be >= 1 (1: off), got "
                              f"{self.loss.mirror_negative_weight}")
         if self.loss.foreground_weight < 0 or self.loss.foreground_per_image < 1:
-            raise ValueError("loss.foreground_weight must be >= 0 and "
+            raise ConfigError("loss.foreground_weight must be >= 0 and "
                              "loss.foreground_per_image >= 1")
         if self.loss.repulsion_halo_per_image < 0 or self.loss.repulsion_halo_px < 1:
-            raise ValueError("loss.repulsion_halo_per_image must be >= 0 and "
+            raise ConfigError("loss.repulsion_halo_per_image must be >= 0 and "
                              "loss.repulsion_halo_px >= 1")
         for name, v in (("steps", self.steps), ("batch_size", self.batch_size),
                         ("log_every", self.log_every), ("checkpoint_every", self.checkpoint_every),
@@ -221,19 +223,22 @@ class TrainConfig:
                         ("nbv.num_kernels", self.nbv.num_kernels),
                         ("nbv.num_orientations", self.nbv.num_orientations)):
             if v < 1:
-                raise ValueError(f"{name} must be >= 1, got {v}")
+                raise ConfigError(f"{name} must be >= 1, got {v}")
         if self.time_budget_s < 0:
-            raise ValueError(f"time_budget_s must be >= 0, got {self.time_budget_s}")
+            raise ConfigError(f"time_budget_s must be >= 0, got {self.time_budget_s}")
         if self.init and self.model.backbone_weights:
-            raise ValueError("init and model.backbone_weights are exclusive: the init file "
+            raise ConfigError("init and model.backbone_weights are exclusive: the init file "
                              "holds the backbone already")
+        _check_choice("model.backbone_depth", self.model.backbone_depth, sorted(RESNET_LAYERS))
+        _check_choice("model.encoder_stages", self.model.encoder_stages, (3, 4))
+        check_crop_size(self.data.crop_size, "data.crop_size", ConfigError)
         if self.data.source == "spin" and not self.data.path:
-            raise ValueError("data.path is required for data.source = 'spin'")
+            raise ConfigError("data.path is required for data.source = 'spin'")
 
 
 def _check_choice(name: str, value: str, choices) -> None:
     if value not in choices:
-        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+        raise ConfigError(f"{name} must be one of {list(choices)}, got {value!r}")
 
 
 def config_to_dict(config) -> dict:
@@ -243,15 +248,20 @@ def config_to_dict(config) -> dict:
 def config_from_dict(d: dict, cls=TrainConfig, where: str = ""):
     """Build ``cls`` from a (nested) dict: unknown keys and wrong types raise ValueError."""
     if not isinstance(d, dict):
-        raise ValueError(f"{where or 'config'} must be a table of keys, got {type(d).__name__}")
+        raise ConfigError(f"{where or 'config'} must be a table of keys, got {type(d).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - names)
     if unknown:
-        raise ValueError(f"unknown config key(s) {[where + k for k in unknown]}; "
+        raise ConfigError(f"unknown config key(s) {[where + k for k in unknown]}; "
                          f"known in {where.rstrip('.') or 'the top level'}: {sorted(names)}")
     kwargs = {k: _coerce(v, hints[k], where + k) for k, v in d.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as err:  # a nested class's own checks
+        raise ConfigError(f"{where.rstrip('.') or 'config'}: {err}") from None
 
 
 def _coerce(value: Any, hint, key: str):
@@ -264,23 +274,27 @@ def _coerce(value: Any, hint, key: str):
         return _coerce(value, next(a for a in args if a is not type(None)), key)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"config key {key} must be a list, got {value!r}")
+            raise ConfigError(f"config key {key} must be a list, got {value!r}")
         return tuple(_coerce(v, args[0], f"{key}[]") for v in value)
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if hint in (int, str, bool, float) and (type(value) is not hint):
-        raise ValueError(f"config key {key} must be {hint.__name__}, got {value!r}")
+        raise ConfigError(f"config key {key} must be {hint.__name__}, got {value!r}")
     return value
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    """Read a TrainConfig from a ``.json`` or ``.toml`` file."""
+    """Read a TrainConfig from a ``.json`` or ``.toml`` file; ConfigError names the file and
+    what is wrong in it."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
-    text = path.read_text()
     if path.suffix not in (".json", ".toml"):
-        raise ValueError(f"config file {path}: use a .json or .toml file")
+        raise ConfigError(f"config file {path}: use a .json or .toml file", arg="config")
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist", arg="config")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"config file {path} cannot be read: {err}", arg="config") from None
     try:
         if path.suffix == ".toml":
             import tomllib  # Python >= 3.11
@@ -289,5 +303,8 @@ def load_config(path: str | Path) -> TrainConfig:
         else:
             d = json.loads(text)
     except ValueError as err:  # JSONDecodeError and TOMLDecodeError are ValueErrors
-        raise ValueError(f"config file {path} does not parse: {err}") from None
-    return config_from_dict(d)
+        raise ConfigError(f"config file {path} does not parse: {err}", arg="config") from None
+    try:
+        return config_from_dict(d)
+    except ConfigError as err:
+        raise ConfigError(f"config file {path}: {err}", arg="config") from None

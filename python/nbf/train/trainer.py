@@ -41,7 +41,8 @@ from ..model.bank import id_sums, label_ids, sample_background
 from ..model.unet import OUTPUT_STRIDE
 from ..nbv import NeuralBodyVolume
 from . import losses as L
-from .checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from .checkpoint import (CheckpointError, StopOnSignal, load_checkpoint, remove_stale_temporaries,
+                         rng_state, save_checkpoint, set_rng_state)
 from .config import TrainConfig, config_to_dict
 from .data import StepSampler, build_dataset, collate
 from .labels import batch_labels
@@ -149,6 +150,10 @@ class Trainer:
         self._t_run: Optional[float] = None
         self._budget_said: Optional[int] = None  # the end step the last budget message named
         self.history: list[dict] = []
+        # SIGINT / SIGTERM end run() at a step boundary with a checkpoint (installed by train())
+        self.stop = StopOnSignal()
+        if self.rank == 0 and self.out.is_dir():
+            remove_stale_temporaries(self.out)  # of a save killed mid-write
         if resume:
             self._resume(self.out / "last.ckpt")
         elif config.init:
@@ -349,6 +354,8 @@ class Trainer:
             if stop_after_s is not None and self.step < end and self._past(
                     time.perf_counter() - t_run >= stop_after_s, self.step % c.log_every == 0):
                 end = self.step  # this chunk ends here: log and checkpoint below
+            if self.step < end and self._past(self.stop.requested, self.step % c.log_every == 0):
+                end = self.step  # interrupted: log and checkpoint below
             if self.step % c.log_every == 0 or self.step == end:
                 elapsed = time.perf_counter() - t_log
                 self._log(sums, steps_logged, elapsed, wait, bar,
@@ -614,7 +621,8 @@ def train(config: TrainConfig, out_dir, resume: bool = False, show_progress: boo
     trainer = Trainer(config, out_dir, resume=resume, dataset=dataset,
                       show_progress=show_progress)
     try:
-        trainer.run(stop_after_s=stop_after_s)
+        with trainer.stop:  # trainer.stop.signal then names what interrupted the run
+            trainer.run(stop_after_s=stop_after_s)
     finally:
         trainer.close()
     return trainer
