@@ -48,7 +48,8 @@ class _Version(argparse.Action):
             build = "CPU and CUDA kernels"
         else:
             build = "CPU kernels (built without CUDA)"
-        parser.exit(0, f"nbf {nbf.__version__}; renderer: {build}\n")
+        print(f"nbf {nbf.__version__}; renderer: {build}")
+        parser.exit(0)
 
 
 def _cmd_data_synth(args: argparse.Namespace) -> int:
