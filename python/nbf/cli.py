@@ -436,7 +436,7 @@ def user_message(err: BaseException, parser: argparse.ArgumentParser) -> str:
     sets it in ``parser``'s command."""
     text = _one_line(err)
     arg = getattr(err, "arg", None)
-    if arg and text.startswith(arg):
+    if arg and text.startswith(arg) and text[len(arg):len(arg) + 1] in (" ", ":"):
         dest = _ARG_TO_DEST.get(arg, arg)
         for a in parser._actions:
             longs = [o for o in a.option_strings if o.startswith("--")]
