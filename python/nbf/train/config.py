@@ -202,7 +202,7 @@ class TrainConfig:
         _check_choice("data.engine", self.data.engine, ("auto", "cpu", "gpu"))
         if self.data.engine == "gpu" and self.data.source != "synth":
             raise ConfigError("data.engine = 'gpu' makes synthetic crops: it needs "
-                             "data.source = 'synth'")
+                              "data.source = 'synth'")
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))
@@ -210,13 +210,13 @@ class TrainConfig:
                       ("mean", "nearest", "classify"))
         if self.loss.mirror_negative_weight < 1.0:
             raise ConfigError("loss.mirror_negative_weight must be >= 1 (1: off), got "
-                             f"{self.loss.mirror_negative_weight}")
+                              f"{self.loss.mirror_negative_weight}")
         if self.loss.foreground_weight < 0 or self.loss.foreground_per_image < 1:
             raise ConfigError("loss.foreground_weight must be >= 0 and "
-                             "loss.foreground_per_image >= 1")
+                              "loss.foreground_per_image >= 1")
         if self.loss.repulsion_halo_per_image < 0 or self.loss.repulsion_halo_px < 1:
             raise ConfigError("loss.repulsion_halo_per_image must be >= 0 and "
-                             "loss.repulsion_halo_px >= 1")
+                              "loss.repulsion_halo_px >= 1")
         for name, v in (("steps", self.steps), ("batch_size", self.batch_size),
                         ("log_every", self.log_every), ("checkpoint_every", self.checkpoint_every),
                         ("optim.accumulation", self.optim.accumulation),
@@ -228,7 +228,7 @@ class TrainConfig:
             raise ConfigError(f"time_budget_s must be >= 0, got {self.time_budget_s}")
         if self.init and self.model.backbone_weights:
             raise ConfigError("init and model.backbone_weights are exclusive: the init file "
-                             "holds the backbone already")
+                              "holds the backbone already")
         _check_choice("model.backbone_depth", self.model.backbone_depth, sorted(RESNET_LAYERS))
         _check_choice("model.encoder_stages", self.model.encoder_stages, (3, 4))
         check_crop_size(self.data.crop_size, "data.crop_size", ConfigError)
