@@ -195,7 +195,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     try:
         trainer = train(cfg, args.out, resume=args.resume, show_progress=not args.quiet,
                         stop_after_s=args.stop_after)
-        if trainer.stop.signal:
+        if trainer.stop.signal and trainer.step < trainer.config.steps:
             if trainer.rank == 0:
                 print(f"nbf train: {trainer.stop.signal}: stopped at step {trainer.step} of "
                       f"{trainer.config.steps}, saved {Path(args.out) / 'last.ckpt'}; continue "

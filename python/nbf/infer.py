@@ -36,7 +36,7 @@ from nbf.errors import (CheckpointError, InputError, check_device, check_network
 CROP_SIZE = DEFAULT_CROP_SIZE
 BOX_SCALE = 1.3  # square side / longer box side: a tight box fills ~0.77 of the crop
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
-MIN_IMAGE_SIDE = 32  # px: a smaller image (or box) holds too few pixels for a 320 px crop
+MIN_IMAGE_SIDE = 32  # px a side: a smaller image holds too few pixels for a 320 px crop
 
 
 # ---------------------------------------------------------------------------- the network
