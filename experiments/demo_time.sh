@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Time the README's demo command, Python's start included: N runs (default 3), each line
 # wall / user / sys seconds, with the load average before it (the machine's cores may be
-# shared). Usage: experiments/demo_time.sh [N] > experiments/logs/demo_time.txt
+# shared). Usage: experiments/demo_time.sh [N] > experiments/results/logs/demo_time.txt
 set -euo pipefail
 n=${1:-3}
 echo "# $(date -u +%FT%TZ) $(nproc) cores; $(python -c 'import torch; print("torch", torch.__version__)')"
