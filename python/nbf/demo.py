@@ -13,8 +13,10 @@ It then shows the fitter alone on ORACLE features: a random feature bank rendere
 person's ground-truth pose (plus noise; the occluder's pixels replaced by clutter), fitted
 from a perturbed ground truth. Every line and picture of that mode is labelled as such.
 
-Speed: on a CPU the fitting schedule is cut by ``DEMO_STEPS_SCALE`` (printed), so that the
-demo stays under a minute on two cores; ``--steps-scale 1`` runs the release's 40 + 80 steps.
+Speed: on a CPU the fitting schedule is cut by ``DEMO_STEPS_SCALE`` (printed), and the
+image-free references are the shipped means (``nbf.eval.baseline``), not 1,024 fresh draws, so
+that the demo takes a few seconds on two cores; ``--steps-scale 1`` runs the release's 40 + 80
+steps.
 """
 
 from __future__ import annotations
