@@ -302,6 +302,19 @@ def test_interrupted_training_saves_says_how_to_resume_and_resumes(work, tmp_pat
     assert (tmp_path / "fitted" / "person.json").is_file()
 
 
+def test_a_signal_asks_to_stop_and_a_second_one_quits():
+    from nbf.train.checkpoint import StopOnSignal
+
+    before = signal.getsignal(signal.SIGTERM)
+    with StopOnSignal() as stop:
+        assert not stop.requested
+        os.kill(os.getpid(), signal.SIGTERM)  # what torchrun and schedulers send
+        assert stop.signal == "SIGTERM"  # the handler runs before the next bytecode
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGTERM) is before  # restored on exit
+
+
 def test_fit_keeps_every_result_and_skips_tiny_images(work, tmp_path):
     folder = tmp_path / "imgs"
     folder.mkdir()
