@@ -197,9 +197,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
                         stop_after_s=args.stop_after)
         if trainer.stop.signal and trainer.step < trainer.config.steps:
             if trainer.rank == 0:
+                again = "nbf" if trainer.world == 1 else \
+                    f"torchrun --nproc_per_node {trainer.world} -m nbf"
                 print(f"nbf train: {trainer.stop.signal}: stopped at step {trainer.step} of "
                       f"{trainer.config.steps}, saved {Path(args.out) / 'last.ckpt'}; continue "
-                      f"with: nbf train --out {args.out} --resume", file=sys.stderr)
+                      f"with: {again} train --out {args.out} --resume", file=sys.stderr)
             return 130
         if trainer.rank == 0:
             more = trainer.step < trainer.config.steps
