@@ -204,3 +204,16 @@ def test_trainer_reads_the_gpu_engine(tmp_path, device):
     assert tr.run() == 2
     rec = [json.loads(r) for r in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert len(rec) == 2 and all(0 <= r["data_wait_share"] <= 1 for r in rec)
+
+
+def test_the_gpu_engine_option_is_checked_with_the_config():
+    from nbf.errors import ConfigError
+    from train_fixtures import tiny_config
+    import dataclasses
+
+    cfg = tiny_config()
+    for data in (dataclasses.replace(cfg.data, engine="gpu", population="template"),
+                 dataclasses.replace(cfg.data, engine="gpu", source="spin", path="x.npz"),
+                 dataclasses.replace(cfg.data, engine="fast")):
+        with pytest.raises(ConfigError, match="data"):
+            dataclasses.replace(cfg, data=data)

@@ -200,9 +200,10 @@ class TrainConfig:
         _check_choice("nbv.precision", self.nbv.precision, ("spacing", "constant"))
         _check_choice("data.source", self.data.source, ("synth", "spin"))
         _check_choice("data.engine", self.data.engine, ("auto", "cpu", "gpu"))
-        if self.data.engine == "gpu" and self.data.source != "synth":
-            raise ConfigError("data.engine = 'gpu' makes synthetic crops: it needs "
-                              "data.source = 'synth'")
+        if self.data.engine == "gpu" and (self.data.source != "synth"
+                                          or self.data.population == "template"):
+            raise ConfigError("data.engine = 'gpu' paints synthetic people: it needs "
+                              "data.source = 'synth' and data.population 'train' or 'test'")
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))

@@ -43,6 +43,7 @@ from ..nbv import NeuralBodyVolume
 from . import losses as L
 from .checkpoint import (CheckpointError, StopOnSignal, load_checkpoint, remove_stale_temporaries,
                          rng_state, save_checkpoint, set_rng_state)
+from ..errors import ConfigError
 from .config import TrainConfig, config_to_dict
 from .data import StepSampler, build_dataset, collate
 from .labels import batch_labels
@@ -260,8 +261,8 @@ class Trainer:
         if not use:
             return None
         if not people:
-            raise ValueError("data.engine = 'gpu' needs a population of people "
-                             "(data.population = 'train' or 'test')")
+            raise ConfigError("data.engine = 'gpu' needs the synthetic engine's people "
+                              "(data.population = 'train' or 'test'), not this dataset")
         if getattr(self, "_engine", None) is None:
             from ..data.synth_gpu import SynthPeopleGPU
 
