@@ -122,3 +122,29 @@ def test_a_run_with_both_options_logs_the_term(tmp_path):
     assert off.mirror is None
     off.run()
     assert "foreground" not in off.history[-1]
+
+
+def test_a_checkpoint_written_before_the_options_resumes(tmp_path):
+    """A checkpoint whose configuration predates the new fields (loss options, compile,
+    context stage) resumes: the missing fields read as their defaults, the old behaviour."""
+    from nbf.train.checkpoint import load_checkpoint, save_checkpoint
+
+    cfg = tiny_config(steps=2, checkpoint_every=1)
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(32, 4), show_progress=False)
+    tr.run(stop_at=1)
+    path = tmp_path / "last.ckpt"
+    state = load_checkpoint(path)
+    for k in ("mirror_negative_weight", "foreground_weight", "foreground_per_image"):
+        del state["config"]["loss"][k]
+    del state["config"]["compile"]
+    for k in ("context_layers", "context_dim", "context_heads"):
+        del state["config"]["model"][k]
+    save_checkpoint(path, state)
+    again = Trainer(cfg, tmp_path, resume=True, dataset=CachedSamples(32, 4),
+                    show_progress=False)
+    assert again.step == 1
+    # a field that is given and differs is still refused
+    state["config"]["loss"]["temperature"] = 0.5
+    save_checkpoint(path, state)
+    with pytest.raises(ValueError, match="loss.temperature"):
+        Trainer(cfg, tmp_path, resume=True, dataset=CachedSamples(32, 4), show_progress=False)

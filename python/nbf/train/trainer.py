@@ -495,7 +495,7 @@ class Trainer:
 
     def _resume(self, path: Path) -> None:
         state = load_checkpoint(path)
-        old = dict(state["config"], model=_with_net_defaults(state["config"].get("model", {})))
+        old = _with_config_defaults(state["config"])
         diff = _config_diff(old, config_to_dict(self.config))
         bad = sorted(k for k in diff if k not in RESUMABLE_CHANGES)
         if bad:
@@ -548,6 +548,18 @@ def _with_net_defaults(model: dict) -> dict:
     """A file's architecture with the NetConfig fields it predates at their defaults (which
     are what it was built with: a field is added with the old behaviour as its default)."""
     return {**config_to_dict(NetConfig()), **model}
+
+
+def _with_config_defaults(config: dict) -> dict:
+    """A checkpoint's configuration with the TrainConfig fields it predates at their defaults
+    (as for the network's fields: a field is added with the old behaviour as its default)."""
+    def merge(default: dict, given: dict) -> dict:
+        out = dict(default)
+        for k, v in given.items():
+            out[k] = merge(default[k], v) if isinstance(v, dict) and isinstance(
+                default.get(k), dict) else v
+        return out
+    return merge(config_to_dict(TrainConfig()), config)
 
 
 def _config_diff(old: dict, new: dict, prefix: str = "") -> Dict[str, tuple]:
