@@ -30,10 +30,60 @@ def test_compile_is_ignored_on_the_cpu_and_a_failure_falls_back(tmp_path):
         got = tr.forward(image)
     assert tr._compiled is None
     assert torch.equal(got.features, want.features)
-    # once a compiled forward has returned, its later errors are the run's, not a fallback
+    # once the compiled step has run, its later errors are the run's, not a fallback
     tr._compiled, tr._compile_ok = broken, True
     with pytest.raises(RuntimeError, match="no compiler"):
         tr.forward(image)
+
+
+def test_the_first_compiled_call_runs_both_ways_and_leaves_no_trace(tmp_path):
+    """The compile check runs a forward and a backward (a backward that fails to compile
+    falls back too) and restores the gradients and BatchNorm statistics it touched."""
+    tr = Trainer(tiny_config(), tmp_path, dataset=CachedSamples(32, 4), show_progress=False)
+    tr.net.train()
+    image = torch.randn(2, 3, 32, 32)
+    before = {k: v.clone() for k, v in tr.net.state_dict().items()}
+    calls = []
+
+    def eager(x):  # stands in for the compiled module: the same network
+        calls.append(x.shape)
+        return tr.net(x)
+
+    tr._compiled = eager
+    out = tr.forward(image)
+    assert len(calls) == 2 and tr._compile_ok  # the check, then the call itself
+    after = tr.net.state_dict()
+    # the check's BatchNorm update was undone; the call's own forward made one update
+    want = {k: v.clone() for k, v in before.items()}
+    tr2 = Trainer(tiny_config(), tmp_path / "b", dataset=CachedSamples(32, 4),
+                  show_progress=False)
+    tr2.net.load_state_dict(want)
+    tr2.net.train()
+    ref = tr2.net(image)
+    assert all(torch.equal(after[k], tr2.net.state_dict()[k]) for k in after)
+    assert torch.equal(out.features, ref.features)
+    assert all(p.grad is None for p in tr.net.parameters())
+
+    class FailsBackward(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x):
+            return x.clone()
+
+        @staticmethod
+        def backward(ctx, g):
+            raise RuntimeError("backward does not compile")
+
+    def backward_fails(x):
+        out = tr.net(x)
+        return type(out)(features=FailsBackward.apply(out.features), pose6d=out.pose6d,
+                         betas=out.betas, cam=out.cam)
+
+    tr._compiled, tr._compile_ok = backward_fails, False
+    tr.net.zero_grad(set_to_none=True)
+    with pytest.warns(RuntimeWarning, match="torch.compile failed .*backward does not"):
+        tr.forward(image)
+    assert tr._compiled is None
+    assert all(p.grad is None for p in tr.net.parameters())
 
 
 def test_the_context_network_traces_as_one_graph():

@@ -224,21 +224,36 @@ class Trainer:
     def forward(self, image: torch.Tensor):
         """The network's forward, compiled when ``config.compile`` is on and the device is
         CUDA. A compile that fails (no compiler, an unsupported op) is reported once and the run
-        goes on eagerly: the first call either compiles or falls back."""
-        if self._compiled is not None:
+        goes on eagerly: the first call compiles the forward and the backward on this batch,
+        leaving no trace (gradients and BatchNorm statistics restored), or falls back."""
+        if self._compiled is not None and not self._compile_ok:
             try:
-                out = self._compiled(image)
+                self._compile_both_ways(image)
             except Exception as err:
-                if self._compile_ok:
-                    raise
                 warnings.warn(f"nbf train: torch.compile failed ({type(err).__name__}: "
                               f"{str(err).splitlines()[0] if str(err) else ''}); training "
                               "eagerly", RuntimeWarning, stacklevel=2)
                 self._compiled = None
             else:
                 self._compile_ok = True
-                return out
+        if self._compiled is not None:
+            return self._compiled(image)
         return self.model(image)
+
+    def _compile_both_ways(self, image: torch.Tensor) -> None:
+        """One compiled forward and backward of ``image`` (the backward compiles lazily, at its
+        first call), then the gradients and buffers as they were before."""
+        grads = [p.grad for p in self.net.parameters()]
+        buffers = {k: v.clone() for k, v in self.net.named_buffers()}
+        try:
+            out = self._compiled(image)
+            (out.features.sum() + out.pose6d.sum() + out.betas.sum() + out.cam.sum()).backward()
+        finally:
+            for p, g in zip(self.net.parameters(), grads):
+                p.grad = g
+            with torch.no_grad():
+                for k, v in self.net.named_buffers():
+                    v.copy_(buffers[k])
 
     # ------------------------------------------------------------------ loop
 
