@@ -117,6 +117,7 @@ def test_a_run_with_both_options_logs_the_term(tmp_path):
     tr.run()
     rec = tr.history[-1]
     assert rec["foreground"] > 0 and math.isfinite(rec["total"])
+    assert rec["images"] == rec["step"] * cfg.batch_size == 4  # the record's images seen
     off = Trainer(tiny_config(steps=1), tmp_path / "off", dataset=CachedSamples(32, 4),
                   show_progress=False)
     assert off.mirror is None

@@ -411,7 +411,8 @@ class Trainer:
             return
         c = self.config
         images = n * c.batch_size * c.optim.accumulation * self.world
-        rec = {"step": self.step, "lr": self.scheduler.get_last_lr()[0],
+        rec = {"step": self.step, "images": self.step * c.batch_size * c.optim.accumulation
+               * self.world, "lr": self.scheduler.get_last_lr()[0],
                **{k: float(v) / n for k, v in sums.items()}, "turn_deg": turn_deg,
                "images_per_s": images / max(elapsed, 1e-9),
                "data_wait_share": wait / max(elapsed, 1e-9), "time": time.time()}
@@ -435,7 +436,7 @@ class Trainer:
             self._tb = SummaryWriter(str(self.out / "tb"))
         if self._tb:
             for k, v in rec.items():
-                if k not in ("step", "time"):
+                if k not in ("step", "images", "time"):
                     self._tb.add_scalar(k, v, rec["step"])
 
     def _write_config(self) -> None:
