@@ -2,7 +2,8 @@
 bank (docs/method.md sections 4 and 5).
 
 Layering: ``resnet`` builds the backbone (torchvision's, or its in-package twin when
-torchvision does not import); ``unet`` the feature extractor; ``head`` the iterative
+torchvision does not import); ``context`` the optional global-context stage (self-attention
+over the bottleneck's cells); ``unet`` the feature extractor; ``head`` the iterative
 regressor; ``net.NBFNet`` both in one module; ``bank.FeatureBank`` the kernel features and
 background queue; ``identify`` the kernel-identification accuracy. Tensors in, tensors out:
 this package never imports ``nbf.data`` or ``nbf.train``.
