@@ -37,8 +37,8 @@ import torch
 from torch.utils.data import Dataset
 
 from nbf.model import NetConfig
-from nbf.train import TrainConfig, Trainer
-from nbf.train.config import DataSettings, NBVSettings, OptimSettings, load_config
+from nbf.train import DataSettings, NBVSettings, OptimSettings, TrainConfig, Trainer
+from nbf.train.config import load_config
 from nbf.train.data import build_dataset, collate
 
 import _meta

@@ -25,8 +25,8 @@ from .orientation import OrientationConfig, limb_orientation_labels, limb_orient
 
 DEFAULT_NUM_KERNELS = 858  # paper and release
 RELEASE_PRECISION = 4000.0  # the release's isotropic A = 4000·I (σ ≈ 1.1 cm)
-# Kernel shape and render settings, chosen by measurement (bench/nbv_fit_quality.py, the
-# numbers in docs/nbv-fit.md): on synthetic people at the ground-truth pose and the 80 x 80
+# Kernel shape and render settings, chosen by measurement (the numbers are in
+# docs/nbv-fit.md): on synthetic people at the ground-truth pose and the 80 x 80
 # feature map, the soft silhouette has to match the mesh's (IoU >= 0.8) and the heaviest slot
 # has to be the seen kernel or a 1-ring neighbour in >= 90 % of the silhouette. Round
 # spacing-sized kernels (σ = 0.5 × spacing, centred on the surface) overflow the outline by
@@ -128,7 +128,7 @@ class NeuralBodyVolume(nn.Module):
         (``kernels.inset_means``); None: DEFAULT_INSET for ``"spacing"``, 0 (on the vertices,
         as the release) for ``"constant"``.
         render_settings: the renderer settings ``render`` uses (default ``RenderSettings()``).
-        orientation: the bin scheme (default: paper, O = 4).
+        orientation: the bin scheme (default: depth, O = 4).
         symmetric: mirror-symmetric placement (None: if the mesh is, ``kernels.place_kernels``).
         """
         verts = bm.v_template.double().cpu().numpy()

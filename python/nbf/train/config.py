@@ -16,6 +16,7 @@ from typing import Any, Optional, Tuple
 
 from ..model.bank import DEFAULT_BACKGROUND_PER_IMAGE, DEFAULT_MOMENTUM, DEFAULT_QUEUE_SIZE
 from ..model.net import NetConfig
+from ..nbv.orientation import SCHEMES
 
 
 @dataclass(frozen=True)
@@ -23,13 +24,15 @@ class NBVSettings:
     """The Neural Body Volume whose kernels the bank holds.
 
     num_kernels: N (paper and release 858).
-    orientation_scheme: "paper" (O directions on the camera y–z circle) or "release" (O = 3).
-    num_orientations: O; 1 for the paper's "no 3D-aware features" ablation.
+    orientation_scheme: "depth" (signed sectors of the limb's depth component, O = 4 or 2),
+        "paper" (O directions on the camera y–z circle) or "release" (O = 3); see
+        ``nbf.nbv.orientation``.
+    num_orientations: O; 1 (paper scheme) for the paper's "no 3D-aware features" ablation.
     precision: "spacing" (per-kernel, from the neighbour spacing) or "constant" (release).
     """
 
     num_kernels: int = 858
-    orientation_scheme: str = "paper"
+    orientation_scheme: str = "depth"
     num_orientations: int = 4
     precision: str = "spacing"
 
@@ -49,6 +52,9 @@ class DataSettings:
     augment: flip / scale / rotation / colour augmentation.
     workers: DataLoader worker processes per rank (0: load in the training process).
     prefetch: batches each worker prepares ahead.
+    engine: who makes synthetic crops: "gpu" (``nbf.data.synth_gpu``: workers draw, the
+        training device paints), "cpu" (``SynthPeople`` in the workers), or "auto": "gpu"
+        when training on CUDA with a population of people, else "cpu".
     """
 
     source: str = "synth"
@@ -61,6 +67,7 @@ class DataSettings:
     augment: bool = True
     workers: int = 4
     prefetch: int = 4
+    engine: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -187,9 +194,13 @@ class TrainConfig:
     init: Optional[str] = None
 
     def __post_init__(self):
-        _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, ("paper", "release"))
+        _check_choice("nbv.orientation_scheme", self.nbv.orientation_scheme, SCHEMES)
         _check_choice("nbv.precision", self.nbv.precision, ("spacing", "constant"))
         _check_choice("data.source", self.data.source, ("synth", "spin"))
+        _check_choice("data.engine", self.data.engine, ("auto", "cpu", "gpu"))
+        if self.data.engine == "gpu" and self.data.source != "synth":
+            raise ValueError("data.engine = 'gpu' makes synthetic crops: it needs "
+                             "data.source = 'synth'")
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))

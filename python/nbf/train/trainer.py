@@ -29,6 +29,7 @@ from typing import Callable, Dict, Optional
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 
@@ -257,7 +258,27 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
 
-    def _loader(self) -> DataLoader:
+    def _gpu_engine(self):
+        """The GPU data engine of this run, or None where the CPU engine makes the crops
+        (``DataSettings.engine``)."""
+        from ..body.population import MeshPopulation
+
+        d = self.config.data
+        people = isinstance(getattr(self.dataset, "population", None), MeshPopulation)
+        use = d.engine == "gpu" or (d.engine == "auto" and self.device.type == "cuda"
+                                    and people)
+        if not use:
+            return None
+        if not people:
+            raise ValueError("data.engine = 'gpu' needs a population of people "
+                             "(data.population = 'train' or 'test')")
+        if getattr(self, "_engine", None) is None:
+            from ..data.synth_gpu import SynthPeopleGPU
+
+            self._engine = SynthPeopleGPU(self.dataset.config, self.device)
+        return self._engine
+
+    def _loader(self):
         c = self.config
         acc = c.optim.accumulation
         sampler = StepSampler(len(self.dataset), c.batch_size, self.rank, self.world, c.data.seed,
@@ -265,6 +286,12 @@ class Trainer:
                               self.step * acc, self.planned_steps * acc,
                               shuffle=c.data.source != "synth",
                               epoch_indexed=getattr(self.dataset, "epoch_indexed", False))
+        engine = self._gpu_engine()
+        if engine is not None:
+            from ..data.synth_gpu import device_batches
+
+            return device_batches(engine, iter(sampler), workers=c.data.workers,
+                                  prefetch=c.data.prefetch)
         kw = {}
         if c.data.workers > 0:
             kw = dict(num_workers=c.data.workers, prefetch_factor=c.data.prefetch,
@@ -498,13 +525,21 @@ class Trainer:
                                {k: v for k, v in mine["model"].items()
                                 if k != "backbone_weights"}, "model."),
                 **_config_diff(blob["nbv"], mine["nbv"], "nbv.")}
+        # another orientation scheme with as many bins: the network still starts from the file;
+        # the bank's rows of a kernel start at their mean (the kernel without its old bins)
+        rebin = diff.pop("nbv.orientation_scheme", None) is not None
         if diff:
             raise CheckpointError(f"init: {path} has another architecture or NBV: "
                                   + "; ".join(f"{k}: {a!r} (file) vs {b!r} (config)"
                                               for k, (a, b) in sorted(diff.items())[:8]))
         try:
             self.net.load_state_dict(blob["net"], strict=True)
-            self.bank.load_state_dict(blob["bank"], strict=True)
+            bank = dict(blob["bank"])
+            if rebin:
+                f = bank["features"]
+                bank["features"] = F.normalize(f.float().mean(1, keepdim=True), dim=-1
+                                               ).expand_as(f).to(f.dtype).contiguous()
+            self.bank.load_state_dict(bank, strict=True)
         except (RuntimeError, KeyError) as err:
             raise CheckpointError(f"init: {path} does not fit this model: {err}") from None
         self.bank.to(self.device)
