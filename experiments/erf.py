@@ -127,7 +127,8 @@ def main() -> None:
     p.add_argument("--weights", default=str(PRETRAINED_PATH), help="the trained network file")
     p.add_argument("--new-weights", default=None, help="a trained file of the new architecture")
     p.add_argument("--only", default="", help="comma-separated networks to measure (default "
-                   "all): shipped_trained, shipped_random, new_random, new_random_no_context")
+                   "all): shipped_trained, shipped_random, new_random, new_random_no_context, "
+                   "new_trained (with --new-weights)")
     args = p.parse_args()
     args.only = [x for x in args.only.split(",") if x]
     warnings.filterwarnings("ignore", category=RuntimeWarning)
