@@ -231,21 +231,36 @@ class Trainer:
     def forward(self, image: torch.Tensor):
         """The network's forward, compiled when ``config.compile`` is on and the device is
         CUDA. A compile that fails (no compiler, an unsupported op) is reported once and the run
-        goes on eagerly: the first call either compiles or falls back."""
-        if self._compiled is not None:
+        goes on eagerly: the first call compiles the forward and the backward on this batch,
+        leaving no trace (gradients and BatchNorm statistics restored), or falls back."""
+        if self._compiled is not None and not self._compile_ok:
             try:
-                out = self._compiled(image)
+                self._compile_both_ways(image)
             except Exception as err:
-                if self._compile_ok:
-                    raise
                 warnings.warn(f"nbf train: torch.compile failed ({type(err).__name__}: "
                               f"{str(err).splitlines()[0] if str(err) else ''}); training "
                               "eagerly", RuntimeWarning, stacklevel=2)
                 self._compiled = None
             else:
                 self._compile_ok = True
-                return out
+        if self._compiled is not None:
+            return self._compiled(image)
         return self.model(image)
+
+    def _compile_both_ways(self, image: torch.Tensor) -> None:
+        """One compiled forward and backward of ``image`` (the backward compiles lazily, at its
+        first call), then the gradients and buffers as they were before."""
+        grads = [p.grad for p in self.net.parameters()]
+        buffers = {k: v.clone() for k, v in self.net.named_buffers()}
+        try:
+            out = self._compiled(image)
+            (out.features.sum() + out.pose6d.sum() + out.betas.sum() + out.cam.sum()).backward()
+        finally:
+            for p, g in zip(self.net.parameters(), grads):
+                p.grad = g
+            with torch.no_grad():
+                for k, v in self.net.named_buffers():
+                    v.copy_(buffers[k])
 
     # ------------------------------------------------------------------ loop
 
@@ -431,7 +446,8 @@ class Trainer:
             return
         c = self.config
         images = n * c.batch_size * c.optim.accumulation * self.world
-        rec = {"step": self.step, "lr": self.scheduler.get_last_lr()[0],
+        rec = {"step": self.step, "images": self.step * c.batch_size * c.optim.accumulation
+               * self.world, "lr": self.scheduler.get_last_lr()[0],
                **{k: float(v) / n for k, v in sums.items()}, "turn_deg": turn_deg,
                "images_per_s": images / max(elapsed, 1e-9),
                "data_wait_share": wait / max(elapsed, 1e-9), "time": time.time()}
@@ -455,7 +471,7 @@ class Trainer:
             self._tb = SummaryWriter(str(self.out / "tb"))
         if self._tb:
             for k, v in rec.items():
-                if k not in ("step", "time"):
+                if k not in ("step", "images", "time"):
                     self._tb.add_scalar(k, v, rec["step"])
 
     def _write_config(self) -> None:
@@ -538,7 +554,7 @@ class Trainer:
 
     def _resume(self, path: Path) -> None:
         state = load_checkpoint(path)
-        old = dict(state["config"], model=_with_net_defaults(state["config"].get("model", {})))
+        old = _with_config_defaults(state["config"])
         diff = _config_diff(old, config_to_dict(self.config))
         bad = sorted(k for k in diff if k not in RESUMABLE_CHANGES)
         if bad:
@@ -591,6 +607,18 @@ def _with_net_defaults(model: dict) -> dict:
     """A file's architecture with the NetConfig fields it predates at their defaults (which
     are what it was built with: a field is added with the old behaviour as its default)."""
     return {**config_to_dict(NetConfig()), **model}
+
+
+def _with_config_defaults(config: dict) -> dict:
+    """A checkpoint's configuration with the TrainConfig fields it predates at their defaults
+    (as for the network's fields: a field is added with the old behaviour as its default)."""
+    def merge(default: dict, given: dict) -> dict:
+        out = dict(default)
+        for k, v in given.items():
+            out[k] = merge(default[k], v) if isinstance(v, dict) and isinstance(
+                default.get(k), dict) else v
+        return out
+    return merge(config_to_dict(TrainConfig()), config)
 
 
 def _config_diff(old: dict, new: dict, prefix: str = "") -> Dict[str, tuple]:
