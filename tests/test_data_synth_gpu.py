@@ -175,6 +175,14 @@ def test_gpu_engine_normalized_and_stream(engines):
     assert torch.equal(batches[1]["index"], torch.tensor([1, 2]))
 
 
+def test_the_planner_stays_on_the_host():
+    # the workers draw from the CPU engine's population: moving the engine must not move it
+    eng = SynthPeopleGPU(_config(), "meta")
+    assert eng.population.rest_vertices.device.type == "meta"
+    assert eng.cpu.population.rest_vertices.device.type == "cpu"
+    assert eng.cpu.population.betas_fit.device.type == "cpu"
+
+
 def test_gpu_engine_rejects_what_it_cannot_make():
     with pytest.raises(ValueError, match="population"):
         SynthPeopleGPU(_config(population="template"))

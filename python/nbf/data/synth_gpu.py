@@ -23,6 +23,7 @@ stream one batch ahead, batches handed over on the device.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import queue
 import threading
@@ -101,9 +102,8 @@ class SynthPeopleGPU:
         self._draws = _Draws(len(bank), bank.shape[1:3])
         self.bank = torch.from_numpy(bank).to(self.device)
         pop = self.cpu.population
-        self.population = MeshPopulation.__new__(MeshPopulation)
-        self.population.__dict__.update(pop.__dict__)
-        self.population = self.population.to(self.device)
+        # a copy: the planner's population (host draws, DataLoader workers) stays on the CPU
+        self.population = copy.deepcopy(pop).to(self.device)
         self.faces = self.population.faces
         self.vertex_parts = self.population.vertex_parts
         self.template_vertex = self.population.template_vertex
