@@ -17,7 +17,9 @@ Labels, each warmed up and timed over ``--repeats`` runs (median, min, max):
   (synchronized), at the trainer's configuration (population "train", occluders p = 0.25,
   training augmentation, normalized images);
 * ``gpu_engine_stream_w{N}_b{B}`` — the same engine end to end as the trainer reads it:
-  plans from N DataLoader workers, painted on a side stream, every batch waited for.
+  plans from N DataLoader workers, painted on a side stream, every batch waited for;
+* ``gpu_engine_stage_ms`` — median milliseconds a batch spends posing, rasterizing, painting
+  the people (shading, background, occluders) and cropping.
 
 It writes its own shard set into a temporary folder first (the GPU machine holds none).
 ``--gpu-engine-only`` times the GPU engine alone.
@@ -100,6 +102,27 @@ def _loader_rate(ds, workers: int, device: torch.device, batches: int, repeats: 
     return _stats(rates, batches * BATCH)
 
 
+def _stage_ms(engine, plans) -> dict:
+    """Median milliseconds a batch spends in each stage of ``SynthPeopleGPU.paint``."""
+    times = {k: [] for k in ("pose", "rasterize", "people", "crop")}
+    for plan in plans:
+        ev = [torch.cuda.Event(enable_timing=True) for _ in range(5)]
+        ev[0].record()
+        p = {k: torch.as_tensor(v).to(engine.device) for k, v in plan.items()}
+        body = engine._pose(p)
+        ev[1].record()
+        frag = engine._rasterize(body["verts"])
+        ev[2].record()
+        image, labels = engine._paint_people(p, body, frag)
+        ev[3].record()
+        engine._crop(p, plan, body, image, labels, None)
+        ev[4].record()
+        torch.cuda.synchronize()
+        for i, k in enumerate(times):
+            times[k].append(ev[i].elapsed_time(ev[i + 1]))
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: int,
                       repeats: int) -> dict:
     """The GPU engine's labelled crops per second: paint alone, and the whole stream."""
@@ -121,6 +144,7 @@ def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: i
         torch.cuda.synchronize()
         rates.append(batches * batch / (time.perf_counter() - t0))
     out[f"gpu_engine_paint_b{batch}"] = _stats(rates, batches * batch)
+    out["gpu_engine_stage_ms"] = _stage_ms(engine, plans)
     steps = (2 + repeats) * 4 * batches
     it = device_batches(engine, ([j * batch + k for k in range(batch)] for j in range(steps)),
                         workers=workers, prefetch=4)
@@ -216,8 +240,8 @@ def _report(args, device, results, t_start) -> None:
     }
     _meta.write_json(args.out, report)
     for name, r in results.items():
-        if not isinstance(r, dict):
-            print(f"{name:24s} {r:8.1f}")
+        if not isinstance(r, dict) or "images_per_s_median" not in r:  # memory, stage times
+            print(f"{name:24s} {r}")
             continue
         cpu = (f"; {r['images_per_cpu_s_median']:.1f} per CPU-s"
                if "images_per_cpu_s_median" in r else "")
