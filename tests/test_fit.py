@@ -18,7 +18,7 @@ from nbf.camera import flip_180
 from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
 from nbf.fit.likelihood import scores_to_loss
-from nbf.nbv import NeuralBodyVolume
+from nbf.nbv import NeuralBodyVolume, OrientationConfig
 
 S, D, B = 40, 16, 2
 NOISE = 0.3  # per-pixel noise norm before renormalising (cosine to the clean feature ≈ 0.96)
@@ -32,7 +32,12 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def scene():
     bm = load_template()
-    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
+    # the paper's bins: their smooth vMF weights are what this rendered oracle (soft weights,
+    # random bank) rewards; with the depth bins (the default) the 20° start below ends at
+    # 0.32-0.37 of its joint error on sample 0 over three bank seeds (paper: 0.13-0.18), and
+    # the flip check's choice on sample 1 is a coin toss (init and flip 2e-4 apart)
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200,
+                                           orientation=OrientationConfig(scheme="paper"))
     g = torch.Generator().manual_seed(1)
     bank = F.normalize(torch.randn(nbv.num_kernels, nbv.num_orientations, D, generator=g), dim=-1)
     bg = F.normalize(torch.randn(D, generator=g), dim=0)
