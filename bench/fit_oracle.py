@@ -34,6 +34,7 @@ from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
+from nbf.eval.command import fit_config
 from nbf.fit.pipeline import NBFPipeline
 from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
@@ -110,13 +111,16 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--settings", nargs="+", choices=tuple(SETTINGS), default=list(SETTINGS))
+    p.add_argument("--fit-steps", default=None, metavar="A,B",
+                   help="the two stages' step counts (default: the release's 40,80)")
     p.add_argument("--out", required=True)
     a = p.parse_args()
     dev = torch.device(a.device)
-    pipe = NBFPipeline.from_pretrained(a.weights, device=dev)
+    pipe = NBFPipeline.from_pretrained(a.weights, device=dev, config=fit_config(a.fit_steps))
     t0 = time.perf_counter()
     res = run(pipe, a.num, a.seed, dev, a.batch, a.workers, tuple(a.settings))
     report = {"population": "test", "seed": a.seed, "num_images": a.num,
+              "fit_steps": a.fit_steps,
               "weights": a.weights or "shipped", "protocol": "standard", "settings": res,
               "seconds": round(time.perf_counter() - t0, 1), **_meta.run_info(dev)}
     _meta.write_json(a.out, report, indent=1)

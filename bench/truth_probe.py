@@ -44,8 +44,9 @@ from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
 from nbf.eval.metrics import mid_hip
+from nbf.eval.command import fit_config
 from nbf.eval.report import paired_difference
-from nbf.fit import FitConfig, Fitter, load_gmm_prior, parse_fit_option
+from nbf.fit import Fitter, load_gmm_prior, parse_fit_option
 from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
@@ -74,7 +75,9 @@ def truth_on_template(bm, b: dict) -> tuple:
 def probe_batch(pipe: NBFPipeline, from_truth: Fitter, b: dict, oracle: bool) -> dict:
     fit = pipe.fitter
     K = intrinsics_from_matrix(b["K"].float())
-    res = pipe(b["image"].float(), K)  # the fit needs autograd: no torch.no_grad() here
+    # the fit needs autograd: no torch.no_grad() here; on oracle features the network's own
+    # fit is not needed
+    res = pipe(b["image"].float(), K, fit=not oracle)
     Kf = feature_map_intrinsics(K, stride=OUTPUT_STRIDE)
     r, f, feats = res.init, res.fit, res.features
     if oracle:  # the same init, fitted on the features a perfect network would give
@@ -82,7 +85,10 @@ def probe_batch(pipe: NBFPipeline, from_truth: Fitter, b: dict, oracle: bool) ->
         feats = oracle_features(pipe, lab, feats)
         f = fit.fit(feats, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
     obs = feats.permute(0, 2, 3, 1).float()
-    s_bg = background_score(fit.background, obs)
+    # the background model the fitter scores against (per image: from the init's box)
+    s_bg = background_score(fit.background, obs) if fit.config.background == "bank" else \
+        background_score(fit.image_background(obs, Kf, r.global_orient, r.body_pose, r.betas,
+                                              r.transl), obs)
     truth = truth_on_template(fit.body_model, b)
     ft = from_truth.fit(feats, Kf, *truth[:2], truth[2], truth[3])
 
@@ -150,6 +156,8 @@ def main() -> None:
                         "the network's (the probe's floor: the template is not the person)")
     p.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
                    help="a FitConfig field for both fits, as nbf eval takes it (repeatable)")
+    p.add_argument("--fit-steps", default=None, metavar="A,B",
+                   help="the two stages' step counts for both fits (default: the release's 40,80)")
     p.add_argument("--gmm", default=None, metavar="FILE.pkl",
                    help="an SMPLify-format GMM pose prior for both fits (weight: "
                         "--fit-option gmm_weight=W)")
@@ -165,7 +173,8 @@ def main() -> None:
     dev = torch.device(a.device)
     options = dict(parse_fit_option(o) for o in a.fit_option)
     pipe = NBFPipeline.from_pretrained(a.weights, device=dev,
-                                       config=dataclasses.replace(FitConfig(), **options),
+                                       config=dataclasses.replace(fit_config(a.fit_steps),
+                                                                  **options),
                                        gmm=load_gmm_prior(a.gmm) if a.gmm else None)
     f = pipe.fitter
     if a.kappa is not None:  # the pipeline's and the fitters' NBV are one object
@@ -193,7 +202,7 @@ def main() -> None:
     _meta.write_json(a.out, {"population": "test", "seed": a.seed, "num_images": a.num,
                              "weights": a.weights or "shipped", "protocol": "standard",
                              "features": "oracle" if a.oracle else "network",
-                             "fit_options": options, "gmm": a.gmm,
+                             "fit_options": options, "fit_steps": a.fit_steps, "gmm": a.gmm,
                              "kappa": pipe.nbv.orientation.resolved_kappa,
                              "summary": summary, "images": images,
                              "seconds": round(time.perf_counter() - t0, 1),
