@@ -34,9 +34,10 @@ from nbf.fit.pipeline import NBFPipeline
 
 import _meta
 
-# name -> nbf eval arguments. The release first: every other row is read against it.
-VARIANTS = {
-    "release": [],
+# name -> nbf eval arguments. The release first: every other row is read against it. Each
+# other row but "default" (the package's defaults) is the release with one change.
+RELEASE_ARGS = ["--fit-option", "lr=0.02", "--fit-option", "depth_anchor_weight=0"]
+_CHANGES = {
     "anchor_0.1_0.01": ["--fit-option", "anchor_orient_weight=0.1",
                         "--fit-option", "anchor_pose_weight=0.01"],
     "anchor_1_0.1": ["--fit-option", "anchor_orient_weight=1", "--fit-option",
@@ -52,6 +53,8 @@ VARIANTS = {
     "temperature_0.05": ["--fit-option", "temperature=0.05"],
     "flip_check_only": ["--fit-steps", "0,0"],
 }
+VARIANTS = {"release": RELEASE_ARGS, "default": [],
+            **{name: RELEASE_ARGS + args for name, args in _CHANGES.items()}}
 
 
 def variant_config(args: list, device: torch.device):

@@ -11,7 +11,7 @@ import torch
 
 from nbf.cli import build_parser
 from nbf.eval.command import fit_config
-from nbf.fit.fitter import FitConfig
+from nbf.fit.fitter import RELEASE_FIT, FitConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,8 +38,9 @@ def test_variant_is_what_nbf_eval_builds(name):
                                    **dict(ns.fit_option), cuda_graph=False)
     got = MOD.variant_config(args, torch.device("cpu"))
     assert got == expected
-    release = dataclasses.replace(FitConfig(), cuda_graph=False)
+    release = dataclasses.replace(RELEASE_FIT, cuda_graph=False)
     assert (got == release) == (name == "release")
+    assert (got == dataclasses.replace(FitConfig(), cuda_graph=False)) == (name == "default")
 
 
 def test_named_variants_change_what_they_say():

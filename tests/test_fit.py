@@ -4,6 +4,7 @@
 Sizes: a 200-kernel NBV, 40 x 40 feature maps, D = 16, B = 2, the release's 120 steps.
 """
 
+import dataclasses
 import math
 import pickle
 
@@ -15,7 +16,7 @@ import torch.nn.functional as F
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
 from nbf.camera import flip_180
-from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
+from nbf.fit import RELEASE_FIT, TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
 from nbf.fit.likelihood import scores_to_loss
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
@@ -83,9 +84,11 @@ def joint_error(joints, truth):
 def test_fit_from_a_perturbed_pose_cuts_the_joint_error(scene):
     feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
     bp0, tr0 = perturbed_init(scene)
-    # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES)
-    fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], FitConfig(stages=TRANSL_STAGES),
-                    body_model=scene["bm"])
+    # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES). The
+    # release's lr and no depth anchor: the defaults' anchor holds the start's limb depth, which
+    # here is 20° off (they end at 0.21 and 0.43 of the start's error)
+    cfg = dataclasses.replace(RELEASE_FIT, stages=TRANSL_STAGES)
+    fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg, body_model=scene["bm"])
     with torch.no_grad():
         before = joint_error(scene["nbv"](global_orient=scene["go"], body_pose=bp0,
                                           transl=tr0).joints, truth)

@@ -59,7 +59,9 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Everything the fitter does, in one place (defaults: the release's schedule).
+    """Everything the fitter does, in one place. Defaults: the release's stages and flip check
+    with lr 0.01 and the depth anchor at 0.04 (``RELEASE_FIT`` is the release's own: lr 0.02,
+    no depth anchor); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -88,7 +90,7 @@ class FitConfig:
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
-    lr: float = 0.02
+    lr: float = 0.01
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
     robust: bool = True
@@ -107,7 +109,7 @@ class FitConfig:
     keypoint_sigma: float = 25.0
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
-    depth_anchor_weight: float = 0.0
+    depth_anchor_weight: float = 0.04
     background: str = "bank"
     background_margin: float = 0.25
     cuda_graph: bool = True
@@ -139,6 +141,10 @@ class FitConfig:
     @property
     def optimised(self) -> tuple[str, ...]:
         return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
+
+
+# the release's fit: lr 0.02, no depth anchor
+RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0)
 
 
 @dataclass(frozen=True)
@@ -571,5 +577,5 @@ def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
     return torch.where(cond.view(-1, *[1] * (a.dim() - 1)), a, b)
 
 
-__all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_STAGES", "TRANSL_STAGES",
-           "FIT_SCHEDULES", "PARAM_NAMES", "parse_fit_option"]
+__all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_FIT", "RELEASE_STAGES",
+           "TRANSL_STAGES", "FIT_SCHEDULES", "PARAM_NAMES", "parse_fit_option"]
