@@ -1,0 +1,198 @@
+"""A/B of fitter and orientation-bin settings on oracle features, started at the truth and at the
+network's init: the truth probe's two questions (bench/truth_probe.py --oracle), with the data,
+the network's init and the labels computed once and cached, so that each arm costs its fits only.
+
+Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the
+orientation scheme (``scheme=depth|paper|release``, ``bins=O``) and ``features=network`` (the
+network's own features instead of the oracle's; then the scheme must be the network's) or
+``features=render`` (oracle features labelled by the volume's own render at the truth: the
+heaviest slot's kernel where the soft silhouette exceeds 0.5, what render-consistent
+training targets would teach). The oracle features of an arm
+are bench/fit_oracle.py's (the bank row of each visible body pixel's labelled kernel and bin,
+the background feature elsewhere), labelled with the arm's own bins; a scheme other than the
+network's reuses the shipped bank's rows as that scheme's rows (a perfect network for it would
+emit them as well).
+
+    PYTHONPATH=python:bench:. python experiments/objective/oracle_ab.py --num 32 \\
+        --arm paper=scheme=paper --arm depth=scheme=depth --out experiments/objective/ab.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
+from nbf.data.synth import SynthConfig, SynthPeople
+from nbf.eval import evaluate_joints
+from nbf.eval.report import paired_difference
+from nbf.fit import FitConfig, Fitter, parse_fit_option
+from nbf.fit.pipeline import NBFPipeline
+from nbf.model.unet import OUTPUT_STRIDE
+from nbf.nbv import NeuralBodyVolume, OrientationConfig
+from nbf.nbv.labels import feature_labels
+
+from fit_oracle import oracle_features
+from truth_probe import axis_errors_mm, truth_on_template
+
+KEEP = ("surface_map", "occlusion_mask", "smpl_joints3d", "keypoints3d", "pose", "betas",
+        "transl", "K")
+
+
+def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path) -> dict:
+    if cache.is_file():
+        return torch.load(cache, weights_only=True)
+    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
+                                   occluder_prob=0.0))
+    parts = []
+    for b in DataLoader(data, batch_size=batch):
+        K = intrinsics_from_matrix(b["K"].float())
+        reg, feats = pipe.regress(b["image"].float(), K)
+        truth = truth_on_template(pipe.body_model, b)
+        parts.append({**{k: b[k] for k in KEEP}, "features": feats.half(),
+                      "init_go": reg.global_orient, "init_bp": reg.body_pose,
+                      "init_betas": reg.betas, "init_transl": reg.transl,
+                      "init_lsp": reg.joints_lsp, "truth_go": truth[0], "truth_bp": truth[1],
+                      "truth_betas": truth[2], "truth_transl": truth[3]})
+    out = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    torch.save(out, cache)
+    return out
+
+
+def parse_arm(text: str):
+    name, _, rest = text.partition("=")
+    scheme, bins, opts, network = None, None, {}, False
+    for item in filter(None, rest.split(",")):
+        k, _, v = item.partition("=")
+        if k == "features":
+            network = v
+        elif k == "scheme":
+            scheme = v
+        elif k == "bins":
+            bins = int(v)
+        else:
+            opts.update([parse_fit_option(item)])
+    return name, scheme, bins, opts, network
+
+
+@torch.no_grad()
+def render_oracle(nbv, bank, background, d, Kf, size):
+    """Oracle features whose labels come from the volume itself: at each pixel the bank row of
+    the heaviest render slot's kernel (and its hard bin) at the truth on the template, where
+    the soft silhouette exceeds 0.5; the background feature elsewhere."""
+    out = nbv(betas=d["truth_betas"], global_orient=d["truth_go"], body_pose=d["truth_bp"],
+              transl=d["truth_transl"])
+    r = nbv.render(out, out.orientation_weights, Kf, tuple(size))
+    k = r.indices.gather(-1, r.weights.argmax(-1, keepdim=True))[..., 0].clamp_min(0)
+    o = out.orientation_labels.gather(1, k.flatten(1)).view_as(k)
+    body = r.weights.sum(-1) > 0.5
+    f = torch.where(body[..., None], bank[k, o], torch.nn.functional.normalize(background, dim=0))
+    return torch.nn.functional.normalize(f, dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
+    nbv = pipe.nbv
+    if scheme is not None:
+        O = bins or {"release": 3}.get(scheme, 4)
+        nbv = NeuralBodyVolume.from_body_model(pipe.body_model, num_kernels=nbv.num_kernels,
+                                               orientation=OrientationConfig(scheme, O))
+    bank = pipe.bank.features.float()[:, :nbv.num_orientations].contiguous()
+    cfg = dataclasses.replace(FitConfig(), **opts)
+    fit = Fitter(nbv, bank, pipe.bank.background_feature().float(), cfg,
+                 body_model=pipe.body_model)
+    from_truth = Fitter(nbv, bank, fit.background,
+                        dataclasses.replace(cfg, flip_check=False, two_hypotheses=False),
+                        body_model=pipe.body_model)
+    shim = type("P", (), {"bank": type("B", (), {"features": bank,
+                                                  "background_feature": pipe.bank.background_feature})})
+    n = data["keypoints3d"].shape[0]
+    lsp = {"fit": [], "from_truth": []}
+    extra = {"hypothesis": [], "loss_fit": [], "loss_from_truth": []}
+    for s in range(0, n, batch):
+        d = {k: v[s:s + batch] for k, v in data.items()}
+        K = intrinsics_from_matrix(d["K"].float())
+        Kf = feature_map_intrinsics(K, stride=OUTPUT_STRIDE)
+        lab = feature_labels(nbv, d["surface_map"], d["occlusion_mask"],
+                             d["smpl_joints3d"][..., :3].float(), stride=OUTPUT_STRIDE)
+        if network == "network":
+            feats = torch.nn.functional.normalize(d["features"].float(), dim=1)
+        elif network == "render":
+            feats = render_oracle(nbv, bank, fit.background, d, Kf, lab.kernel_map.shape[-2:])
+        else:
+            feats = oracle_features(shim, lab, d["features"].float())
+        r = fit.fit(feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"])
+        t = from_truth.fit(feats, Kf, d["truth_go"], d["truth_bp"], d["truth_betas"],
+                           d["truth_transl"])
+        lsp["fit"].append(r.joints_lsp)
+        lsp["from_truth"].append(t.joints_lsp)
+        extra["hypothesis"].append(r.hypothesis)
+        extra["loss_fit"].append(r.loss)
+        extra["loss_from_truth"].append(t.loss)
+    return ({k: torch.cat(v) for k, v in lsp.items()},
+            {k: torch.cat(v).tolist() for k, v in extra.items()})
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--num", type=int, default=32)
+    p.add_argument("--seed", type=int, default=7000)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--cache", default="/tmp/oracle_ab_cache.pt")
+    p.add_argument("--arm", action="append", default=[])
+    p.add_argument("--first", type=int, default=None, help="use the first N cached images only")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", required=True)
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    pipe = NBFPipeline.from_pretrained(None)
+    t0 = time.perf_counter()
+    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache))
+    if a.first:
+        data = {k: v[:a.first] for k, v in data.items()}
+    gt = data["keypoints3d"][..., :3].float().double()
+    with torch.no_grad():
+        truth_lsp = pipe.body_model(betas=data["truth_betas"], global_orient=data["truth_go"],
+                                    body_pose=data["truth_bp"], transl=data["truth_transl"]
+                                    ).joints_lsp
+    base = {"init": data["init_lsp"], "truth": truth_lsp}
+    per = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in base.items()}
+    out = {"num": a.num, "seed": a.seed, "prepare_s": round(time.perf_counter() - t0, 1),
+           "init_mpjpe_mm": float(per["init"].mean()), "truth_mpjpe_mm": float(per["truth"].mean()),
+           "arms": {}}
+    print(f"init {per['init'].mean():.1f}  truth {per['truth'].mean():.1f}", flush=True)
+    for text in a.arm:
+        name, scheme, bins, opts, network = parse_arm(text)
+        t1 = time.perf_counter()
+        lsp, extra = run_arm(pipe, data, scheme, bins, opts, a.batch, network)
+        m = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in lsp.items()}
+        arm = {"scheme": scheme or pipe.nbv.orientation.scheme, "fit_options": opts,
+               "features": network or "oracle",
+               "fit_mpjpe_mm": float(m["fit"].mean()),
+               "from_truth_mpjpe_mm": float(m["from_truth"].mean()),
+               "fit_minus_init_mm": paired_difference(per["init"], m["fit"]),
+               "from_truth_minus_truth_mm": paired_difference(per["truth"], m["from_truth"]),
+               "from_truth_walk": axis_errors_mm(lsp["from_truth"], truth_lsp),
+               "per_image": {"fit": m["fit"].tolist(), "from_truth": m["from_truth"].tolist(),
+                             **extra},
+               "seconds": round(time.perf_counter() - t1, 1)}
+        out["arms"][name] = arm
+        f, w = arm["fit_minus_init_mm"], arm["from_truth_minus_truth_mm"]
+        print(f"{name:14s} fit−init {f['mean']:+6.1f} ({f['low']:+.1f} … {f['high']:+.1f})  "
+              f"from truth +{w['mean']:5.1f} ({w['low']:+.1f} … {w['high']:+.1f})  "
+              f"walk z {arm['from_truth_walk']['abs_z_mm']:.0f} mm  {arm['seconds']} s",
+              flush=True)
+    out["per_image_init"] = per["init"].tolist()
+    out["per_image_truth"] = per["truth"].tolist()
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
