@@ -86,7 +86,7 @@ def test_fit_from_a_perturbed_pose_cuts_the_joint_error(scene):
     bp0, tr0 = perturbed_init(scene)
     # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES). The
     # release's lr and no depth anchor: the defaults' anchor holds the start's limb depth, which
-    # here is 20° off (they end at 0.21 and 0.43 of the start's error)
+    # here is 20° off (they end at 0.20 and 0.45 of the start's error)
     cfg = dataclasses.replace(RELEASE_FIT, stages=TRANSL_STAGES)
     fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg, body_model=scene["bm"])
     with torch.no_grad():

@@ -60,7 +60,7 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 @dataclass(frozen=True)
 class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
-    with lr 0.01 and the depth anchor at 0.04 (``RELEASE_FIT`` is the release's own: lr 0.02,
+    with lr 0.01 and the depth anchor at 0.05 (``RELEASE_FIT`` is the release's own: lr 0.02,
     no depth anchor); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
@@ -109,7 +109,7 @@ class FitConfig:
     keypoint_sigma: float = 25.0
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
-    depth_anchor_weight: float = 0.04
+    depth_anchor_weight: float = 0.05
     background: str = "bank"
     background_margin: float = 0.25
     cuda_graph: bool = True
