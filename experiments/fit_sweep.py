@@ -37,9 +37,10 @@ from nbf.fit.pipeline import NBFPipeline
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
 import _meta  # noqa: E402
 
-# name -> nbf eval arguments. The release first: every other row is read against it.
-VARIANTS = {
-    "release": [],
+# name -> nbf eval arguments. The release first: every other row is read against it. Each
+# other row but "default" (the package's defaults) is the release with one change.
+RELEASE_ARGS = ["--fit-option", "lr=0.02", "--fit-option", "depth_anchor_weight=0"]
+_CHANGES = {
     "anchor_0.1_0.01": ["--fit-option", "anchor_orient_weight=0.1",
                         "--fit-option", "anchor_pose_weight=0.01"],
     "anchor_1_0.1": ["--fit-option", "anchor_orient_weight=1", "--fit-option",
@@ -55,6 +56,8 @@ VARIANTS = {
     "temperature_0.05": ["--fit-option", "temperature=0.05"],
     "flip_check_only": ["--fit-steps", "0,0"],
 }
+VARIANTS = {"release": RELEASE_ARGS, "default": [],
+            **{name: RELEASE_ARGS + args for name, args in _CHANGES.items()}}
 
 
 def variant_config(args: list, device: torch.device):

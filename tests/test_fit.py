@@ -4,6 +4,7 @@
 Sizes: a 200-kernel NBV, 40 x 40 feature maps, D = 16, B = 2, the release's 120 steps.
 """
 
+import dataclasses
 import math
 import pickle
 
@@ -15,10 +16,10 @@ import torch.nn.functional as F
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
 from nbf.camera import flip_180
-from nbf.fit import TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
+from nbf.fit import RELEASE_FIT, TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
 from nbf.fit.likelihood import scores_to_loss
-from nbf.nbv import NeuralBodyVolume
+from nbf.nbv import NeuralBodyVolume, OrientationConfig
 
 S, D, B = 40, 16, 2
 NOISE = 0.3  # per-pixel noise norm before renormalising (cosine to the clean feature ≈ 0.96)
@@ -32,7 +33,12 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 @pytest.fixture(scope="module")
 def scene():
     bm = load_template()
-    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
+    # the paper's bins: their smooth vMF weights are what this rendered oracle (soft weights,
+    # random bank) rewards; with the depth bins (the default) the 20° start below ends at
+    # 0.32-0.37 of its joint error on sample 0 over three bank seeds (paper: 0.13-0.18), and
+    # the flip check's choice on sample 1 is a coin toss (init and flip 2e-4 apart)
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200,
+                                           orientation=OrientationConfig(scheme="paper"))
     g = torch.Generator().manual_seed(1)
     bank = F.normalize(torch.randn(nbv.num_kernels, nbv.num_orientations, D, generator=g), dim=-1)
     bg = F.normalize(torch.randn(D, generator=g), dim=0)
@@ -78,9 +84,11 @@ def joint_error(joints, truth):
 def test_fit_from_a_perturbed_pose_cuts_the_joint_error(scene):
     feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
     bp0, tr0 = perturbed_init(scene)
-    # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES)
-    fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], FitConfig(stages=TRANSL_STAGES),
-                    body_model=scene["bm"])
+    # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES). The
+    # release's lr and no depth anchor: the defaults' anchor holds the start's limb depth, which
+    # here is 20° off (they end at 0.20 and 0.45 of the start's error)
+    cfg = dataclasses.replace(RELEASE_FIT, stages=TRANSL_STAGES)
+    fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg, body_model=scene["bm"])
     with torch.no_grad():
         before = joint_error(scene["nbv"](global_orient=scene["go"], body_pose=bp0,
                                           transl=tr0).joints, truth)
