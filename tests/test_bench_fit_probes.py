@@ -19,7 +19,8 @@ pytestmark = [pytest.mark.usefixtures("one_thread"),
 
 def _run(name, argv, monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "bench"))  # the scripts import bench/_meta.py
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     monkeypatch.setattr(sys, "argv", [name] + argv)
