@@ -1,4 +1,5 @@
-// Schemas of the nbf ops. Implementations register per backend (render_cpu.cpp, render_cuda.cu);
+// Schemas of the nbf ops. Implementations register per backend (render_cpu.cpp, render_cuda.cu,
+// raster_cpu.cpp, raster_cuda.cu);
 // fake (meta) implementations for torch.compile live in nbf_ext/_fake.py.
 // render_forward's last two outputs are the backend's working state for render_backward (CUDA:
 // the packed kernels [B, N, 12] float32 and the tile order [B * tiles] int32, a permutation; CPU:
@@ -31,6 +32,8 @@ TORCH_LIBRARY(nbf, m) {
   m.def(
       "feature_moments_backward(Tensor indices, Tensor weights, Tensor features, Tensor target, Tensor? grad_dot, "
       "Tensor? grad_sqnorm) -> Tensor");
+  // Forward only (csrc/raster/raster.h): face [B, H, W] int64, bary [B, H, W, 3], depth [B, H, W].
+  m.def("rasterize_mesh(Tensor verts_px, Tensor faces, int height, int width, Tensor? face_mask=None) -> (Tensor, Tensor, Tensor)");
   m.def("built_with_cuda() -> bool", &built_with_cuda);
 }
 
