@@ -22,6 +22,7 @@ from ._backend import has_cuda_kernels, has_extension
 from ._checks import MAX_KERNELS_PER_PIXEL
 from ._reference import feature_moments_reference, render_reference, splat_reference
 from .ops import DEFAULT_CUTOFF, DEFAULT_TILE_SIZE, RenderOutput, feature_moments, render, splat
+from .raster import rasterize_mesh, rasterize_mesh_reference
 
 if has_extension():
     from . import _fake  # noqa: F401  (meta kernels for torch.compile / opcheck)
@@ -36,6 +37,8 @@ __all__ = [
     "splat_reference",
     "feature_moments",
     "feature_moments_reference",
+    "rasterize_mesh",
+    "rasterize_mesh_reference",
     "has_extension",
     "has_cuda_kernels",
     "DEFAULT_CUTOFF",

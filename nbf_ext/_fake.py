@@ -50,3 +50,10 @@ def _feature_moments_forward_fake(indices, weights, features, target):
 @torch.library.register_fake("nbf::feature_moments_backward")
 def _feature_moments_backward_fake(indices, weights, features, target, grad_dot, grad_sqnorm):
     return torch.empty_like(weights)
+
+
+@torch.library.register_fake("nbf::rasterize_mesh")
+def _rasterize_mesh_fake(verts_px, faces, height, width, face_mask=None):
+    b = verts_px.shape[0]
+    return (verts_px.new_empty((b, height, width), dtype=torch.int64), verts_px.new_empty((b, height, width, 3)),
+            verts_px.new_empty((b, height, width)))
