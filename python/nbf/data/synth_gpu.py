@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import nbf_ext
 from nbf.body.population import MeshPopulation
 
 from . import imgops
@@ -255,6 +256,9 @@ class SynthPeopleGPU:
         v0, v1, v2 = verts[:, faces[:, 0]], verts[:, faces[:, 1]], verts[:, faces[:, 2]]
         facing = (torch.linalg.cross(v1 - v0, v2 - v0) * v0).sum(-1) < 0  # raster.front_facing
         mask = facing if ccw else ~facing
+        # The compiled z-buffer op gives the bits of rasterize_batch, in one pass over the batch.
+        if nbf_ext.has_extension() and (verts.device.type != "cuda" or nbf_ext.has_cuda_kernels()):
+            return nbf_ext.rasterize_mesh(vpx, faces, S, S, mask)
         frags = [rasterize_batch(vpx[i:i + chunk], faces, S, S, mask[i:i + chunk])
                  for i in range(0, len(verts), chunk)]
         return tuple(torch.cat(t) for t in zip(*frags))  # face, bary [B, S, S(, 3)]
