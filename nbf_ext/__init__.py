@@ -9,6 +9,8 @@ Public functions:
   image feature map, for maximum-likelihood kernel features.
 * :func:`feature_moments` / :func:`feature_moments_reference` -- <Phi, f> and |Phi|^2 of
   rendered feature blocks Phi against a target map, from the render's slots.
+* :func:`rasterize_mesh` / :func:`rasterize_mesh_reference` -- a z-buffer rasterizer of B
+  triangle meshes of one topology (forward only): per pixel the face seen, its barycentrics, depth.
 
 Layering: this package knows nothing about bodies. ``_backend`` loads the compiled ops
 ``torch.ops.nbf.*`` (CPU and CUDA kernels, ``csrc/``); ``_checks`` validates inputs; ``ops``
