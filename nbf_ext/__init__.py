@@ -9,6 +9,8 @@ Public functions:
   image feature map, for maximum-likelihood kernel features.
 * :func:`feature_moments` / :func:`feature_moments_reference` -- <Phi, f> and |Phi|^2 of
   rendered feature blocks Phi against a target map, from the render's slots.
+* :func:`rasterize_mesh` / :func:`rasterize_mesh_reference` -- a z-buffer rasterizer of B
+  triangle meshes of one topology (forward only): per pixel the face seen, its barycentrics, depth.
 
 Layering: this package knows nothing about bodies. ``_backend`` loads the compiled ops
 ``torch.ops.nbf.*`` (CPU and CUDA kernels, ``csrc/``); ``_checks`` validates inputs; ``ops``
@@ -22,6 +24,7 @@ from ._backend import has_cuda_kernels, has_extension
 from ._checks import MAX_KERNELS_PER_PIXEL
 from ._reference import feature_moments_reference, render_reference, splat_reference
 from .ops import DEFAULT_CUTOFF, DEFAULT_TILE_SIZE, RenderOutput, feature_moments, render, splat
+from .raster import rasterize_mesh, rasterize_mesh_reference
 
 if has_extension():
     from . import _fake  # noqa: F401  (meta kernels for torch.compile / opcheck)
@@ -36,6 +39,8 @@ __all__ = [
     "splat_reference",
     "feature_moments",
     "feature_moments_reference",
+    "rasterize_mesh",
+    "rasterize_mesh_reference",
     "has_extension",
     "has_cuda_kernels",
     "DEFAULT_CUTOFF",
