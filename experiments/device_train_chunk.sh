@@ -12,7 +12,8 @@ export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
 [ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
 export PYTHONPATH=$PWD:$PWD/python:/tmp/site
 if ! python3 -c "import nbf_ext, sys; sys.exit(0 if nbf_ext.has_cuda_kernels() else 1)" 2> /dev/null; then
-  if [ -f .prebuilt/new/_C.cpython-312-x86_64-linux-gnu.so ]; then cp .prebuilt/new/_C*.so nbf_ext/
+  csrc_hash() { find csrc setup.py -type f | LC_ALL=C sort | grep -v setup.py | xargs cat | sha256sum | cut -c1-64; }
+  if [ -f .prebuilt/new/csrc.sha256 ] && [ "$(cat .prebuilt/new/csrc.sha256)" = "$(csrc_hash)" ]; then cp .prebuilt/new/_C*.so nbf_ext/
   else NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > /tmp/build.log 2>&1 || exit 1; fi
 fi
 CFG=${NBF_CONFIG:-python/nbf/model/assets/nbf_net_context_train.toml}

@@ -225,3 +225,27 @@ def test_the_gpu_engine_option_is_checked_with_the_config():
                  dataclasses.replace(cfg.data, engine="fast")):
         with pytest.raises(ConfigError, match="data"):
             dataclasses.replace(cfg, data=data)
+
+
+def test_the_engine_checks_the_compiled_rasterizer_once(monkeypatch):
+    import nbf_ext
+
+    if not nbf_ext.has_extension():
+        pytest.skip("no compiled module")
+    eng = SynthPeopleGPU(_config(), "cpu")
+    plan = eng.plan([0, 1])
+    ref = eng.paint(plan)
+    assert eng._raster_op is True  # the CPU twin agrees bitwise
+    # a kernel that disagrees is left for PyTorch's rasterizer, with a warning
+    broken = SynthPeopleGPU(_config(), "cpu")
+    real = nbf_ext.rasterize_mesh
+
+    def off_by_one(vpx, faces, h, w, mask):
+        face, bary, depth = real(vpx, faces, h, w, mask)
+        return torch.where(face >= 0, face + 1, face), bary, depth
+
+    monkeypatch.setattr(nbf_ext, "rasterize_mesh", off_by_one)
+    with pytest.warns(RuntimeWarning, match="compiled rasterizer agrees"):
+        out = broken.paint(plan)
+    assert broken._raster_op is False
+    assert torch.equal(out["surface_map"], ref["surface_map"])

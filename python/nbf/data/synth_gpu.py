@@ -27,6 +27,7 @@ import copy
 import dataclasses
 import queue
 import threading
+import warnings
 from typing import Dict, Iterator, List, Optional, Sequence
 
 import cv2
@@ -111,6 +112,7 @@ class SynthPeopleGPU:
         self.mirror = torch.from_numpy(np.array(self.cpu.surface_mirror, np.int64)).to(
             self.device)
         self.K = torch.from_numpy(self.cpu.camera_matrix()).to(self.device)
+        self._raster_op: Optional[bool] = None  # decided on the first batch (_use_raster_op)
 
     def __len__(self) -> int:
         return len(self.cpu)
@@ -257,11 +259,32 @@ class SynthPeopleGPU:
         facing = (torch.linalg.cross(v1 - v0, v2 - v0) * v0).sum(-1) < 0  # raster.front_facing
         mask = facing if ccw else ~facing
         # The compiled z-buffer op gives the bits of rasterize_batch, in one pass over the batch.
-        if nbf_ext.has_extension() and (verts.device.type != "cuda" or nbf_ext.has_cuda_kernels()):
+        if self._use_raster_op(vpx, mask):
             return nbf_ext.rasterize_mesh(vpx, faces, S, S, mask)
         frags = [rasterize_batch(vpx[i:i + chunk], faces, S, S, mask[i:i + chunk])
                  for i in range(0, len(verts), chunk)]
         return tuple(torch.cat(t) for t in zip(*frags))  # face, bary [B, S, S(, 3)]
+
+    def _use_raster_op(self, vpx: torch.Tensor, mask: torch.Tensor) -> bool:
+        """Whether the compiled rasterizer draws this engine's batches. Built for the device, it
+        is checked once, on the first two images of the first batch, against the PyTorch
+        rasterizer it replaces: on a device where the two agree on fewer than 99.9 % of pixels
+        the engine keeps PyTorch's and warns."""
+        if self._raster_op is None:
+            cuda = vpx.device.type == "cuda"
+            ok = nbf_ext.has_extension() and (not cuda or nbf_ext.has_cuda_kernels())
+            if ok:
+                S = self.config.crop_size
+                mine = nbf_ext.rasterize_mesh(vpx[:2], self.faces, S, S, mask[:2])[0]
+                ref = rasterize_batch(vpx[:2], self.faces, S, S, mask[:2])[0]
+                agree = float((mine == ref).float().mean())
+                ok = agree >= 0.999
+                if not ok:
+                    warnings.warn(f"nbf.data: the compiled rasterizer agrees with PyTorch's on "
+                                  f"{agree:.2%} of pixels on {vpx.device}; the GPU engine uses "
+                                  f"PyTorch's", RuntimeWarning, stacklevel=3)
+            self._raster_op = ok
+        return self._raster_op
 
     def _textures(self, win: torch.Tensor, height: int, width: int) -> torch.Tensor:
         """Texture windows [B, 6] → uint8 [B, height, width, 3] (ProceduralTextures.sample)."""
