@@ -85,10 +85,7 @@ def probe_batch(pipe: NBFPipeline, from_truth: Fitter, b: dict, oracle: bool) ->
         feats = oracle_features(pipe, lab, feats)
         f = fit.fit(feats, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
     obs = feats.permute(0, 2, 3, 1).float()
-    # the background model the fitter scores against (per image: from the init's box)
-    s_bg = background_score(fit.background, obs) if fit.config.background == "bank" else \
-        background_score(fit.image_background(obs, Kf, r.global_orient, r.body_pose, r.betas,
-                                              r.transl), obs)
+    s_bg = background_score(fit.background, obs)
     truth = truth_on_template(fit.body_model, b)
     ft = from_truth.fit(feats, Kf, *truth[:2], truth[2], truth[3])
 

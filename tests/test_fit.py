@@ -86,7 +86,7 @@ def test_fit_from_a_perturbed_pose_cuts_the_joint_error(scene):
     bp0, tr0 = perturbed_init(scene)
     # the release schedule freezes the translation after stage 1 (see TRANSL_STAGES). The
     # release's lr and no depth anchor: the defaults' anchor holds the start's limb depth, which
-    # here is 20° off (they end at 0.20 and 0.45 of the start's error)
+    # here is 20° off, and their lr is a tenth (they end at 0.25 and 0.43 of the start's error)
     cfg = dataclasses.replace(RELEASE_FIT, stages=TRANSL_STAGES)
     fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg, body_model=scene["bm"])
     with torch.no_grad():
@@ -247,7 +247,9 @@ def test_anchor_holds_the_orientation_where_the_likelihood_pulls(scene):
     stages = (Stage(30, ("global_orient", "transl")),)
 
     def moved_deg(w):
-        cfg = FitConfig(stages=stages, flip_check=False, anchor_orient_weight=w)
+        # the release's lr (0.02: the turn needs room) and no depth anchor
+        cfg = dataclasses.replace(RELEASE_FIT, stages=stages, flip_check=False,
+                                  anchor_orient_weight=w)
         res = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg).fit(
             feats, scene["K"], go0, scene["bp"], None, scene["tr"])
         rel = res.global_orient @ go0.transpose(1, 2)

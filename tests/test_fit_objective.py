@@ -22,7 +22,6 @@ from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.fit.likelihood import background_score, kernel_channels, likelihood
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
-from nbf.fit.priors import project as P_project
 from nbf.nbv.limbs import LIMB_NAMES
 
 S, D = 80, 32
@@ -146,36 +145,3 @@ def test_the_depth_anchor_adds_its_weight_times_the_limbs_depth_change():
         *args, anchor=anchor)[0] for w in (0.0, 0.5)]
     # the same likelihood and priors in both: only the anchor term differs (float32 sums)
     assert torch.allclose(losses[1] - losses[0], 0.5 * expected, atol=1e-5)
-
-
-def test_the_image_background_is_the_mean_outside_the_grown_joint_box():
-    from nbf.fit import FitConfig, Fitter
-
-    bm = load_template()
-    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
-    g = torch.Generator().manual_seed(3)
-    bank = F.normalize(torch.randn(200, nbv.num_orientations, 8, generator=g), dim=-1)
-    bank_bg = F.normalize(torch.randn(8, generator=g), dim=0)
-    go = axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]])).repeat(2, 1, 1)
-    bp = torch.eye(3).expand(2, 23, 3, 3)
-    # sample 0 small and far (its box leaves most of the map outside), sample 1 filling it
-    tr = torch.tensor([[0.0, 0.2, 20.0], [0.0, 0.2, 2.0]])
-    K = torch.tensor([[100.0, 100.0, 19.5, 19.5]]).repeat(2, 1)
-    fitter = Fitter(nbv, bank, bank_bg, FitConfig(background="image", background_margin=0.25))
-    with torch.no_grad():
-        uv = P_project(nbv(global_orient=go, body_pose=bp, transl=tr).joints, K)
-    lo, hi = uv.amin(1), uv.amax(1)
-    lo, hi = lo - 0.25 * (hi - lo), hi + 0.25 * (hi - lo)
-    scene_bg = F.normalize(torch.randn(8, generator=g), dim=0)
-    obs = F.normalize(torch.randn(2, 40, 40, 8, generator=g), dim=-1)
-    v, u = torch.meshgrid(torch.arange(40.0), torch.arange(40.0), indexing="ij")
-    inside = ((u >= lo[:, None, None, 0]) & (u <= hi[:, None, None, 0])
-              & (v >= lo[:, None, None, 1]) & (v <= hi[:, None, None, 1]))
-    assert (~inside[0]).sum() > 1000 and (~inside[1]).sum() < 16
-    obs = torch.where(inside[..., None], obs, scene_bg)  # the scene's own background outside
-    got = fitter.image_background(obs, K, go, bp, torch.zeros(2, 10), tr)
-    # float32 mean of equal unit vectors, renormalised
-    assert torch.allclose(got[0], scene_bg, atol=1e-6)
-    assert torch.allclose(got[1], bank_bg, atol=1e-6)  # too little outside: the bank's
-    with pytest.raises(ValueError, match="background must be one of"):
-        FitConfig(background="queue")

@@ -34,8 +34,6 @@ from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, ba
                          likelihood)
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
-BACKGROUNDS = ("bank", "image")
-BACKGROUND_MIN_PIXELS = 16  # fewer outside the grown box: the bank's background instead
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
 
 
@@ -60,8 +58,8 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 @dataclass(frozen=True)
 class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
-    with lr 0.01 and the depth anchor at 0.05 (``RELEASE_FIT`` is the release's own: lr 0.02,
-    no depth anchor); docs/fit.md gives the A/B.
+    with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
+    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -74,11 +72,6 @@ class FitConfig:
     is flat (docs/fit.md). ``depth_anchor_weight`` × Σ_l (l_z − l_z⁰)² over the nine limbs'
     unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
     features barely see, the limbs' depth, and leaves the rest free.
-    ``background``: the background model each image is scored against: ``"bank"`` (the
-    release: the bank's one background feature) or ``"image"``, each image's own, the
-    normalised mean of its features outside the init's joint box grown by
-    ``background_margin`` of its size on each side (the bank's where fewer than
-    ``BACKGROUND_MIN_PIXELS`` lie outside).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -90,7 +83,7 @@ class FitConfig:
     """
 
     stages: tuple[Stage, ...] = RELEASE_STAGES
-    lr: float = 0.01
+    lr: float = 0.002
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
     robust: bool = True
@@ -110,8 +103,6 @@ class FitConfig:
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
     depth_anchor_weight: float = 0.05
-    background: str = "bank"
-    background_margin: float = 0.25
     cuda_graph: bool = True
     compile: bool = False
 
@@ -129,10 +120,6 @@ class FitConfig:
                              f"got {self.orientation_render!r}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if self.background not in BACKGROUNDS:
-            raise ValueError(f"background must be one of {BACKGROUNDS}, got {self.background!r}")
-        if not self.background_margin >= 0:
-            raise ValueError(f"background_margin must be >= 0, got {self.background_margin}")
 
     @property
     def num_steps(self) -> int:
@@ -421,8 +408,6 @@ class Fitter:
         obs, s_bg, K, go, bp, be, tr, kp = self._inputs(features, intrinsics, global_orient,
                                                         body_pose, betas, transl, keypoints)
         B, h, w, D = obs.shape
-        if cfg.background == "image":
-            s_bg = background_score(self.image_background(obs, K, go, bp, be, tr), obs)
         flipped = self._flip(go, bp, tr, be)
         two = cfg.two_hypotheses
         if two:
@@ -469,28 +454,6 @@ class Fitter:
         kp = keypoints.to(dev, dt) if keypoints is not None else None
         return (obs, s_bg, intrinsics.to(dev, dt), go, bp, betas.to(dev, dt), transl.to(dev, dt),
                 kp)
-
-    @torch.no_grad()
-    def image_background(self, obs, K, go, bp, be, tr) -> torch.Tensor:
-        """Each image's background feature [B, D]: the normalised mean of the observed features
-        [B, h, w, D] outside the box of the start's projected joints, grown by
-        ``background_margin`` of its size on each side; the bank's background where fewer than
-        ``BACKGROUND_MIN_PIXELS`` pixels lie outside."""
-        B, h, w, D = obs.shape
-        uv = P.project(self.nbv(betas=be, global_orient=go, body_pose=bp, transl=tr).joints, K)
-        lo, hi = uv.amin(1), uv.amax(1)  # B x 2
-        grow = self.config.background_margin * (hi - lo)
-        lo, hi = lo - grow, hi + grow
-        u = torch.arange(w, device=obs.device, dtype=obs.dtype)
-        v = torch.arange(h, device=obs.device, dtype=obs.dtype)
-        inside_u = (u[None] >= lo[:, :1]) & (u[None] <= hi[:, :1])  # B x w
-        inside_v = (v[None] >= lo[:, 1:]) & (v[None] <= hi[:, 1:])  # B x h
-        outside = ~(inside_v[:, :, None] & inside_u[:, None, :])  # B x h x w
-        count = outside.sum((1, 2))
-        mean = (obs * outside[..., None]).sum((1, 2))
-        own = torch.nn.functional.normalize(mean, dim=-1)
-        bank = torch.nn.functional.normalize(self.background, dim=0).expand(B, D)
-        return torch.where((count >= BACKGROUND_MIN_PIXELS)[:, None], own, bank)
 
     @torch.no_grad()
     def _flip(self, go, bp, tr, be):
