@@ -212,9 +212,13 @@ def test_a_bad_input_is_one_line_and_exit_2(argv, command, pattern, work):
 
 
 def _subprocess(args, cwd):
+    import nbf_ext
+
+    # the packages this process imported (installed, or a source tree with its build), so
+    # that the command line runs the same code and the same compiled kernels
+    here = [str(Path(m.__file__).resolve().parents[1]) for m in (nbf, nbf_ext)]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(REPO / "python"), str(REPO), os.environ.get("PYTHONPATH", "")]),
-        PYTHONWARNINGS="ignore::RuntimeWarning")
+        here + [os.environ.get("PYTHONPATH", "")]), PYTHONWARNINGS="ignore::RuntimeWarning")
     return subprocess.run([sys.executable, "-m", "nbf", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=300)
 
