@@ -1,0 +1,198 @@
+"""People and their 33 BlazePose landmarks through MediaPipe (``mediapipe==0.10.14``).
+
+That release ships BlazePose's person detector and its full landmark model inside the wheel
+(``modules/pose_detection/pose_detection.tflite``, ``modules/pose_landmark/
+pose_landmark_full.tflite``). Its one-person "solution" API finds a single person per image;
+the multi-person ``PoseLandmarker`` task wants a ``.task`` bundle that later releases download.
+``pose_bundle`` writes that bundle from the shipped models (adding the input normalisation
+the task reads from each model's metadata: the detector takes pixels mapped to [−1, 1], the
+landmark model to [0, 1], as the solution's own graphs feed them), so nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from dataclasses import dataclass, replace
+from functools import lru_cache
+from typing import List, Optional, Tuple
+
+import numpy as np
+
+from .landmarks import landmark_box
+
+#: (bundle entry, model path inside the mediapipe package, input mean, input std)
+_MODELS = (("pose_detector.tflite", "modules/pose_detection/pose_detection.tflite", 127.5, 127.5),
+           ("pose_landmarks_detector.tflite", "modules/pose_landmark/pose_landmark_full.tflite",
+            0.0, 255.0))
+MAX_PEOPLE = 8
+# The detector's score for a second, smaller person in a frame is often 0.3–0.5 (the task's
+# default threshold 0.5 drops it); false detections stay rare at 0.3 on the gallery.
+MIN_CONFIDENCE = 0.3
+MASK_THRESHOLD = 0.5
+# two detections whose landmarks agree to this fraction of the box height are one person
+DUPLICATE_DISTANCE = 0.15
+DUPLICATE_OVERLAP = 0.5
+
+
+@dataclass(frozen=True)
+class Person:
+    """One detected person. box [x0, y0, x1, y1] image pixels; landmarks2d [33, 3] (u, v in
+    image pixels, visibility in [0, 1]); landmarks3d [33, 3] metres, BlazePose's world frame
+    (origin between the hips, x right, y down, z away from the camera); score: the
+    landmarks' mean presence; mask [H, W] float32 in [0, 1] (None unless asked for)."""
+
+    box: Tuple[float, float, float, float]
+    landmarks2d: np.ndarray
+    landmarks3d: np.ndarray
+    score: float
+    mask: Optional[np.ndarray] = None
+
+
+@lru_cache(maxsize=1)
+def pose_bundle() -> bytes:
+    """The ``PoseLandmarker`` task bundle (zip bytes) made from the models in the wheel."""
+    import mediapipe as mp
+    from mediapipe.tasks.python.metadata.metadata_writers import metadata_writer, writer_utils
+
+    root = os.path.dirname(mp.__file__)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for entry, rel, mean, std in _MODELS:
+            with open(os.path.join(root, rel), "rb") as fh:
+                model = bytearray(fh.read())
+            w = metadata_writer.MetadataWriter.create(model)
+            w.add_general_info(entry, "BlazePose (mediapipe wheel)").add_image_input([mean], [std])
+            for i in range(len(writer_utils.get_output_tensor_types(model))):
+                w.add_feature_output(name=f"output_{i}")
+            z.writestr(entry, bytes(w.populate()[0]))
+    return buf.getvalue()
+
+
+class PoseDetector:
+    """Every person of a BGR image (``__call__``), left to right. ``masks``: also each
+    person's segmentation mask (and the box is then the mask's extent where it has one)."""
+
+    def __init__(self, max_people: int = MAX_PEOPLE, min_confidence: float = MIN_CONFIDENCE,
+                 masks: bool = False):
+        from mediapipe.tasks.python import BaseOptions, vision
+
+        self.masks = masks
+        opts = vision.PoseLandmarkerOptions(
+            base_options=BaseOptions(model_asset_buffer=pose_bundle()),
+            running_mode=vision.RunningMode.IMAGE, num_poses=max_people,
+            min_pose_detection_confidence=min_confidence,
+            min_pose_presence_confidence=min_confidence, output_segmentation_masks=True)
+        self._task = vision.PoseLandmarker.create_from_options(opts)
+
+    def close(self) -> None:
+        self._task.close()
+
+    def __call__(self, image_bgr: np.ndarray) -> List[Person]:
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"image must be uint8 [H, W, 3] BGR, got {image_bgr.dtype} "
+                             f"{image_bgr.shape}")
+        H, W = image_bgr.shape[:2]
+        found = self._detect(image_bgr, 0, 0, W, H)
+        for x, y, side in tiles(W, H):
+            found += [p for p in self._detect(image_bgr[y:y + side, x:x + side], x, y, W, H)
+                      if not _cut(p, (x, y, x + side, y + side), W, H)]
+        people = dedupe(found)
+        if not self.masks:
+            people = [replace(p, mask=None) for p in people]
+        return sorted(people, key=lambda p: p.box[0])
+
+    def _detect(self, image_bgr: np.ndarray, x: int, y: int, W: int, H: int) -> List[Person]:
+        """The people of one window of the image (its corner at x, y) in image pixels."""
+        import mediapipe as mp
+
+        h, w = image_bgr.shape[:2]
+        rgb = np.ascontiguousarray(image_bgr[..., ::-1])
+        res = self._task.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb))
+        masks = res.segmentation_masks or [None] * len(res.pose_landmarks)
+        people = []
+        for lms, world, m in zip(res.pose_landmarks, res.pose_world_landmarks, masks):
+            l2 = np.array([[p.x * w + x, p.y * h + y, p.visibility] for p in lms], np.float64)
+            l3 = np.array([[p.x, p.y, p.z] for p in world], np.float64)
+            score = float(np.mean([p.presence for p in lms]))
+            mask = None
+            if m is not None:
+                mask = np.zeros((H, W), np.float32)
+                mask[y:y + h, x:x + w] = np.asarray(m.numpy_view(), np.float32).reshape(h, w)
+            try:
+                box = landmark_box(l2, W, H)
+            except ValueError:
+                continue
+            if mask is not None:
+                box = _mask_box(mask, box) or box
+            people.append(Person(box, l2, l3, score, mask))
+        return people
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def tiles(W: int, H: int) -> List[Tuple[int, int, int]]:
+    """Square windows (x, y, side) of a W × H image beside the whole image: side the shorter
+    edge, stepping half a side along the longer one (none for a square image). The detector
+    sees the whole image at 224 px; in a tall or wide frame a person of a third of its height
+    is then too small for it, and whole inside one window at twice the size."""
+    side = min(W, H)
+    long = max(W, H)
+    if long <= side * 1.2:
+        return []
+    starts = list(range(0, long - side, side // 2)) + [long - side]
+    return [(s, 0, side) if W > H else (0, s, side) for s in starts]
+
+
+def same_person(a: Person, b: Person, tol: float = DUPLICATE_DISTANCE) -> bool:
+    """Whether two detections are one person: their segmentation masks overlap by more than
+    ``DUPLICATE_OVERLAP`` of the smaller one (a second detection on a part of a body), or
+    their landmarks visible in both lie within ``tol`` × the larger box height (median)."""
+    if a.mask is not None and b.mask is not None:
+        ma, mb = a.mask > MASK_THRESHOLD, b.mask > MASK_THRESHOLD
+        small = min(int(ma.sum()), int(mb.sum()))
+        if small and (ma & mb).sum() > DUPLICATE_OVERLAP * small:
+            return True
+    vis = (a.landmarks2d[:, 2] > 0.5) & (b.landmarks2d[:, 2] > 0.5)
+    if vis.sum() < 3:
+        vis = np.ones(len(vis), bool)
+    d = np.linalg.norm(a.landmarks2d[vis, :2] - b.landmarks2d[vis, :2], axis=1)
+    h = max(a.box[3] - a.box[1], b.box[3] - b.box[1])
+    return float(np.median(d)) < tol * h
+
+
+def dedupe(people: List[Person]) -> List[Person]:
+    """One detection per person: the most confident of each group of ``same_person``."""
+    kept: List[Person] = []
+    for p in sorted(people, key=lambda p: -p.score):
+        if not any(same_person(p, k) for k in kept):
+            kept.append(p)
+    return kept
+
+
+def _cut(person: Person, window, W: int, H: int, margin: float = 0.02) -> bool:
+    """Whether a window's detection reaches an edge of the window inside the image (the
+    person is cut there, and whole in the image or in the next window)."""
+    x0, y0, x1, y1 = window
+    lo, hi = person.landmarks2d[:, :2].min(0), person.landmarks2d[:, :2].max(0)
+    m = margin * max(x1 - x0, y1 - y0)
+    return bool((x0 > 0 and lo[0] < x0 + m) or (y0 > 0 and lo[1] < y0 + m)
+                or (x1 < W and hi[0] > x1 - m) or (y1 < H and hi[1] > y1 - m))
+
+
+def _mask_box(mask: np.ndarray, box) -> Optional[Tuple[float, float, float, float]]:
+    """The extent of ``mask`` > MASK_THRESHOLD inside ``box`` (None when empty)."""
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    sub = mask[y0:y1, x0:x1] > MASK_THRESHOLD
+    ys, xs = np.nonzero(sub)
+    if len(xs) < 16:
+        return None
+    return (float(x0 + xs.min()), float(y0 + ys.min()), float(x0 + xs.max() + 1),
+            float(y0 + ys.max() + 1))
+
+
