@@ -325,7 +325,7 @@ def _add_fit_option(parser) -> None:
 def add_fit_parser(subparsers) -> None:
     fit = subparsers.add_parser(
         "fit", help="fit 3D bodies to images (regression init, then analysis-by-synthesis)")
-    fit.add_argument("input", help="an image file or a folder of images")
+    fit.add_argument("input", help="an image file, a folder of images or a video")
     fit.add_argument("--out", required=True, help="output folder: NAME.json + NAME.png per crop")
     fit.add_argument("--boxes", default=None,
                      help="JSON {image file name: [x0, y0, x1, y1] or a list of boxes} in image "
@@ -343,8 +343,29 @@ def add_fit_parser(subparsers) -> None:
     fit.add_argument("--focal", type=float, default=None,
                      help="the image's focal length in pixels (default: a virtual camera, "
                           "f = 5000 at the 320 px crop)")
+    _add_people_options(fit)
     fit.add_argument("--quiet", action="store_true", help="no progress bar")
     fit.set_defaults(func=_cmd_fit)
+
+
+# nbf.infer_people's KEYPOINT_SOURCES / START_MODES, spelt out so `nbf --help` imports no torch
+FIT_KEYPOINTS = ("auto", "none", "mediapipe")
+FIT_STARTS = ("regression", "lift", "both")
+
+
+def _add_people_options(parser) -> None:
+    parser.add_argument("--keypoints", choices=FIT_KEYPOINTS, default="auto",
+                        help="find every person and fit each with 2D keypoints: mediapipe "
+                             "(pip install \"nbf[real]\"), none, or auto (default: mediapipe "
+                             "when installed; ignored with --boxes)")
+    parser.add_argument("--start", choices=FIT_STARTS, default=None,
+                        help="where a detected person's fit starts: the network's regression, "
+                             "the body lifted to the detector's 3D landmarks, or both (the "
+                             "lower loss kept); default regression")
+    parser.add_argument("--every", type=int, default=1, metavar="N",
+                        help="video: fit every N-th frame (default 1)")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N",
+                        help="video: stop after N fitted frames (default: all)")
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -388,6 +409,9 @@ def add_eval_parser(subparsers) -> None:
                     help="add the methods 'constant' (the mean training skeleton, the MPJPE "
                          "to beat) and 'constant_pose' (the mean pose, the PA-MPJPE to beat), "
                          "one skeleton of synthetic train people for every image")
+    ev.add_argument("--keypoints", choices=("none", "mediapipe"), default="none",
+                    help="mediapipe: also fit with 2D keypoints detected on each crop (method "
+                         "fit_kp; pip install \"nbf[real]\")")
     ev.add_argument("--metric-protocol", choices=("standard", "release"), default="standard")
     ev.add_argument("--textures", default=None, metavar="DTD_ROOT",
                     help="AdvOcc / occluder textures from DTD's test categories "

@@ -289,7 +289,8 @@ def result_records(crops: Sequence[Crop], out) -> List[dict]:
 
 def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", batch_size=2,
               steps_scale=1.0, focal=None, show_progress=True, log=print,
-              schedule="release", options=(), gmm=None) -> Tuple[int, int]:
+              schedule="release", options=(), gmm=None, keypoints="none", start=None,
+              every=1, max_frames=None) -> Tuple[int, int]:
     """``nbf fit``: fit every image of ``target`` (a file or folder), write ``NAME.json`` and
     ``NAME.png`` per crop into ``out_dir``. An unreadable image (or a bad box) in a folder is
     reported and skipped. Returns (images done, images skipped)."""
@@ -302,6 +303,18 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
     if focal is not None and not focal > 0:
         raise InputError(f"focal must be > 0, got {focal}", arg="focal")
     check_output_folder(out_dir, "out_dir")
+    from nbf import infer_people
+
+    if boxes_file is None or infer_people.is_video(target):  # people found (nbf.infer_people)
+        detector = infer_people.use_detector(keypoints, log)
+        if detector is not None or infer_people.is_video(target):
+            pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
+                                     options=infer_people.keypoint_options(options, detector),
+                                     gmm=gmm)
+            Path(out_dir).mkdir(parents=True, exist_ok=True)
+            return infer_people.fit_people_paths(
+                pipeline, detector, target, Path(out_dir), focal,
+                start or infer_people.DEFAULT_START, every, max_frames, log, show_progress)
     files = list_images(target)
     stems = output_names(files)
     boxes = load_boxes(boxes_file) if boxes_file else None
@@ -362,7 +375,10 @@ def main_fit(args) -> int:
                               show_progress=not args.quiet,
                               log=lambda m: print(m, file=sys.stderr),
                               schedule=args.fit_schedule, options=args.fit_option,
-                              gmm=args.gmm)
+                              gmm=args.gmm, keypoints=getattr(args, "keypoints", "none"),
+                              start=getattr(args, "start", None),
+                              every=getattr(args, "every", 1),
+                              max_frames=getattr(args, "max_frames", None))
     print(f"fitted {done} image(s) into {args.out}" +
           (f"; skipped {skipped} (see above)" if skipped else ""))
     if done == 0:

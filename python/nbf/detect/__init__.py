@@ -15,6 +15,9 @@ from typing import Callable
 from .landmarks import (BLAZEPOSE_NAMES, JOINT_MAP, SMPL_FROM_BLAZEPOSE, landmark_box,
                         smpl_keypoints, smpl_points3d)
 
+# The fitter's keypoint weight (FitConfig.keypoint_weight) for detected keypoints: the term
+# costs at most 1 a coordinate and the likelihood lies in [0, 2] (experiments/real/ has the A/B).
+KEYPOINT_WEIGHT = 1e-2
 HINT = ("nbf: people are not detected without mediapipe: pip install \"nbf[real]\" to find "
         "every person and fit each with 2D keypoints (docs/inference.md)")
 _hinted = []
@@ -41,5 +44,6 @@ def load_detector(max_people: int | None = None, masks: bool = False):
     return PoseDetector(max_people or MAX_PEOPLE, masks=masks)
 
 
-__all__ = ["BLAZEPOSE_NAMES", "JOINT_MAP", "SMPL_FROM_BLAZEPOSE", "HINT", "available",
+__all__ = ["BLAZEPOSE_NAMES", "JOINT_MAP", "SMPL_FROM_BLAZEPOSE", "HINT", "KEYPOINT_WEIGHT",
+           "available",
            "hint_once", "landmark_box", "load_detector", "smpl_keypoints", "smpl_points3d"]
