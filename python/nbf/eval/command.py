@@ -149,6 +149,23 @@ def _pipeline(cls, path, device, config, gmm):
                               f"truncated or another format): {err}", arg="checkpoint") from None
 
 
+def keypoint_settings(args, fit_options: dict) -> dict:
+    """EvalConfig's keypoints / keypoint_weight of ``--keypoints`` (InputError naming the
+    extra when mediapipe is missing); the weight: ``--fit-option keypoint_weight`` or
+    ``nbf.detect.KEYPOINT_WEIGHT``."""
+    source = getattr(args, "keypoints", "none") or "none"
+    if source == "none":
+        return {}
+    from .. import detect
+    if not detect.available():
+        from ..errors import InputError
+        raise InputError("keypoints mediapipe: " + detect.HINT.split(": ", 1)[1],
+                         arg="keypoints")
+    return dict(keypoints=source,
+                keypoint_weight=float(fit_options.get("keypoint_weight",
+                                                      detect.KEYPOINT_WEIGHT)))
+
+
 def eval_command(args) -> int:
     from ..fit.pipeline import NBFPipeline
     from .report import write_report
@@ -171,7 +188,8 @@ def eval_command(args) -> int:
                      search_chunk=args.search_chunk, ablations=tuple(args.ablation or ()),
                      seed=args.seed, num_workers=args.workers,
                      show_progress=not args.quiet and rank == 0,
-                     baseline=bool(getattr(args, "baseline", False)))
+                     baseline=bool(getattr(args, "baseline", False)),
+                     **keypoint_settings(args, fit_options))
     t0 = time.perf_counter()
     prefix = f"torchrun --nproc_per_node {world} -m nbf" if world > 1 else "nbf"
     meta = dict(command=f"{prefix} " + shlex.join(getattr(args, "argv", [])),
@@ -179,6 +197,7 @@ def eval_command(args) -> int:
                 world_size=world, data=data.name, num_images=data.num_samples, seed=args.seed,
                 crop_size=data.crop_size, metric_protocol=args.metric_protocol,
                 search=args.search, ablations=list(cfg.ablations), baseline=cfg.baseline,
+                keypoints=cfg.keypoints, keypoint_weight=cfg.keypoint_weight,
                 textures=args.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
                 fit_stages=[list(s.params) for s in fcfg.stages],

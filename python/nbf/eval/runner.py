@@ -73,6 +73,8 @@ class EvalConfig:
     num_worst: int = NUM_WORST
     show_progress: bool = True
     baseline: bool = False
+    keypoints: str = "none"
+    keypoint_weight: float = 1e-2
 
     def __post_init__(self):
         bad = [s for s in self.settings if s not in SETTINGS]
@@ -290,6 +292,11 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
             r = res.init
             fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
             out[prefix + "fit_plain"] = dict(joints3d=fp.joints_lsp, occlusion=fp.occlusion)
+        if config.keypoints != "none" and config.fits and k == 0:  # nbf.eval.keypoints
+            from .keypoints import METHOD, fit_with_keypoints
+            kp = fit_with_keypoints(pipe, batch.images, batch.intrinsics, res,
+                                    config.keypoint_weight)
+            out[prefix + METHOD] = dict(joints3d=kp["joints3d"], occlusion=kp["occlusion"])
     B = batch.images.shape[0]
     for name, joints in (constants or {}).items():
         out[name] = dict(joints3d=joints.to(batch.gt3d).expand(B, -1, -1).contiguous())
