@@ -39,7 +39,7 @@ DUPLICATE_OVERLAP = 0.5
 @dataclass(frozen=True)
 class Person:
     """One detected person. box [x0, y0, x1, y1] image pixels; landmarks2d [33, 3] (u, v in
-    image pixels, visibility in [0, 1]); landmarks3d [33, 3] metres, BlazePose's world frame
+    image pixels, pixel centres at integers, visibility in [0, 1]); landmarks3d [33, 3] metres, BlazePose's world frame
     (origin between the hips, x right, y down, z away from the camera); score: the
     landmarks' mean presence; mask [H, W] float32 in [0, 1] (None unless asked for)."""
 
@@ -113,7 +113,9 @@ class PoseDetector:
         masks = res.segmentation_masks or [None] * len(res.pose_landmarks)
         people = []
         for lms, world, m in zip(res.pose_landmarks, res.pose_world_landmarks, masks):
-            l2 = np.array([[p.x * w + x, p.y * h + y, p.visibility] for p in lms], np.float64)
+            # normalised [0, 1] edge to edge → pixel centres at integers (nbf.camera)
+            l2 = np.array([[p.x * w + x - 0.5, p.y * h + y - 0.5, p.visibility] for p in lms],
+                          np.float64)
             l3 = np.array([[p.x, p.y, p.z] for p in world], np.float64)
             score = float(np.mean([p.presence for p in lms]))
             mask = None

@@ -1,0 +1,143 @@
+"""Real photographs: nbf.infer_people's geometry everywhere; the detector and ``nbf fit`` on
+real images where mediapipe is installed (``pip install ".[real]"``), skipped otherwise."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from nbf import detect
+from nbf import infer_people as IP
+from nbf.infer import make_crop
+
+ASSETS = Path(__file__).parent / "assets"
+needs_mediapipe = pytest.mark.skipif(not detect.available(),
+                                     reason="mediapipe is not installed (nbf[real])")
+
+
+def test_crop_image_round_trip_and_feature_frame():
+    img = np.zeros((300, 200, 3), np.uint8)
+    crop = make_crop(img, (40, 30, 140, 280))
+    pts = np.array([[40.0, 30.0], [140.0, 280.0], [90.0, 155.0]])
+    back = IP.crop_to_image(IP.image_to_crop(pts, crop.affine), crop.affine)
+    assert np.allclose(back, pts, atol=1e-9)
+    # the box's centre (edges at 40 and 140: pixel-centre coordinate 89.5, nbf.camera's
+    # convention) lands on the crop's centre, (S - 1) / 2
+    pts[2] = (89.5, 154.5)
+    assert np.allclose(IP.image_to_crop(pts[2:], crop.affine), 159.5, atol=1e-9)
+    kp = np.concatenate([pts, np.ones((3, 1))], 1)
+    f = IP.feature_keypoints(kp, crop.affine, stride=4)
+    assert np.allclose(f[2, :2], (159.5 + 0.5) / 4 - 0.5)
+    assert np.all(f[:, 2] == 1)
+
+
+def test_project_to_image_matches_a_pinhole_in_image_pixels():
+    """A crop with the image's own camera (``focal``): projecting through the crop and
+    mapping back equals projecting with the image's intrinsics directly."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    crop = make_crop(img, (200, 100, 400, 460), focal=800.0)
+    X = torch.tensor([[0.1, -0.2, 3.0], [-0.3, 0.4, 4.0]])
+    uv = IP.project_to_image(X, crop)
+    want = X[:, :2].double() / X[:, 2:].double() * 800.0 + torch.tensor([319.5, 239.5],
+                                                                          dtype=torch.float64)
+    assert np.allclose(uv, want.numpy(), atol=1e-6)
+
+
+def test_box_iou_and_smoothing():
+    assert IP.box_iou((0, 0, 2, 2), (1, 1, 3, 3)) == pytest.approx(1 / 7)
+    assert IP.box_iou((0, 0, 1, 1), (2, 2, 3, 3)) == 0.0
+    x = np.array([0.0, 0.0, 10.0, 0.0, 0.0])
+    s = IP.smooth(x, 3)
+    assert s.tolist() == pytest.approx([0.0, 10 / 3, 10 / 3, 10 / 3, 0.0])
+    assert IP.smooth(np.arange(5.0), 5).tolist() == pytest.approx([1.0, 1.5, 2.0, 2.5, 3.0])
+
+
+def test_person_checks_keypoint_error_and_angle_excess():
+    img = np.zeros((400, 400, 3), np.uint8)
+    crop = make_crop(img, (100, 50, 300, 350), focal=500.0)
+    J = torch.zeros(24, 3)
+    J[:, 2] = 5.0
+    J[:, 0] = torch.linspace(-0.5, 0.5, 24)
+    uv = IP.project_to_image(J, crop)
+    kp = np.concatenate([uv + [6.0, 0.0], np.ones((24, 1))], 1)
+    kp[:3, 2] = 0.2  # below 0.5: not counted
+    kp[:3, :2] += 1000
+    p = IP.PersonCrop(crop, None, kp)
+    eye = torch.eye(3).expand(23, 3, 3)
+    c = IP.person_checks(p, J, eye)
+    assert c["keypoint_error"] == pytest.approx(6.0, abs=1e-6)
+    assert c["keypoint_error_box"] == pytest.approx(6.0 / 300, abs=1e-6)
+    assert c["keypoints_used"] == 21 and c["angle_excess_deg"] == 0.0
+    from nbf.body.rotations import axis_angle_to_matrix
+    bent = eye.clone()
+    bent[3] = axis_angle_to_matrix(torch.tensor([[-0.5, 0.0, 0.0]]))[0]  # left knee −29°
+    assert IP.person_checks(p, J, bent)["angle_excess_deg"] == pytest.approx(28.65, abs=0.1)
+
+
+def test_keypoints_mediapipe_without_it_names_the_extra(monkeypatch):
+    from nbf.infer import InputError
+
+    monkeypatch.setattr(detect, "available", lambda: False)
+    with pytest.raises(InputError, match=r"nbf\[real\]"):
+        IP.use_detector("mediapipe")
+    said = []
+    monkeypatch.setattr(detect, "_hinted", [])
+    assert IP.use_detector("auto", said.append) is None and len(said) == 1
+    assert IP.use_detector("none") is None
+
+
+@needs_mediapipe
+def test_detector_finds_each_person():
+    import cv2
+
+    det = detect.load_detector()
+    one = det(cv2.imread(str(ASSETS / "astronaut_256.jpg")))
+    assert len(one) == 1
+    x0, y0, x1, y1 = one[0].box
+    nose = one[0].landmarks2d[0]
+    assert x0 < nose[0] < x1 and y0 < nose[1] < y1 and nose[2] > 0.9
+    assert 90 < nose[0] < 150 and 40 < nose[1] < 90  # her face in the 256 px image
+    two = det(cv2.imread(str(ASSETS / "two_people_640.jpg")))
+    assert len(two) == 2
+    assert two[0].box[0] < two[1].box[0]  # left to right
+    for p in two:
+        assert p.landmarks3d.shape == (33, 3) and np.abs(p.landmarks3d).max() < 2.0  # metres
+
+
+@needs_mediapipe
+def test_nbf_fit_image_and_video_write_every_person(tmp_path):
+    """End to end on a short schedule: one JSON and panel per person with its box and 2D
+    keypoints, the whole-image overlay, and for a 3-frame video the trajectory and overlay."""
+    import cv2
+
+    from nbf.cli import main
+
+    src = tmp_path / "in"
+    src.mkdir()
+    img = cv2.imread(str(ASSETS / "two_people_640.jpg"))
+    cv2.imwrite(str(src / "two.jpg"), img)
+    out = tmp_path / "out"
+    assert main(["fit", str(src / "two.jpg"), "--out", str(out), "--steps-scale", "0.05",
+                 "--start", "both", "--quiet"]) == 0
+    recs = [json.loads((out / f"two_person{k}.json").read_text()) for k in (0, 1)]
+    for r in recs:
+        assert len(r["box"]) == 4 and np.array(r["keypoints2d"]).shape == (24, 3)
+        assert r["fit"]["start"] in ("regression", "lift") and "init_lift" in r
+        assert r["checks"]["keypoints_used"] >= 4
+    assert (out / "two.png").is_file() and (out / "two_person1.png").is_file()
+    video = tmp_path / "clip.mp4"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, img.shape[1::-1])
+    for dx in (0, 4, 8):
+        w.write(np.roll(img, dx, axis=1))
+    w.release()
+    assert main(["fit", str(video), "--out", str(out), "--steps-scale", "0.05", "--quiet"]) == 0
+    traj = json.loads((out / "clip_trajectory.json").read_text())
+    assert traj["frames_fitted"] == 3
+    longest = max(traj["tracks"].values(), key=lambda t: len(t["frames"]))
+    assert longest["frames"] == [0, 1, 2]
+    assert np.array(longest["joints2d_smoothed"]).shape == (3, 24, 2)
+    assert [f["fit"]["start"] for f in longest["fits"]][1:] == ["previous", "previous"]
+    cap = cv2.VideoCapture(str(out / "clip_overlay.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
