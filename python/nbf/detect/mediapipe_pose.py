@@ -27,6 +27,10 @@ _MODELS = (("pose_detector.tflite", "modules/pose_detection/pose_detection.tflit
            ("pose_landmarks_detector.tflite", "modules/pose_landmark/pose_landmark_full.tflite",
             0.0, 255.0))
 MAX_PEOPLE = 8
+UPPER_BODY = 25  # landmarks 0-24: face, arms, hips (a portrait has no legs to be present)
+# A person's least score: on the gallery and its test clip, false detections (foliage, glare)
+# scored 0.22-0.43 and people 0.53-1.0 (the portraits lowest: half their body is outside).
+MIN_SCORE = 0.5
 # The detector's score for a second, smaller person in a frame is often 0.3–0.5 (the task's
 # default threshold 0.5 drops it); false detections stay rare at 0.3 on the gallery.
 MIN_CONFIDENCE = 0.3
@@ -40,8 +44,9 @@ DUPLICATE_OVERLAP = 0.5
 class Person:
     """One detected person. box [x0, y0, x1, y1] image pixels; landmarks2d [33, 3] (u, v in
     image pixels, pixel centres at integers, visibility in [0, 1]); landmarks3d [33, 3] metres, BlazePose's world frame
-    (origin between the hips, x right, y down, z away from the camera); score: the
-    landmarks' mean presence; mask [H, W] float32 in [0, 1] (None unless asked for)."""
+    (origin between the hips, x right, y down, z away from the camera); score: the mean
+    presence of the head's, arms' and hips' landmarks (the first ``UPPER_BODY``; at least
+    ``MIN_SCORE``); mask [H, W] float32 in [0, 1] (None unless asked for)."""
 
     box: Tuple[float, float, float, float]
     landmarks2d: np.ndarray
@@ -117,7 +122,9 @@ class PoseDetector:
             l2 = np.array([[p.x * w + x - 0.5, p.y * h + y - 0.5, p.visibility] for p in lms],
                           np.float64)
             l3 = np.array([[p.x, p.y, p.z] for p in world], np.float64)
-            score = float(np.mean([p.presence for p in lms]))
+            score = float(np.mean([p.presence for p in lms[:UPPER_BODY]]))
+            if score < MIN_SCORE:
+                continue
             mask = None
             if m is not None:
                 mask = np.zeros((H, W), np.float32)
