@@ -214,6 +214,9 @@ def eval_command(args) -> int:
     if rank != 0:
         return 0
     meta["total_seconds"] = round(time.perf_counter() - t0, 1)
+    if cfg.keypoints != "none":
+        from .keypoints import COUNTS
+        meta["keypoints_found"] = dict(COUNTS)  # crops with a person detected, all settings
     paths = write_report(args.out, results, meta)
     from .report import markdown_table
     print("\n".join(markdown_table(results)))

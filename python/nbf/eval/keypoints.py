@@ -22,6 +22,8 @@ from ..model.unet import OUTPUT_STRIDE
 KEYPOINT_SOURCES = ("none", "mediapipe")
 METHOD = "fit_kp"
 _DETECTOR = {}
+#: crops seen and crops where a person was found, over this process (the report's meta)
+COUNTS = {"crops": 0, "found": 0}
 
 
 def _detector():
@@ -48,6 +50,8 @@ def detect_keypoints(images: torch.Tensor) -> tuple:
             best = max(people, key=lambda p: p.score)
             kp[b] = smpl_keypoints(best.landmarks2d)
             found[b] = 1
+    COUNTS["crops"] += B
+    COUNTS["found"] += int(found.sum())
     return torch.from_numpy(kp).float(), torch.from_numpy(found).float()
 
 
