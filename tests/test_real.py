@@ -120,11 +120,11 @@ def test_nbf_fit_image_and_video_write_every_person(tmp_path):
     cv2.imwrite(str(src / "two.jpg"), img)
     out = tmp_path / "out"
     assert main(["fit", str(src / "two.jpg"), "--out", str(out), "--steps-scale", "0.05",
-                 "--start", "both", "--quiet"]) == 0
+                 "--quiet"]) == 0
     recs = [json.loads((out / f"two_person{k}.json").read_text()) for k in (0, 1)]
     for r in recs:
         assert len(r["box"]) == 4 and np.array(r["keypoints2d"]).shape == (24, 3)
-        assert r["fit"]["start"] in ("regression", "lift") and "init_lift" in r
+        assert r["fit"]["start"] == "lift" and "init_lift" in r
         assert r["checks"]["keypoints_used"] >= 4
     assert (out / "two.png").is_file() and (out / "two_person1.png").is_file()
     video = tmp_path / "clip.mp4"

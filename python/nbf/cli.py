@@ -350,7 +350,7 @@ def add_fit_parser(subparsers) -> None:
 
 # nbf.infer_people's KEYPOINT_SOURCES / START_MODES, spelt out so `nbf --help` imports no torch
 FIT_KEYPOINTS = ("auto", "none", "mediapipe")
-FIT_STARTS = ("regression", "lift", "both")
+FIT_STARTS = ("regression", "lift")
 
 
 def _add_people_options(parser) -> None:
@@ -359,9 +359,9 @@ def _add_people_options(parser) -> None:
                              "(pip install \"nbf[real]\"), none, or auto (default: mediapipe "
                              "when installed; ignored with --boxes)")
     parser.add_argument("--start", choices=FIT_STARTS, default=None,
-                        help="where a detected person's fit starts: the network's regression, "
-                             "the body lifted to the detector's 3D landmarks, or both (the "
-                             "lower loss kept); default regression")
+                        help="where a detected person's fit starts: the body lifted to the "
+                             "detector's 3D landmarks (default lift) or the network's "
+                             "regression")
     parser.add_argument("--every", type=int, default=1, metavar="N",
                         help="video: fit every N-th frame (default 1)")
     parser.add_argument("--max-frames", type=int, default=None, metavar="N",

@@ -4,9 +4,9 @@ Without ``--boxes`` and with the optional detector installed (``nbf.detect``), e
 searched for people; each person's box becomes a crop (``nbf.infer.make_crop``), the
 detector's landmarks become the 2D keypoints of the SMPL joints they locate
 (``nbf.detect.smpl_keypoints``), and the fitter adds its keypoint term on them
-(``FitConfig.keypoint_weight``). The fit starts from the network's regression, from the
-body lifted to the detector's metric 3D landmarks (``nbf.detect.lift``), or from both side
-by side, the one with the lower final loss kept (``START_MODES``).
+(``FitConfig.keypoint_weight``). The fit starts from the body lifted to the detector's
+metric 3D landmarks (``nbf.detect.lift``; default) or from the network's regression
+(``START_MODES``; a person without landmarks always starts from the regression).
 
 Outputs per image NAME: ``NAME_personK.json`` and ``NAME_personK.png`` (the four-column
 panel of ``nbf.panels``) per person, left to right, and ``NAME.png``: the whole image with
@@ -28,11 +28,11 @@ import torch
 from .infer import Crop, InputError, make_crop, result_records
 
 KEYPOINT_SOURCES = ("none", "mediapipe")
-START_MODES = ("regression", "lift", "both")
+START_MODES = ("regression", "lift")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 FEATURE_STRIDE = 4  # the feature map's stride (nbf.model.unet.OUTPUT_STRIDE)
 SMOOTH_WINDOW = 5  # frames of the centred moving average of a video's trajectory
-DEFAULT_START = "regression"
+DEFAULT_START = "lift"
 TRACK_IOU = 0.3  # a person continues a track of the previous frame when their boxes overlap so
 
 
@@ -126,10 +126,9 @@ def box_iou(a, b) -> float:
 
 @dataclass(frozen=True)
 class PeopleOutput:
-    """``out`` the ``PipelineOutput`` (init: the regression; fit: the kept fit); ``lifted``
-    the start lifted to the 3D landmarks (dict of go, bp, transl tensors [B, ...], None when
-    not computed); ``start`` [B] the start each fit kept ("regression" / "lift" /
-    "previous")."""
+    """``out`` the ``PipelineOutput`` (init: the regression; fit: the fit); ``lifted`` the
+    start lifted to the 3D landmarks (dict of go, bp, transl tensors [B, ...], None when not
+    computed); ``start`` [B] where each fit started ("regression" / "lift" / "previous")."""
 
     out: object
     lifted: Optional[dict]
@@ -203,28 +202,18 @@ def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression"
                 kp[i] = torch.from_numpy(feature_keypoints(p.keypoints, p.crop.affine))
         kp = kp.to(dev)
     lifted = None
-    starts: List[Tuple[str, dict]] = []
-    reg_start = dict(global_orient=reg.global_orient, body_pose=reg.body_pose,
-                     transl=reg.transl)
-    if start in ("lift", "both") and kp is not None:
+    begin = dict(global_orient=reg.global_orient, body_pose=reg.body_pose, transl=reg.transl)
+    names = ["regression"] * len(people)
+    if start == "lift" and kp is not None:
         lifted = lifted_start(pipeline, people, reg.betas, reg)
-    if start in ("regression", "both") or lifted is None:
-        starts.append(("regression", reg_start))
-    if lifted is not None:
-        starts.append(("lift", lifted))
+        begin = lifted
+        names = ["lift" if p.person is not None and p.keypoints is not None else "regression"
+                 for p in people]
     if previous is not None and any(p is not None for p in previous):
-        starts = [(n, _with_previous(pipeline, s, previous, people, reg)) for n, s in starts]
-    B = len(people)
-    n = len(starts)
-    cat = lambda key: torch.cat([s[key] for _, s in starts], 0)  # noqa: E731
-    rep = lambda t: None if t is None else torch.cat([t] * n, 0)  # noqa: E731
-    res = pipeline.fitter.fit(rep(feats), rep(Kf), cat("global_orient"), cat("body_pose"),
-                              rep(reg.betas), cat("transl"), keypoints=rep(kp))
-    choice = res.loss.view(n, B).argmin(0)
-    res = _pick_fit(res, choice, n, B)
-    names = [starts[int(c)][0] for c in choice]
-    if previous is not None:
+        begin = _with_previous(pipeline, begin, previous, people, reg)
         names = [("previous" if previous[i] is not None else nm) for i, nm in enumerate(names)]
+    res = pipeline.fitter.fit(feats, Kf, begin["global_orient"], begin["body_pose"], reg.betas,
+                              begin["transl"], keypoints=kp)
     return PeopleOutput(PipelineOutput(init=reg, fit=res, features=feats), lifted, names)
 
 
@@ -245,20 +234,6 @@ def _with_previous(pipeline, start: dict, previous, people, reg) -> dict:
             kp = torch.as_tensor(crop_keypoints(people[i]))[None]
             tr[i] = solve_translation(J.cpu(), kp, K)[0].to(tr)
     return dict(global_orient=go, body_pose=bp, transl=tr)
-
-
-def _pick_fit(res, choice: torch.Tensor, n: int, B: int):
-    """The FitResult of the chosen start per person, from a fit of n starts × B people."""
-    if n == 1:
-        return res
-    rows = choice.to(res.loss.device) * B + torch.arange(B, device=res.loss.device)
-    fields = {}
-    for f in ("global_orient", "body_pose", "betas", "transl", "joints", "joints_lsp",
-              "kernel_means", "occlusion", "loss", "hypothesis"):
-        v = getattr(res, f)
-        fields[f] = None if v is None else v[rows]
-    fields["loss_trace"] = res.loss_trace[:, rows]
-    return replace(res, **fields)
 
 
 # ---------------------------------------------------------------------------- checks

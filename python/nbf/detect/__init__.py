@@ -17,7 +17,7 @@ from .landmarks import (BLAZEPOSE_NAMES, JOINT_MAP, SMPL_FROM_BLAZEPOSE, landmar
 
 # The fitter's keypoint weight (FitConfig.keypoint_weight) for detected keypoints: the term
 # costs at most 1 a coordinate and the likelihood lies in [0, 2] (experiments/real/ has the A/B).
-KEYPOINT_WEIGHT = 1e-2
+KEYPOINT_WEIGHT = 1.0
 HINT = ("nbf: people are not detected without mediapipe: pip install \"nbf[real]\" to find "
         "every person and fit each with 2D keypoints (docs/inference.md)")
 _hinted = []

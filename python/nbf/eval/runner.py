@@ -74,7 +74,7 @@ class EvalConfig:
     show_progress: bool = True
     baseline: bool = False
     keypoints: str = "none"
-    keypoint_weight: float = 1e-2
+    keypoint_weight: float = 1.0  # nbf.detect.KEYPOINT_WEIGHT
 
     def __post_init__(self):
         bad = [s for s in self.settings if s not in SETTINGS]
