@@ -45,6 +45,16 @@ def test_project_to_image_matches_a_pinhole_in_image_pixels():
     assert np.allclose(uv, want.numpy(), atol=1e-6)
 
 
+def test_track_affinity_prefers_overlap_then_near_centres():
+    a = (100, 100, 150, 300)
+    near = (105, 100, 155, 300)
+    assert IP.track_affinity(a, near) == pytest.approx(IP.box_iou(a, near))
+    moved = (160, 100, 210, 300)  # no overlap, centre 60 px (0.3 heights) away
+    assert 0 < IP.track_affinity(a, moved) < IP.TRACK_IOU
+    assert IP.track_affinity(a, (400, 100, 450, 300)) == 0.0  # too far
+    assert IP.track_affinity(a, (160, 150, 185, 250)) == 0.0  # half the height: another person
+
+
 def test_box_iou_and_smoothing():
     assert IP.box_iou((0, 0, 2, 2), (1, 1, 3, 3)) == pytest.approx(1 / 7)
     assert IP.box_iou((0, 0, 1, 1), (2, 2, 3, 3)) == 0.0

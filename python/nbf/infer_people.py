@@ -18,6 +18,7 @@ and ``NAME_overlay.mp4``.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -33,6 +34,7 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 FEATURE_STRIDE = 4  # the feature map's stride (nbf.model.unet.OUTPUT_STRIDE)
 SMOOTH_WINDOW = 5  # frames of the centred moving average of a video's trajectory
 DEFAULT_START = "lift"
+TRACK_REACH = 0.6  # or when its centre moved less than this × its height (track_affinity)
 TRACK_IOU = 0.3  # a person continues a track of the previous frame when their boxes overlap so
 
 
@@ -96,21 +98,21 @@ def detect_people(detector, image: np.ndarray, focal, name: str, source: str,
     return out
 
 
-def match_boxes(detector, image: np.ndarray, crops: Sequence[Crop], keypoints: bool
-                ) -> List[PersonCrop]:
-    """User boxes with the keypoints of the detected person that overlaps each best (IoU
-    ≥ TRACK_IOU; otherwise that box is fitted without keypoints)."""
-    from .detect import smpl_keypoints
-
-    people = detector(image) if keypoints else []
-    out = []
-    for c in crops:
-        best = max(people, key=lambda p: box_iou(p.box, c.box), default=None) if c.box else None
-        if best is not None and box_iou(best.box, c.box) >= TRACK_IOU:
-            out.append(PersonCrop(c, best, smpl_keypoints(best.landmarks2d)))
-        else:
-            out.append(PersonCrop(c, None, None))
-    return out
+def track_affinity(prev, box) -> float:
+    """How well ``box`` continues a track whose last box was ``prev``: their IoU when it is
+    at least ``TRACK_IOU``; else, when the centres lie within ``TRACK_REACH`` × the taller
+    box's height and the heights agree within a factor 1.5 (a fast walker seen every few
+    frames), a small positive score falling with the distance; 0: no match."""
+    iou = box_iou(prev, box)
+    if iou >= TRACK_IOU:
+        return iou
+    h0, h1 = prev[3] - prev[1], box[3] - box[1]
+    h = max(h0, h1)
+    d = math.hypot((prev[0] + prev[2] - box[0] - box[2]) / 2,
+                   (prev[1] + prev[3] - box[1] - box[3]) / 2)
+    if d < TRACK_REACH * h and max(h0, h1) < 1.5 * min(h0, h1):
+        return TRACK_IOU * (1.0 - d / (TRACK_REACH * h)) * 0.5
+    return 0.0
 
 
 def box_iou(a, b) -> float:
@@ -414,9 +416,10 @@ def smooth(series: np.ndarray, window: int = SMOOTH_WINDOW) -> np.ndarray:
 
 def fit_video(pipeline, detector, path: Path, out: Path, focal, keypoints: bool, start: str,
               every: int = 1, max_frames: Optional[int] = None, log=print,
-              show_progress: bool = True) -> int:
-    """Fit a video's people frame by frame (module doc); each track's fit starts from its
-    previous frame's. Returns the frames fitted."""
+              show_progress: bool = True, carry: bool = True) -> int:
+    """Fit a video's people frame by frame (module doc); with ``carry`` each track's fit
+    starts from its previous frame's (else every frame starts afresh). Returns the frames
+    fitted."""
     import cv2
     from tqdm import tqdm
 
@@ -450,8 +453,8 @@ def fit_video(pipeline, detector, path: Path, out: Path, focal, keypoints: bool,
         ids, previous = [], []
         free = list(last)
         for p in people:
-            best = max(free, key=lambda t: box_iou(t[1], p.crop.box), default=None)
-            if best is not None and box_iou(best[1], p.crop.box) >= TRACK_IOU:
+            best = max(free, key=lambda t: track_affinity(t[1], p.crop.box), default=None)
+            if best is not None and track_affinity(best[1], p.crop.box) > 0:
                 free.remove(best)
                 ids.append(best[0])
                 previous.append(best[2])
@@ -461,7 +464,7 @@ def fit_video(pipeline, detector, path: Path, out: Path, focal, keypoints: bool,
                 previous.append(None)
         overlay = frame
         if people:
-            res = fit_people(pipeline, people, start, previous=previous)
+            res = fit_people(pipeline, people, start, previous=previous if carry else None)
             fit = res.out.fit
             recs = people_records(people, res)
             overlay = whole_image_overlay(pipeline.nbv, frame, people, fit,
