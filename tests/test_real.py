@@ -151,3 +151,14 @@ def test_nbf_fit_image_and_video_write_every_person(tmp_path):
     assert [f["fit"]["start"] for f in longest["fits"]][1:] == ["previous", "previous"]
     cap = cv2.VideoCapture(str(out / "clip_overlay.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+
+
+def test_cli_spells_the_people_options_as_the_module_does():
+    from nbf import cli
+    from nbf.eval import keypoints as EK
+
+    assert cli.FIT_STARTS == IP.START_MODES
+    assert set(cli.FIT_KEYPOINTS) == {"auto", *IP.KEYPOINT_SOURCES}
+    assert EK.KEYPOINT_SOURCES == IP.KEYPOINT_SOURCES
+    args = cli.build_parser().parse_args(["fit", "x.jpg", "--out", "o"])
+    assert args.keypoints == "auto" and args.start is None and args.every == 1
