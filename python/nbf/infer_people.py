@@ -26,7 +26,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .infer import Crop, InputError, make_crop, result_records
+from .errors import InputError
+from .infer import Crop, make_crop, result_records
 
 KEYPOINT_SOURCES = ("none", "mediapipe")
 START_MODES = ("regression", "lift")
@@ -189,7 +190,7 @@ def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression"
     from .fit.pipeline import PipelineOutput
 
     if start not in START_MODES:
-        raise InputError(f"--start must be one of {START_MODES}, got {start!r}")
+        raise InputError(f"start must be one of {START_MODES}, got {start!r}", arg="start")
     crops = [p.crop for p in people]
     dev = pipeline.device
     images = torch.from_numpy(np.stack([normalize_image(c.image) for c in crops])).to(dev)
@@ -358,14 +359,15 @@ def write_image(path: Path, image: np.ndarray) -> None:
 # ---------------------------------------------------------------------------- images
 
 def fit_image_people(pipeline, detector, path: Path, out: Path, focal, keypoints: bool,
-                     start: str, batch_size: int = 4) -> int:
+                     start: str, batch_size: int = 4, stem: Optional[str] = None) -> int:
     """Detect, fit and write one image's people (module doc). Returns the people fitted
     (0: nobody found; only ``NAME.png`` is written then)."""
     from .infer import read_image
     from .panels import fit_panel
 
     image = read_image(path)
-    people = detect_people(detector, image, focal, path.stem, str(path), keypoints)
+    stem = stem or path.stem
+    people = detect_people(detector, image, focal, stem, str(path), keypoints)
     fits, recs = [], []
     for k in range(0, len(people), batch_size):
         part = people[k:k + batch_size]
@@ -378,10 +380,10 @@ def fit_image_people(pipeline, detector, path: Path, out: Path, focal, keypoints
         fits.append(res.out.fit)
     if people:
         fit = _cat_fits(fits)
-        write_image(out / f"{path.stem}.png", whole_image_overlay(
+        write_image(out / f"{stem}.png", whole_image_overlay(
             pipeline.nbv, image, people, fit, [r.get("checks", {}) for r in recs]))
     else:
-        write_image(out / f"{path.stem}.png", image)
+        write_image(out / f"{stem}.png", image)
     return len(people)
 
 
@@ -520,12 +522,14 @@ def use_detector(keypoints: str, log=print):
     from . import detect
 
     if keypoints not in KEYPOINT_SOURCES + ("auto",):
-        raise InputError(f"--keypoints must be one of {KEYPOINT_SOURCES}, got {keypoints!r}")
+        raise InputError(f"keypoints must be one of {KEYPOINT_SOURCES}, got {keypoints!r}",
+                         arg="keypoints")
     if keypoints == "none":
         return None
     if not detect.available():
         if keypoints == "mediapipe":
-            raise InputError("--keypoints mediapipe: " + detect.HINT.split(": ", 1)[1])
+            raise InputError("keypoints mediapipe: " + detect.HINT.split(": ", 1)[1],
+                             arg="keypoints")
         detect.hint_once(log)
         return None
     return detect.load_detector()
@@ -549,24 +553,25 @@ def fit_people_paths(pipeline, detector, target, out: Path, focal, start: str,
     video. Returns (images or frames done, skipped)."""
     from tqdm import tqdm
 
-    from .infer import list_images
+    from .infer import list_images, output_names
 
     target = Path(target)
     if is_video(target):
         if not target.is_file():
             raise InputError(f"video {target} does not exist")
         if every < 1:
-            raise InputError(f"--every must be >= 1, got {every}")
+            raise InputError(f"every must be >= 1, got {every}", arg="every")
         return fit_video(pipeline, detector, target, out, focal, detector is not None, start,
                          every, max_frames, log, show_progress), 0
     files = list_images(target)
+    stems = output_names(files)
     single = len(files) == 1 and not target.is_dir()
     done = skipped = 0
     bar = tqdm(files, desc="nbf fit", unit="image", disable=single or not show_progress)
     for path in bar:
         try:
             n = fit_image_people(pipeline, detector, path, out, focal, detector is not None,
-                                 start)
+                                 start, stem=stems[path])
         except InputError as err:
             if single:
                 raise
