@@ -207,7 +207,8 @@ def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression"
     lifted = None
     begin = dict(global_orient=reg.global_orient, body_pose=reg.body_pose, transl=reg.transl)
     names = ["regression"] * len(people)
-    if start == "lift" and kp is not None:
+    carried = previous is not None and all(p is not None for p in previous)
+    if start == "lift" and kp is not None and not carried:
         lifted = lifted_start(pipeline, people, reg.betas, reg)
         begin = lifted
         names = ["lift" if p.person is not None and p.keypoints is not None else "regression"
