@@ -411,7 +411,8 @@ def add_eval_parser(subparsers) -> None:
                          "one skeleton of synthetic train people for every image")
     ev.add_argument("--keypoints", choices=("none", "mediapipe"), default="none",
                     help="mediapipe: also fit with 2D keypoints detected on each crop (method "
-                         "fit_kp; pip install \"nbf[real]\")")
+                         "fit_kp, and fit_kp_lift from the body lifted to its 3D landmarks; "
+                         "pip install \"nbf[real]\")")
     ev.add_argument("--metric-protocol", choices=("standard", "release"), default="standard")
     ev.add_argument("--textures", default=None, metavar="DTD_ROOT",
                     help="AdvOcc / occluder textures from DTD's test categories "

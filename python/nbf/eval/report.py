@@ -29,7 +29,8 @@ PAPER_ADVOCC80 = {"init": 171.4, "fit": 140.7}
 BOOTSTRAP_DRAWS = 2000
 # BGR colours of the methods in the figures: truth, regression init, fits
 _COLOURS = {"gt": (60, 200, 60), "init": (40, 40, 230), "fit": (230, 120, 30),
-            "fit_plain": (200, 60, 200), "fit_kp": (0, 200, 230), CONSTANT: (150, 150, 150),
+            "fit_plain": (200, 60, 200), "fit_kp": (0, 200, 230), "fit_kp_lift": (0, 120, 255),
+            CONSTANT: (150, 150, 150),
             CONSTANT_POSE: (110, 110, 110)}
 _OTHER = [(0, 170, 230), (130, 130, 0), (90, 90, 90), (180, 180, 40)]
 
@@ -39,6 +40,7 @@ def method_title(method: str) -> str:
     base = {"init": "regression init", "fit": "3DNBF fitting",
             "fit_plain": "3DNBF fitting, plain likelihood",
             "fit_kp": "3DNBF fitting + detected 2D keypoints",
+            "fit_kp_lift": "3DNBF fitting + keypoints, lifted start",
             CONSTANT: "constant skeleton (training mean)",
             CONSTANT_POSE: "constant pose (body-frame mean)"}.get(m, m)
     return f"{model}: {base}" if model else base

@@ -293,10 +293,11 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
             fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
             out[prefix + "fit_plain"] = dict(joints3d=fp.joints_lsp, occlusion=fp.occlusion)
         if config.keypoints != "none" and config.fits and k == 0:  # nbf.eval.keypoints
-            from .keypoints import METHOD, fit_with_keypoints
+            from .keypoints import LIFT_METHOD, METHOD, fit_with_keypoints
             kp = fit_with_keypoints(pipe, batch.images, batch.intrinsics, res,
                                     config.keypoint_weight)
-            out[prefix + METHOD] = dict(joints3d=kp["joints3d"], occlusion=kp["occlusion"])
+            out[prefix + METHOD] = kp[METHOD]
+            out[prefix + LIFT_METHOD] = kp[LIFT_METHOD]
     B = batch.images.shape[0]
     for name, joints in (constants or {}).items():
         out[name] = dict(joints3d=joints.to(batch.gt3d).expand(B, -1, -1).contiguous())
