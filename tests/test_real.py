@@ -162,3 +162,15 @@ def test_cli_spells_the_people_options_as_the_module_does():
     assert EK.KEYPOINT_SOURCES == IP.KEYPOINT_SOURCES
     args = cli.build_parser().parse_args(["fit", "x.jpg", "--out", "o"])
     assert args.keypoints == "auto" and args.start is None and args.every == 1
+
+
+def test_windows_cover_the_frame_with_half_overlap():
+    from nbf.detect.mediapipe_pose import fine_tiles, tiles
+
+    assert tiles(512, 512) == []  # square: the whole image is the window
+    t = tiles(1088, 1920)
+    assert [w[1] for w in t] == [0, 544, 832] and all(w[0] == 0 and w[2] == 1088 for w in t)
+    f = fine_tiles(1088, 1920)
+    assert {w[2] for w in f} == {544} and (0, 0, 544) in f and (544, 1376, 544) in f
+    assert len(f) == 3 * 6
+    assert fine_tiles(544, 960) == []  # windows would be under 384 px

@@ -557,6 +557,8 @@ def fit_people_paths(pipeline, detector, target, out: Path, focal, start: str,
     from .infer import list_images, output_names
 
     target = Path(target)
+    if detector is not None:  # the finer windows for photographs, not for every video frame
+        detector.fine = not is_video(target)
     if is_video(target):
         if not target.is_file():
             raise InputError(f"video {target} does not exist")

@@ -35,13 +35,13 @@ def hint_once(log: Callable[[str], None] = print) -> None:
         log(HINT)
 
 
-def load_detector(max_people: int | None = None, masks: bool = False):
+def load_detector(max_people: int | None = None, masks: bool = False, fine: bool = False):
     """A ``mediapipe_pose.PoseDetector``; ImportError (with ``HINT``) without mediapipe."""
     if not available():
         raise ImportError(HINT)
     from .mediapipe_pose import MAX_PEOPLE, PoseDetector
 
-    return PoseDetector(max_people or MAX_PEOPLE, masks=masks)
+    return PoseDetector(max_people or MAX_PEOPLE, masks=masks, fine=fine)
 
 
 __all__ = ["BLAZEPOSE_NAMES", "JOINT_MAP", "SMPL_FROM_BLAZEPOSE", "HINT", "KEYPOINT_WEIGHT",

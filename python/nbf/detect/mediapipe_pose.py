@@ -76,14 +76,15 @@ def pose_bundle() -> bytes:
 
 
 class PoseDetector:
-    """Every person of a BGR image (``__call__``), left to right. ``masks``: also each
-    person's segmentation mask (and the box is then the mask's extent where it has one)."""
+    """Every person of a BGR image (``__call__``), left to right. ``masks``: keep each
+    person's segmentation mask in the result. ``fine``: also search ``fine_tiles`` (people a
+    quarter of a large frame's height; about 6× the detection time of a 1088 × 1920 frame)."""
 
     def __init__(self, max_people: int = MAX_PEOPLE, min_confidence: float = MIN_CONFIDENCE,
-                 masks: bool = False):
+                 masks: bool = False, fine: bool = False):
         from mediapipe.tasks.python import BaseOptions, vision
 
-        self.masks = masks
+        self.masks, self.fine = masks, fine
         opts = vision.PoseLandmarkerOptions(
             base_options=BaseOptions(model_asset_buffer=pose_bundle()),
             running_mode=vision.RunningMode.IMAGE, num_poses=max_people,
@@ -100,7 +101,7 @@ class PoseDetector:
                              f"{image_bgr.shape}")
         H, W = image_bgr.shape[:2]
         found = self._detect(image_bgr, 0, 0, W, H)
-        for x, y, side in tiles(W, H):
+        for x, y, side in tiles(W, H) + (fine_tiles(W, H) if self.fine else []):
             found += [p for p in self._detect(image_bgr[y:y + side, x:x + side], x, y, W, H)
                       if not _cut(p, (x, y, x + side, y + side), W, H)]
         people = dedupe(found)
@@ -145,6 +146,17 @@ class PoseDetector:
         self.close()
 
 
+def fine_tiles(W: int, H: int, min_side: int = 384) -> List[Tuple[int, int, int]]:
+    """Square windows (x, y, side) of half the shorter edge, stepping half a side both ways
+    (none when that side would be under ``min_side`` pixels): people a quarter of the
+    frame's height, whom the whole image and ``tiles`` show too small. Smaller windows
+    (256 px) also fired on image edges and clutter in the gallery's 960 px frames."""
+    side = min(W, H) // 2
+    if side < min_side:
+        return []
+    return [(x, y, side) for y in _starts(H, side) for x in _starts(W, side)]
+
+
 def tiles(W: int, H: int) -> List[Tuple[int, int, int]]:
     """Square windows (x, y, side) of a W × H image beside the whole image: side the shorter
     edge, stepping half a side along the longer one (none for a square image). The detector
@@ -154,8 +166,16 @@ def tiles(W: int, H: int) -> List[Tuple[int, int, int]]:
     long = max(W, H)
     if long <= side * 1.2:
         return []
-    starts = list(range(0, long - side, side // 2)) + [long - side]
-    return [(s, 0, side) if W > H else (0, s, side) for s in starts]
+    return [(s, 0, side) if W > H else (0, s, side) for s in _starts(long, side)]
+
+
+def _starts(length: int, side: int) -> List[int]:
+    """Window starts along an edge of ``length``: every half ``side``, the last flush with
+    the end (replacing a start less than a quarter side before it)."""
+    starts = list(range(0, max(length - side, 0), side // 2))
+    if starts and length - side - starts[-1] < side // 4:
+        starts.pop()
+    return starts + [max(length - side, 0)]
 
 
 def same_person(a: Person, b: Person, tol: float = DUPLICATE_DISTANCE) -> bool:
