@@ -94,8 +94,10 @@ def test_keypoints_mediapipe_without_it_names_the_extra(monkeypatch):
         IP.use_detector("mediapipe")
     said = []
     monkeypatch.setattr(detect, "_hinted", [])
-    assert IP.use_detector("auto", said.append) is None and len(said) == 1
-    assert IP.use_detector("none") is None
+    assert IP.use_detector("auto") is None and IP.use_detector("none") is None
+    IP.hint_missing(said.append)
+    IP.hint_missing(said.append)
+    assert len(said) == 1
 
 
 @needs_mediapipe

@@ -306,11 +306,13 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
     from nbf import infer_people
 
     if boxes_file is None or infer_people.is_video(target):  # people found (nbf.infer_people)
-        detector = infer_people.use_detector(keypoints, log)
+        detector = infer_people.use_detector(keypoints)
         if detector is not None or infer_people.is_video(target):
             pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
                                      options=infer_people.keypoint_options(options, detector),
                                      gmm=gmm)
+            if detector is None and keypoints == "auto":
+                infer_people.hint_missing(log)
             Path(out_dir).mkdir(parents=True, exist_ok=True)
             return infer_people.fit_people_paths(
                 pipeline, detector, target, Path(out_dir), focal,
@@ -328,6 +330,8 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
     first = crops_of(files[0], boxes, focal, stems[files[0]]) if single else None
     pipeline = load_pipeline(checkpoint, device, steps_scale, schedule=schedule,
                              options=options, gmm=gmm)
+    if boxes_file is None and keypoints == "auto":  # after the input checks: one line, once
+        infer_people.hint_missing(log)
     out = Path(out_dir)
     pending: List[Crop] = []
     done = skipped = 0

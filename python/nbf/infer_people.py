@@ -516,10 +516,10 @@ def fit_video(pipeline, detector, path: Path, out: Path, focal, keypoints: bool,
 
 # ---------------------------------------------------------------------------- the command
 
-def use_detector(keypoints: str, log=print):
-    """The detector ``--keypoints`` asks for: "auto" (mediapipe when installed, else none
-    and a one-line hint), "mediapipe" (InputError naming the extra when missing) or
-    "none". Returns a detector or None."""
+def use_detector(keypoints: str):
+    """The detector ``--keypoints`` asks for: "auto" (mediapipe when installed, else none;
+    ``hint_missing`` says how to get it), "mediapipe" (InputError naming the extra when
+    missing) or "none". Returns a detector or None."""
     from . import detect
 
     if keypoints not in KEYPOINT_SOURCES + ("auto",):
@@ -531,9 +531,16 @@ def use_detector(keypoints: str, log=print):
         if keypoints == "mediapipe":
             raise InputError("keypoints mediapipe: " + detect.HINT.split(": ", 1)[1],
                              arg="keypoints")
-        detect.hint_once(log)
         return None
     return detect.load_detector()
+
+
+def hint_missing(log=print) -> None:
+    """Say once per process how to get people found, when the detector is not installed."""
+    from . import detect
+
+    if not detect.available():
+        detect.hint_once(log)
 
 
 def keypoint_options(options, detector) -> list:
