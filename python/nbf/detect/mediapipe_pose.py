@@ -11,8 +11,11 @@ landmark model to [0, 1], as the solution's own graphs feed them), so nothing is
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
+import sys
+import warnings
 import zipfile
 from dataclasses import dataclass, replace
 from functools import lru_cache
@@ -55,6 +58,23 @@ class Person:
     mask: Optional[np.ndarray] = None
 
 
+@contextlib.contextmanager
+def quiet_native_logs():
+    """Silence what MediaPipe's C++ side writes to the process's stderr while it sets up
+    (absl and TensorFlow Lite information lines, a GPU-unavailable note) and Python
+    warnings; exceptions still propagate."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null, warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 @lru_cache(maxsize=1)
 def pose_bundle() -> bytes:
     """The ``PoseLandmarker`` task bundle (zip bytes) made from the models in the wheel."""
@@ -85,12 +105,16 @@ class PoseDetector:
         from mediapipe.tasks.python import BaseOptions, vision
 
         self.masks, self.fine = masks, fine
+        self._calls = 0
+        # protobuf's deprecation note on every result mediapipe 0.10.14 parses: not the user's
+        warnings.filterwarnings("ignore", message=r"SymbolDatabase\.GetPrototype")
         opts = vision.PoseLandmarkerOptions(
             base_options=BaseOptions(model_asset_buffer=pose_bundle()),
             running_mode=vision.RunningMode.IMAGE, num_poses=max_people,
             min_pose_detection_confidence=min_confidence,
             min_pose_presence_confidence=min_confidence, output_segmentation_masks=True)
-        self._task = vision.PoseLandmarker.create_from_options(opts)
+        with quiet_native_logs():
+            self._task = vision.PoseLandmarker.create_from_options(opts)
 
     def close(self) -> None:
         self._task.close()
@@ -115,7 +139,13 @@ class PoseDetector:
 
         h, w = image_bgr.shape[:2]
         rgb = np.ascontiguousarray(image_bgr[..., ::-1])
-        res = self._task.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb))
+        image = mp.Image(image_format=mp.ImageFormat.SRGB, data=rgb)
+        if self._calls < 2:  # the native side logs its set-up on the first calls
+            with quiet_native_logs():
+                res = self._task.detect(image)
+        else:
+            res = self._task.detect(image)
+        self._calls += 1
         masks = res.segmentation_masks or [None] * len(res.pose_landmarks)
         people = []
         for lms, world, m in zip(res.pose_landmarks, res.pose_world_landmarks, masks):
