@@ -9,7 +9,8 @@ stages:
   rotation, framing, outfit, background and occluder texture windows, occluder outlines, crop
   parameters, colour gains — as a few small arrays (:meth:`SynthPeopleGPU.plan`). No pixels.
 * **paint** (device, batched): posing, framing, projection, the z-buffer rasterization
-  (:func:`nbf.data.raster.rasterize_batch`), shading, backgrounds, occluders, the labels,
+  (the compiled ``nbf_ext.rasterize_mesh``, or :func:`nbf.data.raster.rasterize_batch`
+  without it), shading, backgrounds, occluders, the labels,
   then the crop pipeline's warp, fill, colour and normalization
   (:meth:`SynthPeopleGPU.paint`), with OpenCV's calls replaced by their tensor twins
   (:mod:`nbf.data.imgops`).
