@@ -13,15 +13,13 @@ fixed-point so that the results agree to the last level where they can:
 * :func:`gaussian_blur` — ``cv2.GaussianBlur`` (σ per image, kernel size OpenCV's rule for
   uint8, reflect-101 border) in float; OpenCV's fixed-point blur differs by at most one level.
 * :func:`fill_convex` — the pixels of convex polygons (``cv2.fillPoly`` of the occluder
-  shapes) by half-plane tests at pixel centres; differs from OpenCV's scan conversion only
-  on the polygons' border pixels.
+  shapes) from their edges' half-planes, moved out half a pixel as OpenCV's outline; differs
+  from OpenCV's scan conversion only on some of the polygons' border pixels.
 
 Images are uint8 [B, H, W, C] (channel-last, BGR as OpenCV reads them) unless said otherwise.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import torch
@@ -221,8 +219,3 @@ def fill_convex(polys: torch.Tensor, counts: torch.Tensor, height: int, width: i
     flat_ok = (~valid | (A != 0) | (C >= 0)).all(-1) & (counts[:, None] >= 3)
     x = torch.arange(width, device=dev, dtype=torch.float32)[None, None]
     return (x >= lo[..., None]) & (x <= hi[..., None]) & flat_ok[..., None]
-
-
-def gaussian_max_size(sigma_max: float) -> int:
-    """The largest OpenCV uint8 kernel size for σ up to ``sigma_max``."""
-    return gaussian_kernel_size(math.nextafter(sigma_max, 0.0))
