@@ -35,6 +35,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..body import load_template
 from ..body.rotations import rot6d_to_matrix
+from ..errors import ConfigError
 from ..eval.metrics import procrustes_rotation_deg
 from ..model import FeatureBank, NBFNet, NetConfig
 from ..model.bank import id_sums, label_ids, sample_background
@@ -43,7 +44,6 @@ from ..nbv import NeuralBodyVolume
 from . import losses as L
 from .checkpoint import (CheckpointError, StopOnSignal, load_checkpoint, remove_stale_temporaries,
                          rng_state, save_checkpoint, set_rng_state)
-from ..errors import ConfigError
 from .config import TrainConfig, config_to_dict
 from .data import StepSampler, build_dataset, collate
 from .labels import batch_labels
