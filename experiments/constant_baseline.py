@@ -31,7 +31,7 @@ from nbf.body.rotations import axis_angle_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
 from nbf.eval.baseline import BASELINE_DRAWS, BASELINE_SEED, training_means
-from nbf.eval.metrics import mid_hip
+from nbf.metrics import mid_hip
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers
 import _meta  # noqa: E402

@@ -9,7 +9,7 @@ import torch
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.eval import (evaluate_joints, facing_spread_deg, pckh, procrustes_align,
                       procrustes_rotation_deg)
-from nbf.eval.metrics import LSP_HEAD_TOP, LSP_HIPS, LSP_NECK
+from nbf.metrics import LSP_HEAD_TOP, LSP_HIPS, LSP_NECK
 
 
 def _skeleton(B=3, seed=0):

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..data.occlusion import advocc_patch_size, advocc_positions
-from .metrics import M_TO_MM, joint_errors, mid_hip
+from ..metrics import M_TO_MM, joint_errors, mid_hip
 
 ADVOCC_SETTINGS = {"advocc40": 40, "advocc80": 80}
 

@@ -33,7 +33,7 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from .metrics import LSP_HIPS
+from ..metrics import LSP_HIPS
 
 #: Draws and seed of the means: no training run or evaluation in this repository uses seed 500.
 BASELINE_DRAWS, BASELINE_SEED = 1024, 500

@@ -34,7 +34,7 @@ from ..fit.priors import project
 from ..model.unet import OUTPUT_STRIDE
 from .advocc import ADVOCC_SETTINGS, advocc_grid, paste_patches, patch_masks, \
     visible_under_patches, worst_positions
-from .metrics import M_TO_MM, PROTOCOLS, evaluate_joints, joint_errors, mid_hip
+from ..metrics import M_TO_MM, PROTOCOLS, evaluate_joints, joint_errors, mid_hip
 
 SETTINGS = ("clean", "random") + tuple(ADVOCC_SETTINGS)
 SEARCHES = ("regression", "fit")

@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..body import load_template
 from ..body.rotations import rot6d_to_matrix
 from ..errors import ConfigError
-from ..eval.metrics import procrustes_rotation_deg
+from ..metrics import procrustes_rotation_deg
 from ..model import FeatureBank, NBFNet, NetConfig
 from ..model.bank import id_sums, label_ids, sample_background
 from ..model.unet import OUTPUT_STRIDE

@@ -26,7 +26,7 @@ from typing import Optional
 
 import torch
 
-from ..body.constants import LSP_JOINT_NAMES
+from .body.constants import LSP_JOINT_NAMES
 
 PROTOCOLS = ("standard", "release")
 M_TO_MM = 1000.0
