@@ -139,13 +139,14 @@ def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
 
 
 def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted vertex normals [V, 3] of a mesh with outward counter-clockwise faces."""
-    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
-    fn = torch.linalg.cross(v1 - v0, v2 - v0)
+    """Area-weighted vertex normals [..., V, 3] of meshes [..., V, 3] of one topology with
+    outward counter-clockwise faces."""
+    v0, v1, v2 = (verts[..., faces[:, i], :] for i in range(3))
+    fn = torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
     n = torch.zeros_like(verts)
     for i in range(3):
-        n.index_add_(0, faces[:, i], fn)
-    return torch.nn.functional.normalize(n, dim=1, eps=1e-12)
+        n.index_add_(-2, faces[:, i], fn)
+    return torch.nn.functional.normalize(n, dim=-1, eps=1e-12)
 
 
 def _even(x: torch.Tensor) -> torch.Tensor:

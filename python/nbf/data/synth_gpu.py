@@ -40,7 +40,8 @@ import nbf_ext
 from nbf.body.population import MeshPopulation
 
 from . import imgops
-from .appearance import (HAIR, SHOES, SKIN, TOP, BOTTOM, sample_outfit, cloth_pattern_mask)
+from .appearance import (BOTTOM, HAIR, SHOES, SKIN, TOP, cloth_pattern_mask, sample_outfit,
+                         vertex_normals)
 from .geometry import matrix_to_axis_angle
 from .pipeline import (CropParams, _camera, _rot3, crop_matrix, normalize_batch,
                        sample_crop_params, transform_body)
@@ -312,7 +313,7 @@ class SynthPeopleGPU:
         tri = self.faces[f]  # P x 3
         w = bary[m]
         verts = body["verts"]
-        normals = _vertex_normals(verts, self.faces) * (1.0 if self.cpu.outward_ccw else -1.0)
+        normals = vertex_normals(verts, self.faces) * (1.0 if self.cpu.outward_ccw else -1.0)
         n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
         rest_px = (body["rest_verts"][b[:, None], tri] * w[..., None]).sum(1)
         near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
@@ -442,16 +443,6 @@ def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
     under = (size > 0) & (x >= px - 0.5) & (x < px + size - 0.5) & (y >= py - 0.5) \
         & (y < py + size - 0.5)
     return torch.cat([kp[..., :2], torch.where(hidden | under, 0.0, kp[..., 2])[..., None]], -1)
-
-
-def _vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """appearance.vertex_normals for a batch [B, V, 3]."""
-    v0, v1, v2 = verts[:, faces[:, 0]], verts[:, faces[:, 1]], verts[:, faces[:, 2]]
-    fn = torch.linalg.cross(v1 - v0, v2 - v0)
-    n = torch.zeros_like(verts)
-    for i in range(3):
-        n.index_add_(1, faces[:, i], fn)
-    return F.normalize(n, dim=-1, eps=1e-12)
 
 
 def _isin(parts: torch.Tensor, names) -> torch.Tensor:
