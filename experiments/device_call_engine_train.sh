@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One full GPU call (H100 / H200, Python 3.12 + torch 2.11, no network): the compiled
 # rasterizer's and the GPU engine's CUDA tests (log), the engine's throughput
-# (bench/bench_data.py --gpu-engine-only, with ms per stage), then one training chunk of the
+# (bench/bench_data.py --gpu-engine-only, with ms per stage; experiments/profile_engine.py), then one training chunk of the
 # second stage (experiments/device_train_chunk.sh with NBF_CONFIG / NBF_INIT as set below).
 # Carry [".whl", ".prebuilt"]. $OUT: tests_cuda.log, data_gpu_engine.json, the network parts
 # and train_record.tar. NBF_SKIP_CHECKS=1 goes straight to the chunk.
@@ -19,6 +19,7 @@ if [ -z "${NBF_SKIP_CHECKS:-}" ]; then
     "tests/test_data_synth_gpu.py::test_gpu_engine_normalized_and_stream" \
     "tests/test_data_synth_gpu.py::test_trainer_reads_the_gpu_engine" 2>&1 | tee $OUT/tests_cuda.log | tail -5
   date
+  timeout 60 python3 experiments/profile_engine.py --device cuda --out $OUT/profile_engine.txt 2>&1 | head -3
   timeout 120 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --gpu-engine-only \
     --out $OUT/data_gpu_engine.json 2>&1 | tail -8
   date
