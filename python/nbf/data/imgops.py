@@ -60,6 +60,14 @@ def _gather(src: torch.Tensor, ix: torch.Tensor, iy: torch.Tensor, border) -> to
                                                                 device=src.device))
 
 
+def warp_inside(inv: torch.Tensor, height: int, width: int, size: int) -> torch.Tensor:
+    """[B, S, S] bool: the output pixels whose nearest source pixel lies inside a ``height`` ×
+    ``width`` source (where a nearest ``warp_affine`` of an all-ones image gives 1)."""
+    sx, sy = _source(inv.to(torch.float64), size)
+    ix, iy = torch.round(sx), torch.round(sy)
+    return (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
+
+
 def warp_affine(src: torch.Tensor, m: np.ndarray | torch.Tensor | None, size: int,
                 nearest: bool = False, border: int = 0,
                 inv: torch.Tensor | None = None) -> torch.Tensor:
@@ -173,9 +181,8 @@ def gaussian_blur(img: torch.Tensor, sigma: torch.Tensor, max_size: int) -> torc
     B, H, W, C = img.shape
     r = max_size // 2
     k = torch.arange(-r, r + 1, dtype=torch.float64, device=img.device)
-    sizes = torch.tensor([gaussian_kernel_size(float(s)) for s in sigma.cpu()],
-                         device=img.device)
     s = sigma.to(img.device, torch.float64)[:, None]
+    sizes = torch.round(s[:, 0] * 3 * 2 + 1).long() | 1  # gaussian_kernel_size on the device
     w = torch.exp(-(k[None] ** 2) / (2 * s * s))
     w = torch.where(k[None].abs() <= (sizes[:, None] // 2), w, 0.0)
     w = (w / w.sum(1, keepdim=True)).float()  # B x K

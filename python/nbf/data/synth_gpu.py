@@ -373,11 +373,9 @@ class SynthPeopleGPU:
         out["surface_map"] = torch.where(flip[:, None, None], mirrored, surface)
         fill = (p["fill_tex"][:, 0] >= 0).nonzero().squeeze(1)
         if len(fill):
-            ones = torch.ones(len(fill), image.shape[1], image.shape[2], dtype=torch.uint8,
-                              device=self.device)
-            inside = imgops.warp_affine(ones, None, S, nearest=True, inv=inv[fill])
+            inside = imgops.warp_inside(inv[fill], image.shape[1], image.shape[2], S)
             tex = self._textures(p["fill_tex"][fill], S, S)
-            crop[fill] = torch.where(inside[..., None] > 0, crop[fill], tex)
+            crop[fill] = torch.where(inside[..., None], crop[fill], tex)
         # colour: clip(v · gain) truncated, per channel (pipeline._color_and_fill's table)
         lut = (torch.arange(256, dtype=torch.float32, device=self.device).double()[None, :, None]
                * p["lut_gain"][:, None, :]).clamp(0, 255).to(torch.uint8)  # B x 256 x 3
