@@ -15,7 +15,8 @@ Labels, each warmed up and timed over ``--repeats`` runs (median, min, max):
 * ``gpu_engine_paint_b{B}`` — with ``--device cuda``: the GPU engine (``nbf.data.synth_gpu``)
   painting batches of B labelled crops on the device from plans drawn beforehand
   (synchronized), at the trainer's configuration (population "train", occluders p = 0.25,
-  training augmentation, normalized images);
+  training augmentation, normalized images), its image functions fused by ``torch.compile``
+  (the default on CUDA); ``gpu_engine_paint_b{B}_eager`` the same without;
 * ``gpu_engine_stream_w{N}_b{B}`` — the same engine end to end as the trainer reads it:
   plans from N DataLoader workers, painted on a side stream, every batch waited for;
 * ``gpu_engine_stage_ms`` — median milliseconds a batch spends posing, rasterizing, painting
@@ -130,21 +131,26 @@ def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: i
 
     cfg = SynthConfig(num_samples=10**7, seed=0, population="train", occluder_prob=0.25,
                       pipeline=PipelineConfig(augment=AugmentConfig()))
-    engine = SynthPeopleGPU(cfg, device)
-    plans = [engine.plan(range(i * batch, (i + 1) * batch)) for i in range(batches)]
+    plans = None
     out = {}
-    for p in plans[:2]:  # warm-up: allocator, kernels
-        engine.paint(p)
-    torch.cuda.synchronize()
-    rates = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for p in plans:
+    for compiled in (False, True):  # the eager functions, then the default (compiled on CUDA)
+        engine = SynthPeopleGPU(cfg, device, compile=compiled)
+        if plans is None:
+            plans = [engine.plan(range(i * batch, (i + 1) * batch)) for i in range(batches)]
+        for p in plans[:2]:  # warm-up: allocator, kernels, the compile
             engine.paint(p)
         torch.cuda.synchronize()
-        rates.append(batches * batch / (time.perf_counter() - t0))
-    out[f"gpu_engine_paint_b{batch}"] = _stats(rates, batches * batch)
-    out["gpu_engine_stage_ms"] = _stage_ms(engine, plans)
+        rates = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for p in plans:
+                engine.paint(p)
+            torch.cuda.synchronize()
+            rates.append(batches * batch / (time.perf_counter() - t0))
+        tag = "" if compiled else "_eager"
+        out[f"gpu_engine_paint_b{batch}{tag}"] = _stats(rates, batches * batch)
+        out[f"gpu_engine_stage_ms{tag}"] = _stage_ms(engine, plans)
+    out["gpu_engine_compiled"] = engine.ops.enabled
     steps = (2 + repeats) * 4 * batches
     it = device_batches(engine, ([j * batch + k for k in range(batch)] for j in range(steps)),
                         workers=workers, prefetch=4)

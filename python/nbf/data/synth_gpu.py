@@ -43,7 +43,7 @@ from . import imgops
 from .appearance import (BOTTOM, HAIR, SHOES, SKIN, TOP, cloth_pattern_mask, sample_outfit,
                          vertex_normals)
 from .geometry import matrix_to_axis_angle
-from .pipeline import (CropParams, _camera, _rot3, crop_matrix, normalize_batch,
+from .pipeline import (_NORM_LUT, CropParams, _camera, _rot3, crop_matrix,
                        sample_crop_params, transform_body)
 from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX
@@ -81,6 +81,61 @@ class _Draws:
         return np.array([tex, y, x, ch, cw, flip], np.int64)
 
 
+def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -> torch.Tensor:
+    """pipeline._color_and_fill's colour table per image: clip(v · gain) truncated, per channel,
+    where ``augmented``. crop uint8 [B, S, S, 3], gain float64 [B, 3], augmented bool [B]."""
+    lut = (torch.arange(256, dtype=torch.float64, device=crop.device)[None, :, None]
+           * gain[:, None, :]).clamp(0, 255).to(torch.uint8)  # B x 256 x 3
+    bidx = torch.arange(len(crop), device=crop.device)[:, None, None, None]
+    cidx = torch.arange(3, device=crop.device)[None, None, None, :]
+    return torch.where(augmented[:, None, None, None], lut[bidx, crop.long(), cidx], crop)
+
+
+def _normalize(images: torch.Tensor, lut: torch.Tensor) -> torch.Tensor:
+    """pipeline.normalize_batch with its table [3 (RGB), 256] on the device."""
+    idx = images.flip(-1).permute(0, 3, 1, 2).long()  # B x 3 (RGB) x H x W
+    return torch.stack([lut[c][idx[:, c]] for c in range(3)], 1)
+
+
+class _Kernels:
+    """The engine's per-pixel image functions, fused by ``torch.compile`` where it is on (CUDA):
+    each becomes a few kernels that read and write the uint8 images once, instead of dozens of
+    full-size int64 and float intermediates. A compile that fails is reported once and the
+    engine goes on with the eager functions (the same arithmetic; compiled float steps may
+    round a pixel one level apart)."""
+
+    _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize")
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
+                           resize_crops=imgops.resize_crops, transform3=imgops.transform3,
+                           recolour=_recolour, normalize=_normalize)
+        self._compiled = {k: torch.compile(f, dynamic=None) for k, f in self._eager.items()} \
+            if enabled else {}
+
+    def __getattr__(self, name):
+        if name not in _Kernels._NAMES:
+            raise AttributeError(name)
+        eager = self._eager[name]
+        if not self.enabled:
+            return eager
+        compiled = self._compiled[name]
+
+        def call(*args, **kwargs):
+            if not self.enabled:
+                return eager(*args, **kwargs)
+            try:
+                return compiled(*args, **kwargs)
+            except Exception as err:  # noqa: BLE001 - any compiler failure: go on eagerly
+                self.enabled = False
+                warnings.warn(f"nbf.data: torch.compile of the GPU engine's {name} failed "
+                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]}); the "
+                              f"engine runs eagerly", RuntimeWarning, stacklevel=2)
+                return eager(*args, **kwargs)
+        return call
+
+
 class SynthPeopleGPU:
     """The samples of ``SynthPeople(config)`` made in batches on ``device``.
 
@@ -89,7 +144,8 @@ class SynthPeopleGPU:
     and shapes). Needs a population of people ("train" / "test") and procedural textures.
     """
 
-    def __init__(self, config: SynthConfig = SynthConfig(), device="cpu"):
+    def __init__(self, config: SynthConfig = SynthConfig(), device="cpu",
+                 compile: Optional[bool] = None):
         self.cpu = SynthPeople(config)
         if not isinstance(self.cpu.population, MeshPopulation):
             raise ValueError(f"the GPU engine renders a population of people (train / test), "
@@ -115,6 +171,8 @@ class SynthPeopleGPU:
             self.device)
         self.K = torch.from_numpy(self.cpu.camera_matrix()).to(self.device)
         self._raster_op: Optional[bool] = None  # decided on the first batch (_use_raster_op)
+        self._norm_lut = torch.from_numpy(_NORM_LUT).to(self.device)
+        self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile))
 
     def __len__(self) -> int:
         return len(self.cpu)
@@ -291,12 +349,12 @@ class SynthPeopleGPU:
     def _textures(self, win: torch.Tensor, height: int, width: int) -> torch.Tensor:
         """Texture windows [B, 6] → uint8 [B, height, width, 3] (ProceduralTextures.sample)."""
         w = win.long()
-        return imgops.resize_crops(self.bank, w[:, 0], w[:, 1], w[:, 2], w[:, 3], w[:, 4],
+        return self.ops.resize_crops(self.bank, w[:, 0], w[:, 1], w[:, 2], w[:, 3], w[:, 4],
                                    w[:, 5].bool(), height, width)
 
     def _background(self, p) -> torch.Tensor:
         S = self.config.crop_size
-        img = imgops.transform3(self._textures(p["bg_tex"], S, S), p["bg_mat"])
+        img = self.ops.transform3(self._textures(p["bg_tex"], S, S), p["bg_mat"])
         blur = (p["sigma"] > 0).nonzero().squeeze(1)
         if len(blur):
             size = imgops.gaussian_kernel_size(_BLUR_SIGMA_MAX)
@@ -360,12 +418,12 @@ class SynthPeopleGPU:
         S = cfg.crop_size
         inv = p["m_inv"]
         out: Dict[str, torch.Tensor] = {}
-        crop = imgops.warp_affine(image, None, S, inv=inv)
+        crop = self.ops.warp_affine(image, None, S, inv=inv)
         keys = ("silhouette", "part_map", "occlusion_mask")  # one nearest warp for the three
-        maps = imgops.warp_affine(torch.stack([labels[k] for k in keys], -1), None, S,
+        maps = self.ops.warp_affine(torch.stack([labels[k] for k in keys], -1), None, S,
                                   nearest=True, inv=inv)
         out.update({k: maps[..., i].contiguous() for i, k in enumerate(keys)})
-        surface = imgops.warp_affine(labels["surface_map"], None, S, nearest=True, border=-1,
+        surface = self.ops.warp_affine(labels["surface_map"], None, S, nearest=True, border=-1,
                                      inv=inv)
         flip = p["flip"]
         mirrored = torch.where(surface >= 0, self.mirror[surface.long().clamp_min(0)].to(
@@ -373,17 +431,10 @@ class SynthPeopleGPU:
         out["surface_map"] = torch.where(flip[:, None, None], mirrored, surface)
         fill = (p["fill_tex"][:, 0] >= 0).nonzero().squeeze(1)
         if len(fill):
-            inside = imgops.warp_inside(inv[fill], image.shape[1], image.shape[2], S)
+            inside = self.ops.warp_inside(inv[fill], image.shape[1], image.shape[2], S)
             tex = self._textures(p["fill_tex"][fill], S, S)
             crop[fill] = torch.where(inside[..., None], crop[fill], tex)
-        # colour: clip(v · gain) truncated, per channel (pipeline._color_and_fill's table)
-        lut = (torch.arange(256, dtype=torch.float32, device=self.device).double()[None, :, None]
-               * p["lut_gain"][:, None, :]).clamp(0, 255).to(torch.uint8)  # B x 256 x 3
-        aug = p["augmented"]
-        bidx = torch.arange(len(crop), device=self.device)[:, None, None, None]
-        cidx = torch.arange(3, device=self.device)[None, None, None, :]
-        recoloured = lut[bidx, crop.long(), cidx]
-        crop = torch.where(aug[:, None, None, None], recoloured, crop)
+        crop = self.ops.recolour(crop, p["lut_gain"].double(), p["augmented"])
         occ = out["occlusion_mask"]
         patch = (p["patch"][:, 2] > 0).nonzero().squeeze(1)
         for r in patch.tolist():
@@ -404,7 +455,7 @@ class SynthPeopleGPU:
         out.update(self._body_labels(p, body))
         out["K"] = p["K_out"].float()
         norm = cfg.pipeline.normalize if normalize is None else normalize
-        out["image"] = normalize_batch(crop) if norm else crop
+        out["image"] = self.ops.normalize(crop, self._norm_lut) if norm else crop
         one = torch.ones(len(crop), device=self.device)
         out["betas"] = p["betas"].float()
         for key in ("has_smpl", "has_keypoints3d", "has_smpl_joints", "has_transl",
