@@ -564,8 +564,15 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
         return
     plans = iter(loader)  # workers start here, in the calling thread
     stream = torch.cuda.Stream(engine.device)
-    q: "queue.Queue" = queue.Queue(maxsize=prefetch)
+    q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1))
     done = object()
+    first = next(plans, None)
+    if first is not None:  # in this thread: the engine's compiled functions are traced here
+        with torch.cuda.stream(stream):
+            batch = engine.paint(first)
+            event = torch.cuda.Event()
+            event.record(stream)
+        q.put((batch, event))
 
     def produce():
         try:
