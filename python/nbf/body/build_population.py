@@ -31,7 +31,7 @@ from disjoint seeds, both independent of the template's PCA samples):
 6. β labels: the template's first 10 components fitted in closed form (least squares with a
    free translation, both at the T-pose) to each body's vertices that are template vertices
    (``shape_fit.project_betas``, float64); its joint and surface residuals are stored. The
-   pose-free fits (``shape_fit.fit_shape``) are measured in docs/populations.md.
+   pose-free fits (``shape_fit.fit_shape``) are measured by experiments/population_distance.py.
 Rest vertices are stored once as a float32 mean plus int16 offsets in OFFSET_STEP units (error
 at most OFFSET_STEP / 2). The zip entries carry a fixed date, so two builds are byte-identical.
 """

@@ -2,7 +2,7 @@
 
 Used to measure how far a population of people is from the template's shape space (and to give
 those people a β label): the population build fits each body at its rest pose, the distance
-measurement of docs/populations.md also at random poses. L-BFGS on (β, pose, translation),
+measurement (experiments/population_distance.py) also at random poses. L-BFGS on (β, pose, translation),
 batched over bodies; the template's evaluation regressor plays no part.
 """
 

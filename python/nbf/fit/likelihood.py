@@ -13,7 +13,7 @@ Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit 
 * foreground mask m_i: ``"soft"`` (default) the soft silhouette Σ_slots w clamped to [0, 1]
   (differentiable: the body is pulled onto pixels it explains better than the background),
   or ``"hard"``, the release's render mask (first slot occupied; no gradient through it).
-  At the ground-truth pose the soft one matches the mesh silhouette better (docs/nbv-fit.md).
+  At the ground-truth pose the soft one matches the mesh silhouette better (docs/method.md §2).
 
 Plain loss: 1 − mean_i [m_i s_obj(i) + (1 − m_i) s_bg(i)].
 Robust loss (the outlier process): with a_i = ½ (m_i s_obj + (1 − m_i) s_bg) + ½ (the pixel

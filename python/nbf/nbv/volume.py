@@ -26,7 +26,7 @@ from .orientation import OrientationConfig, limb_orientation_labels, limb_orient
 DEFAULT_NUM_KERNELS = 858  # paper and release
 RELEASE_PRECISION = 4000.0  # the release's isotropic A = 4000·I (σ ≈ 1.1 cm)
 # Kernel shape and render settings, chosen by measurement (the numbers are in
-# docs/nbv-fit.md): on synthetic people at the ground-truth pose and the 80 x 80
+# docs/method.md §2): on synthetic people at the ground-truth pose and the 80 x 80
 # feature map, the soft silhouette has to match the mesh's (IoU >= 0.8) and the heaviest slot
 # has to be the seen kernel or a 1-ring neighbour in >= 90 % of the silhouette. Round
 # spacing-sized kernels (σ = 0.5 × spacing, centred on the surface) overflow the outline by
