@@ -30,7 +30,7 @@ import torch
 from nbf.body.rotations import axis_angle_to_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
-from nbf.eval.baseline import BASELINE_DRAWS, BASELINE_SEED, training_means
+from nbf.baseline import BASELINE_DRAWS, BASELINE_SEED, training_means
 from nbf.metrics import mid_hip
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers

@@ -349,8 +349,8 @@ def test_fit_keeps_every_result_and_skips_tiny_images(work, tmp_path):
 
 
 def test_the_shipped_constant_baseline_is_a_fresh_computation():
-    from nbf.eval.baseline import (BASELINE_DRAWS, BASELINE_SEED, compute_training_means,
-                                   training_means)
+    from nbf.baseline import (BASELINE_DRAWS, BASELINE_SEED, compute_training_means,
+                              training_means)
 
     shipped = training_means()
     fresh = compute_training_means(BASELINE_DRAWS, BASELINE_SEED, "train")

@@ -231,7 +231,7 @@ def test_a_report_is_written_after_each_setting(tmp_path, monkeypatch):
 
 
 def test_the_baselines_are_one_skeleton_each_the_occluder_cannot_move(tmp_path, thin_grid):
-    from nbf.eval.baseline import constant_pose, constant_skeleton
+    from nbf.baseline import constant_pose, constant_skeleton
 
     ck = _tiny_checkpoint(tmp_path / "tiny.pt", 0)
     out = tmp_path / "out"
@@ -263,7 +263,7 @@ def test_the_baselines_are_one_skeleton_each_the_occluder_cannot_move(tmp_path, 
 
 def test_the_baselines_are_the_means_of_rendered_draws():
     from nbf.data import SynthConfig, SynthPeople
-    from nbf.eval.baseline import constant_pose, constant_skeleton
+    from nbf.baseline import constant_pose, constant_skeleton
 
     n = 4
     data = SynthPeople(SynthConfig(num_samples=n, seed=21, population="train", crop_size=64,

@@ -11,7 +11,7 @@ import torch
 
 from nbf.cli import main
 from nbf.data.demo_samples import load_samples
-from nbf.eval.baseline import constant_pose, constant_skeleton
+from nbf.baseline import constant_pose, constant_skeleton
 from nbf.infer import InputError, load_boxes, make_crop
 from nbf.model import FeatureBank, NBFNet, NetConfig
 from nbf.model.net import PRETRAINED_FORMAT

@@ -5,7 +5,7 @@ patch (``nbf.data.demo_samples``). With a trained network (the shipped file or
 ``--checkpoint``) the demo runs what ``nbf fit`` runs — the network once, the regression init,
 the fitting — and prints MPJPE / PA-MPJPE (standard protocol, LSP-14) of init and fit, and
 beside them what predictions that ignore the image score on the same people (the mean
-training skeleton's MPJPE and the mean pose's PA-MPJPE, ``nbf.eval.baseline``): the errors to
+training skeleton's MPJPE and the mean pose's PA-MPJPE, ``nbf.baseline``): the errors to
 beat.
 
 Without a trained network nothing here can estimate a pose from an image, and the demo says so.
@@ -14,7 +14,7 @@ person's ground-truth pose (plus noise; the occluder's pixels replaced by clutte
 from a perturbed ground truth. Every line and picture of that mode is labelled as such.
 
 Speed: on a CPU the fitting schedule is cut by ``DEMO_STEPS_SCALE`` (printed), and the
-image-free references are the shipped means (``nbf.eval.baseline``), not 1,024 fresh draws, so
+image-free references are the shipped means (``nbf.baseline``), not 1,024 fresh draws, so
 that the demo takes a few seconds on two cores; ``--steps-scale 1`` runs the release's 40 + 80
 steps.
 """
@@ -244,7 +244,7 @@ def _intrinsics(K) -> np.ndarray:
 
 
 def _metrics(init_lsp, fit_lsp, gt) -> dict:
-    from nbf.eval import evaluate_joints
+    from nbf.metrics import evaluate_joints
 
     a, b = evaluate_joints(init_lsp.float(), gt), evaluate_joints(fit_lsp.float(), gt)
     L = lambda x: [float(v) for v in x]  # noqa: E731
@@ -255,8 +255,8 @@ def _metrics(init_lsp, fit_lsp, gt) -> dict:
 def _baseline(samples) -> dict:
     """Mean errors (mm) of the image-free references on the samples: the constant skeleton's
     MPJPE and the constant pose's PA-MPJPE."""
-    from nbf.eval import evaluate_joints
-    from nbf.eval.baseline import constant_pose, constant_skeleton
+    from nbf.baseline import constant_pose, constant_skeleton
+    from nbf.metrics import evaluate_joints
 
     gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).double()
     n = len(samples)

@@ -45,7 +45,7 @@ OCCLUDER_REF_SIZE = {"clean": 0, "advocc40": 40, "advocc80": 80}
 _TEXTURE_STREAM = {"advocc40": 40, "advocc80": 80}
 NUM_WORST = 8
 #: The method names of the baselines (``EvalConfig.baseline``): the mean camera-frame
-#: skeleton and the mean body-frame pose (``baseline.constant_skeleton`` / ``constant_pose``).
+#: skeleton and the mean body-frame pose (``nbf.baseline.constant_skeleton`` / ``constant_pose``).
 CONSTANT, CONSTANT_POSE = "constant", "constant_pose"
 BASELINES = (CONSTANT, CONSTANT_POSE)
 
@@ -474,7 +474,7 @@ def run_evaluation(models: Sequence[EvalModel], data: EvalData, config: EvalConf
     indices = list(range(rank, data.num_samples, world))
     constants = None
     if config.baseline:
-        from .baseline import constant_pose, constant_skeleton
+        from ..baseline import constant_pose, constant_skeleton
         constants = {CONSTANT: constant_skeleton(), CONSTANT_POSE: constant_pose()}
     out = {}
     for setting in config.settings:

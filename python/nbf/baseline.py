@@ -18,7 +18,7 @@ Both come from draws of the synthetic engine's train population (no images rende
 The means of the default draws ship with the package (``BASELINE_PATH``, JSON, float64 digits
 that read back exactly), so that ``nbf demo`` and ``nbf eval --baseline`` do not draw 1,024
 bodies on every run; other draws are computed (and cached per process). Regenerate the file
-with ``python -m nbf.eval.baseline`` after a change to the synthetic engine (a test compares
+with ``python -m nbf.baseline`` after a change to the synthetic engine (a test compares
 it with a fresh computation).
 """
 
@@ -33,11 +33,11 @@ from typing import Optional, Tuple
 import numpy as np
 import torch
 
-from ..metrics import LSP_HIPS
+from .metrics import LSP_HIPS
 
 #: Draws and seed of the means: no training run or evaluation in this repository uses seed 500.
 BASELINE_DRAWS, BASELINE_SEED = 1024, 500
-BASELINE_PATH = Path(__file__).resolve().parents[1] / "data" / "assets" / "constant_baseline.json"
+BASELINE_PATH = Path(__file__).resolve().parent / "data" / "assets" / "constant_baseline.json"
 
 
 def _root(joints: np.ndarray) -> np.ndarray:
@@ -72,7 +72,7 @@ def write_shipped(path: Path = BASELINE_PATH) -> Path:
     cam, body = compute_training_means(BASELINE_DRAWS, BASELINE_SEED, "train")
     d = dict(description="mean LSP-14 skeleton (camera frame) and mean root-relative pose "
                          "(body frame) of the synthetic train population, in metres: "
-                         "nbf.eval.baseline.compute_training_means",
+                         "nbf.baseline.compute_training_means",
              draws=BASELINE_DRAWS, seed=BASELINE_SEED, population="train",
              camera_skeleton=cam.tolist(), body_pose=body.tolist())
     path.write_text(json.dumps(d, indent=1) + "\n")
@@ -82,8 +82,8 @@ def write_shipped(path: Path = BASELINE_PATH) -> Path:
 def compute_training_means(num: int, seed: int, population: str = "train"
                            ) -> Tuple[np.ndarray, np.ndarray]:
     """``training_means`` drawn afresh: ``num`` synthetic bodies (a few seconds for 1,024)."""
-    from ..body.rotations import axis_angle_to_matrix
-    from ..data.synth import SynthConfig, SynthPeople
+    from .body.rotations import axis_angle_to_matrix
+    from .data.synth import SynthConfig, SynthPeople
 
     # the engine frames people by a fill fraction of the crop with a focal length that grows
     # with it, so the camera-frame joints do not depend on the crop size
