@@ -106,7 +106,8 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
 # ---------------------------------------------------------------------------- the two modes
 
 def _network_mode(samples, path, scale, device, log):
-    from nbf.infer import Crop, load_pipeline, run_crops
+    from nbf.infer import Crop, run_crops
+    from nbf.loading import load_pipeline
     from nbf.panels import fit_panel
 
     pipe = load_pipeline(path, device, scale)
@@ -173,7 +174,7 @@ def oracle_problem(samples) -> OracleProblem:
 
 def _oracle_mode(samples, scale, log):
     from nbf.fit import TRANSL_STAGES, FitConfig, Fitter
-    from nbf.infer import scale_steps
+    from nbf.loading import scale_steps
     from nbf.panels import panel
 
     o = oracle_problem(samples)

@@ -15,6 +15,7 @@ import torch
 
 from ..errors import (InputError, check_crop_size, check_device, check_network_file,
                       check_output_folder)
+from ..loading import load_gmm
 from .runner import EvalConfig, EvalModel, dist_info, run_evaluation, synth_data, table_data
 
 DEFAULT_MODEL_NAME = "main"
@@ -178,7 +179,6 @@ def eval_command(args) -> int:
     fcfg = eval_fit_config(args, device)
     fit_options = dict(getattr(args, "fit_option", None) or ())
     ckpts = parse_checkpoints(args.checkpoint)
-    from ..infer import load_gmm
     gmm_path = getattr(args, "gmm", None)
     gmm = load_gmm(gmm_path, device) if gmm_path else None
     models = [EvalModel(n, _pipeline(NBFPipeline, p, device, fcfg, gmm)) for n, p in ckpts]
