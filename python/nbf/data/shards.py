@@ -310,7 +310,8 @@ def read_index(root: str | os.PathLike) -> Dict[str, Any]:
                               f"reads up to {SHARD_VERSION}")
     if not index.get("complete"):
         raise DataFormatError(f"{path}: the shard set is incomplete (an interrupted write?); "
-                              f"rerun the same `nbf data synth --shards` command to finish it")
+                              "write it again with the same arguments to finish it (finished "
+                              "shards are kept)")
     for key in ("num", "shards", "keys", "config"):
         if key not in index:
             raise DataFormatError(f"{path} lacks the key {key!r}")
