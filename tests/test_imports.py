@@ -3,6 +3,10 @@ experiments/ (by package name or by the name of one of their scripts, as `python
 script's folder on sys.path), nor puts either folder on sys.path; and nbf_ext imports nothing
 of nbf (the renderer knows nothing about bodies).
 
+The package is in layers: the core (body, nbv, model, fit, data, camera, detect, metrics, ...)
+imports no application; an application (inference: infer, infer_people, demo, panels; train;
+eval) imports the core only, never another application; the commands (cli) sit on top.
+
 The imports are read from the source (every `import` and `from` statement, at the top of a
 module or inside a function), so a lazy import is caught as well as a module-level one."""
 
@@ -82,3 +86,113 @@ def test_the_walk_sees_lazy_imports(tmp_path):
     names = {name for _, name in _imports(probe)}
     assert {"_meta", "bench_fit"} <= names & _lab_modules()
     assert len(_lab_path_strings(probe)) == 1
+
+
+# ---------------------------------------------------------------------------- layers
+
+PACKAGE = ROOT / "python"
+#: The applications, by the modules (or packages) that make each; every other nbf module is
+#: core, except the commands, which may import every application.
+APPLICATIONS = {
+    "inference": ("nbf.infer", "nbf.infer_people", "nbf.demo", "nbf.panels"),
+    "train": ("nbf.train",),
+    "eval": ("nbf.eval",),
+}
+COMMANDS = ("nbf.cli", "nbf.__main__")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _known_modules() -> set:
+    return {_module_name(p) for p in PACKAGE.rglob("*.py")}
+
+
+def _nbf_imports(path: Path, modules: set) -> list:
+    """(line, module) of every nbf module the file imports, relative imports resolved and
+    `from nbf import detect` read as the module nbf.detect."""
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names if a.name.split(".")[0] == "nbf"]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[:len(package.split(".")) - node.level + 1]
+                source = ".".join(base + ([node.module] if node.module else []))
+            else:
+                source = node.module or ""
+            if source.split(".")[0] != "nbf":
+                continue
+            for alias in node.names:
+                sub = f"{source}.{alias.name}"
+                found.append((node.lineno, sub if sub in modules else source))
+    return found
+
+
+def _layer(module: str) -> str:
+    """"commands", an application's name, or "core"."""
+    if any(module == c or module.startswith(c + ".") for c in COMMANDS):
+        return "commands"
+    for app, roots in APPLICATIONS.items():
+        if any(module == r or module.startswith(r + ".") for r in roots):
+            return app
+    return "core"
+
+
+def _layer_violations(path: Path, modules: set) -> list:
+    here = _layer(_module_name(path))
+    bad = []
+    for line, target in _nbf_imports(path, modules):
+        there = _layer(target)
+        if there == "commands" and here != "commands":
+            bad.append((line, target, "imports the commands"))
+        elif here == "core" and there != "core":
+            bad.append((line, target, f"core imports the {there} application"))
+        elif here not in ("core", "commands") and there not in ("core", here, "commands"):
+            bad.append((line, target, f"the {here} application imports the {there} application"))
+    return bad
+
+
+def test_every_application_is_there():
+    # the walk is only a test if each named application exists and the rest is core
+    modules = _known_modules()
+    for roots in APPLICATIONS.values():
+        for r in roots:
+            assert r in modules, r
+    assert {"nbf.metrics", "nbf.baseline", "nbf.loading", "nbf.fit.pipeline"} <= modules
+    assert _layer("nbf.eval.runner") == "eval" and _layer("nbf.fit.fitter") == "core"
+
+
+@pytest.mark.parametrize("path", sorted(PACKAGE.rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(PACKAGE)))
+def test_no_application_imports_another(path):
+    bad = _layer_violations(path, _known_modules())
+    assert not bad, f"{path.relative_to(ROOT)}: {bad}"
+
+
+def test_the_layer_walk_finds_a_crossing(tmp_path):
+    # probe files inside a copy of the layout: eval importing infer (relative and absolute,
+    # lazily), and a core module importing eval, must all be found
+    pkg = tmp_path / "nbf"
+    (pkg / "eval").mkdir(parents=True)
+    (pkg / "fit").mkdir()
+    for f in ("__init__.py", "infer.py", "eval/__init__.py", "fit/__init__.py"):
+        (pkg / f).write_text("")
+    (pkg / "eval" / "command.py").write_text(
+        "def f():\n    from ..infer import load_gmm\n    import nbf.infer\n"
+        "    from nbf import infer\n    from . import runner\n")
+    (pkg / "fit" / "probe.py").write_text("from nbf.eval import command\n")
+    global PACKAGE
+    saved, PACKAGE = PACKAGE, tmp_path
+    try:
+        modules = _known_modules()
+        crossing = _layer_violations(pkg / "eval" / "command.py", modules)
+        upward = _layer_violations(pkg / "fit" / "probe.py", modules)
+    finally:
+        PACKAGE = saved
+    assert [t for _, t, _ in crossing] == ["nbf.infer"] * 3
+    assert [t for _, t, _ in upward] == ["nbf.eval.command"]
