@@ -14,10 +14,10 @@ csrc_hash() { find csrc setup.py -type f | LC_ALL=C sort | grep -v setup.py | xa
 if [ "$(cat .prebuilt/new/csrc.sha256)" = "$(csrc_hash)" ]; then cp .prebuilt/new/_C*.so nbf_ext/ && echo prebuilt module
 else echo building; NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > /tmp/build.log 2>&1 || { tail -20 /tmp/build.log; exit 1; }; fi
 if [ -z "${NBF_SKIP_CHECKS:-}" ]; then
-  timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_raster_op.py \
-    "tests/test_data_synth_gpu.py::test_gpu_engine_matches_cpu_engine" \
-    "tests/test_data_synth_gpu.py::test_gpu_engine_normalized_and_stream" \
-    "tests/test_data_synth_gpu.py::test_trainer_reads_the_gpu_engine" 2>&1 | tee $OUT/tests_cuda.log | tail -5
+  timeout 150 python3 -m pytest -q -p no:cacheprovider tests/ext/test_raster_op.py \
+    "tests/data/test_data_synth_gpu.py::test_gpu_engine_matches_cpu_engine" \
+    "tests/data/test_data_synth_gpu.py::test_gpu_engine_normalized_and_stream" \
+    "tests/data/test_data_synth_gpu.py::test_trainer_reads_the_gpu_engine" 2>&1 | tee $OUT/tests_cuda.log | tail -5
   date
   timeout 60 python3 experiments/profile_engine.py --device cuda --out $OUT/profile_engine.txt 2>&1 | head -3
   timeout 120 python3 bench/bench_data.py --device cuda --workers 15 --repeats 3 --gpu-engine-only \

@@ -19,7 +19,7 @@ if [ -f .prebuilt/new/csrc.sha256 ] && [ "$(cat .prebuilt/new/csrc.sha256)" = "$
   cp .prebuilt/new/_C*.so nbf_ext/ && echo "prebuilt module"
 else echo "building"; (NBF_BUILD_CUDA=1 MAX_JOBS=16 python3 setup.py build_ext --inplace > $RES/build.log 2>&1) || { tail -20 $RES/build.log; pack; exit 1; }; fi
 python3 -c "import cv2, torch, nbf_ext; assert nbf_ext.has_cuda_kernels(); print('torch', torch.__version__, 'cv2', cv2.__version__)" || exit 1
-timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_data_synth_gpu.py -k "cuda or rasterize" 2>&1 | tee $RES/tests_cuda_engine.log | tail -4
+timeout 150 python3 -m pytest -q -p no:cacheprovider tests/data/test_data_synth_gpu.py -k "cuda or rasterize" 2>&1 | tee $RES/tests_cuda_engine.log | tail -4
 pack; date
 timeout 90 python3 experiments/engine_parity.py --device cuda --num 64 --out $RES/engine_parity_cuda.json --picture $RES/engine_parity.jpg 2>&1 | tail -20
 pack; date

@@ -20,9 +20,9 @@ for mode in slots ${VARIANTS//,/ }; do
   date; timeout 60 python3 experiments/profile_fit.py --batch 32 --compile --orientation-render $mode --top 60 \
     --out $OUT/profile_fit_compiled_b32_$mode.json 2>&1 | grep -A7 "^wall"
 done
-date; timeout ${NBF_TESTS_SECONDS:-200} python3 -m pytest -q -p no:cacheprovider -m cuda tests/test_feature_moments.py \
-  tests/test_fit_compile.py tests/test_fit.py 2>&1 | tee $OUT/tests_fit_cuda.log | tail -3
-timeout 60 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_ops.py 2>&1 | tee -a $OUT/tests_fit_cuda.log | tail -3
+date; timeout ${NBF_TESTS_SECONDS:-200} python3 -m pytest -q -p no:cacheprovider -m cuda tests/ext/test_feature_moments.py \
+  tests/fit/test_fit_compile.py tests/fit/test_fit.py 2>&1 | tee $OUT/tests_fit_cuda.log | tail -3
+timeout 60 python3 -m pytest -q -p no:cacheprovider -k cuda tests/ext/test_ops.py 2>&1 | tee -a $OUT/tests_fit_cuda.log | tail -3
 [ -n "${NBF_PLAIN_BENCH:-}" ] && { date; timeout 150 python3 bench/bench_fit.py --device cuda --batch 32 --repeats 3 \
   --out $OUT/fit_cuda_h100.json 2>&1 | grep -v -i warn | tail -8; }
 date

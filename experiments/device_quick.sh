@@ -12,14 +12,14 @@ nvidia-smi -L; date
 rm -f nbf_ext/_C*.so
 [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ] && cp .prebuilt/new/_C*.so nbf_ext/ || { echo "prebuilt module is stale"; exit 1; }
 python3 -c "import nbf_ext; assert nbf_ext.has_cuda_kernels()" || exit 1
-timeout ${NBF_TESTS_SECONDS:-130} python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py \
-  tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_render_input_checks.py \
-  tests/test_fit_pipeline.py tests/test_fit.py 2>&1 | tee $OUT/tests_cuda.log | tail -6
+timeout ${NBF_TESTS_SECONDS:-130} python3 -m pytest -q -p no:cacheprovider tests/ext/test_render_cuda.py tests/ext/test_ops.py \
+  tests/nbv/test_nbv_graph_cuda.py tests/body/test_posing_capture.py tests/ext/test_render_input_checks.py \
+  tests/fit/test_fit_pipeline.py tests/fit/test_fit.py 2>&1 | tee $OUT/tests_cuda.log | tail -6
 date; timeout 50 python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --out $OUT/fit_cuda.json 2>&1 | tail -14
 # the torch.compile'd step: its test, then its throughput beside the plain graph (Triton compiles
 # each batch shape once; NBF_COMPILE_SECONDS=0 skips both)
 if [ "${NBF_COMPILE_SECONDS:-150}" -gt 0 ]; then
-  date; timeout 90 python3 -m pytest -q -p no:cacheprovider tests/test_fit_compile.py 2>&1 | tee $OUT/tests_compile.log | tail -3
+  date; timeout 90 python3 -m pytest -q -p no:cacheprovider tests/fit/test_fit_compile.py 2>&1 | tee $OUT/tests_compile.log | tail -3
   date; timeout ${NBF_COMPILE_SECONDS:-150} python3 bench/bench_fit.py --device cuda --batch 32 --repeats 2 --compile \
     --out $OUT/fit_cuda_compiled.json 2>&1 | tail -8
 fi

@@ -57,7 +57,7 @@ cuobjdump -res-usage "$new" > "$OUT/res_usage.txt" 2>&1 || true
 ls .prebuilt/main/_C*.so > /dev/null 2>&1 && { echo "== baseline"; cuobjdump -res-usage .prebuilt/main/_C*.so; } >> "$OUT/res_usage.txt" 2>&1
 rc=0
 if [ "$what" = all ] || [ "$what" = tests ]; then
-  timeout 240 python3 -m pytest tests/test_render_cuda.py tests/test_ops.py -q -p no:cacheprovider 2>&1 \
+  timeout 240 python3 -m pytest tests/ext/test_render_cuda.py tests/ext/test_ops.py -q -p no:cacheprovider 2>&1 \
     | tee "$OUT/tests_cuda.log" | tail -5 || rc=1
   timeout 120 compute-sanitizer --tool memcheck --error-exitcode 1 python3 experiments/cuda_sanitize.py > /tmp/sanitizer.log 2>&1
   echo "compute-sanitizer rc=$?" | tee -a "$OUT/tests_cuda.log"; tail -3 /tmp/sanitizer.log | tee -a "$OUT/tests_cuda.log"

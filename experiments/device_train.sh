@@ -45,7 +45,7 @@ else rm -rf $R; fi
 (timeout $((B + 90)) python3 -m nbf train --config python/nbf/model/assets/nbf_net_train.toml --out $R --quiet $TRAIN_ARGS > $RES/train_stdout.log 2>&1; echo "train rc=$?" >> $RES/train_stdout.log) &
 tr=$!
 # NBF_TESTS=0 / NBF_DATA_BENCH=0 skip the CUDA tests / the data bench (a call that repeats a run)
-[ "${NBF_TESTS:-1}" = 1 ] && timeout 140 python3 -m pytest -q -p no:cacheprovider tests/test_render_cuda.py tests/test_ops.py tests/test_render_input_checks.py tests/test_nbv_graph_cuda.py tests/test_posing_capture.py tests/test_fit.py tests/test_fit_pipeline.py tests/test_nbv_labels.py tests/test_train_run.py 2>&1 | tee $RES/tests_cuda.log | tail -8
+[ "${NBF_TESTS:-1}" = 1 ] && timeout 140 python3 -m pytest -q -p no:cacheprovider tests/ext/test_render_cuda.py tests/ext/test_ops.py tests/ext/test_render_input_checks.py tests/nbv/test_nbv_graph_cuda.py tests/body/test_posing_capture.py tests/fit/test_fit.py tests/fit/test_fit_pipeline.py tests/nbv/test_nbv_labels.py tests/train/test_train_run.py 2>&1 | tee $RES/tests_cuda.log | tail -8
 pack; date; wait $tr; tail -4 $RES/train_stdout.log; tail -1 $R/log.jsonl
 python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '$OUT/nbf_net.pt'))" && cp $R/log.jsonl $R/loss_curve.png $R/config.json $RES/
 # NBF_EVAL_NUM=0 / NBF_FIT_SECONDS=0 skip the checkpoint evaluation / the fit bench (a short call)

@@ -375,7 +375,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 # nbf.eval.runner's SETTINGS / SEARCHES / ABLATIONS, spelt out so `nbf --help` imports no torch
-# (tests/test_eval_runner.py checks they agree)
+# (tests/eval/test_eval_runner.py checks they agree)
 EVAL_SETTINGS = ("clean", "random", "advocc40", "advocc80")
 EVAL_SEARCHES = ("regression", "fit")
 EVAL_ABLATIONS = ("init", "plain")

@@ -8,7 +8,7 @@ import pytest
 
 from nbf.train.config import TrainConfig, config_from_dict, config_to_dict
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _module():

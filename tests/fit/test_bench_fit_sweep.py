@@ -13,7 +13,7 @@ from nbf.cli import build_parser
 from nbf.eval.command import fit_config
 from nbf.fit.fitter import RELEASE_FIT, FitConfig
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _module():

@@ -12,7 +12,7 @@ from nbf import detect
 from nbf import infer_people as IP
 from nbf.infer import make_crop
 
-ASSETS = Path(__file__).parent / "assets"
+ASSETS = Path(__file__).parents[1] / "assets"
 needs_mediapipe = pytest.mark.skipif(not detect.available(),
                                      reason="mediapipe is not installed (nbf[real])")
 

@@ -39,7 +39,7 @@ from nbf.train.checkpoint import output_mode, save_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TINY_NBV = {"num_kernels": 100, "orientation_scheme": "paper", "num_orientations": 4,
             "precision": "spacing"}
 TINY_TRAIN_TOML = """steps = 4

@@ -11,7 +11,7 @@ import torch
 
 from nbf.model.net import PRETRAINED_PATH
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 pytestmark = [pytest.mark.usefixtures("one_thread"),
               pytest.mark.skipif(not PRETRAINED_PATH.is_file(), reason="no shipped network")]

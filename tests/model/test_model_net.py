@@ -221,7 +221,7 @@ def test_the_context_network_ships_within_40_mb_and_loads_back(tmp_path):
     from nbf.model.net import PRETRAINED_FORMAT
     from nbf.train.config import NBVSettings, config_to_dict, load_config
 
-    assets = Path(__file__).resolve().parent.parent / "python/nbf/model/assets"
+    assets = Path(__file__).resolve().parents[2] / "python/nbf/model/assets"
     cfg = load_config(assets / "nbf_net_context_train.toml")
     assert cfg.model.context_layers > 0 and cfg.model.encoder_stages == 4
     torch.manual_seed(6)

@@ -16,7 +16,7 @@ under two interposers.
   own device below the dispatcher, which on CUDA is a host→device copy.)
 
 ``torch.compile(fullgraph=True)`` would prove less: it folds such lists into graph constants,
-so the eager path it replaces may still copy. On the GPU, ``tests/test_nbv_graph_cuda.py``
+so the eager path it replaces may still copy. On the GPU, ``tests/nbv/test_nbv_graph_cuda.py``
 captures the step in a CUDA graph, which fails on any sync or pageable copy.
 """
 
@@ -352,7 +352,7 @@ def test_camera_helpers_cause_no_host_traffic():
 
 @pytest.mark.skipif(not nbf_ext.has_extension(), reason="the renderer's meta kernels need the compiled module")
 def test_a_whole_fitting_step_causes_no_host_traffic(bm):
-    # the step of tests/test_nbv_graph_cuda.py (posing, render with the NBV's cutoff, loss,
+    # the step of tests/nbv/test_nbv_graph_cuda.py (posing, render with the NBV's cutoff, loss,
     # backward) on meta, the renderer running its registered fake kernels
     meta = NeuralBodyVolume.from_body_model(bm, num_kernels=60).to("meta")
     x = {k: v.requires_grad_() for k, v in _to_meta(_inputs(2, 0, "axis-angle")).items()}
