@@ -111,8 +111,11 @@ class _Kernels:
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
                            recolour=_recolour, normalize=_normalize)
-        self._compiled = {k: torch.compile(f, dynamic=None) for k, f in self._eager.items()} \
-            if enabled else {}
+        # the texture resize and the fill mask run on row subsets of every size: one dynamic
+        # graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
+        # eagerly); the rest run on whole batches
+        self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside"))
+                          for k, f in self._eager.items()} if enabled else {}
 
     def __getattr__(self, name):
         if name not in _Kernels._NAMES:
