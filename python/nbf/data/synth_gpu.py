@@ -379,8 +379,8 @@ class SynthPeopleGPU:
         rest_px = (body["rest_verts"][b[:, None], tri] * w[..., None]).sum(1)
         near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
         part_px = self.vertex_parts[near]
-        region = _surface_regions(part_px, rest_px, body["rest_joints"][b], p["sleeve"][b],
-                                  p["leg"][b])
+        region = _surface_regions(part_px, rest_px, _region_joints(body["rest_joints"])[b],
+                                  p["sleeve"][b], p["leg"][b])
         color = _shade(region, rest_px, n_px, p, b)
         image = self._background(p)
         image[m] = color.round().to(torch.uint8)
@@ -502,11 +502,22 @@ def _isin(parts: torch.Tensor, names) -> torch.Tensor:
     return torch.isin(parts, ids)
 
 
+_REGION_JOINTS = ("neck", "spine1", "left_shoulder", "left_wrist", "left_hip", "left_ankle",
+                  "head")
+
+
+def _region_joints(rest_joints: torch.Tensor) -> torch.Tensor:
+    """The rest joints [B, 7, 3] that :func:`_surface_regions` reads, of [B, 24, 3]: gathered per
+    pixel they are 7 rows, not 24."""
+    return rest_joints[:, [SMPL_INDEX[n] for n in _REGION_JOINTS]]
+
+
 def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
-    """appearance.surface_regions with per-point joints [P, 24, 3], sleeve and leg [P]."""
+    """appearance.surface_regions with per-point joints [P, 7, 3] (:func:`_region_joints`),
+    sleeve and leg [P]."""
     from .appearance import _ARM, _HEAD, _LEG, _TORSO
 
-    J = lambda name: joints[:, SMPL_INDEX[name]]  # noqa: E731
+    J = lambda name: joints[:, _REGION_JOINTS.index(name)]  # noqa: E731
     x, y, z = rest[:, 0].abs(), rest[:, 1], rest[:, 2]
     region = torch.full_like(parts, SKIN)
     torso = _isin(parts, _TORSO | _HEAD)
