@@ -369,10 +369,13 @@ class SynthPeopleGPU:
         face, bary, _ = frag
         B = face.shape[0]
         m = face >= 0
-        b, _, _ = m.nonzero(as_tuple=True)
-        f = face[m]
+        # the body pixels' flat indices, once: every later read and write goes through them
+        # (each boolean-mask index would wait for the device again)
+        flat = m.view(-1).nonzero().squeeze(1)
+        b = flat // (S * S)
+        f = face.view(-1)[flat]
         tri = self.faces[f]  # P x 3
-        w = bary[m]
+        w = bary.reshape(-1, 3)[flat]
         verts = body["verts"]
         normals = vertex_normals(verts, self.faces) * (1.0 if self.cpu.outward_ccw else -1.0)
         n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
@@ -382,8 +385,8 @@ class SynthPeopleGPU:
         region = _surface_regions(part_px, rest_px, _region_joints(body["rest_joints"])[b],
                                   p["sleeve"][b], p["leg"][b])
         color = _shade(region, rest_px, n_px, p, b)
-        image = self._background(p)
-        image[m] = color.round().to(torch.uint8)
+        image = self._background(p).contiguous()
+        image.view(-1, 3)[flat] = color.round().to(torch.uint8)
         occ = torch.zeros(B, S, S, dtype=torch.bool, device=self.device)
         for k in range(MAX_OCCLUDERS):
             rows = (p["n_outline"][:, k] > 0).nonzero().squeeze(1)
@@ -394,9 +397,9 @@ class SynthPeopleGPU:
             image[rows] = torch.where(shape[..., None], tex, image[rows])
             occ[rows] |= shape
         part_map = torch.zeros(B, S, S, dtype=torch.uint8, device=self.device)
-        part_map[m] = (part_px + 1).to(torch.uint8)
+        part_map.view(-1)[flat] = (part_px + 1).to(torch.uint8)
         surface = torch.full((B, S, S), -1, dtype=torch.int16, device=self.device)
-        surface[m] = self.template_vertex[near].to(torch.int16)
+        surface.view(-1)[flat] = self.template_vertex[near].to(torch.int16)
         labels = dict(silhouette=m.to(torch.uint8), part_map=part_map,
                       occlusion_mask=occ.to(torch.uint8), surface_map=surface,
                       keypoints2d=self._to2d(body["lsp"], occ),
@@ -522,17 +525,20 @@ def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
     region = torch.full_like(parts, SKIN)
     torso = _isin(parts, _TORSO | _HEAD)
     arm, leg_v = _isin(parts, _ARM), _isin(parts, _LEG)
-    region[torso & (y < J("neck")[:, 1] - 0.03)] = TOP
-    region[torso & (y < J("spine1")[:, 1])] = BOTTOM
+
+    def paint(where, value):  # later rules override earlier ones, as the CPU engine's
+        return torch.where(where, value, region)
+
+    region = paint(torso & (y < J("neck")[:, 1] - 0.03), TOP)
+    region = paint(torso & (y < J("spine1")[:, 1]), BOTTOM)
     sh, wr = J("left_shoulder")[:, 0].abs(), J("left_wrist")[:, 0].abs()
-    region[arm & (x < sh + sleeve * (wr - sh))] = TOP
+    region = paint(arm & (x < sh + sleeve * (wr - sh)), TOP)
     hip, ankle = J("left_hip")[:, 1], J("left_ankle")[:, 1]
-    region[leg_v & (y > hip - leg * (hip - ankle))] = BOTTOM
-    region[leg_v & (y < ankle + 0.03)] = SHOES
+    region = paint(leg_v & (y > hip - leg * (hip - ankle)), BOTTOM)
+    region = paint(leg_v & (y < ankle + 0.03), SHOES)
     head = parts == SMPL_INDEX["head"]
     hj = J("head")
-    region[head & ((y > hj[:, 1] + 0.08) | ((z < hj[:, 2]) & (y > hj[:, 1] - 0.04)))] = HAIR
-    return region
+    return paint(head & ((y > hj[:, 1] + 0.08) | ((z < hj[:, 2]) & (y > hj[:, 1] - 0.04))), HAIR)
 
 
 def _shade(region, rest, normal, p, b) -> torch.Tensor:
