@@ -225,16 +225,10 @@ def main(argv=None):
     ap.add_argument("--num-kernels", type=int, default=858)
     ap.add_argument("--dim", type=int, default=DIM)
     ap.add_argument("--size", type=int, default=SIZE, help="feature map side (80: a 320 crop)")
-    ap.add_argument("--orientation-renders", default="one_call",
-                    help="extra FitConfig.orientation_render modes timed (one hypothesis, "
-                         "graph on CUDA); empty: none")
     ap.add_argument("--compile", action="store_true",
                     help="time FitConfig(compile=True) beside the plain step (graph on CUDA), "
                          "one and two hypotheses, and nothing else; the warm-up call's time, "
                          "compilation included, is recorded as compile_call_s")
-    ap.add_argument("--compiled-renders", default="",
-                    help="with --compile: FitConfig.orientation_render modes timed compiled as "
-                         "well (one hypothesis, graph on CUDA), e.g. one_call; empty: none")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default: torch's)")
     ap.add_argument("--out", default=None)
@@ -266,32 +260,18 @@ def main(argv=None):
             if device.type == "cuda":
                 stats["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
             row(label, stats)
-    renders = "" if args.compile else args.orientation_renders
-    for mode in filter(None, renders.split(",")):
-        label = f"one_hypothesis_{'graph' if modes[0] else 'eager'}_orientation_{mode}"
-        fitter = Fitter(nbv, bank, bg, FitConfig(orientation_render=mode, cuda_graph=modes[0]))
-        stats, _ = time_fit(fitter, feats, K, init, repeats, device)
-        stats["images_per_s"] = batch / stats["median_s"]
-        row(label, stats)
-    def compiled_row(label, cfg, tolerate=False):
+
+    def compiled_row(label, cfg):
         """Time a compiled fitter: the first call (compiling) and then the steady calls."""
         fitter = Fitter(nbv, bank, bg, cfg)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        try:
-            sync(device)
-            t0 = time.perf_counter()
-            fitter.fit(feats, K, **init)  # compiles, then (CUDA) captures
-            sync(device)
-            first = time.perf_counter() - t0
-            stats, _ = time_fit(fitter, feats, K, init, repeats, device)
-        except Exception as exc:  # noqa: BLE001
-            if not tolerate:
-                raise
-            # an experimental mode that fails is recorded, and the next one still runs
-            result["fits"][label] = {"error": f"{type(exc).__name__}: {exc}"[:500]}
-            print(label, "failed:", result["fits"][label]["error"], flush=True)
-            return
+        sync(device)
+        t0 = time.perf_counter()
+        fitter.fit(feats, K, **init)  # compiles, then (CUDA) captures
+        sync(device)
+        first = time.perf_counter() - t0
+        stats, _ = time_fit(fitter, feats, K, init, repeats, device)
         stats["images_per_s"] = batch / stats["median_s"]
         stats["compile_call_s"] = first
         if device.type == "cuda":
@@ -302,10 +282,6 @@ def main(argv=None):
     for two in (False, True) if args.compile else ():
         compiled_row(f"{'two' if two else 'one'}_hypothesis_{graph}_compiled",
                      FitConfig(two_hypotheses=two, cuda_graph=modes[0], compile=True))
-    for mode in filter(None, args.compiled_renders.split(",") if args.compile else ()):
-        compiled_row(f"one_hypothesis_{graph}_compiled_orientation_{mode}",
-                     FitConfig(orientation_render=mode, cuda_graph=modes[0], compile=True),
-                     tolerate=True)
     for two in () if args.compile else (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"
         result[key] = breakdown(nbv, bank, bg, feats, K, init, device, two)

@@ -50,8 +50,6 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--compile", action="store_true", help="FitConfig(compile=True)")
     ap.add_argument("--two-hypotheses", action="store_true")
-    ap.add_argument("--orientation-render", default=FitConfig.orientation_render,
-                    help="FitConfig.orientation_render (default: FitConfig's)")
     ap.add_argument("--top", type=int, default=40)
     ap.add_argument("--device", default="cuda",
                     help="cpu: the operators by self time instead of kernels (a smoke test)")
@@ -60,8 +58,7 @@ def main(argv=None):
     device = torch.device(args.device)
     cuda = device.type == "cuda"
     nbv, bank, bg, feats, K, init = scene(args.batch, device, 858, 64)
-    cfg = FitConfig(compile=args.compile, two_hypotheses=args.two_hypotheses,
-                    orientation_render=args.orientation_render)
+    cfg = FitConfig(compile=args.compile, two_hypotheses=args.two_hypotheses)
     fitter = Fitter(nbv, bank, bg, cfg)
     t0 = time.perf_counter()
     fitter.fit(feats, K, **init)  # compiles (with --compile) and captures the graph
@@ -95,7 +92,6 @@ def main(argv=None):
     result = {
         "meta": _meta.run_info(device), "batch": args.batch, "steps": steps,
         "compile": args.compile, "two_hypotheses": args.two_hypotheses,
-        "orientation_render": args.orientation_render,
         "warm_up_call_s": warm_s, "wall_s": wall, "images_per_s": args.batch / wall,
         "kernel_time_s": total_us * 1e-6, "gpu_busy_share": total_us * 1e-6 / wall,
         "kernel_launches": sum(v[1] for v in kernels.values()),

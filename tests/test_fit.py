@@ -18,7 +18,7 @@ from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_m
 from nbf.camera import flip_180
 from nbf.fit import RELEASE_FIT, TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
-from nbf.fit.likelihood import scores_to_loss
+from nbf.fit.likelihood import _NORM_EPS, scores_to_loss
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 
 S, D, B = 40, 16, 2
@@ -336,56 +336,64 @@ def test_graph_captured_steps_equal_eager_steps(scene):
     assert torch.allclose(out[True].transl, out[False].transl, atol=1e-4)
 
 
-@pytest.mark.parametrize("joint", [True, False])
-def test_object_score_value_and_gradient(joint):
-    from nbf.fit.likelihood import _NORM_EPS, object_score
+# ---------------------------------------------------------------- the object score's references
+# The fitter scores the orientation blocks from the render's slots. The two other forms of the
+# same computation live here, as references: the blocks rendered densely and scored term by
+# term, and the blocks and weights rendered in one call, with or without the weights' pose
+# gradient.
 
-    g = torch.Generator().manual_seed(5)
-    b, h, w, o, d = 2, 3, 2, 3, 4
-    f = F.normalize(torch.randn(b, h, w, d, generator=g, dtype=torch.double), dim=-1)
-    R = torch.randn(b, h, w, o * d + (o if joint else 0), generator=g, dtype=torch.double)
-    Rw = None if joint else torch.rand(b, h, w, o, generator=g, dtype=torch.double)
-    if joint:
-        R[..., -o:] = R[..., -o:].abs()
-    inputs = (R.requires_grad_(),) if joint else (R.requires_grad_(), Rw.requires_grad_())
-
-    def reference(R, Rw=None):
-        phi = R[..., :o * d].reshape(b, h, w, o, d)
-        pi = R[..., -o:] if Rw is None else Rw
-        u = (phi * f[..., None, :]).sum(-1) / phi.norm(dim=-1).clamp_min(_NORM_EPS)
-        return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
-
-    def fn(R, W=None):
-        return object_score(R, W, f, o)
-
-    assert torch.allclose(fn(*inputs), reference(*inputs), atol=1e-12)
-    assert torch.autograd.gradcheck(fn, inputs)
+def blocks_score(R, pi, f, O):
+    """s_obj [B, h, w] by the formula of nbf.fit.likelihood's module doc from dense blocks
+    R [B, h, w, O·D], weights pi [B, h, w, O] and unit features f [B, h, w, D]."""
+    phi = R.reshape(*R.shape[:-1], O, -1)
+    u = (phi * f[..., None, :]).sum(-1) / phi.norm(dim=-1).clamp_min(_NORM_EPS)
+    return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
 
 
-def test_slot_object_score_equals_the_rendered_blocks_score():
-    from nbf.fit.likelihood import object_score, slot_object_score
+def one_call_loss(nbv, out, bank, obs, s_bg, K, detach=False):
+    """The robust loss [B] with blocks and weights rendered in one call, [B, N, O·D + O]
+    (``detach``: the weights without their pose gradient), under the soft mask."""
+    N, O, Dd = bank.shape
+    w = out.orientation_weights.detach() if detach else out.orientation_weights
+    channels = torch.cat([bank.reshape(1, N, O * Dd).expand(w.shape[0], N, O * Dd), w], dim=-1)
+    r = nbv.render(out, channels, K, tuple(obs.shape[1:3]))
+    s_obj = blocks_score(r.features[..., :O * Dd], r.features[..., O * Dd:], obs, O)
+    return scores_to_loss(s_obj, s_bg, r.weights.sum(-1).clamp(0.0, 1.0), robust=True)[0]
 
-    g = torch.Generator().manual_seed(8)
-    b, h, w, k, n, o, d = 2, 3, 4, 5, 7, 3, 6
+
+@pytest.mark.parametrize("seed,k", [(8, 5), (5, 1), (6, 3)])
+def test_slot_object_score_equals_the_rendered_blocks_score(seed, k):
+    from nbf.fit.likelihood import slot_object_score
+
+    g = torch.Generator().manual_seed(seed)
+    b, h, w, n, o, d = 2, 3, 4, 7, 3, 6
     bank = F.normalize(torch.randn(n, o, d, generator=g, dtype=torch.double), dim=-1)
     f = F.normalize(torch.randn(b, h, w, d, generator=g, dtype=torch.double), dim=-1)
     idx = torch.randint(-1, n, (b, h, w, k), generator=g, dtype=torch.int32)
     idx[0, 0, 0] = -1  # a pixel no kernel reaches
-    wts = torch.rand(b, h, w, k, generator=g, dtype=torch.double) * (idx >= 0)
-    pi = torch.rand(b, h, w, o, generator=g, dtype=torch.double)
+    valid = (idx >= 0).double()
+    wts = (torch.rand(b, h, w, k, generator=g, dtype=torch.double) * valid).requires_grad_()
+    pi = torch.rand(b, h, w, o, generator=g, dtype=torch.double).requires_grad_()
     # the blocks as the renderer forms them: Φ_o = Σ_s w_s φ_{k_s o}, built slot by slot
     phi = torch.zeros(b, h, w, o, d, dtype=torch.double)
     for s in range(k):
-        phi += wts[..., s, None, None] * bank[idx[..., s].long().clamp_min(0)]
-    ref = object_score(phi.reshape(b, h, w, o * d), pi, f, o)
+        rows = bank[idx[..., s].long().clamp_min(0)]  # B x h x w x O x D
+        phi = phi + (wts[..., s] * valid[..., s])[..., None, None] * rows
+    ref = blocks_score(phi.reshape(b, h, w, o * d), pi, f, o)
     got = slot_object_score(idx, wts, pi, f, bank)
     assert torch.allclose(got, ref, atol=1e-12) and got[0, 0, 0] == 0
+    # the slots' analytic backward against autograd through the dense blocks, one cotangent
+    cot = torch.randn(b, h, w, generator=g, dtype=torch.double)
+    g_got = torch.autograd.grad((got * cot).sum(), (wts, pi))
+    g_ref = torch.autograd.grad((ref * cot).sum(), (wts, pi))
+    assert torch.allclose(g_got[0], g_ref[0], atol=1e-10)
+    assert torch.allclose(g_got[1], g_ref[1], atol=1e-10)
     assert torch.autograd.gradcheck(
         lambda w_, p_: slot_object_score(idx, w_, p_, f, bank),
-        (wts.requires_grad_(), pi.requires_grad_()))
+        (wts.detach().requires_grad_(), pi.detach().requires_grad_()))
 
 
-def test_orientation_render_modes_agree(scene):
+def test_the_slot_render_equals_the_one_call_references(scene):
     from nbf.fit.likelihood import background_score, likelihood
 
     feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
@@ -393,16 +401,20 @@ def test_orientation_render_modes_agree(scene):
     s_bg = background_score(scene["bg"], obs)
     bp0, tr0 = perturbed_init(scene)
     losses, grads = {}, {}
-    for mode in ("one_call", "detached", "slots"):
+    for form in ("one_call", "detached", "slots"):
         bp6 = matrix_to_rot6d(bp0).requires_grad_(True)
         out = scene["nbv"](global_orient=scene["go"], body_pose=rot6d_to_matrix(bp6), transl=tr0)
-        lk = likelihood(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"], robust=True,
-                        orientation_render=mode)
-        losses[mode] = lk.loss.detach()
-        grads[mode] = torch.autograd.grad(lk.loss.sum(), bp6)[0]
+        if form == "slots":
+            loss = likelihood(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"],
+                              robust=True).loss
+        else:
+            loss = one_call_loss(scene["nbv"], out, scene["bank"], obs, s_bg, scene["K"],
+                                 detach=form == "detached")
+        losses[form] = loss.detach()
+        grads[form] = torch.autograd.grad(loss.sum(), bp6)[0]
     assert torch.allclose(losses["one_call"], losses["detached"], atol=1e-6)
     # the slots' score: the same dot products and norms, summed per pixel in another order
     assert torch.allclose(losses["one_call"], losses["slots"], atol=1e-6)
     assert torch.allclose(grads["one_call"], grads["slots"], atol=1e-5, rtol=1e-4)
     # the orientation weights carry a pose gradient of their own
-    assert not torch.allclose(grads["one_call"], grads["detached"], atol=1e-5, rtol=1e-4)
+    assert not torch.allclose(grads["slots"], grads["detached"], atol=1e-5, rtol=1e-4)

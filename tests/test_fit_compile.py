@@ -8,20 +8,30 @@ import torch
 from nbf.body import load_template
 from nbf.body.rotations import matrix_to_rot6d
 from nbf.fit import FitConfig, Fitter, Stage
+from nbf.fit.priors import project
 from nbf.nbv import NeuralBodyVolume
 from test_fit import observe, perturbed_init, scene  # noqa: F401  (scene: the fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def _compiled_against_eager(scene, dev, graph, orientation_render="slots"):
-    """Traces and fits of a short schedule, FitConfig(compile=True) vs the eager step."""
+# the prior terms the default step leaves out: keypoints (passed below) and rotation anchors
+EXTRA_TERMS = dict(anchor_orient_weight=0.1, anchor_pose_weight=0.01)
+
+
+def _compiled_against_eager(scene, dev, graph, extra_terms=False):
+    """Traces and fits of a short schedule, FitConfig(compile=True) vs the eager step;
+    ``extra_terms``: with the keypoint prior (the true joints projected) and the anchors."""
     from torch._dynamo.utils import counters
 
     nbv = NeuralBodyVolume.from_body_model(load_template(), num_kernels=200).to(dev)
-    feats, _, _ = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    feats, _, joints = observe(scene, scene["go"], scene["bp"], scene["tr"])
     bp0, tr0 = perturbed_init(scene)
     args = [t.to(dev) for t in (feats, scene["K"], scene["go"], bp0)]
+    kp = None
+    if extra_terms:
+        uv = project(joints, scene["K"])
+        kp = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1).to(dev)
     stages = (Stage(2, ("global_orient", "transl")), Stage(3, ("global_orient", "body_pose")))
     out = {}
     # a fresh cache: an earlier test's compiled update of the same shapes would be reused and
@@ -30,9 +40,9 @@ def _compiled_against_eager(scene, dev, graph, orientation_render="slots"):
     counters.clear()
     for compiled in (False, True):
         cfg = FitConfig(stages=stages, cuda_graph=graph, compile=compiled,
-                        orientation_render=orientation_render)
+                        **(EXTRA_TERMS if extra_terms else {}))
         fitter = Fitter(nbv, scene["bank"].to(dev), scene["bg"].to(dev), cfg)
-        out[compiled] = fitter.fit(*args, None, tr0.to(dev))
+        out[compiled] = fitter.fit(*args, None, tr0.to(dev), keypoints=kp)
     # the objective (NBV, render, likelihood, priors) and the update each trace as one graph:
     # a graph break would leave the step's operations unfused, one kernel each, as eager
     assert not counters["graph_break"], dict(counters["graph_break"])
@@ -72,15 +82,14 @@ def test_the_compiled_step_graph_returns_the_loss_alone(scene):
     assert outputs == [1]
 
 
-def test_compiled_one_call_steps_equal_eager_steps(scene):
-    # the score from the rendered blocks (the non-default render): no graph break either
+def test_compiled_steps_with_keypoints_and_anchors_equal_eager_steps(scene):
+    # the keypoint prior and the anchors in the step: no graph break either
     torch._dynamo.reset()
-    _compiled_against_eager(scene, torch.device("cpu"), graph=False, orientation_render="one_call")
+    _compiled_against_eager(scene, torch.device("cpu"), graph=False, extra_terms=True)
 
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-@pytest.mark.parametrize("orientation_render", ["one_call", "slots"])
-def test_compiled_graph_captured_steps_equal_eager_steps(scene, orientation_render):
-    _compiled_against_eager(scene, torch.device("cuda"), graph=True,
-                            orientation_render=orientation_render)
+@pytest.mark.parametrize("extra_terms", [True, False])
+def test_compiled_graph_captured_steps_equal_eager_steps(scene, extra_terms):
+    _compiled_against_eager(scene, torch.device("cuda"), graph=True, extra_terms=extra_terms)

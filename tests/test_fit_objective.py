@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from nbf.body import load_template
 from nbf.body.rotations import axis_angle_to_matrix
-from nbf.fit.likelihood import background_score, kernel_channels, likelihood
+from nbf.fit.likelihood import background_score, likelihood
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 from nbf.nbv.limbs import LIMB_NAMES
 
@@ -53,7 +53,8 @@ def turn_segment(nbv, go, bp, tr, joint, R):
 def expected_render(nbv, out, bank, bg, K):
     """Unit oracle features [1, S, S, D]: the render's expected feature at the posed NBV."""
     N, O, Dd = bank.shape
-    r = nbv.render(out, kernel_channels(bank, out.orientation_weights), K, (S, S))
+    w = out.orientation_weights  # the blocks and the weights rendered in one call
+    r = nbv.render(out, torch.cat([bank.reshape(1, N, O * Dd), w], dim=-1), K, (S, S))
     phi = F.normalize(r.features[..., :O * Dd].unflatten(-1, (O, Dd)), dim=-1, eps=1e-6)
     pi = r.features[..., O * Dd:]
     f = (pi[..., None] * phi).sum(-2) / (pi.sum(-1, keepdim=True) + 1e-6)

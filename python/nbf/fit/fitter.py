@@ -30,8 +30,7 @@ from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..camera import flip_180
 from ..nbv.limbs import NUM_LIMBS
 from . import priors as P
-from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
-                         likelihood)
+from .likelihood import MASK_RULES, ROBUST_TEMPERATURE, background_score, likelihood
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
@@ -89,7 +88,6 @@ class FitConfig:
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
     mask: str = "soft"
-    orientation_render: str = "slots"
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
@@ -115,9 +113,6 @@ class FitConfig:
             bad = [p for p in s.params if p not in PARAM_NAMES]
             if bad or s.steps < 0:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
-        if self.orientation_render not in ORIENTATION_RENDERS:
-            raise ValueError(f"orientation_render must be one of {ORIENTATION_RENDERS}, "
-                             f"got {self.orientation_render!r}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
 
@@ -233,7 +228,7 @@ class Fitter:
         mark("nbv")
         lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
                         cfg.robust if robust is None else robust, cfg.mask,
-                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render)
+                        cfg.max_kernels_per_pixel, cfg.temperature)
         mark("likelihood")
         total = lk.loss
         if cfg.angle_limit_weight:

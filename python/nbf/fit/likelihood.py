@@ -5,10 +5,9 @@ Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit 
 * object score, the release's expected score over orientations: every orientation's kernel
   features rendered separately (Φ_oi, the block of orientation o), each normalised per pixel,
   the per-kernel orientation weights rendered the same way and normalised over o (π_oi), and
-  s_obj(i) = Σ_o π_oi ⟨Φ_oi, f_i⟩ / |Φ_oi|. By default (``"slots"``) only the O weights are
-  rendered, and ⟨Φ_oi, f_i⟩ and |Φ_oi|² come from the render's slots
-  (``nbf_ext.feature_moments``), so the O·D-channel image is never formed; ``"one_call"``
-  renders the blocks and the weights side by side, [B, N, O·D + O], in one call.
+  s_obj(i) = Σ_o π_oi ⟨Φ_oi, f_i⟩ / |Φ_oi|. Only the O weights are rendered; ⟨Φ_oi, f_i⟩ and
+  |Φ_oi|² come from the render's slots (``nbf_ext.feature_moments``), so the O·D-channel
+  image of the blocks is never formed.
 * background score s_bg(i) = ⟨b, f_i⟩, b the normalised mean background feature.
 * foreground mask m_i: ``"soft"`` (default) the soft silhouette Σ_slots w clamped to [0, 1]
   (differentiable: the body is pulled onto pixels it explains better than the background),
@@ -36,7 +35,6 @@ import nbf_ext
 
 ROBUST_TEMPERATURE = 0.1  # release
 MASK_RULES = ("soft", "hard")
-ORIENTATION_RENDERS = ("slots", "one_call", "detached")
 _NORM_EPS = 1e-6  # per-pixel normalisation of rendered maps; empty pixels stay 0
 
 
@@ -53,92 +51,6 @@ class LikelihoodOutput:
     render: nbf_ext.RenderOutput
 
 
-def kernel_channels(bank: torch.Tensor, orientation_weights: torch.Tensor) -> torch.Tensor:
-    """What each kernel emits for the one-call render: [B, N, O·D + O].
-
-    bank [N, O, D] (unit rows); orientation_weights [B, N, O]."""
-    N, O, D = bank.shape
-    B = orientation_weights.shape[0]
-    flat = bank.reshape(1, N, O * D).expand(B, N, O * D)
-    return torch.cat([flat, orientation_weights.to(bank.dtype)], dim=-1)
-
-
-class _ObjectScore(torch.autograd.Function):
-    """s = Σ_o p_o ⟨Φ_o, f⟩ / |Φ_o| with p = π / (Σπ + ε), written out so that the rendered
-    block is read once forward and once backward and its gradient written once, into one
-    buffer of the render's shape, instead of the several full-size temporaries (and the
-    slice-backward copies) autograd would make.
-
-    Inputs: R [B, h, w, C] whose first O·D channels are the O blocks Φ; Rw [B, h, w, O] the
-    rendered weights π, or None when they are R's last O channels (the one-call render).
-    Backward: with u_o = ⟨Φ_o, f⟩ / n_o and S = Σπ + ε,
-    ∂s/∂Φ_o = (p_o / n_o) (f − u_o Φ_o / n_o), ∂s/∂π_o = (u_o − s) / S (f is data: no grad).
-    """
-
-    @staticmethod
-    def forward(ctx, R, Rw, observed, O):
-        B, h, w, C = R.shape
-        D = observed.shape[-1]
-        phi = R[..., :O * D].reshape(B, h, w, O, D)
-        pi = R[..., C - O:] if Rw is None else Rw
-        dots = torch.matmul(phi, observed.unsqueeze(-1)).squeeze(-1)  # B x h x w x O
-        norms = torch.linalg.vector_norm(phi, dim=-1).clamp_min(_NORM_EPS)
-        total = pi.sum(-1, keepdim=True) + _NORM_EPS
-        u = dots / norms
-        s = (pi * u).sum(-1) / total.squeeze(-1)
-        ctx.O, ctx.D, ctx.joint = O, D, Rw is None
-        ctx.save_for_backward(R, observed, pi, norms, u, total, s)
-        return s
-
-    @staticmethod
-    def backward(ctx, g):
-        R, observed, pi, norms, u, total, s = ctx.saved_tensors
-        O, D = ctx.O, ctx.D
-        B, h, w, C = R.shape
-        gs = g.unsqueeze(-1)  # B x h x w x 1
-        g_R = g_w = None
-        want_pi = ctx.needs_input_grad[0] if ctx.joint else ctx.needs_input_grad[1]
-        g_pi = gs * (u - s.unsqueeze(-1)) / total if want_pi else None
-        if ctx.needs_input_grad[0]:
-            g_R = torch.empty_like(R)
-            a = gs * pi / (total * norms)  # B x h x w x O
-            b = a * u / norms
-            phi = R[..., :O * D].reshape(B, h, w, O, D)
-            g_phi = g_R[..., :O * D].view(B, h, w, O, D)
-            torch.mul(a.unsqueeze(-1), observed.unsqueeze(-2), out=g_phi)
-            g_phi.sub_(b.unsqueeze(-1) * phi)
-            if ctx.joint:
-                g_R[..., O * D:] = g_pi if g_pi is not None else 0.0
-            elif C > O * D:
-                g_R[..., O * D:] = 0.0
-        if not ctx.joint:
-            g_w = g_pi
-        return g_R, g_w, None, None
-
-
-def object_score(R: torch.Tensor, Rw: torch.Tensor | None, observed: torch.Tensor, O: int
-                 ) -> torch.Tensor:
-    """s_obj [B, h, w] from the render R [B, h, w, C] (first O·D channels: the orientation
-    blocks), the rendered orientation weights Rw [B, h, w, O] (None: R's last O channels) and
-    the observed features f [B, h, w, D] (unit)."""
-    if torch.compiler.is_compiling():
-        # traced: the plain expression, whose temporaries inductor fuses away (the Function's
-        # backward writes into a strided view, which Dynamo cannot trace)
-        return _object_score_expression(R, Rw, observed, O)
-    return _ObjectScore.apply(R, Rw, observed, O)
-
-
-def _object_score_expression(R, Rw, observed, O):
-    """``object_score`` in autograd-differentiated operations (same value)."""
-    B, h, w, C = R.shape
-    D = observed.shape[-1]
-    phi = R[..., :O * D].reshape(B, h, w, O, D)
-    pi = R[..., C - O:] if Rw is None else Rw
-    dots = (phi * observed.unsqueeze(-2)).sum(-1)
-    u = dots / torch.linalg.vector_norm(phi, dim=-1).clamp_min(_NORM_EPS)
-    return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
-
-
 def slot_object_score(indices: torch.Tensor, weights: torch.Tensor, pi: torch.Tensor,
                       observed: torch.Tensor, bank: torch.Tensor) -> torch.Tensor:
     """s_obj [B, h, w] from the render's slots instead of its feature image.
@@ -150,26 +62,8 @@ def slot_object_score(indices: torch.Tensor, weights: torch.Tensor, pi: torch.Te
     (unit). The bank and the observed features get no gradient (fitting holds them fixed).
     """
     dot, sq = nbf_ext.feature_moments(indices, weights, bank.detach(), observed.detach())
-    u = dot / sq.clamp_min(_NORM_EPS ** 2).sqrt()  # the norm clamped as in object_score
+    u = dot / sq.clamp_min(_NORM_EPS ** 2).sqrt()  # |Φ_o| clamped: empty pixels score 0
     return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
-
-
-def _render_blocks(nbv, out, bank, intrinsics, size, k, mode):
-    """(RenderOutput, rendered weights [B, h, w, O] or None when they are the render's last O
-    channels).
-
-    ``"slots"`` renders the weights only (the blocks' score comes from the slots). The
-    renderer's backward scatters a feature gradient to every channel once any kernel feature
-    needs one; the orientation weights depend on the pose, so in ``"one_call"`` all O·D + O
-    channels get it; ``"detached"`` drops the weights' pose gradient.
-    """
-    w = out.orientation_weights.to(bank.dtype)
-    if mode == "slots":
-        r = nbv.render(out, w.contiguous(), intrinsics, size, k)
-        return r, r.features
-    r = nbv.render(out, kernel_channels(bank, w.detach() if mode == "detached" else w),
-                   intrinsics, size, k)
-    return r, None
 
 
 def foreground_mask(render: nbf_ext.RenderOutput, rule: str) -> torch.Tensor:
@@ -205,8 +99,8 @@ def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, 
 
 def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch.Tensor,
                intrinsics: torch.Tensor, robust: bool, mask: str = "soft",
-               max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE,
-               orientation_render: str = "slots") -> LikelihoodOutput:
+               max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE
+               ) -> LikelihoodOutput:
     """Score a posed NBV against an observed feature map.
 
     Args:
@@ -218,26 +112,17 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
         intrinsics: of the feature map [B, 4]
         robust: the outlier process on (True) or the plain loss
         mask: the foreground rule, ``"soft"`` or ``"hard"``
-        orientation_render: ``"slots"`` (the weights rendered alone, the blocks' score from
-            the render's slots: ``slot_object_score``), ``"one_call"`` (blocks and weights in
-            one render) or ``"detached"`` (one call, no gradient through the orientation
-            weights): the same values up to float32 rounding, different costs
     """
     if mask not in MASK_RULES:
         raise ValueError(f"mask must be one of {MASK_RULES}, got {mask!r}")
-    if orientation_render not in ORIENTATION_RENDERS:
-        raise ValueError(f"orientation_render must be one of {ORIENTATION_RENDERS}, "
-                         f"got {orientation_render!r}")
     B, h, w, D = observed.shape
-    N, O, Db = bank.shape
+    Db = bank.shape[-1]
     if Db != D:
         raise ValueError(f"bank has D = {Db}, the observed features D = {D}")
-    r, rw = _render_blocks(nbv, out, bank, intrinsics, (h, w), max_kernels_per_pixel,
-                           orientation_render)
-    if orientation_render == "slots":
-        s_obj = slot_object_score(r.indices, r.weights, rw, observed, bank)
-    else:
-        s_obj = object_score(r.features, rw, observed, O)
+    # the weights alone are rendered: the blocks' score comes from the slots
+    r = nbv.render(out, out.orientation_weights.to(bank.dtype).contiguous(), intrinsics, (h, w),
+                   max_kernels_per_pixel)
+    s_obj = slot_object_score(r.indices, r.weights, r.features, observed, bank)
     m = foreground_mask(r, mask)
     loss, occ = scores_to_loss(s_obj, s_bg, m, robust, temperature)
     return LikelihoodOutput(loss=loss, s_obj=s_obj, s_bg=s_bg, mask=m, occlusion=occ, render=r)
