@@ -148,8 +148,8 @@ BAD = [  # (argv, command, what the line must say); OUT is the output the case m
     (["eval", "--search-chunk", "0", "--out", "OUT"], "eval", r"--search-chunk must be >= 1"),
     (["eval", "--fit-steps", "40,x", "--out", "OUT"], "eval", r"--fit-steps must be 2 comma"),
     (["eval", "--device", "tpu", "--out", "OUT"], "eval", r"^--device must be cpu, cuda or cuda:N"),
-    (["eval", "--fit-option", "mask=alpha", "--num", "1", "--out", "OUT"], "eval",
-     r"--fit-option: mask must be one of"),
+    (["eval", "--fit-option", "lr=-1", "--num", "1", "--out", "OUT"], "eval",
+     r"--fit-option: lr must be > 0"),
     # nbf demo: IndexError at 0, 4 silently at 9
     (["demo", "--num", "0", "--out", "OUT"], "demo", r"--num must be 1 to 4"),
     (["demo", "--num", "9", "--out", "OUT"], "demo", r"--num must be 1 to 4"),

@@ -289,7 +289,7 @@ def test_fit_options_parse_to_config_fields():
     assert parse_fit_option("flip_check=false") == ("flip_check", False)
     assert parse_fit_option("two_hypotheses=1") == ("two_hypotheses", True)
     assert parse_fit_option("max_kernels_per_pixel=8") == ("max_kernels_per_pixel", 8)
-    assert parse_fit_option(" mask = hard ") == ("mask", "hard")
+    assert parse_fit_option(" lr = 0.01 ") == ("lr", 0.01)
     for bad, match in (("stages=3", "one of"), ("lr", "KEY=VALUE"), ("nope=1", "one of"),
                        ("flip_check=maybe", "bool"), ("lr=fast", "float")):
         with pytest.raises(ValueError, match=match):
@@ -308,8 +308,8 @@ def test_bad_inputs_name_the_argument(scene):
         fitter.fit(feats, scene["K"], scene["go"], scene["bp"], None, None)
     with pytest.raises(ValueError, match="bank"):
         Fitter(scene["nbv"], scene["bank"][:, :2], scene["bg"])
-    with pytest.raises(ValueError, match="mask"):
-        FitConfig(mask="alpha")
+    with pytest.raises(ValueError, match="lr"):
+        FitConfig(lr=0.0)
 
 
 @pytest.mark.cuda

@@ -189,8 +189,8 @@ def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatc
     with pytest.raises(SystemExit):  # argparse: a usage error naming the keys
         _fit(images / "tall.jpg", "--out", tmp_path / "o", "--fit-option", "stages=3")
     assert "anchor_pose_weight" in capsys.readouterr().err
-    with pytest.raises(InputError, match="^options: .*mask"):  # FitConfig checks the value
-        infer.load_pipeline(str(checkpoint), options=[("mask", "alpha")])
+    with pytest.raises(InputError, match="^options: .*lr"):  # FitConfig checks the value
+        infer.load_pipeline(str(checkpoint), options=[("lr", -1.0)])
 
 
 def test_gmm_file_reaches_the_fitter(checkpoint, images, tmp_path, monkeypatch):

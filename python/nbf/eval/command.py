@@ -130,7 +130,7 @@ def eval_fit_config(args, device: torch.device):
     fcfg = fit_config(args.fit_steps, args.fit_schedule)
     try:
         fcfg = replace(fcfg, **dict(getattr(args, "fit_option", None) or ()))
-    except ValueError as err:  # FitConfig's own checks (e.g. mask=alpha): a clean message
+    except ValueError as err:  # FitConfig's own checks (e.g. lr=-1): a clean message
         raise InputError(f"fit_option: {err}", arg="fit_option") from None
     if device.type != "cuda":
         fcfg = replace(fcfg, cuda_graph=False)

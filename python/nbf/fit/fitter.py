@@ -30,7 +30,7 @@ from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..camera import flip_180
 from ..nbv.limbs import NUM_LIMBS
 from . import priors as P
-from .likelihood import MASK_RULES, ROBUST_TEMPERATURE, background_score, likelihood
+from .likelihood import ROBUST_TEMPERATURE, background_score, likelihood
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
@@ -87,7 +87,6 @@ class FitConfig:
     adam_eps: float = 1e-8
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
-    mask: str = "soft"
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
@@ -105,8 +104,6 @@ class FitConfig:
     compile: bool = False
 
     def __post_init__(self):
-        if self.mask not in MASK_RULES:
-            raise ValueError(f"mask must be one of {MASK_RULES}, got {self.mask!r}")
         if not self.stages:
             raise ValueError("stages must not be empty")
         for s in self.stages:
@@ -227,8 +224,8 @@ class Fitter:
         out = self.nbv(betas=betas, global_orient=go, body_pose=bp, transl=transl)
         mark("nbv")
         lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
-                        cfg.robust if robust is None else robust, cfg.mask,
-                        cfg.max_kernels_per_pixel, cfg.temperature)
+                        cfg.robust if robust is None else robust, cfg.max_kernels_per_pixel,
+                        cfg.temperature)
         mark("likelihood")
         total = lk.loss
         if cfg.angle_limit_weight:

@@ -9,10 +9,9 @@ Scores (docs/method.md sections 3 and 6), per feature pixel i with f_i the unit 
   |Φ_oi|² come from the render's slots (``nbf_ext.feature_moments``), so the O·D-channel
   image of the blocks is never formed.
 * background score s_bg(i) = ⟨b, f_i⟩, b the normalised mean background feature.
-* foreground mask m_i: ``"soft"`` (default) the soft silhouette Σ_slots w clamped to [0, 1]
-  (differentiable: the body is pulled onto pixels it explains better than the background),
-  or ``"hard"``, the release's render mask (first slot occupied; no gradient through it).
-  At the ground-truth pose the soft one matches the mesh silhouette better (docs/nbv-fit.md).
+* foreground mask m_i: the soft silhouette Σ_slots w clamped to [0, 1] (differentiable: the
+  body is pulled onto pixels it explains better than the background). The release's hard
+  mask (first slot occupied, no gradient through it) lost to it by A/B (docs/fit.md).
 
 Plain loss: 1 − mean_i [m_i s_obj(i) + (1 − m_i) s_bg(i)].
 Robust loss (the outlier process): with a_i = ½ (m_i s_obj + (1 − m_i) s_bg) + ½ (the pixel
@@ -34,7 +33,6 @@ import torch.nn.functional as F
 import nbf_ext
 
 ROBUST_TEMPERATURE = 0.1  # release
-MASK_RULES = ("soft", "hard")
 _NORM_EPS = 1e-6  # per-pixel normalisation of rendered maps; empty pixels stay 0
 
 
@@ -66,13 +64,9 @@ def slot_object_score(indices: torch.Tensor, weights: torch.Tensor, pi: torch.Te
     return (pi * u).sum(-1) / (pi.sum(-1) + _NORM_EPS)
 
 
-def foreground_mask(render: nbf_ext.RenderOutput, rule: str) -> torch.Tensor:
-    """m [B, h, w] by ``rule`` (see module doc)."""
-    if rule == "soft":
-        return render.weights.sum(-1).clamp(0.0, 1.0)
-    if rule == "hard":
-        return (render.indices[..., 0] >= 0).to(render.weights.dtype)
-    raise ValueError(f"mask must be one of {MASK_RULES}, got {rule!r}")
+def foreground_mask(render: nbf_ext.RenderOutput) -> torch.Tensor:
+    """m [B, h, w]: the soft silhouette (module doc)."""
+    return render.weights.sum(-1).clamp(0.0, 1.0)
 
 
 def background_score(background: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
@@ -98,9 +92,8 @@ def scores_to_loss(s_obj: torch.Tensor, s_bg: torch.Tensor, mask: torch.Tensor, 
 
 
 def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch.Tensor,
-               intrinsics: torch.Tensor, robust: bool, mask: str = "soft",
-               max_kernels_per_pixel: int = 10, temperature: float = ROBUST_TEMPERATURE
-               ) -> LikelihoodOutput:
+               intrinsics: torch.Tensor, robust: bool, max_kernels_per_pixel: int = 10,
+               temperature: float = ROBUST_TEMPERATURE) -> LikelihoodOutput:
     """Score a posed NBV against an observed feature map.
 
     Args:
@@ -111,10 +104,7 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
         s_bg: background scores [B, h, w] (``background_score``)
         intrinsics: of the feature map [B, 4]
         robust: the outlier process on (True) or the plain loss
-        mask: the foreground rule, ``"soft"`` or ``"hard"``
     """
-    if mask not in MASK_RULES:
-        raise ValueError(f"mask must be one of {MASK_RULES}, got {mask!r}")
     B, h, w, D = observed.shape
     Db = bank.shape[-1]
     if Db != D:
@@ -123,6 +113,6 @@ def likelihood(nbv, out, bank: torch.Tensor, observed: torch.Tensor, s_bg: torch
     r = nbv.render(out, out.orientation_weights.to(bank.dtype).contiguous(), intrinsics, (h, w),
                    max_kernels_per_pixel)
     s_obj = slot_object_score(r.indices, r.weights, r.features, observed, bank)
-    m = foreground_mask(r, mask)
+    m = foreground_mask(r)
     loss, occ = scores_to_loss(s_obj, s_bg, m, robust, temperature)
     return LikelihoodOutput(loss=loss, s_obj=s_obj, s_bg=s_bg, mask=m, occlusion=occ, render=r)
