@@ -2,7 +2,9 @@
 network's init: the truth probe's two questions (experiments/truth_probe.py --oracle), with the data,
 the network's init and the labels computed once and cached, so that each arm costs its fits only.
 
-Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the
+Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the stage
+lengths (``steps=40+80``), stages with their own learning rates (``stages=40gt+80gb@0.01``:
+steps, parameters g/b/t/s, lr) or a named schedule (``schedule=transl``), the
 orientation scheme (``scheme=depth|paper|release``, ``bins=O``) and ``features=network`` (the
 network's own features instead of the oracle's; then the scheme must be the network's) or
 ``features=render`` (oracle features labelled by the volume's own render at the truth: the
@@ -13,7 +15,7 @@ the background feature elsewhere), labelled with the arm's own bins; a scheme ot
 network's reuses the shipped bank's rows as that scheme's rows (a perfect network for it would
 emit them as well).
 
-    PYTHONPATH=python:bench:. python experiments/objective/oracle_ab.py --num 32 \\
+    PYTHONPATH=python:experiments:. python experiments/objective/oracle_ab.py --num 32 \\
         --arm paper=scheme=paper --arm depth=scheme=depth --out experiments/objective/ab.json
 """
 
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import time
 from pathlib import Path
 
@@ -33,7 +36,8 @@ from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
 from nbf.eval.report import paired_difference
-from nbf.fit import FitConfig, Fitter, parse_fit_option
+from nbf.fit import (FIT_SCHEDULES, RELEASE_STAGES, FitConfig, Fitter, Stage,
+                     parse_fit_option)
 from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
@@ -66,12 +70,33 @@ def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path) -> 
     return out
 
 
+PARAM_LETTERS = {"g": "global_orient", "b": "body_pose", "t": "transl", "s": "betas"}
+
+
+def parse_stage(text: str) -> Stage:
+    """``40gb@0.01``: 40 steps on global_orient and body_pose at lr 0.01 (no ``@``: the
+    config's lr)."""
+    m = re.fullmatch(r"(\d+)([gbts]+)(?:@([0-9.e-]+))?", text)
+    if not m:
+        raise ValueError(f"bad stage {text!r}")
+    return Stage(int(m[1]), tuple(PARAM_LETTERS[c] for c in m[2]),
+                 float(m[3]) if m[3] else None)
+
+
 def parse_arm(text: str):
     name, _, rest = text.partition("=")
     scheme, bins, opts, network = None, None, {}, False
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
-        if k == "features":
+        if k == "steps":  # the two stages' lengths, A+B (the release's stages)
+            a, b = (int(x) for x in v.split("+"))
+            opts["stages"] = (Stage(a, RELEASE_STAGES[0].params),
+                              Stage(b, RELEASE_STAGES[1].params))
+        elif k == "stages":  # e.g. 40gt+40gb@0.01+40gb: steps, params (g, b, t), lr
+            opts["stages"] = tuple(parse_stage(x) for x in v.split("+"))
+        elif k == "schedule":
+            opts["stages"] = FIT_SCHEDULES[v]
+        elif k == "features":
             network = v
         elif k == "scheme":
             scheme = v
@@ -172,7 +197,8 @@ def main() -> None:
         t1 = time.perf_counter()
         lsp, extra = run_arm(pipe, data, scheme, bins, opts, a.batch, network)
         m = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in lsp.items()}
-        arm = {"scheme": scheme or pipe.nbv.orientation.scheme, "fit_options": opts,
+        arm = {"scheme": scheme or pipe.nbv.orientation.scheme,
+               "fit_options": {k: (str(v) if k == "stages" else v) for k, v in opts.items()},
                "features": network or "oracle",
                "fit_mpjpe_mm": float(m["fit"].mean()),
                "from_truth_mpjpe_mm": float(m["from_truth"].mean()),
