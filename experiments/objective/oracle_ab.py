@@ -3,8 +3,7 @@ network's init: the truth probe's two questions (experiments/truth_probe.py --or
 the network's init and the labels computed once and cached, so that each arm costs its fits only.
 
 Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the stage
-lengths (``steps=40+80``), stages with their own learning rates (``stages=40gt+80gb@0.01``:
-steps, parameters g/b/t/s, lr) or a named schedule (``schedule=transl``), the
+lengths (``steps=40+80``) or a named schedule (``schedule=transl``), the
 orientation scheme (``scheme=depth|paper|release``, ``bins=O``) and ``features=network`` (the
 network's own features instead of the oracle's; then the scheme must be the network's) or
 ``features=render`` (oracle features labelled by the volume's own render at the truth: the
@@ -24,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import re
 import time
 from pathlib import Path
 
@@ -70,19 +68,6 @@ def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path) -> 
     return out
 
 
-PARAM_LETTERS = {"g": "global_orient", "b": "body_pose", "t": "transl", "s": "betas"}
-
-
-def parse_stage(text: str) -> Stage:
-    """``40gb@0.01``: 40 steps on global_orient and body_pose at lr 0.01 (no ``@``: the
-    config's lr)."""
-    m = re.fullmatch(r"(\d+)([gbts]+)(?:@([0-9.e-]+))?", text)
-    if not m:
-        raise ValueError(f"bad stage {text!r}")
-    return Stage(int(m[1]), tuple(PARAM_LETTERS[c] for c in m[2]),
-                 float(m[3]) if m[3] else None)
-
-
 def parse_arm(text: str):
     name, _, rest = text.partition("=")
     scheme, bins, opts, network = None, None, {}, False
@@ -92,8 +77,6 @@ def parse_arm(text: str):
             a, b = (int(x) for x in v.split("+"))
             opts["stages"] = (Stage(a, RELEASE_STAGES[0].params),
                               Stage(b, RELEASE_STAGES[1].params))
-        elif k == "stages":  # e.g. 40gt+40gb@0.01+40gb: steps, params (g, b, t), lr
-            opts["stages"] = tuple(parse_stage(x) for x in v.split("+"))
         elif k == "schedule":
             opts["stages"] = FIT_SCHEDULES[v]
         elif k == "features":

@@ -38,12 +38,10 @@ _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
 
 @dataclass(frozen=True)
 class Stage:
-    """``steps`` Adam steps on the parameters named in ``params`` (from ``PARAM_NAMES``) at
-    learning rate ``lr`` (None: ``FitConfig.lr``)."""
+    """``steps`` Adam steps on the parameters named in ``params`` (from ``PARAM_NAMES``)."""
 
     steps: int
     params: tuple[str, ...]
-    lr: Optional[float] = None
 
 
 RELEASE_STAGES = (Stage(40, ("global_orient", "transl")), Stage(80, ("global_orient", "body_pose")))
@@ -110,9 +108,8 @@ class FitConfig:
             raise ValueError("stages must not be empty")
         for s in self.stages:
             bad = [p for p in s.params if p not in PARAM_NAMES]
-            if bad or s.steps < 0 or not (s.lr is None or s.lr > 0):
-                raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0, "
-                                 "lr None or > 0")
+            if bad or s.steps < 0:
+                raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
 
@@ -173,7 +170,6 @@ class _State:
         self.active = z(max(T, 1), num_params)
         self.reset = z(max(T, 1))
         self.stage_step = torch.ones(max(T, 1), device=device, dtype=dtype)
-        self.lr = z(max(T, 1))
         self.observed = z(Be, h, w, D)
         self.s_bg = z(Be, h, w)
         self.intrinsics = z(Be, 4)
@@ -292,14 +288,13 @@ class Fitter:
             active = s.active.index_select(0, s.t)[0]
             keep = 1.0 - s.reset.index_select(0, s.t)
             n = s.stage_step.index_select(0, s.t)
-            lr = s.lr.index_select(0, s.t)
             c1, c2 = 1.0 - torch.pow(b1, n), 1.0 - torch.pow(b2, n)
             for i, g in zip(self._opt, grads):
                 p, m, v = s.params[i], s.m[i], s.v[i]
                 m.mul_(keep * b1).add_(g, alpha=1.0 - b1)
                 v.mul_(keep * b2).addcmul_(g, g, value=1.0 - b2)
                 step = (m / c1) / ((v / c2).sqrt() + cfg.adam_eps)
-                p.sub_(lr * active[i] * step)
+                p.sub_(cfg.lr * active[i] * step)
             s.t.add_(1)
 
     # ------------------------------------------------------------------ fit
@@ -315,10 +310,9 @@ class Fitter:
 
     def _fill_schedule(self, s: _State) -> None:
         """The device-side tables: which parameters move at step t, whether t starts a stage
-        (fresh Adam moments, as a new optimiser per stage would have), t's step within it and
-        its learning rate."""
-        active, reset, stage_step, lr = (torch.zeros_like(x, device="cpu")
-                                         for x in (s.active, s.reset, s.stage_step, s.lr))
+        (fresh Adam moments, as a new optimiser per stage would have) and t's step within it."""
+        active, reset, stage_step = (torch.zeros_like(x, device="cpu")
+                                     for x in (s.active, s.reset, s.stage_step))
         t = 0
         for stage in self.config.stages:
             for k in range(stage.steps):
@@ -326,13 +320,11 @@ class Fitter:
                     active[t, _PARAM_INDEX[name]] = 1.0
                 reset[t] = 1.0 if k == 0 else 0.0
                 stage_step[t] = k + 1
-                lr[t] = self.config.lr if stage.lr is None else stage.lr
                 t += 1
         stage_step[t:] = 1.0
         s.active.copy_(active)
         s.reset.copy_(reset)
         s.stage_step.copy_(stage_step)
-        s.lr.copy_(lr)
 
     def _reset(self, s: _State, init: list) -> None:
         with torch.no_grad():
