@@ -48,11 +48,12 @@ KEEP = ("surface_map", "occlusion_mask", "smpl_joints3d", "keypoints3d", "pose",
         "transl", "K")
 
 
-def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path) -> dict:
+def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path,
+            occluder_prob: float = 0.0) -> dict:
     if cache.is_file():
         return torch.load(cache, weights_only=True)
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
-                                   occluder_prob=0.0))
+                                   occluder_prob=occluder_prob))
     parts = []
     for b in DataLoader(data, batch_size=batch):
         K = intrinsics_from_matrix(b["K"].float())
@@ -152,7 +153,10 @@ def main() -> None:
     p.add_argument("--num", type=int, default=32)
     p.add_argument("--seed", type=int, default=7000)
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--cache", default="/tmp/oracle_ab_cache.pt")
+    p.add_argument("--cache", default="/tmp/oracle_ab_cache.pt",
+                   help="the prepared data (one file per --num, --seed, --occluder-prob)")
+    p.add_argument("--occluder-prob", type=float, default=0.0,
+                   help="the data engine's random occluder on this share of the images")
     p.add_argument("--arm", action="append", default=[])
     p.add_argument("--first", type=int, default=None, help="use the first N cached images only")
     p.add_argument("--threads", type=int, default=1)
@@ -161,7 +165,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     pipe = NBFPipeline.from_pretrained(None)
     t0 = time.perf_counter()
-    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache))
+    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache), a.occluder_prob)
     if a.first:
         data = {k: v[:a.first] for k, v in data.items()}
     gt = data["keypoints3d"][..., :3].float().double()
@@ -171,7 +175,7 @@ def main() -> None:
                                     ).joints_lsp
     base = {"init": data["init_lsp"], "truth": truth_lsp}
     per = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in base.items()}
-    out = {"num": a.num, "seed": a.seed, "prepare_s": round(time.perf_counter() - t0, 1),
+    out = {"num": a.num, "seed": a.seed, "occluder_prob": a.occluder_prob, "prepare_s": round(time.perf_counter() - t0, 1),
            "init_mpjpe_mm": float(per["init"].mean()), "truth_mpjpe_mm": float(per["truth"].mean()),
            "arms": {}}
     print(f"init {per['init'].mean():.1f}  truth {per['truth'].mean():.1f}", flush=True)
