@@ -57,7 +57,7 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 @dataclass(frozen=True)
 class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
-    with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
+    with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.02
     (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
@@ -99,7 +99,7 @@ class FitConfig:
     keypoint_sigma: float = 25.0
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
-    depth_anchor_weight: float = 0.05
+    depth_anchor_weight: float = 0.02
     cuda_graph: bool = True
     compile: bool = False
 
