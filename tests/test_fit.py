@@ -134,7 +134,7 @@ def test_flip_check_chooses_the_unflipped_body(scene):
     nbv = scene["nbv"]
     root = nbv(global_orient=scene["go"], body_pose=scene["bp"], transl=scene["tr"]).joints[:, 0]
     go_f, bp_f, tr_f = flip_180(scene["go"], scene["bp"], scene["tr"], root)
-    cfg = FitConfig(stages=(Stage(0, ("global_orient",)),))  # the check alone, no steps
+    cfg = FitConfig(stages=(Stage(0, ("global_orient",)),), flip_check=True)  # no steps
     fitter = Fitter(nbv, scene["bank"], scene["bg"], cfg)
     res = fitter.fit(feats, scene["K"], go_f, bp_f, None, tr_f)
     assert (res.hypothesis == 1).all()
@@ -273,7 +273,7 @@ def test_anchor_is_the_chosen_hypothesis_start(scene):
     loss = {}
     for w in (0.0, 1.0):
         cfg = FitConfig(stages=(Stage(0, ("global_orient",)),), anchor_orient_weight=w,
-                        anchor_pose_weight=w)
+                        anchor_pose_weight=w, flip_check=True)
         res = Fitter(nbv, scene["bank"], scene["bg"], cfg).fit(feats, scene["K"], go_f, bp_f,
                                                                None, tr_f)
         assert (res.hypothesis == 1).all()

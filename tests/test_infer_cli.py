@@ -184,8 +184,8 @@ def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatc
     monkeypatch.setattr(infer, "load_pipeline", spy)
     assert _fit(images / "tall.jpg", "--checkpoint", checkpoint, "--out", tmp_path / "o",
                 "--fit-option", "anchor_orient_weight=0.25", "--fit-option",
-                "flip_check=false") == 0
-    assert seen[0].anchor_orient_weight == 0.25 and seen[0].flip_check is False
+                "flip_check=true") == 0
+    assert seen[0].anchor_orient_weight == 0.25 and seen[0].flip_check is True
     with pytest.raises(SystemExit):  # argparse: a usage error naming the keys
         _fit(images / "tall.jpg", "--out", tmp_path / "o", "--fit-option", "stages=3")
     assert "anchor_pose_weight" in capsys.readouterr().err

@@ -3,9 +3,10 @@
 The schedule (docs/method.md section 6, release values): Adam, stage 1 = 40 steps on the global
 orientation and translation, stage 2 = 80 steps on the global orientation and body pose, lr
 0.02, β fixed, the best iterate of each sample kept. Rotations are optimised in 6D
-(``nbf.body.rotations``: first two columns). Before it, the 180° flip check (the init and the
-init turned about the camera's y axis with the pose mirrored: start from the better), or, with
-``two_hypotheses``, both optimised side by side and the better kept per sample.
+(``nbf.body.rotations``: first two columns). Before it, with ``flip_check`` (the release's; off
+by default), the 180° flip check (the init and the init turned about the camera's y axis with
+the pose mirrored: start from the better), or, with ``two_hypotheses``, both optimised side by
+side and the better kept per sample.
 
 Batched throughout: B samples (2B with two hypotheses) are one batch of every call, and
 Adam acts per element, so samples never interact. One optimisation step (NBV forward, render,
@@ -56,9 +57,10 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Everything the fitter does, in one place. Defaults: the release's stages and flip check
-    with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.02
-    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor); docs/fit.md gives the A/B.
+    """Everything the fitter does, in one place. Defaults: the release's stages with lr 0.002
+    (the release's on unoccluded images), the depth anchor at 0.02 and no flip check
+    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, the flip check);
+    docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -88,7 +90,7 @@ class FitConfig:
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
     max_kernels_per_pixel: int = 10
-    flip_check: bool = True
+    flip_check: bool = False
     two_hypotheses: bool = False
     keep_best: bool = True
     angle_limit_weight: float = 1.0
@@ -122,8 +124,8 @@ class FitConfig:
         return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
 
 
-# the release's fit: lr 0.02, no depth anchor
-RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0)
+# the release's fit: lr 0.02, no depth anchor, the flip check
+RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True)
 
 
 @dataclass(frozen=True)
@@ -400,8 +402,8 @@ class Fitter:
         obs, s_bg, K, go, bp, be, tr, kp = self._inputs(features, intrinsics, global_orient,
                                                         body_pose, betas, transl, keypoints)
         B, h, w, D = obs.shape
-        flipped = self._flip(go, bp, tr, be)
         two = cfg.two_hypotheses
+        flipped = self._flip(go, bp, tr, be) if two or cfg.flip_check else None
         if two:
             cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
             init = [cat(x, y) for x, y in zip((go, bp, tr, be), flipped)]
@@ -458,7 +460,7 @@ class Fitter:
     def _flip_check(self, init, flipped, obs, s_bg, K, kp):
         """Per sample the better of init and flip (by the total loss), and the choice [B]."""
         B = obs.shape[0]
-        if not self.config.flip_check:
+        if flipped is None:  # no flip check
             return list(init), torch.zeros(B, dtype=torch.long, device=obs.device)
         cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
         both = [cat(x, y) for x, y in zip(init, flipped)]
