@@ -38,7 +38,7 @@ def main() -> None:
     gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).float()
     out = {"steps_scale": a.steps_scale, "arms": {}}
     for text in a.arm:
-        name, _, _, opts, _ = parse_arm(text)
+        name, _, _, opts, _, _ = parse_arm(text)
         cfg = dataclasses.replace(FitConfig(cuda_graph=False), **opts)
         pipe = load_pipeline(None, "cpu", a.steps_scale, config=cfg)
         res = run_crops(pipe, crops)

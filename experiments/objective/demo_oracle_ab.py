@@ -37,7 +37,7 @@ def main() -> None:
     gt = torch.from_numpy(np.stack([s["keypoints3d"] for s in samples])).float()
     out = {"arms": {}}
     for text in a.arm:
-        name, _, _, opts, _ = parse_arm(text)
+        name, _, _, opts, _, _ = parse_arm(text)
         cfg = dataclasses.replace(FitConfig(stages=TRANSL_STAGES, flip_check=False,
                                             cuda_graph=False), **opts)
         t0 = time.perf_counter()

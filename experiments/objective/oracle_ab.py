@@ -4,7 +4,9 @@ the network's init and the labels computed once and cached, so that each arm cos
 
 Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the stage
 lengths (``steps=40+80``) or a named schedule (``schedule=transl``), the
-orientation scheme (``scheme=depth|paper|release``, ``bins=O``) and ``features=network`` (the
+orientation scheme (``scheme=depth|paper|release``, ``bins=O``), ``bg=image`` (the background
+scored against a per-image estimate, the mean feature outside the init's kernel box dilated by
+4 feature pixels, for both fits) and ``features=network`` (the
 network's own features instead of the oracle's; then the scheme must be the network's) or
 ``features=render`` (oracle features labelled by the volume's own render at the truth: the
 heaviest slot's kernel where the soft silhouette exceeds 0.5, what render-consistent
@@ -36,7 +38,9 @@ from nbf.eval import evaluate_joints
 from nbf.eval.report import paired_difference
 from nbf.fit import (FIT_SCHEDULES, RELEASE_STAGES, FitConfig, Fitter, Stage,
                      parse_fit_option)
+from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
+from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 from nbf.nbv.labels import feature_labels
@@ -71,7 +75,7 @@ def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path,
 
 def parse_arm(text: str):
     name, _, rest = text.partition("=")
-    scheme, bins, opts, network = None, None, {}, False
+    scheme, bins, opts, network, image_bg = None, None, {}, False, False
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
         if k == "steps":  # the two stages' lengths, A+B (the release's stages)
@@ -80,6 +84,8 @@ def parse_arm(text: str):
                               Stage(b, RELEASE_STAGES[1].params))
         elif k == "schedule":
             opts["stages"] = FIT_SCHEDULES[v]
+        elif k == "bg":  # bg=image: the per-image background (image_background)
+            image_bg = v == "image"
         elif k == "features":
             network = v
         elif k == "scheme":
@@ -88,7 +94,7 @@ def parse_arm(text: str):
             bins = int(v)
         else:
             opts.update([parse_fit_option(item)])
-    return name, scheme, bins, opts, network
+    return name, scheme, bins, opts, network, image_bg
 
 
 @torch.no_grad()
@@ -106,7 +112,39 @@ def render_oracle(nbv, bank, background, d, Kf, size):
     return torch.nn.functional.normalize(f, dim=-1).permute(0, 3, 1, 2).contiguous()
 
 
-def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
+BOX_DILATE = 4  # feature pixels around the init's kernel box left out of the background
+
+
+class ImageBackgroundFitter(Fitter):
+    """The fitter scoring the background against ``image_bg`` [B, D] (set per batch) instead
+    of the bank's background feature."""
+
+    image_bg = None
+
+    def _inputs(self, *args):
+        out = super()._inputs(*args)
+        obs = out[0]
+        return (obs, background_score(self.image_bg, obs), *out[2:])
+
+
+@torch.no_grad()
+def image_background(nbv, feats, Kf, go, bp, betas, transl, fallback):
+    """[B, D]: the normalised mean of the features outside the init's kernel box dilated by
+    BOX_DILATE feature pixels (``fallback`` where no pixel is left)."""
+    B, D, h, w = feats.shape
+    uv = project(nbv(betas=betas, global_orient=go, body_pose=bp, transl=transl).means, Kf)
+    lo, hi = uv.min(1).values - BOX_DILATE, uv.max(1).values + BOX_DILATE  # B x 2
+    xs = torch.arange(w, dtype=uv.dtype)[None, None, :]
+    ys = torch.arange(h, dtype=uv.dtype)[None, :, None]
+    inside = ((xs >= lo[:, 0, None, None]) & (xs <= hi[:, 0, None, None])
+              & (ys >= lo[:, 1, None, None]) & (ys <= hi[:, 1, None, None]))
+    out = (~inside).to(feats.dtype)  # B x h x w
+    b = torch.einsum("bdhw,bhw->bd", feats, out)
+    b = torch.where(out.sum((1, 2))[:, None] > 0, b, fallback.expand(B, D))
+    return torch.nn.functional.normalize(b, dim=-1)
+
+
+def run_arm(pipe, data, scheme, bins, opts, batch, network=False, image_bg=False):
     nbv = pipe.nbv
     if scheme is not None:
         O = bins or {"release": 3}.get(scheme, 4)
@@ -114,9 +152,10 @@ def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
                                                orientation=OrientationConfig(scheme, O))
     bank = pipe.bank.features.float()[:, :nbv.num_orientations].contiguous()
     cfg = dataclasses.replace(FitConfig(), **opts)
-    fit = Fitter(nbv, bank, pipe.bank.background_feature().float(), cfg,
-                 body_model=pipe.body_model)
-    from_truth = Fitter(nbv, bank, fit.background,
+    make = ImageBackgroundFitter if image_bg else Fitter
+    fit = make(nbv, bank, pipe.bank.background_feature().float(), cfg,
+               body_model=pipe.body_model)
+    from_truth = make(nbv, bank, fit.background,
                         dataclasses.replace(cfg, flip_check=False, two_hypotheses=False),
                         body_model=pipe.body_model)
     shim = type("P", (), {"bank": type("B", (), {"features": bank,
@@ -136,6 +175,10 @@ def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
             feats = render_oracle(nbv, bank, fit.background, d, Kf, lab.kernel_map.shape[-2:])
         else:
             feats = oracle_features(shim, lab, d["features"].float())
+        if image_bg:  # from the init's box, for both fits
+            fit.image_bg = from_truth.image_bg = image_background(
+                nbv, feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"],
+                fit.background)
         r = fit.fit(feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"])
         t = from_truth.fit(feats, Kf, d["truth_go"], d["truth_bp"], d["truth_betas"],
                            d["truth_transl"])
@@ -180,13 +223,13 @@ def main() -> None:
            "arms": {}}
     print(f"init {per['init'].mean():.1f}  truth {per['truth'].mean():.1f}", flush=True)
     for text in a.arm:
-        name, scheme, bins, opts, network = parse_arm(text)
+        name, scheme, bins, opts, network, image_bg = parse_arm(text)
         t1 = time.perf_counter()
-        lsp, extra = run_arm(pipe, data, scheme, bins, opts, a.batch, network)
+        lsp, extra = run_arm(pipe, data, scheme, bins, opts, a.batch, network, image_bg)
         m = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in lsp.items()}
         arm = {"scheme": scheme or pipe.nbv.orientation.scheme,
                "fit_options": {k: (str(v) if k == "stages" else v) for k, v in opts.items()},
-               "features": network or "oracle",
+               "features": network or "oracle", "background": "image" if image_bg else "bank",
                "fit_mpjpe_mm": float(m["fit"].mean()),
                "from_truth_mpjpe_mm": float(m["from_truth"].mean()),
                "fit_minus_init_mm": paired_difference(per["init"], m["fit"]),
