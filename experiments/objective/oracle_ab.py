@@ -2,8 +2,11 @@
 network's init: the truth probe's two questions (experiments/truth_probe.py --oracle), with the data,
 the network's init and the labels computed once and cached, so that each arm costs its fits only.
 
-Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the
-orientation scheme (``scheme=depth|paper|release``, ``bins=O``) and ``features=network`` (the
+Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the stage
+lengths (``steps=40+80``) or a named schedule (``schedule=transl``), the
+orientation scheme (``scheme=depth|paper|release``, ``bins=O``), ``bg=image`` (the background
+scored against a per-image estimate, the mean feature outside the init's kernel box dilated by
+4 feature pixels, for both fits) and ``features=network`` (the
 network's own features instead of the oracle's; then the scheme must be the network's) or
 ``features=render`` (oracle features labelled by the volume's own render at the truth: the
 heaviest slot's kernel where the soft silhouette exceeds 0.5, what render-consistent
@@ -13,7 +16,7 @@ the background feature elsewhere), labelled with the arm's own bins; a scheme ot
 network's reuses the shipped bank's rows as that scheme's rows (a perfect network for it would
 emit them as well).
 
-    PYTHONPATH=python:bench:. python experiments/objective/oracle_ab.py --num 32 \\
+    PYTHONPATH=python:experiments:. python experiments/objective/oracle_ab.py --num 32 \\
         --arm paper=scheme=paper --arm depth=scheme=depth --out experiments/objective/ab.json
 """
 
@@ -33,8 +36,11 @@ from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints
 from nbf.eval.report import paired_difference
-from nbf.fit import FitConfig, Fitter, parse_fit_option
+from nbf.fit import (FIT_SCHEDULES, RELEASE_STAGES, FitConfig, Fitter, Stage,
+                     parse_fit_option)
+from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
+from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 from nbf.nbv.labels import feature_labels
@@ -46,11 +52,12 @@ KEEP = ("surface_map", "occlusion_mask", "smpl_joints3d", "keypoints3d", "pose",
         "transl", "K")
 
 
-def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path) -> dict:
+def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path,
+            occluder_prob: float = 0.0) -> dict:
     if cache.is_file():
         return torch.load(cache, weights_only=True)
     data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
-                                   occluder_prob=0.0))
+                                   occluder_prob=occluder_prob))
     parts = []
     for b in DataLoader(data, batch_size=batch):
         K = intrinsics_from_matrix(b["K"].float())
@@ -68,10 +75,18 @@ def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path) -> 
 
 def parse_arm(text: str):
     name, _, rest = text.partition("=")
-    scheme, bins, opts, network = None, None, {}, False
+    scheme, bins, opts, network, image_bg = None, None, {}, False, False
     for item in filter(None, rest.split(",")):
         k, _, v = item.partition("=")
-        if k == "features":
+        if k == "steps":  # the two stages' lengths, A+B (the release's stages)
+            a, b = (int(x) for x in v.split("+"))
+            opts["stages"] = (Stage(a, RELEASE_STAGES[0].params),
+                              Stage(b, RELEASE_STAGES[1].params))
+        elif k == "schedule":
+            opts["stages"] = FIT_SCHEDULES[v]
+        elif k == "bg":  # bg=image: the per-image background (image_background)
+            image_bg = v == "image"
+        elif k == "features":
             network = v
         elif k == "scheme":
             scheme = v
@@ -79,7 +94,7 @@ def parse_arm(text: str):
             bins = int(v)
         else:
             opts.update([parse_fit_option(item)])
-    return name, scheme, bins, opts, network
+    return name, scheme, bins, opts, network, image_bg
 
 
 @torch.no_grad()
@@ -97,7 +112,39 @@ def render_oracle(nbv, bank, background, d, Kf, size):
     return torch.nn.functional.normalize(f, dim=-1).permute(0, 3, 1, 2).contiguous()
 
 
-def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
+BOX_DILATE = 4  # feature pixels around the init's kernel box left out of the background
+
+
+class ImageBackgroundFitter(Fitter):
+    """The fitter scoring the background against ``image_bg`` [B, D] (set per batch) instead
+    of the bank's background feature."""
+
+    image_bg = None
+
+    def _inputs(self, *args):
+        out = super()._inputs(*args)
+        obs = out[0]
+        return (obs, background_score(self.image_bg, obs), *out[2:])
+
+
+@torch.no_grad()
+def image_background(nbv, feats, Kf, go, bp, betas, transl, fallback):
+    """[B, D]: the normalised mean of the features outside the init's kernel box dilated by
+    BOX_DILATE feature pixels (``fallback`` where no pixel is left)."""
+    B, D, h, w = feats.shape
+    uv = project(nbv(betas=betas, global_orient=go, body_pose=bp, transl=transl).means, Kf)
+    lo, hi = uv.min(1).values - BOX_DILATE, uv.max(1).values + BOX_DILATE  # B x 2
+    xs = torch.arange(w, dtype=uv.dtype)[None, None, :]
+    ys = torch.arange(h, dtype=uv.dtype)[None, :, None]
+    inside = ((xs >= lo[:, 0, None, None]) & (xs <= hi[:, 0, None, None])
+              & (ys >= lo[:, 1, None, None]) & (ys <= hi[:, 1, None, None]))
+    out = (~inside).to(feats.dtype)  # B x h x w
+    b = torch.einsum("bdhw,bhw->bd", feats, out)
+    b = torch.where(out.sum((1, 2))[:, None] > 0, b, fallback.expand(B, D))
+    return torch.nn.functional.normalize(b, dim=-1)
+
+
+def run_arm(pipe, data, scheme, bins, opts, batch, network=False, image_bg=False):
     nbv = pipe.nbv
     if scheme is not None:
         O = bins or {"release": 3}.get(scheme, 4)
@@ -105,9 +152,10 @@ def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
                                                orientation=OrientationConfig(scheme, O))
     bank = pipe.bank.features.float()[:, :nbv.num_orientations].contiguous()
     cfg = dataclasses.replace(FitConfig(), **opts)
-    fit = Fitter(nbv, bank, pipe.bank.background_feature().float(), cfg,
-                 body_model=pipe.body_model)
-    from_truth = Fitter(nbv, bank, fit.background,
+    make = ImageBackgroundFitter if image_bg else Fitter
+    fit = make(nbv, bank, pipe.bank.background_feature().float(), cfg,
+               body_model=pipe.body_model)
+    from_truth = make(nbv, bank, fit.background,
                         dataclasses.replace(cfg, flip_check=False, two_hypotheses=False),
                         body_model=pipe.body_model)
     shim = type("P", (), {"bank": type("B", (), {"features": bank,
@@ -127,6 +175,10 @@ def run_arm(pipe, data, scheme, bins, opts, batch, network=False):
             feats = render_oracle(nbv, bank, fit.background, d, Kf, lab.kernel_map.shape[-2:])
         else:
             feats = oracle_features(shim, lab, d["features"].float())
+        if image_bg:  # from the init's box, for both fits
+            fit.image_bg = from_truth.image_bg = image_background(
+                nbv, feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"],
+                fit.background)
         r = fit.fit(feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"])
         t = from_truth.fit(feats, Kf, d["truth_go"], d["truth_bp"], d["truth_betas"],
                            d["truth_transl"])
@@ -144,7 +196,10 @@ def main() -> None:
     p.add_argument("--num", type=int, default=32)
     p.add_argument("--seed", type=int, default=7000)
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--cache", default="/tmp/oracle_ab_cache.pt")
+    p.add_argument("--cache", default="/tmp/oracle_ab_cache.pt",
+                   help="the prepared data (one file per --num, --seed, --occluder-prob)")
+    p.add_argument("--occluder-prob", type=float, default=0.0,
+                   help="the data engine's random occluder on this share of the images")
     p.add_argument("--arm", action="append", default=[])
     p.add_argument("--first", type=int, default=None, help="use the first N cached images only")
     p.add_argument("--threads", type=int, default=1)
@@ -153,7 +208,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     pipe = NBFPipeline.from_pretrained(None)
     t0 = time.perf_counter()
-    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache))
+    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache), a.occluder_prob)
     if a.first:
         data = {k: v[:a.first] for k, v in data.items()}
     gt = data["keypoints3d"][..., :3].float().double()
@@ -163,17 +218,18 @@ def main() -> None:
                                     ).joints_lsp
     base = {"init": data["init_lsp"], "truth": truth_lsp}
     per = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in base.items()}
-    out = {"num": a.num, "seed": a.seed, "prepare_s": round(time.perf_counter() - t0, 1),
+    out = {"num": a.num, "seed": a.seed, "occluder_prob": a.occluder_prob, "prepare_s": round(time.perf_counter() - t0, 1),
            "init_mpjpe_mm": float(per["init"].mean()), "truth_mpjpe_mm": float(per["truth"].mean()),
            "arms": {}}
     print(f"init {per['init'].mean():.1f}  truth {per['truth'].mean():.1f}", flush=True)
     for text in a.arm:
-        name, scheme, bins, opts, network = parse_arm(text)
+        name, scheme, bins, opts, network, image_bg = parse_arm(text)
         t1 = time.perf_counter()
-        lsp, extra = run_arm(pipe, data, scheme, bins, opts, a.batch, network)
+        lsp, extra = run_arm(pipe, data, scheme, bins, opts, a.batch, network, image_bg)
         m = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in lsp.items()}
-        arm = {"scheme": scheme or pipe.nbv.orientation.scheme, "fit_options": opts,
-               "features": network or "oracle",
+        arm = {"scheme": scheme or pipe.nbv.orientation.scheme,
+               "fit_options": {k: (str(v) if k == "stages" else v) for k, v in opts.items()},
+               "features": network or "oracle", "background": "image" if image_bg else "bank",
                "fit_mpjpe_mm": float(m["fit"].mean()),
                "from_truth_mpjpe_mm": float(m["from_truth"].mean()),
                "fit_minus_init_mm": paired_difference(per["init"], m["fit"]),

@@ -3,9 +3,10 @@
 The schedule (docs/method.md section 6, release values): Adam, stage 1 = 40 steps on the global
 orientation and translation, stage 2 = 80 steps on the global orientation and body pose, lr
 0.02, β fixed, the best iterate of each sample kept. Rotations are optimised in 6D
-(``nbf.body.rotations``: first two columns). Before it, the 180° flip check (the init and the
-init turned about the camera's y axis with the pose mirrored: start from the better), or, with
-``two_hypotheses``, both optimised side by side and the better kept per sample.
+(``nbf.body.rotations``: first two columns). Before it, with ``flip_check`` (the release's; off
+by default), the 180° flip check (the init and the init turned about the camera's y axis with
+the pose mirrored: start from the better), or, with ``two_hypotheses``, both optimised side by
+side and the better kept per sample.
 
 Batched throughout: B samples (2B with two hypotheses) are one batch of every call, and
 Adam acts per element, so samples never interact. One optimisation step (NBV forward, render,
@@ -30,8 +31,7 @@ from ..body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..camera import flip_180
 from ..nbv.limbs import NUM_LIMBS
 from . import priors as P
-from .likelihood import (MASK_RULES, ORIENTATION_RENDERS, ROBUST_TEMPERATURE, background_score,
-                         likelihood)
+from .likelihood import ROBUST_TEMPERATURE, background_score, likelihood
 
 PARAM_NAMES = ("global_orient", "body_pose", "transl", "betas")
 _PARAM_INDEX = {n: i for i, n in enumerate(PARAM_NAMES)}
@@ -57,9 +57,10 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Everything the fitter does, in one place. Defaults: the release's stages and flip check
-    with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
-    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor); docs/fit.md gives the A/B.
+    """Everything the fitter does, in one place. Defaults: the release's stages with lr 0.002
+    (the release's on unoccluded images), the depth anchor at 0.02 and no flip check
+    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, the flip check);
+    docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -88,10 +89,8 @@ class FitConfig:
     adam_eps: float = 1e-8
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
-    mask: str = "soft"
-    orientation_render: str = "slots"
     max_kernels_per_pixel: int = 10
-    flip_check: bool = True
+    flip_check: bool = False
     two_hypotheses: bool = False
     keep_best: bool = True
     angle_limit_weight: float = 1.0
@@ -102,22 +101,17 @@ class FitConfig:
     keypoint_sigma: float = 25.0
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
-    depth_anchor_weight: float = 0.05
+    depth_anchor_weight: float = 0.02
     cuda_graph: bool = True
     compile: bool = False
 
     def __post_init__(self):
-        if self.mask not in MASK_RULES:
-            raise ValueError(f"mask must be one of {MASK_RULES}, got {self.mask!r}")
         if not self.stages:
             raise ValueError("stages must not be empty")
         for s in self.stages:
             bad = [p for p in s.params if p not in PARAM_NAMES]
             if bad or s.steps < 0:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
-        if self.orientation_render not in ORIENTATION_RENDERS:
-            raise ValueError(f"orientation_render must be one of {ORIENTATION_RENDERS}, "
-                             f"got {self.orientation_render!r}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
 
@@ -130,8 +124,8 @@ class FitConfig:
         return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
 
 
-# the release's fit: lr 0.02, no depth anchor
-RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0)
+# the release's fit: lr 0.02, no depth anchor, the flip check
+RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True)
 
 
 @dataclass(frozen=True)
@@ -232,8 +226,8 @@ class Fitter:
         out = self.nbv(betas=betas, global_orient=go, body_pose=bp, transl=transl)
         mark("nbv")
         lk = likelihood(self.nbv, out, self.bank, observed, s_bg, intrinsics,
-                        cfg.robust if robust is None else robust, cfg.mask,
-                        cfg.max_kernels_per_pixel, cfg.temperature, cfg.orientation_render)
+                        cfg.robust if robust is None else robust, cfg.max_kernels_per_pixel,
+                        cfg.temperature)
         mark("likelihood")
         total = lk.loss
         if cfg.angle_limit_weight:
@@ -408,8 +402,8 @@ class Fitter:
         obs, s_bg, K, go, bp, be, tr, kp = self._inputs(features, intrinsics, global_orient,
                                                         body_pose, betas, transl, keypoints)
         B, h, w, D = obs.shape
-        flipped = self._flip(go, bp, tr, be)
         two = cfg.two_hypotheses
+        flipped = self._flip(go, bp, tr, be) if two or cfg.flip_check else None
         if two:
             cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
             init = [cat(x, y) for x, y in zip((go, bp, tr, be), flipped)]
@@ -466,7 +460,7 @@ class Fitter:
     def _flip_check(self, init, flipped, obs, s_bg, K, kp):
         """Per sample the better of init and flip (by the total loss), and the choice [B]."""
         B = obs.shape[0]
-        if not self.config.flip_check:
+        if flipped is None:  # no flip check
             return list(init), torch.zeros(B, dtype=torch.long, device=obs.device)
         cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
         both = [cat(x, y) for x, y in zip(init, flipped)]
