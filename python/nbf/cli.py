@@ -316,7 +316,7 @@ def _add_fit_option(parser) -> None:
     parser.add_argument("--fit-option", type=_fit_option, action="append", default=[],
                         metavar="KEY=VALUE",
                         help="set a scalar field of nbf.fit.FitConfig, e.g. "
-                             "anchor_orient_weight=0.1 or flip_check=true (repeatable)")
+                             "anchor_orient_weight=0.1 or flip_check=false (repeatable)")
     parser.add_argument("--gmm", default=None, metavar="FILE.pkl",
                         help="an SMPLify-format GMM pose prior (gmm_08.pkl: means, covars, "
                              "weights) added to the fit with weight gmm_weight (--fit-option)")

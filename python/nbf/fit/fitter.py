@@ -3,8 +3,8 @@
 The schedule (docs/method.md section 6, release values): Adam, stage 1 = 40 steps on the global
 orientation and translation, stage 2 = 80 steps on the global orientation and body pose, lr
 0.02, β fixed, the best iterate of each sample kept. Rotations are optimised in 6D
-(``nbf.body.rotations``: first two columns). Before it, with ``flip_check`` (the release's; off
-by default), the 180° flip check (the init and the init turned about the camera's y axis with
+(``nbf.body.rotations``: first two columns). Before it, with ``flip_check`` (the release's and
+the default), the 180° flip check (the init and the init turned about the camera's y axis with
 the pose mirrored: start from the better), or, with ``two_hypotheses``, both optimised side by
 side and the better kept per sample.
 
@@ -57,10 +57,9 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Everything the fitter does, in one place. Defaults: the release's stages with lr 0.002
-    (the release's on unoccluded images), the depth anchor at 0.02 and no flip check
-    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, the flip check);
-    docs/fit.md gives the A/B.
+    """Everything the fitter does, in one place. Defaults: the release's stages and flip check
+    with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
+    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -90,7 +89,7 @@ class FitConfig:
     robust: bool = True
     temperature: float = ROBUST_TEMPERATURE
     max_kernels_per_pixel: int = 10
-    flip_check: bool = False
+    flip_check: bool = True
     two_hypotheses: bool = False
     keep_best: bool = True
     angle_limit_weight: float = 1.0
@@ -101,7 +100,7 @@ class FitConfig:
     keypoint_sigma: float = 25.0
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
-    depth_anchor_weight: float = 0.02
+    depth_anchor_weight: float = 0.05
     cuda_graph: bool = True
     compile: bool = False
 
