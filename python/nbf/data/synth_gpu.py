@@ -42,11 +42,10 @@ from nbf.body.population import MeshPopulation
 from . import imgops
 from .appearance import (BOTTOM, HAIR, SHOES, SKIN, TOP, cloth_pattern_mask, sample_outfit,
                          vertex_normals)
-from .geometry import matrix_to_axis_angle
-from .pipeline import (_NORM_LUT, CropParams, _camera, _rot3, crop_matrix,
-                       sample_crop_params, transform_body)
+from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
+from .pipeline import _NORM_LUT, _camera, _rot3, crop_matrix, sample_crop_params
 from .raster import rasterize_batch
-from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX
+from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
 from .synth import SynthConfig, SynthPeople, augmentation_rng, global_rotation
 from .textures import ProceduralTextures, crop_window
 
@@ -192,10 +191,9 @@ class SynthPeopleGPU:
         cfg, ds = self.config, self.cpu
         S = cfg.crop_size
         rng = np.random.default_rng([cfg.seed, index])
-        _, body_pose = ds.sampler.sample(rng)
+        _, euler = ds.sampler.sample_euler(rng)  # sampler.sample's draws; converted in plan()
         person = ds.population.sample(rng)
         R, _ = global_rotation(rng, cfg.tilt_deg)
-        orient = matrix_to_axis_angle(R).astype(np.float32)
         fill = rng.uniform(*cfg.fill_range)
         offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0
         outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)
@@ -227,13 +225,8 @@ class SynthPeopleGPU:
                 n_outline[k] = len(pts)
                 occ_tex[k] = self._draws.window(rng, S, S)
         aug = self._plan_augment(index, self.epoch if epoch is None else epoch)
-        # pipeline.transform_body's pose: all of it is drawn here
-        raw = dict(pose=np.concatenate([orient, body_pose]), keypoints3d=np.zeros((14, 4)),
-                   smpl_joints3d=np.zeros((24, 4)), transl=np.zeros(3))
-        aug["pose_out"] = transform_body(raw, CropParams((0.0, 0.0), 1.0, float(aug["rot_deg"]),
-                                                         bool(aug["flip"])))["pose"]
-        return dict(index=np.int64(index), body=np.int64(person.index), orient=orient,
-                    body_pose=body_pose, betas=person.betas.astype(np.float32),
+        return dict(index=np.int64(index), body=np.int64(person.index), orient_matrix=R,
+                    body_euler=np.deg2rad(euler[1:]), betas=person.betas.astype(np.float32),
                     fill=np.float64(fill), offset=offset,
                     sleeve=np.float32(outfit.sleeve), leg=np.float32(outfit.leg),
                     colors=outfit.colors.astype(np.float32),
@@ -280,9 +273,26 @@ class SynthPeopleGPU:
                     augmented=np.bool_(aug is not None))
 
     def plan(self, indices: Sequence[int], epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
-        """The plans of ``indices`` stacked: each key [B, ...]."""
+        """The plans of ``indices`` stacked: each key [B, ...]. The rotations are converted
+        here, once for the batch, from what :meth:`plan_one` drew (per sample they cost more
+        than the draws): the body pose to axis-angle as ``PoseSampler.sample`` does, the root
+        rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose through the
+        crop (the same operations element by element)."""
         plans = [self.plan_one(int(i), epoch) for i in indices]
-        return {k: np.stack([p[k] for p in plans]) for k in plans[0]}
+        out = {k: np.stack([p[k] for p in plans]) for k in plans[0]}
+        B = len(plans)
+        body_pose = euler_xyz_to_axis_angle(out.pop("body_euler")).reshape(B, -1) \
+            .astype(np.float32)
+        orient = matrix_to_axis_angle(out.pop("orient_matrix")).astype(np.float32)
+        # transform_body's pose: the root turned by the crop's rotation, mirrored where flipped
+        pose = np.concatenate([orient, body_pose], 1).astype(np.float64)
+        M = axis_angle_to_matrix(pose[:, :3])
+        QM = np.stack([_rot3(float(r), False) @ m for r, m in zip(out["rot_deg"], M)])  # 2D @
+        pose[:, :3] = matrix_to_axis_angle(QM)
+        flip = out["flip"].astype(bool)
+        pose[flip] = flip_smpl_pose(pose[flip])
+        out.update(orient=orient, body_pose=body_pose, pose_out=pose.astype(np.float32))
+        return out
 
     # ------------------------------------------------------------------ paint (device)
 
