@@ -249,3 +249,29 @@ def test_the_engine_checks_the_compiled_rasterizer_once(monkeypatch):
         out = broken.paint(plan)
     assert broken._raster_op is False
     assert torch.equal(out["surface_map"], ref["surface_map"])
+
+
+def test_gpu_engine_pastes_the_occlusion_patches_as_the_cpu_engine():
+    # every crop gets a textured square (some cut by the border); the engine pastes them all
+    # in one pass, each resized to its own side: the CPU engine's pipeline is the reference
+    from nbf.data.occlusion import OcclusionConfig
+
+    cfg = _config(occluder_prob=0.0, pipeline=PipelineConfig(
+        crop_size=S, augment=AugmentConfig(), normalize=False,
+        occlusion=OcclusionConfig(prob=1.0, size_range=(20, 60))))
+    cpu, gpu = SynthPeople(cfg), SynthPeopleGPU(cfg, "cpu")
+    idx = [0, 3, 8, 11]
+    plan = gpu.plan(idx)
+    assert (plan["patch"][:, 2] > 0).all() and len(set(plan["patch"][:, 2].tolist())) > 1
+    ref = collate([cpu[i] for i in idx])
+    out = gpu.paint(plan)
+    occ, ref_occ = out["occlusion_mask"], ref["occlusion_mask"]
+    assert (occ == ref_occ).float().mean() >= 0.99
+    # the squares themselves, exactly: their pixels are texture copies in both engines
+    x, y, side = (plan["patch"][:, k] for k in range(3))
+    for b in range(len(idx)):
+        ys, xs = slice(max(y[b], 0), min(y[b] + side[b], S)), slice(max(x[b], 0), min(x[b] + side[b], S))
+        assert occ[b, ys, xs].all()
+        assert torch.equal(out["image"][b, ys, xs], ref["image"][b, ys, xs]), b
+    for k in ("keypoints2d", "smpl_joints2d"):  # visibility after the patch
+        assert (out[k][..., 2] == ref[k][..., 2]).float().mean() > 0.98

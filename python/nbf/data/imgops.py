@@ -108,11 +108,16 @@ def warp_affine(src: torch.Tensor, m: np.ndarray | torch.Tensor | None, size: in
     return out[..., 0] if squeeze else out
 
 
-def _resize_taps(src_len: torch.Tensor, out_len: int):
+def _resize_taps(src_len: torch.Tensor, out_len, length: int | None = None):
     """Per output index: first source tap [B, S] and its two 11-bit coefficients, for a linear
-    resize from ``src_len`` [B] (int) pixels to ``out_len`` (cv2.resize's rule)."""
-    d = torch.arange(out_len, dtype=torch.float32, device=src_len.device)
-    scale = (src_len.to(torch.float64) / out_len)[:, None]
+    resize from ``src_len`` [B] (int) pixels to ``out_len`` (cv2.resize's rule): an int, or
+    [B] ints with ``length`` ≥ their maximum (indices past a row's own length are unused)."""
+    n = out_len if length is None else length
+    d = torch.arange(n, dtype=torch.float32, device=src_len.device)
+    if isinstance(out_len, torch.Tensor):
+        scale = src_len.to(torch.float64)[:, None] / out_len.to(torch.float64)[:, None]
+    else:
+        scale = (src_len.to(torch.float64) / out_len)[:, None]
     f = ((d[None].double() + 0.5) * scale - 0.5).float()  # OpenCV forms it in float
     s = torch.floor(f)
     f = f - s
@@ -128,12 +133,14 @@ def _resize_taps(src_len: torch.Tensor, out_len: int):
 
 def resize_crops(bank: torch.Tensor, tex: torch.Tensor, y: torch.Tensor, x: torch.Tensor,
                  ch: torch.Tensor, cw: torch.Tensor, flip: torch.Tensor,
-                 height: int, width: int) -> torch.Tensor:
+                 height, width, length: int | None = None) -> torch.Tensor:
     """``cv2.resize(bank[tex][y:y+ch, x:x+cw] (mirrored where flip), (width, height),
     INTER_LINEAR)`` per image. bank uint8 [T, H, W, 3]; the rest [B] int (flip bool).
-    Returns uint8 [B, height, width, 3]."""
-    sx, ax0, ax1 = _resize_taps(cw, width)  # B x width
-    sy, by0, by1 = _resize_taps(ch, height)  # B x height
+    Returns uint8 [B, height, width, 3]. ``height`` and ``width`` may be [B] ints, each row
+    its own size, with ``length`` ≥ their maximum: then [B, length, length, 3], row b's image
+    in its top-left height[b] × width[b] pixels."""
+    sx, ax0, ax1 = _resize_taps(cw, width, length)  # B x width
+    sy, by0, by1 = _resize_taps(ch, height, length)  # B x height
     sx1 = torch.minimum(sx + 1, cw[:, None] - 1)
     sy1 = torch.minimum(sy + 1, ch[:, None] - 1)
 

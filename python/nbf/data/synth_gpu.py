@@ -451,16 +451,7 @@ class SynthPeopleGPU:
             tex = self._textures(p["fill_tex"][fill], S, S)
             crop[fill] = torch.where(inside[..., None], crop[fill], tex)
         crop = self.ops.recolour(crop, p["lut_gain"].double(), p["augmented"])
-        occ = out["occlusion_mask"]
-        patch = (p["patch"][:, 2] > 0).nonzero().squeeze(1)
-        for r in patch.tolist():
-            x, y, size = (int(v) for v in plan["patch"][r])
-            tex = self._textures(p["patch_tex"][r:r + 1], size, size)[0]
-            x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + size, S), min(y + size, S)
-            if x1 > x0 and y1 > y0:
-                crop[r, y0:y1, x0:x1] = tex[y0 - y:y1 - y, x0 - x:x1 - x]
-                occ[r, y0:y1, x0:x1] = 1
-        out["occlusion_mask"] = occ
+        out["occlusion_mask"] = self._patches(p, plan, crop, out["occlusion_mask"])
         md = p["m"].double()
         for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
             kp = labels[key]
@@ -483,6 +474,31 @@ class SynthPeopleGPU:
         out["flipped"] = flip.float()
         out["index"] = p["index"].long()
         return out
+
+    def _patches(self, p, plan, crop, occ) -> torch.Tensor:
+        """pipeline.process's occlusion patch (a textured square at (x, y), clipped to the
+        crop) for every row that has one, in one pass: each row's texture resized to its own
+        side, pasted where the crop's pixel falls inside its square. Writes ``crop``; returns
+        the occlusion mask with the squares set."""
+        rows = (p["patch"][:, 2] > 0).nonzero().squeeze(1)
+        if not len(rows):
+            return occ
+        S, dev = self.config.crop_size, self.device
+        x, y, side = p["patch"][rows].long().unbind(1)
+        L = int(np.asarray(plan["patch"])[:, 2].max())  # the host's copy: no device wait
+        w = p["patch_tex"][rows].long()
+        tex = self.ops.resize_crops(self.bank, w[:, 0], w[:, 1], w[:, 2], w[:, 3], w[:, 4],
+                                    w[:, 5].bool(), side, side, L)  # R x L x L x 3
+        r = torch.arange(S, device=dev)
+        u = r[None, None, :] - x[:, None, None]  # R x 1 x S: column inside the square
+        v = r[None, :, None] - y[:, None, None]  # R x S x 1: its row
+        s = side[:, None, None]
+        inside = (u >= 0) & (u < s) & (v >= 0) & (v < s)  # R x S x S
+        flat = (torch.arange(len(rows), device=dev)[:, None, None] * L + v.clamp(0, L - 1)) * L \
+            + u.clamp(0, L - 1)
+        crop[rows] = torch.where(inside[..., None], tex.reshape(-1, 3)[flat], crop[rows])
+        occ[rows] = torch.where(inside, torch.ones_like(occ[rows]), occ[rows])
+        return occ
 
     def _body_labels(self, p, body) -> Dict[str, torch.Tensor]:
         """pipeline.transform_body: the pose from the plan, joints and translation through
