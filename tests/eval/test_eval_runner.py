@@ -171,8 +171,8 @@ def test_a_bad_fit_option_value_is_a_clean_error(tmp_path, capsys):
     from nbf import cli
     # caught before any data or network is loaded: exit 2 and a message naming the option
     assert cli.main(["eval", "--out", str(tmp_path / "e"), "--num", "1",
-                     "--fit-option", "mask=alpha"]) == 2
-    assert "--fit-option: mask must be one of" in capsys.readouterr().err
+                     "--fit-option", "lr=-1"]) == 2
+    assert "--fit-option: lr must be > 0" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()
 
 
