@@ -51,6 +51,9 @@ class DataSettings:
     num_samples: size of the synthetic index space; step t reads samples t·B … (mod this).
     seed: seed of the synthetic engine and of the shuffling of a table.
     occluder_prob: probability of random occluders per synthetic image.
+    patch_prob, patch_size: probability of a textured square occluder pasted on the crop after
+        augmentation (the AdvOcc protocol's kind of occluder) and the range of its side in
+        crop pixels (synthetic source only; 0: none).
     augment: flip / scale / rotation / colour augmentation.
     workers: DataLoader worker processes per rank (0: load in the training process).
     prefetch: batches each worker prepares ahead.
@@ -66,6 +69,8 @@ class DataSettings:
     num_samples: int = 10_000_000
     seed: int = 0
     occluder_prob: float = 0.25
+    patch_prob: float = 0.0
+    patch_size: Tuple[int, ...] = (40, 120)
     augment: bool = True
     workers: int = 4
     prefetch: int = 4
@@ -204,6 +209,16 @@ class TrainConfig:
                                           or self.data.population == "template"):
             raise ConfigError("data.engine = 'gpu' paints synthetic people: it needs "
                               "data.source = 'synth' and data.population 'train' or 'test'")
+        d = self.data
+        if not 0.0 <= d.patch_prob <= 1.0:
+            raise ConfigError(f"data.patch_prob must be in [0, 1], got {d.patch_prob}")
+        if d.patch_prob > 0 and (len(d.patch_size) != 2
+                                 or not 1 <= d.patch_size[0] <= d.patch_size[1] <= d.crop_size):
+            raise ConfigError(f"data.patch_size must be [low, high] with 1 <= low <= high <= "
+                              f"data.crop_size, got {list(d.patch_size)}")
+        if d.patch_prob > 0 and d.source != "synth":
+            raise ConfigError("data.patch_prob > 0 draws the patches' textures from the synthetic "
+                              "engine: it needs data.source = 'synth'")
         _check_choice("optim.optimizer", self.optim.optimizer, ("adam", "adamw"))
         _check_choice("optim.schedule", self.optim.schedule, ("constant", "cosine", "step"))
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))

@@ -20,9 +20,11 @@ from .config import DataSettings
 def build_dataset(cfg: DataSettings) -> Dataset:
     """The training Dataset of ``cfg`` (synthetic engine or a SPIN-style annotation table)."""
     from ..data import AugmentConfig, PipelineConfig
+    from ..data.occlusion import OcclusionConfig
 
     pipeline = PipelineConfig(crop_size=cfg.crop_size,
-                              augment=AugmentConfig() if cfg.augment else None)
+                              augment=AugmentConfig() if cfg.augment else None,
+                              occlusion=OcclusionConfig(cfg.patch_prob, tuple(cfg.patch_size)))
     if cfg.source == "synth":
         from ..data import SynthConfig, SynthPeople
 
