@@ -409,10 +409,12 @@ def add_eval_parser(subparsers) -> None:
                     help="add the methods 'constant' (the mean training skeleton, the MPJPE "
                          "to beat) and 'constant_pose' (the mean pose, the PA-MPJPE to beat), "
                          "one skeleton of synthetic train people for every image")
-    ev.add_argument("--keypoints", choices=("none", "mediapipe"), default="none",
+    ev.add_argument("--keypoints", default="none", metavar="none|mediapipe|FILE.npz",
                     help="mediapipe: also fit with 2D keypoints detected on each crop (method "
                          "fit_kp, and fit_kp_lift from the body lifted to its 3D landmarks; "
-                         "pip install \"nbf[real]\")")
+                         "pip install \"nbf[real]\"); FILE.npz: the same with the detections "
+                         "read from a file made for this draw by "
+                         "nbf.eval.keypoints.write_keypoint_file (no mediapipe needed)")
     ev.add_argument("--metric-protocol", choices=("standard", "release"), default="standard")
     ev.add_argument("--textures", default=None, metavar="DTD_ROOT",
                     help="AdvOcc / occluder textures from DTD's test categories "

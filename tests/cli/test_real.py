@@ -1,6 +1,7 @@
 """Real photographs: nbf.infer_people's geometry everywhere; the detector and ``nbf fit`` on
 real images where mediapipe is installed (``pip install ".[real]"``), skipped otherwise."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -176,3 +177,87 @@ def test_windows_cover_the_frame_with_half_overlap():
     assert {w[2] for w in f} == {544} and (0, 0, 544) in f and (544, 1376, 544) in f
     assert len(f) == 3 * 6
     assert fine_tiles(544, 960) == []  # windows would be under 384 px
+
+
+def _keypoint_entries(data, todo):
+    """File entries for (setting, index, corner) of ``data``: the truth's 24 joints
+    projected into the crop as keypoints (confidence 1) and, on the even images, 3D
+    landmarks on the truth's rooted joints (found 1); the odd images found 0."""
+    from nbf.detect import landmarks as L
+    from nbf.eval import keypoints as EK
+
+    out = []
+    for setting, i, corner in todo:
+        s = data.dataset("clean")[i]
+        kp = s["smpl_joints2d"].numpy().astype(np.float64)
+        kp[:, 2] = 1.0
+        l3 = np.zeros((33, 3))
+        j3 = s["smpl_joints3d"][:, :3].numpy()
+        for j, idx in L.JOINT_MAP:
+            l3[list(idx)] = j3[j] - j3[0]
+        out.append(dict(setting=setting, index=i, corner=corner, keypoints=kp,
+                        crop=EK.eval_crop(data, i, setting, corner, seed=5),
+                        found=float(i % 2 == 0), landmarks3d=l3))
+    return out
+
+
+def test_eval_reads_keypoints_from_a_file_made_for_its_draw(tmp_path, monkeypatch, capsys):
+    """``nbf eval --keypoints FILE.npz``: fit_kp and fit_kp_lift from the file's detections on
+    the crops the run draws (clean, and AdvOcc at the corners its search picks, rebuilt by
+    ``eval_crop``), the file's found flags counted; a file of another draw, a crop it has no
+    entry for and a crop that differs from the file's each stop the run with one line."""
+    import re
+
+    import nbf.eval.runner as runner
+    from nbf.cli import main
+    from nbf.eval import keypoints as EK
+    from nbf.model import FeatureBank, NBFNet, NetConfig
+    from nbf.model.net import PRETRAINED_FORMAT
+
+    torch.manual_seed(0)  # a random small network and bank (tests/test_eval_runner.py's)
+    cfg = NetConfig(feature_dim=8, encoder_stages=3, head_hidden=64)
+    ck = tmp_path / "tiny.pt"
+    torch.save({"format": PRETRAINED_FORMAT, "net_config": dataclasses.asdict(cfg),
+                "net": NBFNet(cfg).state_dict(),
+                "bank": FeatureBank(100, 4, 8, queue_size=16).state_dict(), "step": 0,
+                "nbv": {"num_kernels": 100, "precision": "spacing",
+                        "orientation_scheme": "paper", "num_orientations": 4}}, ck)
+    ARGS = ["--data", "synth:test", "--num", "3", "--crop-size", "64", "--fit-steps", "1,1",
+            "--batch-size", "3", "--device", "cpu", "--seed", "5", "--quiet"]
+    full = runner.advocc_grid
+    monkeypatch.setattr(runner, "advocc_grid", lambda s, c, device=None: (
+        full(s, c, device)[0][::57], full(s, c, device)[1]))  # 5 of 256 positions
+    first = tmp_path / "corners"
+    assert main(["eval", "--checkpoint", str(ck), "--protocol", "advocc80", "--ablation",
+                 "init", "--out", str(first)] + ARGS) == 0
+    z = np.load(first / "samples.npz")
+    todo = [("clean", i, (-1, -1)) for i in range(3)] + [
+        ("advocc80", int(i), tuple(int(v) for v in c))
+        for i, c in zip(z["advocc80/index"], z["advocc80/corner"])]
+    data = runner.synth_data("test", 3, 5, 64)
+    meta = dict(data="synth:test", seed=5, crop_size=64)
+    entries = _keypoint_entries(data, todo)
+    path = tmp_path / "kp.npz"
+    EK.write_keypoint_file(path, entries, meta)
+    monkeypatch.setattr(EK, "COUNTS", {"crops": 0, "found": 0})
+    out = tmp_path / "out"
+    assert main(["eval", "--checkpoint", str(ck), "--protocol", "clean", "advocc80",
+                 "--keypoints", str(path), "--out", str(out)] + ARGS) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["keypoints_found"] == {"crops": 6, "found": 4}  # images 0 and 2, twice
+    for s in ("clean", "advocc80"):
+        assert {"init", "fit", "fit_kp", "fit_kp_lift"} <= set(res["settings"][s])
+
+    for name, ents, m, match in (
+            ("seed.npz", entries, dict(meta, seed=6), r"another draw: seed 6 \(this run: 5\)"),
+            ("short.npz", entries[:-1], meta,
+             r"has no detection for the advocc80 crop of image 2 with the patch at"),
+            ("moved.npz", [dict(e, crop=np.roll(e["crop"], 16, 1)) if e["index"] == 1 else e
+                           for e in entries], meta, r"the clean crop of image 1 differs")):
+        EK.write_keypoint_file(tmp_path / name, ents, m)
+        capsys.readouterr()
+        assert main(["eval", "--checkpoint", str(ck), "--protocol", "clean", "advocc80",
+                     "--keypoints", str(tmp_path / name), "--out", str(tmp_path / name[:-4])]
+                    + ARGS) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and re.search(match, err), err

@@ -151,20 +151,27 @@ def _pipeline(cls, path, device, config, gmm):
 
 
 def keypoint_settings(args, fit_options: dict) -> dict:
-    """EvalConfig's keypoints / keypoint_weight of ``--keypoints`` (InputError naming the
-    extra when mediapipe is missing); the weight: ``--fit-option keypoint_weight`` or
-    ``nbf.detect.KEYPOINT_WEIGHT``."""
+    """EvalConfig's keypoints / keypoint_weight / keypoint_file of ``--keypoints`` (InputError
+    naming the extra when mediapipe is missing, or what is wrong with a keypoint file); the
+    weight: ``--fit-option keypoint_weight`` or ``nbf.detect.KEYPOINT_WEIGHT``."""
     source = getattr(args, "keypoints", "none") or "none"
     if source == "none":
         return {}
     from .. import detect
+    weight = float(fit_options.get("keypoint_weight", detect.KEYPOINT_WEIGHT))
+    if source != "mediapipe":
+        from .keypoints import KeypointFile
+        if not Path(source).is_file():
+            raise InputError(f"keypoints must be none, mediapipe or a keypoint file, got "
+                             f"{source!r}", arg="keypoints")
+        data = "synth:test" if args.data == "synth:" else args.data
+        kf = KeypointFile(source, data=data, seed=args.seed, crop_size=args.crop_size)
+        return dict(keypoints=source, keypoint_weight=weight, keypoint_file=kf)
     if not detect.available():
         from ..errors import InputError
         raise InputError("keypoints mediapipe: " + detect.HINT.split(": ", 1)[1],
                          arg="keypoints")
-    return dict(keypoints=source,
-                keypoint_weight=float(fit_options.get("keypoint_weight",
-                                                      detect.KEYPOINT_WEIGHT)))
+    return dict(keypoints=source, keypoint_weight=weight)
 
 
 def eval_command(args) -> int:

@@ -73,8 +73,9 @@ class EvalConfig:
     num_worst: int = NUM_WORST
     show_progress: bool = True
     baseline: bool = False
-    keypoints: str = "none"
+    keypoints: str = "none"  # "none", "mediapipe" or a keypoint file's path
     keypoint_weight: float = 1.0  # nbf.detect.KEYPOINT_WEIGHT
+    keypoint_file: Optional[object] = None  # its keypoints.KeypointFile, when a path
 
     def __post_init__(self):
         bad = [s for s in self.settings if s not in SETTINGS]
@@ -273,7 +274,8 @@ def apply_advocc(batch: _Batch, textures: torch.Tensor, model: EvalModel, settin
 
 
 def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
-                constants: Optional[Dict[str, torch.Tensor]] = None) -> Dict[str, dict]:
+                constants: Optional[Dict[str, torch.Tensor]] = None,
+                setting: str = "clean") -> Dict[str, dict]:
     """Every method's prediction on the batch: name → {joints3d [B, 14, 3], joints2d
     [B, 14, 2], occlusion [B, h, w] (fits only)}. Names: ``init``, ``fit``, ``fit_plain`` for
     the reference model, ``<model>:init`` / ``<model>:fit`` for the others, and each of
@@ -295,7 +297,8 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
         if config.keypoints != "none" and config.fits and k == 0:  # nbf.eval.keypoints
             from .keypoints import LIFT_METHOD, METHOD, fit_with_keypoints
             kp = fit_with_keypoints(pipe, batch.images, batch.intrinsics, res,
-                                    config.keypoint_weight)
+                                    config.keypoint_weight, config.keypoint_file, setting,
+                                    batch.index.cpu().numpy(), batch.corner.cpu().numpy())
             out[prefix + METHOD] = kp[METHOD]
             out[prefix + LIFT_METHOD] = kp[LIFT_METHOD]
     B = batch.images.shape[0]
@@ -394,7 +397,7 @@ def evaluate_setting(models: Sequence[EvalModel], data: EvalData, setting: str,
         _sync(device)
         t2 = time.perf_counter()
         times["search"] += t2 - t1
-        preds = run_methods(batch, models, config, constants)
+        preds = run_methods(batch, models, config, constants, setting)
         _sync(device)
         t0 = time.perf_counter()
         times["methods"] += t0 - t2
