@@ -176,7 +176,41 @@ def test_windows_cover_the_frame_with_half_overlap():
     f = fine_tiles(1088, 1920)
     assert {w[2] for w in f} == {544} and (0, 0, 544) in f and (544, 1376, 544) in f
     assert len(f) == 3 * 6
-    assert fine_tiles(544, 960) == []  # windows would be under 384 px
+    assert {w[2] for w in fine_tiles(544, 960)} == {272}
+    assert fine_tiles(500, 900) == []  # windows would be under 256 px
+
+
+def test_grey_out_paints_each_mask_dilated_and_nothing_else():
+    from nbf.detect.mediapipe_pose import GREY, MASK_DILATE, Person, _grey_out
+
+    img = np.full((200, 100, 3), 10, np.uint8)
+    mask = np.zeros((200, 100), np.float32)
+    mask[50:150, 40:60] = 0.9
+    p = Person((40.0, 50.0, 60.0, 150.0), np.zeros((33, 3)), np.zeros((33, 3)), 1.0, mask)
+    out = _grey_out(img, [p, Person(p.box, p.landmarks2d, p.landmarks3d, 1.0, None)])
+    grey = (out == GREY).all(2)
+    k = max(3, int(MASK_DILATE * 100)) | 1  # the 3 x 3 dilation: one pixel each way
+    want = np.zeros_like(grey)
+    want[50 - k // 2:150 + k // 2, 40 - k // 2:60 + k // 2] = True
+    assert np.array_equal(grey, want)
+    assert (out[~grey] == 10).all() and (img == 10).all()  # the input is left as it was
+
+
+@needs_mediapipe
+def test_photographs_find_the_person_behind_and_the_small_one():
+    """The photo search (fine windows, a greyed-out round, each person confirmed): the
+    background woman at the left edge of the test image (a quarter of its height), whom the
+    video search misses, is found, and nobody else."""
+    import cv2
+
+    img = cv2.imread(str(ASSETS / "two_people_640.jpg"))
+    video = detect.load_detector()(img)
+    photo = detect.load_detector(fine=True)(img)
+    assert len(video) == 2 and len(photo) == 3
+    x0, y0, x1, y1 = photo[0].box
+    assert x1 < 60 and 80 < y0 < y1 < 270  # her box, left of the man
+    for a, b in zip(photo[1:], video):
+        assert np.allclose(a.box, b.box, atol=8)
 
 
 def _keypoint_entries(data, todo):

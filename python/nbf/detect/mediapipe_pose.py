@@ -41,6 +41,23 @@ MASK_THRESHOLD = 0.5
 # two detections whose landmarks agree to this fraction of the box height are one person
 DUPLICATE_DISTANCE = 0.15
 DUPLICATE_OVERLAP = 0.5
+# A fine window's detection counts only if its box is at least this fraction of the window's
+# side tall: the windows are there for people who fill them; on the gallery every detection
+# below 0.45 of the side was clutter (ceiling cameras, paper, windows, cables: 0.14-0.45) and
+# the one person they find fills 0.88.
+FINE_MIN_FILL = 0.5
+# Each person is confirmed by the detector again on a square crop around the box (this many
+# times its longer side, shown at CONFIRM_SIZE pixels): people are found again there, clutter
+# that fired once mostly is not.
+CONFIRM_MARGIN = 1.4
+CONFIRM_SIZE = 512
+# Photographs are searched again with the people found so far greyed out (their masks,
+# dilated by MASK_DILATE of their box height), up to this many times: a person behind
+# another is otherwise merged with them into one detection. What the grey shapes make the
+# detector see is dropped by the confirmation, which runs on the original image.
+MASK_ROUNDS = 2
+MASK_DILATE = 0.03
+GREY = 127
 
 
 @dataclass(frozen=True)
@@ -97,8 +114,11 @@ def pose_bundle() -> bytes:
 
 class PoseDetector:
     """Every person of a BGR image (``__call__``), left to right. ``masks``: keep each
-    person's segmentation mask in the result. ``fine``: also search ``fine_tiles`` (people a
-    quarter of a large frame's height; about 6× the detection time of a 1088 × 1920 frame)."""
+    person's segmentation mask in the result. ``fine`` (photographs): also search
+    ``fine_tiles`` (people a quarter of the frame's height) and, up to ``MASK_ROUNDS`` times,
+    the image with the people found so far greyed out (a person behind another); about 10×
+    the detection time of the video search (0.9-2.3 s for a 960 px photograph on the CPU).
+    Every person is ``confirmed`` on the original image."""
 
     def __init__(self, max_people: int = MAX_PEOPLE, min_confidence: float = MIN_CONFIDENCE,
                  masks: bool = False, fine: bool = False):
@@ -123,17 +143,56 @@ class PoseDetector:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"image must be uint8 [H, W, 3] BGR, got {image_bgr.dtype} "
                              f"{image_bgr.shape}")
-        H, W = image_bgr.shape[:2]
-        found = self._detect(image_bgr, 0, 0, W, H)
-        for x, y, side in tiles(W, H) + (fine_tiles(W, H) if self.fine else []):
-            found += [p for p in self._detect(image_bgr[y:y + side, x:x + side], x, y, W, H)
-                      if not _cut(p, (x, y, x + side, y + side), W, H)]
-        people = dedupe(found)
+        people = self._search(image_bgr, image_bgr)
+        for _ in range(MASK_ROUNDS if self.fine else 0):
+            more = [p for p in self._search(_grey_out(image_bgr, people), image_bgr)
+                    if not any(same_person(p, k) for k in people)]
+            if not more:
+                break
+            people += more
         if not self.masks:
             people = [replace(p, mask=None) for p in people]
         return sorted(people, key=lambda p: p.box[0])
 
-    def _detect(self, image_bgr: np.ndarray, x: int, y: int, W: int, H: int) -> List[Person]:
+    def _search(self, image_bgr: np.ndarray, original: np.ndarray) -> List[Person]:
+        """The people of one image: the whole image, ``tiles``, ``fine_tiles`` (when
+        ``fine``), one detection a person, each ``confirmed`` on ``original``."""
+        H, W = image_bgr.shape[:2]
+        found = self._detect(image_bgr, 0, 0, W, H)
+        for x, y, side in tiles(W, H):
+            found += [p for p in self._detect(image_bgr[y:y + side, x:x + side], x, y, W, H)
+                      if not _cut(p, (x, y, x + side, y + side), W, H)]
+        for x, y, side in fine_tiles(W, H) if self.fine else []:
+            found += [p for p in self._detect(image_bgr[y:y + side, x:x + side], x, y, W, H)
+                      if not _cut(p, (x, y, x + side, y + side), W, H)
+                      and p.box[3] - p.box[1] >= FINE_MIN_FILL * side]
+        return [p for p in dedupe(found) if self.confirmed(original, p)]
+
+    def confirmed(self, image_bgr: np.ndarray, person: Person) -> bool:
+        """Whether the detector finds ``person`` again (``same_person`` by landmarks) on the
+        square crop around its box (``CONFIRM_MARGIN``), resized to ``CONFIRM_SIZE``."""
+        import cv2
+
+        H, W = image_bgr.shape[:2]
+        x0, y0, x1, y1 = person.box
+        half = CONFIRM_MARGIN * max(x1 - x0, y1 - y0) / 2
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        X0, Y0 = int(max(cx - half, 0)), int(max(cy - half, 0))
+        X1, Y1 = int(min(cx + half, W)), int(min(cy + half, H))
+        k = CONFIRM_SIZE / max(X1 - X0, Y1 - Y0)
+        sub = cv2.resize(image_bgr[Y0:Y1, X0:X1], (round((X1 - X0) * k), round((Y1 - Y0) * k)),
+                         interpolation=cv2.INTER_CUBIC if k > 1 else cv2.INTER_AREA)
+        h, w = sub.shape[:2]
+        for q in self._detect(np.ascontiguousarray(sub), 0, 0, w, h, masks=False):
+            l2 = q.landmarks2d.copy()  # crop pixel centres → image pixel centres
+            l2[:, 0] = (l2[:, 0] + 0.5) * (X1 - X0) / w - 0.5 + X0
+            l2[:, 1] = (l2[:, 1] + 0.5) * (Y1 - Y0) / h - 0.5 + Y0
+            if same_person(replace(person, mask=None), replace(q, landmarks2d=l2, box=person.box)):
+                return True
+        return False
+
+    def _detect(self, image_bgr: np.ndarray, x: int, y: int, W: int, H: int,
+                masks: bool = True) -> List[Person]:
         """The people of one window of the image (its corner at x, y) in image pixels."""
         import mediapipe as mp
 
@@ -157,7 +216,7 @@ class PoseDetector:
             if score < MIN_SCORE:
                 continue
             mask = None
-            if m is not None:
+            if m is not None and masks:
                 mask = np.zeros((H, W), np.float32)
                 mask[y:y + h, x:x + w] = np.asarray(m.numpy_view(), np.float32).reshape(h, w)
             try:
@@ -176,11 +235,10 @@ class PoseDetector:
         self.close()
 
 
-def fine_tiles(W: int, H: int, min_side: int = 384) -> List[Tuple[int, int, int]]:
+def fine_tiles(W: int, H: int, min_side: int = 256) -> List[Tuple[int, int, int]]:
     """Square windows (x, y, side) of half the shorter edge, stepping half a side both ways
     (none when that side would be under ``min_side`` pixels): people a quarter of the
-    frame's height, whom the whole image and ``tiles`` show too small. Smaller windows
-    (256 px) also fired on image edges and clutter in the gallery's 960 px frames."""
+    frame's height, whom the whole image and ``tiles`` show too small."""
     side = min(W, H) // 2
     if side < min_side:
         return []
@@ -242,6 +300,21 @@ def _cut(person: Person, window, W: int, H: int, margin: float = 0.02) -> bool:
     m = margin * max(x1 - x0, y1 - y0)
     return bool((x0 > 0 and lo[0] < x0 + m) or (y0 > 0 and lo[1] < y0 + m)
                 or (x1 < W and hi[0] > x1 - m) or (y1 < H and hi[1] > y1 - m))
+
+
+def _grey_out(image_bgr: np.ndarray, people: List[Person]) -> np.ndarray:
+    """The image with each person's mask (dilated by ``MASK_DILATE`` of their box height)
+    painted ``GREY``."""
+    import cv2
+
+    out = image_bgr.copy()
+    for p in people:
+        if p.mask is None:
+            continue
+        k = max(3, int(MASK_DILATE * (p.box[3] - p.box[1]))) | 1
+        m = cv2.dilate((p.mask > MASK_THRESHOLD).astype(np.uint8), np.ones((k, k), np.uint8))
+        out[m > 0] = GREY
+    return out
 
 
 def _mask_box(mask: np.ndarray, box) -> Optional[Tuple[float, float, float, float]]:
