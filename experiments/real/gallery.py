@@ -24,6 +24,13 @@ from nbf.infer import load_pipeline
 
 MAX_BYTES = 150_000
 HEIGHT = 360
+# People in each gallery image with at least half of their body inside it, counted by eye
+# (sports2d frame 200: the crouching man and two people about 35 px tall in a doorway at the
+# back). Not counted: in cam01's top-left crop the man's hip and leg at the lower edge, in
+# sports2d frame 200 a strip of a woman walking out at the left edge.
+PRESENT = {"astronaut": 1, "cameraman": 1, "grace_hopper": 1, "pose2sim_multi_cam01": 3,
+           "pose2sim_multi_cam01_background": 1, "pose2sim_multi_cam03": 2,
+           "pose2sim_multi_cam04": 2, "sports2d_f050": 2, "sports2d_f200": 3}
 
 
 def sheet(overlay: np.ndarray, panels) -> np.ndarray:
@@ -69,7 +76,7 @@ def main():
     t0 = time.time()
     IP.fit_people_paths(pipe, det, args.gallery, fits, None, args.start, show_progress=False)
     seconds = time.time() - t0
-    people = []
+    people, counts = [], {}
     for img in sorted(Path(args.gallery).iterdir()):
         recs = sorted(fits.glob(f"{img.stem}_person*.json"))
         panels = [cv2.imread(str(r.with_suffix(".png"))) for r in recs]
@@ -81,12 +88,13 @@ def main():
                                score=rec.get("detection", {}).get("score"),
                                start=rec["fit"]["start"], loss=rec["fit"]["loss"],
                                **rec.get("checks", {})))
+        counts[img.stem] = dict(found=len(recs), present=PRESENT.get(img.stem))
         print(f"{img.name}: {len(recs)} people, {size / 1000:.0f} KB", flush=True)
     kp = np.array([p.get("keypoint_error_box", np.nan) for p in people])
     ex = np.array([p["angle_excess_deg"] for p in people])
     out = dict(command=" ".join(sys.argv), start=args.start, keypoints=args.keypoints,
                keypoint_weight=pipe.fitter.config.keypoint_weight, seconds=round(seconds, 1),
-               people=people, median_keypoint_error_box=float(np.nanmedian(kp)),
+               people=people, counts=counts, median_keypoint_error_box=float(np.nanmedian(kp)),
                people_within_5pct=int(np.sum(kp <= 0.05)), num_people=len(people),
                max_angle_excess_deg=float(ex.max()) if len(ex) else 0.0,
                starts_kept={s: sum(p["start"] == s for p in people)
