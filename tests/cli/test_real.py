@@ -244,6 +244,7 @@ def test_eval_reads_keypoints_from_a_file_made_for_its_draw(tmp_path, monkeypatc
 
     import nbf.eval.runner as runner
     from nbf.cli import main
+    from nbf.errors import InputError
     from nbf.eval import keypoints as EK
     from nbf.model import FeatureBank, NBFNet, NetConfig
     from nbf.model.net import PRETRAINED_FORMAT
@@ -282,6 +283,10 @@ def test_eval_reads_keypoints_from_a_file_made_for_its_draw(tmp_path, monkeypatc
     for s in ("clean", "advocc80"):
         assert {"init", "fit", "fit_kp", "fit_kp_lift"} <= set(res["settings"][s])
 
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    for junk in (tmp_path / "junk.npz", first / "samples.npz"):  # not a file, another file
+        with pytest.raises(InputError, match=r"not a keypoint file of nbf eval"):
+            EK.KeypointFile(junk)
     for name, ents, m, match in (
             ("seed.npz", entries, dict(meta, seed=6), r"another draw: seed 6 \(this run: 5\)"),
             ("short.npz", entries[:-1], meta,

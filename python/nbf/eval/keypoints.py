@@ -151,12 +151,13 @@ class KeypointFile:
                  crop_size: Optional[int] = None):
         self.path = str(path)
         try:
-            z = dict(np.load(path, allow_pickle=False))
+            with np.load(path, allow_pickle=False) as f:
+                z = dict(f)
             self.meta = {k: z.pop(f"meta_{k}").item() for k in FILE_META}
             self._keys = {(str(s), int(i), int(c[0]), int(c[1])): n for n, (s, i, c) in
                           enumerate(zip(z["setting"], z["index"], z["corner"]))}
             self._z = {k: z[k] for k in ("fingerprint", "keypoints", "found", "landmarks3d")}
-        except (OSError, ValueError, KeyError) as err:
+        except Exception as err:  # np.load's many ways to fail on a file of another kind
             raise InputError(f"keypoints {path}: not a keypoint file of nbf eval "
                              f"(nbf.eval.keypoints.write_keypoint_file): {err}",
                              arg="keypoints") from None
