@@ -10,7 +10,7 @@ final loss. Paired per person, 95 % bootstrap intervals of each configuration's 
 difference to the reference (weight 0, regression start).
 
     python experiments/real/ab_gallery.py GALLERY_DIR OUT.json [--weights 0,0.01,0.1,1]
-        [--starts regression,lift,both] [--steps-scale F] [--all]
+        [--starts regression,lift,both] [--lrs 0.002,0.01] [--steps-scale F] [--all]
 """
 
 import argparse
@@ -65,10 +65,11 @@ def main():
     ap.add_argument("--weights", default="0,0.01,0.1,1")
     ap.add_argument("--starts", default="regression,lift,both")
     ap.add_argument("--steps-scale", type=float, default=1.0)
+    ap.add_argument("--lrs", default=None, help="fitter learning rates (default nbf fit's)")
     ap.add_argument("--all", action="store_true", help="also fit on all keypoints")
     args = ap.parse_args()
     torch.manual_seed(0)
-    det = load_detector()
+    det = load_detector(fine=True)  # nbf fit's search of photographs
     pipe = load_pipeline(None, "cpu", args.steps_scale)
     base_cfg = pipe.fitter.config
     people = []
@@ -76,34 +77,35 @@ def main():
         people += IP.detect_people(det, read_image(f), None, f.stem, str(f), True)
     print(f"{len(people)} people", flush=True)
     results = {}
-    for start in args.starts.split(","):
-        for w in (float(x) for x in args.weights.split(",")):
-            pipe.fitter.config = replace(base_cfg, keypoint_weight=w)
-            t0 = time.time()
-            held = np.zeros((2, len(people)))
-            for k, names in enumerate(FOLDS):
-                parts = [held_out(p, names) for p in people]
-                res = IP.fit_people(pipe, [a for a, _ in parts], start)
-                held[k] = [score(p, h, res.out.fit.joints[i])
-                           for i, (p, (_, h)) in enumerate(zip(people, parts))]
-            checks = [{}] * len(people)
-            res = None
-            if args.all:
-                res = IP.fit_people(pipe, people, start)
-                checks = [IP.person_checks(p, res.out.fit.joints[i], res.out.fit.body_pose[i])
-                          for i, p in enumerate(people)]
-            key = f"{start}/w={w:g}"
-            results[key] = dict(
-                held_out=np.nanmean(held, 0).tolist(),
-                all_kp=[c.get("keypoint_error_box", np.nan) for c in checks],
-                angle_excess=[c.get("angle_excess_deg", np.nan) for c in checks],
-                start_kept=res.start if res else None,
-                seconds=time.time() - t0)
-            r = results[key]
-            print(f"{key:22s} held-out {np.nanmean(r['held_out']):.4f} "
-                  f"(median {np.nanmedian(r['held_out']):.4f})  all {np.nanmedian(r['all_kp']):.4f}"
-                  f"  angle>lim max {np.nanmax(r['angle_excess'] + [0]):.1f}  {r['seconds']:.0f}s",
-                  flush=True)
+    lrs = [float(x) for x in args.lrs.split(",")] if args.lrs else [base_cfg.lr]
+    for start, lr, w in ((s, lr, float(w)) for s in args.starts.split(",") for lr in lrs
+                         for w in args.weights.split(",")):
+        pipe.fitter.config = replace(base_cfg, keypoint_weight=w, lr=lr)
+        t0 = time.time()
+        held = np.zeros((2, len(people)))
+        for k, names in enumerate(FOLDS):
+            parts = [held_out(p, names) for p in people]
+            res = IP.fit_people(pipe, [a for a, _ in parts], start)
+            held[k] = [score(p, h, res.out.fit.joints[i])
+                       for i, (p, (_, h)) in enumerate(zip(people, parts))]
+        checks = [{}] * len(people)
+        res = None
+        if args.all:
+            res = IP.fit_people(pipe, people, start)
+            checks = [IP.person_checks(p, res.out.fit.joints[i], res.out.fit.body_pose[i])
+                      for i, p in enumerate(people)]
+        key = f"{start}/w={w:g}" + (f"/lr={lr:g}" if args.lrs else "")
+        results[key] = dict(
+            held_out=np.nanmean(held, 0).tolist(),
+            all_kp=[c.get("keypoint_error_box", np.nan) for c in checks],
+            angle_excess=[c.get("angle_excess_deg", np.nan) for c in checks],
+            start_kept=res.start if res else None,
+            seconds=time.time() - t0)
+        r = results[key]
+        print(f"{key:22s} held-out {np.nanmean(r['held_out']):.4f} "
+              f"(median {np.nanmedian(r['held_out']):.4f})  all {np.nanmedian(r['all_kp']):.4f}"
+              f"  angle>lim max {np.nanmax(r['angle_excess'] + [0]):.1f}  {r['seconds']:.0f}s",
+              flush=True)
     ref = results.get("regression/w=0")
     summary = {}
     for key, r in results.items():

@@ -66,13 +66,16 @@ def main():
     ap.add_argument("--start", default=IP.DEFAULT_START)
     ap.add_argument("--keypoints", default="mediapipe")
     ap.add_argument("--steps-scale", type=float, default=1.0)
+    ap.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
+                    help="a FitConfig field over nbf fit's (e.g. lr=0.01; numbers only)")
     args = ap.parse_args()
+    extra = [(k, float(v)) for k, v in (o.split("=", 1) for o in args.fit_option)]
     fits, docs = Path(args.fits), Path(args.docs)
     fits.mkdir(parents=True, exist_ok=True)
     docs.mkdir(parents=True, exist_ok=True)
     det = IP.use_detector(args.keypoints)
     pipe = load_pipeline(None, "cpu", args.steps_scale,
-                         options=IP.keypoint_options([], det))
+                         options=IP.keypoint_options(extra, det))
     t0 = time.time()
     IP.fit_people_paths(pipe, det, args.gallery, fits, None, args.start, show_progress=False)
     seconds = time.time() - t0
@@ -93,7 +96,7 @@ def main():
     kp = np.array([p.get("keypoint_error_box", np.nan) for p in people])
     ex = np.array([p["angle_excess_deg"] for p in people])
     out = dict(command=" ".join(sys.argv), start=args.start, keypoints=args.keypoints,
-               keypoint_weight=pipe.fitter.config.keypoint_weight, seconds=round(seconds, 1),
+               keypoint_weight=pipe.fitter.config.keypoint_weight, lr=pipe.fitter.config.lr, seconds=round(seconds, 1),
                people=people, counts=counts, median_keypoint_error_box=float(np.nanmedian(kp)),
                people_within_5pct=int(np.sum(kp <= 0.05)), num_people=len(people),
                max_angle_excess_deg=float(ex.max()) if len(ex) else 0.0,
