@@ -62,7 +62,7 @@ def main():
             print(f"{k + 1}/{len(todo)} crops", flush=True)
     EK.write_keypoint_file(args.out, entries, meta)
     n = max(len(todo), 1)
-    found = {s: (sum(e["found"] for e in entries if e["setting"] == s),
+    found = {s: (int(sum(float(e["found"]) for e in entries if e["setting"] == s)),
                  sum(e["setting"] == s for e in entries)) for s in {e["setting"] for e in entries}}
     print(f"{len(todo)} crops detected: {1000 * t_detect / n:.1f} ms a crop to detect, "
           f"{1000 * t_render / n:.1f} ms to draw; found (people, crops): {found}; "
