@@ -66,10 +66,12 @@ def main():
     ap.add_argument("--starts", default="regression,lift,both")
     ap.add_argument("--steps-scale", type=float, default=1.0)
     ap.add_argument("--lrs", default=None, help="fitter learning rates (default nbf fit's)")
+    ap.add_argument("--masks", default="0", help="0, 1 or 0,1: the fit sees the features "
+                    "outside each person's mask as background (infer_people.mask_features)")
     ap.add_argument("--all", action="store_true", help="also fit on all keypoints")
     args = ap.parse_args()
     torch.manual_seed(0)
-    det = load_detector(fine=True)  # nbf fit's search of photographs
+    det = load_detector(fine=True, masks=True)  # nbf fit's search of photographs
     pipe = load_pipeline(None, "cpu", args.steps_scale)
     base_cfg = pipe.fitter.config
     people = []
@@ -78,23 +80,25 @@ def main():
     print(f"{len(people)} people", flush=True)
     results = {}
     lrs = [float(x) for x in args.lrs.split(",")] if args.lrs else [base_cfg.lr]
-    for start, lr, w in ((s, lr, float(w)) for s in args.starts.split(",") for lr in lrs
-                         for w in args.weights.split(",")):
+    masks = [bool(int(x)) for x in args.masks.split(",")]
+    for start, lr, w, pm in ((s, lr, float(w), m) for s in args.starts.split(",") for lr in lrs
+                             for w in args.weights.split(",") for m in masks):
         pipe.fitter.config = replace(base_cfg, keypoint_weight=w, lr=lr)
         t0 = time.time()
         held = np.zeros((2, len(people)))
         for k, names in enumerate(FOLDS):
             parts = [held_out(p, names) for p in people]
-            res = IP.fit_people(pipe, [a for a, _ in parts], start)
+            res = IP.fit_people(pipe, [a for a, _ in parts], start, person_masks=pm)
             held[k] = [score(p, h, res.out.fit.joints[i])
                        for i, (p, (_, h)) in enumerate(zip(people, parts))]
         checks = [{}] * len(people)
         res = None
         if args.all:
-            res = IP.fit_people(pipe, people, start)
+            res = IP.fit_people(pipe, people, start, person_masks=pm)
             checks = [IP.person_checks(p, res.out.fit.joints[i], res.out.fit.body_pose[i])
                       for i, p in enumerate(people)]
-        key = f"{start}/w={w:g}" + (f"/lr={lr:g}" if args.lrs else "")
+        key = f"{start}/w={w:g}" + (f"/lr={lr:g}" if args.lrs else "") + (
+            f"/mask={int(pm)}" if len(masks) > 1 else "")
         results[key] = dict(
             held_out=np.nanmean(held, 0).tolist(),
             all_kp=[c.get("keypoint_error_box", np.nan) for c in checks],

@@ -35,6 +35,10 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 FEATURE_STRIDE = 4  # the feature map's stride (nbf.model.unet.OUTPUT_STRIDE)
 SMOOTH_WINDOW = 5  # frames of the centred moving average of a video's trajectory
 DEFAULT_START = "lift"
+# The fit sees the features outside each detected person's mask as background
+# (mask_features): on the gallery's 14 people it ends nearer held-out keypoints, by 0.10
+# points of the box height [0.04, 0.20] (experiments/real/).
+PERSON_MASKS = True
 TRACK_REACH = 0.6  # or when its centre moved less than this × its height (track_affinity)
 TRACK_IOU = 0.3  # a person continues a track of the previous frame when their boxes overlap so
 
@@ -178,13 +182,38 @@ def crop_keypoints(p: PersonCrop) -> np.ndarray:
     return kp
 
 
+def mask_features(features: torch.Tensor, background: torch.Tensor,
+                  people: Sequence[PersonCrop]) -> torch.Tensor:
+    """Features [B, D, h, w] with the feature-map pixels outside each person's segmentation
+    mask (warped into the crop, dilated one feature pixel) set to the background feature
+    [D]: the mask as evidence that those pixels are background. People without a mask are
+    left as they are."""
+    import cv2
+
+    out = features.clone()
+    B, D, h, w = features.shape
+    for i, p in enumerate(people):
+        mask = getattr(p.person, "mask", None)
+        if mask is None:
+            continue
+        S = p.crop.image.shape[0]
+        m = cv2.warpAffine(mask.astype(np.float32), p.crop.affine, (S, S), flags=cv2.INTER_LINEAR)
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA) > 0.5
+        m = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        outside = torch.from_numpy(~m).to(features.device)
+        out[i][:, outside] = background.to(out)[:, None]
+    return out
+
+
 def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression",
-               previous: Optional[Sequence[Optional[dict]]] = None) -> PeopleOutput:
+               previous: Optional[Sequence[Optional[dict]]] = None,
+               person_masks: bool = PERSON_MASKS) -> PeopleOutput:
     """Regression and fit of a batch of people, with their keypoints where they have them.
 
     start: ``START_MODES``; previous: per person a start carried over from the previous
     video frame (dict of go [3, 3], bp [23, 3, 3]; the translation is re-solved on this
-    frame's keypoints) or None."""
+    frame's keypoints) or None; person_masks: the fit sees the features outside each
+    detection's mask as background (``mask_features``)."""
     from .camera import feature_map_intrinsics
     from .data.pipeline import normalize_image
     from .fit.pipeline import PipelineOutput
@@ -216,7 +245,10 @@ def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression"
     if previous is not None and any(p is not None for p in previous):
         begin = _with_previous(pipeline, begin, previous, people, reg)
         names = [("previous" if previous[i] is not None else nm) for i, nm in enumerate(names)]
-    res = pipeline.fitter.fit(feats, Kf, begin["global_orient"], begin["body_pose"], reg.betas,
+    obs = feats
+    if person_masks:
+        obs = mask_features(feats, pipeline.bank.background_feature(), people)
+    res = pipeline.fitter.fit(obs, Kf, begin["global_orient"], begin["body_pose"], reg.betas,
                               begin["transl"], keypoints=kp)
     return PeopleOutput(PipelineOutput(init=reg, fit=res, features=feats), lifted, names)
 
@@ -532,7 +564,7 @@ def use_detector(keypoints: str):
             raise InputError("keypoints mediapipe: " + detect.HINT.split(": ", 1)[1],
                              arg="keypoints")
         return None
-    return detect.load_detector()
+    return detect.load_detector(masks=PERSON_MASKS)
 
 
 def hint_missing(log=print) -> None:

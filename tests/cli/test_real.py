@@ -300,3 +300,36 @@ def test_eval_reads_keypoints_from_a_file_made_for_its_draw(tmp_path, monkeypatc
                     + ARGS) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and re.search(match, err), err
+
+
+def test_mask_features_sets_the_background_outside_the_person_only():
+    """A person whose mask is the left half of the image: in the crop (the image scaled by
+    0.77 into its middle), feature columns well inside the mask keep their features, those
+    right of it and on the padding beyond the image's left edge get the background feature;
+    a person without a mask is unchanged."""
+    from nbf.detect.mediapipe_pose import Person
+
+    img = np.zeros((320, 320, 3), np.uint8)
+    crop = make_crop(img, (0, 0, 320, 320))
+    mask = np.zeros((320, 320), np.float32)
+    mask[:, :160] = 1.0
+    p = Person((0.0, 0.0, 320.0, 320.0), np.zeros((33, 3)), np.zeros((33, 3)), 1.0, mask)
+    people = [IP.PersonCrop(crop, p, None), IP.PersonCrop(crop, None, None)]
+    torch.manual_seed(0)
+    f = torch.randn(2, 8, 80, 80)
+    bg = torch.nn.functional.normalize(torch.randn(8), dim=0)
+    out = IP.mask_features(f, bg, people)
+    # feature pixel j ↔ image x (or y) = ((j + 0.5) · 4 − 0.5 − a02) / a00: the mask, x in
+    # [0, 160) and y in [0, 320), is columns 9.2–39.4 and rows 9.2–79; one feature pixel on
+    # each side is left to the resize and the dilation
+    a00, a02 = crop.affine[0, 0], crop.affine[0, 2]
+    x = ((np.arange(80) + 0.5) * IP.FEATURE_STRIDE - 0.5 - a02) / a00
+    m = 8 / a00  # two feature pixels in image pixels
+    band = lambda lo, hi: (x > lo + m) & (x < hi - m)  # noqa: E731
+    far = lambda lo, hi: (x < lo - m) | (x > hi + m)  # noqa: E731
+    inside = torch.from_numpy(band(0, 320)[:, None] & band(0, 160)[None])
+    outside = torch.from_numpy(far(0, 320)[:, None] | far(0, 160)[None])
+    assert inside.sum() > 1000 and outside.sum() > 3000
+    assert torch.equal(out[0][:, inside], f[0][:, inside])
+    assert torch.equal(out[0][:, outside], bg[:, None].expand(8, int(outside.sum())))
+    assert torch.equal(out[1], f[1])
