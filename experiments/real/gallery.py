@@ -96,7 +96,8 @@ def main():
     kp = np.array([p.get("keypoint_error_box", np.nan) for p in people])
     ex = np.array([p["angle_excess_deg"] for p in people])
     out = dict(command=" ".join(sys.argv), start=args.start, keypoints=args.keypoints,
-               keypoint_weight=pipe.fitter.config.keypoint_weight, lr=pipe.fitter.config.lr, seconds=round(seconds, 1),
+               keypoint_weight=pipe.fitter.config.keypoint_weight, lr=pipe.fitter.config.lr,
+               seconds=round(seconds, 1),
                people=people, counts=counts, median_keypoint_error_box=float(np.nanmedian(kp)),
                people_within_5pct=int(np.sum(kp <= 0.05)), num_people=len(people),
                max_angle_excess_deg=float(ex.max()) if len(ex) else 0.0,

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from pathlib import Path
 from typing import Optional
 
 import numpy as np
