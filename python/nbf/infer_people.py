@@ -36,8 +36,9 @@ FEATURE_STRIDE = 4  # the feature map's stride (nbf.model.unet.OUTPUT_STRIDE)
 SMOOTH_WINDOW = 5  # frames of the centred moving average of a video's trajectory
 DEFAULT_START = "lift"
 # The fit sees the features outside each detected person's mask as background
-# (mask_features): on the gallery's 14 people it ends nearer held-out keypoints, by 0.10
-# points of the box height [0.04, 0.20] (experiments/real/).
+# (mask_features): on the gallery's 14 people it ends nearer held-out keypoints for 12 of 14,
+# by 0.10 points of the box height (95 % [-0.22, +0.02]; [-0.20, -0.04] with the network
+# before; experiments/real/).
 PERSON_MASKS = True
 TRACK_REACH = 0.6  # or when its centre moved less than this × its height (track_affinity)
 TRACK_IOU = 0.3  # a person continues a track of the previous frame when their boxes overlap so
