@@ -1,0 +1,29 @@
+"""``nbf demo``: regression and fitting on the shipped held-out people."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _run(args: argparse.Namespace) -> int:
+    from nbf.demo import run_demo
+
+    run_demo(args.out, checkpoint=args.checkpoint, steps_scale=args.steps_scale,
+             num=args.num, device=args.device)
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    demo = subparsers.add_parser(
+        "demo", help="regression + fitting on shipped held-out people, with their errors")
+    demo.add_argument("--out", default="nbf_demo", help="output folder (default nbf_demo)")
+    demo.add_argument("--checkpoint", default=None,
+                      help="network file (export_pretrained); default: the shipped network, "
+                           "or, when none is shipped, the fitter alone on oracle features")
+    demo.add_argument("--steps-scale", type=float, default=None,
+                      help="multiply the fitting steps (default: 0.5 on the CPU for a fast demo, "
+                           "1 on a GPU: the release's 40 + 80)")
+    demo.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    demo.add_argument("--num", type=int, default=None,
+                      help="only the first NUM shipped samples (default: all 4)")
+    demo.set_defaults(func=_run)
