@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -308,22 +307,3 @@ def _write_png(path: Path, image: np.ndarray) -> None:
 
     if not cv2.imwrite(str(path), image):
         raise OSError(f"could not write {path}")
-
-
-def main_fit(args) -> int:
-    """The ``nbf fit`` handler: exit 0 when every image was fitted, 1 when some were skipped,
-    2 when none could be (the message says why)."""
-    done, skipped = fit_paths(args.input, args.out, args.checkpoint, args.boxes, args.device,
-                              args.batch_size, args.steps_scale, args.focal,
-                              show_progress=not args.quiet,
-                              log=lambda m: print(m, file=sys.stderr),
-                              schedule=args.fit_schedule, options=args.fit_option,
-                              gmm=args.gmm, keypoints=getattr(args, "keypoints", "none"),
-                              start=getattr(args, "start", None),
-                              every=getattr(args, "every", 1),
-                              max_frames=getattr(args, "max_frames", None))
-    print(f"fitted {done} image(s) into {args.out}" +
-          (f"; skipped {skipped} (see above)" if skipped else ""))
-    if done == 0:
-        return 2
-    return 1 if skipped else 0

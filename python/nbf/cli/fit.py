@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 # nbf.fit.FIT_SCHEDULES' names, spelt out so `nbf --help` imports no torch (a test checks them)
 FIT_SCHEDULES = ("release", "transl")
@@ -13,9 +14,22 @@ FIT_STARTS = ("regression", "lift")
 
 
 def _run(args: argparse.Namespace) -> int:
-    from nbf.infer import main_fit
+    """Exit 0 when every image was fitted, 1 when some were skipped, 2 when none could be
+    (the message says why)."""
+    from nbf.infer import fit_paths
 
-    return main_fit(args)
+    done, skipped = fit_paths(args.input, args.out, args.checkpoint, args.boxes, args.device,
+                              args.batch_size, args.steps_scale, args.focal,
+                              show_progress=not args.quiet,
+                              log=lambda m: print(m, file=sys.stderr),
+                              schedule=args.fit_schedule, options=args.fit_option,
+                              gmm=args.gmm, keypoints=args.keypoints, start=args.start,
+                              every=args.every, max_frames=args.max_frames)
+    print(f"fitted {done} image(s) into {args.out}" +
+          (f"; skipped {skipped} (see above)" if skipped else ""))
+    if done == 0:
+        return 2
+    return 1 if skipped else 0
 
 
 def _fit_option(text: str):
