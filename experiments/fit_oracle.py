@@ -36,7 +36,7 @@ from nbf.camera import feature_map_intrinsics, intrinsics_from_matrix
 from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
-from nbf.eval.command import fit_config
+from nbf.eval.evaluation import fit_config
 from nbf.fit.pipeline import NBFPipeline
 from nbf.fit.priors import project
 from nbf.model.unet import OUTPUT_STRIDE

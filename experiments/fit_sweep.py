@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from nbf.cli import build_parser
-from nbf.eval.command import eval_fit_config
+from nbf.cli.eval import eval_options
+from nbf.eval.evaluation import eval_fit_config
 from nbf.eval.report import paired_difference
 from nbf.eval.runner import EvalConfig, EvalModel, evaluate_setting, setting_metrics, synth_data
 from nbf.fit.pipeline import NBFPipeline
@@ -63,7 +64,8 @@ VARIANTS = {"release": RELEASE_ARGS, "default": [],
 
 def variant_config(args: list, device: torch.device):
     """The FitConfig that `nbf eval` builds from the arguments ``args`` on ``device``."""
-    return eval_fit_config(build_parser().parse_args(["eval", "--out", "-"] + args), device)
+    return eval_fit_config(eval_options(build_parser().parse_args(["eval", "--out", "-"] + args)),
+                           device)
 
 
 def main() -> None:

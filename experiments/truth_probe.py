@@ -46,7 +46,7 @@ from nbf.data.progress import progress
 from nbf.data.synth import SynthConfig, SynthPeople
 from nbf.eval import evaluate_joints, procrustes_rotation_deg
 from nbf.metrics import mid_hip
-from nbf.eval.command import fit_config
+from nbf.eval.evaluation import fit_config
 from nbf.eval.report import paired_difference
 from nbf.fit import Fitter, load_gmm_prior, parse_fit_option
 from nbf.fit.likelihood import background_score

@@ -14,7 +14,7 @@ import nbf.eval.runner as runner
 from nbf.cli import main
 from nbf.data.occlusion import Patch
 from nbf.eval import evaluate_joints
-from nbf.eval.command import parse_checkpoints
+from nbf.eval.evaluation import parse_checkpoints
 from nbf.eval.report import FIG_JOINTS, FIG_OCCLUDER, FIG_WORST
 from nbf.model import FeatureBank, NBFNet, NetConfig
 from nbf.model.net import PRETRAINED_FORMAT
@@ -114,7 +114,7 @@ def test_advocc_patch_is_on_the_grid_and_hides_its_joints(run):
 def test_shards_and_batches_do_not_change_the_result(run, tmp_path, thin_grid):
     """Strided shards of 2 ranks, merged, and another batch size give the same per-sample
     arrays as the CLI run (AdvOcc textures depend on (seed, image) only)."""
-    from nbf.eval.command import fit_config
+    from nbf.eval.evaluation import fit_config
     from nbf.fit.pipeline import NBFPipeline
 
     cfg = dataclasses.replace(fit_config("1,1"), cuda_graph=False)
@@ -150,7 +150,7 @@ def test_bad_arguments_are_named():
 
 
 def test_fit_schedule_and_steps_make_the_stages():
-    from nbf.eval.command import fit_config
+    from nbf.eval.evaluation import fit_config
     from nbf.fit import RELEASE_STAGES, TRANSL_STAGES
     assert fit_config(None).stages == RELEASE_STAGES
     assert fit_config(None, "transl").stages == TRANSL_STAGES
@@ -167,6 +167,24 @@ def test_fit_schedule_and_steps_make_the_stages():
     assert cli.FIT_SCHEDULES == tuple(FIT_SCHEDULES)
 
 
+def test_the_options_defaults_are_the_commands():
+    # EvalOptions spells out nbf eval's defaults (the library imports no argparse): they must
+    # agree, and every flag of the command must reach an option
+    from nbf import cli
+    from nbf.cli.eval import eval_options
+    from nbf.eval.evaluation import EvalOptions
+    assert eval_options(cli.build_parser().parse_args(["eval", "--out", "o"])) == \
+        EvalOptions(out="o")
+    args = cli.build_parser().parse_args(["eval", "--out", "o", "--num", "7", "--baseline",
+                                          "--fit-option", "lr=0.5", "--quiet"])
+    opts = eval_options(args)
+    assert (opts.num, opts.baseline, opts.fit_option, opts.show_progress) == \
+        (7, True, (("lr", 0.5),), False)
+    flags = {a.dest for a in cli._subparser(cli.build_parser(), args)._actions} - {"help"}
+    fields = {f.name for f in dataclasses.fields(EvalOptions)}
+    assert flags - fields == {"quiet"} and fields - flags == {"show_progress", "argv"}
+
+
 def test_a_bad_fit_option_value_is_a_clean_error(tmp_path, capsys):
     from nbf import cli
     # caught before any data or network is loaded: exit 2 and a message naming the option
@@ -180,7 +198,7 @@ def test_fit_search_picks_the_position_the_fit_does_worst_on(tmp_path, thin_grid
     """--search fit: the chosen corner is the argmax over positions of the fit's MPJPE on the
     joints left visible, recomputed here from fits of all the pasted crops."""
     from nbf.data.pipeline import normalize_batch
-    from nbf.eval.command import fit_config
+    from nbf.eval.evaluation import fit_config
     from nbf.fit.pipeline import NBFPipeline
 
     cfg = dataclasses.replace(fit_config("1,1"), cuda_graph=False)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from nbf.cli import build_parser
-from nbf.eval.command import fit_config
+from nbf.eval.evaluation import fit_config
 from nbf.fit.fitter import RELEASE_FIT, FitConfig
 
 ROOT = Path(__file__).resolve().parents[2]

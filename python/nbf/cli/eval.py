@@ -1,4 +1,5 @@
-"""``nbf eval``: MPJPE / PA-MPJPE / PCKh of regression and fitting under occlusion."""
+"""``nbf eval``: MPJPE / PA-MPJPE / PCKh of regression and fitting under occlusion; the
+evaluation itself is :func:`nbf.eval.evaluation.evaluate`, given :func:`eval_options`."""
 
 from __future__ import annotations
 
@@ -13,10 +14,32 @@ EVAL_SEARCHES = ("regression", "fit")
 EVAL_ABLATIONS = ("init", "plain")
 
 
-def _run(args: argparse.Namespace) -> int:
-    from nbf.eval.command import eval_command
+def eval_options(args: argparse.Namespace):
+    """The ``nbf.eval.evaluation.EvalOptions`` of parsed ``nbf eval`` arguments."""
+    from nbf.eval.evaluation import EvalOptions
 
-    return eval_command(args)
+    return EvalOptions(
+        out=args.out, checkpoint=tuple(args.checkpoint or ()), data=args.data,
+        protocol=tuple(args.protocol), num=args.num, seed=args.seed, batch_size=args.batch_size,
+        device=args.device, search=args.search, search_chunk=args.search_chunk,
+        ablation=tuple(args.ablation or ()), baseline=args.baseline, keypoints=args.keypoints,
+        metric_protocol=args.metric_protocol, textures=args.textures, crop_size=args.crop_size,
+        fit_steps=args.fit_steps, fit_schedule=args.fit_schedule,
+        fit_option=tuple(args.fit_option), gmm=args.gmm, workers=args.workers,
+        show_progress=not args.quiet, argv=tuple(getattr(args, "argv", ())))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from nbf.eval.evaluation import evaluate
+    from nbf.eval.report import markdown_table
+
+    done = evaluate(eval_options(args))
+    if done is None:  # not rank 0: rank 0 writes and prints
+        return 0
+    results, paths = done
+    print("\n".join(markdown_table(results)))
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
 
 
 def add_parser(subparsers) -> None:

@@ -1,4 +1,5 @@
-"""``nbf eval`` from parsed arguments: models, data, run, outputs (rank 0 writes)."""
+"""One evaluation from its options (``nbf eval``'s, as :class:`EvalOptions`): the options
+checked before any work, the models and data loaded, the run, the report (rank 0 writes)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import platform
 import shlex
 import subprocess
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -19,6 +20,37 @@ from ..loading import load_gmm
 from .runner import EvalConfig, EvalModel, dist_info, run_evaluation, synth_data, table_data
 
 DEFAULT_MODEL_NAME = "main"
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """What one evaluation compares, on which data, how. The fields are ``nbf eval``'s flags
+    (``batch_size``: ``--batch-size``), so an error naming a field names the flag too; the
+    defaults are the command's."""
+
+    out: str  # the report's folder
+    checkpoint: Tuple[str, ...] = ()  # FILE or NAME=FILE each; none: the shipped network
+    data: str = "synth:test"  # synth:POPULATION or an mmhuman3d / SPIN .npz
+    protocol: Tuple[str, ...] = ("clean",)  # occlusion settings (runner.SETTINGS)
+    num: Optional[int] = None  # images (synthetic: 500; a table: all rows)
+    seed: int = 1000
+    batch_size: int = 16
+    device: Optional[str] = None  # cpu or cuda (None: cuda if available)
+    search: str = "regression"  # how the AdvOcc position is found (runner.SEARCHES)
+    search_chunk: int = 64
+    ablation: Tuple[str, ...] = ()  # runner.ABLATIONS
+    baseline: bool = False  # add the constant-skeleton methods
+    keypoints: str = "none"  # none, mediapipe or a keypoint file
+    metric_protocol: str = "standard"
+    textures: Optional[str] = None  # DTD's root (None: the procedural test families)
+    crop_size: int = 320
+    fit_steps: Optional[str] = None  # "N1,N2" (None: the release's)
+    fit_schedule: str = "release"
+    fit_option: Tuple[Tuple[str, Any], ...] = ()  # FitConfig fields (key, value)
+    gmm: Optional[str] = None  # an SMPLify-format GMM pose prior file
+    workers: int = 0
+    show_progress: bool = True
+    argv: Tuple[str, ...] = ()  # the command's arguments, quoted in the report
 
 
 def parse_checkpoints(entries: Optional[Sequence[str]]) -> List[Tuple[str, Optional[str]]]:
@@ -86,24 +118,24 @@ def check_data_spec(spec: str) -> None:
                          arg="data")
 
 
-def check_eval_args(args) -> None:
-    """Every ``nbf eval`` argument that can be checked without work, checked (InputError,
-    CheckpointError, OutputError): nothing runs, and nothing is written, for a bad one."""
+def check_options(opts: EvalOptions) -> None:
+    """Every option that can be checked without work, checked (InputError, CheckpointError,
+    OutputError): nothing runs, and nothing is written, for a bad one."""
     for name, low in (("num", 1), ("batch_size", 1), ("search_chunk", 1), ("workers", 0)):
-        v = getattr(args, name, None)
+        v = getattr(opts, name)
         if v is not None and v < low:
             raise InputError(f"{name} must be >= {low}, got {v}", arg=name)
-    check_crop_size(args.crop_size)
-    check_data_spec(args.data)
-    if args.textures and not Path(args.textures).is_dir():
-        raise InputError(f"textures {args.textures} is not a folder (DTD's root)",
+    check_crop_size(opts.crop_size)
+    check_data_spec(opts.data)
+    if opts.textures and not Path(opts.textures).is_dir():
+        raise InputError(f"textures {opts.textures} is not a folder (DTD's root)",
                          arg="textures")
-    if args.device is not None:
-        check_device(args.device)
-    for _, path in parse_checkpoints(args.checkpoint):
+    if opts.device is not None:
+        check_device(opts.device)
+    for _, path in parse_checkpoints(opts.checkpoint):
         if path is not None:
             check_network_file(path)
-    check_output_folder(args.out)
+    check_output_folder(opts.out)
 
 
 def git_commit() -> str:
@@ -125,12 +157,12 @@ def device_name(device: torch.device) -> str:
     return f"CPU {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
 
 
-def eval_fit_config(args, device: torch.device):
-    """The FitConfig of parsed ``nbf eval`` arguments (--fit-steps, --fit-schedule,
-    --fit-option) on ``device`` (no CUDA graphs off CUDA)."""
-    fcfg = fit_config(args.fit_steps, args.fit_schedule)
+def eval_fit_config(opts: EvalOptions, device: torch.device):
+    """The FitConfig of ``opts`` (fit_steps, fit_schedule, fit_option) on ``device`` (no CUDA
+    graphs off CUDA)."""
+    fcfg = fit_config(opts.fit_steps, opts.fit_schedule)
     try:
-        fcfg = replace(fcfg, **dict(getattr(args, "fit_option", None) or ()))
+        fcfg = replace(fcfg, **dict(opts.fit_option))
     except ValueError as err:  # FitConfig's own checks (e.g. lr=-1): a clean message
         raise InputError(f"fit_option: {err}", arg="fit_option") from None
     if device.type != "cuda":
@@ -150,11 +182,11 @@ def _pipeline(cls, path, device, config, gmm):
                               f"truncated or another format): {err}", arg="checkpoint") from None
 
 
-def keypoint_settings(args, fit_options: dict) -> dict:
-    """EvalConfig's keypoints / keypoint_weight / keypoint_file of ``--keypoints`` (InputError
+def keypoint_settings(opts: EvalOptions, fit_options: dict) -> dict:
+    """EvalConfig's keypoints / keypoint_weight / keypoint_file of ``opts.keypoints`` (InputError
     naming the extra when mediapipe is missing, or what is wrong with a keypoint file); the
-    weight: ``--fit-option keypoint_weight`` or ``nbf.detect.KEYPOINT_WEIGHT``."""
-    source = getattr(args, "keypoints", "none") or "none"
+    weight: the fit option keypoint_weight or ``nbf.detect.KEYPOINT_WEIGHT``."""
+    source = opts.keypoints or "none"
     if source == "none":
         return {}
     from .. import detect
@@ -164,8 +196,8 @@ def keypoint_settings(args, fit_options: dict) -> dict:
         if not Path(source).is_file():
             raise InputError(f"keypoints must be none, mediapipe or a keypoint file, got "
                              f"{source!r}", arg="keypoints")
-        data = "synth:test" if args.data == "synth:" else args.data
-        kf = KeypointFile(source, data=data, seed=args.seed, crop_size=args.crop_size)
+        data = "synth:test" if opts.data == "synth:" else opts.data
+        kf = KeypointFile(source, data=data, seed=opts.seed, crop_size=opts.crop_size)
         return dict(keypoints=source, keypoint_weight=weight, keypoint_file=kf)
     if not detect.available():
         from ..errors import InputError
@@ -174,38 +206,40 @@ def keypoint_settings(args, fit_options: dict) -> dict:
     return dict(keypoints=source, keypoint_weight=weight)
 
 
-def eval_command(args) -> int:
+def evaluate(opts: EvalOptions) -> Optional[Tuple[Dict[str, dict], Dict[str, Path]]]:
+    """Run the evaluation ``opts`` describes and write its report into ``opts.out``. Returns
+    (results by setting, the report's files) on rank 0, None on the other ranks."""
     from ..fit.pipeline import NBFPipeline
     from .report import write_report
 
-    check_eval_args(args)
+    check_options(opts)
     rank, world = dist_info()
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
-    fcfg = eval_fit_config(args, device)
-    fit_options = dict(getattr(args, "fit_option", None) or ())
-    ckpts = parse_checkpoints(args.checkpoint)
-    gmm_path = getattr(args, "gmm", None)
+    fcfg = eval_fit_config(opts, device)
+    fit_options = dict(opts.fit_option)
+    ckpts = parse_checkpoints(opts.checkpoint)
+    gmm_path = opts.gmm
     gmm = load_gmm(gmm_path, device) if gmm_path else None
     models = [EvalModel(n, _pipeline(NBFPipeline, p, device, fcfg, gmm)) for n, p in ckpts]
-    data = load_data(args.data, args.num, args.seed, args.crop_size, args.textures)
-    cfg = EvalConfig(settings=tuple(args.protocol), metric_protocol=args.metric_protocol,
-                     batch_size=args.batch_size, search=args.search,
-                     search_chunk=args.search_chunk, ablations=tuple(args.ablation or ()),
-                     seed=args.seed, num_workers=args.workers,
-                     show_progress=not args.quiet and rank == 0,
-                     baseline=bool(getattr(args, "baseline", False)),
-                     **keypoint_settings(args, fit_options))
+    data = load_data(opts.data, opts.num, opts.seed, opts.crop_size, opts.textures)
+    cfg = EvalConfig(settings=tuple(opts.protocol), metric_protocol=opts.metric_protocol,
+                     batch_size=opts.batch_size, search=opts.search,
+                     search_chunk=opts.search_chunk, ablations=tuple(opts.ablation or ()),
+                     seed=opts.seed, num_workers=opts.workers,
+                     show_progress=opts.show_progress and rank == 0,
+                     baseline=bool(opts.baseline),
+                     **keypoint_settings(opts, fit_options))
     t0 = time.perf_counter()
     prefix = f"torchrun --nproc_per_node {world} -m nbf" if world > 1 else "nbf"
-    meta = dict(command=f"{prefix} " + shlex.join(getattr(args, "argv", [])),
+    meta = dict(command=f"{prefix} " + shlex.join(opts.argv),
                 commit=git_commit(), device=device_name(device), torch=torch.__version__,
-                world_size=world, data=data.name, num_images=data.num_samples, seed=args.seed,
-                crop_size=data.crop_size, metric_protocol=args.metric_protocol,
-                search=args.search, ablations=list(cfg.ablations), baseline=cfg.baseline,
+                world_size=world, data=data.name, num_images=data.num_samples, seed=opts.seed,
+                crop_size=data.crop_size, metric_protocol=opts.metric_protocol,
+                search=opts.search, ablations=list(cfg.ablations), baseline=cfg.baseline,
                 keypoints=cfg.keypoints, keypoint_weight=cfg.keypoint_weight,
-                textures=args.textures or "procedural test families",
+                textures=opts.textures or "procedural test families",
                 fit_steps=[s.steps for s in fcfg.stages],
                 fit_stages=[list(s.params) for s in fcfg.stages],
                 fit_options=fit_options, gmm=gmm_path,
@@ -213,19 +247,15 @@ def eval_command(args) -> int:
 
     def write_partial(done: dict) -> None:  # after each setting but the last
         if len(done) < len(cfg.settings):
-            write_report(args.out, done, dict(meta, total_seconds=round(
+            write_report(opts.out, done, dict(meta, total_seconds=round(
                 time.perf_counter() - t0, 1), unfinished=[s for s in cfg.settings
                                                           if s not in done]))
 
     results = run_evaluation(models, data, cfg, device, rank, world, on_setting=write_partial)
     if rank != 0:
-        return 0
+        return None
     meta["total_seconds"] = round(time.perf_counter() - t0, 1)
     if cfg.keypoints != "none":
         from .keypoints import COUNTS
         meta["keypoints_found"] = dict(COUNTS)  # crops with a person detected, all settings
-    paths = write_report(args.out, results, meta)
-    from .report import markdown_table
-    print("\n".join(markdown_table(results)))
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
-    return 0
+    return results, write_report(opts.out, results, meta)
