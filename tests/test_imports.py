@@ -5,7 +5,8 @@ of nbf (the renderer knows nothing about bodies).
 
 The package is in layers: the core (body, nbv, model, fit, data, camera, detect, metrics, ...)
 imports no application; an application (inference: infer, infer_people, demo, panels; train;
-eval) imports the core only, never another application; the commands (cli) sit on top.
+eval) imports the core only, never another application; the commands (cli) sit on top and
+are the only modules that read argparse, besides a few module entry points.
 
 The imports are read from the source (every `import` and `from` statement, at the top of a
 module or inside a function), so a lazy import is caught as well as a module-level one."""
@@ -99,6 +100,10 @@ APPLICATIONS = {
     "eval": ("nbf.eval",),
 }
 COMMANDS = ("nbf.cli", "nbf.__main__")
+#: modules run as scripts (``python -m nbf.body.build_template``) that parse their own
+#: arguments; every other reader of argparse is a command
+ENTRY_POINTS = {"nbf.baseline", "nbf.body.build_population", "nbf.body.build_template",
+                "nbf.data.demo_samples", "nbf.nbv.export"}
 
 
 def _module_name(path: Path) -> str:
@@ -196,3 +201,10 @@ def test_the_layer_walk_finds_a_crossing(tmp_path):
         PACKAGE = saved
     assert [t for _, t, _ in crossing] == ["nbf.infer"] * 3
     assert [t for _, t, _ in upward] == ["nbf.eval.command"]
+
+
+def test_only_the_commands_and_entry_points_read_argparse():
+    readers = {_module_name(p) for p in PACKAGE.rglob("*.py")
+               if "argparse" in {name for _, name in _imports(p)}}
+    assert {"nbf.cli", "nbf.cli.fit", "nbf.cli.eval"} <= readers  # the walk sees them
+    assert {m for m in readers if _layer(m) != "commands"} == ENTRY_POINTS
