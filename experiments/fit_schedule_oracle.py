@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from nbf.data.demo_samples import load_samples
-from nbf.demo import _metrics, oracle_problem
+from nbf.inference.demo import _metrics, oracle_problem
 from nbf.fit import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Fitter
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))  # the bench helpers

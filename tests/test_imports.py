@@ -4,9 +4,9 @@ script's folder on sys.path), nor puts either folder on sys.path; and nbf_ext im
 of nbf (the renderer knows nothing about bodies).
 
 The package is in layers: the core (body, nbv, model, fit, data, camera, detect, metrics, ...)
-imports no application; an application (inference: infer, infer_people, demo, panels; train;
-eval) imports the core only, never another application; the commands (cli) sit on top and
-are the only modules that read argparse, besides a few module entry points.
+imports no application; an application (inference, train, eval) imports the core only, never
+another application; the commands (cli) sit on top and are the only modules that read
+argparse, besides a few module entry points.
 
 The imports are read from the source (every `import` and `from` statement, at the top of a
 module or inside a function), so a lazy import is caught as well as a module-level one."""
@@ -95,7 +95,7 @@ PACKAGE = ROOT / "python"
 #: The applications, by the modules (or packages) that make each; every other nbf module is
 #: core, except the commands, which may import every application.
 APPLICATIONS = {
-    "inference": ("nbf.infer", "nbf.infer_people", "nbf.demo", "nbf.panels"),
+    "inference": ("nbf.inference",),
     "train": ("nbf.train",),
     "eval": ("nbf.eval",),
 }
@@ -185,11 +185,12 @@ def test_the_layer_walk_finds_a_crossing(tmp_path):
     pkg = tmp_path / "nbf"
     (pkg / "eval").mkdir(parents=True)
     (pkg / "fit").mkdir()
-    for f in ("__init__.py", "infer.py", "eval/__init__.py", "fit/__init__.py"):
+    (pkg / "inference").mkdir()
+    for f in ("__init__.py", "inference/__init__.py", "eval/__init__.py", "fit/__init__.py"):
         (pkg / f).write_text("")
     (pkg / "eval" / "command.py").write_text(
-        "def f():\n    from ..infer import load_gmm\n    import nbf.infer\n"
-        "    from nbf import infer\n    from . import runner\n")
+        "def f():\n    from ..inference import load_gmm\n    import nbf.inference\n"
+        "    from nbf import inference\n    from . import runner\n")
     (pkg / "fit" / "probe.py").write_text("from nbf.eval import command\n")
     global PACKAGE
     saved, PACKAGE = PACKAGE, tmp_path
@@ -199,7 +200,7 @@ def test_the_layer_walk_finds_a_crossing(tmp_path):
         upward = _layer_violations(pkg / "fit" / "probe.py", modules)
     finally:
         PACKAGE = saved
-    assert [t for _, t, _ in crossing] == ["nbf.infer"] * 3
+    assert [t for _, t, _ in crossing] == ["nbf.inference"] * 3
     assert [t for _, t, _ in upward] == ["nbf.eval.command"]
 
 

@@ -18,9 +18,9 @@ import numpy as np
 import torch
 
 from nbf.data.demo_samples import load_samples
-from nbf.demo import DEMO_STEPS_SCALE, _intrinsics, _metrics
+from nbf.inference.demo import DEMO_STEPS_SCALE, _intrinsics, _metrics
 from nbf.fit import FitConfig
-from nbf.infer import Crop, load_pipeline, run_crops
+from nbf.inference.images import Crop, load_pipeline, run_crops
 
 from oracle_ab import parse_arm
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from nbf.data.demo_samples import load_samples
-from nbf.demo import _metrics, oracle_problem
+from nbf.inference.demo import _metrics, oracle_problem
 from nbf.fit import TRANSL_STAGES, FitConfig, Fitter
 
 from oracle_ab import parse_arm

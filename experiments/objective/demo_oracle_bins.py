@@ -5,7 +5,7 @@ orientation-bin scheme, both schedules, no flip check:
 """
 import sys, time, functools, numpy as np, torch
 torch.set_num_threads(1)
-import nbf.demo as demo
+import nbf.inference.demo as demo
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 from nbf.data.demo_samples import load_samples
 from nbf.fit import RELEASE_STAGES, TRANSL_STAGES, FitConfig, Fitter

@@ -22,9 +22,9 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from nbf import infer_people as IP
+from nbf.inference import people as IP
 from nbf.detect import load_detector
-from nbf.infer import load_pipeline, list_images, read_image
+from nbf.inference.images import load_pipeline, list_images, read_image
 
 FOLDS = ({"left_elbow", "right_elbow", "left_knee", "right_knee", "neck"},
          {"left_wrist", "right_wrist", "left_ankle", "right_ankle", "head", "left_hip",

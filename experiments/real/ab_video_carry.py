@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nbf import infer_people as IP
-from nbf.infer import load_pipeline
+from nbf.inference import people as IP
+from nbf.inference.images import load_pipeline
 
 
 def main():

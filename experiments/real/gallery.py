@@ -19,8 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nbf import infer_people as IP
-from nbf.infer import load_pipeline
+from nbf.inference import people as IP
+from nbf.inference.images import load_pipeline
 
 MAX_BYTES = 150_000
 HEIGHT = 360

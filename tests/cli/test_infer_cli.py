@@ -12,7 +12,7 @@ import torch
 from nbf.cli import main
 from nbf.data.demo_samples import load_samples
 from nbf.baseline import constant_pose, constant_skeleton
-from nbf.infer import InputError, load_boxes, make_crop
+from nbf.inference.images import InputError, load_boxes, make_crop
 from nbf.model import FeatureBank, NBFNet, NetConfig
 from nbf.model.net import PRETRAINED_FORMAT
 
@@ -139,7 +139,7 @@ def test_bad_inputs_give_a_clear_error(case, pattern, checkpoint, images, tmp_pa
 
 
 def test_api_rejects_a_wrong_crop_size(checkpoint):
-    from nbf.infer import load_pipeline
+    from nbf.inference.images import load_pipeline
 
     pipe = load_pipeline(str(checkpoint), steps_scale=0.02)
     with pytest.raises(ValueError, match="multiple of 32"):
@@ -149,7 +149,7 @@ def test_api_rejects_a_wrong_crop_size(checkpoint):
 
 
 def test_fit_schedule_reaches_the_pipeline(checkpoint, images, tmp_path, monkeypatch):
-    import nbf.infer as infer
+    import nbf.inference.images as infer
     from nbf.fit import TRANSL_STAGES
 
     seen = []
@@ -171,7 +171,7 @@ def test_fit_schedule_reaches_the_pipeline(checkpoint, images, tmp_path, monkeyp
 
 
 def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatch, capsys):
-    import nbf.infer as infer
+    import nbf.inference.images as infer
 
     seen = []
     real = infer.load_pipeline
@@ -196,7 +196,7 @@ def test_fit_options_reach_the_pipeline(checkpoint, images, tmp_path, monkeypatc
 def test_gmm_file_reaches_the_fitter(checkpoint, images, tmp_path, monkeypatch):
     import pickle
 
-    import nbf.infer as infer
+    import nbf.inference.images as infer
 
     means = np.zeros((2, 69))
     means[1, 5] = 1.0
@@ -257,7 +257,7 @@ def test_demo_without_a_network_says_so_and_uses_oracle_features(tmp_path, monke
     import nbf.model.net as net
 
     monkeypatch.setattr(net, "PRETRAINED_PATH", tmp_path / "none.pt")
-    from nbf.demo import run_demo
+    from nbf.inference.demo import run_demo
 
     res = run_demo(str(tmp_path / "demo"), steps_scale=0.05, num=2)
     text = capsys.readouterr().out

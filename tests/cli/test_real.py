@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from nbf import detect
-from nbf import infer_people as IP
-from nbf.infer import make_crop
+from nbf.inference import people as IP
+from nbf.inference.images import make_crop
 
 ASSETS = Path(__file__).parents[1] / "assets"
 needs_mediapipe = pytest.mark.skipif(not detect.available(),
@@ -88,7 +88,7 @@ def test_person_checks_keypoint_error_and_angle_excess():
 
 
 def test_keypoints_mediapipe_without_it_names_the_extra(monkeypatch):
-    from nbf.infer import InputError
+    from nbf.inference.images import InputError
 
     monkeypatch.setattr(detect, "available", lambda: False)
     with pytest.raises(InputError, match=r"nbf\[real\]"):

@@ -6,7 +6,7 @@ import argparse
 
 
 def _run(args: argparse.Namespace) -> int:
-    from nbf.demo import run_demo
+    from nbf.inference.demo import run_demo
 
     run_demo(args.out, checkpoint=args.checkpoint, steps_scale=args.steps_scale,
              num=args.num, device=args.device)

@@ -16,7 +16,7 @@ FIT_STARTS = ("regression", "lift")
 def _run(args: argparse.Namespace) -> int:
     """Exit 0 when every image was fitted, 1 when some were skipped, 2 when none could be
     (the message says why)."""
-    from nbf.infer import fit_paths
+    from nbf.inference.images import fit_paths
 
     done, skipped = fit_paths(args.input, args.out, args.checkpoint, args.boxes, args.device,
                               args.batch_size, args.steps_scale, args.focal,

@@ -26,8 +26,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .errors import InputError
-from .infer import Crop, make_crop, result_records
+from ..errors import InputError
+from .images import Crop, make_crop, result_records
 
 KEYPOINT_SOURCES = ("none", "mediapipe")
 START_MODES = ("regression", "lift")
@@ -79,7 +79,7 @@ def feature_keypoints(keypoints: np.ndarray, affine: np.ndarray,
 
 def project_to_image(joints: torch.Tensor, crop: Crop) -> np.ndarray:
     """Camera-frame joints [J, 3] of a crop's fit → image pixels [J, 2]."""
-    from .fit.priors import project
+    from ..fit.priors import project
 
     K = torch.as_tensor(crop.intrinsics, dtype=torch.float64)[None]
     uv = project(joints.detach().cpu().double()[None], K)[0].numpy()
@@ -91,7 +91,7 @@ def project_to_image(joints: torch.Tensor, crop: Crop) -> np.ndarray:
 def detect_people(detector, image: np.ndarray, focal, name: str, source: str,
                   keypoints: bool) -> List[PersonCrop]:
     """One ``PersonCrop`` per detected person, left to right (``NAME_personK``)."""
-    from .detect import smpl_keypoints
+    from ..detect import smpl_keypoints
 
     if detector is None:  # no detector: the whole image, as without people found
         return [PersonCrop(make_crop(image, None, focal, name=name, source=source), None, None)]
@@ -148,8 +148,8 @@ def lifted_start(pipeline, people: Sequence[PersonCrop], betas: torch.Tensor,
     """The start lifted to each person's 3D landmarks (``nbf.detect.lift``), placed in the
     crop's camera by its 2D keypoints; a person without landmarks keeps ``fallback``'s
     (the regression's) pose and translation."""
-    from .detect import smpl_points3d
-    from .detect.lift import lift_pose, solve_translation
+    from ..detect import smpl_points3d
+    from ..detect.lift import lift_pose, solve_translation
 
     dev = pipeline.device
     have = [i for i, p in enumerate(people) if p.person is not None and p.keypoints is not None]
@@ -215,9 +215,9 @@ def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression"
     video frame (dict of go [3, 3], bp [23, 3, 3]; the translation is re-solved on this
     frame's keypoints) or None; person_masks: the fit sees the features outside each
     detection's mask as background (``mask_features``)."""
-    from .camera import feature_map_intrinsics
-    from .data.pipeline import normalize_image
-    from .fit.pipeline import PipelineOutput
+    from ..camera import feature_map_intrinsics
+    from ..data.pipeline import normalize_image
+    from ..fit.pipeline import PipelineOutput
 
     if start not in START_MODES:
         raise InputError(f"start must be one of {START_MODES}, got {start!r}", arg="start")
@@ -257,7 +257,7 @@ def fit_people(pipeline, people: Sequence[PersonCrop], start: str = "regression"
 def _with_previous(pipeline, start: dict, previous, people, reg) -> dict:
     """``start`` with each person's pose replaced by the previous frame's fit where there
     is one, the translation re-solved on this frame's keypoints (or the regression's)."""
-    from .detect.lift import solve_translation
+    from ..detect.lift import solve_translation
 
     go, bp, tr = start["global_orient"].clone(), start["body_pose"].clone(), start["transl"].clone()
     for i, prev in enumerate(previous):
@@ -280,7 +280,7 @@ def person_checks(p: PersonCrop, joints: torch.Tensor, body_pose: torch.Tensor) 
     of the fitted joints' projections to the confident keypoints (visibility ≥ 0.5),
     ``keypoint_error_box`` that over the box height, ``angle_excess_deg`` the largest excess
     of a joint angle beyond ``nbf.body.constants.ANGLE_LIMITS_DEG`` (0: inside)."""
-    from .fit import priors as P
+    from ..fit import priors as P
 
     lim = P.angle_limits_radians(torch.float64)
     e = P.matrix_to_euler_xyz(body_pose.detach().cpu().double())
@@ -313,7 +313,7 @@ def people_records(people: Sequence[PersonCrop], res: PeopleOutput) -> List[dict
                                 "landmarks2d": r(p.person.landmarks2d),
                                 "landmarks3d": r(p.person.landmarks3d, 4)}
         if res.lifted is not None:
-            from .infer import _pose_dict
+            from .images import _pose_dict
 
             L = res.lifted
             f, S = float(p.crop.intrinsics[0]), p.crop.image.shape[0]
@@ -332,7 +332,7 @@ _BODY = {}
 
 def _posed(go, bp, betas, transl):
     """Joints [24, 3] and LSP-14 [14, 3] of a pose through the template body model."""
-    from .body import load_template
+    from ..body import load_template
 
     body = _BODY.setdefault("template", load_template())
     with torch.no_grad():
@@ -349,7 +349,7 @@ def whole_image_overlay(nbv, image: np.ndarray, people: Sequence[PersonCrop], fi
     labelled with its index."""
     import cv2
 
-    from .nbv.export import limb_colors
+    from ..nbv.export import limb_colors
     from .panels import OVERLAY_ALPHA
 
     H, W = image.shape[:2]
@@ -396,7 +396,7 @@ def fit_image_people(pipeline, detector, path: Path, out: Path, focal, keypoints
                      start: str, batch_size: int = 4, stem: Optional[str] = None) -> int:
     """Detect, fit and write one image's people (module doc). Returns the people fitted
     (0: nobody found; only ``NAME.png`` is written then)."""
-    from .infer import read_image
+    from .images import read_image
     from .panels import fit_panel
 
     image = read_image(path)
@@ -553,7 +553,7 @@ def use_detector(keypoints: str):
     """The detector ``--keypoints`` asks for: "auto" (mediapipe when installed, else none;
     ``hint_missing`` says how to get it), "mediapipe" (InputError naming the extra when
     missing) or "none". Returns a detector or None."""
-    from . import detect
+    from .. import detect
 
     if keypoints not in KEYPOINT_SOURCES + ("auto",):
         raise InputError(f"keypoints must be one of {KEYPOINT_SOURCES}, got {keypoints!r}",
@@ -570,7 +570,7 @@ def use_detector(keypoints: str):
 
 def hint_missing(log=print) -> None:
     """Say once per process how to get people found, when the detector is not installed."""
-    from . import detect
+    from .. import detect
 
     if not detect.available():
         detect.hint_once(log)
@@ -579,7 +579,7 @@ def hint_missing(log=print) -> None:
 def keypoint_options(options, detector) -> list:
     """``--fit-option`` pairs with the keypoint weight of real photographs
     (``nbf.detect.KEYPOINT_WEIGHT``) added when keypoints are used and the user set none."""
-    from .detect import KEYPOINT_WEIGHT
+    from ..detect import KEYPOINT_WEIGHT
 
     options = list(options)
     if detector is not None and not any(k == "keypoint_weight" for k, _ in options):
@@ -594,7 +594,7 @@ def fit_people_paths(pipeline, detector, target, out: Path, focal, start: str,
     video. Returns (images or frames done, skipped)."""
     from tqdm import tqdm
 
-    from .infer import list_images, output_names
+    from .images import list_images, output_names
 
     target = Path(target)
     if detector is not None:  # the finer windows for photographs, not for every video frame

@@ -106,9 +106,9 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
 # ---------------------------------------------------------------------------- the two modes
 
 def _network_mode(samples, path, scale, device, log):
-    from nbf.infer import Crop, run_crops
+    from nbf.inference.images import Crop, run_crops
     from nbf.loading import load_pipeline
-    from nbf.panels import fit_panel
+    from nbf.inference.panels import fit_panel
 
     pipe = load_pipeline(path, device, scale)
     crops = [Crop(s["image"], _intrinsics(s["K"]), np.eye(3)[:2], None, f"sample_{n}",
@@ -175,7 +175,7 @@ def oracle_problem(samples) -> OracleProblem:
 def _oracle_mode(samples, scale, log):
     from nbf.fit import TRANSL_STAGES, FitConfig, Fitter
     from nbf.loading import scale_steps
-    from nbf.panels import panel
+    from nbf.inference.panels import panel
 
     o = oracle_problem(samples)
     nbv, go, bp0, tr0, betas = o.nbv, o.global_orient, o.body_pose0, o.transl0, o.betas
@@ -267,7 +267,7 @@ def _baseline(samples) -> dict:
 
 
 def _with_notes(rows, crops, metrics):
-    from nbf.panels import label
+    from nbf.inference.panels import label
 
     S = crops[0].image.shape[0]
     out = []
@@ -283,7 +283,7 @@ def _with_notes(rows, crops, metrics):
 def _report(samples, metrics, mode, header, rows, out, start, log) -> DemoResult:
     import cv2
 
-    from nbf.panels import label
+    from nbf.inference.panels import label
 
     log(f"{'sample':<10}{'occluder':<12}{'init MPJPE':>11}{'PA':>7}{'fit MPJPE':>11}{'PA':>7}"
         "   (mm, standard protocol, LSP-14)")

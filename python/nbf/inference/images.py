@@ -234,14 +234,14 @@ def fit_paths(target, out_dir, checkpoint=None, boxes_file=None, device="cpu", b
     reported and skipped. Returns (images done, images skipped)."""
     from tqdm import tqdm
 
-    from nbf.panels import fit_panel
+    from nbf.inference.panels import fit_panel
 
     if batch_size < 1:
         raise InputError(f"batch_size must be >= 1, got {batch_size}", arg="batch_size")
     if focal is not None and not focal > 0:
         raise InputError(f"focal must be > 0, got {focal}", arg="focal")
     check_output_folder(out_dir, "out_dir")
-    from nbf import infer_people
+    from nbf.inference import people as infer_people
 
     if boxes_file is None or infer_people.is_video(target):  # people found (nbf.infer_people)
         detector = infer_people.use_detector(keypoints)
