@@ -95,7 +95,9 @@ PACKAGE = ROOT / "python"
 #: The applications, by the modules (or packages) that make each; every other nbf module is
 #: core, except the commands, which may import every application.
 APPLICATIONS = {
-    "inference": ("nbf.inference",),
+    # the package and the documented names that alias its modules
+    "inference": ("nbf.inference", "nbf.infer", "nbf.infer_people", "nbf.demo",
+                  "nbf.panels"),
     "train": ("nbf.train",),
     "eval": ("nbf.eval",),
 }
@@ -209,3 +211,17 @@ def test_only_the_commands_and_entry_points_read_argparse():
                if "argparse" in {name for _, name in _imports(p)}}
     assert {"nbf.cli", "nbf.cli.fit", "nbf.cli.eval"} <= readers  # the walk sees them
     assert {m for m in readers if _layer(m) != "commands"} == ENTRY_POINTS
+
+
+def test_the_documented_inference_names_are_its_modules():
+    # nbf.infer & co. (docs/inference.md, the README) alias the package's modules: the same
+    # objects, so private names and monkeypatching reach the code that runs
+    import nbf.demo
+    import nbf.infer
+    import nbf.infer_people
+    import nbf.panels
+    from nbf.inference import demo, images, panels, people
+    assert nbf.infer is images and nbf.infer_people is people
+    assert nbf.demo is demo and nbf.panels is panels
+    from nbf.infer import fit_paths
+    assert fit_paths is images.fit_paths
