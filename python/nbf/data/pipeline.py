@@ -179,16 +179,18 @@ def normalize_image(img_bgr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(hwc.transpose(2, 0, 1)[::-1])
 
 
-def normalize_batch(images: "torch.Tensor") -> "torch.Tensor":
+def normalize_batch(images: "torch.Tensor", lut: "Optional[torch.Tensor]" = None) -> "torch.Tensor":
     """:func:`normalize_image` for a batch on any device: uint8 [B, H, W, 3] BGR (samples of a
     pipeline with ``normalize=False``) → float32 [B, 3, H, W] RGB. Moving uint8 through the
-    loader and normalizing on the GPU carries 4x fewer bytes."""
+    loader and normalizing on the GPU carries 4x fewer bytes. ``lut``: the table
+    ``_NORM_LUT`` [3 (RGB), 256] already on the images' device (made here when None)."""
     import torch
 
     if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[-1] != 3:
         raise ValueError(f"images must be uint8 [B, H, W, 3], got {images.dtype} "
                          f"{tuple(images.shape)}")
-    lut = torch.from_numpy(_NORM_LUT).to(images.device)  # [3 (RGB), 256]
+    if lut is None:
+        lut = torch.from_numpy(_NORM_LUT).to(images.device)
     idx = images.flip(-1).permute(0, 3, 1, 2).long()  # B x 3 (RGB) x H x W
     return torch.stack([lut[c][idx[:, c]] for c in range(3)], 1)
 

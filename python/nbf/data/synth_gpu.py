@@ -43,7 +43,8 @@ from . import imgops
 from .appearance import (BOTTOM, HAIR, SHOES, SKIN, TOP, cloth_pattern_mask, sample_outfit,
                          vertex_normals)
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
-from .pipeline import _NORM_LUT, _camera, _rot3, crop_matrix, sample_crop_params
+from .pipeline import (_NORM_LUT, _camera, _rot3, crop_matrix, normalize_batch,
+                       sample_crop_params)
 from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
 from .synth import SynthConfig, SynthPeople, augmentation_rng, global_rotation
@@ -90,12 +91,6 @@ def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -
     return torch.where(augmented[:, None, None, None], lut[bidx, crop.long(), cidx], crop)
 
 
-def _normalize(images: torch.Tensor, lut: torch.Tensor) -> torch.Tensor:
-    """pipeline.normalize_batch with its table [3 (RGB), 256] on the device."""
-    idx = images.flip(-1).permute(0, 3, 1, 2).long()  # B x 3 (RGB) x H x W
-    return torch.stack([lut[c][idx[:, c]] for c in range(3)], 1)
-
-
 class _Kernels:
     """The engine's per-pixel image functions, fused by ``torch.compile`` where it is on (CUDA):
     each becomes a few kernels that read and write the uint8 images once, instead of dozens of
@@ -109,7 +104,7 @@ class _Kernels:
         self.enabled = enabled
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
-                           recolour=_recolour, normalize=_normalize)
+                           recolour=_recolour, normalize=normalize_batch)
         # the texture resize and the fill mask run on row subsets of every size: one dynamic
         # graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
         # eagerly); the rest run on whole batches
