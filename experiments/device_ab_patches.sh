@@ -27,13 +27,14 @@ d["data"]["patch_prob"] = 0.0
 json.dump(d, open("/tmp/arm_b.json", "w"))
 PY
   for arm in a b; do
-    date; R=/root/runs/arm_$arm
+    date; R=/root/runs/arm_$arm; mkdir -p /root/runs
     timeout $((T + 120)) python3 -m nbf train --config /tmp/arm_$arm.json --out $R --init shipped \
       --time-budget $T --quiet > $R.log 2>&1; echo "arm $arm rc=$?"; tail -1 $R/log.jsonl | cut -c1-200
     python3 -c "from nbf.train.checkpoint import export_pretrained as e; e('$R/last.ckpt', '/tmp/net_$arm.pt')" \
       && split -b 15M -d /tmp/net_$arm.pt $OUT/net_$arm.pt.part-
-    tar cf $OUT/record_$arm.tar -C $R log.jsonl config.json
-  done ;;
+    mkdir -p /tmp/record/arm_$arm && cp $R/log.jsonl $R/config.json $R.log /tmp/record/arm_$arm/
+  done
+  tar cf $OUT/record.tar -C /tmp record ;;
 eval)
   for arm in a b; do
     timeout 90 python3 experiments/gates.py --weights /tmp/net_$arm.pt --device cuda --workers 12 \
