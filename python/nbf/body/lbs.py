@@ -160,7 +160,10 @@ def skin_points(points: torch.Tensor, weights: torch.Tensor,
     points [B, P, 3], weights [P, J], transforms [B, J, 4, 4] → [B, P, 3].
     """
     T = torch.einsum("pj,bjmn->bpmn", weights, transforms)  # B x P x 4 x 4
-    return (T[..., :3, :3] @ points[..., None])[..., 0] + T[..., :3, 3]
+    # the 3 x 3 products as products and sums: on CUDA, a [B·P] batch of matrix-vector
+    # products runs as cuBLAS batched gemv in many launches; this is a few elementwise kernels.
+    # Each row is the same three products summed left to right, bitwise the matmul's on the CPU.
+    return (T[..., :3, :3] * points[..., None, :]).sum(-1) + T[..., :3, 3]
 
 
 def pose_features(rot_mats: torch.Tensor) -> torch.Tensor:
