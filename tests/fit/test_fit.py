@@ -157,6 +157,40 @@ def test_two_hypotheses_keep_the_better_one(scene):
     assert joint_error(res.joints, truth).max() < 0.05
 
 
+def test_second_start_wins_where_the_init_is_wrong(scene):
+    feats, _, truth = observe(scene, scene["go"], scene["bp"], scene["tr"])
+    nbv = scene["nbv"]
+    # a wrong start: turned 90° about the vertical, the thighs lifted
+    turn = axis_angle_to_matrix(torch.tensor([[0.0, math.pi / 2, 0.0]]))
+    aa = scene["bp_aa"].clone()
+    aa[:, 0, 0] = aa[:, 1, 0] = -1.0
+    wrong = (scene["go"] @ turn, axis_angle_to_matrix(aa), scene["tr"] + 0.05)
+    right = (scene["go"], scene["bp"], scene["tr"])
+    # sample 0 starts wrong with the right second start, sample 1 the other way round
+    first = [torch.cat([w[:1], r[1:]]) for w, r in zip(wrong, right)]
+    second = [torch.cat([r[:1], w[1:]]) for w, r in zip(wrong, right)]
+    cfg = FitConfig(stages=(Stage(3, ("global_orient", "transl")),))
+    fitter = Fitter(nbv, scene["bank"], scene["bg"], cfg)
+    res = fitter.fit(feats, scene["K"], first[0], first[1], None, first[2],
+                     second=(second[0], second[1], None, second[2]))
+    assert res.hypothesis[0] >= 2 and res.hypothesis[1] <= 1, res.hypothesis
+    assert joint_error(res.joints, truth).max() < 0.05
+    # the kept loss is the lower of the two starts' fits run apart (float32: the batched
+    # and the separate fits run the same per-row operations; 1e-5 of a loss of order 0.1)
+    apart = [fitter.fit(feats, scene["K"], x[0], x[1], None, x[2]).loss for x in (first, second)]
+    assert torch.allclose(res.loss, torch.minimum(*apart), atol=1e-5), (res.loss, apart)
+    assert (apart[0][:1] > apart[1][:1]).all() and (apart[0][1:] < apart[1][1:]).all()
+    with pytest.raises(ValueError, match="two_hypotheses"):
+        Fitter(nbv, scene["bank"], scene["bg"], dataclasses.replace(cfg, two_hypotheses=True)
+               ).fit(feats, scene["K"], *first[:2], None, first[2],
+                     second=(second[0], second[1], None, second[2]))
+
+
+def test_second_start_option_is_checked():
+    with pytest.raises(ValueError, match="second_start"):
+        FitConfig(second_start="mean")
+
+
 def test_likelihood_scores_and_occlusion_posterior():
     s_obj = torch.tensor([[[1.0, -0.5, 0.2]]])
     s_bg = torch.tensor([[[0.0, 0.8, 0.9]]])

@@ -59,3 +59,36 @@ def test_bad_inputs_are_named(pipeline):
         pipeline.regress(torch.zeros(1, 3, S, S), torch.zeros(2, 4))
     with pytest.raises(ValueError, match="bank"):
         NBFPipeline(pipeline.net, FeatureBank(50, 4, 8), pipeline.nbv, pipeline.body_model)
+
+
+def test_mirrored_regression_of_a_symmetric_crop_is_the_mirror_image(pipeline):
+    # a crop equal to its own mirror image: the network sees the same input twice, so the
+    # mirrored estimate must be the first one reflected in x with left and right swapped
+    half = torch.randn(2, 3, S, S // 2)
+    images = torch.cat([half, half.flip(-1)], -1)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    reg, _ = pipeline.regress(images, K)
+    mir = pipeline.mirrored_regression(images, K)
+    reflected = reg.joints * torch.tensor([-1.0, 1.0, 1.0])
+    # SMPL's 24 joints, mirror partners swapped (an independent list, not the package's)
+    perm = [0, 2, 1, 3, 5, 4, 6, 8, 7, 9, 11, 10, 12, 14, 13, 15, 17, 16, 19, 18, 21, 20,
+            23, 22]
+    # float32 joints about t_z ≈ 10 m away; the template is mirror-symmetric to ~1e-6 m
+    torch.testing.assert_close(mir.joints[:, perm], reflected, atol=1e-4, rtol=0)
+    assert not torch.allclose(mir.joints, reg.joints, atol=1e-3)  # not the identity
+
+
+def test_second_start_mirror_is_fitted(pipeline):
+    from dataclasses import replace
+
+    from nbf.fit.pipeline import NBFPipeline
+
+    cfg = replace(pipeline.config, second_start="mirror")
+    two = NBFPipeline(pipeline.net, pipeline.bank, pipeline.nbv, pipeline.body_model, cfg)
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    one_fit, two_fit = pipeline(images, K).fit, two(images, K).fit
+    # each sample keeps the lower of the two starts' losses: never above the single start's
+    # (the first start's rows are the single fit's; 1e-5 of a loss of order 1)
+    assert (two_fit.loss <= one_fit.loss + 1e-5).all(), (two_fit.loss, one_fit.loss)
+    assert two_fit.joints_lsp.shape == (2, 14, 3)

@@ -6,7 +6,10 @@ orientation and translation, stage 2 = 80 steps on the global orientation and bo
 (``nbf.body.rotations``: first two columns). Before it, with ``flip_check`` (the release's and
 the default), the 180° flip check (the init and the init turned about the camera's y axis with
 the pose mirrored: start from the better), or, with ``two_hypotheses``, both optimised side by
-side and the better kept per sample.
+side and the better kept per sample. A second start passed to ``Fitter.fit`` (``second=``; the
+pipeline builds it from the mirrored crop's regression when ``FitConfig.second_start`` says so)
+gets its own flip check and is optimised beside the first; per sample the fit of lower final
+loss is kept.
 
 Batched throughout: B samples (2B with two hypotheses) are one batch of every call, and
 Adam acts per element, so samples never interact. One optimisation step (NBV forward, render,
@@ -53,6 +56,9 @@ TRANSL_STAGES = (Stage(40, ("global_orient", "transl")),
                  Stage(80, ("global_orient", "body_pose", "transl")))
 # the names `nbf fit` and `nbf eval` take for them (--fit-schedule)
 FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
+# FitConfig.second_start: "none", or "mirror": the regression of the horizontally mirrored
+# crop, mirrored back (built by nbf.fit.pipeline, which runs the network)
+SECOND_STARTS = ("none", "mirror")
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,8 @@ class FitConfig:
     is flat (docs/fit.md). ``depth_anchor_weight`` × Σ_l (l_z − l_z⁰)² over the nine limbs'
     unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
     features barely see, the limbs' depth, and leaves the rest free.
+    ``second_start``: what the pipeline passes the fitter as a second start
+    (``SECOND_STARTS``; the fitter itself fits whatever ``Fitter.fit`` gets as ``second``).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -91,6 +99,7 @@ class FitConfig:
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
+    second_start: str = "none"
     keep_best: bool = True
     angle_limit_weight: float = 1.0
     bend_weight: float = 1e-3
@@ -113,6 +122,9 @@ class FitConfig:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.second_start not in SECOND_STARTS:
+            raise ValueError(f"second_start must be one of {SECOND_STARTS}, "
+                             f"got {self.second_start!r}")
 
     @property
     def num_steps(self) -> int:
@@ -137,7 +149,8 @@ class FitResult:
     kernel_means [B, N, 3]; occlusion [B, h, w] (posterior of "occluded" on the body; zeros for
     the plain likelihood); loss [B] at the returned pose; loss_trace [steps, B] the loss at each
     step's starting point (of the kept hypothesis); hypothesis [B] int64 (0: the init, 1: its
-    180° flip) — what the flip check or the two-hypothesis run chose.
+    180° flip; with a second start 2: that start, 3: its flip) — what the flip check, the
+    two-hypothesis run or the second start's comparison chose.
     """
 
     global_orient: torch.Tensor
@@ -384,7 +397,8 @@ class Fitter:
     def fit(self, features: torch.Tensor, intrinsics: torch.Tensor, global_orient: torch.Tensor,
             body_pose: torch.Tensor, betas: Optional[torch.Tensor] = None,
             transl: Optional[torch.Tensor] = None,
-            keypoints: Optional[torch.Tensor] = None) -> FitResult:
+            keypoints: Optional[torch.Tensor] = None,
+            second: Optional[tuple] = None) -> FitResult:
         """Fit B samples.
 
         Args:
@@ -396,21 +410,37 @@ class Fitter:
             transl: init camera-frame translation [B, 3] (required)
             keypoints: optional 2D keypoints [B, 24, 3] (u, v, confidence) of the SMPL joints in
                 feature-map pixels; confidence 0 leaves a joint out
+            second: optional second start (global_orient, body_pose, betas, transl), each as
+                the init's; it gets its own flip check, both starts are optimised (2B rows)
+                and per sample the one of lower final loss is kept (not with
+                ``two_hypotheses``)
         """
         cfg = self.config
         obs, s_bg, K, go, bp, be, tr, kp = self._inputs(features, intrinsics, global_orient,
                                                         body_pose, betas, transl, keypoints)
         B, h, w, D = obs.shape
         two = cfg.two_hypotheses
+        if two and second is not None:
+            raise ValueError("second: a second start cannot be combined with two_hypotheses")
+        cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
         flipped = self._flip(go, bp, tr, be) if two or cfg.flip_check else None
         if two:
-            cat = lambda a, b: torch.cat([a, b], 0)  # noqa: E731
             init = [cat(x, y) for x, y in zip((go, bp, tr, be), flipped)]
-            obs, s_bg, K = cat(obs, obs), cat(s_bg, s_bg), cat(K, K)
-            kp = cat(kp, kp) if kp is not None else None
-            choice = None
+            choice = torch.cat([torch.zeros(B, dtype=torch.long, device=obs.device),
+                                torch.ones(B, dtype=torch.long, device=obs.device)])
         else:
             init, choice = self._flip_check((go, bp, tr, be), flipped, obs, s_bg, K, kp)
+        if second is not None:
+            if len(second) != 4:
+                raise ValueError("second must be (global_orient, body_pose, betas, transl)")
+            go2, bp2, be2, tr2 = self._pose_inputs(B, *second)
+            flipped2 = self._flip(go2, bp2, tr2, be2) if cfg.flip_check else None
+            init2, choice2 = self._flip_check((go2, bp2, tr2, be2), flipped2, obs, s_bg, K, kp)
+            init = [cat(x, y) for x, y in zip(init, init2)]
+            choice = cat(choice, choice2 + 2)
+        if init[0].shape[0] == 2 * B:  # two rows a sample: the second half is the other start
+            obs, s_bg, K = cat(obs, obs), cat(s_bg, s_bg), cat(K, K)
+            kp = cat(kp, kp) if kp is not None else None
         init6 = [matrix_to_rot6d(init[0]), matrix_to_rot6d(init[1]), init[2], init[3]]
         s = self._state(obs.shape[0], h, w, D, be.shape[-1], kp is not None, obs.device, obs.dtype)
         s.observed.copy_(obs)
@@ -429,6 +459,18 @@ class Fitter:
         dev, dt = self.bank.device, self.bank.dtype
         if intrinsics.shape != (B, 4):
             raise ValueError(f"intrinsics must be [B, 4] = [{B}, 4], got {tuple(intrinsics.shape)}")
+        go, bp, betas, transl = self._pose_inputs(B, go, bp, betas, transl)
+        if keypoints is not None and keypoints.shape != (B, BC.NUM_JOINTS, 3):
+            raise ValueError(f"keypoints must be [B, 24, 3], got {tuple(keypoints.shape)}")
+        obs = features.to(dev, dt).permute(0, 2, 3, 1).contiguous()
+        s_bg = background_score(self.background, obs)
+        kp = keypoints.to(dev, dt) if keypoints is not None else None
+        return obs, s_bg, intrinsics.to(dev, dt), go, bp, betas, transl, kp
+
+    def _pose_inputs(self, B, go, bp, betas, transl):
+        """A start's (global_orient [B, 3, 3], body_pose [B, 23, 3, 3], betas [B, L],
+        transl [B, 3]) on the bank's device and dtype, checked."""
+        dev, dt = self.bank.device, self.bank.dtype
         if transl is None or transl.shape != (B, 3):
             raise ValueError(f"transl must be [B, 3] = [{B}, 3], got "
                              f"{None if transl is None else tuple(transl.shape)}")
@@ -440,13 +482,7 @@ class Fitter:
             betas = torch.zeros(B, self.nbv.num_betas, device=dev, dtype=dt)
         if betas.shape != (B, self.nbv.num_betas):
             raise ValueError(f"betas must be [B, {self.nbv.num_betas}], got {tuple(betas.shape)}")
-        if keypoints is not None and keypoints.shape != (B, BC.NUM_JOINTS, 3):
-            raise ValueError(f"keypoints must be [B, 24, 3], got {tuple(keypoints.shape)}")
-        obs = features.to(dev, dt).permute(0, 2, 3, 1).contiguous()
-        s_bg = background_score(self.background, obs)
-        kp = keypoints.to(dev, dt) if keypoints is not None else None
-        return (obs, s_bg, intrinsics.to(dev, dt), go, bp, betas.to(dev, dt), transl.to(dev, dt),
-                kp)
+        return go, bp, betas.to(dev, dt), transl.to(dev, dt)
 
     @torch.no_grad()
     def _flip(self, go, bp, tr, be):
@@ -472,7 +508,9 @@ class Fitter:
 
     @torch.no_grad()
     def _finish(self, s: _State, B: int, choice) -> FitResult:
-        """The final iterate's loss, the best iterate per sample, the better hypothesis."""
+        """The final iterate's loss, the best iterate per sample, the better hypothesis.
+        choice: the hypothesis of each row [B] or [2B] (two rows a sample: the first B the
+        first start, the next B the other; per sample the row of lower loss is kept)."""
         final_loss, _, _ = self._evaluate(s.params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
                                           s.anchor)
         if self.config.keep_best:
@@ -483,14 +521,14 @@ class Fitter:
         loss, lk, out = self._evaluate(params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
                                        s.anchor)
         trace = s.trace[:self.config.num_steps].clone()
-        if choice is None:  # two hypotheses: keep the better per sample
-            use_flip = loss[B:] < loss[:B]
-            pick = lambda x: _where(use_flip, x[B:], x[:B])  # noqa: E731
-            choice = use_flip.long()
+        if choice.shape[0] == 2 * B:  # two starts: keep the better per sample
+            use_other = loss[B:] < loss[:B]
+            pick = lambda x: _where(use_other, x[B:], x[:B])  # noqa: E731
+            choice = pick(choice)
             params = [pick(p) for p in params]
             loss, occ = pick(loss), pick(lk.occlusion)
             means, joints = pick(out.means), pick(out.joints)
-            trace = torch.where(use_flip[None], trace[:, B:], trace[:, :B])
+            trace = torch.where(use_other[None], trace[:, B:], trace[:, :B])
         else:
             occ, means, joints = lk.occlusion, out.means, out.joints
         go, bp = rot6d_to_matrix(params[0]), rot6d_to_matrix(params[1])
@@ -534,4 +572,4 @@ def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
 
 
 __all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_FIT", "RELEASE_STAGES",
-           "TRANSL_STAGES", "FIT_SCHEDULES", "PARAM_NAMES", "parse_fit_option"]
+           "TRANSL_STAGES", "FIT_SCHEDULES", "PARAM_NAMES", "SECOND_STARTS", "parse_fit_option"]

@@ -17,7 +17,8 @@ from typing import Optional
 import torch
 
 from ..body.rotations import rot6d_to_matrix
-from ..camera import feature_map_intrinsics, weak_perspective_to_translation
+from ..camera import (feature_map_intrinsics, mirror_pose, mirror_rotations,
+                      weak_perspective_to_translation)
 from ..model.unet import OUTPUT_STRIDE
 from ..nbv import NeuralBodyVolume
 from .fitter import FitConfig, Fitter, FitResult
@@ -108,8 +109,38 @@ class NBFPipeline:
         if not fit:
             return PipelineOutput(init=reg, fit=None, features=feats)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
-        res = self.fitter.fit(feats, K, reg.global_orient, reg.body_pose, reg.betas, reg.transl)
+        second = None
+        if self.config.second_start == "mirror":
+            m = self.mirrored_regression(images, crop_intrinsics)
+            second = (m.global_orient, m.body_pose, m.betas, m.transl)
+        res = self.fitter.fit(feats, K, reg.global_orient, reg.body_pose, reg.betas, reg.transl,
+                              second=second)
         return PipelineOutput(init=reg, fit=res, features=feats)
+
+    @torch.no_grad()
+    def mirrored_regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor
+                            ) -> Regression:
+        """The regression of the horizontally mirrored crops, mirrored back into the crops'
+        camera: a second estimate of the same person whose errors differ from the first's
+        (the network is not mirror-equivariant), e.g. when an occluder misleads it.
+
+        The mirrored crop is the scene reflected by M = diag(−1, 1, 1) seen with cx' = S − 1 −
+        cx; its estimate reflected back has global orientation M R M, the pose mirrored
+        left/right (``nbf.camera.mirror_pose``) and its root joint at M·root, i.e.
+        t = M·root' − (root' − t') for the mirrored estimate's root' and t'."""
+        S = images.shape[-1]
+        Km = crop_intrinsics.clone()
+        Km[:, 2] = (S - 1) - crop_intrinsics[:, 2]
+        r, _ = self.regress(images.flip(-1), Km)
+        flip_x = torch.tensor([-1.0, 1.0, 1.0], device=r.transl.device, dtype=r.transl.dtype)
+        go = mirror_rotations(r.global_orient)
+        bp = mirror_pose(r.body_pose)
+        root = r.joints[:, 0]
+        transl = root * flip_x - (root - r.transl)
+        posed = self.body_model(betas=r.betas, global_orient=go[:, None], body_pose=bp,
+                                transl=transl)
+        return Regression(global_orient=go, body_pose=bp, betas=r.betas, transl=transl,
+                          joints=posed.joints, joints_lsp=posed.joints_lsp)
 
 
 def _check_inputs(images: torch.Tensor, crop_intrinsics: torch.Tensor) -> None:
