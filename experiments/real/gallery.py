@@ -26,8 +26,10 @@ MAX_BYTES = 150_000
 HEIGHT = 360
 # People in each gallery image with at least half of their body inside it, counted by eye
 # (sports2d frame 200: the crouching man and two people about 35 px tall in a doorway at the
-# back). Not counted: in cam01's top-left crop the man's hip and leg at the lower edge, in
-# sports2d frame 200 a strip of a woman walking out at the left edge.
+# back, behind a railing: of the nearer 18 x 8 px show, head to hips; of the one behind her a
+# head and a dark 5 x 13 px strip, read off a 10x zoom). Not counted: in cam01's top-left
+# crop the man's hip and leg at the lower edge, in sports2d frame 200 a strip of a woman
+# walking out at the left edge.
 PRESENT = {"astronaut": 1, "cameraman": 1, "grace_hopper": 1, "pose2sim_multi_cam01": 3,
            "pose2sim_multi_cam01_background": 1, "pose2sim_multi_cam03": 2,
            "pose2sim_multi_cam04": 2, "sports2d_f050": 2, "sports2d_f200": 3}
