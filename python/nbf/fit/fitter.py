@@ -79,7 +79,8 @@ class FitConfig:
     unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
     features barely see, the limbs' depth, and leaves the rest free.
     ``second_start``: what the pipeline passes the fitter as a second start
-    (``SECOND_STARTS``; the fitter itself fits whatever ``Fitter.fit`` gets as ``second``).
+    (``SECOND_STARTS``; default "mirror", docs/fit.md; the fitter itself fits whatever
+    ``Fitter.fit`` gets as ``second``).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -99,7 +100,7 @@ class FitConfig:
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
-    second_start: str = "none"
+    second_start: str = "mirror"
     keep_best: bool = True
     angle_limit_weight: float = 1.0
     bend_weight: float = 1e-3
@@ -136,7 +137,7 @@ class FitConfig:
 
 
 # the release's fit: lr 0.02, no depth anchor, the flip check
-RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True)
+RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True, second_start="none")
 
 
 @dataclass(frozen=True)
