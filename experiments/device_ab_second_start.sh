@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
-# The A/B of the fitter's second start (FitConfig.second_start = "mirror": the regression of the
-# mirrored crop, fitted beside the init, the lower final loss kept) on the 500-image report:
-# the shipped network, synth:test seed 1000, clean and AdvOcc@80, the same crops and the same
-# AdvOcc positions in both arms (the search is regression-only and the init is the unmirrored
-# regression, so the positions depend on the network alone). One GPU call, carry [".whl",
-# ".prebuilt"]; about 2 x 60 s and the pairing.
+# Two A/Bs of the fit on the 500-image report (the shipped network, synth:test seed 1000, clean
+# and AdvOcc@80; the same crops and AdvOcc positions in every arm: the search is
+# regression-only and the init is the unmirrored regression, so the positions depend on the
+# network alone), one GPU call, carry [".whl", ".prebuilt"]:
+#   arm old: the angle-limit prior on the principal Euler triple only, as before the fix
+#            (experiments/eval_principal_euler_prior.py);
+#   arm off: the prior on the nearer of both Euler triples (the package now);
+#   arm on:  that, and FitConfig.second_start = "mirror" (the mirrored crop's regression
+#            fitted beside the init, the lower final loss kept).
 #   bash experiments/device_ab_second_start.sh
-# $OUT: eval_off/ and eval_on/ (results.json, samples.npz, report.md) and ab.json / ab.txt
-# (experiments/compare_evals.py: fit_on − fit_off and fit − init per arm, paired 95 % intervals),
-# then probe.json / probe.txt: experiments/second_start_probe.py on the same crops (the patch
-# positions read from eval_off): per image the fits from the init, the mirrored regression and
-# the truth run apart, their losses against their MPJPE (can the loss tell them apart?).
-# NBF_EVAL_SECONDS bounds each arm (default 100), NBF_PROBE_SECONDS the probe (default 70; 0
+# $OUT: eval_{old,off,on}/ (results.json, samples.npz, report.md); prior_fix.txt / .json (off
+# against old) and second_start.txt / .json (on against off), experiments/compare_evals.py:
+# fit − init per arm and fit B − fit A, paired 95 % intervals; then probe.txt / .json:
+# experiments/second_start_probe.py on the first NBF_PROBE_NUM (default 200) of the same crops
+# (positions read from eval_off): the fits from the init, the mirrored regression and the
+# truth run apart, their losses against their MPJPE (can the loss tell them apart?).
+# NBF_EVAL_SECONDS bounds each arm (default 75), NBF_PROBE_SECONDS the probe (default 40; 0
 # skips it).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
@@ -23,17 +27,22 @@ if [ ! -f nbf_ext/_C.cpython-312-x86_64-linux-gnu.so ]; then
   cp .prebuilt/new/_C*.so nbf_ext/
 fi
 nvidia-smi -L; date
-T=${NBF_EVAL_SECONDS:-100}
-for arm in off on; do
-  opt=none; [ $arm = on ] && opt=mirror
-  timeout $T python3 -m nbf eval --data synth:test --num 500 --seed 1000 --protocol clean advocc80 \
-    --batch-size 16 --search-chunk 128 --workers 12 --device cuda --quiet \
-    --fit-option second_start=$opt --out $OUT/eval_$arm 2>&1 | grep -v Warning | tail -4
+T=${NBF_EVAL_SECONDS:-75}
+ARGS="--data synth:test --num 500 --seed 1000 --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device cuda --quiet"
+for arm in old off on; do
+  case $arm in
+    old) cmd="python3 experiments/eval_principal_euler_prior.py"; opt=none ;;
+    off) cmd="python3 -m nbf eval"; opt=none ;;
+    on)  cmd="python3 -m nbf eval"; opt=mirror ;;
+  esac
+  timeout $T $cmd $ARGS --fit-option second_start=$opt --out $OUT/eval_$arm 2>&1 | grep -v Warning | tail -3
   echo "arm $arm rc=$?"; date
 done
-python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_on --out $OUT/ab.json | tee $OUT/ab.txt
-[ "${NBF_PROBE_SECONDS:-70}" = 0 ] && exit 0
-timeout ${NBF_PROBE_SECONDS:-70} python3 experiments/second_start_probe.py --device cuda --num 500 \
-  --seed 1000 --settings advocc80 clean --starts init mirror truth --batch 50 --workers 12 \
-  --from-eval $OUT/eval_off --show 0 --out $OUT/probe.json 2>&1 | grep -v Warning | tee $OUT/probe.txt
+python3 experiments/compare_evals.py $OUT/eval_old $OUT/eval_off --out $OUT/prior_fix.json | tee $OUT/prior_fix.txt
+python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_on --out $OUT/second_start.json | tee $OUT/second_start.txt
+[ "${NBF_PROBE_SECONDS:-40}" = 0 ] && exit 0
+timeout ${NBF_PROBE_SECONDS:-40} python3 experiments/second_start_probe.py --device cuda \
+  --num ${NBF_PROBE_NUM:-200} --seed 1000 --settings advocc80 clean --starts init mirror truth \
+  --batch 50 --workers 12 --from-eval $OUT/eval_off --show 0 --out $OUT/probe.json 2>&1 \
+  | grep -v Warning | tee $OUT/probe.txt
 date
