@@ -12,11 +12,11 @@
 # $OUT: eval_{old,off,on}/ (results.json, samples.npz, report.md); prior_fix.txt / .json (off
 # against old) and second_start.txt / .json (on against off), experiments/compare_evals.py:
 # fit − init per arm and fit B − fit A, paired 95 % intervals; then probe.txt / .json:
-# experiments/second_start_probe.py on the first NBF_PROBE_NUM (default 200) of the same crops
+# experiments/second_start_probe.py on the first NBF_PROBE_NUM (default 150) of the same crops
 # (positions read from eval_off): the fits from the init, the mirrored regression and the
 # truth run apart, their losses against their MPJPE (can the loss tell them apart?).
-# NBF_EVAL_SECONDS bounds each arm (default 75), NBF_PROBE_SECONDS the probe (default 40; 0
-# skips it).
+# About 3 x 65 s and 30 s. NBF_EVAL_SECONDS bounds each arm (default 70; the report alone took
+# 53 s on an H200), NBF_PROBE_SECONDS the probe (default 30; 0 skips it).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
 [ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
@@ -27,7 +27,7 @@ if [ ! -f nbf_ext/_C.cpython-312-x86_64-linux-gnu.so ]; then
   cp .prebuilt/new/_C*.so nbf_ext/
 fi
 nvidia-smi -L; date
-T=${NBF_EVAL_SECONDS:-75}
+T=${NBF_EVAL_SECONDS:-70}
 ARGS="--data synth:test --num 500 --seed 1000 --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device cuda --quiet"
 for arm in old off on; do
   case $arm in
@@ -40,9 +40,9 @@ for arm in old off on; do
 done
 python3 experiments/compare_evals.py $OUT/eval_old $OUT/eval_off --out $OUT/prior_fix.json | tee $OUT/prior_fix.txt
 python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_on --out $OUT/second_start.json | tee $OUT/second_start.txt
-[ "${NBF_PROBE_SECONDS:-40}" = 0 ] && exit 0
-timeout ${NBF_PROBE_SECONDS:-40} python3 experiments/second_start_probe.py --device cuda \
-  --num ${NBF_PROBE_NUM:-200} --seed 1000 --settings advocc80 clean --starts init mirror truth \
+[ "${NBF_PROBE_SECONDS:-30}" = 0 ] && exit 0
+timeout ${NBF_PROBE_SECONDS:-30} python3 experiments/second_start_probe.py --device cuda \
+  --num ${NBF_PROBE_NUM:-150} --seed 1000 --settings advocc80 clean --starts init mirror truth \
   --batch 50 --workers 12 --from-eval $OUT/eval_off --show 0 --out $OUT/probe.json 2>&1 \
   | grep -v Warning | tee $OUT/probe.txt
 date
