@@ -18,6 +18,7 @@ The crops (the AdvOcc search is the slow part on a CPU) are cached in ``--cache`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -34,6 +35,7 @@ from nbf.eval.runner import (EvalConfig, EvalModel, _prepare, _quick_mpjpe, _to,
                              _WithTextures, apply_advocc, synth_data)
 from nbf.body.rotations import matrix_to_rot6d, rot6d_to_matrix
 from nbf.camera import feature_map_intrinsics
+from nbf.fit import FitConfig, parse_fit_option
 from nbf.fit.pipeline import NBFPipeline
 from nbf.model.unet import OUTPUT_STRIDE
 
@@ -165,13 +167,17 @@ def main(argv=None):
     p.add_argument("--cache", type=Path)
     p.add_argument("--from-eval", type=Path, help="an nbf eval run of the same draw: its "
                    "AdvOcc positions")
+    p.add_argument("--fit-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a FitConfig field for every fit (repeatable)")
     p.add_argument("--out", type=Path)
     p.add_argument("--starts", nargs="+", default=["init", "mirror", "average"],
                    choices=["init", "mirror", "average", "truth"])
     p.add_argument("--show", type=int, default=16, help="per-image rows printed per setting")
     args = p.parse_args(argv)
     torch.set_grad_enabled(True)
-    pipe = NBFPipeline.from_pretrained(None, args.device)
+    cfg = dataclasses.replace(FitConfig(cuda_graph=args.device != "cpu"),
+                              **dict(parse_fit_option(o) for o in args.fit_option))
+    pipe = NBFPipeline.from_pretrained(None, args.device, cfg)
     key = (2, args.num, args.seed, tuple(args.settings))  # 2: the truth stored too
     crops = None
     if args.cache and args.cache.is_file():
