@@ -28,7 +28,8 @@ if [ ! -f nbf_ext/_C.cpython-312-x86_64-linux-gnu.so ]; then
 fi
 nvidia-smi -L; date
 T=${NBF_EVAL_SECONDS:-70}
-ARGS="--data synth:test --num 500 --seed 1000 --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device cuda --quiet"
+DEV=${NBF_DEVICE:-cuda}  # NBF_DEVICE=cpu NBF_NUM=2 NBF_PROBE_NUM=2: a dry run of the script on a CPU
+ARGS="--data synth:test --num ${NBF_NUM:-500} --seed 1000 --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device $DEV --quiet"
 for arm in old off on; do
   case $arm in
     old) cmd="python3 experiments/eval_principal_euler_prior.py"; opt=none ;;
@@ -41,7 +42,7 @@ done
 python3 experiments/compare_evals.py $OUT/eval_old $OUT/eval_off --out $OUT/prior_fix.json | tee $OUT/prior_fix.txt
 python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_on --out $OUT/second_start.json | tee $OUT/second_start.txt
 [ "${NBF_PROBE_SECONDS:-30}" = 0 ] && exit 0
-timeout ${NBF_PROBE_SECONDS:-30} python3 experiments/second_start_probe.py --device cuda \
+timeout ${NBF_PROBE_SECONDS:-30} python3 experiments/second_start_probe.py --device $DEV \
   --num ${NBF_PROBE_NUM:-150} --seed 1000 --settings advocc80 clean --starts init mirror truth \
   --batch 50 --workers 12 --from-eval $OUT/eval_off --show 0 --out $OUT/probe.json 2>&1 \
   | grep -v Warning | tee $OUT/probe.txt
