@@ -83,12 +83,32 @@ def test_second_start_mirror_is_fitted(pipeline):
 
     from nbf.fit.pipeline import NBFPipeline
 
-    cfg = replace(pipeline.config, second_start="mirror")
-    two = NBFPipeline(pipeline.net, pipeline.bank, pipeline.nbv, pipeline.body_model, cfg)
+    def build(**kw):
+        cfg = replace(pipeline.config, **kw)
+        return NBFPipeline(pipeline.net, pipeline.bank, pipeline.nbv, pipeline.body_model, cfg)
+
+    one, two = build(second_start="none"), build(second_start="mirror")
     images = torch.randn(2, 3, S, S)
     K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
-    one_fit, two_fit = pipeline(images, K).fit, two(images, K).fit
+    one_out, two_out = one(images, K), two(images, K)
+    one_fit, two_fit = one_out.fit, two_out.fit
+    # the output carries the start it was given, for the eval's other fits of the same crops
+    assert one_out.second is None and len(two_out.second) == 4
     # each sample keeps the lower of the two starts' losses: never above the single start's
     # (the first start's rows are the single fit's; 1e-5 of a loss of order 1)
     assert (two_fit.loss <= one_fit.loss + 1e-5).all(), (two_fit.loss, one_fit.loss)
     assert two_fit.joints_lsp.shape == (2, 14, 3)
+
+
+def test_two_hypotheses_replace_the_second_start(pipeline):
+    from dataclasses import replace
+
+    # the default second start and two_hypotheses each add a row per sample: with
+    # two_hypotheses the pipeline fits the init and its flip, and no mirrored start
+    assert pipeline.config.second_start == "mirror"
+    cfg = replace(pipeline.config, two_hypotheses=True)
+    two = NBFPipeline(pipeline.net, pipeline.bank, pipeline.nbv, pipeline.body_model, cfg)
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    fit = two(images, K).fit
+    assert set(fit.hypothesis.tolist()) <= {0, 1}

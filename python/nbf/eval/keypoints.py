@@ -254,7 +254,7 @@ def fit_with_keypoints(pipe, images, intrinsics, res, weight: float, source=None
     r = res.init
     fitter = keypoint_fitter(pipe, weight)
     fit = fitter.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl,
-                     keypoints=kpf)
+                     keypoints=kpf, second=res.second)  # the fit's starts, plus keypoints
     go, bp, tr = lifted_starts(pipe, res, kp, found, l3, intrinsics)
     lifted = fitter.fit(res.features, Kf, go, bp, r.betas, tr, keypoints=kpf)
     return {METHOD: dict(joints3d=fit.joints_lsp, occlusion=fit.occlusion),

@@ -292,7 +292,8 @@ def run_methods(batch: _Batch, models: Sequence[EvalModel], config: EvalConfig,
             plain = _plain_fitter(pipe)
             Kf = feature_map_intrinsics(batch.intrinsics, stride=OUTPUT_STRIDE)
             r = res.init
-            fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl)
+            fp = plain.fit(res.features, Kf, r.global_orient, r.body_pose, r.betas, r.transl,
+                           second=res.second)  # the fit's starts, the plain likelihood
             out[prefix + "fit_plain"] = dict(joints3d=fp.joints_lsp, occlusion=fp.occlusion)
         if config.keypoints != "none" and config.fits and k == 0:  # nbf.eval.keypoints
             from .keypoints import LIFT_METHOD, METHOD, fit_with_keypoints

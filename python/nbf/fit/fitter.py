@@ -79,7 +79,8 @@ class FitConfig:
     unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
     features barely see, the limbs' depth, and leaves the rest free.
     ``second_start``: what the pipeline passes the fitter as a second start
-    (``SECOND_STARTS``; default "mirror", docs/fit.md; the fitter itself fits whatever
+    (``SECOND_STARTS``; default "mirror", docs/fit.md; not with ``two_hypotheses``, which
+    fits the init's flip as the second row instead; the fitter itself fits whatever
     ``Fitter.fit`` gets as ``second``).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few

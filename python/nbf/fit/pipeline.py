@@ -40,11 +40,13 @@ class Regression:
 @dataclass(frozen=True)
 class PipelineOutput:
     """``init`` the regression, ``fit`` the fitted result (``None`` when fitting was skipped),
-    ``features`` the observed feature map [B, D, S/4, S/4]."""
+    ``features`` the observed feature map [B, D, S/4, S/4], ``second`` the second start the fit
+    was given (global_orient, body_pose, betas, transl; ``None`` without one)."""
 
     init: Regression
     fit: Optional[FitResult]
     features: torch.Tensor
+    second: Optional[tuple] = None
 
 
 class NBFPipeline:
@@ -110,12 +112,14 @@ class NBFPipeline:
             return PipelineOutput(init=reg, fit=None, features=feats)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
         second = None
-        if self.config.second_start == "mirror":
+        # two_hypotheses already fits a second row per sample (the init's flip): it replaces
+        # the mirrored start
+        if self.config.second_start == "mirror" and not self.config.two_hypotheses:
             m = self.mirrored_regression(images, crop_intrinsics)
             second = (m.global_orient, m.body_pose, m.betas, m.transl)
         res = self.fitter.fit(feats, K, reg.global_orient, reg.body_pose, reg.betas, reg.transl,
                               second=second)
-        return PipelineOutput(init=reg, fit=res, features=feats)
+        return PipelineOutput(init=reg, fit=res, features=feats, second=second)
 
     @torch.no_grad()
     def mirrored_regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor
