@@ -268,7 +268,8 @@ class SynthPeopleGPU:
                     augmented=np.bool_(aug is not None))
 
     def plan(self, indices: Sequence[int], epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
-        """The plans of ``indices`` stacked: each key [B, ...]. The rotations are converted
+        """The plans of ``indices`` stacked: each key [B, ...], but ``rows_*`` (the indices of
+        the rows a step paints: blur, each occluder, fill, patch). The rotations are converted
         here, once for the batch, from what :meth:`plan_one` drew (per sample they cost more
         than the draws): the body pose to axis-angle as ``PoseSampler.sample`` does, the root
         rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose through the
@@ -287,6 +288,13 @@ class SynthPeopleGPU:
         flip = out["flip"].astype(bool)
         pose[flip] = flip_smpl_pose(pose[flip])
         out.update(orient=orient, body_pose=body_pose, pose_out=pose.astype(np.float32))
+        # the rows each optional step paints, found here: on the device each would be a
+        # nonzero() that waits for the stream (these travel with the plan, pinned by the loader)
+        out["rows_blur"] = np.flatnonzero(out["sigma"] > 0)
+        for k in range(MAX_OCCLUDERS):
+            out[f"rows_occluder{k}"] = np.flatnonzero(out["n_outline"][:, k] > 0)
+        out["rows_fill"] = np.flatnonzero(out["fill_tex"][:, 0] >= 0)
+        out["rows_patch"] = np.flatnonzero(out["patch"][:, 2] > 0)
         return out
 
     # ------------------------------------------------------------------ paint (device)
@@ -363,7 +371,7 @@ class SynthPeopleGPU:
     def _background(self, p) -> torch.Tensor:
         S = self.config.crop_size
         img = self.ops.transform3(self._textures(p["bg_tex"], S, S), p["bg_mat"])
-        blur = (p["sigma"] > 0).nonzero().squeeze(1)
+        blur = p["rows_blur"]
         if len(blur):
             size = imgops.gaussian_kernel_size(_BLUR_SIGMA_MAX)
             img[blur] = imgops.gaussian_blur(img[blur], p["sigma"][blur], size)
@@ -394,7 +402,7 @@ class SynthPeopleGPU:
         image.view(-1, 3)[flat] = color.round().to(torch.uint8)
         occ = torch.zeros(B, S, S, dtype=torch.bool, device=self.device)
         for k in range(MAX_OCCLUDERS):
-            rows = (p["n_outline"][:, k] > 0).nonzero().squeeze(1)
+            rows = p[f"rows_occluder{k}"]
             if not len(rows):
                 continue
             shape = imgops.fill_convex(p["outline"][rows, k], p["n_outline"][rows, k], S, S)
@@ -440,7 +448,7 @@ class SynthPeopleGPU:
         mirrored = torch.where(surface >= 0, self.mirror[surface.long().clamp_min(0)].to(
             torch.int16), surface)
         out["surface_map"] = torch.where(flip[:, None, None], mirrored, surface)
-        fill = (p["fill_tex"][:, 0] >= 0).nonzero().squeeze(1)
+        fill = p["rows_fill"]
         if len(fill):
             inside = self.ops.warp_inside(inv[fill], image.shape[1], image.shape[2], S)
             tex = self._textures(p["fill_tex"][fill], S, S)
@@ -475,7 +483,7 @@ class SynthPeopleGPU:
         crop) for every row that has one, in one pass: each row's texture resized to its own
         side, pasted where the crop's pixel falls inside its square. Writes ``crop``; returns
         the occlusion mask with the squares set."""
-        rows = (p["patch"][:, 2] > 0).nonzero().squeeze(1)
+        rows = p["rows_patch"]
         if not len(rows):
             return occ
         S, dev = self.config.crop_size, self.device
