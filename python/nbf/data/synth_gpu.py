@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import queue
 import threading
 import warnings
@@ -460,7 +461,8 @@ class SynthPeopleGPU:
             kp = labels[key]
             xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
             kp = torch.cat([xy, kp[..., 2:]], -1)
-            kp = torch.where(flip[:, None, None], kp[:, list(perm)], kp)
+            kp = torch.where(flip[:, None, None], kp[:, _device_index(tuple(perm), kp.device)],
+                             kp)
             out[key] = _visibility(kp, S, p["patch"])
         out.update(self._body_labels(p, body))
         out["K"] = p["K_out"].float()
@@ -511,7 +513,7 @@ class SynthPeopleGPU:
         for key, pts, perm in (("keypoints3d", body["lsp"], LSP_FLIP_PERM),
                                ("smpl_joints3d", body["joints"], SMPL_FLIP_PERM)):
             j = pts.double() @ L.transpose(1, 2)
-            j = torch.where(flip[:, None, None], j[:, list(perm)], j)
+            j = torch.where(flip[:, None, None], j[:, _device_index(tuple(perm), j.device)], j)
             out[key] = torch.cat([j, torch.ones_like(j[..., :1])], -1).float()
         root, t = body["joints"][:, 0].double(), body["transl"].double()
         out["transl"] = ((L @ root[..., None])[..., 0] - (root - t)).float()
@@ -529,8 +531,15 @@ def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
     return torch.cat([kp[..., :2], torch.where(hidden | under, 0.0, kp[..., 2])[..., None]], -1)
 
 
+@functools.lru_cache(maxsize=None)
+def _device_index(values: tuple, device: torch.device) -> torch.Tensor:
+    """An index list as an int64 tensor on ``device``, made once: indexing with a Python list,
+    or a tensor built from one per call, copies it from the host and waits for the stream."""
+    return torch.tensor(values, dtype=torch.int64, device=device)
+
+
 def _isin(parts: torch.Tensor, names) -> torch.Tensor:
-    ids = torch.tensor([SMPL_INDEX[n] for n in names], device=parts.device)
+    ids = _device_index(tuple(sorted(SMPL_INDEX[n] for n in names)), parts.device)
     return torch.isin(parts, ids)
 
 
@@ -541,7 +550,8 @@ _REGION_JOINTS = ("neck", "spine1", "left_shoulder", "left_wrist", "left_hip", "
 def _region_joints(rest_joints: torch.Tensor) -> torch.Tensor:
     """The rest joints [B, 7, 3] that :func:`_surface_regions` reads, of [B, 24, 3]: gathered per
     pixel they are 7 rows, not 24."""
-    return rest_joints[:, [SMPL_INDEX[n] for n in _REGION_JOINTS]]
+    return rest_joints[:, _device_index(tuple(SMPL_INDEX[n] for n in _REGION_JOINTS),
+                                        rest_joints.device)]
 
 
 def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
