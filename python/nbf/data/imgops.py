@@ -56,8 +56,10 @@ def _gather(src: torch.Tensor, ix: torch.Tensor, iy: torch.Tensor, border) -> to
     flat = (torch.arange(B, device=src.device)[:, None, None] * H + iy.clamp(0, H - 1)) * W \
         + ix.clamp(0, W - 1)
     out = src.reshape(B * H * W, C)[flat]
-    return torch.where(inside[..., None], out, torch.as_tensor(border, dtype=src.dtype,
-                                                                device=src.device))
+    # filled on the device: torch.as_tensor(border, device=...) would copy it from the host,
+    # a wait for the stream in eager mode
+    return torch.where(inside[..., None], out,
+                       torch.full((), border, dtype=src.dtype, device=src.device))
 
 
 def warp_inside(inv: torch.Tensor, height: int, width: int, size: int) -> torch.Tensor:
