@@ -275,3 +275,56 @@ def test_gpu_engine_pastes_the_occlusion_patches_as_the_cpu_engine():
         assert torch.equal(out["image"][b, ys, xs], ref["image"][b, ys, xs]), b
     for k in ("keypoints2d", "smpl_joints2d"):  # visibility after the patch
         assert (out[k][..., 2] == ref[k][..., 2]).float().mean() > 0.98
+
+
+def test_paint_reads_nothing_back_but_the_body_pixels():
+    # Every read of a device value on the host, or copy of a host list or scalar to the
+    # device, waits for the stream and leaves the GPU idle while the host queues again. The
+    # engine's paint may do that once, for the body pixels' flat indices. Recorded on CPU
+    # tensors, where the same calls are made: nonzero / item / tolist / torch.tensor /
+    # as_tensor, and indexing with a Python list or a bool mask, from the package's data
+    # and body code (nbf_ext's rasterizer checks the faces once per tensor on CUDA, every
+    # call on the CPU: not counted).
+    import traceback
+    from collections import Counter
+    from pathlib import Path
+
+    from torch.overrides import TorchFunctionMode
+
+    import nbf
+
+    import nbf_ext
+
+    pkg, ext = str(Path(nbf.__file__).parent), str(Path(nbf_ext.__file__).parent)
+    waits = Counter()
+
+    def bad(name, args):
+        if name in ("nonzero", "item", "tolist", "tensor", "as_tensor", "masked_select"):
+            return True
+        if name == "__getitem__":
+            idx = args[1] if isinstance(args[1], tuple) else (args[1],)
+            return any(isinstance(i, list) or (isinstance(i, torch.Tensor)
+                                               and i.dtype == torch.bool) for i in idx)
+        return False
+
+    class Record(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            name = getattr(func, "__name__", "")
+            if bad(name, args):
+                stack = traceback.extract_stack()[:-1]
+                here = [f for f in stack if f.filename.startswith((pkg, ext))]
+                if here and here[-1].filename.startswith(pkg):
+                    waits[(name, Path(here[-1].filename).name, here[-1].line)] += 1
+            return func(*args, **(kwargs or {}))
+
+    from nbf.data.occlusion import OcclusionConfig
+
+    eng = SynthPeopleGPU(_config(pipeline=PipelineConfig(
+        crop_size=S, augment=AugmentConfig(),
+        occlusion=OcclusionConfig(prob=1.0, size_range=(20, 60)))), "cpu")
+    plan = eng.plan([0, 3, 8, 11])
+    assert len(plan["rows_patch"]) == 4 and len(plan["rows_occluder0"]) > 0  # steps that run
+    eng.paint(plan)  # the first call checks the compiled rasterizer once
+    with Record():
+        eng.paint(plan)
+    assert list(waits) == [("nonzero", "synth_gpu.py", "flat = m.view(-1).nonzero().squeeze(1)")], waits
