@@ -304,8 +304,7 @@ class SynthPeopleGPU:
     def paint(self, plan: Dict, normalize: Optional[bool] = None) -> Dict[str, torch.Tensor]:
         """The batch of ``plan`` on this engine's device (see the class docstring)."""
         dev = self.device
-        p = {k: (v if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))).to(
-            dev, non_blocking=True) for k, v in plan.items()}
+        p = {k: _to_device(v, dev) for k, v in plan.items()}
         body = self._pose(p)
         frag = self._rasterize(body["verts"])
         image, labels = self._paint_people(p, body, frag)
@@ -529,6 +528,15 @@ def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
     under = (size > 0) & (x >= px - 0.5) & (x < px + size - 0.5) & (y >= py - 0.5) \
         & (y < py + size - 0.5)
     return torch.cat([kp[..., :2], torch.where(hidden | under, 0.0, kp[..., 2])[..., None]], -1)
+
+
+def _to_device(v, device: torch.device) -> torch.Tensor:
+    """A plan array on the device without waiting for the stream: a host array is pinned first
+    (the loader's batches already are), since a copy from pageable memory is synchronous."""
+    t = v if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))
+    if device.type == "cuda" and t.device.type == "cpu" and not t.is_pinned():
+        t = t.pin_memory()
+    return t.to(device, non_blocking=True)
 
 
 @functools.lru_cache(maxsize=None)
