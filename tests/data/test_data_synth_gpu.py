@@ -283,8 +283,9 @@ def test_paint_reads_nothing_back_but_the_body_pixels():
     # engine's paint may do that once, for the body pixels' flat indices. Recorded on CPU
     # tensors, where the same calls are made: nonzero / item / tolist / torch.tensor /
     # as_tensor, and indexing with a Python list or a bool mask, from the package's data
-    # and body code (nbf_ext's rasterizer checks the faces once per tensor on CUDA, every
-    # call on the CPU: not counted).
+    # and body code, with the compiled rasterizer (nbf_ext checks the faces once per tensor
+    # on CUDA, every call on the CPU: not counted).
+    import os
     import traceback
     from collections import Counter
     from pathlib import Path
@@ -295,7 +296,10 @@ def test_paint_reads_nothing_back_but_the_body_pixels():
 
     import nbf_ext
 
-    pkg, ext = str(Path(nbf.__file__).parent), str(Path(nbf_ext.__file__).parent)
+    if not nbf_ext.has_extension():
+        pytest.skip("no compiled module: PyTorch's rasterizer reads back its own candidates")
+    # with the separator: installed side by side, "…/nbf" is a prefix of "…/nbf_ext"
+    pkg, ext = (str(Path(m.__file__).parent) + os.sep for m in (nbf, nbf_ext))
     waits = Counter()
 
     def bad(name, args):
