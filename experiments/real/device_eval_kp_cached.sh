@@ -13,7 +13,8 @@
 #      and commit the file (about 0.7 MB).
 #   2. with them: nbf eval, methods init, fit, fit_kp, fit_kp_lift, clean and AdvOcc@80,
 #      the constant baselines; $OUT/eval_kp.tar. A crop the file has no entry for (another
-#      network's search) stops the run with one line naming it. NBF_EVAL_SECONDS bounds it.
+#      network's search) stops the run with one line naming it. NBF_EVAL_SECONDS bounds it;
+#      NBF_FIT_OPTIONS adds nbf eval arguments (e.g. "--fit-option keypoint_weight=0.3").
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
 [ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile \
@@ -29,7 +30,7 @@ W=${NBF_WEIGHTS:-/tmp/nbf_net.pt}
 KP=${NBF_KEYPOINTS:-experiments/results/real/eval_keypoints.npz}
 test -f $W || { echo "no network at $W"; exit 1; }
 COMMON="--checkpoint new=$W --data synth:test --num 500 --seed 1000 --batch-size 16 \
-  --search-chunk 128 --workers 12 --device cuda --quiet"
+  --search-chunk 128 --workers 12 --device cuda --quiet ${NBF_FIT_OPTIONS:-}"
 date
 if ! python3 -c "import numpy, sys; sys.exit('advocc80' not in set(numpy.load('$KP')['setting']))"; then
   echo "$KP has no advocc80 crops: the AdvOcc@80 search of $W only (call 1 of 2)"
