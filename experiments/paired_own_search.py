@@ -5,7 +5,7 @@
 A_FIRST is an `nbf eval` run whose first checkpoint is network A (the AdvOcc search used A),
 B_FIRST one whose first checkpoint is B; both on the same draw. Per image, A's error under A's
 own adversary minus B's under B's, for the methods `init` and `fit` of the first checkpoint of
-each run, with a bootstrap 95 % interval over the images (4,000 resamples, seed 0). The clean
+each run, with nbf.eval.report.paired_difference's bootstrap 95 % interval. The clean
 setting has no search, so there A and B are compared within A_FIRST (`init` against the second
 checkpoint's `NAME:init`, NAME given by --b-name).
 """
@@ -15,13 +15,14 @@ import json
 
 import numpy as np
 
+from nbf.eval.report import paired_difference
 
-def paired(x, y, rng):
-    d = np.asarray(x, np.float64) - np.asarray(y, np.float64)
-    boot = [d[rng.integers(0, len(d), len(d))].mean() for _ in range(4000)]
-    lo, hi = np.percentile(boot, [2.5, 97.5])
-    return dict(a=float(np.mean(x)), b=float(np.mean(y)), diff=float(d.mean()),
-                ci95=[float(lo), float(hi)], a_better=int((d < 0).sum()), n=int(len(d)))
+
+def paired(x, y):
+    """A − B per image: the mean, its interval, on how many images A is lower."""
+    d = paired_difference(np.asarray(y, np.float64), np.asarray(x, np.float64))
+    return dict(a=float(np.mean(x)), b=float(np.mean(y)), diff=d["mean"],
+                ci95=[d["low"], d["high"]], a_better=d["wins"], n=d["n"])
 
 
 def main():
@@ -34,14 +35,13 @@ def main():
     a, b = np.load(args.a_first), np.load(args.b_first)
     if not np.array_equal(a["advocc80/index"], b["advocc80/index"]):
         raise SystemExit("the two runs are not on the same images")
-    rng = np.random.default_rng(0)
     out = {}
     for method in ("init", "fit"):
         for metric in ("mpjpe", "pa_mpjpe"):
             key = f"advocc80/{method}/{metric}"
-            out[f"advocc80_own_search/{method}/{metric}"] = paired(a[key], b[key], rng)
+            out[f"advocc80_own_search/{method}/{metric}"] = paired(a[key], b[key])
             out[f"clean/{method}/{metric}"] = paired(
-                a[f"clean/{method}/{metric}"], a[f"clean/{args.b_name}:{method}/{metric}"], rng)
+                a[f"clean/{method}/{metric}"], a[f"clean/{args.b_name}:{method}/{metric}"])
     json.dump(out, open(args.out, "w"), indent=1)
     for k, v in out.items():
         print(f"{k:36s} A {v['a']:6.1f}  B {v['b']:6.1f}  A-B {v['diff']:+6.1f} "
