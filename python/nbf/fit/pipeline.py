@@ -136,11 +136,11 @@ class NBFPipeline:
         Km = crop_intrinsics.clone()
         Km[:, 2] = (S - 1) - crop_intrinsics[:, 2]
         r, _ = self.regress(images.flip(-1), Km)
-        flip_x = torch.tensor([-1.0, 1.0, 1.0], device=r.transl.device, dtype=r.transl.dtype)
         go = mirror_rotations(r.global_orient)
         bp = mirror_pose(r.body_pose)
         root = r.joints[:, 0]
-        transl = root * flip_x - (root - r.transl)
+        # M·root' as a sign flip of x (no constant copied to the device on every call)
+        transl = torch.cat([-root[:, :1], root[:, 1:]], 1) - (root - r.transl)
         posed = self.body_model(betas=r.betas, global_orient=go[:, None], body_pose=bp,
                                 transl=transl)
         return Regression(global_orient=go, body_pose=bp, betas=r.betas, transl=transl,
