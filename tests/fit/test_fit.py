@@ -219,6 +219,31 @@ def test_euler_and_angle_limit_prior():
     assert abs(P.angle_limit_prior(bad, lim).item() - 0.09) < 1e-4
 
 
+def test_angle_limit_prior_allows_an_elbow_bent_past_90_degrees():
+    # the table allows the left elbow y in [-150°, 0]: bent 110° is legal, 160° is 10° over.
+    # Built from the table's own Euler convention, R = Rx(x) Ry(y) Rz(z).
+    lim = P.angle_limits_radians()
+    left_elbow = 17  # body_pose index of SMPL joint 18
+
+    def pose(x_deg, y_deg, z_deg):
+        ang = torch.deg2rad(torch.tensor([x_deg, y_deg, z_deg]))
+        r = [axis_angle_to_matrix(torch.eye(3)[i] * ang[i]) for i in range(3)]
+        p = torch.eye(3).expand(1, 23, 3, 3).clone()
+        p[0, left_elbow] = r[0] @ r[1] @ r[2]
+        return p
+
+    assert P.angle_limit_prior(pose(-5.0, -110.0, 2.0), lim).item() < 1e-8
+    over = P.angle_limit_prior(pose(-5.0, -160.0, 2.0), lim).item()
+    # float32 Euler angles recovered through asin / atan2: ~1e-5 rad, 1e-3 of 0.0305 rad²
+    assert abs(over - math.radians(10.0) ** 2) < 1e-4, over
+    # the other branch's triple is the same rotation (the identity the prior relies on)
+    e = P.matrix_to_euler_xyz(pose(-5.0, -110.0, 2.0))[0, left_elbow]
+    alt = torch.stack([e[0] + math.pi, math.pi - e[1], e[2] + math.pi])
+    r = [axis_angle_to_matrix(torch.eye(3)[i] * alt[i]) for i in range(3)]
+    torch.testing.assert_close(r[0] @ r[1] @ r[2], pose(-5.0, -110.0, 2.0)[0, left_elbow],
+                               atol=1e-5, rtol=0)
+
+
 def test_bend_prior_penalises_the_wrong_direction():
     aa = torch.zeros(2, 23, 3)
     aa[0, 3, 0] = 1.0  # left knee bent the natural way (+x)

@@ -1,7 +1,8 @@
 """Pose and shape priors of the fitter (docs/method.md section 6: VPoser cannot be had here).
 
 * ``angle_limit_prior``: squared excess (radians²) of each joint's local Euler XYZ angles
-  beyond ``nbf.body.constants.ANGLE_LIMITS_DEG``, summed over joints and axes.
+  beyond ``nbf.body.constants.ANGLE_LIMITS_DEG`` (of the nearer of a rotation's two Euler
+  triples), summed over joints and axes.
 * ``bend_prior``: SMPLify's elbow/knee prior, Σ exp(sign·θ)² on the axis-angle components
   that bend elbows and knees the wrong way (left elbow +y, right elbow −y, knees −x).
 * ``betas_prior``: Σ β².
@@ -72,12 +73,28 @@ def limb_depth_prior(limb_directions: torch.Tensor, start_depth: torch.Tensor) -
     return (limb_directions[..., 2] - start_depth).pow(2).sum(-1)
 
 
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    """Angles to (−π, π] (smooth: atan2 of their sine and cosine)."""
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
 def angle_limit_prior(body_pose_mats: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
-    """Σ squared excess beyond the limits. body_pose_mats [B, 23, 3, 3]; limits [23, 3, 2]."""
+    """Σ squared excess beyond the limits. body_pose_mats [B, 23, 3, 3]; limits [23, 3, 2].
+
+    Every rotation has two Euler XYZ triples, (x, y, z) and (x + π, π − y, z + π);
+    ``matrix_to_euler_xyz`` returns the one with y in [−π/2, π/2], but the table lets the
+    elbows' and shoulders' y reach past ±90° (an elbow bent 110° reads (155°, −70°, 179°)
+    there, (−25°, −110°, −1°) on the other branch). A joint pays the excess of whichever
+    triple lies nearer its box."""
     e = matrix_to_euler_xyz(body_pose_mats)
-    under = torch.relu(limits[..., 0] - e)
-    over = torch.relu(e - limits[..., 1])
-    return (under.pow(2) + over.pow(2)).sum((1, 2))
+    alt = _wrap(torch.stack([e[..., 0] + math.pi, math.pi - e[..., 1], e[..., 2] + math.pi],
+                            dim=-1))
+
+    def excess(a):  # B x 23
+        return (torch.relu(limits[..., 0] - a).pow(2) + torch.relu(a - limits[..., 1]).pow(2)
+                ).sum(-1)
+
+    return torch.minimum(excess(e), excess(alt)).sum(1)
 
 
 def bend_prior(body_pose_aa: torch.Tensor) -> torch.Tensor:
