@@ -244,6 +244,30 @@ def test_angle_limit_prior_allows_an_elbow_bent_past_90_degrees():
                                atol=1e-5, rtol=0)
 
 
+def test_angle_limit_excess_reads_the_branch_the_prior_charges():
+    # the gallery's check: a legal 110° elbow bend has no excess (the principal triple alone
+    # reads it as x 155°, z 179°: far past the elbow's x and z limits); 160° is 10° over
+    lim = P.angle_limits_radians()
+    left_elbow = 17
+
+    def pose(y_deg):
+        ang = torch.deg2rad(torch.tensor([-5.0, y_deg, 2.0]))
+        r = [axis_angle_to_matrix(torch.eye(3)[i] * ang[i]) for i in range(3)]
+        p = torch.eye(3).expand(1, 23, 3, 3).clone()
+        p[0, left_elbow] = r[0] @ r[1] @ r[2]
+        p[0, 3] = axis_angle_to_matrix(torch.tensor([-0.3, 0.0, 0.0]))  # knee 0.3 rad forwards
+        return p
+
+    legal, over = P.angle_limit_excess(pose(-110.0), lim), P.angle_limit_excess(pose(-160.0), lim)
+    e = P.matrix_to_euler_xyz(pose(-110.0))[0, left_elbow]
+    assert torch.rad2deg(e[0]).abs() > 150  # the principal triple is far outside the box
+    # float32 asin / atan2: ~1e-5 rad
+    assert legal[0, left_elbow].item() < 1e-5
+    assert abs(over[0, left_elbow].item() - math.radians(10.0)) < 1e-4
+    assert abs(legal[0, 3].item() - 0.3) < 1e-5  # the knee's excess is read on either call
+    assert (legal[0, [i for i in range(23) if i not in (3, left_elbow)]] == 0).all()
+
+
 def test_bend_prior_penalises_the_wrong_direction():
     aa = torch.zeros(2, 23, 3)
     aa[0, 3, 0] = 1.0  # left knee bent the natural way (+x)

@@ -78,6 +78,20 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
+def _euler_branches(body_pose_mats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A rotation's two Euler XYZ triples, (x, y, z) and (x + π, π − y, z + π): the principal
+    one (y in [−π/2, π/2]) and the other, both wrapped to (−π, π]."""
+    e = matrix_to_euler_xyz(body_pose_mats)
+    alt = _wrap(torch.stack([e[..., 0] + math.pi, math.pi - e[..., 1], e[..., 2] + math.pi],
+                            dim=-1))
+    return e, alt
+
+
+def _excess(a: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
+    """Per-axis excess of Euler angles [..., 3] beyond limits [..., 3, 2] (0 inside)."""
+    return torch.relu(limits[..., 0] - a) + torch.relu(a - limits[..., 1])
+
+
 def angle_limit_prior(body_pose_mats: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
     """Σ squared excess beyond the limits. body_pose_mats [B, 23, 3, 3]; limits [23, 3, 2].
 
@@ -86,15 +100,19 @@ def angle_limit_prior(body_pose_mats: torch.Tensor, limits: torch.Tensor) -> tor
     elbows' and shoulders' y reach past ±90° (an elbow bent 110° reads (155°, −70°, 179°)
     there, (−25°, −110°, −1°) on the other branch). A joint pays the excess of whichever
     triple lies nearer its box."""
-    e = matrix_to_euler_xyz(body_pose_mats)
-    alt = _wrap(torch.stack([e[..., 0] + math.pi, math.pi - e[..., 1], e[..., 2] + math.pi],
-                            dim=-1))
+    e, alt = _euler_branches(body_pose_mats)
+    cost = torch.minimum(_excess(e, limits).pow(2).sum(-1), _excess(alt, limits).pow(2).sum(-1))
+    return cost.sum(1)
 
-    def excess(a):  # B x 23
-        return (torch.relu(limits[..., 0] - a).pow(2) + torch.relu(a - limits[..., 1]).pow(2)
-                ).sum(-1)
 
-    return torch.minimum(excess(e), excess(alt)).sum(1)
+def angle_limit_excess(body_pose_mats: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
+    """Each joint's largest excess (radians) beyond its limits, [..., 23], read on the triple
+    that ``angle_limit_prior`` charges (the nearer of the two): 0 for a rotation that one of
+    its Euler triples puts inside the box."""
+    e, alt = _euler_branches(body_pose_mats)
+    ex_e, ex_a = _excess(e, limits), _excess(alt, limits)
+    nearer = ex_e.pow(2).sum(-1) <= ex_a.pow(2).sum(-1)
+    return torch.where(nearer, ex_e.amax(-1), ex_a.amax(-1))
 
 
 def bend_prior(body_pose_aa: torch.Tensor) -> torch.Tensor:

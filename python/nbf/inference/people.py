@@ -279,12 +279,12 @@ def person_checks(p: PersonCrop, joints: torch.Tensor, body_pose: torch.Tensor) 
     """The fit against the detector: ``keypoint_error`` the median distance (image pixels)
     of the fitted joints' projections to the confident keypoints (visibility ≥ 0.5),
     ``keypoint_error_box`` that over the box height, ``angle_excess_deg`` the largest excess
-    of a joint angle beyond ``nbf.body.constants.ANGLE_LIMITS_DEG`` (0: inside)."""
+    of a joint angle beyond ``nbf.body.constants.ANGLE_LIMITS_DEG`` on the Euler triple the
+    fitter's prior charges (0: inside)."""
     from ..fit import priors as P
 
     lim = P.angle_limits_radians(torch.float64)
-    e = P.matrix_to_euler_xyz(body_pose.detach().cpu().double())
-    excess = torch.maximum(lim[..., 0] - e, e - lim[..., 1]).clamp(min=0).max()
+    excess = P.angle_limit_excess(body_pose.detach().cpu().double(), lim).max()
     out = {"angle_excess_deg": round(float(torch.rad2deg(excess)), 3)}
     if p.keypoints is not None:
         uv = project_to_image(joints, p.crop)
