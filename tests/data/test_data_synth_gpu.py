@@ -16,7 +16,7 @@ import torch
 from nbf.data import AugmentConfig, PipelineConfig, SynthConfig, SynthPeople, imgops
 from nbf.data.pipeline import CropParams, crop_matrix
 from nbf.data.raster import rasterize, rasterize_batch
-from nbf.data.synth_gpu import SynthPeopleGPU, device_batches, ellipse_outline
+from nbf.data.synth_gpu import PackedPlan, SynthPeopleGPU, device_batches, ellipse_outline
 from nbf.train.data import collate
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -173,6 +173,29 @@ def test_gpu_engine_normalized_and_stream(engines):
     batches = list(device_batches(eng, [[4, 7], [1, 2]], workers=0))
     assert len(batches) == 2 and torch.equal(batches[0]["image"], norm["image"])
     assert torch.equal(batches[1]["index"], torch.tensor([1, 2]))
+
+
+def test_a_packed_plan_is_the_plan():
+    # the stream's workers send a plan as one buffer: after pickling (what a worker's queue
+    # does) its arrays must be the plan's, dtype, shape and bits, and paint the same batch;
+    # then the same through a real worker process
+    import pickle
+
+    eng = SynthPeopleGPU(_config(), "cpu")
+    plan = eng.plan([0, 3, 8, 11])
+    packed = pickle.loads(pickle.dumps(PackedPlan.pack(plan)))
+    arrays, tensors = packed.arrays(), packed.tensors(torch.device("cpu"))
+    assert list(arrays) == list(tensors) == list(plan)
+    for k, v in plan.items():
+        assert arrays[k].dtype == v.dtype and arrays[k].shape == v.shape, k
+        assert arrays[k].tobytes() == v.tobytes(), k
+        assert torch.equal(tensors[k], torch.from_numpy(v)), k
+    assert len(plan["rows_patch"]) == 0  # an empty array packs too
+    ref = eng.paint(plan)
+    for out in (eng.paint(packed), next(iter(device_batches(eng, [[0, 3, 8, 11]], workers=1)))):
+        assert list(out) == list(ref)
+        for k in ref:
+            assert out[k].dtype == ref[k].dtype and torch.equal(out[k], ref[k]), k
 
 
 def test_the_planner_stays_on_the_host():

@@ -301,14 +301,15 @@ class SynthPeopleGPU:
     # ------------------------------------------------------------------ paint (device)
 
     @torch.no_grad()
-    def paint(self, plan: Dict, normalize: Optional[bool] = None) -> Dict[str, torch.Tensor]:
-        """The batch of ``plan`` on this engine's device (see the class docstring)."""
-        dev = self.device
-        p = {k: _to_device(v, dev) for k, v in plan.items()}
+    def paint(self, plan, normalize: Optional[bool] = None) -> Dict[str, torch.Tensor]:
+        """The batch of ``plan`` (:meth:`plan`'s dict, or it packed: :class:`PackedPlan`) on
+        this engine's device (see the class docstring)."""
+        packed = plan if isinstance(plan, PackedPlan) else PackedPlan.pack(plan)
+        p = packed.tensors(self.device)
         body = self._pose(p)
         frag = self._rasterize(body["verts"])
         image, labels = self._paint_people(p, body, frag)
-        return self._crop(p, plan, body, image, labels, normalize)
+        return self._crop(p, packed.arrays(), body, image, labels, normalize)
 
     def _pose(self, p) -> Dict[str, torch.Tensor]:
         cfg = self.config
@@ -530,13 +531,60 @@ def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
     return torch.cat([kp[..., :2], torch.where(hidden | under, 0.0, kp[..., 2])[..., None]], -1)
 
 
-def _to_device(v, device: torch.device) -> torch.Tensor:
-    """A plan array on the device without waiting for the stream: a host array is pinned first
-    (the loader's batches already are), since a copy from pageable memory is synchronous."""
-    t = v if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))
-    if device.type == "cuda" and t.device.type == "cpu" and not t.is_pinned():
-        t = t.pin_memory()
-    return t.to(device, non_blocking=True)
+_ALIGN = 8  # bytes: every array of a packed plan starts at a multiple of its item size
+
+
+@functools.lru_cache(maxsize=None)
+def _torch_dtype(dtype: str) -> torch.dtype:
+    return torch.from_numpy(np.empty(0, np.dtype(dtype))).dtype
+
+
+class PackedPlan:
+    """A plan's arrays in one byte buffer, each at an aligned offset: one tensor for a
+    DataLoader worker to share, for its pin-memory thread to pin and for the engine to copy
+    to the device, where a dict of ~40 arrays costs the main process one shared-memory file,
+    one pinned block and one copy each. ``layout``: (key, dtype, shape, offset) per array."""
+
+    __slots__ = ("layout", "buffer")
+
+    def __init__(self, layout: tuple, buffer: torch.Tensor):
+        self.layout, self.buffer = layout, buffer
+
+    @classmethod
+    def pack(cls, plan: Dict) -> "PackedPlan":
+        arrays = [(k, np.ascontiguousarray(v)) for k, v in plan.items()]
+        layout, offset = [], 0
+        for k, a in arrays:
+            layout.append((k, a.dtype.str, a.shape, offset))
+            offset += -(-a.nbytes // _ALIGN) * _ALIGN
+        buffer = np.empty(offset, np.uint8)
+        for (k, a), (_, _, _, o) in zip(arrays, layout):
+            buffer[o:o + a.nbytes] = a.reshape(-1).view(np.uint8)
+        return cls(tuple(layout), torch.from_numpy(buffer))
+
+    def pin_memory(self) -> "PackedPlan":  # called by the DataLoader's pin-memory thread
+        return PackedPlan(self.layout, self.buffer.pin_memory())
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """The plan's arrays on the host: views of the buffer."""
+        raw = self.buffer.numpy()
+        return {k: raw[o:o + int(np.prod(shape, dtype=np.int64)) * np.dtype(dt).itemsize]
+                .view(dt).reshape(shape) for k, dt, shape, o in self.layout}
+
+    def tensors(self, device: torch.device) -> Dict[str, torch.Tensor]:
+        """The plan's arrays on ``device``: one copy of the buffer, without waiting for the
+        stream (a pageable buffer is pinned first: a copy from pageable memory is
+        synchronous), and views of it."""
+        buf = self.buffer
+        if device.type == "cuda" and not buf.is_pinned():
+            buf = buf.pin_memory()
+        buf = buf.to(device, non_blocking=True)
+        out = {}
+        for k, dt, shape, o in self.layout:
+            t = _torch_dtype(dt)
+            n = int(np.prod(shape, dtype=np.int64)) * t.itemsize
+            out[k] = buf[o:o + n].view(t).view(shape)
+        return out
 
 
 @functools.lru_cache(maxsize=None)
@@ -609,8 +657,8 @@ class _PlanSet(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.batches)
 
-    def __getitem__(self, i: int):
-        return self.engine.plan(self.batches[i], self.epoch)
+    def __getitem__(self, i: int) -> PackedPlan:
+        return PackedPlan.pack(self.engine.plan(self.batches[i], self.epoch))
 
 
 def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers: int = 8,
