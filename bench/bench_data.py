@@ -17,8 +17,10 @@ Labels, each warmed up and timed over ``--repeats`` runs (median, min, max):
   (synchronized), at the trainer's configuration (population "train", occluders p = 0.25,
   training augmentation, normalized images), its image functions fused by ``torch.compile``
   (the default on CUDA); ``gpu_engine_paint_b{B}_eager`` the same without;
+* ``gpu_engine_paint_b{P}`` — paint alone in batches of ``--gpu-paint-size`` P, where P > B;
 * ``gpu_engine_stream_w{N}_b{B}`` — the same engine end to end as the trainer reads it:
-  plans from N DataLoader workers, painted on a side stream, every batch waited for;
+  batches of B from plans drawn by N DataLoader workers, painted P crops at a time on a side
+  stream, every batch waited for;
 * ``gpu_engine_stage_ms`` — median milliseconds a batch spends posing, rasterizing, painting
   the people (shading, background, occluders) and cropping.
 
@@ -125,7 +127,7 @@ def _stage_ms(engine, plans) -> dict:
 
 
 def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: int,
-                      repeats: int) -> dict:
+                      repeats: int, paint_size: int) -> dict:
     """The GPU engine's labelled crops per second: paint alone, and the whole stream."""
     from nbf.data.synth_gpu import SynthPeopleGPU, device_batches
 
@@ -151,9 +153,22 @@ def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: i
         out[f"gpu_engine_paint_b{batch}{tag}"] = _stats(rates, batches * batch)
         out[f"gpu_engine_stage_ms{tag}"] = _stage_ms(engine, plans)
     out["gpu_engine_compiled"] = engine.ops.enabled
+    if paint_size > batch:  # the stream's paints: several batches at once
+        big = [engine.plan(range(i * paint_size, (i + 1) * paint_size))
+               for i in range(max(2, batches * batch // paint_size))]
+        for p in big[:2]:
+            engine.paint(p)
+        rates = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for p in big:
+                engine.paint(p)
+            torch.cuda.synchronize()
+            rates.append(len(big) * paint_size / (time.perf_counter() - t0))
+        out[f"gpu_engine_paint_b{paint_size}"] = _stats(rates, len(big) * paint_size)
     steps = (2 + repeats) * 4 * batches
     it = device_batches(engine, ([j * batch + k for k in range(batch)] for j in range(steps)),
-                        workers=workers, prefetch=4)
+                        workers=workers, prefetch=4, paint_size=paint_size)
     rates = []
     for r in range(2 + repeats):
         t0 = time.perf_counter()
@@ -164,6 +179,7 @@ def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: i
             rates.append(4 * batches * batch / (time.perf_counter() - t0))
     assert b["image"].shape == (batch, 3, 320, 320)
     out[f"gpu_engine_stream_w{workers}_b{batch}"] = _stats(rates, 4 * batches * batch)
+    out["gpu_engine_stream_paint_size"] = paint_size
     out["gpu_engine_peak_memory_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     return out
 
@@ -179,6 +195,8 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--gpu-engine-only", action="store_true")
     p.add_argument("--gpu-batch", type=int, default=256, help="the GPU engine's batch")
+    p.add_argument("--gpu-paint-size", type=int, default=512,
+                   help="crops a paint of the stream (device_batches' paint_size)")
     p.add_argument("--out", required=True)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -191,7 +209,8 @@ def main() -> None:
     results = {}
     if device.type == "cuda":
         results.update(_gpu_engine_rates(device, args.workers, args.gpu_batch,
-                                         max(2, args.batches // 2), args.repeats))
+                                         max(2, args.batches // 2), args.repeats,
+                                         args.gpu_paint_size))
     if args.gpu_engine_only:
         _report(args, device, results, t_start)
         return

@@ -198,6 +198,22 @@ def test_a_packed_plan_is_the_plan():
             assert out[k].dtype == ref[k].dtype and torch.equal(out[k], ref[k]), k
 
 
+def test_the_stream_paints_batches_together_and_hands_them_out_alone():
+    # consecutive batches share a paint (up to paint_size crops) and come out one by one,
+    # each as its own paint would make it: every key, dtype and bit
+    eng = SynthPeopleGPU(_config(), "cpu")
+    lists = [[4, 7], [1, 2], [9], [30, 31, 32, 33], [5]]
+    out = list(device_batches(eng, lists, workers=0, paint_size=3))
+    assert len(out) == len(lists)
+    for idx, got in zip(lists, out):
+        ref = eng.paint(eng.plan(idx))
+        assert list(got) == list(ref)
+        for k in ref:
+            assert got[k].dtype == ref[k].dtype and torch.equal(got[k], ref[k]), (idx, k)
+    with pytest.raises(ValueError, match="paint_size"):
+        next(device_batches(eng, lists, workers=0, paint_size=0))
+
+
 def test_the_planner_stays_on_the_host():
     # the workers draw from the CPU engine's population: moving the engine must not move it
     eng = SynthPeopleGPU(_config(), "meta")

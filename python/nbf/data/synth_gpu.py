@@ -662,41 +662,47 @@ class _PlanSet(torch.utils.data.Dataset):
 
 
 def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers: int = 8,
-                   prefetch: int = 2) -> Iterator[Dict[str, torch.Tensor]]:
+                   prefetch: int = 2, paint_size: int = 512
+                   ) -> Iterator[Dict[str, torch.Tensor]]:
     """Batches of ``engine`` for lists of indices, on its device: plans drawn by ``workers``
-    DataLoader processes, painted on a side CUDA stream one batch ahead of the consumer (on
-    the CPU, in the calling thread)."""
-    batches = list(batches)
+    DataLoader processes, painted on a side CUDA stream ahead of the consumer (on the CPU, in
+    the calling thread). Consecutive batches are planned and painted together, up to
+    ``paint_size`` crops a paint, and handed out one by one (views of the paint's tensors):
+    a paint's host work (about a thousand kernel launches) does not grow with its size."""
+    if paint_size < 1:
+        raise ValueError(f"paint_size must be >= 1, got {paint_size}")
+    groups = _group(list(batches), paint_size)
     # the workers need a CPU-only copy of the planner: the engine's device tensors stay here
     planner = _Planner(engine)
     loader = torch.utils.data.DataLoader(
-        _PlanSet(planner, batches, engine.epoch), batch_size=None, shuffle=False,
-        num_workers=workers, prefetch_factor=prefetch if workers > 0 else None,
+        _PlanSet(planner, [sum(g, []) for g in groups], engine.epoch), batch_size=None,
+        shuffle=False, num_workers=workers, prefetch_factor=prefetch if workers > 0 else None,
         pin_memory=engine.device.type == "cuda")
     if engine.device.type != "cuda":
-        for plan in loader:
-            yield engine.paint(plan)
+        for plan, group in zip(loader, groups):
+            yield from _split(engine.paint(plan), group)
         return
     plans = iter(loader)  # workers start here, in the calling thread
     stream = torch.cuda.Stream(engine.device)
     q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1))
     done = object()
-    first = next(plans, None)
-    if first is not None:  # in this thread: the engine's compiled functions are traced here
+
+    def paint(plan, group):
         with torch.cuda.stream(stream):
-            batch = engine.paint(first)
+            painted = engine.paint(plan)
             event = torch.cuda.Event()
             event.record(stream)
-        q.put((batch, event))
+        for batch in _split(painted, group):
+            q.put((batch, event))
+
+    first = next(plans, None)
+    if first is not None:  # in this thread: the engine's compiled functions are traced here
+        paint(first, groups[0])
 
     def produce():
         try:
-            with torch.cuda.stream(stream):
-                for plan in plans:
-                    batch = engine.paint(plan)
-                    event = torch.cuda.Event()
-                    event.record(stream)
-                    q.put((batch, event))
+            for plan, group in zip(plans, groups[1:]):
+                paint(plan, group)
         except BaseException as exc:  # handed to the consumer, which raises it
             q.put((exc, None))
             return
@@ -716,6 +722,29 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
             v.record_stream(current)
         yield batch
     thread.join()
+
+
+def _group(batches: List[List[int]], size: int) -> List[List[List[int]]]:
+    """Consecutive batches in groups of at most ``size`` indices (a batch larger than that
+    alone)."""
+    groups: List[List[List[int]]] = []
+    n = 0
+    for b in batches:
+        b = [int(i) for i in b]
+        if not groups or n + len(b) > size:
+            groups.append([])
+            n = 0
+        groups[-1].append(b)
+        n += len(b)
+    return groups
+
+
+def _split(painted: Dict[str, torch.Tensor], group: List[List[int]]
+           ) -> Iterator[Dict[str, torch.Tensor]]:
+    start = 0
+    for b in group:
+        yield {k: v[start:start + len(b)] for k, v in painted.items()}
+        start += len(b)
 
 
 class _Planner:
