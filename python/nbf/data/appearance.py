@@ -14,6 +14,7 @@ without a pattern, is worn in both: it has no structure to memorise).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Tuple
 
@@ -106,9 +107,25 @@ class Outfit:
     diffuse: float
 
 
-def _cloth_color(rng: np.random.Generator) -> np.ndarray:
-    hsv = np.array([[[rng.uniform(0, 180), rng.uniform(0, 230), rng.uniform(35, 245)]]], np.uint8)
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0].astype(np.float32)
+_HSV_LOW, _HSV_HIGH = np.array([0.0, 0.0, 35.0]), np.array([180.0, 230.0, 245.0])
+
+
+def _cloth_colors(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n random cloth colours [n, 3] BGR float32: (hue, saturation, value) uniform per colour,
+    drawn in that order, colour after colour (one call draws what n scalar calls would).
+    Each is converted as a one-pixel image: OpenCV's vector path for a row of pixels may
+    round differently from its scalar one."""
+    hsv = rng.uniform(_HSV_LOW, _HSV_HIGH, (n, 3)).astype(np.uint8)
+    return np.stack([cv2.cvtColor(hsv[i:i + 1, None], cv2.COLOR_HSV2BGR)[0, 0]
+                     for i in range(n)]).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=None)
+def _pattern_choices(patterns: Tuple[str, ...]) -> Tuple[np.ndarray, np.ndarray]:
+    """The pattern ids a garment may wear (plain first) and their probabilities."""
+    ids = np.array([0] + [CLOTH_PATTERNS.index(p) for p in patterns])
+    prob = np.array([PLAIN_PROB] + [(1 - PLAIN_PROB) / len(patterns)] * len(patterns))
+    return ids, prob
 
 
 def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
@@ -118,14 +135,12 @@ def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
     if not patterns or any(p not in CLOTH_PATTERNS[1:] for p in patterns):
         raise ValueError(f"patterns must be a non-empty subset of {CLOTH_PATTERNS[1:]}, "
                          f"got {patterns}")
-    colors = np.stack([_cloth_color(rng) for _ in range(NUM_REGIONS)])
-    second = np.stack([_cloth_color(rng) for _ in range(NUM_REGIONS)])
+    colors, second = np.split(_cloth_colors(rng, 2 * NUM_REGIONS), 2)
     skin = SKIN_TONES_RGB[rng.integers(len(SKIN_TONES_RGB))] * rng.uniform(0.9, 1.1, 3)
     colors[SKIN] = np.clip(skin[::-1], 0, 255)
     colors[HAIR] = HAIR_RGB[rng.integers(len(HAIR_RGB))][::-1]
     colors[SHOES] *= 0.5
-    ids = np.array([0] + [CLOTH_PATTERNS.index(p) for p in patterns])
-    prob = np.array([PLAIN_PROB] + [(1 - PLAIN_PROB) / len(patterns)] * len(patterns))
+    ids, prob = _pattern_choices(tuple(patterns))
     pattern = ids[rng.choice(len(ids), size=NUM_REGIONS, p=prob)]
     pattern[[SKIN, HAIR, SHOES]] = 0
     lx, ly = rng.uniform(-light.spread, light.spread, 2)

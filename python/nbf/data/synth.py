@@ -95,10 +95,20 @@ def global_rotation(rng: np.random.Generator, tilt_deg: float) -> Tuple[np.ndarr
     """Root rotation taking SMPL's rest frame (y up, facing +z) to the OpenCV camera frame
     (y down, looking along +z): Rx(π) turns the body upright and towards the camera, then
     yaw (full circle) about its vertical axis and a small tilt. Returns (matrix, yaw°)."""
+    yaw, pitch, roll = rotation_angles(rng, tilt_deg)
+    return root_rotation(yaw, pitch, roll), float(np.rad2deg(yaw))
+
+
+def rotation_angles(rng: np.random.Generator, tilt_deg: float) -> np.ndarray:
+    """:func:`global_rotation`'s draws: (yaw, pitch, roll) radians [3]."""
     yaw = rng.uniform(-np.pi, np.pi)
     pitch, roll = np.deg2rad(np.clip(rng.normal(0, tilt_deg, 2), -2 * tilt_deg, 2 * tilt_deg))
-    R = rot_x(np.pi) @ rot_x(pitch) @ rot_z(roll) @ rot_y(yaw)
-    return R, float(np.rad2deg(yaw))
+    return np.array([yaw, pitch, roll])
+
+
+def root_rotation(yaw, pitch, roll) -> np.ndarray:
+    """:func:`global_rotation`'s matrix of its angles (radians, [...]). [..., 3, 3]"""
+    return rot_x(np.pi) @ rot_x(pitch) @ rot_z(roll) @ rot_y(yaw)
 
 
 @contextlib.contextmanager

@@ -48,7 +48,8 @@ from .pipeline import (_NORM_LUT, _camera, _rot3, crop_matrix, normalize_batch,
                        sample_crop_params)
 from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
-from .synth import SynthConfig, SynthPeople, augmentation_rng, global_rotation
+from .synth import (SynthConfig, SynthPeople, augmentation_rng, root_rotation,
+                    rotation_angles)
 from .textures import ProceduralTextures, crop_window
 
 #: Most outline vertices of an occluder (cv2.ellipse2Poly at its finest step: 360 / 5 + 1).
@@ -56,6 +57,8 @@ MAX_OUTLINE = 73
 MAX_OCCLUDERS = 2
 _TEX_FIELDS = 6  # texture window: bank index, y, x, height, width, mirrored
 _BLUR_SIGMA_MAX = 3.0  # the CPU engine's background blur: σ ~ U(1, 3)
+_IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+_IDENTITY_TOL = 1e-8 + 1e-5 * np.abs(_IDENTITY)  # np.allclose's atol + rtol · |b|
 
 
 def ellipse_outline(center, axes, angle: float) -> np.ndarray:
@@ -189,7 +192,7 @@ class SynthPeopleGPU:
         rng = np.random.default_rng([cfg.seed, index])
         _, euler = ds.sampler.sample_euler(rng)  # sampler.sample's draws; converted in plan()
         person = ds.population.sample(rng)
-        R, _ = global_rotation(rng, cfg.tilt_deg)
+        angles = rotation_angles(rng, cfg.tilt_deg)  # the matrix: in plan(), per batch
         fill = rng.uniform(*cfg.fill_range)
         offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0
         outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)
@@ -221,7 +224,7 @@ class SynthPeopleGPU:
                 n_outline[k] = len(pts)
                 occ_tex[k] = self._draws.window(rng, S, S)
         aug = self._plan_augment(index, self.epoch if epoch is None else epoch)
-        return dict(index=np.int64(index), body=np.int64(person.index), orient_matrix=R,
+        return dict(index=np.int64(index), body=np.int64(person.index), root_angles=angles,
                     body_euler=np.deg2rad(euler[1:]), betas=person.betas.astype(np.float32),
                     fill=np.float64(fill), offset=offset,
                     sleeve=np.float32(outfit.sleeve), leg=np.float32(outfit.leg),
@@ -243,7 +246,7 @@ class SynthPeopleGPU:
         centre = ((S - 1) / 2.0, (S - 1) / 2.0)
         params = sample_crop_params(rng, centre, float(S), aug)
         m = crop_matrix(params, S)
-        identity = np.allclose(m, [[1, 0, 0], [0, 1, 0]])
+        identity = bool((np.abs(m - _IDENTITY) <= _IDENTITY_TOL).all())  # np.allclose
         fill_tex = np.full(_TEX_FIELDS, -1, np.int64)
         gain = np.ones(3)
         if aug is not None:
@@ -280,7 +283,8 @@ class SynthPeopleGPU:
         B = len(plans)
         body_pose = euler_xyz_to_axis_angle(out.pop("body_euler")).reshape(B, -1) \
             .astype(np.float32)
-        orient = matrix_to_axis_angle(out.pop("orient_matrix")).astype(np.float32)
+        orient = matrix_to_axis_angle(root_rotation(*out.pop("root_angles").T)) \
+            .astype(np.float32)
         # transform_body's pose: the root turned by the crop's rotation, mirrored where flipped
         pose = np.concatenate([orient, body_pose], 1).astype(np.float64)
         M = axis_angle_to_matrix(pose[:, :3])
