@@ -96,19 +96,22 @@ def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -
 
 
 class _Kernels:
-    """The engine's per-pixel image functions, fused by ``torch.compile`` where it is on (CUDA):
-    each becomes a few kernels that read and write the uint8 images once, instead of dozens of
-    full-size int64 and float intermediates. A compile that fails is reported once and the
-    engine goes on with the eager functions (the same arithmetic; compiled float steps may
-    round a pixel one level apart)."""
+    """The engine's per-pixel image functions and its posing, fused by ``torch.compile`` where
+    it is on (CUDA): each image function becomes a few kernels that read and write the uint8
+    images once, instead of dozens of full-size int64 and float intermediates; posing (the
+    population's forward: 23 chained [B, 4, 4] products, each its own cuBLAS launch, and the
+    skinning) a few fused kernels. A compile that fails is reported once and the engine goes on
+    with the eager functions (the same arithmetic; compiled float steps may round a pixel one
+    level apart, or a vertex by ~1e-7 m)."""
 
-    _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize")
+    _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
+              "pose")
 
-    def __init__(self, enabled: bool):
+    def __init__(self, enabled: bool, population: torch.nn.Module):
         self.enabled = enabled
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
-                           recolour=_recolour, normalize=normalize_batch)
+                           recolour=_recolour, normalize=normalize_batch, pose=population)
         # the texture resize and the fill mask run on row subsets of every size: one dynamic
         # graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
         # eagerly); the rest run on whole batches
@@ -173,7 +176,8 @@ class SynthPeopleGPU:
         self.K = torch.from_numpy(self.cpu.camera_matrix()).to(self.device)
         self._raster_op: Optional[bool] = None  # decided on the first batch (_use_raster_op)
         self._norm_lut = torch.from_numpy(_NORM_LUT).to(self.device)
-        self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile))
+        self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile),
+                            self.population)
 
     def __len__(self) -> int:
         return len(self.cpu)
@@ -317,7 +321,7 @@ class SynthPeopleGPU:
 
     def _pose(self, p) -> Dict[str, torch.Tensor]:
         cfg = self.config
-        out = self.population(p["body"], p["orient"], p["body_pose"])
+        out = self.ops.pose(p["body"], p["orient"], p["body_pose"])
         verts, joints, lsp = out.vertices, out.joints, out.joints_lsp
         # weak-perspective framing → perspective translation, as SynthPeople._sample_body
         lo, hi = verts[..., :2].amin(1), verts[..., :2].amax(1)
