@@ -1,26 +1,71 @@
 #!/usr/bin/env bash
-# The GPU engine's speed, this tree against a baseline commit, in one call on one machine
-# (timings compare only within a call). Carry [".whl", ".prebuilt"]. NBF_BASE (default
-# 1f82c81: before the skinning products, the planner's rows, the cached indices and the
-# pinned plans) is checked out into /tmp/base with git worktree, if the machine's git copy has
-# it; else only this tree is timed. $OUT: engine_new.json, engine_base.json (bench/bench_data.py
-# --gpu-engine-only) and profile_new.txt (experiments/profile_engine.py).
+# The GPU engine's speed, this tree against a baseline, in one call on one machine (timings
+# compare only within a call), after the engine's CUDA tests. Carry [".whl", ".prebuilt"];
+# about 7 minutes (each step has its own limit; what ran comes back if the call is cut).
+#
+# The baseline travels inside .prebuilt, as a tarball of its Python sources that this script
+# makes here first (a few hundred KB: no assets, no results; the device's .git copy is stale):
+#   bash experiments/device_engine_ab.sh --pack BASE_COMMIT   # -> .prebuilt/engine_base.tar.gz
+# On the device the tarball is unpacked into /tmp/base and given this tree's assets and
+# prebuilt module (csrc must be the same in both trees). Without the tarball, NBF_BASE is
+# checked out with git worktree if the machine's git copy has it; else only this tree is timed.
+#
+# $OUT: tests_cuda.log (the engine's tests on CUDA), engine_new.json / engine_base.json
+# (bench/bench_data.py --gpu-engine-only), profile_new.txt (experiments/profile_engine.py),
+# engine_new_paint256.json (this tree with one batch a paint: the grouping's share), summary.txt.
 set -u -o pipefail
+if [ "${1:-}" = "--pack" ]; then  # here, in the repo root
+  base=${2:?give the baseline commit}
+  mkdir -p .prebuilt
+  git archive --format=tar.gz -o .prebuilt/engine_base.tar.gz "$base" python nbf_ext bench \
+    experiments/profile_engine.py ':(exclude)*.npz' ':(exclude)*.pt' ':(exclude)bench/results'
+  git rev-parse "$base" > .prebuilt/engine_base.commit
+  ls -l .prebuilt/engine_base.tar.gz; exit 0
+fi
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
 [ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
 cp .prebuilt/new/_C*.so nbf_ext/
-nvidia-smi -L; git log -1 --format=%H 2>/dev/null; date
-BASE=${NBF_BASE:-1f82c81}
-run() {  # tree, tag
-  (cd $1 && PYTHONPATH=$1:$1/python:/tmp/site timeout 150 python3 bench/bench_data.py --device cuda \
-     --workers 15 --repeats 3 --gpu-engine-only --out $OUT/engine_$2.json 2>&1 | tail -6)
+nvidia-smi -L; nproc; date
+bench() {  # tree, tag, extra bench arguments
+  local tree=$1 tag=$2; shift 2
+  (cd "$tree" && PYTHONPATH=$tree:$tree/python:/tmp/site timeout 200 python3 bench/bench_data.py \
+     --device cuda --workers 15 --repeats 3 --gpu-engine-only "$@" --out $OUT/engine_$tag.json \
+     2>&1 | tail -9)
+  date
 }
-run $PWD new
-PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 60 python3 experiments/profile_engine.py --device cuda \
-  --out $OUT/profile_new.txt 2>&1 | tail -2
-if git worktree add -f /tmp/base $BASE > /dev/null 2>&1; then
-  cp nbf_ext/_C*.so /tmp/base/nbf_ext/ && run /tmp/base base   # csrc is the same at 1f82c81
+PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 200 python3 -m pytest -q -p no:cacheprovider \
+  tests/data/test_data_synth_gpu.py 2>&1 | tee $OUT/tests_cuda.log | tail -3
+bench $PWD new
+rm -rf /tmp/base; mkdir -p /tmp/base
+if [ -f .prebuilt/engine_base.tar.gz ] && tar -xzf .prebuilt/engine_base.tar.gz -C /tmp/base; then
+  echo "baseline: $(cat .prebuilt/engine_base.commit 2> /dev/null) (tarball)"
+elif git worktree add -f /tmp/base "${NBF_BASE:-1f82c81}" > /dev/null 2>&1; then
+  echo "baseline: ${NBF_BASE:-1f82c81} (the machine's git copy)"
 else
-  echo "no $BASE in this machine's git copy: the baseline is not timed"
+  echo "no baseline tarball or commit: the baseline is not timed"; rmdir /tmp/base
 fi
+if [ -d /tmp/base/python ]; then
+  for d in python/nbf/*/assets; do mkdir -p /tmp/base/$d && cp -rn $d/. /tmp/base/$d/; done
+  cp nbf_ext/_C*.so /tmp/base/nbf_ext/
+  bench /tmp/base base
+fi
+PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 60 python3 experiments/profile_engine.py --device cuda \
+  --out $OUT/profile_new.txt 2>&1 | head -2
+bench $PWD new_paint256 --gpu-paint-size 256
+python3 - "$OUT" <<'EOF' | tee $OUT/summary.txt
+import json, os, sys
+for tag in ("new", "base", "new_paint256"):
+    f = os.path.join(sys.argv[1], f"engine_{tag}.json")
+    if not os.path.exists(f):
+        continue
+    r = json.load(open(f))["results"]
+    line = [f"{tag:13s}"]
+    for k, v in r.items():
+        if isinstance(v, dict) and "images_per_s_median" in v and "eager" not in k:
+            line.append(f"{k.replace('gpu_engine_', '')} {v['images_per_s_median']:.0f} "
+                        f"({v['images_per_s_min']:.0f}-{v['images_per_s_max']:.0f})")
+    stage = r.get("gpu_engine_stage_ms", {})
+    line.append("stage ms " + " ".join(f"{k} {v:.1f}" for k, v in stage.items()))
+    print("; ".join(line))
+EOF
 date
