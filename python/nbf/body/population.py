@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from . import constants as C
-from .lbs import forward_kinematics, parent_index, skin_points
+from .lbs import forward_kinematics, kinematic_plan, parent_index, skin_points
 from .model import BodyModel, BodyOutput, pose_to_rotmats
 
 ASSET_DIR = os.path.join(os.path.dirname(__file__), "assets")
@@ -135,6 +135,8 @@ class MeshPopulation(nn.Module):
         self.register_buffer("rest_joints", f32(joints))
         # forward's parent gather as a device buffer (see lbs.parent_index); not persistent
         self.register_buffer("parent_idx", parent_index(self.parents), persistent=False)
+        # traced (the GPU data engine compiles posing), the tree a depth level at a time
+        self.register_buffer("kinematic_plan", kinematic_plan(self.parents), persistent=False)
         self.register_buffer("weights", f32(data["weights"]))
         self.register_buffer("faces", i64(data["faces"]))
         self.register_buffer("vertex_parts", self.weights.argmax(1))
@@ -194,7 +196,7 @@ class MeshPopulation(nn.Module):
         rest_v = self.rest_vertices[body_index]
         rest_j = self.rest_joints[body_index]
         joints, transforms = forward_kinematics(rot, rest_j, self.parents, self.parent_idx,
-                                                transl)
+                                                transl, plan=self.kinematic_plan)
         vertices = skin_points(rest_v, self.weights, transforms)
         marks = (vertices[torch.arange(B, device=vertices.device)[:, None, None],
                           self.landmark_index[body_index]]
