@@ -692,7 +692,8 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
         return
     plans = iter(loader)  # workers start here, in the calling thread
     stream = torch.cuda.Stream(engine.device)
-    q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1))
+    # ``prefetch`` paints ahead, each handing out its batches (the first one's in this thread)
+    q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1) * max(map(len, groups), default=1))
     done = object()
 
     def paint(plan, group):
