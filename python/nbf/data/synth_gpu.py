@@ -41,8 +41,8 @@ import nbf_ext
 from nbf.body.population import MeshPopulation
 
 from . import imgops
-from .appearance import (BOTTOM, HAIR, SHOES, SKIN, TOP, cloth_pattern_mask, sample_outfit,
-                         vertex_normals)
+from .appearance import (_ARM, _HEAD, _LEG, _TORSO, BOTTOM, HAIR, SHOES, SKIN, TOP,
+                         cloth_pattern_mask, sample_outfit, vertex_normals)
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
 from .pipeline import (_NORM_LUT, _camera, _rot3, crop_matrix, normalize_batch,
                        sample_crop_params)
@@ -105,17 +105,19 @@ class _Kernels:
     level apart, or a vertex by ~1e-7 m)."""
 
     _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
-              "pose")
+              "pose", "shade")
 
     def __init__(self, enabled: bool, population: torch.nn.Module):
         self.enabled = enabled
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
-                           recolour=_recolour, normalize=normalize_batch, pose=population)
-        # the texture resize and the fill mask run on row subsets of every size: one dynamic
-        # graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
+                           recolour=_recolour, normalize=normalize_batch, pose=population,
+                           shade=_shade_pixels)
+        # the texture resize and the fill mask run on row subsets of every size, the shading
+        # on every batch's own number of body pixels: one dynamic graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
         # eagerly); the rest run on whole batches
-        self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside"))
+        self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside",
+                                                             "shade"))
                           for k, f in self._eager.items()} if enabled else {}
 
     def __getattr__(self, name):
@@ -176,6 +178,8 @@ class SynthPeopleGPU:
         self.K = torch.from_numpy(self.cpu.camera_matrix()).to(self.device)
         self._raster_op: Optional[bool] = None  # decided on the first batch (_use_raster_op)
         self._norm_lut = torch.from_numpy(_NORM_LUT).to(self.device)
+        self._part_group = torch.from_numpy(_part_groups(self.population.weights.shape[1])).to(
+            self.device)
         self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile),
                             self.population)
 
@@ -398,17 +402,14 @@ class SynthPeopleGPU:
         f = face.view(-1)[flat]
         tri = self.faces[f]  # P x 3
         w = bary.reshape(-1, 3)[flat]
-        verts = body["verts"]
-        normals = vertex_normals(verts, self.faces) * (1.0 if self.cpu.outward_ccw else -1.0)
-        n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
-        rest_px = (body["rest_verts"][b[:, None], tri] * w[..., None]).sum(1)
-        near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
-        part_px = self.vertex_parts[near]
-        region = _surface_regions(part_px, rest_px, _region_joints(body["rest_joints"])[b],
-                                  p["sleeve"][b], p["leg"][b])
-        color = _shade(region, rest_px, n_px, p, b)
+        normals = vertex_normals(body["verts"], self.faces) * (1.0 if self.cpu.outward_ccw
+                                                               else -1.0)
+        color, near, part_px = self.ops.shade(
+            tri, w, b, normals, body["rest_verts"], _region_joints(body["rest_joints"]),
+            self.vertex_parts, self._part_group, p["sleeve"], p["leg"], p["colors"],
+            p["second"], p["pattern"], p["period"], p["light"], p["ambient"], p["diffuse"])
         image = self._background(p).contiguous()
-        image.view(-1, 3)[flat] = color.round().to(torch.uint8)
+        image.view(-1, 3)[flat] = color
         occ = torch.zeros(B, S, S, dtype=torch.bool, device=self.device)
         for k in range(MAX_OCCLUDERS):
             rows = p[f"rows_occluder{k}"]
@@ -602,9 +603,15 @@ def _device_index(values: tuple, device: torch.device) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.int64, device=device)
 
 
-def _isin(parts: torch.Tensor, names) -> torch.Tensor:
-    ids = _device_index(tuple(sorted(SMPL_INDEX[n] for n in names)), parts.device)
-    return torch.isin(parts, ids)
+def _part_groups(num_parts: int) -> np.ndarray:
+    """[num_parts] int64: the garment group :func:`_surface_regions` reads of each body part
+    (0 none, 1 torso or head, 2 arm, 3 leg), one gather per pixel instead of three isin."""
+    groups = np.zeros(num_parts, np.int64)
+    for g, names in ((1, _TORSO | _HEAD), (2, _ARM), (3, _LEG)):
+        for n in names:
+            assert groups[SMPL_INDEX[n]] == 0, n  # the groups are disjoint
+            groups[SMPL_INDEX[n]] = g
+    return groups
 
 
 _REGION_JOINTS = ("neck", "spine1", "left_shoulder", "left_wrist", "left_hip", "left_ankle",
@@ -618,16 +625,38 @@ def _region_joints(rest_joints: torch.Tensor) -> torch.Tensor:
                                         rest_joints.device)]
 
 
-def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
+def _shade_pixels(tri, w, b, normals, rest_verts, region_joints, vertex_parts, part_group,
+                  sleeve, leg, colors, second, pattern, period, light, ambient, diffuse):
+    """The body pixels' colours: each pixel's normal and rest-pose point interpolated from its
+    triangle's corners, its garment region, and its shade with its own sample's outfit.
+
+    tri, w [P, 3] (corner vertices, barycentrics), b [P] (sample of each pixel); normals and
+    rest_verts [B, V, 3]; region_joints [B, 7, 3] (:func:`_region_joints`); vertex_parts [V];
+    part_group (:func:`_part_groups`); the outfit's arrays of the plan [B, ...].
+    Returns uint8 colours [P, 3], the nearest corner [P] and its body part [P]."""
+    n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
+    rest_px = (rest_verts[b[:, None], tri] * w[..., None]).sum(1)
+    near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
+    part_px = vertex_parts[near]
+    region = _surface_regions(part_px, rest_px, region_joints[b], sleeve[b], leg[b], part_group)
+    # appearance.shade with each point's own sample's outfit
+    base, alt = colors[b, region], second[b, region]
+    use_alt = cloth_pattern_mask(pattern[b, region], rest_px[:, 0] + rest_px[:, 2],
+                                 rest_px[:, 1], period[b, region])
+    albedo = torch.where(use_alt[:, None], alt, base)
+    lambert = (n_px * light[b]).sum(1).clamp_min(0.0)
+    color = (albedo * (ambient[b] + diffuse[b] * lambert)[:, None]).clamp(0, 255)
+    return color.round().to(torch.uint8), near, part_px
+
+
+def _surface_regions(parts, rest, joints, sleeve, leg, part_group) -> torch.Tensor:
     """appearance.surface_regions with per-point joints [P, 7, 3] (:func:`_region_joints`),
     sleeve and leg [P]."""
-    from .appearance import _ARM, _HEAD, _LEG, _TORSO
-
     J = lambda name: joints[:, _REGION_JOINTS.index(name)]  # noqa: E731
     x, y, z = rest[:, 0].abs(), rest[:, 1], rest[:, 2]
     region = torch.full_like(parts, SKIN)
-    torso = _isin(parts, _TORSO | _HEAD)
-    arm, leg_v = _isin(parts, _ARM), _isin(parts, _LEG)
+    group = part_group[parts]
+    torso, arm, leg_v = group == 1, group == 2, group == 3
 
     def paint(where, value):  # later rules override earlier ones, as the CPU engine's
         return torch.where(where, value, region)
@@ -642,18 +671,6 @@ def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
     head = parts == SMPL_INDEX["head"]
     hj = J("head")
     return paint(head & ((y > hj[:, 1] + 0.08) | ((z < hj[:, 2]) & (y > hj[:, 1] - 0.04))), HAIR)
-
-
-def _shade(region, rest, normal, p, b) -> torch.Tensor:
-    """appearance.shade with each point's own sample's outfit (b [P] the sample of a point)."""
-    base = p["colors"][b, region]
-    alt = p["second"][b, region]
-    pat = p["pattern"][b, region]
-    period = p["period"][b, region]
-    use_alt = cloth_pattern_mask(pat, rest[:, 0] + rest[:, 2], rest[:, 1], period)
-    albedo = torch.where(use_alt[:, None], alt, base)
-    lambert = (normal * p["light"][b]).sum(1).clamp_min(0.0)
-    return (albedo * (p["ambient"][b] + p["diffuse"][b] * lambert)[:, None]).clamp(0, 255)
 
 
 class _PlanSet(torch.utils.data.Dataset):
