@@ -96,28 +96,30 @@ def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -
 
 
 class _Kernels:
-    """The engine's per-pixel image functions and its posing, fused by ``torch.compile`` where
-    it is on (CUDA): each image function becomes a few kernels that read and write the uint8
-    images once, instead of dozens of full-size int64 and float intermediates; posing (the
-    population's forward: 23 chained [B, 4, 4] products, each its own cuBLAS launch, and the
-    skinning) a few fused kernels. A compile that fails is reported once and the engine goes on
-    with the eager functions (the same arithmetic; compiled float steps may round a pixel one
-    level apart, or a vertex by ~1e-7 m)."""
+    """The engine's per-pixel functions, its posing and its keypoints, fused by
+    ``torch.compile`` where it is on (CUDA): each image function becomes a few kernels that read
+    and write the uint8 images once, instead of dozens of full-size int64 and float
+    intermediates; posing (the population's forward: 23 chained [B, 4, 4] products, each its own
+    cuBLAS launch, and the skinning), the shading of the body pixels, the occluders' outlines and
+    the keypoints' projection and crop a few kernels each instead of tens of launches. A compile
+    that fails is reported once and the engine goes on with the eager functions (the same
+    arithmetic; compiled float steps may round a pixel one level apart, or a joint by ~1e-5 m)."""
 
     _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
-              "pose", "shade")
+              "pose", "shade", "fill_convex", "to2d", "crop_keypoints")
 
     def __init__(self, enabled: bool, population: torch.nn.Module):
         self.enabled = enabled
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
                            recolour=_recolour, normalize=normalize_batch, pose=population,
-                           shade=_shade_pixels)
-        # the texture resize and the fill mask run on row subsets of every size, the shading
-        # on every batch's own number of body pixels: one dynamic graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
+                           shade=_shade_pixels, fill_convex=imgops.fill_convex, to2d=_to2d,
+                           crop_keypoints=_crop_keypoints)
+        # the texture resize, the fill mask and the occluders' outlines run on row subsets of
+        # every size, the shading on every batch's own number of body pixels: one dynamic graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
         # eagerly); the rest run on whole batches
         self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside",
-                                                             "shade"))
+                                                             "shade", "fill_convex"))
                           for k, f in self._eager.items()} if enabled else {}
 
     def __getattr__(self, name):
@@ -415,7 +417,7 @@ class SynthPeopleGPU:
             rows = p[f"rows_occluder{k}"]
             if not len(rows):
                 continue
-            shape = imgops.fill_convex(p["outline"][rows, k], p["n_outline"][rows, k], S, S)
+            shape = self.ops.fill_convex(p["outline"][rows, k], p["n_outline"][rows, k], S, S)
             tex = self._textures(p["occ_tex"][rows, k], S, S)
             image[rows] = torch.where(shape[..., None], tex, image[rows])
             occ[rows] |= shape
@@ -425,21 +427,9 @@ class SynthPeopleGPU:
         surface.view(-1)[flat] = self.template_vertex[near].to(torch.int16)
         labels = dict(silhouette=m.to(torch.uint8), part_map=part_map,
                       occlusion_mask=occ.to(torch.uint8), surface_map=surface,
-                      keypoints2d=self._to2d(body["lsp"], occ),
-                      smpl_joints2d=self._to2d(body["joints"], occ))
+                      keypoints2d=self.ops.to2d(body["lsp"], self.K, occ),
+                      smpl_joints2d=self.ops.to2d(body["joints"], self.K, occ))
         return image, labels
-
-    def _to2d(self, pts: torch.Tensor, occ: torch.Tensor) -> torch.Tensor:
-        """SynthPeople._labels' to2d: [B, J, 3] pixels and visibility (0 outside / occluded)."""
-        S = self.config.crop_size
-        uv = pts @ self.K.T
-        xy = uv[..., :2] / uv[..., 2:3]
-        ix = torch.round(xy).long().clamp(0, S - 1)
-        inside = (xy[..., 0] >= -0.5) & (xy[..., 0] < S - 0.5) & (xy[..., 1] >= -0.5) \
-            & (xy[..., 1] < S - 0.5)
-        hit = occ[torch.arange(len(occ), device=occ.device)[:, None], ix[..., 1], ix[..., 0]]
-        vis = (inside & ~hit).float()
-        return torch.cat([xy, vis[..., None]], -1)
 
     def _crop(self, p, plan, body, image, labels, normalize) -> Dict[str, torch.Tensor]:
         """pipeline.process for the batch: warp, fill, colour, patch, labels through the crop."""
@@ -465,14 +455,10 @@ class SynthPeopleGPU:
             crop[fill] = torch.where(inside[..., None], crop[fill], tex)
         crop = self.ops.recolour(crop, p["lut_gain"].double(), p["augmented"])
         out["occlusion_mask"] = self._patches(p, plan, crop, out["occlusion_mask"])
-        md = p["m"].double()
         for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
-            kp = labels[key]
-            xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
-            kp = torch.cat([xy, kp[..., 2:]], -1)
-            kp = torch.where(flip[:, None, None], kp[:, _device_index(tuple(perm), kp.device)],
-                             kp)
-            out[key] = _visibility(kp, S, p["patch"])
+            out[key] = self.ops.crop_keypoints(labels[key], p["m"], flip,
+                                               _device_index(tuple(perm), flip.device),
+                                               p["patch"], S)
         out.update(self._body_labels(p, body))
         out["K"] = p["K_out"].float()
         norm = cfg.pipeline.normalize if normalize is None else normalize
@@ -527,6 +513,32 @@ class SynthPeopleGPU:
         root, t = body["joints"][:, 0].double(), body["transl"].double()
         out["transl"] = ((L @ root[..., None])[..., 0] - (root - t)).float()
         return out
+
+
+def _to2d(pts: torch.Tensor, K: torch.Tensor, occ: torch.Tensor) -> torch.Tensor:
+    """SynthPeople._labels' to2d: points [B, J, 3] in pixels of the camera K [3, 3], with their
+    visibility (0 outside the [B, S, S] occlusion mask's image or occluded). [B, J, 3]"""
+    S = occ.shape[1]
+    uv = pts @ K.T
+    xy = uv[..., :2] / uv[..., 2:3]
+    ix = torch.round(xy).long().clamp(0, S - 1)
+    inside = (xy[..., 0] >= -0.5) & (xy[..., 0] < S - 0.5) & (xy[..., 1] >= -0.5) \
+        & (xy[..., 1] < S - 0.5)
+    hit = occ[torch.arange(len(occ), device=occ.device)[:, None], ix[..., 1], ix[..., 0]]
+    vis = (inside & ~hit).float()
+    return torch.cat([xy, vis[..., None]], -1)
+
+
+def _crop_keypoints(kp: torch.Tensor, m: torch.Tensor, flip: torch.Tensor, perm: torch.Tensor,
+                    patch: torch.Tensor, S: int) -> torch.Tensor:
+    """2D keypoints [B, J, 3] through the crop affines m [B, 2, 3] (float64, as the CPU
+    pipeline), reordered by ``perm`` [J] where flipped [B], with their visibility after the
+    crop and its occlusion patch [B, 3]. [B, J, 3]"""
+    md = m.double()
+    xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
+    kp = torch.cat([xy, kp[..., 2:]], -1)
+    kp = torch.where(flip[:, None, None], kp[:, perm], kp)
+    return _visibility(kp, S, patch)
 
 
 def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
