@@ -17,7 +17,8 @@ Labels, each warmed up and timed over ``--repeats`` runs (median, min, max):
   (synchronized), at the trainer's configuration (population "train", occluders p = 0.25,
   training augmentation, normalized images), its image functions fused by ``torch.compile``
   (the default on CUDA); ``gpu_engine_paint_b{B}_eager`` the same without;
-* ``gpu_engine_paint_b{P}`` — paint alone in batches of ``--gpu-paint-size`` P, where P > B;
+* ``gpu_engine_paint_b{P}`` — paint alone in batches of ``--gpu-paint-size`` P, where P > B,
+  and ``…_call_ms`` the median milliseconds the host spends in one paint call;
 * ``gpu_engine_stream_w{N}_b{B}`` — the same engine end to end as the trainer reads it:
   batches of B from plans drawn by N DataLoader workers, painted P crops at a time on a side
   stream, every batch waited for;
@@ -158,14 +159,19 @@ def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: i
                for i in range(max(2, batches * batch // paint_size))]
         for p in big[:2]:
             engine.paint(p)
-        rates = []
+        rates, host = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
             for p in big:
+                t1 = time.perf_counter()
                 engine.paint(p)
+                host.append(1e3 * (time.perf_counter() - t1))
             torch.cuda.synchronize()
             rates.append(len(big) * paint_size / (time.perf_counter() - t0))
         out[f"gpu_engine_paint_b{paint_size}"] = _stats(rates, len(big) * paint_size)
+        # the host's time in a paint call (its one wait for the device included): near the
+        # time per paint when the host, not the device, sets the rate
+        out[f"gpu_engine_paint_b{paint_size}_call_ms"] = statistics.median(host)
     steps = (2 + repeats) * 4 * batches
     it = device_batches(engine, ([j * batch + k for k in range(batch)] for j in range(steps)),
                         workers=workers, prefetch=4, paint_size=paint_size)

@@ -64,6 +64,8 @@ for tag in ("new", "base", "new_paint256"):
         if isinstance(v, dict) and "images_per_s_median" in v and "eager" not in k:
             line.append(f"{k.replace('gpu_engine_', '')} {v['images_per_s_median']:.0f} "
                         f"({v['images_per_s_min']:.0f}-{v['images_per_s_max']:.0f})")
+        elif k.endswith("_call_ms"):
+            line.append(f"{k.replace('gpu_engine_', '')} {v:.1f}")
     stage = r.get("gpu_engine_stage_ms", {})
     line.append("stage ms " + " ".join(f"{k} {v:.1f}" for k, v in stage.items()))
     print("; ".join(line))
