@@ -1,7 +1,6 @@
 #!/usr/bin/env bash
-# The GPU engine's speed, this tree against a baseline, in one call on one machine (timings
-# compare only within a call), after the engine's CUDA tests. Carry [".whl", ".prebuilt"];
-# about 7 minutes (each step has its own limit; what ran comes back if the call is cut).
+# The GPU engine's speed, this tree against a baseline, on one machine (timings compare only
+# within a machine), and the engine's CUDA tests. Carry [".whl", ".prebuilt"]; timeout_s 600.
 #
 # The baseline travels inside .prebuilt, as a tarball of its Python sources that this script
 # makes here first (a few hundred KB: no assets, no results; the device's .git copy is stale):
@@ -10,9 +9,12 @@
 # prebuilt module (csrc must be the same in both trees). Without the tarball, NBF_BASE is
 # checked out with git worktree if the machine's git copy has it; else only this tree is timed.
 #
-# $OUT: tests_cuda.log (the engine's tests on CUDA), engine_new.json / engine_base.json
-# (bench/bench_data.py --gpu-engine-only), profile_new.txt (experiments/profile_engine.py),
-# engine_new_paint256.json (this tree with one batch a paint: the grouping's share), summary.txt.
+# NBF_STEPS (default "new base tests profile paint256"), in that order: the bench of this tree,
+# of the baseline, the engine's CUDA tests, the profile, this tree with one batch a paint (the
+# grouping's share). A cold machine compiles every engine function first: if the call is cut,
+# call again on the warm machine with the steps left (the inductor cache is kept there).
+# $OUT: engine_new.json / engine_base.json / engine_paint256.json (bench/bench_data.py
+# --gpu-engine-only), tests_cuda.log, profile_new.txt, summary.txt (after each bench).
 set -u -o pipefail
 if [ "${1:-}" = "--pack" ]; then  # here, in the repo root
   base=${2:?give the baseline commit}
@@ -26,40 +28,16 @@ export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
 [ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
 cp .prebuilt/new/_C*.so nbf_ext/
 nvidia-smi -L; nproc; date
-bench() {  # tree, tag, extra bench arguments
-  local tree=$1 tag=$2; shift 2
-  (cd "$tree" && PYTHONPATH=$tree:$tree/python:/tmp/site timeout 200 python3 bench/bench_data.py \
-     --device cuda --workers 15 --repeats 3 --gpu-engine-only "$@" --out $OUT/engine_$tag.json \
-     2>&1 | tail -9)
-  date
-}
-PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 200 python3 -m pytest -q -p no:cacheprovider \
-  tests/data/test_data_synth_gpu.py 2>&1 | tee $OUT/tests_cuda.log | tail -3
-bench $PWD new
-rm -rf /tmp/base; mkdir -p /tmp/base
-if [ -f .prebuilt/engine_base.tar.gz ] && tar -xzf .prebuilt/engine_base.tar.gz -C /tmp/base; then
-  echo "baseline: $(cat .prebuilt/engine_base.commit 2> /dev/null) (tarball)"
-elif git worktree add -f /tmp/base "${NBF_BASE:-1f82c81}" > /dev/null 2>&1; then
-  echo "baseline: ${NBF_BASE:-1f82c81} (the machine's git copy)"
-else
-  echo "no baseline tarball or commit: the baseline is not timed"; rmdir /tmp/base
-fi
-if [ -d /tmp/base/python ]; then
-  for d in python/nbf/*/assets; do mkdir -p /tmp/base/$d && cp -rn $d/. /tmp/base/$d/; done
-  cp nbf_ext/_C*.so /tmp/base/nbf_ext/
-  bench /tmp/base base
-fi
-PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 60 python3 experiments/profile_engine.py --device cuda \
-  --out $OUT/profile_new.txt 2>&1 | head -2
-bench $PWD new_paint256 --gpu-paint-size 256
-python3 - "$OUT" <<'EOF' | tee $OUT/summary.txt
+
+summary() {  # one line per bench JSON so far
+  python3 - "$OUT" > $OUT/summary.txt << 'PY'
 import json, os, sys
-for tag in ("new", "base", "new_paint256"):
+for tag in ("new", "base", "paint256"):
     f = os.path.join(sys.argv[1], f"engine_{tag}.json")
     if not os.path.exists(f):
         continue
     r = json.load(open(f))["results"]
-    line = [f"{tag:13s}"]
+    line = [f"{tag:9s}"]
     for k, v in r.items():
         if isinstance(v, dict) and "images_per_s_median" in v and "eager" not in k:
             line.append(f"{k.replace('gpu_engine_', '')} {v['images_per_s_median']:.0f} "
@@ -69,5 +47,44 @@ for tag in ("new", "base", "new_paint256"):
     stage = r.get("gpu_engine_stage_ms", {})
     line.append("stage ms " + " ".join(f"{k} {v:.1f}" for k, v in stage.items()))
     print("; ".join(line))
-EOF
+PY
+  cat $OUT/summary.txt
+}
+
+bench() {  # tree, tag, extra bench arguments
+  local tree=$1 tag=$2; shift 2
+  (cd "$tree" && PYTHONPATH=$tree:$tree/python:/tmp/site timeout 300 python3 bench/bench_data.py \
+     --device cuda --workers 15 --repeats 3 --gpu-engine-only "$@" --out $OUT/engine_$tag.json \
+     2>&1 | tail -4)
+  summary; date
+}
+
+base_tree() {  # the baseline's sources in /tmp/base, with this tree's assets and module
+  [ -d /tmp/base/python ] && return 0
+  rm -rf /tmp/base; mkdir -p /tmp/base
+  if [ -f .prebuilt/engine_base.tar.gz ] && tar -xzf .prebuilt/engine_base.tar.gz -C /tmp/base; then
+    echo "baseline: $(cat .prebuilt/engine_base.commit 2> /dev/null) (tarball)"
+  elif git worktree add -f /tmp/base "${NBF_BASE:-1f82c81}" > /dev/null 2>&1; then
+    echo "baseline: ${NBF_BASE:-1f82c81} (the machine's git copy)"
+  else
+    echo "no baseline tarball or commit: the baseline is not timed"; rm -rf /tmp/base; return 1
+  fi
+  for d in python/nbf/*/assets; do mkdir -p /tmp/base/$d && cp -rn $d/. /tmp/base/$d/; done
+  cp nbf_ext/_C*.so /tmp/base/nbf_ext/
+}
+
+for step in ${NBF_STEPS:-new base tests profile paint256}; do
+  echo "== $step"
+  case $step in
+    new) bench "$PWD" new ;;
+    base) base_tree && bench /tmp/base base ;;
+    tests) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 300 python3 -m pytest -q \
+             -p no:cacheprovider tests/data/test_data_synth_gpu.py 2>&1 | tee $OUT/tests_cuda.log \
+             | tail -3 ;;
+    profile) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 90 python3 experiments/profile_engine.py \
+               --device cuda --out $OUT/profile_new.txt 2>&1 | head -2 ;;
+    paint256) bench "$PWD" paint256 --gpu-paint-size 256 ;;
+    *) echo "unknown step $step" ;;
+  esac
+done
 date
