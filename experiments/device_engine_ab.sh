@@ -22,6 +22,7 @@ if [ "${1:-}" = "--pack" ]; then  # here, in the repo root
   git archive --format=tar.gz -o .prebuilt/engine_base.tar.gz "$base" python nbf_ext bench \
     experiments/profile_engine.py ':(exclude)*.npz' ':(exclude)*.pt' ':(exclude)bench/results'
   git rev-parse "$base" > .prebuilt/engine_base.commit
+  git rev-parse HEAD > .prebuilt/engine_new.commit  # the tree that travels: commit before packing
   ls -l .prebuilt/engine_base.tar.gz; exit 0
 fi
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
@@ -51,9 +52,10 @@ PY
   cat $OUT/summary.txt
 }
 
-bench() {  # tree, tag, extra bench arguments
-  local tree=$1 tag=$2; shift 2
-  (cd "$tree" && PYTHONPATH=$tree:$tree/python:/tmp/site timeout 300 python3 bench/bench_data.py \
+bench() {  # tree, tag, commit file, extra bench arguments (the JSON records the commit)
+  local tree=$1 tag=$2 commit; commit=$(cat "$3" 2> /dev/null || echo unknown); shift 3
+  (cd "$tree" && NBF_COMMIT=$commit PYTHONPATH=$tree:$tree/python:/tmp/site timeout 300 \
+     python3 bench/bench_data.py \
      --device cuda --workers 15 --repeats 3 --gpu-engine-only "$@" --out $OUT/engine_$tag.json \
      2>&1 | tail -4)
   summary; date
@@ -76,14 +78,14 @@ base_tree() {  # the baseline's sources in /tmp/base, with this tree's assets an
 for step in ${NBF_STEPS:-new base tests profile paint256}; do
   echo "== $step"
   case $step in
-    new) bench "$PWD" new ;;
-    base) base_tree && bench /tmp/base base ;;
+    new) bench "$PWD" new .prebuilt/engine_new.commit ;;
+    base) base_tree && bench /tmp/base base .prebuilt/engine_base.commit ;;
     tests) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 300 python3 -m pytest -q \
              -p no:cacheprovider tests/data/test_data_synth_gpu.py 2>&1 | tee $OUT/tests_cuda.log \
              | tail -3 ;;
     profile) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 90 python3 experiments/profile_engine.py \
                --device cuda --out $OUT/profile_new.txt 2>&1 | head -2 ;;
-    paint256) bench "$PWD" paint256 --gpu-paint-size 256 ;;
+    paint256) bench "$PWD" paint256 .prebuilt/engine_new.commit --gpu-paint-size 256 ;;
     *) echo "unknown step $step" ;;
   esac
 done
