@@ -28,16 +28,20 @@ _RESIZE_BITS = 11  # resize's coefficients, as integers summing to 2^11
 
 
 def invert_affine(m: np.ndarray) -> np.ndarray:
-    """The inverse of a [2, 3] affine as ``cv2.warpAffine`` computes it (float64). [2, 3]"""
-    m = np.asarray(m, np.float64).reshape(6).copy()
+    """The inverse of a [2, 3] affine as ``cv2.warpAffine`` computes it (float64), or of each
+    of [..., 2, 3]. [..., 2, 3]"""
+    m = np.asarray(m, np.float64)
+    shape = m.shape
+    m = m.reshape(-1, 6).T.copy()  # 6 x N: the six entries, each over the affines
     d = m[0] * m[4] - m[1] * m[3]
-    d = 1.0 / d if d != 0 else 0.0
+    nonzero = d != 0
+    d = np.where(nonzero, 1.0 / np.where(nonzero, d, 1.0), 0.0)
     a11, a22 = m[4] * d, m[0] * d
     m[0], m[1], m[3], m[4] = a11, m[1] * -d, m[3] * -d, a22
     b1 = -m[0] * m[2] - m[1] * m[5]
     b2 = -m[3] * m[2] - m[4] * m[5]
     m[2], m[5] = b1, b2
-    return m.reshape(2, 3)
+    return m.T.reshape(shape)
 
 
 def _source(inv: torch.Tensor, size: int):
@@ -91,7 +95,7 @@ def warp_affine(src: torch.Tensor, m: np.ndarray | torch.Tensor | None, size: in
         src = src[..., None]
     if inv is None:
         m = np.asarray(m.cpu() if isinstance(m, torch.Tensor) else m, np.float64)
-        inv = torch.from_numpy(np.stack([invert_affine(a) for a in m.reshape(-1, 2, 3)]))
+        inv = torch.from_numpy(invert_affine(m.reshape(-1, 2, 3)))
     sx, sy = _source(inv.to(src.device, torch.float64), size)
     if nearest:
         out = _gather(src, torch.round(sx).long(), torch.round(sy).long(), border)

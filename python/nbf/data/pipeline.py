@@ -88,11 +88,17 @@ def crop_matrix(params: CropParams, crop_size: int) -> np.ndarray:
     return m
 
 
-def _rot3(rotation_deg: float, flip: bool) -> np.ndarray:
-    """The 3D map matching the crop: flip ∘ Q (rotation about the optical axis)."""
-    a = np.deg2rad(rotation_deg)
-    q = np.array([[np.cos(a), np.sin(a), 0.0], [-np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    return (np.diag([-1.0, 1.0, 1.0]) @ q) if flip else q
+def _rot3(rotation_deg, flip) -> np.ndarray:
+    """The 3D map matching the crop: flip ∘ Q (rotation about the optical axis). One angle
+    (degrees) and flag, or arrays of them [...]: [..., 3, 3]."""
+    a = np.deg2rad(np.asarray(rotation_deg, np.float64))
+    c, s = np.cos(a), np.sin(a)
+    z, o = np.zeros_like(a), np.ones_like(a)
+    q = np.stack([c, s, z, -s, c, z, z, z, o], -1).reshape(a.shape + (3, 3))
+    flip = np.asarray(flip, bool)
+    if not flip.any():
+        return q
+    return np.where(flip[..., None, None], np.diag([-1.0, 1.0, 1.0]) @ q, q)
 
 
 def sample_crop_params(rng: Optional[np.random.Generator], center, box_size: float,
@@ -144,10 +150,19 @@ def _camera(raw: Dict[str, np.ndarray], m: np.ndarray, params: CropParams) -> np
     """Crop camera K' = [m; 0 0 1] · K · Lᵀ (L the 3D map of :func:`_rot3`), so that
     K' X' ~ m (K X) for X' = L X. With fx = fy it is again a plain pinhole matrix (focal
     scaled by crop / box, principal point moved); otherwise the rotation adds skew terms."""
-    f, pp = raw["focal"].astype(np.float64), raw["principal_point"].astype(np.float64)
+    return crop_camera(raw["focal"], raw["principal_point"], m,
+                       _rot3(params.rotation, params.flip))
+
+
+def crop_camera(focal: np.ndarray, principal_point: np.ndarray, m: np.ndarray,
+                L: np.ndarray) -> np.ndarray:
+    """:func:`_camera` of the affines m [..., 2, 3] and 3D maps L [..., 3, 3] (one camera:
+    focal and principal point [2]). [..., 3, 3] float32"""
+    f, pp = np.asarray(focal, np.float64), np.asarray(principal_point, np.float64)
     K = np.array([[f[0], 0, pp[0]], [0, f[1], pp[1]], [0, 0, 1]])
-    A = np.vstack([m, [0.0, 0.0, 1.0]])
-    return (A @ K @ _rot3(params.rotation, params.flip).T).astype(np.float32)
+    m = np.asarray(m, np.float64)
+    A = np.concatenate([m, np.broadcast_to([0.0, 0.0, 1.0], m.shape[:-2] + (1, 3))], -2)
+    return (A @ K @ np.swapaxes(L, -1, -2)).astype(np.float32)
 
 
 def _color_and_fill(img: np.ndarray, inside: Optional[np.ndarray], rng, aug: AugmentConfig,

@@ -44,7 +44,7 @@ from . import imgops
 from .appearance import (_ARM, _HEAD, _LEG, _TORSO, BOTTOM, HAIR, SHOES, SKIN, TOP,
                          cloth_pattern_mask, sample_outfit, vertex_normals)
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
-from .pipeline import (_NORM_LUT, _camera, _rot3, crop_matrix, normalize_batch,
+from .pipeline import (_NORM_LUT, _rot3, crop_camera, crop_matrix, normalize_batch,
                        sample_crop_params)
 from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
@@ -272,14 +272,10 @@ class SynthPeopleGPU:
             p = random_patch(rng, S, pc.occlusion.size_range)
             patch = np.array([p.x, p.y, p.size], np.int64)
             patch_tex = self._draws.window(rng, p.size, p.size)
-        K = self.cpu.camera_matrix()
-        raw_cam = dict(focal=np.array([K[0, 0], K[1, 1]], np.float64),
-                       principal_point=K[:2, 2].astype(np.float64))
-        return dict(m=m, m_inv=imgops.invert_affine(m), lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
-                    K_out=_camera(raw_cam, m, params),
-                    L=_rot3(params.rotation, params.flip), rot_deg=np.float64(params.rotation),
-                    flip=np.bool_(params.flip), box_size=np.float32(params.box_size),
-                    augmented=np.bool_(aug is not None))
+        # the affine's inverse, the crop camera and the 3D map: in plan(), per batch
+        return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
+                    rot_deg=np.float64(params.rotation), flip=np.bool_(params.flip),
+                    box_size=np.float32(params.box_size), augmented=np.bool_(aug is not None))
 
     def plan(self, indices: Sequence[int], epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
         """The plans of ``indices`` stacked: each key [B, ...], but ``rows_*`` (the indices of
@@ -298,11 +294,17 @@ class SynthPeopleGPU:
         # transform_body's pose: the root turned by the crop's rotation, mirrored where flipped
         pose = np.concatenate([orient, body_pose], 1).astype(np.float64)
         M = axis_angle_to_matrix(pose[:, :3])
-        QM = np.stack([_rot3(float(r), False) @ m for r, m in zip(out["rot_deg"], M)])  # 2D @
+        QM = _rot3(out["rot_deg"], False) @ M
         pose[:, :3] = matrix_to_axis_angle(QM)
         flip = out["flip"].astype(bool)
         pose[flip] = flip_smpl_pose(pose[flip])
         out.update(orient=orient, body_pose=body_pose, pose_out=pose.astype(np.float32))
+        # what follows from the crop's draws alone (pipeline.process, sample by sample)
+        K = self.cpu.camera_matrix()
+        out["m_inv"] = imgops.invert_affine(out["m"])
+        out["L"] = _rot3(out["rot_deg"], flip)
+        out["K_out"] = crop_camera(np.array([K[0, 0], K[1, 1]], np.float64),
+                                   K[:2, 2].astype(np.float64), out["m"], out["L"])
         # the rows each optional step paints, found here: on the device each would be a
         # nonzero() that waits for the stream (these travel with the plan, pinned by the loader)
         out["rows_blur"] = np.flatnonzero(out["sigma"] > 0)
