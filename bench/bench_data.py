@@ -186,6 +186,7 @@ def _gpu_engine_rates(device: torch.device, workers: int, batch: int, batches: i
     assert b["image"].shape == (batch, 3, 320, 320)
     out[f"gpu_engine_stream_w{workers}_b{batch}"] = _stats(rates, 4 * batches * batch)
     out["gpu_engine_stream_paint_size"] = paint_size
+    out["gpu_engine_compile_failed"] = dict(engine.ops.failed)  # functions run eagerly
     out["gpu_engine_peak_memory_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     return out
 

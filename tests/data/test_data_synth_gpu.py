@@ -214,6 +214,26 @@ def test_the_stream_paints_batches_together_and_hands_them_out_alone():
         next(device_batches(eng, lists, workers=0, paint_size=0))
 
 
+def test_a_function_whose_compile_fails_runs_eagerly_alone():
+    # one compiled function that raises falls back to its eager twin with one warning; the
+    # other functions stay compiled (stand-ins here: compiling for real takes minutes on CPU)
+    from nbf.data.synth_gpu import _Kernels
+
+    ops = _Kernels(True, torch.nn.Identity())
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no kernel")
+
+    ops._compiled = {**ops._compiled, "transform3": broken, "recolour": lambda *a: "compiled"}
+    img = torch.randint(0, 256, (1, 4, 4, 3), dtype=torch.uint8)
+    mat = torch.eye(3, dtype=torch.float64)[None] * 0.5
+    with pytest.warns(RuntimeWarning, match="transform3 failed.*no kernel"):
+        out = ops.transform3(img, mat)
+    assert torch.equal(out, imgops.transform3(img, mat)) and list(ops.failed) == ["transform3"]
+    assert torch.equal(ops.transform3(img, mat), out)  # eager from then on, without a warning
+    assert ops.recolour(None) == "compiled"
+
+
 def test_the_planner_stays_on_the_host():
     # the workers draw from the CPU engine's population: moving the engine must not move it
     eng = SynthPeopleGPU(_config(), "meta")

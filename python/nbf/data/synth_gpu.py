@@ -101,23 +101,26 @@ class _Kernels:
     and write the uint8 images once, instead of dozens of full-size int64 and float
     intermediates; posing (the population's forward: 23 chained [B, 4, 4] products, each its own
     cuBLAS launch, and the skinning), the shading of the body pixels, the occluders' outlines and
-    the keypoints' projection and crop a few kernels each instead of tens of launches. A compile
-    that fails is reported once and the engine goes on with the eager functions (the same
-    arithmetic; compiled float steps may round a pixel one level apart, or a joint by ~1e-5 m)."""
+    the keypoints' projection and crop a few kernels each instead of tens of launches. A function
+    whose compile fails is reported once and runs eagerly from then on, the others stay compiled
+    (the same arithmetic; compiled float steps may round a pixel one level apart, or a joint by
+    ~1e-5 m). ``failed``: the functions that fell back, with their errors."""
 
     _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
               "pose", "shade", "fill_convex", "to2d", "crop_keypoints")
 
     def __init__(self, enabled: bool, population: torch.nn.Module):
         self.enabled = enabled
+        self.failed: Dict[str, str] = {}
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
                            recolour=_recolour, normalize=normalize_batch, pose=population,
                            shade=_shade_pixels, fill_convex=imgops.fill_convex, to2d=_to2d,
                            crop_keypoints=_crop_keypoints)
         # the texture resize, the fill mask and the occluders' outlines run on row subsets of
-        # every size, the shading on every batch's own number of body pixels: one dynamic graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
-        # eagerly); the rest run on whole batches
+        # every size, the shading on every batch's own number of body pixels: one dynamic graph
+        # (automatic dynamic shapes recompile per size up to dynamo's limit, then run eagerly);
+        # the rest run on whole batches
         self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside",
                                                              "shade", "fill_convex"))
                           for k, f in self._eager.items()} if enabled else {}
@@ -131,15 +134,16 @@ class _Kernels:
         compiled = self._compiled[name]
 
         def call(*args, **kwargs):
-            if not self.enabled:
+            if name in self.failed:
                 return eager(*args, **kwargs)
             try:
                 return compiled(*args, **kwargs)
-            except Exception as err:  # noqa: BLE001 - any compiler failure: go on eagerly
-                self.enabled = False
+            except Exception as err:  # noqa: BLE001 - any compiler failure: this one eagerly
+                first = (str(err).splitlines() or [""])[0][:200]
+                self.failed[name] = f"{type(err).__name__}: {first}"
                 warnings.warn(f"nbf.data: torch.compile of the GPU engine's {name} failed "
-                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]}); the "
-                              f"engine runs eagerly", RuntimeWarning, stacklevel=2)
+                              f"({self.failed[name]}); it runs eagerly", RuntimeWarning,
+                              stacklevel=2)
                 return eager(*args, **kwargs)
         return call
 
