@@ -219,12 +219,12 @@ def test_a_function_whose_compile_fails_runs_eagerly_alone():
     # other functions stay compiled (stand-ins here: compiling for real takes minutes on CPU)
     from nbf.data.synth_gpu import _Kernels
 
-    ops = _Kernels(True, torch.nn.Identity())
+    ops = _Kernels(False, torch.nn.Identity())
 
     def broken(*args, **kwargs):
         raise RuntimeError("no kernel")
 
-    ops._compiled = {**ops._compiled, "transform3": broken, "recolour": lambda *a: "compiled"}
+    ops.enabled, ops._compiled = True, {"transform3": broken, "recolour": lambda *a: "compiled"}
     img = torch.randint(0, 256, (1, 4, 4, 3), dtype=torch.uint8)
     mat = torch.eye(3, dtype=torch.float64)[None] * 0.5
     with pytest.warns(RuntimeWarning, match="transform3 failed.*no kernel"):
