@@ -99,22 +99,22 @@ class _Kernels:
     """The engine's per-pixel functions, its posing and its keypoints, fused by
     ``torch.compile`` where it is on (CUDA): each image function becomes a few kernels that read
     and write the uint8 images once, instead of dozens of full-size int64 and float
-    intermediates; posing (the population's forward: 23 chained [B, 4, 4] products, each its own
-    cuBLAS launch, and the skinning), the shading of the body pixels, the occluders' outlines and
-    the keypoints' projection and crop a few kernels each instead of tens of launches. A function
-    whose compile fails is reported once and runs eagerly from then on, the others stay compiled
+    intermediates; posing (:class:`_Poser`: the population's forward, eagerly 23 chained
+    [B, 4, 4] products, each its own cuBLAS launch, the skinning and the framing), the shading
+    of the body pixels, the occluders' outlines and the keypoints' projection and crop a few
+    kernels each instead of tens of launches. A function whose compile fails is reported once and runs eagerly from then on, the others stay compiled
     (the same arithmetic; compiled float steps may round a pixel one level apart, or a joint by
     ~1e-5 m). ``failed``: the functions that fell back, with their errors."""
 
     _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
               "pose", "shade", "fill_convex", "to2d", "crop_keypoints")
 
-    def __init__(self, enabled: bool, population: torch.nn.Module):
+    def __init__(self, enabled: bool, poser: torch.nn.Module):
         self.enabled = enabled
         self.failed: Dict[str, str] = {}
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
-                           recolour=_recolour, normalize=normalize_batch, pose=population,
+                           recolour=_recolour, normalize=normalize_batch, pose=poser,
                            shade=_shade_pixels, fill_convex=imgops.fill_convex, to2d=_to2d,
                            crop_keypoints=_crop_keypoints)
         # the texture resize, the fill mask and the occluders' outlines run on row subsets of
@@ -146,6 +146,31 @@ class _Kernels:
                               stacklevel=2)
                 return eager(*args, **kwargs)
         return call
+
+
+class _Poser(torch.nn.Module):
+    """The engine's pose stage, one module for torch.compile: the population's people posed,
+    then framed as SynthPeople._sample_body frames them (weak-perspective framing → a
+    perspective translation)."""
+
+    def __init__(self, population: MeshPopulation, focal: float, crop_size: int):
+        super().__init__()
+        self.population, self.focal, self.crop_size = population, focal, crop_size
+
+    def forward(self, body, orient, body_pose, fill, offset) -> Dict[str, torch.Tensor]:
+        """body [B] int64, orient [B, 3], body_pose [B, 69], fill [B] and offset [B, 2] (the
+        plan's): posed vertices, joints and LSP joints (camera frame), the translation and the
+        rest mesh and joints."""
+        out = self.population(body, orient, body_pose)
+        verts, joints, lsp = out.vertices, out.joints, out.joints_lsp
+        lo, hi = verts[..., :2].amin(1), verts[..., :2].amax(1)
+        s = 2.0 * fill / (hi - lo).amax(-1).double()
+        txy = (-(lo + hi) / 2.0).double() + offset / s[:, None]
+        tz = 2.0 * self.focal / (self.crop_size * s)
+        transl = torch.cat([txy, tz[:, None]], 1).float()
+        return dict(verts=verts + transl[:, None], joints=joints + transl[:, None],
+                    lsp=lsp + transl[:, None], transl=transl, rest_verts=out.v_shaped,
+                    rest_joints=out.rest_joints)
 
 
 class SynthPeopleGPU:
@@ -187,7 +212,7 @@ class SynthPeopleGPU:
         self._part_group = torch.from_numpy(_part_groups(self.population.weights.shape[1])).to(
             self.device)
         self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile),
-                            self.population)
+                            _Poser(self.population, self.cpu.focal, config.crop_size))
 
     def __len__(self) -> int:
         return len(self.cpu)
@@ -332,19 +357,7 @@ class SynthPeopleGPU:
         return self._crop(p, packed.arrays(), body, image, labels, normalize)
 
     def _pose(self, p) -> Dict[str, torch.Tensor]:
-        cfg = self.config
-        out = self.ops.pose(p["body"], p["orient"], p["body_pose"])
-        verts, joints, lsp = out.vertices, out.joints, out.joints_lsp
-        # weak-perspective framing → perspective translation, as SynthPeople._sample_body
-        lo, hi = verts[..., :2].amin(1), verts[..., :2].amax(1)
-        s = 2.0 * p["fill"] / (hi - lo).amax(-1).double()
-        txy = (-(lo + hi) / 2.0).double() + p["offset"] / s[:, None]
-        tz = 2.0 * self.cpu.focal / (cfg.crop_size * s)
-        transl = torch.cat([txy, tz[:, None]], 1).float()
-        return dict(verts=verts + transl[:, None], joints=joints + transl[:, None],
-                    lsp=lsp + transl[:, None], transl=transl,
-                    rest_verts=self.population.rest_vertices[p["body"]],
-                    rest_joints=self.population.rest_joints[p["body"]])
+        return self.ops.pose(p["body"], p["orient"], p["body_pose"], p["fill"], p["offset"])
 
     def _rasterize(self, verts: torch.Tensor, chunk: int = 64):
         S = self.config.crop_size
