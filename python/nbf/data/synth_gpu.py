@@ -102,9 +102,10 @@ class _Kernels:
     intermediates; posing (:class:`_Poser`: the population's forward, eagerly 23 chained
     [B, 4, 4] products, each its own cuBLAS launch, the skinning and the framing), the shading
     of the body pixels, the occluders' outlines and the keypoints' projection and crop a few
-    kernels each instead of tens of launches. A function whose compile fails is reported once and runs eagerly from then on, the others stay compiled
-    (the same arithmetic; compiled float steps may round a pixel one level apart, or a joint by
-    ~1e-5 m). ``failed``: the functions that fell back, with their errors."""
+    kernels each instead of tens of launches. A function whose compile fails is reported once
+    and runs eagerly from then on, the others stay compiled (the same arithmetic; compiled float
+    steps may round a pixel one level apart, or a joint by ~1e-5 m). ``failed``: the functions
+    that fell back, with their errors."""
 
     _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
               "pose", "shade", "fill_convex", "to2d", "crop_keypoints")
