@@ -16,7 +16,7 @@ import torch
 from nbf.data import AugmentConfig, PipelineConfig, SynthConfig, SynthPeople, imgops
 from nbf.data.pipeline import CropParams, crop_matrix
 from nbf.data.raster import rasterize, rasterize_batch
-from nbf.data.synth_gpu import SynthPeopleGPU, device_batches, ellipse_outline
+from nbf.data.synth_gpu import PackedPlan, SynthPeopleGPU, device_batches, ellipse_outline
 from nbf.train.data import collate
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -173,6 +173,65 @@ def test_gpu_engine_normalized_and_stream(engines):
     batches = list(device_batches(eng, [[4, 7], [1, 2]], workers=0))
     assert len(batches) == 2 and torch.equal(batches[0]["image"], norm["image"])
     assert torch.equal(batches[1]["index"], torch.tensor([1, 2]))
+
+
+def test_a_packed_plan_is_the_plan():
+    # the stream's workers send a plan as one buffer: after pickling (what a worker's queue
+    # does) its arrays must be the plan's, dtype, shape and bits, and paint the same batch;
+    # then the same through a real worker process
+    import pickle
+
+    eng = SynthPeopleGPU(_config(), "cpu")
+    plan = eng.plan([0, 3, 8, 11])
+    packed = pickle.loads(pickle.dumps(PackedPlan.pack(plan)))
+    arrays, tensors = packed.arrays(), packed.tensors(torch.device("cpu"))
+    assert list(arrays) == list(tensors) == list(plan)
+    for k, v in plan.items():
+        assert arrays[k].dtype == v.dtype and arrays[k].shape == v.shape, k
+        assert arrays[k].tobytes() == v.tobytes(), k
+        assert torch.equal(tensors[k], torch.from_numpy(v)), k
+    assert len(plan["rows_patch"]) == 0  # an empty array packs too
+    ref = eng.paint(plan)
+    for out in (eng.paint(packed), next(iter(device_batches(eng, [[0, 3, 8, 11]], workers=1)))):
+        assert list(out) == list(ref)
+        for k in ref:
+            assert out[k].dtype == ref[k].dtype and torch.equal(out[k], ref[k]), k
+
+
+def test_the_stream_paints_batches_together_and_hands_them_out_alone():
+    # consecutive batches share a paint (up to paint_size crops) and come out one by one,
+    # each as its own paint would make it: every key, dtype and bit
+    eng = SynthPeopleGPU(_config(), "cpu")
+    lists = [[4, 7], [1, 2], [9], [30, 31, 32, 33], [5]]
+    out = list(device_batches(eng, lists, workers=0, paint_size=3))
+    assert len(out) == len(lists)
+    for idx, got in zip(lists, out):
+        ref = eng.paint(eng.plan(idx))
+        assert list(got) == list(ref)
+        for k in ref:
+            assert got[k].dtype == ref[k].dtype and torch.equal(got[k], ref[k]), (idx, k)
+    with pytest.raises(ValueError, match="paint_size"):
+        next(device_batches(eng, lists, workers=0, paint_size=0))
+
+
+def test_a_function_whose_compile_fails_runs_eagerly_alone():
+    # one compiled function that raises falls back to its eager twin with one warning; the
+    # other functions stay compiled (stand-ins here: compiling for real takes minutes on CPU)
+    from nbf.data.synth_gpu import _Kernels
+
+    ops = _Kernels(False, torch.nn.Identity())
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no kernel")
+
+    ops.enabled, ops._compiled = True, {"transform3": broken, "recolour": lambda *a: "compiled"}
+    img = torch.randint(0, 256, (1, 4, 4, 3), dtype=torch.uint8)
+    mat = torch.eye(3, dtype=torch.float64)[None] * 0.5
+    with pytest.warns(RuntimeWarning, match="transform3 failed.*no kernel"):
+        out = ops.transform3(img, mat)
+    assert torch.equal(out, imgops.transform3(img, mat)) and list(ops.failed) == ["transform3"]
+    assert torch.equal(ops.transform3(img, mat), out)  # eager from then on, without a warning
+    assert ops.recolour(None) == "compiled"
 
 
 def test_the_planner_stays_on_the_host():

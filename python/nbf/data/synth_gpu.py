@@ -41,14 +41,15 @@ import nbf_ext
 from nbf.body.population import MeshPopulation
 
 from . import imgops
-from .appearance import (BOTTOM, HAIR, SHOES, SKIN, TOP, cloth_pattern_mask, sample_outfit,
-                         vertex_normals)
+from .appearance import (_ARM, _HEAD, _LEG, _TORSO, BOTTOM, HAIR, SHOES, SKIN, TOP,
+                         cloth_pattern_mask, sample_outfit, vertex_normals)
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
-from .pipeline import (_NORM_LUT, _camera, _rot3, crop_matrix, normalize_batch,
+from .pipeline import (_NORM_LUT, _rot3, crop_camera, crop_matrix, normalize_batch,
                        sample_crop_params)
 from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
-from .synth import SynthConfig, SynthPeople, augmentation_rng, global_rotation
+from .synth import (SynthConfig, SynthPeople, augmentation_rng, root_rotation,
+                    rotation_angles)
 from .textures import ProceduralTextures, crop_window
 
 #: Most outline vertices of an occluder (cv2.ellipse2Poly at its finest step: 360 / 5 + 1).
@@ -56,6 +57,8 @@ MAX_OUTLINE = 73
 MAX_OCCLUDERS = 2
 _TEX_FIELDS = 6  # texture window: bank index, y, x, height, width, mirrored
 _BLUR_SIGMA_MAX = 3.0  # the CPU engine's background blur: σ ~ U(1, 3)
+_IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+_IDENTITY_TOL = 1e-8 + 1e-5 * np.abs(_IDENTITY)  # np.allclose's atol + rtol · |b|
 
 
 def ellipse_outline(center, axes, angle: float) -> np.ndarray:
@@ -93,23 +96,34 @@ def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -
 
 
 class _Kernels:
-    """The engine's per-pixel image functions, fused by ``torch.compile`` where it is on (CUDA):
-    each becomes a few kernels that read and write the uint8 images once, instead of dozens of
-    full-size int64 and float intermediates. A compile that fails is reported once and the
-    engine goes on with the eager functions (the same arithmetic; compiled float steps may
-    round a pixel one level apart)."""
+    """The engine's per-pixel functions, its posing and its keypoints, fused by
+    ``torch.compile`` where it is on (CUDA): each image function becomes a few kernels that read
+    and write the uint8 images once, instead of dozens of full-size int64 and float
+    intermediates; posing (:class:`_Poser`: the population's forward, eagerly 23 chained
+    [B, 4, 4] products, each its own cuBLAS launch, the skinning and the framing), the shading
+    of the body pixels, the occluders' outlines and the keypoints' projection and crop a few
+    kernels each instead of tens of launches. A function whose compile fails is reported once
+    and runs eagerly from then on, the others stay compiled (the same arithmetic; compiled float
+    steps may round a pixel one level apart, or a joint by ~1e-5 m). ``failed``: the functions
+    that fell back, with their errors."""
 
-    _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize")
+    _NAMES = ("warp_affine", "warp_inside", "resize_crops", "transform3", "recolour", "normalize",
+              "pose", "shade", "fill_convex", "to2d", "crop_keypoints")
 
-    def __init__(self, enabled: bool):
+    def __init__(self, enabled: bool, poser: torch.nn.Module):
         self.enabled = enabled
+        self.failed: Dict[str, str] = {}
         self._eager = dict(warp_affine=imgops.warp_affine, warp_inside=imgops.warp_inside,
                            resize_crops=imgops.resize_crops, transform3=imgops.transform3,
-                           recolour=_recolour, normalize=normalize_batch)
-        # the texture resize and the fill mask run on row subsets of every size: one dynamic
-        # graph (automatic dynamic shapes recompile per size up to dynamo's limit, then run
-        # eagerly); the rest run on whole batches
-        self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside"))
+                           recolour=_recolour, normalize=normalize_batch, pose=poser,
+                           shade=_shade_pixels, fill_convex=imgops.fill_convex, to2d=_to2d,
+                           crop_keypoints=_crop_keypoints)
+        # the texture resize, the fill mask and the occluders' outlines run on row subsets of
+        # every size, the shading on every batch's own number of body pixels: one dynamic graph
+        # (automatic dynamic shapes recompile per size up to dynamo's limit, then run eagerly);
+        # the rest run on whole batches
+        self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside",
+                                                             "shade", "fill_convex"))
                           for k, f in self._eager.items()} if enabled else {}
 
     def __getattr__(self, name):
@@ -121,17 +135,43 @@ class _Kernels:
         compiled = self._compiled[name]
 
         def call(*args, **kwargs):
-            if not self.enabled:
+            if name in self.failed:
                 return eager(*args, **kwargs)
             try:
                 return compiled(*args, **kwargs)
-            except Exception as err:  # noqa: BLE001 - any compiler failure: go on eagerly
-                self.enabled = False
+            except Exception as err:  # noqa: BLE001 - any compiler failure: this one eagerly
+                first = (str(err).splitlines() or [""])[0][:200]
+                self.failed[name] = f"{type(err).__name__}: {first}"
                 warnings.warn(f"nbf.data: torch.compile of the GPU engine's {name} failed "
-                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]}); the "
-                              f"engine runs eagerly", RuntimeWarning, stacklevel=2)
+                              f"({self.failed[name]}); it runs eagerly", RuntimeWarning,
+                              stacklevel=2)
                 return eager(*args, **kwargs)
         return call
+
+
+class _Poser(torch.nn.Module):
+    """The engine's pose stage, one module for torch.compile: the population's people posed,
+    then framed as SynthPeople._sample_body frames them (weak-perspective framing → a
+    perspective translation)."""
+
+    def __init__(self, population: MeshPopulation, focal: float, crop_size: int):
+        super().__init__()
+        self.population, self.focal, self.crop_size = population, focal, crop_size
+
+    def forward(self, body, orient, body_pose, fill, offset) -> Dict[str, torch.Tensor]:
+        """body [B] int64, orient [B, 3], body_pose [B, 69], fill [B] and offset [B, 2] (the
+        plan's): posed vertices, joints and LSP joints (camera frame), the translation and the
+        rest mesh and joints."""
+        out = self.population(body, orient, body_pose)
+        verts, joints, lsp = out.vertices, out.joints, out.joints_lsp
+        lo, hi = verts[..., :2].amin(1), verts[..., :2].amax(1)
+        s = 2.0 * fill / (hi - lo).amax(-1).double()
+        txy = (-(lo + hi) / 2.0).double() + offset / s[:, None]
+        tz = 2.0 * self.focal / (self.crop_size * s)
+        transl = torch.cat([txy, tz[:, None]], 1).float()
+        return dict(verts=verts + transl[:, None], joints=joints + transl[:, None],
+                    lsp=lsp + transl[:, None], transl=transl, rest_verts=out.v_shaped,
+                    rest_joints=out.rest_joints)
 
 
 class SynthPeopleGPU:
@@ -170,7 +210,10 @@ class SynthPeopleGPU:
         self.K = torch.from_numpy(self.cpu.camera_matrix()).to(self.device)
         self._raster_op: Optional[bool] = None  # decided on the first batch (_use_raster_op)
         self._norm_lut = torch.from_numpy(_NORM_LUT).to(self.device)
-        self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile))
+        self._part_group = torch.from_numpy(_part_groups(self.population.weights.shape[1])).to(
+            self.device)
+        self.ops = _Kernels(self.device.type == "cuda" if compile is None else bool(compile),
+                            _Poser(self.population, self.cpu.focal, config.crop_size))
 
     def __len__(self) -> int:
         return len(self.cpu)
@@ -189,7 +232,7 @@ class SynthPeopleGPU:
         rng = np.random.default_rng([cfg.seed, index])
         _, euler = ds.sampler.sample_euler(rng)  # sampler.sample's draws; converted in plan()
         person = ds.population.sample(rng)
-        R, _ = global_rotation(rng, cfg.tilt_deg)
+        angles = rotation_angles(rng, cfg.tilt_deg)  # the matrix: in plan(), per batch
         fill = rng.uniform(*cfg.fill_range)
         offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0
         outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)
@@ -221,7 +264,7 @@ class SynthPeopleGPU:
                 n_outline[k] = len(pts)
                 occ_tex[k] = self._draws.window(rng, S, S)
         aug = self._plan_augment(index, self.epoch if epoch is None else epoch)
-        return dict(index=np.int64(index), body=np.int64(person.index), orient_matrix=R,
+        return dict(index=np.int64(index), body=np.int64(person.index), root_angles=angles,
                     body_euler=np.deg2rad(euler[1:]), betas=person.betas.astype(np.float32),
                     fill=np.float64(fill), offset=offset,
                     sleeve=np.float32(outfit.sleeve), leg=np.float32(outfit.leg),
@@ -243,7 +286,7 @@ class SynthPeopleGPU:
         centre = ((S - 1) / 2.0, (S - 1) / 2.0)
         params = sample_crop_params(rng, centre, float(S), aug)
         m = crop_matrix(params, S)
-        identity = np.allclose(m, [[1, 0, 0], [0, 1, 0]])
+        identity = bool((np.abs(m - _IDENTITY) <= _IDENTITY_TOL).all())  # np.allclose
         fill_tex = np.full(_TEX_FIELDS, -1, np.int64)
         gain = np.ones(3)
         if aug is not None:
@@ -259,14 +302,10 @@ class SynthPeopleGPU:
             p = random_patch(rng, S, pc.occlusion.size_range)
             patch = np.array([p.x, p.y, p.size], np.int64)
             patch_tex = self._draws.window(rng, p.size, p.size)
-        K = self.cpu.camera_matrix()
-        raw_cam = dict(focal=np.array([K[0, 0], K[1, 1]], np.float64),
-                       principal_point=K[:2, 2].astype(np.float64))
-        return dict(m=m, m_inv=imgops.invert_affine(m), lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
-                    K_out=_camera(raw_cam, m, params),
-                    L=_rot3(params.rotation, params.flip), rot_deg=np.float64(params.rotation),
-                    flip=np.bool_(params.flip), box_size=np.float32(params.box_size),
-                    augmented=np.bool_(aug is not None))
+        # the affine's inverse, the crop camera and the 3D map: in plan(), per batch
+        return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
+                    rot_deg=np.float64(params.rotation), flip=np.bool_(params.flip),
+                    box_size=np.float32(params.box_size), augmented=np.bool_(aug is not None))
 
     def plan(self, indices: Sequence[int], epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
         """The plans of ``indices`` stacked: each key [B, ...], but ``rows_*`` (the indices of
@@ -280,15 +319,22 @@ class SynthPeopleGPU:
         B = len(plans)
         body_pose = euler_xyz_to_axis_angle(out.pop("body_euler")).reshape(B, -1) \
             .astype(np.float32)
-        orient = matrix_to_axis_angle(out.pop("orient_matrix")).astype(np.float32)
+        orient = matrix_to_axis_angle(root_rotation(*out.pop("root_angles").T)) \
+            .astype(np.float32)
         # transform_body's pose: the root turned by the crop's rotation, mirrored where flipped
         pose = np.concatenate([orient, body_pose], 1).astype(np.float64)
         M = axis_angle_to_matrix(pose[:, :3])
-        QM = np.stack([_rot3(float(r), False) @ m for r, m in zip(out["rot_deg"], M)])  # 2D @
+        QM = _rot3(out["rot_deg"], False) @ M
         pose[:, :3] = matrix_to_axis_angle(QM)
         flip = out["flip"].astype(bool)
         pose[flip] = flip_smpl_pose(pose[flip])
         out.update(orient=orient, body_pose=body_pose, pose_out=pose.astype(np.float32))
+        # what follows from the crop's draws alone (pipeline.process, sample by sample)
+        K = self.cpu.camera_matrix()
+        out["m_inv"] = imgops.invert_affine(out["m"])
+        out["L"] = _rot3(out["rot_deg"], flip)
+        out["K_out"] = crop_camera(np.array([K[0, 0], K[1, 1]], np.float64),
+                                   K[:2, 2].astype(np.float64), out["m"], out["L"])
         # the rows each optional step paints, found here: on the device each would be a
         # nonzero() that waits for the stream (these travel with the plan, pinned by the loader)
         out["rows_blur"] = np.flatnonzero(out["sigma"] > 0)
@@ -301,29 +347,18 @@ class SynthPeopleGPU:
     # ------------------------------------------------------------------ paint (device)
 
     @torch.no_grad()
-    def paint(self, plan: Dict, normalize: Optional[bool] = None) -> Dict[str, torch.Tensor]:
-        """The batch of ``plan`` on this engine's device (see the class docstring)."""
-        dev = self.device
-        p = {k: _to_device(v, dev) for k, v in plan.items()}
+    def paint(self, plan, normalize: Optional[bool] = None) -> Dict[str, torch.Tensor]:
+        """The batch of ``plan`` (:meth:`plan`'s dict, or it packed: :class:`PackedPlan`) on
+        this engine's device (see the class docstring)."""
+        packed = plan if isinstance(plan, PackedPlan) else PackedPlan.pack(plan)
+        p = packed.tensors(self.device)
         body = self._pose(p)
         frag = self._rasterize(body["verts"])
         image, labels = self._paint_people(p, body, frag)
-        return self._crop(p, plan, body, image, labels, normalize)
+        return self._crop(p, packed.arrays(), body, image, labels, normalize)
 
     def _pose(self, p) -> Dict[str, torch.Tensor]:
-        cfg = self.config
-        out = self.population(p["body"], p["orient"], p["body_pose"])
-        verts, joints, lsp = out.vertices, out.joints, out.joints_lsp
-        # weak-perspective framing → perspective translation, as SynthPeople._sample_body
-        lo, hi = verts[..., :2].amin(1), verts[..., :2].amax(1)
-        s = 2.0 * p["fill"] / (hi - lo).amax(-1).double()
-        txy = (-(lo + hi) / 2.0).double() + p["offset"] / s[:, None]
-        tz = 2.0 * self.cpu.focal / (cfg.crop_size * s)
-        transl = torch.cat([txy, tz[:, None]], 1).float()
-        return dict(verts=verts + transl[:, None], joints=joints + transl[:, None],
-                    lsp=lsp + transl[:, None], transl=transl,
-                    rest_verts=self.population.rest_vertices[p["body"]],
-                    rest_joints=self.population.rest_joints[p["body"]])
+        return self.ops.pose(p["body"], p["orient"], p["body_pose"], p["fill"], p["offset"])
 
     def _rasterize(self, verts: torch.Tensor, chunk: int = 64):
         S = self.config.crop_size
@@ -389,23 +424,20 @@ class SynthPeopleGPU:
         f = face.view(-1)[flat]
         tri = self.faces[f]  # P x 3
         w = bary.reshape(-1, 3)[flat]
-        verts = body["verts"]
-        normals = vertex_normals(verts, self.faces) * (1.0 if self.cpu.outward_ccw else -1.0)
-        n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
-        rest_px = (body["rest_verts"][b[:, None], tri] * w[..., None]).sum(1)
-        near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
-        part_px = self.vertex_parts[near]
-        region = _surface_regions(part_px, rest_px, _region_joints(body["rest_joints"])[b],
-                                  p["sleeve"][b], p["leg"][b])
-        color = _shade(region, rest_px, n_px, p, b)
+        normals = vertex_normals(body["verts"], self.faces) * (1.0 if self.cpu.outward_ccw
+                                                               else -1.0)
+        color, near, part_px = self.ops.shade(
+            tri, w, b, normals, body["rest_verts"], _region_joints(body["rest_joints"]),
+            self.vertex_parts, self._part_group, p["sleeve"], p["leg"], p["colors"],
+            p["second"], p["pattern"], p["period"], p["light"], p["ambient"], p["diffuse"])
         image = self._background(p).contiguous()
-        image.view(-1, 3)[flat] = color.round().to(torch.uint8)
+        image.view(-1, 3)[flat] = color
         occ = torch.zeros(B, S, S, dtype=torch.bool, device=self.device)
         for k in range(MAX_OCCLUDERS):
             rows = p[f"rows_occluder{k}"]
             if not len(rows):
                 continue
-            shape = imgops.fill_convex(p["outline"][rows, k], p["n_outline"][rows, k], S, S)
+            shape = self.ops.fill_convex(p["outline"][rows, k], p["n_outline"][rows, k], S, S)
             tex = self._textures(p["occ_tex"][rows, k], S, S)
             image[rows] = torch.where(shape[..., None], tex, image[rows])
             occ[rows] |= shape
@@ -415,21 +447,9 @@ class SynthPeopleGPU:
         surface.view(-1)[flat] = self.template_vertex[near].to(torch.int16)
         labels = dict(silhouette=m.to(torch.uint8), part_map=part_map,
                       occlusion_mask=occ.to(torch.uint8), surface_map=surface,
-                      keypoints2d=self._to2d(body["lsp"], occ),
-                      smpl_joints2d=self._to2d(body["joints"], occ))
+                      keypoints2d=self.ops.to2d(body["lsp"], self.K, occ),
+                      smpl_joints2d=self.ops.to2d(body["joints"], self.K, occ))
         return image, labels
-
-    def _to2d(self, pts: torch.Tensor, occ: torch.Tensor) -> torch.Tensor:
-        """SynthPeople._labels' to2d: [B, J, 3] pixels and visibility (0 outside / occluded)."""
-        S = self.config.crop_size
-        uv = pts @ self.K.T
-        xy = uv[..., :2] / uv[..., 2:3]
-        ix = torch.round(xy).long().clamp(0, S - 1)
-        inside = (xy[..., 0] >= -0.5) & (xy[..., 0] < S - 0.5) & (xy[..., 1] >= -0.5) \
-            & (xy[..., 1] < S - 0.5)
-        hit = occ[torch.arange(len(occ), device=occ.device)[:, None], ix[..., 1], ix[..., 0]]
-        vis = (inside & ~hit).float()
-        return torch.cat([xy, vis[..., None]], -1)
 
     def _crop(self, p, plan, body, image, labels, normalize) -> Dict[str, torch.Tensor]:
         """pipeline.process for the batch: warp, fill, colour, patch, labels through the crop."""
@@ -455,14 +475,10 @@ class SynthPeopleGPU:
             crop[fill] = torch.where(inside[..., None], crop[fill], tex)
         crop = self.ops.recolour(crop, p["lut_gain"].double(), p["augmented"])
         out["occlusion_mask"] = self._patches(p, plan, crop, out["occlusion_mask"])
-        md = p["m"].double()
         for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
-            kp = labels[key]
-            xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
-            kp = torch.cat([xy, kp[..., 2:]], -1)
-            kp = torch.where(flip[:, None, None], kp[:, _device_index(tuple(perm), kp.device)],
-                             kp)
-            out[key] = _visibility(kp, S, p["patch"])
+            out[key] = self.ops.crop_keypoints(labels[key], p["m"], flip,
+                                               _device_index(tuple(perm), flip.device),
+                                               p["patch"], S)
         out.update(self._body_labels(p, body))
         out["K"] = p["K_out"].float()
         norm = cfg.pipeline.normalize if normalize is None else normalize
@@ -519,6 +535,32 @@ class SynthPeopleGPU:
         return out
 
 
+def _to2d(pts: torch.Tensor, K: torch.Tensor, occ: torch.Tensor) -> torch.Tensor:
+    """SynthPeople._labels' to2d: points [B, J, 3] in pixels of the camera K [3, 3], with their
+    visibility (0 outside the [B, S, S] occlusion mask's image or occluded). [B, J, 3]"""
+    S = occ.shape[1]
+    uv = pts @ K.T
+    xy = uv[..., :2] / uv[..., 2:3]
+    ix = torch.round(xy).long().clamp(0, S - 1)
+    inside = (xy[..., 0] >= -0.5) & (xy[..., 0] < S - 0.5) & (xy[..., 1] >= -0.5) \
+        & (xy[..., 1] < S - 0.5)
+    hit = occ[torch.arange(len(occ), device=occ.device)[:, None], ix[..., 1], ix[..., 0]]
+    vis = (inside & ~hit).float()
+    return torch.cat([xy, vis[..., None]], -1)
+
+
+def _crop_keypoints(kp: torch.Tensor, m: torch.Tensor, flip: torch.Tensor, perm: torch.Tensor,
+                    patch: torch.Tensor, S: int) -> torch.Tensor:
+    """2D keypoints [B, J, 3] through the crop affines m [B, 2, 3] (float64, as the CPU
+    pipeline), reordered by ``perm`` [J] where flipped [B], with their visibility after the
+    crop and its occlusion patch [B, 3]. [B, J, 3]"""
+    md = m.double()
+    xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
+    kp = torch.cat([xy, kp[..., 2:]], -1)
+    kp = torch.where(flip[:, None, None], kp[:, perm], kp)
+    return _visibility(kp, S, patch)
+
+
 def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
     """occlusion.visibility_after_occlusion for a batch; patch [B, 3] (x, y, side; side 0 =
     none)."""
@@ -530,13 +572,60 @@ def _visibility(kp: torch.Tensor, S: int, patch: torch.Tensor) -> torch.Tensor:
     return torch.cat([kp[..., :2], torch.where(hidden | under, 0.0, kp[..., 2])[..., None]], -1)
 
 
-def _to_device(v, device: torch.device) -> torch.Tensor:
-    """A plan array on the device without waiting for the stream: a host array is pinned first
-    (the loader's batches already are), since a copy from pageable memory is synchronous."""
-    t = v if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))
-    if device.type == "cuda" and t.device.type == "cpu" and not t.is_pinned():
-        t = t.pin_memory()
-    return t.to(device, non_blocking=True)
+_ALIGN = 8  # bytes: every array of a packed plan starts at a multiple of its item size
+
+
+@functools.lru_cache(maxsize=None)
+def _torch_dtype(dtype: str) -> torch.dtype:
+    return torch.from_numpy(np.empty(0, np.dtype(dtype))).dtype
+
+
+class PackedPlan:
+    """A plan's arrays in one byte buffer, each at an aligned offset: one tensor for a
+    DataLoader worker to share, for its pin-memory thread to pin and for the engine to copy
+    to the device, where a dict of ~40 arrays costs the main process one shared-memory file,
+    one pinned block and one copy each. ``layout``: (key, dtype, shape, offset) per array."""
+
+    __slots__ = ("layout", "buffer")
+
+    def __init__(self, layout: tuple, buffer: torch.Tensor):
+        self.layout, self.buffer = layout, buffer
+
+    @classmethod
+    def pack(cls, plan: Dict) -> "PackedPlan":
+        arrays = [(k, np.ascontiguousarray(v)) for k, v in plan.items()]
+        layout, offset = [], 0
+        for k, a in arrays:
+            layout.append((k, a.dtype.str, a.shape, offset))
+            offset += -(-a.nbytes // _ALIGN) * _ALIGN
+        buffer = np.empty(offset, np.uint8)
+        for (k, a), (_, _, _, o) in zip(arrays, layout):
+            buffer[o:o + a.nbytes] = a.reshape(-1).view(np.uint8)
+        return cls(tuple(layout), torch.from_numpy(buffer))
+
+    def pin_memory(self) -> "PackedPlan":  # called by the DataLoader's pin-memory thread
+        return PackedPlan(self.layout, self.buffer.pin_memory())
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """The plan's arrays on the host: views of the buffer."""
+        raw = self.buffer.numpy()
+        return {k: raw[o:o + int(np.prod(shape, dtype=np.int64)) * np.dtype(dt).itemsize]
+                .view(dt).reshape(shape) for k, dt, shape, o in self.layout}
+
+    def tensors(self, device: torch.device) -> Dict[str, torch.Tensor]:
+        """The plan's arrays on ``device``: one copy of the buffer, without waiting for the
+        stream (a pageable buffer is pinned first: a copy from pageable memory is
+        synchronous), and views of it."""
+        buf = self.buffer
+        if device.type == "cuda" and not buf.is_pinned():
+            buf = buf.pin_memory()
+        buf = buf.to(device, non_blocking=True)
+        out = {}
+        for k, dt, shape, o in self.layout:
+            t = _torch_dtype(dt)
+            n = int(np.prod(shape, dtype=np.int64)) * t.itemsize
+            out[k] = buf[o:o + n].view(t).view(shape)
+        return out
 
 
 @functools.lru_cache(maxsize=None)
@@ -546,9 +635,15 @@ def _device_index(values: tuple, device: torch.device) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.int64, device=device)
 
 
-def _isin(parts: torch.Tensor, names) -> torch.Tensor:
-    ids = _device_index(tuple(sorted(SMPL_INDEX[n] for n in names)), parts.device)
-    return torch.isin(parts, ids)
+def _part_groups(num_parts: int) -> np.ndarray:
+    """[num_parts] int64: the garment group :func:`_surface_regions` reads of each body part
+    (0 none, 1 torso or head, 2 arm, 3 leg), one gather per pixel instead of three isin."""
+    groups = np.zeros(num_parts, np.int64)
+    for g, names in ((1, _TORSO | _HEAD), (2, _ARM), (3, _LEG)):
+        for n in names:
+            assert groups[SMPL_INDEX[n]] == 0, n  # the groups are disjoint
+            groups[SMPL_INDEX[n]] = g
+    return groups
 
 
 _REGION_JOINTS = ("neck", "spine1", "left_shoulder", "left_wrist", "left_hip", "left_ankle",
@@ -562,16 +657,38 @@ def _region_joints(rest_joints: torch.Tensor) -> torch.Tensor:
                                         rest_joints.device)]
 
 
-def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
+def _shade_pixels(tri, w, b, normals, rest_verts, region_joints, vertex_parts, part_group,
+                  sleeve, leg, colors, second, pattern, period, light, ambient, diffuse):
+    """The body pixels' colours: each pixel's normal and rest-pose point interpolated from its
+    triangle's corners, its garment region, and its shade with its own sample's outfit.
+
+    tri, w [P, 3] (corner vertices, barycentrics), b [P] (sample of each pixel); normals and
+    rest_verts [B, V, 3]; region_joints [B, 7, 3] (:func:`_region_joints`); vertex_parts [V];
+    part_group (:func:`_part_groups`); the outfit's arrays of the plan [B, ...].
+    Returns uint8 colours [P, 3], the nearest corner [P] and its body part [P]."""
+    n_px = F.normalize((normals[b[:, None], tri] * w[..., None]).sum(1), dim=1)
+    rest_px = (rest_verts[b[:, None], tri] * w[..., None]).sum(1)
+    near = tri.gather(1, w.argmax(1, keepdim=True)).squeeze(1)
+    part_px = vertex_parts[near]
+    region = _surface_regions(part_px, rest_px, region_joints[b], sleeve[b], leg[b], part_group)
+    # appearance.shade with each point's own sample's outfit
+    base, alt = colors[b, region], second[b, region]
+    use_alt = cloth_pattern_mask(pattern[b, region], rest_px[:, 0] + rest_px[:, 2],
+                                 rest_px[:, 1], period[b, region])
+    albedo = torch.where(use_alt[:, None], alt, base)
+    lambert = (n_px * light[b]).sum(1).clamp_min(0.0)
+    color = (albedo * (ambient[b] + diffuse[b] * lambert)[:, None]).clamp(0, 255)
+    return color.round().to(torch.uint8), near, part_px
+
+
+def _surface_regions(parts, rest, joints, sleeve, leg, part_group) -> torch.Tensor:
     """appearance.surface_regions with per-point joints [P, 7, 3] (:func:`_region_joints`),
     sleeve and leg [P]."""
-    from .appearance import _ARM, _HEAD, _LEG, _TORSO
-
     J = lambda name: joints[:, _REGION_JOINTS.index(name)]  # noqa: E731
     x, y, z = rest[:, 0].abs(), rest[:, 1], rest[:, 2]
     region = torch.full_like(parts, SKIN)
-    torso = _isin(parts, _TORSO | _HEAD)
-    arm, leg_v = _isin(parts, _ARM), _isin(parts, _LEG)
+    group = part_group[parts]
+    torso, arm, leg_v = group == 1, group == 2, group == 3
 
     def paint(where, value):  # later rules override earlier ones, as the CPU engine's
         return torch.where(where, value, region)
@@ -588,18 +705,6 @@ def _surface_regions(parts, rest, joints, sleeve, leg) -> torch.Tensor:
     return paint(head & ((y > hj[:, 1] + 0.08) | ((z < hj[:, 2]) & (y > hj[:, 1] - 0.04))), HAIR)
 
 
-def _shade(region, rest, normal, p, b) -> torch.Tensor:
-    """appearance.shade with each point's own sample's outfit (b [P] the sample of a point)."""
-    base = p["colors"][b, region]
-    alt = p["second"][b, region]
-    pat = p["pattern"][b, region]
-    period = p["period"][b, region]
-    use_alt = cloth_pattern_mask(pat, rest[:, 0] + rest[:, 2], rest[:, 1], period)
-    albedo = torch.where(use_alt[:, None], alt, base)
-    lambert = (normal * p["light"][b]).sum(1).clamp_min(0.0)
-    return (albedo * (p["ambient"][b] + p["diffuse"][b] * lambert)[:, None]).clamp(0, 255)
-
-
 class _PlanSet(torch.utils.data.Dataset):
     """Plans of batches of indices, for DataLoader workers (the host half of the engine)."""
 
@@ -609,46 +714,53 @@ class _PlanSet(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.batches)
 
-    def __getitem__(self, i: int):
-        return self.engine.plan(self.batches[i], self.epoch)
+    def __getitem__(self, i: int) -> PackedPlan:
+        return PackedPlan.pack(self.engine.plan(self.batches[i], self.epoch))
 
 
 def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers: int = 8,
-                   prefetch: int = 2) -> Iterator[Dict[str, torch.Tensor]]:
+                   prefetch: int = 2, paint_size: int = 512
+                   ) -> Iterator[Dict[str, torch.Tensor]]:
     """Batches of ``engine`` for lists of indices, on its device: plans drawn by ``workers``
-    DataLoader processes, painted on a side CUDA stream one batch ahead of the consumer (on
-    the CPU, in the calling thread)."""
-    batches = list(batches)
+    DataLoader processes, painted on a side CUDA stream ahead of the consumer (on the CPU, in
+    the calling thread). Consecutive batches are planned and painted together, up to
+    ``paint_size`` crops a paint, and handed out one by one (views of the paint's tensors):
+    a paint's host work (about a thousand kernel launches) does not grow with its size."""
+    if paint_size < 1:
+        raise ValueError(f"paint_size must be >= 1, got {paint_size}")
+    groups = _group(list(batches), paint_size)
     # the workers need a CPU-only copy of the planner: the engine's device tensors stay here
     planner = _Planner(engine)
     loader = torch.utils.data.DataLoader(
-        _PlanSet(planner, batches, engine.epoch), batch_size=None, shuffle=False,
-        num_workers=workers, prefetch_factor=prefetch if workers > 0 else None,
+        _PlanSet(planner, [sum(g, []) for g in groups], engine.epoch), batch_size=None,
+        shuffle=False, num_workers=workers, prefetch_factor=prefetch if workers > 0 else None,
         pin_memory=engine.device.type == "cuda")
     if engine.device.type != "cuda":
-        for plan in loader:
-            yield engine.paint(plan)
+        for plan, group in zip(loader, groups):
+            yield from _split(engine.paint(plan), group)
         return
     plans = iter(loader)  # workers start here, in the calling thread
     stream = torch.cuda.Stream(engine.device)
-    q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1))
+    # ``prefetch`` paints ahead, each handing out its batches (the first one's in this thread)
+    q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1) * max(map(len, groups), default=1))
     done = object()
-    first = next(plans, None)
-    if first is not None:  # in this thread: the engine's compiled functions are traced here
+
+    def paint(plan, group):
         with torch.cuda.stream(stream):
-            batch = engine.paint(first)
+            painted = engine.paint(plan)
             event = torch.cuda.Event()
             event.record(stream)
-        q.put((batch, event))
+        for batch in _split(painted, group):
+            q.put((batch, event))
+
+    first = next(plans, None)
+    if first is not None:  # in this thread: the engine's compiled functions are traced here
+        paint(first, groups[0])
 
     def produce():
         try:
-            with torch.cuda.stream(stream):
-                for plan in plans:
-                    batch = engine.paint(plan)
-                    event = torch.cuda.Event()
-                    event.record(stream)
-                    q.put((batch, event))
+            for plan, group in zip(plans, groups[1:]):
+                paint(plan, group)
         except BaseException as exc:  # handed to the consumer, which raises it
             q.put((exc, None))
             return
@@ -668,6 +780,29 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
             v.record_stream(current)
         yield batch
     thread.join()
+
+
+def _group(batches: List[List[int]], size: int) -> List[List[List[int]]]:
+    """Consecutive batches in groups of at most ``size`` indices (a batch larger than that
+    alone)."""
+    groups: List[List[List[int]]] = []
+    n = 0
+    for b in batches:
+        b = [int(i) for i in b]
+        if not groups or n + len(b) > size:
+            groups.append([])
+            n = 0
+        groups[-1].append(b)
+        n += len(b)
+    return groups
+
+
+def _split(painted: Dict[str, torch.Tensor], group: List[List[int]]
+           ) -> Iterator[Dict[str, torch.Tensor]]:
+    start = 0
+    for b in group:
+        yield {k: v[start:start + len(b)] for k, v in painted.items()}
+        start += len(b)
 
 
 class _Planner:
