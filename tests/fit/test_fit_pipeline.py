@@ -112,3 +112,71 @@ def test_two_hypotheses_replace_the_second_start(pipeline):
     K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
     fit = two(images, K).fit
     assert set(fit.hypothesis.tolist()) <= {0, 1}
+
+
+def _with(pipeline, **kw):
+    from dataclasses import replace
+
+    return NBFPipeline(pipeline.net, pipeline.bank, pipeline.nbv, pipeline.body_model,
+                       replace(pipeline.config, **kw))
+
+
+def test_fill_view_takes_the_view_of_largest_margin(pipeline):
+    from nbf.camera import feature_map_intrinsics
+    from nbf.fit.pipeline import FILL_GRID, FILL_SIDE
+
+    torch.manual_seed(1)
+    images = torch.randn(3, 3, S, S)
+    K = crop_intrinsics(3, focal=5000.0 * S / 320, crop_size=S)
+    Kf = feature_map_intrinsics(K, stride=4)
+    reg, _ = pipeline.regress(images, K)
+    pose = (reg.global_orient, reg.body_pose, reg.betas, reg.transl)
+    # the margins by hand: every square of the grid painted 0 in turn, row-major
+    side = round(FILL_SIDE * S)
+    margins, views = [], []
+    for y in range(FILL_GRID):
+        for x in range(FILL_GRID):
+            y0, x0 = (round(i * (S - side) / (FILL_GRID - 1)) for i in (y, x))
+            im = images.clone()
+            im[:, :, y0:y0 + side, x0:x0 + side] = 0
+            r, f = pipeline.regress(im, K)
+            margins.append(pipeline.fitter.start_loss(f, Kf, *pose) - pipeline.fitter.start_loss(
+                f, Kf, r.global_orient, r.body_pose, r.betas, r.transl))
+            views.append(im)
+    margins = torch.stack(margins)  # 16 x 3
+    # a threshold between the samples' largest margins: some samples switch, some do not
+    top = margins.max(0).values.sort().values
+    threshold = float(top[:2].mean())
+    got, view = _with(pipeline, fill_margin=threshold).fill_view(images, K, reg)
+    want = torch.where(margins.max(0).values > threshold, margins.argmax(0), -1)
+    assert view.tolist() == want.tolist() and (view == -1).any() and (view >= 0).any()
+    for b, v in enumerate(view.tolist()):
+        torch.testing.assert_close(got[b], images[b] if v < 0 else views[v][b], rtol=0, atol=0)
+
+
+def test_fill_view_off_by_margin_is_the_plain_fit(pipeline):
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    plain = pipeline(images, K)
+    out = _with(pipeline, fill_view=True, fill_margin=1e9)(images, K)
+    assert out.view.tolist() == [-1, -1] and plain.view is None
+    # the same crops, starts and features: the same fit to float32 rounding of one eager run
+    torch.testing.assert_close(out.fit.joints_lsp, plain.fit.joints_lsp, rtol=0, atol=1e-6)
+    torch.testing.assert_close(out.init.joints_lsp, plain.init.joints_lsp, rtol=0, atol=0)
+
+
+def test_a_painted_view_is_fitted_in_that_view(pipeline):
+    from nbf.fit.pipeline import FILL_SIDE
+
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    out = _with(pipeline, fill_view=True, fill_margin=-1e9)(images, K)  # every sample paints
+    assert (out.view >= 0).all()
+    # the fit's features are the painted view's, the reported init the crop's regression
+    side = round(FILL_SIDE * S)
+    painted, _ = _with(pipeline, fill_margin=-1e9).fill_view(images, K, out.init)
+    assert (painted == 0).flatten(1).sum(1).ge(3 * side * side).all()
+    _, want = pipeline.regress(painted, K)
+    torch.testing.assert_close(out.features, want, rtol=0, atol=0)
+    torch.testing.assert_close(out.init.joints_lsp, pipeline.regress(images, K)[0].joints_lsp,
+                               rtol=0, atol=0)

@@ -82,6 +82,11 @@ class FitConfig:
     (``SECOND_STARTS``; default "mirror", docs/fit.md; not with ``two_hypotheses``, which
     fits the init's flip as the second row instead; the fitter itself fits whatever
     ``Fitter.fit`` gets as ``second``).
+    ``fill_view``: the pipeline paints squares of a grid over the crop one at a time; where
+    one view's regression explains that view's features better than the crop's regression
+    does by more than ``fill_margin`` (total loss), the sample is fitted in that view from
+    its regression (the second start: the view's mirrored regression; ``NBFPipeline.
+    fill_view``; the reported init stays the crop's regression).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -102,6 +107,8 @@ class FitConfig:
     flip_check: bool = True
     two_hypotheses: bool = False
     second_start: str = "mirror"
+    fill_view: bool = False
+    fill_margin: float = 0.008
     keep_best: bool = True
     angle_limit_weight: float = 1.0
     bend_weight: float = 1e-3
@@ -389,6 +396,16 @@ class Fitter:
         with torch.cuda.graph(g):
             self._step(s)
         s.graph = g
+
+    @torch.no_grad()
+    def start_loss(self, features: torch.Tensor, intrinsics: torch.Tensor, global_orient,
+                   body_pose, betas=None, transl=None) -> torch.Tensor:
+        """The total loss [B] (likelihood and priors, no anchor) of a start, as the flip check
+        scores it; arguments as ``fit``'s."""
+        obs, s_bg, K, go, bp, be, tr, _ = self._inputs(features, intrinsics, global_orient,
+                                                       body_pose, betas, transl, None)
+        params = [matrix_to_rot6d(go), matrix_to_rot6d(bp), tr, be]
+        return self._evaluate(params, obs, s_bg, K, None)[0]
 
     @torch.no_grad()
     def _evaluate(self, params, observed, s_bg, intrinsics, keypoints, anchor=None):

@@ -23,6 +23,10 @@ from ..model.unet import OUTPUT_STRIDE
 from ..nbv import NeuralBodyVolume
 from .fitter import FitConfig, Fitter, FitResult
 
+# FitConfig.fill_view: squares of FILL_SIDE × the crop side (the paper's larger occluder, 80 px
+# at 224) on a FILL_GRID × FILL_GRID grid spanning the crop, painted over one at a time
+FILL_GRID, FILL_SIDE = 4, 0.36
+
 
 @dataclass(frozen=True)
 class Regression:
@@ -40,13 +44,16 @@ class Regression:
 @dataclass(frozen=True)
 class PipelineOutput:
     """``init`` the regression, ``fit`` the fitted result (``None`` when fitting was skipped),
-    ``features`` the observed feature map [B, D, S/4, S/4], ``second`` the second start the fit
-    was given (global_orient, body_pose, betas, transl; ``None`` without one)."""
+    ``features`` the observed feature map [B, D, S/4, S/4] the fit was scored on, ``second``
+    the second start the fit was given (global_orient, body_pose, betas, transl; ``None``
+    without one); ``view`` [B] int64: with ``FitConfig.fill_view`` the painted square each
+    sample was fitted in (``NBFPipeline.fill_view``; −1: the crop itself), else ``None``."""
 
     init: Regression
     fit: Optional[FitResult]
     features: torch.Tensor
     second: Optional[tuple] = None
+    view: Optional[torch.Tensor] = None
 
 
 class NBFPipeline:
@@ -111,15 +118,59 @@ class NBFPipeline:
         if not fit:
             return PipelineOutput(init=reg, fit=None, features=feats)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
+        start, view = reg, None
+        if self.config.fill_view:
+            images, view = self.fill_view(images, crop_intrinsics, reg)
+            start, feats = self.regress(images, crop_intrinsics)
         second = None
         # two_hypotheses already fits a second row per sample (the init's flip): it replaces
         # the mirrored start
         if self.config.second_start == "mirror" and not self.config.two_hypotheses:
             m = self.mirrored_regression(images, crop_intrinsics)
             second = (m.global_orient, m.body_pose, m.betas, m.transl)
-        res = self.fitter.fit(feats, K, reg.global_orient, reg.body_pose, reg.betas, reg.transl,
-                              second=second)
-        return PipelineOutput(init=reg, fit=res, features=feats, second=second)
+        res = self.fitter.fit(feats, K, start.global_orient, start.body_pose, start.betas,
+                              start.transl, second=second)
+        return PipelineOutput(init=reg, fit=res, features=feats, second=second, view=view)
+
+    @torch.no_grad()
+    def fill_view(self, images: torch.Tensor, crop_intrinsics: torch.Tensor, reg: Regression
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(crops [B, 3, S, S], view [B] int64): per sample the crop, or the crop with one
+        square of a FILL_GRID × FILL_GRID grid painted with the normalised zero (the mean
+        colour), view the square's index (row-major; −1: none). ``reg``: the crops'
+        regression.
+
+        For each painted view v the margin is L(reg | F_v) − L(reg_v | F_v): how much better
+        the view's own regression reg_v explains the view's features F_v than the crop's
+        regression does (``Fitter.start_loss``; one feature map, so the painted pixels count
+        the same for both). The view of the largest margin is taken where that margin exceeds
+        ``config.fill_margin``. An occluder that misleads the network (features and regression
+        together, so that the crop's loss cannot tell) loses its hold once painted over; on a
+        clean crop painting over the body only removes evidence, and the margin stays small."""
+        S = images.shape[-1]
+        side = round(FILL_SIDE * S)
+        K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
+        pose = (reg.global_orient, reg.body_pose, reg.betas, reg.transl)
+        B = images.shape[0]
+        best = torch.full((B,), self.config.fill_margin, device=images.device)
+        view = torch.full((B,), -1, dtype=torch.long, device=images.device)
+        corners = torch.linspace(0, S - side, FILL_GRID).round().long().tolist()
+        for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
+            painted = images.clone()
+            painted[:, :, y:y + side, x:x + side] = 0.0
+            r, f = self.regress(painted, crop_intrinsics)
+            margin = (self.fitter.start_loss(f, K, *pose) - self.fitter.start_loss(
+                f, K, r.global_orient, r.body_pose, r.betas, r.transl))
+            better = margin > best
+            best = torch.where(better, margin, best)
+            view = torch.where(better, torch.full_like(view, v), view)
+        out = images.clone()
+        for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
+            hit = (view == v).view(-1, 1, 1, 1)
+            out[:, :, y:y + side, x:x + side] = torch.where(
+                hit, torch.zeros((), dtype=out.dtype, device=out.device),
+                out[:, :, y:y + side, x:x + side])
+        return out, view
 
     @torch.no_grad()
     def mirrored_regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor
