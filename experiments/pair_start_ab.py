@@ -1,7 +1,8 @@
 """Two arms of ``start_ab.py`` runs on the same crops paired: B's fit − A's fit per setting,
 paired 95 % bootstrap interval (``nbf.eval.report.paired_difference``). Checks that both runs
 scored the same images with the same init (the CPU fit is deterministic: an arm run twice
-ends bit for bit the same).
+ends bit for bit the same). A comma-separated list of runs is pooled (e.g. two runs over
+consecutive images, ``--skip``).
 
     python experiments/pair_start_ab.py RUN_A.json ARM_A RUN_B.json ARM_B [--out pair.json]
 """
@@ -17,15 +18,26 @@ import numpy as np
 from nbf.eval.report import paired_difference
 
 
+def pooled(runs: str) -> dict:
+    """The settings of one or more start_ab.py runs (comma-separated), images concatenated."""
+    out: dict = {}
+    for r in runs.split(","):
+        for s, v in json.loads(Path(r).read_text())["settings"].items():
+            got = out.setdefault(s, {"images": {}})["images"]
+            for k, x in v["images"].items():
+                got.setdefault(k, []).extend(x)
+    return out
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("run_a", type=Path)
+    p.add_argument("run_a")
     p.add_argument("arm_a")
-    p.add_argument("run_b", type=Path)
+    p.add_argument("run_b")
     p.add_argument("arm_b")
     p.add_argument("--out", type=Path)
     a = p.parse_args()
-    ra, rb = (json.loads(r.read_text())["settings"] for r in (a.run_a, a.run_b))
+    ra, rb = (pooled(r) for r in (a.run_a, a.run_b))
     out = {}
     for s in ra:
         if s not in rb:

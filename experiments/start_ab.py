@@ -34,6 +34,7 @@ from advocc_fit_probe import load_crops  # noqa: E402
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--num", type=int, default=32)
+    p.add_argument("--skip", type=int, default=0, help="leave out the first SKIP of the --num")
     p.add_argument("--settings", nargs="+", default=["advocc80", "clean"])
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--cache", type=Path)
@@ -52,7 +53,7 @@ def main(argv=None):
     res = {}
     for s in a.settings:
         t = time.perf_counter()
-        im, K, gt, idx, *_ = crops[s]
+        im, K, gt, idx, *_ = (x[a.skip:] for x in crops[s])
         err = {"init": []}
         for name in arms:
             err[name], err[name + "_second"], err[name + "_hypothesis"] = [], [], []
