@@ -9,12 +9,14 @@
 #   arm on15: the same with fill_margin=0.015 (on 48 CPU crops 0.008 painted 6 of 48 clean crops
 #             and cost +3.5 mm there; at 0.015 the CPU starts paint 1 of 32 clean, 17 of 32 AdvOcc);
 #   arm beta: the defaults with --fit-option betas_weight=0 (no prior on the shape the fit holds
-#             fixed: it only moves the choice between starts).
+#             fixed: it only moves the choice between starts);
+#   arm both: fill_view=true and betas_weight=0 together, with the constant baselines (--baseline):
+#             the candidate report if both win.
 #   bash experiments/device_ab_fill_view.sh
-# $OUT: eval_{off,on,on15,beta}/ (results.json, samples.npz, report.md); fill_view.txt / .json
-# (on against off), fill_view_015.txt / .json (on15 against off) and betas.txt / .json (beta
-# against off), experiments/compare_evals.py: fit − init per arm and fit B − fit A, paired 95 %
-# intervals. About 70 s an arm on an H200 (the painted arms add 17 regressions and 32 loss
+# $OUT: ab_evals.tar (eval_ARM/: results.json, samples.npz, report.md; and the pairings of
+# experiments/compare_evals.py against off: fill_view (on), fill_view_015 (on15), betas (beta),
+# both, each .txt / .json: fit − init per arm and fit B − fit A, paired 95 % intervals), and
+# ab.txt (the pairings' texts). About 70 s an arm on an H200 (the painted arms add 17 regressions and 32 loss
 # evaluations a batch). NBF_EVAL_SECONDS bounds each arm (default 100).
 set -u -o pipefail
 export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
@@ -27,19 +29,27 @@ if [ ! -f nbf_ext/_C.cpython-312-x86_64-linux-gnu.so ]; then
 fi
 nvidia-smi -L; date
 T=${NBF_EVAL_SECONDS:-100}
+R=/tmp/ab; mkdir -p $R  # $OUT takes 8 files: the runs come back as one tarball
 DEV=${NBF_DEVICE:-cuda}  # NBF_DEVICE=cpu NBF_NUM=2: a dry run of the script on a CPU
 ARGS="--data synth:test --num ${NBF_NUM:-500} --seed 1000 --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device $DEV --quiet"
-for arm in off on on15 beta; do
+for arm in ${NBF_ARMS:-off both on beta on15}; do
+  # an arm starts only if it can end before the call's 600 s (NBF_CALL_SECONDS)
+  [ $((SECONDS + T)) -le ${NBF_CALL_SECONDS:-570} ] || { echo "arm $arm skipped: no time"; continue; }
   case $arm in
     off)  opt="" ;;
     on)   opt="--fit-option fill_view=true" ;;
     on15) opt="--fit-option fill_view=true --fit-option fill_margin=0.015" ;;
     beta) opt="--fit-option betas_weight=0" ;;
+    both) opt="--fit-option fill_view=true --fit-option betas_weight=0 --baseline" ;;
   esac
-  timeout $T python3 -m nbf eval $ARGS $opt --out $OUT/eval_$arm 2>&1 | grep -v Warning | tail -3
+  timeout $T python3 -m nbf eval $ARGS $opt --out $R/eval_$arm 2>&1 | grep -v Warning | tail -3
   echo "arm $arm rc=$?"; date
 done
-python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_on --out $OUT/fill_view.json | tee $OUT/fill_view.txt
-python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_on15 --out $OUT/fill_view_015.json | tee $OUT/fill_view_015.txt
-python3 experiments/compare_evals.py $OUT/eval_off $OUT/eval_beta --out $OUT/betas.json | tee $OUT/betas.txt
+[ -f $R/eval_both/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_both --out $R/both.json | tee $R/both.txt
+[ -f $R/eval_on/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_on --out $R/fill_view.json | tee $R/fill_view.txt
+[ -f $R/eval_on15/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_on15 --out $R/fill_view_015.json | tee $R/fill_view_015.txt
+[ -f $R/eval_beta/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_beta --out $R/betas.json | tee $R/betas.txt
+cat $R/*.txt > $OUT/ab.txt
+find $R -name '*.png' -not -path '*eval_both*' -delete  # the tarball stays under 16 MiB
+tar cf $OUT/ab_evals.tar -C $R . ; ls -la $OUT
 date
