@@ -24,8 +24,8 @@ stream one batch ahead, batches handed over on the device.
 
 from __future__ import annotations
 
+import bisect
 import copy
-import dataclasses
 import functools
 import queue
 import threading
@@ -46,10 +46,10 @@ from .appearance import (_ARM, _HEAD, _LEG, _TORSO, BOTTOM, HAIR, SHOES, SKIN, T
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
 from .pipeline import (_NORM_LUT, _rot3, crop_camera, crop_matrix, normalize_batch,
                        sample_crop_params)
+from .occlusion import random_patch
 from .raster import rasterize_batch
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
-from .synth import (SynthConfig, SynthPeople, augmentation_rng, root_rotation,
-                    rotation_angles)
+from .synth import AUGMENT_STREAM, SynthConfig, SynthPeople, root_rotation, rotation_angles
 from .textures import ProceduralTextures, crop_window
 
 #: Most outline vertices of an occluder (cv2.ellipse2Poly at its finest step: 360 / 5 + 1).
@@ -59,6 +59,13 @@ _TEX_FIELDS = 6  # texture window: bank index, y, x, height, width, mirrored
 _BLUR_SIGMA_MAX = 3.0  # the CPU engine's background blur: σ ~ U(1, 3)
 _IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 _IDENTITY_TOL = 1e-8 + 1e-5 * np.abs(_IDENTITY)  # np.allclose's atol + rtol · |b|
+# a sample's steps that do not run (the planner's defaults, read only)
+_NO_TEX = (-1,) * _TEX_FIELDS
+_NO_PATCH = (0, 0, 0)
+_UNIT_GAIN = (1.0, 1.0, 1.0)
+_NO_OUTLINE = np.zeros((MAX_OCCLUDERS, MAX_OUTLINE, 2), np.float32)
+_NO_OCCLUDER = np.zeros(MAX_OCCLUDERS, np.int64)
+_NO_OCCLUDER_TEX = np.zeros((MAX_OCCLUDERS, _TEX_FIELDS), np.int64)
 
 
 def ellipse_outline(center, axes, angle: float) -> np.ndarray:
@@ -73,16 +80,61 @@ def ellipse_outline(center, axes, angle: float) -> np.ndarray:
                      center[1] + x * np.sin(a) + y * np.cos(a)], 1)
 
 
-class _Draws:
-    """Texture-window draws of one sample, recorded in the order the CPU engine makes them."""
+class _Rng(np.random.Generator):
+    """numpy's Generator (the same bit generator, stream and values) with the two calls the
+    planner makes most made cheaper: it makes about fifty draws a sample, and numpy's argument
+    handling costs more than the draw. A scalar ``uniform(low, high[, size])`` is evaluated as
+    numpy evaluates it, ``low + (high - low) · random()`` in float64, element by element;
+    ``choice(n, size, p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for
+    ``random(size)``, its table made once per ``p``. Any other call is numpy's own."""
 
-    def __init__(self, bank_len: int, bank_hw):
+    _SCALARS = (int, float)
+    _CDF: Dict[tuple, tuple] = {}  # (n, p's bytes) -> (cdf array, cdf list)
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        if type(low) in _Rng._SCALARS and type(high) in _Rng._SCALARS:
+            return low + (high - low) * self.random(size)
+        return super().uniform(low, high, size)
+
+    def choice(self, a, size=None, replace=True, p=None, axis=0, shuffle=True):
+        if (type(a) is not int or not isinstance(p, np.ndarray) or not replace
+                or not (size is None or type(size) is int)):
+            return super().choice(a, size, replace, p, axis, shuffle)
+        key = (a, p.dtype.str, p.tobytes())
+        cdf = _Rng._CDF.get(key)
+        if cdf is None:
+            q = p.astype(np.float64)
+            if q.shape != (a,) or (q < 0).any() or abs(q.sum() - 1.0) > np.sqrt(
+                    np.finfo(np.float64).eps):  # not a distribution: numpy says why
+                return super().choice(a, size, replace, p, axis, shuffle)
+            c = q.cumsum()
+            c /= c[-1]
+            cdf = _Rng._CDF[key] = (c, c.tolist())
+        if size is None:
+            return bisect.bisect_right(cdf[1], self.random())
+        return cdf[0].searchsorted(self.random(size), side="right")
+
+
+class _Draws:
+    """What the planner reads besides the generators: the texture bank's size (the windows'
+    draws, in the order the CPU engine makes them) and the people's labels, as arrays (a
+    person is one draw, its labels gathered per batch)."""
+
+    def __init__(self, bank_len: int, bank_hw, population: MeshPopulation):
         self.n, (self.h, self.w) = bank_len, bank_hw
+        self.num_bodies = population.num_bodies
+        self.betas = population.betas_fit.detach().cpu().numpy().astype(np.float32)
+        self.sleeve = population.garment_sleeve.detach().cpu().numpy().astype(np.float32)
+        self.leg = population.garment_leg.detach().cpu().numpy().astype(np.float32)
 
     def window(self, rng: np.random.Generator, height: int, width: int) -> np.ndarray:
         tex = int(rng.integers(0, self.n))  # ProceduralTextures._choose
         y, x, ch, cw, flip = crop_window(rng, self.h, self.w, height, width)
         return np.array([tex, y, x, ch, cw, flip], np.int64)
+
+    def person(self, rng: np.random.Generator) -> int:
+        """MeshPopulation.sample's one draw: the body's index."""
+        return int(rng.integers(self.num_bodies))
 
 
 def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -> torch.Tensor:
@@ -197,7 +249,7 @@ class SynthPeopleGPU:
         self.device = torch.device(device)
         self.epoch = 0
         bank = np.stack(self.cpu.textures.bank)
-        self._draws = _Draws(len(bank), bank.shape[1:3])
+        self._draws = _Draws(len(bank), bank.shape[1:3], self.cpu.population)
         self.bank = torch.from_numpy(bank).to(self.device)
         pop = self.cpu.population
         # a copy: the planner's population (host draws, DataLoader workers) stays on the CPU
@@ -223,32 +275,32 @@ class SynthPeopleGPU:
 
     # ------------------------------------------------------------------ plan (host)
 
-    def plan_one(self, index: int, epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
-        """Every draw of sample ``index`` (and of its augmentation in ``epoch``), as arrays."""
+    def plan_one(self, index: int, epoch: int) -> Dict:
+        """Every draw of sample ``index`` and of its augmentation in ``epoch``, raw: numbers
+        and small arrays that :meth:`plan` turns into a batch's arrays (what follows from the
+        draws by arithmetic alone is done there, once for the batch)."""
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
         cfg, ds = self.config, self.cpu
         S = cfg.crop_size
-        rng = np.random.default_rng([cfg.seed, index])
+        rng = _Rng(np.random.PCG64([cfg.seed, index]))  # np.random.default_rng's stream
         _, euler = ds.sampler.sample_euler(rng)  # sampler.sample's draws; converted in plan()
-        person = ds.population.sample(rng)
+        body = self._draws.person(rng)  # its labels: in plan(), per batch
         angles = rotation_angles(rng, cfg.tilt_deg)  # the matrix: in plan(), per batch
         fill = rng.uniform(*cfg.fill_range)
-        offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2) * 2.0
-        outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)
-        if person.sleeve is not None:
-            outfit = dataclasses.replace(outfit, sleeve=person.sleeve, leg=person.leg)
-        # background (SynthPeople._background)
+        offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2)
+        outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)  # sleeve, leg: the person's
+        # background (SynthPeople._background): its colour matrix in plan()
         keep = rng.uniform(0.3, 1.0)
-        mix = keep * np.eye(3) + (1.0 - keep) / 3.0
         bg_tex = self._draws.window(rng, S, S)
-        bg_mat = rng.uniform(0.7, 1.3, 3)[:, None] * mix
+        gains = rng.uniform(0.7, 1.3, 3)
         sigma = rng.uniform(1.0, 3.0) if rng.uniform() < 0.3 else 0.0
         # occluders (SynthPeople._occluders)
-        outline = np.zeros((MAX_OCCLUDERS, MAX_OUTLINE, 2), np.float32)
-        n_outline = np.zeros(MAX_OCCLUDERS, np.int64)
-        occ_tex = np.zeros((MAX_OCCLUDERS, _TEX_FIELDS), np.int64)
+        outline, n_outline, occ_tex = _NO_OUTLINE, _NO_OCCLUDER, _NO_OCCLUDER_TEX
         if rng.uniform() < cfg.occluder_prob:
+            outline = np.zeros((MAX_OCCLUDERS, MAX_OUTLINE, 2), np.float32)
+            n_outline = np.zeros(MAX_OCCLUDERS, np.int64)
+            occ_tex = np.zeros((MAX_OCCLUDERS, _TEX_FIELDS), np.int64)
             for k in range(int(rng.integers(1, 3))):
                 w, h = (rng.uniform(*cfg.occluder_size, 2) * S).astype(int)
                 cx, cy = rng.uniform(0, S, 2)
@@ -263,70 +315,87 @@ class SynthPeopleGPU:
                 outline[k, :len(pts)] = pts
                 n_outline[k] = len(pts)
                 occ_tex[k] = self._draws.window(rng, S, S)
-        aug = self._plan_augment(index, self.epoch if epoch is None else epoch)
-        return dict(index=np.int64(index), body=np.int64(person.index), root_angles=angles,
-                    body_euler=np.deg2rad(euler[1:]), betas=person.betas.astype(np.float32),
-                    fill=np.float64(fill), offset=offset,
-                    sleeve=np.float32(outfit.sleeve), leg=np.float32(outfit.leg),
-                    colors=outfit.colors.astype(np.float32),
-                    second=outfit.second.astype(np.float32),
-                    pattern=outfit.pattern.astype(np.int64),
-                    period=outfit.period.astype(np.float32),
-                    light=outfit.light_dir.astype(np.float32),
-                    ambient=np.float32(outfit.ambient), diffuse=np.float32(outfit.diffuse),
-                    bg_tex=bg_tex, bg_mat=bg_mat, sigma=np.float64(sigma), outline=outline,
-                    n_outline=n_outline, occ_tex=occ_tex, **aug)
+        return dict(index=index, body=body, root_angles=angles, euler=euler, fill=fill,
+                    offset=offset, colors=outfit.colors, second=outfit.second,
+                    pattern=outfit.pattern, period=outfit.period, light=outfit.light_dir,
+                    ambient=outfit.ambient, diffuse=outfit.diffuse, bg_tex=bg_tex, keep=keep,
+                    gains=gains, sigma=sigma, outline=outline, n_outline=n_outline,
+                    occ_tex=occ_tex, **self._plan_augment(index, epoch))
 
-    def _plan_augment(self, index: int, epoch: int) -> Dict[str, np.ndarray]:
+    def _plan_augment(self, index: int, epoch: int) -> Dict:
         """The crop pipeline's draws (``pipeline.process``) and what follows from them alone."""
         cfg = self.config
         pc, S = cfg.pipeline, cfg.crop_size
         aug = pc.augment
-        rng = augmentation_rng(cfg.seed, epoch, index)
+        # augmentation_rng's stream
+        rng = _Rng(np.random.PCG64([cfg.seed, index, AUGMENT_STREAM, epoch]))
         centre = ((S - 1) / 2.0, (S - 1) / 2.0)
         params = sample_crop_params(rng, centre, float(S), aug)
         m = crop_matrix(params, S)
         identity = bool((np.abs(m - _IDENTITY) <= _IDENTITY_TOL).all())  # np.allclose
-        fill_tex = np.full(_TEX_FIELDS, -1, np.int64)
-        gain = np.ones(3)
+        fill_tex = _NO_TEX
+        gain = _UNIT_GAIN
         if aug is not None:
             if not identity and rng.uniform() < aug.background_fill_prob:
                 fill_tex = self._draws.window(rng, S, S)
             if aug.color_noise > 0:
                 gain = rng.uniform(1 - aug.color_noise, 1 + aug.color_noise, size=3)
-        patch = np.array([0, 0, 0], np.int64)
-        patch_tex = np.full(_TEX_FIELDS, -1, np.int64)
+        patch = _NO_PATCH
+        patch_tex = _NO_TEX
         if pc.occlusion.prob > 0 and rng.uniform() < pc.occlusion.prob:
-            from .occlusion import random_patch
-
             p = random_patch(rng, S, pc.occlusion.size_range)
-            patch = np.array([p.x, p.y, p.size], np.int64)
+            patch = (p.x, p.y, p.size)
             patch_tex = self._draws.window(rng, p.size, p.size)
         # the affine's inverse, the crop camera and the 3D map: in plan(), per batch
         return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
-                    rot_deg=np.float64(params.rotation), flip=np.bool_(params.flip),
-                    box_size=np.float32(params.box_size), augmented=np.bool_(aug is not None))
+                    rot_deg=params.rotation, flip=params.flip, box_size=params.box_size,
+                    augmented=aug is not None)
 
     def plan(self, indices: Sequence[int], epoch: Optional[int] = None) -> Dict[str, np.ndarray]:
         """The plans of ``indices`` stacked: each key [B, ...], but ``rows_*`` (the indices of
-        the rows a step paints: blur, each occluder, fill, patch). The rotations are converted
-        here, once for the batch, from what :meth:`plan_one` drew (per sample they cost more
-        than the draws): the body pose to axis-angle as ``PoseSampler.sample`` does, the root
-        rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose through the
-        crop (the same operations element by element)."""
-        plans = [self.plan_one(int(i), epoch) for i in indices]
-        out = {k: np.stack([p[k] for p in plans]) for k in plans[0]}
-        B = len(plans)
-        body_pose = euler_xyz_to_axis_angle(out.pop("body_euler")).reshape(B, -1) \
-            .astype(np.float32)
-        orient = matrix_to_axis_angle(root_rotation(*out.pop("root_angles").T)) \
+        the rows a step paints: blur, each occluder, fill, patch). What follows from the draws
+        by arithmetic alone is done here, once for the batch, with the operations the CPU
+        engine applies to one sample, element by element (the same bits): the person's labels,
+        the background's colour matrix, the body pose to axis-angle as ``PoseSampler.sample``
+        does, the root rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose
+        through the crop."""
+        epoch = self.epoch if epoch is None else int(epoch)
+        draws = [self.plan_one(int(i), epoch) for i in indices]
+        B = len(draws)
+
+        def col(key, dtype):
+            return np.array([d[key] for d in draws], dtype)
+
+        out = dict(index=col("index", np.int64), body=col("body", np.int64))
+        people = self._draws
+        out.update(betas=people.betas[out["body"]], fill=col("fill", np.float64),
+                   offset=col("offset", np.float64) * 2.0, sleeve=people.sleeve[out["body"]],
+                   leg=people.leg[out["body"]], colors=col("colors", np.float32),
+                   second=col("second", np.float32), pattern=col("pattern", np.int64),
+                   period=col("period", np.float32), light=col("light", np.float32),
+                   ambient=col("ambient", np.float32), diffuse=col("diffuse", np.float32),
+                   bg_tex=col("bg_tex", np.int64))
+        # SynthPeople._background's colour matrix: gain ∘ (keep · I + (1 − keep) / 3)
+        keep = col("keep", np.float64)[:, None, None]
+        out["bg_mat"] = col("gains", np.float64)[:, :, None] * (keep * np.eye(3)
+                                                                + (1.0 - keep) / 3.0)
+        out.update(sigma=col("sigma", np.float64), outline=col("outline", np.float32),
+                   n_outline=col("n_outline", np.int64), occ_tex=col("occ_tex", np.int64),
+                   m=col("m", np.float64), lut_gain=col("lut_gain", np.float64),
+                   fill_tex=col("fill_tex", np.int64), patch=col("patch", np.int64),
+                   patch_tex=col("patch_tex", np.int64), rot_deg=col("rot_deg", np.float64),
+                   flip=col("flip", np.bool_), box_size=col("box_size", np.float32),
+                   augmented=col("augmented", np.bool_))
+        body_pose = euler_xyz_to_axis_angle(np.deg2rad(col("euler", np.float64)[:, 1:])) \
+            .reshape(B, -1).astype(np.float32)
+        orient = matrix_to_axis_angle(root_rotation(*col("root_angles", np.float64).T)) \
             .astype(np.float32)
         # transform_body's pose: the root turned by the crop's rotation, mirrored where flipped
         pose = np.concatenate([orient, body_pose], 1).astype(np.float64)
         M = axis_angle_to_matrix(pose[:, :3])
         QM = _rot3(out["rot_deg"], False) @ M
         pose[:, :3] = matrix_to_axis_angle(QM)
-        flip = out["flip"].astype(bool)
+        flip = out["flip"]
         pose[flip] = flip_smpl_pose(pose[flip])
         out.update(orient=orient, body_pose=body_pose, pose_out=pose.astype(np.float32))
         # what follows from the crop's draws alone (pipeline.process, sample by sample)
