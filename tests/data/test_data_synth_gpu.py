@@ -242,31 +242,6 @@ def test_the_planner_stays_on_the_host():
     assert eng.cpu.population.betas_fit.device.type == "cpu"
 
 
-def test_the_planners_generator_draws_numpys_values():
-    # the planner's generator evaluates scalar uniform and choice itself: each call must give
-    # numpy's value and type and leave the stream where numpy's leaves it, for every shape of
-    # call the engine's draws make (and numpy's own errors for a bad distribution)
-    from nbf.data.synth_gpu import _Rng
-
-    p6 = np.array([0.2, 0.25, 0.2, 0.1, 0.1, 0.15])
-    p3 = np.array([0.6, 0.2, 0.2])
-    calls = (lambda r: r.uniform(-15, 10), lambda r: r.uniform(0.3, 1.0),
-             lambda r: r.uniform(), lambda r: r.uniform(-np.pi, np.pi),
-             lambda r: r.uniform(0.7, 1.3, 3), lambda r: r.uniform(0.12, 0.4, 2),
-             lambda r: r.uniform(np.zeros(3), np.full(3, 180.0), (4, 3)),
-             lambda r: r.choice(6, p=p6), lambda r: r.choice(3, size=5, p=p3),
-             lambda r: r.choice(4), lambda r: r.integers(0, 7), lambda r: r.normal(0, 6.0, 3))
-    for seed in range(300):
-        ref, mine = np.random.default_rng([5, seed]), _Rng(np.random.PCG64([5, seed]))
-        for call in calls:
-            a, b = call(ref), call(mine)
-            assert type(a) is type(b) and np.asarray(a).dtype == np.asarray(b).dtype
-            assert np.array_equal(a, b)
-        assert ref.random() == mine.random()
-    with pytest.raises(ValueError, match="sum to 1"):
-        _Rng(np.random.PCG64(0)).choice(3, p=np.array([0.5, 0.5, 0.5]))
-
-
 def test_the_planner_draws_the_populations_people():
     # the planner draws a person's index and gathers its labels per batch: the same person,
     # β and garment as MeshPopulation.sample after the pose's draws

@@ -24,7 +24,6 @@ stream one batch ahead, batches handed over on the device.
 
 from __future__ import annotations
 
-import bisect
 import copy
 import functools
 import queue
@@ -48,6 +47,7 @@ from .pipeline import (_NORM_LUT, _rot3, crop_camera, crop_matrix, normalize_bat
                        sample_crop_params)
 from .occlusion import random_patch
 from .raster import rasterize_batch
+from .streams import Generator, stream_states
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
 from .synth import AUGMENT_STREAM, SynthConfig, SynthPeople, root_rotation, rotation_angles
 from .textures import ProceduralTextures, crop_window
@@ -78,41 +78,6 @@ def ellipse_outline(center, axes, angle: float) -> np.ndarray:
     x, y = axes[0] * np.cos(t), axes[1] * np.sin(t)
     return np.stack([center[0] + x * np.cos(a) - y * np.sin(a),
                      center[1] + x * np.sin(a) + y * np.cos(a)], 1)
-
-
-class _Rng(np.random.Generator):
-    """numpy's Generator (the same bit generator, stream and values) with the two calls the
-    planner makes most made cheaper: it makes about fifty draws a sample, and numpy's argument
-    handling costs more than the draw. A scalar ``uniform(low, high[, size])`` is evaluated as
-    numpy evaluates it, ``low + (high - low) · random()`` in float64, element by element;
-    ``choice(n, size, p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for
-    ``random(size)``, its table made once per ``p``. Any other call is numpy's own."""
-
-    _SCALARS = (int, float)
-    _CDF: Dict[tuple, tuple] = {}  # (n, p's bytes) -> (cdf array, cdf list)
-
-    def uniform(self, low=0.0, high=1.0, size=None):
-        if type(low) in _Rng._SCALARS and type(high) in _Rng._SCALARS:
-            return low + (high - low) * self.random(size)
-        return super().uniform(low, high, size)
-
-    def choice(self, a, size=None, replace=True, p=None, axis=0, shuffle=True):
-        if (type(a) is not int or not isinstance(p, np.ndarray) or not replace
-                or not (size is None or type(size) is int)):
-            return super().choice(a, size, replace, p, axis, shuffle)
-        key = (a, p.dtype.str, p.tobytes())
-        cdf = _Rng._CDF.get(key)
-        if cdf is None:
-            q = p.astype(np.float64)
-            if q.shape != (a,) or (q < 0).any() or abs(q.sum() - 1.0) > np.sqrt(
-                    np.finfo(np.float64).eps):  # not a distribution: numpy says why
-                return super().choice(a, size, replace, p, axis, shuffle)
-            c = q.cumsum()
-            c /= c[-1]
-            cdf = _Rng._CDF[key] = (c, c.tolist())
-        if size is None:
-            return bisect.bisect_right(cdf[1], self.random())
-        return cdf[0].searchsorted(self.random(size), side="right")
 
 
 class _Draws:
@@ -275,15 +240,12 @@ class SynthPeopleGPU:
 
     # ------------------------------------------------------------------ plan (host)
 
-    def plan_one(self, index: int, epoch: int) -> Dict:
-        """Every draw of sample ``index`` and of its augmentation in ``epoch``, raw: numbers
-        and small arrays that :meth:`plan` turns into a batch's arrays (what follows from the
-        draws by arithmetic alone is done there, once for the batch)."""
-        if not 0 <= index < len(self):
-            raise IndexError(f"index {index} out of range for {len(self)} samples")
+    def _plan_sample(self, rng: np.random.Generator) -> Dict:
+        """Every draw of a sample from its generator (``default_rng([seed, index])``'s
+        stream), raw: numbers and small arrays that :meth:`plan` turns into a batch's arrays
+        (what follows from the draws by arithmetic alone is done there, once for the batch)."""
         cfg, ds = self.config, self.cpu
         S = cfg.crop_size
-        rng = _Rng(np.random.PCG64([cfg.seed, index]))  # np.random.default_rng's stream
         _, euler = ds.sampler.sample_euler(rng)  # sampler.sample's draws; converted in plan()
         body = self._draws.person(rng)  # its labels: in plan(), per batch
         angles = rotation_angles(rng, cfg.tilt_deg)  # the matrix: in plan(), per batch
@@ -315,20 +277,19 @@ class SynthPeopleGPU:
                 outline[k, :len(pts)] = pts
                 n_outline[k] = len(pts)
                 occ_tex[k] = self._draws.window(rng, S, S)
-        return dict(index=index, body=body, root_angles=angles, euler=euler, fill=fill,
+        return dict(body=body, root_angles=angles, euler=euler, fill=fill,
                     offset=offset, colors=outfit.colors, second=outfit.second,
                     pattern=outfit.pattern, period=outfit.period, light=outfit.light_dir,
                     ambient=outfit.ambient, diffuse=outfit.diffuse, bg_tex=bg_tex, keep=keep,
                     gains=gains, sigma=sigma, outline=outline, n_outline=n_outline,
-                    occ_tex=occ_tex, **self._plan_augment(index, epoch))
+                    occ_tex=occ_tex)
 
-    def _plan_augment(self, index: int, epoch: int) -> Dict:
-        """The crop pipeline's draws (``pipeline.process``) and what follows from them alone."""
+    def _plan_augment(self, rng: np.random.Generator) -> Dict:
+        """The crop pipeline's draws (``pipeline.process``) from a sample's augmentation
+        generator (``augmentation_rng``'s stream) and what follows from them alone."""
         cfg = self.config
         pc, S = cfg.pipeline, cfg.crop_size
         aug = pc.augment
-        # augmentation_rng's stream
-        rng = _Rng(np.random.PCG64([cfg.seed, index, AUGMENT_STREAM, epoch]))
         centre = ((S - 1) / 2.0, (S - 1) / 2.0)
         params = sample_crop_params(rng, centre, float(S), aug)
         m = crop_matrix(params, S)
@@ -360,13 +321,30 @@ class SynthPeopleGPU:
         does, the root rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose
         through the crop."""
         epoch = self.epoch if epoch is None else int(epoch)
-        draws = [self.plan_one(int(i), epoch) for i in indices]
+        idx = np.array([int(i) for i in indices], np.int64)
+        bad = idx[(idx < 0) | (idx >= len(self))]
+        if len(bad):
+            raise IndexError(f"index {bad[0]} out of range for {len(self)} samples")
+        # each sample's two generators (np.random.default_rng([seed, index]) and
+        # augmentation_rng(seed, epoch, index)): their states seeded for the batch, one
+        # generator drawing them in turn
+        seed = self.config.seed
+        states = zip(stream_states([seed, idx]),
+                     stream_states([seed, idx, AUGMENT_STREAM, epoch]))
+        rng = Generator(np.random.PCG64(0))
+        draws = []
+        for sample, augment in states:
+            rng.bit_generator.state = sample
+            d = self._plan_sample(rng)
+            rng.bit_generator.state = augment
+            d.update(self._plan_augment(rng))
+            draws.append(d)
         B = len(draws)
 
         def col(key, dtype):
             return np.array([d[key] for d in draws], dtype)
 
-        out = dict(index=col("index", np.int64), body=col("body", np.int64))
+        out = dict(index=idx, body=col("body", np.int64))
         people = self._draws
         out.update(betas=people.betas[out["body"]], fill=col("fill", np.float64),
                    offset=col("offset", np.float64) * 2.0, sleeve=people.sleeve[out["body"]],
@@ -882,7 +860,7 @@ class _Planner:
         self.config, self.cpu, self._draws = engine.config, engine.cpu, engine._draws
         self.epoch = engine.epoch
 
-    plan_one = SynthPeopleGPU.plan_one
+    _plan_sample = SynthPeopleGPU._plan_sample
     _plan_augment = SynthPeopleGPU._plan_augment
     plan = SynthPeopleGPU.plan
 
