@@ -242,6 +242,20 @@ def test_the_planner_stays_on_the_host():
     assert eng.cpu.population.betas_fit.device.type == "cpu"
 
 
+def test_cloth_colours_convert_as_one_pixel_images():
+    # both engines convert a sample's cloth colours as one column image: on this machine's
+    # OpenCV each row of one pixel must give the bytes of a one-pixel image (a row image's
+    # vector path does not), over random colours of the draw's range
+    # (experiments/hsv_column_check.py checks all 8.7 million)
+    from nbf.data.appearance import _HSV_HIGH, _HSV_LOW
+
+    hsv = np.random.default_rng(0).uniform(_HSV_LOW, _HSV_HIGH, (20000, 3)).astype(np.uint8)
+    column = cv2.cvtColor(hsv[:, None], cv2.COLOR_HSV2BGR)[:, 0]
+    one = np.stack([cv2.cvtColor(hsv[i:i + 1, None], cv2.COLOR_HSV2BGR)[0, 0]
+                    for i in range(len(hsv))])
+    assert np.array_equal(column, one)
+
+
 def test_the_planner_draws_the_populations_people():
     # the planner draws a person's index and gathers its labels per batch: the same person,
     # β and garment as MeshPopulation.sample after the pose's draws

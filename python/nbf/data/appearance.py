@@ -113,11 +113,12 @@ _HSV_LOW, _HSV_HIGH = np.array([0.0, 0.0, 35.0]), np.array([180.0, 230.0, 245.0]
 def _cloth_colors(rng: np.random.Generator, n: int) -> np.ndarray:
     """n random cloth colours [n, 3] BGR float32: (hue, saturation, value) uniform per colour,
     drawn in that order, colour after colour (one call draws what n scalar calls would).
-    Each is converted as a one-pixel image: OpenCV's vector path for a row of pixels may
-    round differently from its scalar one."""
+    They are converted as a column image, one pixel a row: OpenCV's vector path for a row of
+    pixels rounds differently from its scalar one, and a row of one pixel takes the scalar
+    path (the same bytes as a one-pixel image for every colour this draws:
+    experiments/hsv_column_check.py)."""
     hsv = rng.uniform(_HSV_LOW, _HSV_HIGH, (n, 3)).astype(np.uint8)
-    return np.stack([cv2.cvtColor(hsv[i:i + 1, None], cv2.COLOR_HSV2BGR)[0, 0]
-                     for i in range(n)]).astype(np.float32)
+    return cv2.cvtColor(hsv[:, None], cv2.COLOR_HSV2BGR)[:, 0].astype(np.float32)
 
 
 @functools.lru_cache(maxsize=None)

@@ -33,10 +33,10 @@ _M32, _M128 = (1 << 32) - 1, (1 << 128) - 1
 
 class Generator(np.random.Generator):
     """``np.random.Generator`` (the same bit generator, stream and values) with two calls made
-    cheaper: a ``uniform(low, high[, size])`` with scalar bounds is evaluated as numpy evaluates
-    it, ``low + (high - low) · random()`` in float64, element by element; ``choice(n, size,
-    p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for ``random(size)``,
-    its table made once per ``p``. Any other call is numpy's own."""
+    cheaper: ``uniform(low, high[, size])`` with scalar bounds is evaluated as numpy evaluates
+    it, ``low + (high - low) · random(size)`` in float64, element by element; ``choice(n,
+    size, p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for
+    ``random(size)``, its table made once per ``p``. Any other call is numpy's own."""
 
     _SCALARS = (int, float)
     _CDF: Dict[tuple, tuple] = {}  # (n, p's dtype and bytes) -> (cdf array, cdf list)
