@@ -12,6 +12,11 @@ CALLS = (lambda r: r.uniform(-15, 10), lambda r: r.uniform(0.3, 1.0), lambda r: 
          lambda r: r.uniform(-np.pi, np.pi), lambda r: r.uniform(0.7, 1.3, 3),
          lambda r: r.uniform(0.12, 0.4, 2), lambda r: r.uniform(0, 320, (2, 2)),
          lambda r: r.uniform(np.zeros(3), np.full(3, 180.0), (4, 3)),
+         lambda r: r.uniform(np.array([0.0, 0.0, 35.0]), np.array([180.0, 230.0, 245.0]),
+                             (10, 3)),
+         lambda r: r.uniform(np.zeros((2, 3)), np.ones((2, 3)), (5, 2, 3)),
+         lambda r: r.uniform(np.zeros(3), np.ones(3)),  # no size: numpy's
+         lambda r: r.uniform(np.zeros(3), np.ones(1), (2, 3)),  # shapes that differ: numpy's
          lambda r: r.uniform(np.float64(0.5), 2.0), lambda r: r.choice(6, p=P6),
          lambda r: r.choice(3, size=5, p=P3), lambda r: r.choice(3, p=P3.tolist()),
          lambda r: r.choice(4), lambda r: r.choice(5, 2, replace=False, p=np.full(5, 0.2)),
@@ -37,6 +42,8 @@ def test_the_generator_keeps_numpys_errors():
         rng.choice(3, p=np.array([0.5, 0.5, 0.5]))
     with pytest.raises(ValueError):
         rng.choice(3, p=np.array([0.5, 0.5]))
+    with pytest.raises(OverflowError):
+        rng.uniform(np.zeros(2), np.array([1.0, np.inf]), (3, 2))
 
 
 @pytest.mark.parametrize("columns", [

@@ -256,6 +256,19 @@ def test_cloth_colours_convert_as_one_pixel_images():
     assert np.array_equal(column, one)
 
 
+def test_the_crop_draws_clip_as_numpy():
+    # sample_crop_params clips its scale and rotation draws in Python: numpy's np.clip of a
+    # float, bounds and signed zeros included
+    from nbf.data.pipeline import _clip
+
+    xs = np.concatenate([np.random.default_rng(1).normal(1, 0.3, 5000),
+                         [0.75, 1.25, np.nextafter(0.75, 0), np.nextafter(1.25, 2), np.nan,
+                          np.inf, -np.inf, -0.0, 0.0, -1.0]])
+    for low, high in ((0.75, 1.25), (-60.0, 60.0), (0.0, 1.0), (-0.0, 1.0), (-1.0, -0.0)):
+        for x in xs.tolist():
+            assert repr(_clip(x, low, high)) == repr(float(np.clip(x, low, high))), (x, low)
+
+
 def test_the_planner_draws_the_populations_people():
     # the planner draws a person's index and gathers its labels per batch: the same person,
     # β and garment as MeshPopulation.sample after the pose's draws

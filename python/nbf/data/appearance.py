@@ -136,7 +136,8 @@ def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
     if not patterns or any(p not in CLOTH_PATTERNS[1:] for p in patterns):
         raise ValueError(f"patterns must be a non-empty subset of {CLOTH_PATTERNS[1:]}, "
                          f"got {patterns}")
-    colors, second = np.split(_cloth_colors(rng, 2 * NUM_REGIONS), 2)
+    drawn = _cloth_colors(rng, 2 * NUM_REGIONS)
+    colors, second = drawn[:NUM_REGIONS], drawn[NUM_REGIONS:]
     skin = SKIN_TONES_RGB[rng.integers(len(SKIN_TONES_RGB))] * rng.uniform(0.9, 1.1, 3)
     colors[SKIN] = np.clip(skin[::-1], 0, 255)
     colors[HAIR] = HAIR_RGB[rng.integers(len(HAIR_RGB))][::-1]

@@ -101,16 +101,25 @@ def _rot3(rotation_deg, flip) -> np.ndarray:
     return np.where(flip[..., None, None], np.diag([-1.0, 1.0, 1.0]) @ q, q)
 
 
+def _clip(x: float, low: float, high: float) -> float:
+    """``float(np.clip(x, low, high))`` for a float, as numpy computes it (max, then min, NaN
+    kept), without its call's cost."""
+    if x != x:
+        return x
+    x = x if x >= low else low
+    return x if x <= high else high
+
+
 def sample_crop_params(rng: Optional[np.random.Generator], center, box_size: float,
                        aug: Optional[AugmentConfig]) -> CropParams:
     if aug is None or rng is None:
         return CropParams(tuple(map(float, center)), float(box_size))
-    s = float(np.clip(1 + rng.normal(0, aug.scale_jitter), 1 - aug.scale_jitter,
-                      1 + aug.scale_jitter)) if aug.scale_jitter > 0 else 1.0
+    s = _clip(1 + rng.normal(0, aug.scale_jitter), 1 - aug.scale_jitter,
+              1 + aug.scale_jitter) if aug.scale_jitter > 0 else 1.0
     rot = 0.0
     if aug.rotation_deg > 0 and rng.uniform() < aug.rotation_prob:
-        rot = float(np.clip(rng.normal(0, aug.rotation_deg), -2 * aug.rotation_deg,
-                            2 * aug.rotation_deg))
+        rot = _clip(rng.normal(0, aug.rotation_deg), -2 * aug.rotation_deg,
+                    2 * aug.rotation_deg)
     flip = bool(rng.uniform() < aug.flip_prob)
     return CropParams(tuple(map(float, center)), float(box_size) * s, rot, flip)
 

@@ -33,8 +33,9 @@ _M32, _M128 = (1 << 32) - 1, (1 << 128) - 1
 
 class Generator(np.random.Generator):
     """``np.random.Generator`` (the same bit generator, stream and values) with two calls made
-    cheaper: ``uniform(low, high[, size])`` with scalar bounds is evaluated as numpy evaluates
-    it, ``low + (high - low) · random(size)`` in float64, element by element; ``choice(n,
+    cheaper: ``uniform(low, high[, size])`` with scalar bounds (or float64 array bounds of
+    one shape that ``size`` ends with) is evaluated as numpy evaluates it, ``low + (high -
+    low) · random(size)`` in float64, element by element; ``choice(n,
     size, p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for
     ``random(size)``, its table made once per ``p``. Any other call is numpy's own."""
 
@@ -44,6 +45,12 @@ class Generator(np.random.Generator):
     def uniform(self, low=0.0, high=1.0, size=None):
         if type(low) in Generator._SCALARS and type(high) in Generator._SCALARS:
             return low + (high - low) * self.random(size)
+        if (type(low) is np.ndarray and type(high) is np.ndarray and type(size) is tuple
+                and low.dtype == high.dtype == np.float64 and low.shape == high.shape
+                and 0 < low.ndim <= len(size) and size[len(size) - low.ndim:] == low.shape):
+            span = high - low  # bounds broadcast to ``size``: its elements drawn in C order
+            if np.isfinite(span).all():
+                return low + span * self.random(size)
         return super().uniform(low, high, size)
 
     def choice(self, a, size=None, replace=True, p=None, axis=0, shuffle=True):

@@ -92,10 +92,10 @@ class _Draws:
         self.sleeve = population.garment_sleeve.detach().cpu().numpy().astype(np.float32)
         self.leg = population.garment_leg.detach().cpu().numpy().astype(np.float32)
 
-    def window(self, rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    def window(self, rng: np.random.Generator, height: int, width: int) -> tuple:
+        """A texture window's draws: (bank index, y, x, height, width, mirrored)."""
         tex = int(rng.integers(0, self.n))  # ProceduralTextures._choose
-        y, x, ch, cw, flip = crop_window(rng, self.h, self.w, height, width)
-        return np.array([tex, y, x, ch, cw, flip], np.int64)
+        return (tex,) + crop_window(rng, self.h, self.w, height, width)
 
     def person(self, rng: np.random.Generator) -> int:
         """MeshPopulation.sample's one draw: the body's index."""
