@@ -48,7 +48,9 @@ def time_planner(batches: int, batch: int, start: int) -> dict:
 
 
 def _round(tree: str, batches: int, start: int) -> dict:
-    env = dict(os.environ, PYTHONPATH=f"{tree}/python:{tree}", OMP_NUM_THREADS="1")
+    path = f"{tree}/python:{tree}" + (f":{os.environ['PYTHONPATH']}"
+                                       if os.environ.get("PYTHONPATH") else "")
+    env = dict(os.environ, PYTHONPATH=path)
     out = subprocess.run([sys.executable, __file__, "time", "--batches", str(batches),
                           "--start", str(start)], env=env, capture_output=True, text=True,
                          check=True).stdout

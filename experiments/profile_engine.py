@@ -44,13 +44,22 @@ def main():
     cfg = SynthConfig(num_samples=10**7, seed=0, population="train", occluder_prob=0.25,
                       pipeline=PipelineConfig(augment=AugmentConfig()))
     eng = SynthPeopleGPU(cfg, a.device)
-    t0 = time.perf_counter()
-    plans = [eng.plan(range(i * a.batch, (i + 1) * a.batch)) for i in range(a.batches)]
-    plan_ms = 1e3 * (time.perf_counter() - t0) / (a.batches * a.batch)
+    eng.plan(range(a.batch))  # warm-up: first calls and caches, outside the timings
+    # the planner in this process, on torch's default threads and on one (a DataLoader
+    # worker's): the batch-level rotations are torch ops on a few thousand elements
+    threads = torch.get_num_threads()
+    plan_ms = {}
+    for n in (threads, 1):
+        torch.set_num_threads(n)
+        t0 = time.perf_counter()
+        plans = [eng.plan(range(i * a.batch, (i + 1) * a.batch)) for i in range(a.batches)]
+        plan_ms[n] = 1e3 * (time.perf_counter() - t0) / (a.batches * a.batch)
+    torch.set_num_threads(threads)
     for p in plans[:2]:
         eng.paint(p)
     rows = [stages(eng, p) for p in plans]
-    lines = [f"device {eng.device} batch {a.batch}; plan {plan_ms:.3f} ms a sample (one process)",
+    lines = [f"device {eng.device} batch {a.batch}; plan {plan_ms[threads]:.3f} ms a sample "
+             f"(one process, {threads} torch threads), {plan_ms[1]:.3f} on one thread",
              "stage ms (median): " + ", ".join(
                  f"{k} {statistics.median(r[i] for r in rows):.2f}"
                  for i, k in enumerate(("pose", "rasterize", "people", "crop")))]
