@@ -139,7 +139,7 @@ def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
     drawn = _cloth_colors(rng, 2 * NUM_REGIONS)
     colors, second = drawn[:NUM_REGIONS], drawn[NUM_REGIONS:]
     skin = SKIN_TONES_RGB[rng.integers(len(SKIN_TONES_RGB))] * rng.uniform(0.9, 1.1, 3)
-    colors[SKIN] = np.clip(skin[::-1], 0, 255)
+    colors[SKIN] = np.minimum(skin[::-1], 255)  # skin > 0: np.clip(skin, 0, 255), cheaper
     colors[HAIR] = HAIR_RGB[rng.integers(len(HAIR_RGB))][::-1]
     colors[SHOES] *= 0.5
     ids, prob = _pattern_choices(tuple(patterns))
@@ -149,9 +149,11 @@ def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
     d = np.array([lx, ly - 0.5, -1.0])  # from above on average; camera looks along +z
     sleeve = rng.uniform(0.85, 1.0) if rng.uniform() < 0.5 else rng.uniform(0.1, 0.45)
     leg = rng.uniform(0.85, 1.02) if rng.uniform() < 0.6 else rng.uniform(0.2, 0.55)
+    period = rng.uniform(0.03, 0.12, NUM_REGIONS)
+    light_dir = d / np.sqrt(d.dot(d))  # np.linalg.norm's own evaluation, without its call
     return Outfit(sleeve=float(sleeve), leg=float(leg), colors=colors, second=second,
-                  pattern=pattern, period=rng.uniform(0.03, 0.12, NUM_REGIONS),
-                  light_dir=d / np.linalg.norm(d), ambient=float(rng.uniform(*light.ambient)),
+                  pattern=pattern, period=period, light_dir=light_dir,
+                  ambient=float(rng.uniform(*light.ambient)),
                   diffuse=float(rng.uniform(*light.diffuse)))
 
 

@@ -78,7 +78,8 @@ def crop_matrix(params: CropParams, crop_size: int) -> np.ndarray:
     [c − b/2, c + b/2] maps onto [−0.5, S − 0.5])."""
     k = crop_size / params.box_size
     a = np.deg2rad(params.rotation)
-    q = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    c, s = np.cos(a), np.sin(a)
+    q = np.array([[c, s], [-s, c]])
     lin = k * q
     off = np.full(2, crop_size / 2.0 - 0.5) - lin @ np.asarray(params.center, np.float64)
     m = np.concatenate([lin, off[:, None]], axis=1)

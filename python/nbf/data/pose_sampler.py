@@ -39,6 +39,7 @@ def limits_array() -> np.ndarray:
 
 
 _LIMITS = limits_array()
+_LOW, _HIGH = (np.ascontiguousarray(_LIMITS[..., i]) for i in (0, 1))  # for np.clip
 
 # --------------------------------------------------------------------------------------------
 # Structured families: each returns Euler angles [24, 3] in degrees before noise and clipping.
@@ -167,7 +168,7 @@ class PoseSampler:
         k = int(rng.choice(len(FAMILIES), p=self.weights))
         name, fn = FAMILIES[k]
         e = fn(rng) + rng.normal(0.0, self.config.noise_deg, size=(NUM_SMPL_JOINTS, 3))
-        e = np.clip(e, _LIMITS[..., 0], _LIMITS[..., 1])
+        e = np.clip(e, _LOW, _HIGH)
         e[0] = 0.0
         return name, e
 
