@@ -292,6 +292,8 @@ def test_gpu_engine_rejects_what_it_cannot_make():
         SynthPeopleGPU(_config(pipeline=PipelineConfig(crop_size=64)))
     with pytest.raises(IndexError):
         SynthPeopleGPU(_config()).plan([64])
+    with pytest.raises(ValueError, match="indices"):
+        SynthPeopleGPU(_config()).plan([])
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -322,6 +322,8 @@ class SynthPeopleGPU:
         through the crop."""
         epoch = self.epoch if epoch is None else int(epoch)
         idx = np.array([int(i) for i in indices], np.int64)
+        if not len(idx):
+            raise ValueError("indices is empty: a plan needs at least one sample")
         bad = idx[(idx < 0) | (idx >= len(self))]
         if len(bad):
             raise IndexError(f"index {bad[0]} out of range for {len(self)} samples")
