@@ -12,9 +12,10 @@
 # NBF_STEPS (default "new base tests profile paint256"), in that order: the bench of this tree,
 # of the baseline, the engine's CUDA tests, the profile, this tree with one batch a paint (the
 # grouping's share); also "planner" (the host planner's ms a sample, this tree against the
-# baseline, alternating processes: planner_ab.json) and "workers" (this tree's stream at 6, 10
-# and 15 workers, one compile: stream_workers.json). A cold machine compiles every engine function first: if the call is cut,
-# call again on the warm machine with the steps left (the inductor cache is kept there).
+# baseline, two warm processes planning the same batches in turn: planner_ab.json) and
+# "workers" (this tree's stream at 6, 10 and 15 workers after one compile:
+# stream_workers.json). A cold machine compiles every engine function first: if the call is
+# cut, call again on the warm machine with the steps left (the inductor cache is kept there).
 # $OUT: engine_new.json / engine_base.json / engine_paint256.json (bench/bench_data.py
 # --gpu-engine-only), tests_cuda.log, profile_new.txt, summary.txt (after each bench).
 set -u -o pipefail
@@ -89,7 +90,7 @@ for step in ${NBF_STEPS:-new base tests profile paint256}; do
                --device cuda --out $OUT/profile_new.txt 2>&1 | head -2 ;;
     paint256) bench "$PWD" paint256 .prebuilt/engine_new.commit --gpu-paint-size 256 ;;
     planner) base_tree && PYTHONPATH=/tmp/site timeout 240 python3 experiments/planner_ab.py ab \
-               --old /tmp/base --new "$PWD" --rounds 6 --batches 3 --out $OUT/planner_ab.json \
+               --old /tmp/base --new "$PWD" --pairs 30 --out $OUT/planner_ab.json \
                2>&1 | tail -14 ;;
     workers) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 300 python3 \
                experiments/stream_workers.py --workers 6 10 15 --out $OUT/stream_workers.json ;;
