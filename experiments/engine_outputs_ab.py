@@ -6,8 +6,10 @@ tensors (eager), saved, then compared bitwise with another tree's.
     python experiments/engine_outputs_ab.py compare /tmp/old.pt /tmp/new.pt
 
 Two configurations (occluders and occlusion squares often, uint8 images; the trainer's
-occluder rate, normalized images), batches of 6 and 12 at 96 px in two epochs, and the plans of
-2,048 samples at 320 px. About a minute on two cores.
+occluder rate, normalized images), batches of 6 and 12 at 96 px in two epochs, the plans of
+2,048 samples at 320 px, and of 512 of the test population (its own cloth patterns) with
+another seed, in epoch 3 and in one past 2**32 (entropy of two words). About a minute on two
+cores.
 """
 
 from __future__ import annotations
@@ -47,6 +49,14 @@ def dump(path: str) -> None:
             plan = big.plan(range(1000 + 256 * j, 1000 + 256 * (j + 1)), epoch=j)
             out.update({f"plan320/{tag}{j}/{k}": torch.as_tensor(np.asarray(v)).clone()
                         for k, v in plan.items()})
+    test = SynthPeopleGPU(SynthConfig(num_samples=10**6, seed=21, population="test",
+                                      occluder_prob=0.5, pipeline=PipelineConfig(
+                                          augment=AugmentConfig(),
+                                          occlusion=OcclusionConfig(prob=0.3))), "cpu")
+    for j, epoch in enumerate((3, 2**32 + 1)):
+        plan = test.plan(range(70_000 + 256 * j, 70_000 + 256 * (j + 1)), epoch=epoch)
+        out.update({f"plan_test/{j}/{k}": torch.as_tensor(np.asarray(v)).clone()
+                    for k, v in plan.items()})
     torch.save(out, path)
     print(f"{len(out)} tensors -> {path}")
 
