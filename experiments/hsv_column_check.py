@@ -1,8 +1,8 @@
 """Does OpenCV convert a column of HSV pixels (an [N, 1, 3] image) exactly as it converts each
-pixel alone? appearance._cloth_colors draws each cloth colour in HSV and converts it as a
-one-pixel image (OpenCV's vector path for a row of pixels rounds differently from its scalar
-one); a column image has rows of one pixel, so each goes through the scalar path too. Checked
-over every (h, s, v) the draw can give (h < 180, s < 230, 35 <= v < 245), against the
+pixel alone? The outfit draws each cloth colour in HSV and converted each as a one-pixel image
+(OpenCV's vector path for a row of pixels rounds differently from its scalar one); a column
+image (appearance._hsv_to_bgr) has rows of one pixel, so each goes through the scalar path too.
+Checked over every (h, s, v) the draw can give (h < 180, s < 230, 35 <= v < 245), against the
 one-pixel calls, and the row image for contrast.
 
     python experiments/hsv_column_check.py --out experiments/results/hsv_column_check.json

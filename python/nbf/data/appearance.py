@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Dict, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -108,53 +108,83 @@ class Outfit:
 
 
 _HSV_LOW, _HSV_HIGH = np.array([0.0, 0.0, 35.0]), np.array([180.0, 230.0, 245.0])
+_PLAIN_REGIONS = np.array([SKIN, HAIR, SHOES])  # regions that wear no pattern
 
 
-def _cloth_colors(rng: np.random.Generator, n: int) -> np.ndarray:
-    """n random cloth colours [n, 3] BGR float32: (hue, saturation, value) uniform per colour,
-    drawn in that order, colour after colour (one call draws what n scalar calls would).
-    They are converted as a column image, one pixel a row: OpenCV's vector path for a row of
-    pixels rounds differently from its scalar one, and a row of one pixel takes the scalar
-    path (the same bytes as a one-pixel image for every colour this draws:
-    experiments/hsv_column_check.py)."""
-    hsv = rng.uniform(_HSV_LOW, _HSV_HIGH, (n, 3)).astype(np.uint8)
-    return cv2.cvtColor(hsv[:, None], cv2.COLOR_HSV2BGR)[:, 0].astype(np.float32)
+def _hsv_to_bgr(hsv: np.ndarray) -> np.ndarray:
+    """Cloth colours uint8 HSV [..., 3] → BGR float32 [..., 3], converted as a column image,
+    one pixel a row: OpenCV's vector path for a row of pixels rounds differently from its
+    scalar one, and a row of one pixel takes the scalar path (the same bytes as a one-pixel
+    image for every colour the outfit draws: experiments/hsv_column_check.py)."""
+    bgr = cv2.cvtColor(hsv.reshape(-1, 1, 3), cv2.COLOR_HSV2BGR)
+    return bgr.reshape(hsv.shape).astype(np.float32)
 
 
 @functools.lru_cache(maxsize=None)
 def _pattern_choices(patterns: Tuple[str, ...]) -> Tuple[np.ndarray, np.ndarray]:
     """The pattern ids a garment may wear (plain first) and their probabilities."""
+    if not patterns or any(p not in CLOTH_PATTERNS[1:] for p in patterns):
+        raise ValueError(f"patterns must be a non-empty subset of {CLOTH_PATTERNS[1:]}, "
+                         f"got {patterns}")
     ids = np.array([0] + [CLOTH_PATTERNS.index(p) for p in patterns])
     prob = np.array([PLAIN_PROB] + [(1 - PLAIN_PROB) / len(patterns)] * len(patterns))
     return ids, prob
+
+
+def draw_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
+                patterns: Tuple[str, ...] = CLOTH_TRAIN_PATTERNS) -> tuple:
+    """:func:`sample_outfit`'s draws alone, in its order, for :func:`outfit_arrays`: cloth
+    colours (hue, saturation, value uniform per colour, colour after colour: one call draws
+    what 2 · NUM_REGIONS scalar calls would) [2 · NUM_REGIONS, 3], the skin tone and its
+    per-channel gain [3], the hair colour, each region's pattern choice [NUM_REGIONS], the
+    light's offsets [2], sleeve, leg, pattern periods [NUM_REGIONS], ambient, diffuse."""
+    ids, prob = _pattern_choices(tuple(patterns))
+    hsv = rng.uniform(_HSV_LOW, _HSV_HIGH, (2 * NUM_REGIONS, 3))
+    tone = rng.integers(len(SKIN_TONES_RGB))
+    gain = rng.uniform(0.9, 1.1, 3)
+    hair = rng.integers(len(HAIR_RGB))
+    pick = rng.choice(len(ids), size=NUM_REGIONS, p=prob)
+    offsets = rng.uniform(-light.spread, light.spread, 2)
+    sleeve = rng.uniform(0.85, 1.0) if rng.uniform() < 0.5 else rng.uniform(0.1, 0.45)
+    leg = rng.uniform(0.85, 1.02) if rng.uniform() < 0.6 else rng.uniform(0.2, 0.55)
+    period = rng.uniform(0.03, 0.12, NUM_REGIONS)
+    return (hsv, tone, gain, hair, pick, offsets, float(sleeve), float(leg), period,
+            float(rng.uniform(*light.ambient)), float(rng.uniform(*light.diffuse)))
+
+
+def outfit_arrays(draws: Sequence[tuple],
+                  patterns: Tuple[str, ...] = CLOTH_TRAIN_PATTERNS) -> Dict[str, np.ndarray]:
+    """The outfits of :func:`draw_outfit`'s ``draws`` (made with ``patterns``), stacked: each
+    :class:`Outfit` field [B, ...] (sleeve, leg, ambient and diffuse [B] float64). The same
+    operations for one outfit or a batch, element by element (the same values)."""
+    ids, _ = _pattern_choices(tuple(patterns))
+    (hsv, tone, gain, hair, pick, offsets, sleeve, leg, period, ambient,
+     diffuse) = (np.array(v) for v in zip(*draws))
+    drawn = _hsv_to_bgr(hsv.astype(np.uint8))  # B x 2R x 3
+    colors, second = drawn[:, :NUM_REGIONS], drawn[:, NUM_REGIONS:]
+    skin = SKIN_TONES_RGB[tone] * gain
+    colors[:, SKIN] = np.minimum(skin[:, ::-1], 255)  # skin > 0: np.clip(skin, 0, 255)
+    colors[:, HAIR] = HAIR_RGB[hair][:, ::-1]
+    colors[:, SHOES] *= 0.5
+    pattern = ids[pick]
+    pattern[:, _PLAIN_REGIONS] = 0
+    # from above on average; the camera looks along +z. Each direction divided by its norm as
+    # np.linalg.norm evaluates it (sqrt(d · d)), one at a time
+    d = np.stack([offsets[:, 0], offsets[:, 1] - 0.5, np.full(len(offsets), -1.0)], 1)
+    light_dir = np.stack([v / np.sqrt(v.dot(v)) for v in d])
+    return dict(sleeve=sleeve, leg=leg, colors=colors, second=second, pattern=pattern,
+                period=period, light_dir=light_dir, ambient=ambient, diffuse=diffuse)
 
 
 def sample_outfit(rng: np.random.Generator, light: LightConfig = LightConfig(),
                   patterns: Tuple[str, ...] = CLOTH_TRAIN_PATTERNS) -> Outfit:
     """One appearance draw; garments wear plain cloth or one of ``patterns`` (names in
     :data:`CLOTH_PATTERNS`)."""
-    if not patterns or any(p not in CLOTH_PATTERNS[1:] for p in patterns):
-        raise ValueError(f"patterns must be a non-empty subset of {CLOTH_PATTERNS[1:]}, "
-                         f"got {patterns}")
-    drawn = _cloth_colors(rng, 2 * NUM_REGIONS)
-    colors, second = drawn[:NUM_REGIONS], drawn[NUM_REGIONS:]
-    skin = SKIN_TONES_RGB[rng.integers(len(SKIN_TONES_RGB))] * rng.uniform(0.9, 1.1, 3)
-    colors[SKIN] = np.minimum(skin[::-1], 255)  # skin > 0: np.clip(skin, 0, 255), cheaper
-    colors[HAIR] = HAIR_RGB[rng.integers(len(HAIR_RGB))][::-1]
-    colors[SHOES] *= 0.5
-    ids, prob = _pattern_choices(tuple(patterns))
-    pattern = ids[rng.choice(len(ids), size=NUM_REGIONS, p=prob)]
-    pattern[[SKIN, HAIR, SHOES]] = 0
-    lx, ly = rng.uniform(-light.spread, light.spread, 2)
-    d = np.array([lx, ly - 0.5, -1.0])  # from above on average; camera looks along +z
-    sleeve = rng.uniform(0.85, 1.0) if rng.uniform() < 0.5 else rng.uniform(0.1, 0.45)
-    leg = rng.uniform(0.85, 1.02) if rng.uniform() < 0.6 else rng.uniform(0.2, 0.55)
-    period = rng.uniform(0.03, 0.12, NUM_REGIONS)
-    light_dir = d / np.sqrt(d.dot(d))  # np.linalg.norm's own evaluation, without its call
-    return Outfit(sleeve=float(sleeve), leg=float(leg), colors=colors, second=second,
-                  pattern=pattern, period=period, light_dir=light_dir,
-                  ambient=float(rng.uniform(*light.ambient)),
-                  diffuse=float(rng.uniform(*light.diffuse)))
+    a = outfit_arrays([draw_outfit(rng, light, patterns)], patterns)
+    return Outfit(sleeve=float(a["sleeve"][0]), leg=float(a["leg"][0]), colors=a["colors"][0],
+                  second=a["second"][0], pattern=a["pattern"][0], period=a["period"][0],
+                  light_dir=a["light_dir"][0], ambient=float(a["ambient"][0]),
+                  diffuse=float(a["diffuse"][0]))
 
 
 def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:

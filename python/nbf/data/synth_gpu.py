@@ -41,7 +41,7 @@ from nbf.body.population import MeshPopulation
 
 from . import imgops
 from .appearance import (_ARM, _HEAD, _LEG, _TORSO, BOTTOM, HAIR, SHOES, SKIN, TOP,
-                         cloth_pattern_mask, sample_outfit, vertex_normals)
+                         cloth_pattern_mask, draw_outfit, outfit_arrays, vertex_normals)
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
 from .pipeline import (_NORM_LUT, _rot3, crop_camera, crop_matrix, normalize_batch,
                        sample_crop_params)
@@ -251,7 +251,7 @@ class SynthPeopleGPU:
         angles = rotation_angles(rng, cfg.tilt_deg)  # the matrix: in plan(), per batch
         fill = rng.uniform(*cfg.fill_range)
         offset = rng.uniform(-cfg.center_jitter, cfg.center_jitter, 2)
-        outfit = sample_outfit(rng, cfg.light, ds.cloth_patterns)  # sleeve, leg: the person's
+        outfit = draw_outfit(rng, cfg.light, ds.cloth_patterns)  # its arrays: in plan()
         # background (SynthPeople._background): its colour matrix in plan()
         keep = rng.uniform(0.3, 1.0)
         bg_tex = self._draws.window(rng, S, S)
@@ -277,12 +277,9 @@ class SynthPeopleGPU:
                 outline[k, :len(pts)] = pts
                 n_outline[k] = len(pts)
                 occ_tex[k] = self._draws.window(rng, S, S)
-        return dict(body=body, root_angles=angles, euler=euler, fill=fill,
-                    offset=offset, colors=outfit.colors, second=outfit.second,
-                    pattern=outfit.pattern, period=outfit.period, light=outfit.light_dir,
-                    ambient=outfit.ambient, diffuse=outfit.diffuse, bg_tex=bg_tex, keep=keep,
-                    gains=gains, sigma=sigma, outline=outline, n_outline=n_outline,
-                    occ_tex=occ_tex)
+        return dict(body=body, root_angles=angles, euler=euler, fill=fill, offset=offset,
+                    outfit=outfit, bg_tex=bg_tex, keep=keep, gains=gains, sigma=sigma,
+                    outline=outline, n_outline=n_outline, occ_tex=occ_tex)
 
     def _plan_augment(self, rng: np.random.Generator) -> Dict:
         """The crop pipeline's draws (``pipeline.process``) from a sample's augmentation
@@ -317,7 +314,7 @@ class SynthPeopleGPU:
         the rows a step paints: blur, each occluder, fill, patch). What follows from the draws
         by arithmetic alone is done here, once for the batch, with the operations the CPU
         engine applies to one sample, element by element (the same bits): the person's labels,
-        the background's colour matrix, the body pose to axis-angle as ``PoseSampler.sample``
+        the outfits, the background's colour matrix, the body pose to axis-angle as ``PoseSampler.sample``
         does, the root rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose
         through the crop."""
         epoch = self.epoch if epoch is None else int(epoch)
@@ -348,13 +345,16 @@ class SynthPeopleGPU:
 
         out = dict(index=idx, body=col("body", np.int64))
         people = self._draws
+        # the outfits (sleeve and leg: the person's, as SynthPeople takes a mesh body's)
+        o = outfit_arrays([d["outfit"] for d in draws], self.cpu.cloth_patterns)
         out.update(betas=people.betas[out["body"]], fill=col("fill", np.float64),
                    offset=col("offset", np.float64) * 2.0, sleeve=people.sleeve[out["body"]],
-                   leg=people.leg[out["body"]], colors=col("colors", np.float32),
-                   second=col("second", np.float32), pattern=col("pattern", np.int64),
-                   period=col("period", np.float32), light=col("light", np.float32),
-                   ambient=col("ambient", np.float32), diffuse=col("diffuse", np.float32),
-                   bg_tex=col("bg_tex", np.int64))
+                   leg=people.leg[out["body"]], colors=o["colors"].astype(np.float32),
+                   second=o["second"].astype(np.float32), pattern=o["pattern"].astype(np.int64),
+                   period=o["period"].astype(np.float32),
+                   light=o["light_dir"].astype(np.float32),
+                   ambient=o["ambient"].astype(np.float32),
+                   diffuse=o["diffuse"].astype(np.float32), bg_tex=col("bg_tex", np.int64))
         # SynthPeople._background's colour matrix: gain ∘ (keep · I + (1 − keep) / 3)
         keep = col("keep", np.float64)[:, None, None]
         out["bg_mat"] = col("gains", np.float64)[:, :, None] * (keep * np.eye(3)
