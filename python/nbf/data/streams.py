@@ -8,8 +8,8 @@ argument handling per call. Here the same streams and values come cheaper:
 * :func:`stream_states` seeds a whole batch at once: ``SeedSequence``'s hash of each entropy
   row and PCG64's seeding from it, in integer arithmetic over the batch, giving the state
   ``default_rng(row)`` starts from (one generator then serves every sample, its state set);
-* :class:`Generator` is numpy's, with a scalar-bounds ``uniform`` and a ``choice`` with
-  probabilities evaluated as numpy evaluates them, without the per-call conversions.
+* :class:`Generator` is numpy's, with ``uniform`` and ``choice`` with probabilities evaluated
+  as numpy evaluates them, without the per-call conversions.
 
 The values are numpy's bit for bit (the tests compare them over many seeds).
 """
@@ -33,11 +33,11 @@ _M32, _M128 = (1 << 32) - 1, (1 << 128) - 1
 
 class Generator(np.random.Generator):
     """``np.random.Generator`` (the same bit generator, stream and values) with two calls made
-    cheaper: ``uniform(low, high[, size])`` with scalar bounds (or float64 array bounds of
-    one shape that ``size`` ends with) is evaluated as numpy evaluates it, ``low + (high -
-    low) · random(size)`` in float64, element by element; ``choice(n,
-    size, p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for
-    ``random(size)``, its table made once per ``p``. Any other call is numpy's own."""
+    cheaper. ``uniform(low, high[, size])`` with scalar bounds (or finite float64 array
+    bounds of one shape that ``size`` ends with) is evaluated as numpy evaluates it,
+    ``low + (high - low) · random(size)`` in float64, element by element. ``choice(n, size,
+    p=p)`` is numpy's search of the normalized cumulative sum of ``p`` for ``random(size)``,
+    its table made once per ``p``. Any other call is numpy's own."""
 
     _SCALARS = (int, float)
     _CDF: Dict[tuple, tuple] = {}  # (n, p's dtype and bytes) -> (cdf array, cdf list)
