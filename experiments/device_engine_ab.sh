@@ -12,10 +12,12 @@
 # NBF_STEPS (default "new base tests profile paint256"), in that order: the bench of this tree,
 # of the baseline, the engine's CUDA tests, the profile, this tree with one batch a paint (the
 # grouping's share); also "planner" (the host planner's ms a sample, this tree against the
-# baseline, two warm processes planning the same batches in turn: planner_ab.json) and
-# "workers" (this tree's stream at 6, 10 and 15 workers after one compile:
-# stream_workers.json). A cold machine compiles every engine function first: if the call is
-# cut, call again on the warm machine with the steps left (the inductor cache is kept there).
+# baseline, two warm processes planning the same batches in turn: planner_ab.json), "workers"
+# (this tree's stream at 6, 10 and 15 workers after one compile: stream_workers.json) and
+# "outputs" (engine_outputs_ab.py on this machine's CPU, the baseline's plans and batches
+# against this tree's: outputs_ab.txt). A cold machine compiles every engine function first:
+# if the call is cut, call again on the warm machine with the steps left (the inductor cache
+# is kept there).
 # $OUT: engine_new.json / engine_base.json / engine_paint256.json (bench/bench_data.py
 # --gpu-engine-only), tests_cuda.log, profile_new.txt, summary.txt (after each bench).
 set -u -o pipefail
@@ -84,7 +86,8 @@ for step in ${NBF_STEPS:-new base tests profile paint256}; do
     new) bench "$PWD" new .prebuilt/engine_new.commit ;;
     base) base_tree && bench /tmp/base base .prebuilt/engine_base.commit ;;
     tests) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 300 python3 -m pytest -q \
-             -p no:cacheprovider tests/data/test_data_synth_gpu.py 2>&1 | tee $OUT/tests_cuda.log \
+             -p no:cacheprovider tests/data/test_data_synth_gpu.py tests/data/test_data_streams.py \
+             2>&1 | tee $OUT/tests_cuda.log \
              | tail -3 ;;
     profile) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 90 python3 experiments/profile_engine.py \
                --device cuda --out $OUT/profile_new.txt 2>&1 | head -2 ;;
@@ -94,6 +97,12 @@ for step in ${NBF_STEPS:-new base tests profile paint256}; do
                2>&1 | tail -14 ;;
     workers) PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 300 python3 \
                experiments/stream_workers.py --workers 6 10 15 --out $OUT/stream_workers.json ;;
+    outputs) base_tree && PYTHONPATH=/tmp/base/python:/tmp/base:/tmp/site timeout 200 python3 \
+               experiments/engine_outputs_ab.py dump /tmp/outputs_base.pt | tail -1 \
+             && PYTHONPATH=$PWD:$PWD/python:/tmp/site timeout 200 python3 \
+               experiments/engine_outputs_ab.py dump /tmp/outputs_new.pt | tail -1 \
+             && python3 experiments/engine_outputs_ab.py compare /tmp/outputs_base.pt \
+               /tmp/outputs_new.pt | tee $OUT/outputs_ab.txt ;;
     *) echo "unknown step $step" ;;
   esac
 done
