@@ -242,6 +242,49 @@ def test_the_planner_stays_on_the_host():
     assert eng.cpu.population.betas_fit.device.type == "cpu"
 
 
+def test_cloth_colours_convert_as_one_pixel_images():
+    # both engines convert a sample's cloth colours as one column image: on this machine's
+    # OpenCV each row of one pixel must give the bytes of a one-pixel image (a row image's
+    # vector path does not), over random colours of the draw's range
+    # (experiments/hsv_column_check.py checks all 8.7 million)
+    from nbf.data.appearance import _HSV_HIGH, _HSV_LOW
+
+    hsv = np.random.default_rng(0).uniform(_HSV_LOW, _HSV_HIGH, (20000, 3)).astype(np.uint8)
+    column = cv2.cvtColor(hsv[:, None], cv2.COLOR_HSV2BGR)[:, 0]
+    one = np.stack([cv2.cvtColor(hsv[i:i + 1, None], cv2.COLOR_HSV2BGR)[0, 0]
+                    for i in range(len(hsv))])
+    assert np.array_equal(column, one)
+
+
+def test_the_crop_draws_clip_as_numpy():
+    # sample_crop_params clips its scale and rotation draws in Python: numpy's np.clip of a
+    # float, bounds and signed zeros included
+    from nbf.data.pipeline import _clip
+
+    xs = np.concatenate([np.random.default_rng(1).normal(1, 0.3, 5000),
+                         [0.75, 1.25, np.nextafter(0.75, 0), np.nextafter(1.25, 2), np.nan,
+                          np.inf, -np.inf, -0.0, 0.0, -1.0]])
+    for low, high in ((0.75, 1.25), (-60.0, 60.0), (0.0, 1.0), (-0.0, 1.0), (-1.0, -0.0)):
+        for x in xs.tolist():
+            assert repr(_clip(x, low, high)) == repr(float(np.clip(x, low, high))), (x, low)
+
+
+def test_the_planner_draws_the_populations_people():
+    # the planner draws a person's index and gathers its labels per batch: the same person,
+    # β and garment as MeshPopulation.sample after the pose's draws
+    eng = SynthPeopleGPU(_config(), "cpu")
+    idx = list(range(24))
+    plan = eng.plan(idx)
+    for row, i in enumerate(idx):
+        rng = np.random.default_rng([eng.config.seed, i])
+        eng.cpu.sampler.sample_euler(rng)
+        person = eng.cpu.population.sample(rng)
+        assert plan["body"][row] == person.index
+        assert np.array_equal(plan["betas"][row], person.betas)
+        assert plan["sleeve"][row] == np.float32(person.sleeve)
+        assert plan["leg"][row] == np.float32(person.leg)
+
+
 def test_gpu_engine_rejects_what_it_cannot_make():
     with pytest.raises(ValueError, match="population"):
         SynthPeopleGPU(_config(population="template"))
@@ -249,6 +292,8 @@ def test_gpu_engine_rejects_what_it_cannot_make():
         SynthPeopleGPU(_config(pipeline=PipelineConfig(crop_size=64)))
     with pytest.raises(IndexError):
         SynthPeopleGPU(_config()).plan([64])
+    with pytest.raises(ValueError, match="indices"):
+        SynthPeopleGPU(_config()).plan([])
 
 
 @pytest.mark.parametrize("device", DEVICES)
