@@ -154,6 +154,55 @@ def test_fill_view_takes_the_view_of_largest_margin(pipeline):
         torch.testing.assert_close(got[b], images[b] if v < 0 else views[v][b], rtol=0, atol=0)
 
 
+def test_fill_loss_drop_keeps_views_that_lower_the_crop_regressions_loss(pipeline):
+    from nbf.camera import feature_map_intrinsics
+    from nbf.fit.pipeline import FILL_GRID, FILL_SIDE
+
+    torch.manual_seed(2)
+    images = torch.randn(3, 3, S, S)
+    K = crop_intrinsics(3, focal=5000.0 * S / 320, crop_size=S)
+    Kf = feature_map_intrinsics(K, stride=4)
+    reg, feats = pipeline.regress(images, K)
+    pose = (reg.global_orient, reg.body_pose, reg.betas, reg.transl)
+    crop_loss = pipeline.fitter.start_loss(feats, Kf, *pose)
+    side = round(FILL_SIDE * S)
+    margins, gaps = [], []
+    for y in range(FILL_GRID):
+        for x in range(FILL_GRID):
+            y0, x0 = (round(i * (S - side) / (FILL_GRID - 1)) for i in (y, x))
+            im = images.clone()
+            im[:, :, y0:y0 + side, x0:x0 + side] = 0
+            r, f = pipeline.regress(im, K)
+            held = pipeline.fitter.start_loss(f, Kf, *pose)
+            margins.append(held - pipeline.fitter.start_loss(
+                f, Kf, r.global_orient, r.body_pose, r.betas, r.transl))
+            gaps.append(crop_loss - held)  # how much painting lowered the crop regression's loss
+    margins, gaps = torch.stack(margins), torch.stack(gaps)  # 16 x 3
+    # every view passes the margin; the drop sits just above the gap of sample 0's plain choice,
+    # halfway to the next larger gap (or above all), so that choice is no longer eligible
+    plain = margins.argmax(0)
+    g0 = gaps[:, 0].sort().values
+    at = int((g0 == gaps[plain[0], 0]).nonzero()[-1])
+    drop = float((g0[at] + g0[at + 1]) / 2) if at + 1 < len(g0) else float(g0[-1]) + 1.0
+    eligible = gaps > drop
+    want = torch.where(eligible.any(0), margins.masked_fill(~eligible, -float("inf")).argmax(0),
+                       -1)
+    pipe = _with(pipeline, fill_margin=-1e9, fill_loss_drop=drop)
+    _, view = pipe.fill_view(images, K, reg)
+    assert view.tolist() == want.tolist() and int(view[0]) != int(plain[0])
+    # the crops' feature map passed in is the one computed inside
+    assert pipe.fill_view(images, K, reg, feats)[1].tolist() == want.tolist()
+    # the default drop (−inf) leaves the plain rule
+    assert _with(pipeline, fill_margin=-1e9).fill_view(images, K, reg)[1].tolist() == \
+        plain.tolist()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_fill_loss_drop_must_be_a_number_or_minus_inf(bad):
+    with pytest.raises(ValueError, match="fill_loss_drop"):
+        FitConfig(fill_loss_drop=bad)
+
+
 def test_fill_view_off_by_margin_is_the_plain_fit(pipeline):
     images = torch.randn(2, 3, S, S)
     K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)

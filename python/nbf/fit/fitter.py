@@ -86,7 +86,11 @@ class FitConfig:
     one view's regression explains that view's features better than the crop's regression
     does by more than ``fill_margin`` (total loss), the sample is fitted in that view from
     its regression (the second start: the view's mirrored regression; ``NBFPipeline.
-    fill_view``; the reported init stays the crop's regression).
+    fill_view``; the reported init stays the crop's regression). ``fill_loss_drop``: a view
+    is eligible only where painting lowers the crop regression's own total loss by more than
+    this, L(reg | F_v) < L(reg | F) − fill_loss_drop (−inf, the default: every view is); a
+    square over body the regression explains raises that loss, one over an occluder that
+    misleads the network lowers it.
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -109,6 +113,7 @@ class FitConfig:
     second_start: str = "mirror"
     fill_view: bool = False
     fill_margin: float = 0.008
+    fill_loss_drop: float = -math.inf
     keep_best: bool = True
     angle_limit_weight: float = 1.0
     bend_weight: float = 1e-3
@@ -131,6 +136,8 @@ class FitConfig:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if math.isnan(self.fill_loss_drop) or self.fill_loss_drop == math.inf:
+            raise ValueError(f"fill_loss_drop must be a number or -inf, got {self.fill_loss_drop}")
         if self.second_start not in SECOND_STARTS:
             raise ValueError(f"second_start must be one of {SECOND_STARTS}, "
                              f"got {self.second_start!r}")

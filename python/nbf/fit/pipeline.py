@@ -11,6 +11,7 @@ the fitter works in the feature map's camera (``feature_map_intrinsics``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -120,7 +121,7 @@ class NBFPipeline:
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
         start, view = reg, None
         if self.config.fill_view:
-            images, view = self.fill_view(images, crop_intrinsics, reg)
+            images, view = self.fill_view(images, crop_intrinsics, reg, feats)
             start, feats = self.regress(images, crop_intrinsics)
         second = None
         # two_hypotheses already fits a second row per sample (the init's flip): it replaces
@@ -133,12 +134,13 @@ class NBFPipeline:
         return PipelineOutput(init=reg, fit=res, features=feats, second=second, view=view)
 
     @torch.no_grad()
-    def fill_view(self, images: torch.Tensor, crop_intrinsics: torch.Tensor, reg: Regression
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    def fill_view(self, images: torch.Tensor, crop_intrinsics: torch.Tensor, reg: Regression,
+                  features: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(crops [B, 3, S, S], view [B] int64): per sample the crop, or the crop with one
         square of a FILL_GRID × FILL_GRID grid painted with the normalised zero (the mean
         colour), view the square's index (row-major; −1: none). ``reg``: the crops'
-        regression.
+        regression; ``features``: the crops' feature map (computed here when
+        ``config.fill_loss_drop`` needs it and it is not given).
 
         For each painted view v the margin is L(reg | F_v) − L(reg_v | F_v): how much better
         the view's own regression reg_v explains the view's features F_v than the crop's
@@ -146,7 +148,11 @@ class NBFPipeline:
         the same for both). The view of the largest margin is taken where that margin exceeds
         ``config.fill_margin``. An occluder that misleads the network (features and regression
         together, so that the crop's loss cannot tell) loses its hold once painted over; on a
-        clean crop painting over the body only removes evidence, and the margin stays small."""
+        clean crop painting over the body only removes evidence, and the margin stays small.
+        With a finite ``config.fill_loss_drop`` a view is also required to lower the crop
+        regression's loss, L(reg | F_v) < L(reg | F) − fill_loss_drop: removed evidence the
+        regression explained raises it (a clean crop's body), a misleading occluder's
+        features lower it once painted over."""
         S = images.shape[-1]
         side = round(FILL_SIDE * S)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
@@ -154,14 +160,22 @@ class NBFPipeline:
         B = images.shape[0]
         best = torch.full((B,), self.config.fill_margin, device=images.device)
         view = torch.full((B,), -1, dtype=torch.long, device=images.device)
+        drop = self.config.fill_loss_drop
+        if math.isfinite(drop):
+            if features is None:
+                features = self.regress(images, crop_intrinsics)[1]
+            ceiling = self.fitter.start_loss(features, K, *pose) - drop
         corners = torch.linspace(0, S - side, FILL_GRID).round().long().tolist()
         for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
             painted = images.clone()
             painted[:, :, y:y + side, x:x + side] = 0.0
             r, f = self.regress(painted, crop_intrinsics)
-            margin = (self.fitter.start_loss(f, K, *pose) - self.fitter.start_loss(
-                f, K, r.global_orient, r.body_pose, r.betas, r.transl))
+            held = self.fitter.start_loss(f, K, *pose)
+            margin = held - self.fitter.start_loss(f, K, r.global_orient, r.body_pose, r.betas,
+                                                   r.transl)
             better = margin > best
+            if math.isfinite(drop):
+                better &= held < ceiling
             best = torch.where(better, margin, best)
             view = torch.where(better, torch.full_like(view, v), view)
         out = images.clone()
