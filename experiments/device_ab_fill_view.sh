@@ -11,11 +11,17 @@
 #   arm beta: the defaults with --fit-option betas_weight=0 (no prior on the shape the fit holds
 #             fixed: it only moves the choice between starts);
 #   arm both: fill_view=true and betas_weight=0 together, with the constant baselines (--baseline):
-#             the candidate report if both win.
+#             the candidate report if both win;
+#   arm drop: fill_view=true with fill_loss_drop=0.01 (a view is eligible only where painting
+#             its square lowers the crop regression's own loss by more than 0.01: on CPU crops
+#             0-63 it kept 1 of the 9 clean crops the margin alone painted, 42 of its 54 AdvOcc);
+#   arm dropb: drop with betas_weight=0 (the "both" arm's settings plus the drop).
+#   NBF_ARMS="off drop dropb" bash experiments/device_ab_fill_view.sh   (the drop's A/B)
 #   bash experiments/device_ab_fill_view.sh
 # $OUT: ab_evals.tar (eval_ARM/: results.json, samples.npz, report.md; and the pairings of
 # experiments/compare_evals.py against off: fill_view (on), fill_view_015 (on15), betas (beta),
-# both, each .txt / .json: fit − init per arm and fit B − fit A, paired 95 % intervals), and
+# both, fill_drop (drop), fill_drop_betas (dropb), each .txt / .json: fit − init per arm and
+# fit B − fit A, paired 95 % intervals), and
 # ab.txt (the pairings' texts). About 70 s an arm on an H200 (the painted arms add 17 regressions and 32 loss
 # evaluations a batch). NBF_EVAL_SECONDS bounds each arm (default 100).
 set -u -o pipefail
@@ -41,6 +47,8 @@ for arm in ${NBF_ARMS:-off both on beta on15}; do
     on15) opt="--fit-option fill_view=true --fit-option fill_margin=0.015" ;;
     beta) opt="--fit-option betas_weight=0" ;;
     both) opt="--fit-option fill_view=true --fit-option betas_weight=0 --baseline" ;;
+    drop) opt="--fit-option fill_view=true --fit-option fill_loss_drop=0.01" ;;
+    dropb) opt="--fit-option fill_view=true --fit-option fill_loss_drop=0.01 --fit-option betas_weight=0" ;;
   esac
   timeout $T python3 -m nbf eval $ARGS $opt --out $R/eval_$arm 2>&1 | grep -v Warning | tail -3
   echo "arm $arm rc=$?"; date
@@ -48,6 +56,8 @@ done
 [ -f $R/eval_both/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_both --out $R/both.json | tee $R/both.txt
 [ -f $R/eval_on/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_on --out $R/fill_view.json | tee $R/fill_view.txt
 [ -f $R/eval_on15/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_on15 --out $R/fill_view_015.json | tee $R/fill_view_015.txt
+[ -f $R/eval_drop/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_drop --out $R/fill_drop.json | tee $R/fill_drop.txt
+[ -f $R/eval_dropb/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_dropb --out $R/fill_drop_betas.json | tee $R/fill_drop_betas.txt
 [ -f $R/eval_beta/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_beta --out $R/betas.json | tee $R/betas.txt
 cat $R/*.txt > $OUT/ab.txt
 find $R -name '*.png' -not -path '*eval_both*' -delete  # the tarball stays under 16 MiB
