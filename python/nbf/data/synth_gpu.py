@@ -314,9 +314,9 @@ class SynthPeopleGPU:
         the rows a step paints: blur, each occluder, fill, patch). What follows from the draws
         by arithmetic alone is done here, once for the batch, with the operations the CPU
         engine applies to one sample, element by element (the same bits): the person's labels,
-        the outfits, the background's colour matrix, the body pose to axis-angle as ``PoseSampler.sample``
-        does, the root rotation as ``SynthPeople`` does, and ``pipeline.transform_body``'s pose
-        through the crop."""
+        the outfits, the background's colour matrix, the body pose to axis-angle as
+        ``PoseSampler.sample`` does, the root rotation as ``SynthPeople`` does, and
+        ``pipeline.transform_body``'s pose through the crop."""
         epoch = self.epoch if epoch is None else int(epoch)
         idx = np.array([int(i) for i in indices], np.int64)
         if not len(idx):
