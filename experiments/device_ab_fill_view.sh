@@ -17,6 +17,7 @@
 #             0-63 it kept 1 of the 9 clean crops the margin alone painted, 42 of its 54 AdvOcc);
 #   arm dropb: drop with betas_weight=0 (the "both" arm's settings plus the drop).
 #   NBF_ARMS="off drop dropb" bash experiments/device_ab_fill_view.sh   (the drop's A/B)
+#   NBF_SEED=7000 NBF_NUM=256 NBF_ARMS="off drop dropb" ...   (the same on the selection draw)
 #   bash experiments/device_ab_fill_view.sh
 # $OUT: ab_evals.tar (eval_ARM/: results.json, samples.npz, report.md; and the pairings of
 # experiments/compare_evals.py against off: fill_view (on), fill_view_015 (on15), betas (beta),
@@ -37,7 +38,7 @@ nvidia-smi -L; date
 T=${NBF_EVAL_SECONDS:-100}
 R=/tmp/ab; mkdir -p $R  # $OUT takes 8 files: the runs come back as one tarball
 DEV=${NBF_DEVICE:-cuda}  # NBF_DEVICE=cpu NBF_NUM=2: a dry run of the script on a CPU
-ARGS="--data synth:test --num ${NBF_NUM:-500} --seed 1000 --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device $DEV --quiet"
+ARGS="--data synth:test --num ${NBF_NUM:-500} --seed ${NBF_SEED:-1000} --protocol clean advocc80 --batch-size 16 --search-chunk 128 --workers 12 --device $DEV --quiet"
 for arm in ${NBF_ARMS:-off both on beta on15}; do
   # an arm starts only if it can end before the call's 600 s (NBF_CALL_SECONDS)
   [ $((SECONDS + T)) -le ${NBF_CALL_SECONDS:-570} ] || { echo "arm $arm skipped: no time"; continue; }
@@ -59,6 +60,7 @@ done
 [ -f $R/eval_drop/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_drop --out $R/fill_drop.json | tee $R/fill_drop.txt
 [ -f $R/eval_dropb/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_dropb --out $R/fill_drop_betas.json | tee $R/fill_drop_betas.txt
 [ -f $R/eval_beta/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_beta --out $R/betas.json | tee $R/betas.txt
+[ -f $R/eval_dropb/samples.npz ] && [ -f $R/eval_drop/samples.npz ] && python3 experiments/compare_evals.py $R/eval_drop $R/eval_dropb --out $R/dropb_vs_drop.json | tee $R/dropb_vs_drop.txt
 cat $R/*.txt > $OUT/ab.txt
 find $R -name '*.png' -not -path '*eval_both*' -delete  # the tarball stays under 16 MiB
 tar cf $OUT/ab_evals.tar -C $R . ; ls -la $OUT
