@@ -1,5 +1,7 @@
 """The inference pipeline: network → regression init → fitting, on a random small network."""
 
+import math
+
 import pytest
 import torch
 
@@ -147,7 +149,8 @@ def test_fill_view_takes_the_view_of_largest_margin(pipeline):
     # a threshold between the samples' largest margins: some samples switch, some do not
     top = margins.max(0).values.sort().values
     threshold = float(top[:2].mean())
-    got, view = _with(pipeline, fill_margin=threshold).fill_view(images, K, reg)
+    got, view = _with(pipeline, fill_margin=threshold,
+                      fill_loss_drop=-math.inf).fill_view(images, K, reg)
     want = torch.where(margins.max(0).values > threshold, margins.argmax(0), -1)
     assert view.tolist() == want.tolist() and (view == -1).any() and (view >= 0).any()
     for b, v in enumerate(view.tolist()):
@@ -192,9 +195,9 @@ def test_fill_loss_drop_keeps_views_that_lower_the_crop_regressions_loss(pipelin
     assert view.tolist() == want.tolist() and int(view[0]) != int(plain[0])
     # the crops' feature map passed in is the one computed inside
     assert pipe.fill_view(images, K, reg, feats)[1].tolist() == want.tolist()
-    # the default drop (−inf) leaves the plain rule
-    assert _with(pipeline, fill_margin=-1e9).fill_view(images, K, reg)[1].tolist() == \
-        plain.tolist()
+    # a drop of −inf leaves the plain rule
+    assert _with(pipeline, fill_margin=-1e9, fill_loss_drop=-math.inf).fill_view(
+        images, K, reg)[1].tolist() == plain.tolist()
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
@@ -206,7 +209,7 @@ def test_fill_loss_drop_must_be_a_number_or_minus_inf(bad):
 def test_fill_view_off_by_margin_is_the_plain_fit(pipeline):
     images = torch.randn(2, 3, S, S)
     K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
-    plain = pipeline(images, K)
+    plain = _with(pipeline, fill_view=False)(images, K)
     out = _with(pipeline, fill_view=True, fill_margin=1e9)(images, K)
     assert out.view.tolist() == [-1, -1] and plain.view is None
     # the same crops, starts and features: the same fit to float32 rounding of one eager run
@@ -219,11 +222,12 @@ def test_a_painted_view_is_fitted_in_that_view(pipeline):
 
     images = torch.randn(2, 3, S, S)
     K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
-    out = _with(pipeline, fill_view=True, fill_margin=-1e9)(images, K)  # every sample paints
+    every = dict(fill_margin=-1e9, fill_loss_drop=-math.inf)  # every sample paints
+    out = _with(pipeline, fill_view=True, **every)(images, K)
     assert (out.view >= 0).all()
     # the fit's features are the painted view's, the reported init the crop's regression
     side = round(FILL_SIDE * S)
-    painted, _ = _with(pipeline, fill_margin=-1e9).fill_view(images, K, out.init)
+    painted, _ = _with(pipeline, **every).fill_view(images, K, out.init)
     assert (painted == 0).flatten(1).sum(1).ge(3 * side * side).all()
     _, want = pipeline.regress(painted, K)
     torch.testing.assert_close(out.features, want, rtol=0, atol=0)

@@ -65,7 +65,8 @@ SECOND_STARTS = ("none", "mirror")
 class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
     with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
-    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor); docs/fit.md gives the A/B.
+    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, no painted views, the L2
+    prior on β); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -88,9 +89,10 @@ class FitConfig:
     its regression (the second start: the view's mirrored regression; ``NBFPipeline.
     fill_view``; the reported init stays the crop's regression). ``fill_loss_drop``: a view
     is eligible only where painting lowers the crop regression's own total loss by more than
-    this, L(reg | F_v) < L(reg | F) − fill_loss_drop (−inf, the default: every view is); a
-    square over body the regression explains raises that loss, one over an occluder that
-    misleads the network lowers it.
+    this, L(reg | F_v) < L(reg | F) − fill_loss_drop (−inf: every view is); a square over
+    body the regression explains raises that loss, one over an occluder that misleads the
+    network lowers it. Both on by default (drop 0.01), with ``betas_weight`` 0: the fit holds
+    β fixed, so the prior on it only moves the choice between starts (docs/fit.md).
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -111,13 +113,13 @@ class FitConfig:
     flip_check: bool = True
     two_hypotheses: bool = False
     second_start: str = "mirror"
-    fill_view: bool = False
+    fill_view: bool = True
     fill_margin: float = 0.008
-    fill_loss_drop: float = -math.inf
+    fill_loss_drop: float = 0.01
     keep_best: bool = True
     angle_limit_weight: float = 1.0
     bend_weight: float = 1e-3
-    betas_weight: float = 1e-3
+    betas_weight: float = 0.0
     gmm_weight: float = 1e-4
     keypoint_weight: float = 0.1
     keypoint_sigma: float = 25.0
@@ -152,7 +154,8 @@ class FitConfig:
 
 
 # the release's fit: lr 0.02, no depth anchor, the flip check
-RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True, second_start="none")
+RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True, second_start="none",
+                        fill_view=False, betas_weight=1e-3)
 
 
 @dataclass(frozen=True)
