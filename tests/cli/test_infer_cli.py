@@ -253,6 +253,29 @@ def test_demo_with_a_checkpoint_runs_the_network(checkpoint, tmp_path, capsys):
     assert sheet.shape[1] == 4 * 320 and sheet.shape[0] > 2 * 320
 
 
+def test_demo_leaves_the_painted_view_out_on_the_cpu_unless_asked(checkpoint, tmp_path,
+                                                                   monkeypatch, capsys):
+    import nbf.loading as loading
+
+    seen = []
+    real = loading.load_pipeline
+
+    def spy(*args, **kwargs):
+        pipe = real(*args, **kwargs)
+        seen.append(pipe.config.fill_view)
+        return pipe
+
+    monkeypatch.setattr(loading, "load_pipeline", spy)
+    for flag, want in ((), False), (("--painted-view", "on"), True), \
+            (("--painted-view", "off"), False):
+        out = tmp_path / f"demo{len(seen)}"
+        assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint),
+                     "--steps-scale", STEPS, "--num", "1", *flag]) == 0
+        assert seen[-1] is want
+        assert json.loads((out / "summary.json").read_text())["settings"]["painted_view"] is want
+        assert ("painted-view search off" in capsys.readouterr().out) is not want
+
+
 def test_demo_without_a_network_says_so_and_uses_oracle_features(tmp_path, monkeypatch, capsys):
     import nbf.model.net as net
 

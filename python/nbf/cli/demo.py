@@ -8,8 +8,9 @@ import argparse
 def _run(args: argparse.Namespace) -> int:
     from nbf.inference.demo import run_demo
 
+    view = None if args.painted_view is None else args.painted_view == "on"
     run_demo(args.out, checkpoint=args.checkpoint, steps_scale=args.steps_scale,
-             num=args.num, device=args.device)
+             num=args.num, device=args.device, painted_view=view)
     return 0
 
 
@@ -24,6 +25,9 @@ def add_parser(subparsers) -> None:
                       help="multiply the fitting steps (default: 0.5 on the CPU for a fast demo, "
                            "1 on a GPU: the release's 40 + 80)")
     demo.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    demo.add_argument("--painted-view", choices=("on", "off"), default=None,
+                      help="the fit's painted-view search (FitConfig.fill_view; default: off "
+                           "on the CPU for a fast demo, on on a GPU)")
     demo.add_argument("--num", type=int, default=None,
                       help="only the first NUM shipped samples (default: all 4)")
     demo.set_defaults(func=_run)

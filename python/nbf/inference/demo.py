@@ -13,10 +13,11 @@ It then shows the fitter alone on ORACLE features: a random feature bank rendere
 person's ground-truth pose (plus noise; the occluder's pixels replaced by clutter), fitted
 from a perturbed ground truth. Every line and picture of that mode is labelled as such.
 
-Speed: on a CPU the fitting schedule is cut by ``DEMO_STEPS_SCALE`` (printed), and the
-image-free references are the shipped means (``nbf.baseline``), not 1,024 fresh draws, so
-that the demo takes a few seconds on two cores; ``--steps-scale 1`` runs the release's 40 + 80
-steps.
+Speed: on a CPU the fitting schedule is cut by ``DEMO_STEPS_SCALE`` and the painted-view
+search (``FitConfig.fill_view``: sixteen more network passes a crop) is left out (both
+printed), and the image-free references are the shipped means (``nbf.baseline``), not 1,024
+fresh draws, so that the demo takes a few seconds on two cores; ``--steps-scale 1
+--painted-view on`` runs what ``nbf fit`` runs.
 """
 
 from __future__ import annotations
@@ -55,10 +56,12 @@ class DemoResult:
 
 def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
              steps_scale: Optional[float] = None, num: Optional[int] = None,
-             device: str = "cpu", log=print) -> DemoResult:
+             device: str = "cpu", painted_view: Optional[bool] = None,
+             log=print) -> DemoResult:
     """Run the demo (module doc); write panels, ``summary.png`` and ``summary.json`` into
-    ``out_dir``. ``checkpoint`` None: the shipped network, else the oracle mode. Every
-    argument is checked (InputError, CheckpointError, OutputError) before any work."""
+    ``out_dir``. ``checkpoint`` None: the shipped network, else the oracle mode.
+    ``painted_view`` None: on, except on the CPU (the network mode's ``FitConfig.fill_view``).
+    Every argument is checked (InputError, CheckpointError, OutputError) before any work."""
     from nbf.data.demo_samples import INDICES, load_samples
     from nbf.errors import InputError, check_device, check_network_file, check_output_folder
     from nbf.model.net import PRETRAINED_PATH
@@ -74,8 +77,10 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
     if checkpoint:
         check_network_file(checkpoint)
     scale = steps_scale
+    on_cpu = str(device).startswith("cpu")
     if scale is None:  # two CPU cores need the cut; a GPU does not
-        scale = DEMO_STEPS_SCALE if str(device).startswith("cpu") else 1.0
+        scale = DEMO_STEPS_SCALE if on_cpu else 1.0
+    view = (not on_cpu) if painted_view is None else bool(painted_view)
     samples = load_samples()[:num]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,7 +91,10 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
             "(--steps-scale 1 for the full schedule)")
     if path.is_file():
         mode, header = "network", f"network {path}"
-        rows, metrics = _network_mode(samples, str(path), scale, device, log)
+        if not view:
+            log("painted-view search off for a fast demo (--painted-view on: what nbf fit "
+                "runs, about 5 s more on two cores)")
+        rows, metrics = _network_mode(samples, str(path), scale, device, view, log)
     else:
         mode = "oracle"
         header = "NO TRAINED NETWORK SHIPPED - ORACLE features (not image inference)"
@@ -100,17 +108,18 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
             "This measures the fitter, not the method. Pass --checkpoint FILE (a network "
             "written by nbf.train.checkpoint.export_pretrained) for real inference.\n")
         rows, metrics = _oracle_mode(samples, scale, log)
-    return _report(samples, metrics, mode, header, rows, out, start, log)
+    settings = dict(steps_scale=scale, painted_view=view if mode == "network" else None)
+    return _report(samples, metrics, mode, header, rows, out, start, settings, log)
 
 
 # ---------------------------------------------------------------------------- the two modes
 
-def _network_mode(samples, path, scale, device, log):
+def _network_mode(samples, path, scale, device, view, log):
     from nbf.inference.images import Crop, run_crops
     from nbf.loading import load_pipeline
     from nbf.inference.panels import fit_panel
 
-    pipe = load_pipeline(path, device, scale)
+    pipe = load_pipeline(path, device, scale, options=(("fill_view", view),))
     crops = [Crop(s["image"], _intrinsics(s["K"]), np.eye(3)[:2], None, f"sample_{n}",
                   "nbf demo sample") for n, s in enumerate(samples)]
     t0 = time.perf_counter()
@@ -280,7 +289,7 @@ def _with_notes(rows, crops, metrics):
     return out
 
 
-def _report(samples, metrics, mode, header, rows, out, start, log) -> DemoResult:
+def _report(samples, metrics, mode, header, rows, out, start, settings, log) -> DemoResult:
     import cv2
 
     from nbf.inference.panels import label
@@ -311,7 +320,7 @@ def _report(samples, metrics, mode, header, rows, out, start, log) -> DemoResult
     seconds = time.perf_counter() - start
     (out / "summary.json").write_text(json.dumps(
         dict(mode=mode, header=header, provenance=samples[0]["provenance"], protocol="standard",
-             units="mm", per_sample=metrics, mean=mean, baseline=baseline,
+             units="mm", settings=settings, per_sample=metrics, mean=mean, baseline=baseline,
              seconds=round(seconds, 1)), indent=1))
     log(f"wrote {summary} and sample_*.png (columns: input | init | fit | occlusion map) "
         f"in {seconds:.1f} s")
