@@ -153,7 +153,7 @@ class FitConfig:
         return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
 
 
-# the release's fit: lr 0.02, no depth anchor, the flip check
+# the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the β prior
 RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True, second_start="none",
                         fill_view=False, betas_weight=1e-3)
 

@@ -93,7 +93,7 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
         mode, header = "network", f"network {path}"
         if not view:
             log("painted-view search off for a fast demo (--painted-view on: what nbf fit "
-                "runs, about 5 s more on two cores)")
+                "runs, about 4 s more on two cores)")
         rows, metrics = _network_mode(samples, str(path), scale, device, view, log)
     else:
         mode = "oracle"
