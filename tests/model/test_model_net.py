@@ -242,3 +242,76 @@ def test_the_context_network_ships_within_40_mb_and_loads_back(tmp_path):
     with torch.no_grad():
         # the same bf16-rounded weights in float32 both ways: equal
         assert torch.equal(back(x).features, ref(x).features)
+
+
+def test_decoder_context_off_keeps_the_shipped_keys_and_on_starts_as_off():
+    """decoder_context off (the default) builds exactly the state-dict keys and shapes of the
+    network without the option (the shipped file's); on, it adds only ``unet.attend.*``, and
+    with its zero-initialised output projections the features equal the off network's."""
+    from dataclasses import replace
+
+    from nbf.model.net import net_config_from_dict
+
+    cfg = NetConfig(feature_dim=8, head_hidden=16, context_layers=1, context_dim=16,
+                    context_heads=2)
+    assert cfg.decoder_context is False
+    torch.manual_seed(7)
+    off = NBFNet(cfg).eval()
+    shapes = {k: tuple(v.shape) for k, v in off.state_dict().items()}
+    # the names the network had before the option: backbone, context, decoder, head
+    assert not any(".attend." in k for k in shapes)
+    on = NBFNet(replace(cfg, decoder_context=True)).eval()
+    extra = set(on.state_dict()) - set(shapes)
+    assert extra and all(k.startswith("unet.attend.") for k in extra)
+    assert {k: tuple(v.shape) for k, v in on.state_dict().items() if k in shapes} == shapes
+    missing, unexpected = on.load_state_dict(off.state_dict(), strict=False)
+    assert set(missing) == extra and not unexpected
+    x = torch.randn(2, 3, 64, 64)
+    with torch.no_grad():
+        # zero output projections: the residual adds exactly 0.0, the same float32 ops run
+        assert torch.equal(on(x).features, off(x).features)
+    # a file of the option's era without the key reads as off; the option round-trips
+    d = {k: v for k, v in cfg.__dict__.items() if k != "decoder_context"}
+    assert net_config_from_dict(d).decoder_context is False
+    with pytest.raises(ValueError, match="decoder_context needs context_layers"):
+        NBFNet(NetConfig(feature_dim=8, head_hidden=16, decoder_context=True))
+
+
+def test_decoder_context_lets_a_stride_4_pixel_see_a_far_corner():
+    """The cross-attention reads every token and no other pixel: a pixel's output depends on
+    the farthest cell's token and not on its neighbour pixels (1 × 1 projections). In the
+    network, with its output projections moved from zero as training does, a stride-4 feature
+    pixel's input-gradient energy in the far corner of the crop grows over the same network
+    with them at zero (the option wired into the forward, its path reaching the corner)."""
+    from nbf.model.context import DecoderContext
+
+    torch.manual_seed(8)
+    m = DecoderContext(8, 16, heads=2, zero_init=False)
+    x = torch.randn(2, 8, 6, 6, requires_grad=True)
+    tokens = torch.randn(2, 9, 16, requires_grad=True)
+    y = m(x, tokens, (3, 3))
+    assert y.shape == x.shape
+    y[:, :, 0, 0].sum().backward()
+    assert tokens.grad[:, -1].abs().sum() > 0
+    assert x.grad[:, :, 0, 0].abs().sum() > 0 and x.grad[:, :, 1:, :].abs().sum() == 0
+    assert x.grad[:, :, 0, 1:].abs().sum() == 0
+    with pytest.raises(ValueError, match="multiple of 4"):
+        DecoderContext(6, 16, heads=2)
+
+    cfg = NetConfig(feature_dim=8, head_hidden=16, context_layers=1, context_dim=16,
+                    context_heads=2, decoder_context=True)
+    torch.manual_seed(9)
+    net = NBFNet(cfg).eval()
+    for m in net.unet.attend:
+        m.out.reset_parameters()
+    image = torch.randn(1, 3, 128, 128, requires_grad=True)
+    out = net(image)
+    assert out.features.shape == (1, 8, 32, 32)
+    out.features[0, :, 0, 0].sum().backward()
+    corner = image.grad[0, :, 96:, 96:].pow(2).sum()
+    image.grad = None
+    for m in net.unet.attend:
+        torch.nn.init.zeros_(m.out.weight)
+        torch.nn.init.zeros_(m.out.bias)
+    net(image).features[0, :, 0, 0].sum().backward()
+    assert image.grad[0, :, 96:, 96:].pow(2).sum() < corner

@@ -83,12 +83,71 @@ class GlobalContext(nn.Module):
         self.up = nn.Linear(dim, channels)
         sinusoidal_position(1, 1, dim)  # checks dim now, not at the first forward
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, C, h, w = x.shape
+    def tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """bottleneck [B, C, h, w] → the normalised tokens [B, h·w, dim] (cells row-major)."""
         t = x.flatten(2).transpose(1, 2)  # B x hw x C
         # a few hundred values, computed each call (no cache for torch.compile to guard on)
-        t = self.down(t) + sinusoidal_position(h, w, self.dim, x.device, t.dtype)
+        t = self.down(t) + sinusoidal_position(*x.shape[-2:], self.dim, x.device, t.dtype)
         for block in self.blocks:
             t = block(t)
-        t = self.up(self.norm(t))
-        return x + t.transpose(1, 2).reshape(B, C, h, w)
+        return self.norm(t)
+
+    def merge(self, x: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """bottleneck [B, C, h, w] + Up(tokens [B, h·w, dim]) → [B, C, h, w]."""
+        return x + self.up(tokens).transpose(1, 2).reshape(x.shape)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.merge(x, self.tokens(x))
+
+
+def sinusoidal_points(y: torch.Tensor, x: torch.Tensor, dim: int) -> torch.Tensor:
+    """[N, dim] position encoding of N points at fractional cell coordinates y, x [N]: the
+    encoding of ``sinusoidal_position`` (which it equals at integer cells)."""
+    if dim % 4:
+        raise ValueError(f"context dim must be a multiple of 4, got {dim}")
+    n = dim // 4
+    freq = POSITION_BASE ** (-torch.arange(n, dtype=torch.float32, device=y.device) / n)
+    r, c = y.float()[:, None] * freq, x.float()[:, None] * freq  # N x n
+    return torch.cat([r.sin(), r.cos(), c.sin(), c.cos()], 1)
+
+
+class DecoderContext(nn.Module):
+    """Cross-attention from a decoder stage's pixels to the context tokens.
+
+    x [B, C, H, W], tokens [B, T, dim] (of an h × w cell grid) → x + Out(Attn(Q, K, V)), with
+    Q = a 1 × 1 projection of x plus the pixel's position in cell units (the tokens carry their
+    cells' encoding from ``GlobalContext``), K, V projections of the tokens, at width C.
+    Through it a stride-4 pixel reads every cell directly, rather than through the chain of
+    upsampling and convolutions whose skips keep its gradient local. ``Out`` starts at zero
+    (``zero_init``): the stage then computes what it did without this module, so a trained
+    network can be grown into this architecture and start where it was."""
+
+    def __init__(self, channels: int, dim: int, heads: int = 4, zero_init: bool = True):
+        super().__init__()
+        if channels % heads or channels % 4:
+            raise ValueError(f"decoder width {channels} is not a multiple of 4 and of {heads} "
+                             "heads")
+        self.heads = heads
+        self.q = nn.Conv2d(channels, channels, 1)
+        self.pos = nn.Linear(channels, channels, bias=False)
+        self.norm = nn.LayerNorm(dim)
+        self.kv = nn.Linear(dim, 2 * channels)
+        self.out = nn.Conv2d(channels, channels, 1)
+        if zero_init:
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor, tokens: torch.Tensor, grid) -> torch.Tensor:
+        B, C, H, W = x.shape
+        h, w = grid
+        # pixel centres in the token grid's cell units (a cell's centre at its integer index)
+        ys = (torch.arange(H, device=x.device) + 0.5) * (h / H) - 0.5
+        xs = (torch.arange(W, device=x.device) + 0.5) * (w / W) - 0.5
+        yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+        pos = self.pos(sinusoidal_points(yy.flatten(), xx.flatten(), C).to(x.dtype))  # HW x C
+        q = self.q(x).flatten(2).transpose(1, 2) + pos  # B x HW x C
+        k, v = self.kv(self.norm(tokens)).chunk(2, dim=-1)  # B x T x C each
+        split = lambda t: t.reshape(B, t.shape[1], self.heads, C // self.heads).transpose(1, 2)  # noqa
+        a = F.scaled_dot_product_attention(split(q), split(k), split(v))  # B x heads x HW x C/h
+        a = a.transpose(2, 3).reshape(B, C, H, W)
+        return x + self.out(a)

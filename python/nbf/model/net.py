@@ -34,6 +34,10 @@ class NetConfig:
         (``nbf.model.context``; 0: none, the convolutional U-Net alone).
     context_dim: token width of the context stage (a multiple of 4 and of context_heads).
     context_heads: attention heads of the context stage.
+    decoder_context: every decoder stage also attends to the context stage's tokens
+        (cross-attention, ``nbf.model.context.DecoderContext``; needs context_layers ≥ 1). Its
+        output projections start at zero, so a network grown from one without it starts
+        computing what that one did.
     """
 
     backbone_depth: int = 18
@@ -47,6 +51,7 @@ class NetConfig:
     context_layers: int = 0
     context_dim: int = 256
     context_heads: int = 8
+    decoder_context: bool = False
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,7 @@ class NBFNet(nn.Module):
         self.use_autocast = True
         self.unet = UNet(config.backbone_depth, config.feature_dim, config.encoder_stages,
                          config.decoder_channels or None, config.context_layers,
-                         config.context_dim, config.context_heads)
+                         config.context_dim, config.context_heads, config.decoder_context)
         maps = (self.unet.bottleneck_channels,) + tuple(self.unet.decoder_channels)
         self.head = IterativeRegressor(maps, config.head_hidden, config.head_iterations,
                                        config.head_grid)

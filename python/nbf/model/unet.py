@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .context import GlobalContext
+from .context import DecoderContext, GlobalContext
 from .resnet import build_resnet, stage_channels
 
 OUTPUT_STRIDE = 4
@@ -49,12 +49,14 @@ class UNet(nn.Module):
     at stride 16; a ResNet-18 then has a quarter of the parameters). decoder_channels: one
     width per decoder stage, deepest first (``encoder_stages − 1`` of them). context_layers:
     transformer blocks of the global-context stage on the bottleneck (0: none), of width
-    ``context_dim`` with ``context_heads`` heads.
+    ``context_dim`` with ``context_heads`` heads. decoder_context: each decoder stage's output
+    also attends to the context tokens (``context.DecoderContext``, zero-initialised; needs
+    context_layers > 0).
     """
 
     def __init__(self, depth: int = 18, feature_dim: int = 64, encoder_stages: int = 4,
                  decoder_channels: Optional[Tuple[int, ...]] = None, context_layers: int = 0,
-                 context_dim: int = 256, context_heads: int = 8):
+                 context_dim: int = 256, context_heads: int = 8, decoder_context: bool = False):
         super().__init__()
         if encoder_stages not in (3, 4):
             raise ValueError(f"encoder_stages must be 3 or 4, got {encoder_stages}")
@@ -62,6 +64,8 @@ class UNet(nn.Module):
             raise ValueError(f"feature_dim must be >= 1, got {feature_dim}")
         if context_layers < 0:
             raise ValueError(f"context_layers must be >= 0, got {context_layers}")
+        if decoder_context and not context_layers:
+            raise ValueError("decoder_context needs context_layers >= 1 (its tokens)")
         n_up = encoder_stages - 1
         decoder_channels = tuple(decoder_channels or (256, 128, 64)[-n_up:])
         if len(decoder_channels) != n_up:
@@ -85,6 +89,12 @@ class UNet(nn.Module):
             stages.append(nn.Sequential(conv_bn_relu(cin + skip, cout), conv_bn_relu(cout, cout)))
             cin = cout
         self.decoder = nn.ModuleList(stages)
+        # only when used, as the context stage: no ``attend.*`` keys otherwise
+        if decoder_context:
+            self.attend = nn.ModuleList(DecoderContext(c, context_dim)
+                                        for c in decoder_channels)
+        else:
+            self.attend = None
         self.decoder_channels = decoder_channels
         self.bottleneck_channels = chans[-1]
         self.head = nn.Conv2d(cin, feature_dim, 1)
@@ -94,16 +104,20 @@ class UNet(nn.Module):
         """Input sides must be multiples of this (the bottleneck's stride)."""
         return 2 ** (self.encoder_stages + 1)
 
-    def encode(self, x: torch.Tensor) -> List[torch.Tensor]:
+    def encode(self, x: torch.Tensor) -> Tuple[List[torch.Tensor], Optional[torch.Tensor]]:
+        """image → (the encoder stages' outputs, shallowest first, the deepest after the
+        context stage; the context tokens [B, h·w, context_dim], None without a context)."""
         b = self.backbone
         x = b.maxpool(b.relu(b.bn1(b.conv1(x))))
         skips = []
         for layer in (b.layer1, b.layer2, b.layer3, b.layer4)[:self.encoder_stages]:
             x = layer(x)
             skips.append(x)
+        tokens = None
         if self.context is not None:
-            skips[-1] = self.context(skips[-1])
-        return skips
+            tokens = self.context.tokens(skips[-1])
+            skips[-1] = self.context.merge(skips[-1], tokens)
+        return skips, tokens
 
     def forward(self, image: torch.Tensor) -> UNetOutput:
         """image [B, 3, H, W] (H, W multiples of ``input_multiple``) → UNetOutput."""
@@ -111,12 +125,15 @@ class UNet(nn.Module):
         if image.dim() != 4 or image.shape[1] != 3 or image.shape[2] % m or image.shape[3] % m:
             raise ValueError(f"image must have shape (B, 3, H, W) with H, W multiples of {m}, "
                              f"got {tuple(image.shape)}")
-        skips = self.encode(image)
+        skips, tokens = self.encode(image)
         x = skips[-1]
+        grid = x.shape[-2:]
         outs = []
-        for stage, skip in zip(self.decoder, reversed(skips[:-1])):
+        for i, (stage, skip) in enumerate(zip(self.decoder, reversed(skips[:-1]))):
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = stage(torch.cat([x, skip], dim=1))
+            if self.attend is not None:
+                x = self.attend[i](x, tokens, grid)
             outs.append(x)
         feats = F.normalize(self.head(x).float(), dim=1)
         return UNetOutput(features=feats, decoder=tuple(outs), bottleneck=skips[-1])
