@@ -147,7 +147,10 @@ class DecoderContext(nn.Module):
         pos = self.pos(sinusoidal_points(yy.flatten(), xx.flatten(), C).to(x.dtype))  # HW x C
         q = self.q(x).flatten(2).transpose(1, 2) + pos  # B x HW x C
         k, v = self.kv(self.norm(tokens)).chunk(2, dim=-1)  # B x T x C each
-        split = lambda t: t.reshape(B, t.shape[1], self.heads, C // self.heads).transpose(1, 2)  # noqa
+        # contiguous: the CPU's fused attention kernel takes no strided inputs (its fallback,
+        # softmax and matmuls, is 5x slower at stride 4)
+        split = lambda t: t.reshape(B, t.shape[1], self.heads, C // self.heads).transpose(1, 2) \
+            .contiguous()  # noqa: E731
         a = F.scaled_dot_product_attention(split(q), split(k), split(v))  # B x heads x HW x C/h
         a = a.transpose(2, 3).reshape(B, C, H, W)
         return x + self.out(a)
