@@ -21,6 +21,9 @@ start from the same weights):
   read it are left in place, so the parameter count is the shipped one's).
 * ``gate4_8``: the stride-4 and stride-8 skips multiplied by 0.25.
 * ``attend_noskip4``: ``attend`` and ``noskip4`` together.
+* ``attend_sharp_out3``: ``attend_sharp`` with the output projections ×3 (a branch training
+  has grown).
+* ``attend_sharp_gate4_8``: ``attend_sharp`` and ``gate4_8`` together.
 
 For each it also counts parameters, the bf16 file size (the shipped file's plus two bytes per
 added parameter) and times the CPU forward (batch 1 and 4, eval, no gradient, median of 3 after
@@ -58,7 +61,8 @@ from nbf.nbv.labels import feature_labels
 from nbf.train.config import load_config
 
 SHIPPED_FILE_MB = PRETRAINED_PATH.stat().st_size / 1e6
-VARIANTS = ("base", "attend", "attend_sharp", "add", "noskip4", "gate4_8", "attend_noskip4")
+VARIANTS = ("base", "attend", "attend_sharp", "add", "noskip4", "gate4_8", "attend_noskip4",
+            "attend_sharp_out3", "attend_sharp_gate4_8")
 SHARP = 30.0
 
 
@@ -104,10 +108,14 @@ def build(name: str, cfg):
         torch.manual_seed(1)
         for m in net.unet.attend:
             m.out.reset_parameters()
-            if name == "attend_sharp":
+            if name.startswith("attend_sharp"):
                 sharpen(m)
+            if name == "attend_sharp_out3":
+                with torch.no_grad():
+                    m.out.weight.mul_(3.0)
     skip_scale = {"noskip4": {4: 0.0}, "attend_noskip4": {4: 0.0},
-                  "gate4_8": {4: 0.25, 8: 0.25}}.get(name, {})
+                  "gate4_8": {4: 0.25, 8: 0.25},
+                  "attend_sharp_gate4_8": {4: 0.25, 8: 0.25}}.get(name, {})
     add = None
     if name == "add":
         torch.manual_seed(1)
@@ -117,17 +125,52 @@ def build(name: str, cfg):
     return net
 
 
-def forward_ms(net, batch: int, repeats: int = 3) -> float:
+def forward_ms(net, batch: int, repeats: int = 3, clock=time.perf_counter) -> float:
     x = torch.randn(batch, 3, E.CROP, E.CROP)
     net.eval()
     with torch.no_grad():
         net(x)
         t = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0 = clock()
             net(x)
-            t.append(time.perf_counter() - t0)
+            t.append(clock() - t0)
     return 1000 * float(np.median(t))
+
+
+def timing(args, names) -> None:
+    """CPU forward times of ``names``, interleaved so that a busy machine slows all alike."""
+    cfg = load_config(args.config).model
+    nets = {n: build(n, cfg).eval() for n in names}
+    times = {n: {"1": [], "4": []} for n in names}
+    cpu = {n: {"1": [], "4": []} for n in names}
+    for _ in range(args.rounds):
+        for n, net in nets.items():
+            for b in (1, 4):
+                times[n][str(b)].append(forward_ms(net, b))
+    # the CPU time of one thread: what a shared machine's load disturbs least
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    for _ in range(args.rounds):
+        for n, net in nets.items():
+            for b in (1, 4):
+                cpu[n][str(b)].append(forward_ms(net, b, clock=time.process_time))
+    torch.set_num_threads(threads)
+    out = Path(args.out)
+    report = json.loads(out.read_text()) if out.is_file() else {}
+    report["timing"] = {"threads": torch.get_num_threads(), "rounds": args.rounds,
+                        "note": "median of rounds, each the median of 3 forwards after a "
+                        "warm-up; eval, no gradient, 320-px crops, float32",
+                        "forward_ms": {n: {b: float(np.median(v)) for b, v in t.items()}
+                                       for n, t in times.items()},
+                        "all_ms": times,
+                        "one_thread_cpu_ms": {n: {b: float(np.median(v)) for b, v in t.items()}
+                                              for n, t in cpu.items()}}
+    out.write_text(json.dumps(report, indent=1) + "\n")
+    for n, t in report["timing"]["forward_ms"].items():
+        c = report["timing"]["one_thread_cpu_ms"][n]
+        print(f"{n:<22} batch 1 {t['1']:7.1f} ms, batch 4 {t['4']:7.1f} ms (wall); one "
+              f"thread's CPU time {c['1']:7.1f}, {c['4']:7.1f} ms")
 
 
 def main() -> None:
@@ -140,9 +183,14 @@ def main() -> None:
     p.add_argument("--calib", type=int, default=16)
     p.add_argument("--config", default="python/nbf/model/assets/nbf_net_context_train.toml")
     p.add_argument("--no-timing", action="store_true")
+    p.add_argument("--timing-only", action="store_true", help="only the CPU forward times, "
+                   "the variants interleaved over --rounds rounds (medians kept)")
+    p.add_argument("--rounds", type=int, default=3)
     args = p.parse_args()
     warnings.filterwarnings("ignore", category=RuntimeWarning)
     names = [x for x in args.only.split(",") if x] or list(VARIANTS)
+    if args.timing_only:
+        return timing(args, names)
     nbv = NeuralBodyVolume.from_settings(load_template(), read_pretrained()["nbv"])
     clean = PipelineConfig(crop_size=E.CROP)
     test = SynthPeople(SynthConfig(num_samples=args.images, seed=1000, population="test",
