@@ -315,3 +315,20 @@ def test_decoder_context_lets_a_stride_4_pixel_see_a_far_corner():
         torch.nn.init.zeros_(m.out.bias)
     net(image).features[0, :, 0, 0].sum().backward()
     assert image.grad[0, :, 96:, 96:].pow(2).sum() < corner
+
+
+def test_the_decoder_context_network_traces_as_one_graph():
+    """The GPU run compiles the network (``compile = true``): with decoder_context on it must
+    trace without a graph break and compute what eager does."""
+    torch.manual_seed(10)
+    net = NBFNet(NetConfig(feature_dim=8, head_hidden=16, head_grid=2, context_layers=1,
+                           context_dim=16, context_heads=2, decoder_context=True))
+    for m in net.unet.attend:
+        m.out.reset_parameters()  # a live branch, as after training
+    x = torch.randn(2, 3, 64, 64)
+    ref = net(x)
+    out = torch.compile(net, backend="aot_eager", fullgraph=True, dynamic=False)(x)
+    # the same float32 operations, traced: equal to rounding (BatchNorm in train mode)
+    assert torch.allclose(out.features, ref.features, atol=1e-5)
+    out.features.sum().backward()
+    assert net.unet.attend[-1].out.weight.grad is not None
