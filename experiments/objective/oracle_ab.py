@@ -3,7 +3,7 @@ network's init: the truth probe's two questions (experiments/truth_probe.py --or
 the network's init and the labels computed once and cached, so that each arm costs its fits only.
 
 Arms are ``NAME=KEY=VALUE,KEY=VALUE`` with FitConfig fields (as ``--fit-option``), the stage
-lengths (``steps=40+80``) or a named schedule (``schedule=transl``), the
+lengths (``steps=40+80``; ``tsteps=40+80``: ``TRANSL_STAGES``' parameters) or a named schedule (``schedule=transl``), the
 orientation scheme (``scheme=depth|paper|release``, ``bins=O``), ``bg=image`` (the background
 scored against a per-image estimate, the mean feature outside the init's kernel box dilated by
 4 feature pixels, for both fits) and ``features=network`` (the
@@ -82,6 +82,10 @@ def parse_arm(text: str):
             a, b = (int(x) for x in v.split("+"))
             opts["stages"] = (Stage(a, RELEASE_STAGES[0].params),
                               Stage(b, RELEASE_STAGES[1].params))
+        elif k == "tsteps":  # the same with the translation free in stage 2 (TRANSL_STAGES)
+            a, b = (int(x) for x in v.split("+"))
+            opts["stages"] = (Stage(a, FIT_SCHEDULES["transl"][0].params),
+                              Stage(b, FIT_SCHEDULES["transl"][1].params))
         elif k == "schedule":
             opts["stages"] = FIT_SCHEDULES[v]
         elif k == "bg":  # bg=image: the per-image background (image_background)
