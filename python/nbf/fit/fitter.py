@@ -79,11 +79,6 @@ class FitConfig:
     is flat (docs/fit.md). ``depth_anchor_weight`` × Σ_l (l_z − l_z⁰)² over the nine limbs'
     unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
     features barely see, the limbs' depth, and leaves the rest free.
-    ``explore_fraction`` (0: off): the first such share of each stage's steps moves at
-    ``explore_lr`` with the depth anchor at ``explore_depth_anchor``; the trace and the best
-    iterate score every step with ``depth_anchor_weight``. ``depth_anchor_sigma`` (0: the
-    quadratic anchor): each limb's term σ² d² / (σ² + d²), d = l_z − l_z⁰, which holds a small
-    depth change as d² does and charges a large one at most σ².
     ``second_start``: what the pipeline passes the fitter as a second start
     (``SECOND_STARTS``; default "mirror", docs/fit.md; not with ``two_hypotheses``, which
     fits the init's flip as the second row instead; the fitter itself fits whatever
@@ -131,10 +126,6 @@ class FitConfig:
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
     depth_anchor_weight: float = 0.05
-    explore_fraction: float = 0.0
-    explore_lr: float = 0.01
-    explore_depth_anchor: float = 0.005
-    depth_anchor_sigma: float = 0.0
     cuda_graph: bool = True
     compile: bool = False
 
@@ -147,11 +138,6 @@ class FitConfig:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 <= self.explore_fraction <= 1.0:
-            raise ValueError(f"explore_fraction must be in [0, 1], got {self.explore_fraction}")
-        if not self.explore_lr > 0 or not self.explore_depth_anchor >= 0:
-            raise ValueError(f"explore_lr must be > 0 and explore_depth_anchor >= 0, got "
-                             f"{self.explore_lr} and {self.explore_depth_anchor}")
         if math.isnan(self.fill_loss_drop) or self.fill_loss_drop == math.inf:
             raise ValueError(f"fill_loss_drop must be a number or -inf, got {self.fill_loss_drop}")
         if self.second_start not in SECOND_STARTS:
@@ -217,9 +203,6 @@ class _State:
         self.active = z(max(T, 1), num_params)
         self.reset = z(max(T, 1))
         self.stage_step = torch.ones(max(T, 1), device=device, dtype=dtype)
-        # step t's learning rate and depth-anchor weight (the explore phase's or the config's)
-        self.lr = z(max(T, 1))
-        self.depth_weight = z(max(T, 1))
         self.observed = z(Be, h, w, D)
         self.s_bg = z(Be, h, w)
         self.intrinsics = z(Be, 4)
@@ -252,7 +235,6 @@ class Fitter:
         self.limits = P.angle_limits_radians(dt, dev)
         self._states: dict = {}
         self._opt = [_PARAM_INDEX[n] for n in config.optimised]  # indices of PARAM_NAMES
-        self._explore = config.explore_fraction > 0
         # the step's two halves; _evaluate (flip check, outputs: a few calls a fit) stays eager
         self._step_objective, self._step_update = self.step_loss, self._update
         if config.compile:
@@ -265,11 +247,10 @@ class Fitter:
     # ------------------------------------------------------------------ objective
 
     def objective(self, go6, bp6, transl, betas, observed, s_bg, intrinsics, keypoints=None,
-                  robust: Optional[bool] = None, anchor=None, depth_weight=None):
+                  robust: Optional[bool] = None, anchor=None):
         """Total loss [B] and the likelihood output at 6D parameters (module doc); anchor:
         the starting point (go6, bp6, limb depth components [B, 9]) the anchor priors pull
-        toward (None: no anchor); depth_weight: a tensor [1] in place of
-        ``depth_anchor_weight`` (the step's, during the explore phase)."""
+        toward (None: no anchor)."""
         cfg = self.config
         mark = self.timer or (lambda name: None)
         go, bp = rot6d_to_matrix(go6), rot6d_to_matrix(bp6)
@@ -298,37 +279,18 @@ class Fitter:
         if anchor is not None and cfg.anchor_pose_weight:
             total = total + cfg.anchor_pose_weight * P.rotation_anchor_prior(
                 bp, rot6d_to_matrix(anchor[1]))
-        if anchor is not None and depth_weight is not None:
-            total = total + depth_weight * self._depth_term(out, anchor)
-        elif anchor is not None and cfg.depth_anchor_weight:
-            total = total + cfg.depth_anchor_weight * self._depth_term(out, anchor)
+        if anchor is not None and cfg.depth_anchor_weight:
+            total = total + cfg.depth_anchor_weight * P.limb_depth_prior(out.limb_directions,
+                                                                         anchor[2])
         mark("prior")
         return total, lk, out
 
-    def _depth_term(self, out, anchor) -> torch.Tensor:
-        """The depth anchor's sum over limbs [B]: Σ_l d_l², d_l = l_z − l_z⁰, or with
-        ``depth_anchor_sigma`` σ > 0 Σ_l σ² d_l² / (σ² + d_l²) (d_l² for |d_l| ≪ σ, at most σ²)."""
-        sigma = self.config.depth_anchor_sigma
-        if not sigma:
-            return P.limb_depth_prior(out.limb_directions, anchor[2])
-        d2 = (out.limb_directions[..., 2] - anchor[2]).pow(2)
-        return (sigma * sigma * d2 / (sigma * sigma + d2)).sum(-1)
-
-    def step_loss(self, *args, depth_weight=None, **kwargs) -> torch.Tensor:
+    def step_loss(self, *args, **kwargs) -> torch.Tensor:
         """``objective``'s total loss [B] alone: what a step differentiates. Compiled, its graph
         then has one output; with the likelihood's maps and the posed volume as outputs too,
         autograd would hand the compiled backward a zero gradient for each of them (a fill of
-        the [B, h, w, O·D + O] render among them), and the backward would read them all.
-        With ``depth_weight`` (a tensor [1]) the output is [2, B]: the loss with that depth
-        anchor weight (what the step differentiates) and with ``depth_anchor_weight`` (what
-        the trace and the best iterate score)."""
-        if depth_weight is None:
-            return self.objective(*args, **kwargs)[0]
-        total, _, out = self.objective(*args, depth_weight=depth_weight, **kwargs)
-        anchor = kwargs["anchor"]
-        scored = total + (self.config.depth_anchor_weight - depth_weight) * self._depth_term(
-            out, anchor)
-        return torch.stack([total, scored])
+        the [B, h, w, O·D + O] render among them), and the backward would read them all."""
+        return self.objective(*args, **kwargs)[0]
 
     # ------------------------------------------------------------------ one step
 
@@ -338,18 +300,11 @@ class Fitter:
         mark("start")
         opt = self._opt
         params = [p.requires_grad_(i in opt) for i, p in enumerate(s.params)]
-        if self._explore:  # the step's own depth-anchor weight; the trace scores the config's
-            both = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
-                                        anchor=s.anchor,
-                                        depth_weight=s.depth_weight.index_select(0, s.t))
-            loss, scored = both[0], both[1]
-        else:
-            loss = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
-                                        anchor=s.anchor)
-            scored = loss
+        loss = self._step_objective(*params, s.observed, s.s_bg, s.intrinsics, s.keypoints,
+                                    anchor=s.anchor)
         grads = torch.autograd.grad(loss.sum(), [params[i] for i in opt])
         mark("backward")
-        self._step_update(s, scored.detach(), grads)
+        self._step_update(s, loss.detach(), grads)
         mark("optimizer")
 
     def _update(self, s: _State, loss: torch.Tensor, grads) -> None:
@@ -366,14 +321,13 @@ class Fitter:
             active = s.active.index_select(0, s.t)[0]
             keep = 1.0 - s.reset.index_select(0, s.t)
             n = s.stage_step.index_select(0, s.t)
-            lr = s.lr.index_select(0, s.t)
             c1, c2 = 1.0 - torch.pow(b1, n), 1.0 - torch.pow(b2, n)
             for i, g in zip(self._opt, grads):
                 p, m, v = s.params[i], s.m[i], s.v[i]
                 m.mul_(keep * b1).add_(g, alpha=1.0 - b1)
                 v.mul_(keep * b2).addcmul_(g, g, value=1.0 - b2)
                 step = (m / c1) / ((v / c2).sqrt() + cfg.adam_eps)
-                p.sub_((lr * active[i]) * step)
+                p.sub_(cfg.lr * active[i] * step)
             s.t.add_(1)
 
     # ------------------------------------------------------------------ fit
@@ -390,24 +344,20 @@ class Fitter:
     def _fill_schedule(self, s: _State) -> None:
         """The device-side tables: which parameters move at step t, whether t starts a stage
         (fresh Adam moments, as a new optimiser per stage would have) and t's step within it."""
-        cfg = self.config
-        active, reset, stage_step, lr, dw = (torch.zeros_like(x, device="cpu") for x in (
-            s.active, s.reset, s.stage_step, s.lr, s.depth_weight))
+        active, reset, stage_step = (torch.zeros_like(x, device="cpu")
+                                     for x in (s.active, s.reset, s.stage_step))
         t = 0
-        for stage in cfg.stages:
-            explore = int(round(cfg.explore_fraction * stage.steps))
+        for stage in self.config.stages:
             for k in range(stage.steps):
                 for name in stage.params:
                     active[t, _PARAM_INDEX[name]] = 1.0
                 reset[t] = 1.0 if k == 0 else 0.0
                 stage_step[t] = k + 1
-                lr[t] = cfg.explore_lr if k < explore else cfg.lr
-                dw[t] = cfg.explore_depth_anchor if k < explore else cfg.depth_anchor_weight
                 t += 1
         stage_step[t:] = 1.0
-        for dst, src in zip((s.active, s.reset, s.stage_step, s.lr, s.depth_weight),
-                            (active, reset, stage_step, lr, dw)):
-            dst.copy_(src)
+        s.active.copy_(active)
+        s.reset.copy_(reset)
+        s.stage_step.copy_(stage_step)
 
     def _reset(self, s: _State, init: list) -> None:
         with torch.no_grad():
