@@ -155,6 +155,21 @@ def test_fill_view_takes_the_view_of_largest_margin(pipeline):
     assert view.tolist() == want.tolist() and (view == -1).any() and (view >= 0).any()
     for b, v in enumerate(view.tolist()):
         torch.testing.assert_close(got[b], images[b] if v < 0 else views[v][b], rtol=0, atol=0)
+    # the search keeps each sample's chosen view's regression and features: what a second
+    # pass of the network over the chosen crops gives (the crop's own where none is taken).
+    # Each sample went through the network in another batch there (rows of other views):
+    # float32 rounding of batch-dependent kernels only, far below the features' unit norm
+    _, feats = pipeline.regress(images, K)
+    out, again, start, kept = _with(pipeline, fill_margin=threshold,
+                                    fill_loss_drop=-math.inf)._search_views(images, K, reg, feats)
+    assert torch.equal(out, got) and again.tolist() == view.tolist()
+    second, second_feats = pipeline.regress(got, K)
+    torch.testing.assert_close(kept, second_feats, rtol=0, atol=1e-5)
+    for name in ("global_orient", "body_pose", "betas", "transl", "joints", "joints_lsp"):
+        torch.testing.assert_close(getattr(start, name), getattr(second, name), rtol=0,
+                                   atol=1e-5)
+    for b in (view < 0).nonzero().flatten().tolist():  # untaken: the crop's own, exactly
+        assert torch.equal(kept[b], feats[b]) and torch.equal(start.transl[b], reg.transl[b])
 
 
 def test_fill_loss_drop_keeps_views_that_lower_the_crop_regressions_loss(pipeline):

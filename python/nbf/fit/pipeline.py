@@ -11,6 +11,7 @@ the fitter works in the feature map's camera (``feature_map_intrinsics``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -121,8 +122,7 @@ class NBFPipeline:
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
         start, view = reg, None
         if self.config.fill_view:
-            images, view = self.fill_view(images, crop_intrinsics, reg, feats)
-            start, feats = self.regress(images, crop_intrinsics)
+            images, view, start, feats = self._search_views(images, crop_intrinsics, reg, feats)
         second = None
         # two_hypotheses already fits a second row per sample (the init's flip): it replaces
         # the mirrored start
@@ -153,6 +153,18 @@ class NBFPipeline:
         regression's loss, L(reg | F_v) < L(reg | F) − fill_loss_drop: removed evidence the
         regression explained raises it (a clean crop's body), a misleading occluder's
         features lower it once painted over."""
+        if features is None and math.isfinite(self.config.fill_loss_drop):
+            features = self.regress(images, crop_intrinsics)[1]
+        out, view, _, _ = self._search_views(images, crop_intrinsics, reg, features)
+        return out, view
+
+    @torch.no_grad()
+    def _search_views(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
+                      reg: Regression, features: Optional[torch.Tensor]
+                      ) -> tuple[torch.Tensor, torch.Tensor, Regression, torch.Tensor]:
+        """``fill_view``'s search, which also keeps each sample's chosen view's regression
+        and feature map (the crop's own, ``reg`` and ``features``, where no view is taken), so
+        that the fit needs no second pass of the network over the chosen views."""
         S = images.shape[-1]
         side = round(FILL_SIDE * S)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
@@ -162,9 +174,8 @@ class NBFPipeline:
         view = torch.full((B,), -1, dtype=torch.long, device=images.device)
         drop = self.config.fill_loss_drop
         if math.isfinite(drop):
-            if features is None:
-                features = self.regress(images, crop_intrinsics)[1]
             ceiling = self.fitter.start_loss(features, K, *pose) - drop
+        kept = _fields(reg) if features is None else dict(_fields(reg), features=features)
         corners = torch.linspace(0, S - side, FILL_GRID).round().long().tolist()
         for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
             painted = images.clone()
@@ -178,13 +189,18 @@ class NBFPipeline:
                 better &= held < ceiling
             best = torch.where(better, margin, best)
             view = torch.where(better, torch.full_like(view, v), view)
+            if "features" in kept:  # (without: only the crops and views are wanted)
+                new = dict(_fields(r), features=f)
+                kept = {k: torch.where(better.view(-1, *([1] * (t.dim() - 1))), new[k], t)
+                        for k, t in kept.items()}
         out = images.clone()
         for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
             hit = (view == v).view(-1, 1, 1, 1)
             out[:, :, y:y + side, x:x + side] = torch.where(
                 hit, torch.zeros((), dtype=out.dtype, device=out.device),
                 out[:, :, y:y + side, x:x + side])
-        return out, view
+        feats = kept.pop("features", None)
+        return out, view, Regression(**kept), feats
 
     @torch.no_grad()
     def mirrored_regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor
@@ -210,6 +226,11 @@ class NBFPipeline:
                                 transl=transl)
         return Regression(global_orient=go, body_pose=bp, betas=r.betas, transl=transl,
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
+
+
+def _fields(reg: Regression) -> dict:
+    """A Regression's tensors by field name (no copies, unlike ``dataclasses.asdict``)."""
+    return {f.name: getattr(reg, f.name) for f in dataclasses.fields(reg)}
 
 
 def _check_inputs(images: torch.Tensor, crop_intrinsics: torch.Tensor) -> None:
