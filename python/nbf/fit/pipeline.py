@@ -161,10 +161,12 @@ class NBFPipeline:
     @torch.no_grad()
     def _search_views(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
                       reg: Regression, features: Optional[torch.Tensor]
-                      ) -> tuple[torch.Tensor, torch.Tensor, Regression, torch.Tensor]:
+                      ) -> tuple[torch.Tensor, torch.Tensor, Optional[Regression],
+                                 Optional[torch.Tensor]]:
         """``fill_view``'s search, which also keeps each sample's chosen view's regression
         and feature map (the crop's own, ``reg`` and ``features``, where no view is taken), so
-        that the fit needs no second pass of the network over the chosen views."""
+        that the fit needs no second pass of the network over the chosen views; without
+        ``features`` (only the crops and views wanted) those two are None."""
         S = images.shape[-1]
         side = round(FILL_SIDE * S)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
@@ -175,7 +177,7 @@ class NBFPipeline:
         drop = self.config.fill_loss_drop
         if math.isfinite(drop):
             ceiling = self.fitter.start_loss(features, K, *pose) - drop
-        kept = _fields(reg) if features is None else dict(_fields(reg), features=features)
+        kept = None if features is None else dict(_fields(reg), features=features)
         corners = torch.linspace(0, S - side, FILL_GRID).round().long().tolist()
         for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
             painted = images.clone()
@@ -189,7 +191,7 @@ class NBFPipeline:
                 better &= held < ceiling
             best = torch.where(better, margin, best)
             view = torch.where(better, torch.full_like(view, v), view)
-            if "features" in kept:  # (without: only the crops and views are wanted)
+            if kept is not None:
                 new = dict(_fields(r), features=f)
                 kept = {k: torch.where(better.view(-1, *([1] * (t.dim() - 1))), new[k], t)
                         for k, t in kept.items()}
@@ -199,7 +201,9 @@ class NBFPipeline:
             out[:, :, y:y + side, x:x + side] = torch.where(
                 hit, torch.zeros((), dtype=out.dtype, device=out.device),
                 out[:, :, y:y + side, x:x + side])
-        feats = kept.pop("features", None)
+        if kept is None:
+            return out, view, None, None
+        feats = kept.pop("features")
         return out, view, Regression(**kept), feats
 
     @torch.no_grad()
