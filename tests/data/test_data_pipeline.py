@@ -242,3 +242,24 @@ def test_crop_camera_property(rotation, flip, box, cx, cy, fx, aspect, seed):
     # K' is stored in float32: relative 1e-7 of coordinates up to ~1e4 px → 1e-2 px worst case
     assert np.allclose(uvc[:, :2] / uvc[:, 2:], want, atol=2e-2)
     assert np.allclose(Xc[:, 2], X[:, 2])  # depth is untouched by in-plane rotation and flip
+
+
+def test_random_patch_placement():
+    from nbf.data.occlusion import random_patch
+
+    S, n = 320, 4000
+    uni = [random_patch(np.random.default_rng(i), S, (50, 50)) for i in range(n)]
+    cen = [random_patch(np.random.default_rng(i), S, (50, 50), "centre") for i in range(n)]
+    cu = np.array([[p.x + 25, p.y + 25] for p in uni], float)
+    cc = np.array([[p.x + 25, p.y + 25] for p in cen], float)
+    # uniform on [0, 320]: sd 320 / sqrt(12) = 92.4; centre: normal sd 53.3 clipped (the clip
+    # trims 0.3 % of draws); with 4,000 draws the sample sd is within ~3 % of its value
+    assert np.all((cu >= 0) & (cu <= S)) and np.all((cc >= 0) & (cc <= S))
+    assert abs(cu.std(0) - 92.4).max() < 5 and abs(cc.std(0) - 53.3).max() < 3
+    assert abs(cc.mean(0) - 160).max() < 4  # the mean's standard error is 0.84 px
+    # the share of centres within 80 px of the crop's centre: 1.5 sd, 87 % in each axis
+    near = (np.abs(cc - 160) < 80).all(1).mean()
+    assert 0.72 < near < 0.80 and (np.abs(cu - 160) < 80).all(1).mean() < 0.3
+    with pytest.raises(ValueError, match="placement"):
+        random_patch(np.random.default_rng(0), S, (50, 50), "joints")
+

@@ -355,14 +355,15 @@ def test_the_engine_checks_the_compiled_rasterizer_once(monkeypatch):
     assert torch.equal(out["surface_map"], ref["surface_map"])
 
 
-def test_gpu_engine_pastes_the_occlusion_patches_as_the_cpu_engine():
+@pytest.mark.parametrize("placement", ["uniform", "centre"])
+def test_gpu_engine_pastes_the_occlusion_patches_as_the_cpu_engine(placement):
     # every crop gets a textured square (some cut by the border); the engine pastes them all
     # in one pass, each resized to its own side: the CPU engine's pipeline is the reference
     from nbf.data.occlusion import OcclusionConfig
 
     cfg = _config(occluder_prob=0.0, pipeline=PipelineConfig(
         crop_size=S, augment=AugmentConfig(), normalize=False,
-        occlusion=OcclusionConfig(prob=1.0, size_range=(20, 60))))
+        occlusion=OcclusionConfig(prob=1.0, size_range=(20, 60), placement=placement)))
     cpu, gpu = SynthPeople(cfg), SynthPeopleGPU(cfg, "cpu")
     idx = [0, 3, 8, 11]
     plan = gpu.plan(idx)

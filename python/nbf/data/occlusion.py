@@ -108,15 +108,26 @@ def advocc_patches(patch_ref: int, crop_size: int, stride_ref: int = ADVOCC_STRI
 @dataclass(frozen=True)
 class OcclusionConfig:
     """Random occlusion during training / synthetic data: with probability ``prob`` a square
-    patch of side uniform in ``size_range`` (crop pixels) at a uniform position (its centre
-    anywhere in the crop)."""
+    patch of side uniform in ``size_range`` (crop pixels). ``placement`` says where its centre
+    falls: "uniform", anywhere in the crop; "centre", normal about the crop's centre (where the
+    person is) with a standard deviation of a sixth of the side, clipped to the crop, so most
+    patches cover the body as the AdvOcc search's worst positions do."""
 
     prob: float = 0.0
     size_range: Tuple[int, int] = (40, 120)
+    placement: str = "uniform"
+
+
+PATCH_PLACEMENTS = ("uniform", "centre")
 
 
 def random_patch(rng: np.random.Generator, crop_size: int,
-                 size_range: Tuple[int, int]) -> Patch:
+                 size_range: Tuple[int, int], placement: str = "uniform") -> Patch:
     size = int(rng.integers(size_range[0], size_range[1] + 1))
-    cx, cy = rng.uniform(0, crop_size, size=2)
+    if placement == "uniform":
+        cx, cy = rng.uniform(0, crop_size, size=2)
+    elif placement == "centre":
+        cx, cy = np.clip(rng.normal(crop_size / 2.0, crop_size / 6.0, size=2), 0, crop_size)
+    else:
+        raise ValueError(f"placement must be one of {PATCH_PLACEMENTS}, got {placement!r}")
     return Patch(int(round(cx - size / 2)), int(round(cy - size / 2)), size)

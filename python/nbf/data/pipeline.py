@@ -262,7 +262,8 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
 
     if patch is None and rng is not None and config.occlusion.prob > 0 \
             and rng.uniform() < config.occlusion.prob:
-        patch = random_patch(rng, S, config.occlusion.size_range)
+        patch = random_patch(rng, S, config.occlusion.size_range,
+                             config.occlusion.placement)
     occ = out["occlusion_mask"]
     if patch is not None:
         if textures is None:

@@ -301,7 +301,7 @@ class SynthPeopleGPU:
         patch = _NO_PATCH
         patch_tex = _NO_TEX
         if pc.occlusion.prob > 0 and rng.uniform() < pc.occlusion.prob:
-            p = random_patch(rng, S, pc.occlusion.size_range)
+            p = random_patch(rng, S, pc.occlusion.size_range, pc.occlusion.placement)
             patch = (p.x, p.y, p.size)
             patch_tex = self._draws.window(rng, p.size, p.size)
         # the affine's inverse, the crop camera and the 3D map: in plan(), per batch

@@ -54,6 +54,8 @@ class DataSettings:
     patch_prob, patch_size: probability of a textured square occluder pasted on the crop after
         augmentation (the AdvOcc protocol's kind of occluder) and the range of its side in
         crop pixels (synthetic source only; 0: none).
+    patch_placement: where the patch's centre falls: "uniform" (anywhere in the crop) or
+        "centre" (normal about the crop's centre, sd a sixth of the side: mostly on the body).
     augment: flip / scale / rotation / colour augmentation.
     workers: DataLoader worker processes per rank (0: load in the training process).
     prefetch: batches each worker prepares ahead.
@@ -71,6 +73,7 @@ class DataSettings:
     occluder_prob: float = 0.25
     patch_prob: float = 0.0
     patch_size: Tuple[int, ...] = (40, 120)
+    patch_placement: str = "uniform"
     augment: bool = True
     workers: int = 4
     prefetch: int = 4
@@ -216,6 +219,7 @@ class TrainConfig:
                                  or not 1 <= d.patch_size[0] <= d.patch_size[1] <= d.crop_size):
             raise ConfigError(f"data.patch_size must be [low, high] with 1 <= low <= high <= "
                               f"data.crop_size, got {list(d.patch_size)}")
+        _check_choice("data.patch_placement", d.patch_placement, ("uniform", "centre"))
         if d.patch_prob > 0 and d.source != "synth":
             raise ConfigError("data.patch_prob > 0 draws the patches' textures from the synthetic "
                               "engine: it needs data.source = 'synth'")

@@ -24,7 +24,8 @@ def build_dataset(cfg: DataSettings) -> Dataset:
 
     pipeline = PipelineConfig(crop_size=cfg.crop_size,
                               augment=AugmentConfig() if cfg.augment else None,
-                              occlusion=OcclusionConfig(cfg.patch_prob, tuple(cfg.patch_size)))
+                              occlusion=OcclusionConfig(cfg.patch_prob, tuple(cfg.patch_size),
+                                                        cfg.patch_placement))
     if cfg.source == "synth":
         from ..data import SynthConfig, SynthPeople
 
