@@ -10,7 +10,13 @@ scored against a per-image estimate, the mean feature outside the init's kernel 
 network's own features instead of the oracle's; then the scheme must be the network's) or
 ``features=render`` (oracle features labelled by the volume's own render at the truth: the
 heaviest slot's kernel where the soft silhouette exceeds 0.5, what render-consistent
-training targets would teach). The oracle features of an arm
+training targets would teach); ``bank=random`` fits oracle features drawn from a random unit
+bank and background of the shipped shape (seed 0: rows of a kernel near orthogonal, as the
+oracle demo's) instead of the shipped bank's; ``features=expected`` (the oracle demo's
+features: the bank's rows weighted by the soft bins, rendered at the truth on the template,
+normalised, with the demo's noise) and ``start=perturbed`` (the "fit" column starts from the
+truth perturbed as the oracle demo's start, not from the network's init) put the oracle
+demo's problem on these people. The oracle features of an arm
 are experiments/fit_oracle.py's (the bank row of each visible body pixel's labelled kernel and bin,
 the background feature elsewhere), labelled with the arm's own bins; a scheme other than the
 network's reuses the shipped bank's rows as that scheme's rows (a perfect network for it would
@@ -41,6 +47,8 @@ from nbf.fit import (FIT_SCHEDULES, RELEASE_STAGES, FitConfig, Fitter, Stage,
 from nbf.fit.likelihood import background_score
 from nbf.fit.pipeline import NBFPipeline
 from nbf.fit.priors import project
+from nbf.body.rotations import matrix_to_axis_angle
+from nbf.inference.demo import _oracle_features, _perturb
 from nbf.model.unet import OUTPUT_STRIDE
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 from nbf.nbv.labels import feature_labels
@@ -92,6 +100,8 @@ def parse_arm(text: str):
             image_bg = v == "image"
         elif k == "features":
             network = v
+        elif k in ("bank", "start"):  # bank=random, start=perturbed (run_arm)
+            opts["_" + k] = v
         elif k == "scheme":
             scheme = v
         elif k == "bins":
@@ -155,16 +165,24 @@ def run_arm(pipe, data, scheme, bins, opts, batch, network=False, image_bg=False
         nbv = NeuralBodyVolume.from_body_model(pipe.body_model, num_kernels=nbv.num_kernels,
                                                orientation=OrientationConfig(scheme, O))
     bank = pipe.bank.features.float()[:, :nbv.num_orientations].contiguous()
+    background = pipe.bank.background_feature().float()
+    opts = dict(opts)
+    perturbed = opts.pop("_start", None) == "perturbed"
+    if opts.pop("_bank", None) == "random":
+        g = torch.Generator().manual_seed(0)
+        bank = torch.nn.functional.normalize(torch.randn(bank.shape, generator=g), dim=-1)
+        background = torch.nn.functional.normalize(torch.randn(bank.shape[-1], generator=g),
+                                                   dim=0)
     cfg = dataclasses.replace(FitConfig(), **opts)
     make = ImageBackgroundFitter if image_bg else Fitter
-    fit = make(nbv, bank, pipe.bank.background_feature().float(), cfg,
-               body_model=pipe.body_model)
+    fit = make(nbv, bank, background, cfg, body_model=pipe.body_model)
     from_truth = make(nbv, bank, fit.background,
                         dataclasses.replace(cfg, flip_check=False, two_hypotheses=False),
                         body_model=pipe.body_model)
     shim = type("P", (), {"bank": type("B", (), {"features": bank,
-                                                  "background_feature": pipe.bank.background_feature})})
+                                                  "background_feature": lambda: background})})
     n = data["keypoints3d"].shape[0]
+    g_demo = torch.Generator().manual_seed(1)  # the expected features' noise, the perturbation
     lsp = {"fit": [], "from_truth": []}
     extra = {"hypothesis": [], "loss_fit": [], "loss_from_truth": []}
     for s in range(0, n, batch):
@@ -177,13 +195,27 @@ def run_arm(pipe, data, scheme, bins, opts, batch, network=False, image_bg=False
             feats = torch.nn.functional.normalize(d["features"].float(), dim=1)
         elif network == "render":
             feats = render_oracle(nbv, bank, fit.background, d, Kf, lab.kernel_map.shape[-2:])
+        elif network == "expected":
+            feats = _oracle_features(nbv, bank, fit.background, d["truth_go"], d["truth_bp"],
+                                     d["truth_betas"], d["truth_transl"], Kf,
+                                     lab.kernel_map.shape[-1], [(0, 0, 0)] * len(Kf), g_demo,
+                                     OUTPUT_STRIDE)
         else:
             feats = oracle_features(shim, lab, d["features"].float())
         if image_bg:  # from the init's box, for both fits
             fit.image_bg = from_truth.image_bg = image_background(
                 nbv, feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"],
                 fit.background)
-        r = fit.fit(feats, Kf, d["init_go"], d["init_bp"], d["init_betas"], d["init_transl"])
+        if perturbed:
+            bp0, tr0 = _perturb(matrix_to_axis_angle(d["truth_bp"]), d["truth_transl"], g_demo)
+            r = fit.fit(feats, Kf, d["truth_go"], bp0, d["truth_betas"], tr0)
+            with torch.no_grad():
+                lsp.setdefault("start", []).append(pipe.body_model(
+                    betas=d["truth_betas"], global_orient=d["truth_go"], body_pose=bp0,
+                    transl=tr0).joints_lsp)
+        else:
+            r = fit.fit(feats, Kf, d["init_go"], d["init_bp"], d["init_betas"],
+                        d["init_transl"])
         t = from_truth.fit(feats, Kf, d["truth_go"], d["truth_bp"], d["truth_betas"],
                            d["truth_transl"])
         lsp["fit"].append(r.joints_lsp)
@@ -237,9 +269,12 @@ def main() -> None:
                "fit_mpjpe_mm": float(m["fit"].mean()),
                "from_truth_mpjpe_mm": float(m["from_truth"].mean()),
                "fit_minus_init_mm": paired_difference(per["init"], m["fit"]),
+               **({"start_mpjpe_mm": float(m["start"].mean()),
+                   "fit_minus_start_mm": paired_difference(m["start"], m["fit"])}
+                  if "start" in m else {}),
                "from_truth_minus_truth_mm": paired_difference(per["truth"], m["from_truth"]),
                "from_truth_walk": axis_errors_mm(lsp["from_truth"], truth_lsp),
-               "per_image": {"fit": m["fit"].tolist(), "from_truth": m["from_truth"].tolist(),
+               "per_image": {**{k: v.tolist() for k, v in m.items()},
                              **extra},
                "seconds": round(time.perf_counter() - t1, 1)}
         out["arms"][name] = arm
