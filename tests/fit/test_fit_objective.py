@@ -142,7 +142,70 @@ def test_the_depth_anchor_adds_its_weight_times_the_limbs_depth_change():
     args = (matrix_to_rot6d(go), matrix_to_rot6d(moved), tr, torch.zeros(1, 10), obs,
             torch.zeros(1, 40, 40), K)
     anchor = (matrix_to_rot6d(go), matrix_to_rot6d(start), z0)
-    losses = [Fitter(nbv, bank, bg, FitConfig(depth_anchor_weight=w)).objective(
-        *args, anchor=anchor)[0] for w in (0.0, 0.5)]
+    # the fixed anchor (a random bank sees depth: the bank-keyed one would drop it)
+    cfg = lambda w: FitConfig(depth_anchor_weight=w, bank_depth=False)  # noqa: E731
+    losses = [Fitter(nbv, bank, bg, cfg(w)).objective(*args, anchor=anchor)[0]
+              for w in (0.0, 0.5)]
     # the same likelihood and priors in both: only the anchor term differs (float32 sums)
     assert torch.allclose(losses[1] - losses[0], 0.5 * expected, atol=1e-5)
+
+
+def _bank_with_row_cosine(N, O, D, c, g):
+    """[N, O, D] unit rows whose pairwise cosine within a kernel is exactly c (c in [0, 1]):
+    √c · u + √(1 − c) · e_o with u, e_0 … e_{O−1} orthonormal per kernel (a QR)."""
+    q = torch.linalg.qr(torch.randn(N, D, O + 1, generator=g, dtype=torch.float64))[0]
+    u, e = q[..., :1].transpose(1, 2), q[..., 1:].transpose(1, 2)  # N x 1 x D, N x O x D
+    return (math.sqrt(c) * u + math.sqrt(1.0 - c) * e).float()
+
+
+def test_bank_depth_blindness_is_the_rows_mean_cosine_over_the_blind_similarity():
+    from nbf.fit import bank_depth_blindness
+
+    g = torch.Generator().manual_seed(4)
+    for c, blind, expected in ((1.0, 0.8, 1.0), (0.0, 0.8, 0.0), (0.4, 0.8, 0.5),
+                               (0.9, 0.8, 1.0), (0.6, 1.0, 0.6)):
+        bank = _bank_with_row_cosine(50, 4, 8, c, g)
+        # float32 rows: cosines exact to about 1e-7
+        assert bank_depth_blindness(bank, blind) == pytest.approx(expected, abs=1e-6), c
+    e = torch.eye(8)
+    anti = torch.stack([e[0], -e[0], e[1], -e[1]])[None]  # mean cosine −1/3: clamped to 0
+    assert bank_depth_blindness(anti, 0.8) == 0.0
+
+
+def test_a_bank_of_identical_rows_keeps_the_anchor_and_orthogonal_rows_drop_it():
+    """The bank-keyed anchor and lr (FitConfig.bank_depth): rows that are one feature give the
+    fixed settings' fit bit for bit; orthogonal rows give the fit without the anchor at
+    ``seeing_lr``, bit for bit."""
+    import dataclasses
+
+    from nbf.fit import FitConfig, Fitter, Stage
+
+    bm = load_template()
+    nbv = NeuralBodyVolume.from_body_model(bm, num_kernels=200)
+    g = torch.Generator().manual_seed(5)
+    O = nbv.num_orientations
+    one = F.normalize(torch.randn(200, 1, 8, generator=g), dim=-1).expand(200, O, 8).contiguous()
+    orth = _bank_with_row_cosine(200, O, 8, 0.0, g)
+    bg = F.normalize(torch.randn(8, generator=g), dim=0)
+    go = axis_angle_to_matrix(torch.tensor([[math.pi, 0.0, 0.0]]))
+    bp = axis_angle_to_matrix(0.3 * torch.randn(1, 23, 3, generator=g))
+    tr = torch.tensor([[0.0, 0.2, 5.0]])
+    K = torch.tensor([[100.0, 100.0, 19.5, 19.5]])
+    feats = F.normalize(torch.randn(1, 8, 40, 40, generator=g), dim=1)
+    base = FitConfig(stages=(Stage(3, ("global_orient", "body_pose")),), flip_check=False,
+                     cuda_graph=False, lr=0.01, seeing_lr=0.03, depth_anchor_weight=0.5)
+
+    def fit(bank, **kw):
+        f = Fitter(nbv, bank, bg, dataclasses.replace(base, **kw))
+        return f, f.fit(feats, K, go, bp, transl=tr)
+
+    f, r = fit(one)
+    assert (f.depth_anchor_weight, f.lr) == (0.5, 0.01)
+    _, ref = fit(one, bank_depth=False)
+    assert torch.equal(r.body_pose, ref.body_pose) and torch.equal(r.loss, ref.loss)
+    f, r = fit(orth)
+    assert (f.depth_anchor_weight, f.lr) == (0.0, 0.03)
+    _, ref = fit(orth, bank_depth=False, depth_anchor_weight=0.0, lr=0.03)
+    assert torch.equal(r.body_pose, ref.body_pose) and torch.equal(r.loss, ref.loss)
+    _, fixed = fit(orth, bank_depth=False)  # and the keyed settings do change this fit
+    assert not torch.allclose(r.body_pose, fixed.body_pose)

@@ -9,11 +9,12 @@ CUDA-graph capture. Tensors in, tensors out: depends on ``nbf.body``, ``nbf.nbv`
 """
 
 from .fitter import (FIT_SCHEDULES, RELEASE_FIT, RELEASE_STAGES, TRANSL_STAGES, FitConfig,
-                     Fitter, FitResult, Stage, parse_fit_option)
+                     Fitter, FitResult, Stage, bank_depth_blindness, parse_fit_option)
 from .likelihood import LikelihoodOutput, background_score
 from .priors import GMMPrior, load_gmm_prior
 
 __all__ = ["Fitter", "FitConfig", "FitResult", "Stage", "RELEASE_FIT", "RELEASE_STAGES",
            "TRANSL_STAGES",
-           "FIT_SCHEDULES", "parse_fit_option", "LikelihoodOutput", "background_score",
+           "FIT_SCHEDULES", "bank_depth_blindness", "parse_fit_option", "LikelihoodOutput",
+           "background_score",
            "GMMPrior", "load_gmm_prior"]

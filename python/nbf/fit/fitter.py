@@ -79,6 +79,13 @@ class FitConfig:
     is flat (docs/fit.md). ``depth_anchor_weight`` × Σ_l (l_z − l_z⁰)² over the nine limbs'
     unit directions against the starting point's (``priors.limb_depth_prior``): holds what the
     features barely see, the limbs' depth, and leaves the rest free.
+    ``bank_depth``: the anchor and the low lr stand in for depth the bank does not encode, so
+    both follow the bank's own evidence (``bank_depth_blindness``: its kernels' orientation
+    rows alike at mean cosine ``blind_similarity`` or above count as one feature, b = 1;
+    orthogonal rows, b = 0): the fitter uses the anchor weight b · ``depth_anchor_weight``
+    and lr b · ``lr`` + (1 − b) · ``seeing_lr``. So ``lr`` and ``depth_anchor_weight`` are the
+    values for a depth-blind bank (the shipped one: b = 1, exactly those values); a bank whose
+    rows tell the bins apart fits without the anchor at ``seeing_lr`` (docs/fit.md).
     ``second_start``: what the pipeline passes the fitter as a second start
     (``SECOND_STARTS``; default "mirror", docs/fit.md; not with ``two_hypotheses``, which
     fits the init's flip as the second row instead; the fitter itself fits whatever
@@ -126,6 +133,9 @@ class FitConfig:
     anchor_orient_weight: float = 0.0
     anchor_pose_weight: float = 0.0
     depth_anchor_weight: float = 0.05
+    bank_depth: bool = True
+    blind_similarity: float = 0.8
+    seeing_lr: float = 0.005
     cuda_graph: bool = True
     compile: bool = False
 
@@ -138,6 +148,10 @@ class FitConfig:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not self.seeing_lr > 0:
+            raise ValueError(f"seeing_lr must be > 0, got {self.seeing_lr}")
+        if not 0 < self.blind_similarity <= 1:
+            raise ValueError(f"blind_similarity must be in (0, 1], got {self.blind_similarity}")
         if math.isnan(self.fill_loss_drop) or self.fill_loss_drop == math.inf:
             raise ValueError(f"fill_loss_drop must be a number or -inf, got {self.fill_loss_drop}")
         if self.second_start not in SECOND_STARTS:
@@ -154,8 +168,24 @@ class FitConfig:
 
 
 # the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the β prior
-RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, flip_check=True, second_start="none",
-                        fill_view=False, betas_weight=1e-3)
+RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, bank_depth=False, flip_check=True,
+                        second_start="none", fill_view=False, betas_weight=1e-3)
+
+
+def bank_depth_blindness(bank: torch.Tensor, blind_similarity: float = 0.8) -> float:
+    """How little a bank [N, O, D] tells its orientation bins apart, in [0, 1]: the mean over
+    kernels of the mean cosine between two different rows of a kernel, c, as
+    clamp(c / blind_similarity, 0, 1). Rows that are one feature (c = 1) give 1: the rendered
+    features do not change when a limb turns in depth; orthogonal rows (c = 0) give 0. The
+    likelihood's change under a limb's turn out of the image plane grows roughly as 1 − c (on the
+    shipped geometry about 0.09 of the in-plane turn's at c = 0.87, 0.64 at c = 0)."""
+    N, O, _ = bank.shape
+    if O < 2:
+        return 1.0
+    b = torch.nn.functional.normalize(bank.detach().double(), dim=-1)
+    gram = torch.einsum("nod,npd->nop", b, b)
+    c = float((gram.sum((1, 2)) - gram.diagonal(dim1=1, dim2=2).sum(-1)).mean()) / (O * (O - 1))
+    return min(1.0, max(0.0, c) / blind_similarity)
 
 
 @dataclass(frozen=True)
@@ -233,6 +263,12 @@ class Fitter:
         self.body_model, self.gmm = body_model, gmm
         dev, dt = nbv.rest_means.device, nbv.rest_means.dtype
         self.limits = P.angle_limits_radians(dt, dev)
+        # the depth anchor's weight and the lr this bank gets (FitConfig.bank_depth)
+        blind = bank_depth_blindness(self.bank, config.blind_similarity) if config.bank_depth \
+            else 1.0
+        self.depth_blindness = blind
+        self.depth_anchor_weight = config.depth_anchor_weight * blind
+        self.lr = config.lr * blind + config.seeing_lr * (1.0 - blind)
         self._states: dict = {}
         self._opt = [_PARAM_INDEX[n] for n in config.optimised]  # indices of PARAM_NAMES
         # the step's two halves; _evaluate (flip check, outputs: a few calls a fit) stays eager
@@ -279,9 +315,9 @@ class Fitter:
         if anchor is not None and cfg.anchor_pose_weight:
             total = total + cfg.anchor_pose_weight * P.rotation_anchor_prior(
                 bp, rot6d_to_matrix(anchor[1]))
-        if anchor is not None and cfg.depth_anchor_weight:
-            total = total + cfg.depth_anchor_weight * P.limb_depth_prior(out.limb_directions,
-                                                                         anchor[2])
+        if anchor is not None and self.depth_anchor_weight:
+            total = total + self.depth_anchor_weight * P.limb_depth_prior(out.limb_directions,
+                                                                          anchor[2])
         mark("prior")
         return total, lk, out
 
@@ -327,7 +363,7 @@ class Fitter:
                 m.mul_(keep * b1).add_(g, alpha=1.0 - b1)
                 v.mul_(keep * b2).addcmul_(g, g, value=1.0 - b2)
                 step = (m / c1) / ((v / c2).sqrt() + cfg.adam_eps)
-                p.sub_(cfg.lr * active[i] * step)
+                p.sub_(self.lr * active[i] * step)
             s.t.add_(1)
 
     # ------------------------------------------------------------------ fit
@@ -601,4 +637,5 @@ def _where(cond: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
 
 
 __all__ = ["FitConfig", "FitResult", "Fitter", "Stage", "RELEASE_FIT", "RELEASE_STAGES",
-           "TRANSL_STAGES", "FIT_SCHEDULES", "PARAM_NAMES", "SECOND_STARTS", "parse_fit_option"]
+           "TRANSL_STAGES", "FIT_SCHEDULES", "PARAM_NAMES", "SECOND_STARTS", "parse_fit_option",
+           "bank_depth_blindness"]
