@@ -46,6 +46,8 @@ def scene(batch, device, num_kernels, dim, size=SIZE):
     torch.manual_seed(0)
     nbv = NeuralBodyVolume.from_body_model(load_template(), num_kernels=num_kernels).to(device)
     N, O = nbv.num_kernels, nbv.num_orientations
+    # a random bank sees depth, the shipped one does not: the timed fits use bank_depth=False,
+    # so that they run the shipped fit's depth anchor
     bank = F.normalize(torch.randn(N, O, dim), dim=-1).to(device)
     bg = F.normalize(torch.randn(dim), dim=0).to(device)
     K = camera.feature_map_intrinsics(camera.crop_intrinsics(batch, FOCAL, CROP, device=device),
@@ -159,7 +161,8 @@ def instrumented_render(timer, render_fn):
 def breakdown(nbv, bank, bg, feats, K, init, device, two):
     """Median ms per step of each part in an eager run."""
     timer = PartTimer(device)
-    fitter = Fitter(nbv, bank, bg, FitConfig(cuda_graph=False, two_hypotheses=two))
+    fitter = Fitter(nbv, bank, bg,
+                    FitConfig(cuda_graph=False, two_hypotheses=two, bank_depth=False))
     nbv.render = instrumented_render(timer, nbv.render)  # shadows the method, this nbv only
     try:
         fitter.fit(feats, K, **init)  # warm-up
@@ -252,7 +255,8 @@ def main(argv=None):
     for two in (False, True):
         for graph in modes[:1] if args.compile else modes:
             label = f"{'two' if two else 'one'}_hypothesis_{'graph' if graph else 'eager'}"
-            fitter = Fitter(nbv, bank, bg, FitConfig(two_hypotheses=two, cuda_graph=graph))
+            fitter = Fitter(nbv, bank, bg, FitConfig(two_hypotheses=two, cuda_graph=graph,
+                                                     bank_depth=False))
             if device.type == "cuda":
                 torch.cuda.reset_peak_memory_stats()
             stats, _ = time_fit(fitter, feats, K, init, repeats, device)
@@ -281,7 +285,8 @@ def main(argv=None):
     graph = "graph" if modes[0] else "eager"
     for two in (False, True) if args.compile else ():
         compiled_row(f"{'two' if two else 'one'}_hypothesis_{graph}_compiled",
-                     FitConfig(two_hypotheses=two, cuda_graph=modes[0], compile=True))
+                     FitConfig(two_hypotheses=two, cuda_graph=modes[0], compile=True,
+                               bank_depth=False))
     for two in () if args.compile else (False, True):
         key = f"breakdown_{'two' if two else 'one'}_hypothesis_eager"
         result[key] = breakdown(nbv, bank, bg, feats, K, init, device, two)
