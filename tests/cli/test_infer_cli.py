@@ -289,6 +289,26 @@ def test_demo_without_a_network_says_so_and_uses_oracle_features(tmp_path, monke
     assert np.isfinite(res.fit_mpjpe).all() and (res.summary.parent / "sample_1.png").is_file()
 
 
+def test_demo_oracle_mode_fits_the_full_schedule_on_the_cpu(tmp_path, monkeypatch):
+    # the CPU's cut schedule is for the network mode's time; the oracle mode measures the
+    # fitter, so it runs the release's 40 + 80 steps unless told otherwise
+    import nbf.inference.demo as demo
+    import nbf.model.net as net
+
+    class Seen(Exception):
+        pass
+
+    def spy(samples, scale, log):
+        raise Seen(scale)
+
+    monkeypatch.setattr(demo, "_oracle_mode", spy)
+    monkeypatch.setattr(net, "PRETRAINED_PATH", tmp_path / "none.pt")
+    for given, want in ((None, 1.0), (0.25, 0.25)):
+        with pytest.raises(Seen) as seen:
+            demo.run_demo(str(tmp_path / "demo"), steps_scale=given, num=1, log=lambda *a: None)
+        assert seen.value.args[0] == want
+
+
 def test_demo_names_a_missing_checkpoint(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--checkpoint", str(tmp_path / "x.pt")]) == 2
     assert "does not exist" in capsys.readouterr().err

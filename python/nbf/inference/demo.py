@@ -78,13 +78,14 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
         check_network_file(checkpoint)
     scale = steps_scale
     on_cpu = str(device).startswith("cpu")
-    if scale is None:  # two CPU cores need the cut; a GPU does not
-        scale = DEMO_STEPS_SCALE if on_cpu else 1.0
+    path = Path(checkpoint) if checkpoint else PRETRAINED_PATH
+    if scale is None:  # the network mode on two CPU cores needs the cut; the oracle mode,
+        # which measures the fitter, and a GPU do not
+        scale = DEMO_STEPS_SCALE if on_cpu and path.is_file() else 1.0
     view = (not on_cpu) if painted_view is None else bool(painted_view)
     samples = load_samples()[:num]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    path = Path(checkpoint) if checkpoint else PRETRAINED_PATH
     log(f"nbf demo: {len(samples)} held-out synthetic people ({samples[0]['provenance']})")
     if scale != 1.0:
         log(f"fitting schedule cut to {scale:g} x the release's 40 + 80 steps for a fast demo "
