@@ -61,10 +61,10 @@ KEEP = ("surface_map", "occlusion_mask", "smpl_joints3d", "keypoints3d", "pose",
 
 
 def prepare(pipe: NBFPipeline, num: int, seed: int, batch: int, cache: Path,
-            occluder_prob: float = 0.0) -> dict:
+            occluder_prob: float = 0.0, population: str = "test") -> dict:
     if cache.is_file():
         return torch.load(cache, weights_only=True)
-    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population="test",
+    data = SynthPeople(SynthConfig(num_samples=num, seed=seed, population=population,
                                    occluder_prob=occluder_prob))
     parts = []
     for b in DataLoader(data, batch_size=batch):
@@ -233,9 +233,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=7000)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--cache", default="/tmp/oracle_ab_cache.pt",
-                   help="the prepared data (one file per --num, --seed, --occluder-prob)")
+                   help="the prepared data (one file per --num, --seed, --occluder-prob, "
+                   "--population)")
     p.add_argument("--occluder-prob", type=float, default=0.0,
                    help="the data engine's random occluder on this share of the images")
+    p.add_argument("--population", default="test", choices=("test", "template"),
+                   help="whose people: the test population's, or the template itself (issue "
+                   "42's ≤ 8 mm from the truth)")
     p.add_argument("--arm", action="append", default=[])
     p.add_argument("--first", type=int, default=None, help="use the first N cached images only")
     p.add_argument("--threads", type=int, default=1)
@@ -244,7 +248,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     pipe = NBFPipeline.from_pretrained(None)
     t0 = time.perf_counter()
-    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache), a.occluder_prob)
+    data = prepare(pipe, a.num, a.seed, a.batch, Path(a.cache), a.occluder_prob, a.population)
     if a.first:
         data = {k: v[:a.first] for k, v in data.items()}
     gt = data["keypoints3d"][..., :3].float().double()
@@ -254,7 +258,8 @@ def main() -> None:
                                     ).joints_lsp
     base = {"init": data["init_lsp"], "truth": truth_lsp}
     per = {k: evaluate_joints(v.double(), gt).per_sample_mpjpe.numpy() for k, v in base.items()}
-    out = {"num": a.num, "seed": a.seed, "occluder_prob": a.occluder_prob, "prepare_s": round(time.perf_counter() - t0, 1),
+    out = {"num": a.num, "seed": a.seed, "population": a.population,
+           "occluder_prob": a.occluder_prob, "prepare_s": round(time.perf_counter() - t0, 1),
            "init_mpjpe_mm": float(per["init"].mean()), "truth_mpjpe_mm": float(per["truth"].mean()),
            "arms": {}}
     print(f"init {per['init'].mean():.1f}  truth {per['truth'].mean():.1f}", flush=True)
