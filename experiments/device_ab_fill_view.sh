@@ -16,6 +16,9 @@
 #             its square lowers the crop regression's own loss by more than 0.01: on CPU crops
 #             0-63 it kept 1 of the 9 clean crops the margin alone painted, 42 of its 54 AdvOcc);
 #   arm dropb: drop with betas_weight=0 (the "both" arm's settings plus the drop).
+#   arm bend0: the defaults with --fit-option bend_weight=0 and the constant baselines (the bend
+#             prior holds 1.5 mm of the template population's walk from the truth; on 32 CPU
+#             people dropping it wins clean): NBF_ARMS="off bend0" bash experiments/device_ab_fill_view.sh
 #   NBF_ARMS="off drop dropb" bash experiments/device_ab_fill_view.sh   (the drop's A/B)
 #   NBF_SEED=7000 NBF_NUM=256 NBF_ARMS="off drop dropb" ...   (the same on the selection draw)
 #   bash experiments/device_ab_fill_view.sh
@@ -50,6 +53,7 @@ for arm in ${NBF_ARMS:-off both on beta on15}; do
     both) opt="--fit-option fill_view=true --fit-option betas_weight=0 --baseline" ;;
     drop) opt="--fit-option fill_view=true --fit-option fill_loss_drop=0.01" ;;
     dropb) opt="--fit-option fill_view=true --fit-option fill_loss_drop=0.01 --fit-option betas_weight=0" ;;
+    bend0) opt="--fit-option bend_weight=0 --baseline" ;;
   esac
   timeout $T python3 -m nbf eval $ARGS $opt --out $R/eval_$arm 2>&1 | grep -v Warning | tail -3
   echo "arm $arm rc=$?"; date
@@ -59,9 +63,10 @@ done
 [ -f $R/eval_on15/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_on15 --out $R/fill_view_015.json | tee $R/fill_view_015.txt
 [ -f $R/eval_drop/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_drop --out $R/fill_drop.json | tee $R/fill_drop.txt
 [ -f $R/eval_dropb/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_dropb --out $R/fill_drop_betas.json | tee $R/fill_drop_betas.txt
+[ -f $R/eval_bend0/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_bend0 --out $R/bend0.json | tee $R/bend0.txt
 [ -f $R/eval_beta/samples.npz ] && python3 experiments/compare_evals.py $R/eval_off $R/eval_beta --out $R/betas.json | tee $R/betas.txt
 [ -f $R/eval_dropb/samples.npz ] && [ -f $R/eval_drop/samples.npz ] && python3 experiments/compare_evals.py $R/eval_drop $R/eval_dropb --out $R/dropb_vs_drop.json | tee $R/dropb_vs_drop.txt
 cat $R/*.txt > $OUT/ab.txt
-find $R -name '*.png' -not -path '*eval_both*' -delete  # the tarball stays under 16 MiB
+find $R -name '*.png' -not -path '*eval_both*' -not -path '*eval_bend0*' -delete  # the tarball stays under 16 MiB
 tar cf $OUT/ab_evals.tar -C $R . ; ls -la $OUT
 date
