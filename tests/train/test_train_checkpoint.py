@@ -107,9 +107,16 @@ def test_init_starts_from_a_pretrained_file(tmp_path):
     first = Trainer(tiny_config(steps=2), tmp_path / "a", dataset=data, show_progress=False)
     first.run()
     f = export_pretrained(tmp_path / "a" / "last.ckpt", tmp_path / "net.pt", torch.float32)
-    # another seed: without init its initial weights and bank would differ from the file's
-    tuned = Trainer(tiny_config(steps=2, seed=3, init=str(f)), tmp_path / "b", dataset=data,
-                    show_progress=False)
+    # another seed: without init its initial weights and bank would differ from the file's;
+    # the data seed is the file's, so the run would re-read its samples: said once
+    with pytest.warns(RuntimeWarning, match="trained on data seed 0 .* set data.seed"):
+        tuned = Trainer(tiny_config(steps=2, seed=3, init=str(f)), tmp_path / "b",
+                        dataset=data, show_progress=False)
+    fresh = tiny_config(steps=2, init=str(f))
+    fresh = dataclasses.replace(fresh, data=dataclasses.replace(fresh.data, seed=5))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*data seed")  # a new seed: nothing to say
+        Trainer(fresh, tmp_path / "f", dataset=data, show_progress=False)
     assert torch.equal(tuned.bank.features, first.bank.features)
     for k, v in first.net.state_dict().items():
         assert torch.equal(tuned.net.state_dict()[k], v), k

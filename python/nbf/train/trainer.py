@@ -551,6 +551,16 @@ class Trainer:
         except (RuntimeError, KeyError) as err:
             raise CheckpointError(f"init: {path} does not fit this model: {err}") from None
         self.bank.to(self.device)
+        # the synthetic engine's sample i is a function of (data.seed, i) alone, and every run
+        # reads from sample 0: the same seed and people give the file's training crops again
+        was = (blob.get("train_config") or {}).get("data") or {}
+        d = self.config.data
+        if self.rank == 0 and d.source == "synth" and was.get("source") == "synth" \
+                and was.get("population") == d.population and was.get("seed") == d.seed:
+            warnings.warn(f"nbf train: {path} was trained on data seed {d.seed} of the "
+                          f"{d.population!r} population, which this run reads again from its "
+                          "first sample; set data.seed for new samples", RuntimeWarning,
+                          stacklevel=2)
 
     def _resume(self, path: Path) -> None:
         state = load_checkpoint(path)
