@@ -22,8 +22,8 @@ def add_parser(subparsers) -> None:
                       help="network file (export_pretrained); default: the shipped network, "
                            "or, when none is shipped, the fitter alone on oracle features")
     demo.add_argument("--steps-scale", type=float, default=None,
-                      help="multiply the fitting steps (default: 0.5 on the CPU for a fast demo, "
-                           "1 on a GPU: the release's 40 + 80)")
+                      help="multiply the fitting steps (default: 0.5 with a network on the CPU, "
+                           "for a fast demo; else 1: the release's 40 + 80)")
     demo.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     demo.add_argument("--painted-view", choices=("on", "off"), default=None,
                       help="the fit's painted-view search (FitConfig.fill_view; default: off "

@@ -179,7 +179,7 @@ def bank_depth_blindness(bank: torch.Tensor, blind_similarity: float = 0.8) -> f
     features do not change when a limb turns in depth; orthogonal rows (c = 0) give 0. The
     likelihood's change under a limb's turn out of the image plane grows roughly as 1 − c (on the
     shipped geometry about 0.09 of the in-plane turn's at c = 0.87, 0.64 at c = 0)."""
-    N, O, _ = bank.shape
+    O = bank.shape[1]
     if O < 2:
         return 1.0
     b = torch.nn.functional.normalize(bank.detach().double(), dim=-1)

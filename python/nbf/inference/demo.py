@@ -59,7 +59,8 @@ def run_demo(out_dir: str = "nbf_demo", checkpoint: Optional[str] = None,
              device: str = "cpu", painted_view: Optional[bool] = None,
              log=print) -> DemoResult:
     """Run the demo (module doc); write panels, ``summary.png`` and ``summary.json`` into
-    ``out_dir``. ``checkpoint`` None: the shipped network, else the oracle mode.
+    ``out_dir``. ``checkpoint`` None: the shipped network; the oracle mode where no network
+    file exists.
     ``painted_view`` None: on, except on the CPU (the network mode's ``FitConfig.fill_view``).
     Every argument is checked (InputError, CheckpointError, OutputError) before any work."""
     from nbf.data.demo_samples import INDICES, load_samples

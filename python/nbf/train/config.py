@@ -219,7 +219,9 @@ class TrainConfig:
                                  or not 1 <= d.patch_size[0] <= d.patch_size[1] <= d.crop_size):
             raise ConfigError(f"data.patch_size must be [low, high] with 1 <= low <= high <= "
                               f"data.crop_size, got {list(d.patch_size)}")
-        _check_choice("data.patch_placement", d.patch_placement, ("uniform", "centre"))
+        from ..data.occlusion import PATCH_PLACEMENTS
+
+        _check_choice("data.patch_placement", d.patch_placement, PATCH_PLACEMENTS)
         if d.patch_prob > 0 and d.source != "synth":
             raise ConfigError("data.patch_prob > 0 draws the patches' textures from the synthetic "
                               "engine: it needs data.source = 'synth'")
