@@ -20,8 +20,14 @@ def summarise(record: Path) -> dict:
     rows = [r for r in rows if "images_per_s" in r][1:]  # the first: compilation
     ips = [r["images_per_s"] for r in rows]
     wait = [r["data_wait_share"] for r in rows]
+    # whether the step ran compiled: the log says so where it has the field; else the
+    # configuration, unless a stdout log of the run reports the compile's failure
+    failed = any("torch.compile failed" in f.read_text(errors="replace")
+                 for f in record.glob("stdout*.log"))
+    compiled = (all(r["compiled"] for r in rows) if rows and "compiled" in rows[0]
+                else bool(cfg.get("compile")) and not failed)
     return {"record": str(record), "steps": rows[-1]["step"], "batch_size": cfg["batch_size"],
-            "compile": cfg.get("compile"), "amp": cfg.get("amp"), "log_records": len(rows),
+            "compile": compiled, "compile_configured": cfg.get("compile"), "amp": cfg.get("amp"), "log_records": len(rows),
             "note": "the first log record (its compilation) dropped",
             "images_per_s_median_of_log": statistics.median(ips),
             "images_per_s_min_of_log": min(ips), "images_per_s_max_of_log": max(ips),
