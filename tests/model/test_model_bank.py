@@ -54,6 +54,30 @@ def test_queue_wraps_in_order():
     assert torch.allclose(bank.background_feature(), F.normalize(bank.background.mean(0), dim=0))
 
 
+def test_queue_keeps_the_last_valid_samples_when_more_come_than_it_holds():
+    bank = FeatureBank(2, 1, 2, queue_size=3)
+    x = F.normalize(torch.tensor([[1.0, 0], [0, 1], [1, 1], [-1, 0], [1, -1], [-1, -1]]), dim=1)
+    before = bank.background.clone()
+    bank.enqueue(x, torch.zeros(6, dtype=torch.bool))  # nothing valid: nothing moves
+    assert torch.equal(bank.background, before) and int(bank.queue_ptr) == 0
+    bank.enqueue(x[:1], torch.tensor([True]))  # slot 0, the pointer at 1
+    # five valid of six (x[2] invalid) into three slots: the last three valid, x[3], x[4], x[5],
+    # in order from slot 1 (wrapping to 0), the pointer moved by three
+    bank.enqueue(x, torch.tensor([True, True, False, True, True, True]))
+    assert torch.allclose(bank.background, torch.stack([x[5], x[3], x[4]]))
+    assert int(bank.queue_ptr) == 1
+
+
+def test_update_keeps_unseen_rows_bitwise():
+    bank = FeatureBank(3, 1, 2, queue_size=4, generator=torch.Generator().manual_seed(1))
+    before = bank.features.clone()
+    sums = torch.tensor([[0.0, 0.0], [3.0, 1.0], [0.0, 0.0]])
+    bank.update(sums, torch.tensor([0.0, 2.0, 0.0]))
+    assert torch.equal(bank.features[0], before[0]) and torch.equal(bank.features[2], before[2])
+    v = 0.9 * before[1, 0] + 0.1 * torch.tensor([1.5, 0.5])
+    assert torch.allclose(bank.features[1, 0], v / v.norm(), atol=1e-6)  # float32, 2 terms
+
+
 def test_background_samples_are_off_body():
     feats, km, _, _ = _small_case()
     x, ok = sample_background(feats, km, 3, torch.Generator().manual_seed(0))

@@ -110,17 +110,24 @@ class FeatureBank(nn.Module):
     @torch.no_grad()
     def update(self, sums: torch.Tensor, counts: torch.Tensor) -> None:
         """Momentum update from batch sums [N·O, D] and counts [N·O] (already summed over
-        the batch and, in distributed training, over the ranks)."""
+        the batch and, in distributed training, over the ranks); rows with no count stay.
+        Every row is computed and the unseen ones kept by ``where``: no boolean index, so a
+        CUDA step never waits here for the device."""
         seen = counts > 0
-        mean = sums[seen] / counts[seen, None]
+        mean = sums / counts.clamp(min=1)[:, None]
         rows = self.rows()
-        new = F.normalize(self.momentum * rows[seen] + (1.0 - self.momentum) * mean, dim=-1)
-        rows[seen] = new.to(rows.dtype)
+        new = F.normalize(self.momentum * rows + (1.0 - self.momentum) * mean, dim=-1)
+        rows.copy_(torch.where(seen[:, None], new.to(rows.dtype), rows))
 
     @torch.no_grad()
     def update_from_labels(self, features: torch.Tensor, ids: torch.Tensor) -> None:
         """Update from a feature map [B, D, h, w] and row ids [B, h, w] (``label_ids``)."""
-        sums, counts = id_sums(features.detach(), ids, self.num_rows)
+        self.update_from_sums(*id_sums(features.detach(), ids, self.num_rows))
+
+    @torch.no_grad()
+    def update_from_sums(self, sums: torch.Tensor, counts: torch.Tensor) -> None:
+        """Update from per-image id sums [B, N·O, D] and counts [B, N·O] (``id_sums``),
+        summed over the batch and, under torch.distributed, over the ranks."""
         sums, counts = sums.sum(0), counts.sum(0)
         if dist.is_available() and dist.is_initialized():
             stats = torch.cat([sums, counts[:, None]], dim=1)
@@ -140,13 +147,20 @@ class FeatureBank(nn.Module):
             dist.all_gather(got, samples)
             dist.all_gather(ok, valid.contiguous())
             samples, valid = torch.cat(got), torch.cat(ok)
-        x = F.normalize(samples[valid], dim=-1)[-self.background.shape[0]:]
-        n, M = x.shape[0], self.background.shape[0]
-        if n == 0:
-            return
-        slots = (self.queue_ptr + torch.arange(n, device=x.device)) % M
-        self.background[slots] = x.to(self.background.dtype)
-        self.queue_ptr.copy_((self.queue_ptr + n) % M)
+        # the valid samples in order, the last M of them when there are more: sample i goes to
+        # slot ptr + (its rank among the valid - the valid ones dropped); the others to a spare
+        # row M that is thrown away (no boolean index: no wait for the device)
+        M, D = self.background.shape
+        valid = valid.bool()
+        rank = torch.cumsum(valid.to(torch.int64), 0) - 1
+        n = valid.sum()
+        drop = (n - M).clamp(min=0)
+        keep = valid & (rank >= drop)
+        slot = torch.where(keep, (self.queue_ptr + rank - drop) % M, M)
+        buf = torch.cat([self.background, self.background.new_zeros(1, D)])
+        buf.index_copy_(0, slot, F.normalize(samples, dim=-1).to(buf.dtype))
+        self.background.copy_(buf[:M])
+        self.queue_ptr.copy_((self.queue_ptr + n.clamp(max=M)) % M)
 
 
 def sample_background(features: torch.Tensor, kernel_map: torch.Tensor, per_image: int,
@@ -158,7 +172,10 @@ def sample_background(features: torch.Tensor, kernel_map: torch.Tensor, per_imag
     valid [B·per_image] bool: False where an image has fewer background pixels)."""
     B, D = features.shape[:2]
     bg = (kernel_map < 0).reshape(B, -1)
-    score = torch.rand(bg.shape, generator=generator, device="cpu").to(bg.device)
+    # on the generator's device (the CPU without one): a CUDA generator draws the scores where
+    # the features are, with no host-side draw and copy in a training step
+    dev = generator.device if generator is not None else torch.device("cpu")
+    score = torch.rand(bg.shape, generator=generator, device=dev).to(bg.device)
     score = torch.where(bg, score, -1.0)
     k = min(per_image, bg.shape[1])
     top, idx = score.topk(k, dim=1)

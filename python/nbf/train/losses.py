@@ -54,17 +54,21 @@ def contrastive_loss(queries: torch.Tensor, target_rows: torch.Tensor, bank_rows
     logits), hard negatives for the left/right confusion; w = 1 (or no mask) is the release."""
     if queries.shape[0] == 0:
         return queries.sum() * 0.0
-    O = num_orientations
-    logits = queries @ bank_rows.T / temperature  # Q x N·O
+    O, NO = num_orientations, bank_rows.shape[0]
+    # one product against the bank rows and the queue, scaled and offset in place (the product's
+    # backward needs its inputs, not its output); the 1-ring masked in place through an
+    # [Q, N, O] view of the bank columns: no [Q, N·O] mask, no concatenation
+    classes = torch.cat([bank_rows, background.to(bank_rows.dtype)]).to(queries.dtype)
+    logits = queries @ classes.T  # Q x (N·O + M)
+    bias = torch.zeros(classes.shape[0], dtype=logits.dtype, device=logits.device)
+    bias[NO:] = math.log(background_weight)
+    logits.mul_(1.0 / temperature).add_(bias)
     kernel = target_rows // O
+    rows = logits[:, :NO].unflatten(1, (NO // O, O))  # Q x N x O, a view
     if mirror is not None and mirror_weight != 1.0:
-        hard = mirror[kernel][:, :, None].expand(-1, -1, O).reshape(logits.shape)
-        logits = logits + hard.to(logits.dtype) * math.log(mirror_weight)
-    neighbour = adjacency[kernel]  # Q x N
-    masked = neighbour[:, :, None].expand(-1, -1, O).reshape(logits.shape)
-    logits = logits.masked_fill(masked, float("-inf"))
-    bg = queries @ background.T / temperature + math.log(background_weight)  # Q x M
-    return F.cross_entropy(torch.cat([logits, bg], dim=1), target_rows)
+        rows.add_(mirror[kernel][:, :, None].to(logits.dtype) * math.log(mirror_weight))
+    rows.masked_fill_(adjacency[kernel][:, :, None], float("-inf"))
+    return F.cross_entropy(logits, target_rows)
 
 
 def repulsion_loss(background_features: torch.Tensor, valid: torch.Tensor,
@@ -80,11 +84,13 @@ def repulsion_loss(background_features: torch.Tensor, valid: torch.Tensor,
 def nearest_repulsion_loss(background_features: torch.Tensor, valid: torch.Tensor,
                            bank_rows: torch.Tensor, temperature: float = 0.07) -> torch.Tensor:
     """Mean over the valid background features [P, D] of τ · logsumexp_r(cos(x, row_r) / τ), a
-    soft maximum of the cosine to the bank rows [N·O, D] (scalar; 0 when none is valid)."""
-    x = F.normalize(background_features[valid], dim=-1)
-    if x.shape[0] == 0:
-        return background_features.sum() * 0.0
-    return (temperature * torch.logsumexp(x @ bank_rows.T / temperature, dim=1)).mean()
+    soft maximum of the cosine to the bank rows [N·O, D] (scalar; 0 when none is valid).
+    Every feature is scored and the invalid ones weighted 0: no boolean index, no wait for a
+    CUDA device."""
+    x = F.normalize(background_features, dim=-1)
+    soft = temperature * torch.logsumexp(x @ bank_rows.T / temperature, dim=1)
+    w = valid.to(soft.dtype)
+    return (soft * w).sum() / w.sum().clamp(min=1.0)
 
 
 def background_classification_loss(background_features: torch.Tensor, valid: torch.Tensor,

@@ -138,7 +138,9 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, _lr_lambda(config, lambda: self.config.steps))
         # per-rank streams: background sampling here, anything global elsewhere
-        self.sample_gen = torch.Generator().manual_seed(config.seed * 7919 + 1 + self.rank)
+        # (on the training device: a CUDA step draws its background samples there)
+        self.sample_gen = torch.Generator(device=self.device).manual_seed(
+            config.seed * 7919 + 1 + self.rank)
         random.seed(config.seed + self.rank)
         np.random.seed(config.seed + self.rank)
         torch.manual_seed(config.seed + 1 + self.rank)
@@ -226,6 +228,8 @@ class Trainer:
             total = total + getattr(lc, name) * terms[name]
         terms["total"] = total
         terms["_ids"], terms["_features"], terms["_bg"] = ids, feats.detach(), (bg_x, bg_ok)
+        if lc.contrastive:  # the bank's update reuses the sums (one splat a step, not two)
+            terms["_sums"] = (sums.detach(), counts)
         return terms
 
     def forward(self, image: torch.Tensor):
@@ -429,7 +433,10 @@ class Trainer:
 
     @torch.no_grad()
     def _update_bank(self, terms) -> None:
-        self.bank.update_from_labels(terms["_features"], terms["_ids"])
+        if "_sums" in terms:
+            self.bank.update_from_sums(*terms["_sums"])
+        else:
+            self.bank.update_from_labels(terms["_features"], terms["_ids"])
         bg_x, bg_ok = terms["_bg"]
         self.bank.enqueue(bg_x, bg_ok)
 
@@ -584,7 +591,11 @@ class Trainer:
         self.bank.to(self.device)
         mine = state["rng"][self.rank]
         set_rng_state(mine["global"])
-        self.sample_gen.set_state(mine["sample"])
+        try:
+            self.sample_gen.set_state(mine["sample"])
+        except RuntimeError:  # a state of another device's generator: a new stream, seeded
+            self.sample_gen.manual_seed(
+                self.config.seed * 7919 + 1 + self.rank + int(state["step"]))
         self.step = int(state["step"])
         self.train_seconds = float(state.get("train_seconds", 0.0))
         # a run whose budget shrank its steps goes on with that schedule (the next rate probe
