@@ -99,3 +99,32 @@ def test_the_context_network_traces_as_one_graph():
     assert torch.allclose(out.pose6d, ref.pose6d, atol=1e-5)
     out.features.sum().backward()
     assert net.unet.context.blocks[0].qkv.weight.grad is not None
+
+
+def test_run_checks_the_compile_before_the_data_starts(tmp_path):
+    """run() compiles (the check) on a blank batch of the run's shape before it asks for data,
+    so the GPU engine's painting thread never compiles while the network does; the log says
+    whether the step ran compiled."""
+    import json
+
+    cfg = tiny_config(steps=2, log_every=1)
+    tr = Trainer(cfg, tmp_path, dataset=CachedSamples(32, 4), show_progress=False)
+    order = []
+
+    def compiled(x):  # stands in for the compiled module
+        order.append(("compile", tuple(x.shape), float(x.abs().sum())))
+        return tr.net(x)
+
+    loader = tr._loader
+
+    def recording_loader():
+        order.append(("data",))
+        return loader()
+
+    tr._compiled, tr._loader = compiled, recording_loader
+    tr.run()
+    S = cfg.data.crop_size
+    assert order[0] == ("compile", (cfg.batch_size, 3, S, S), 0.0)  # the blank check first
+    assert order[1] == ("data",)
+    recs = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["compiled"] for r in recs] == [True, True]

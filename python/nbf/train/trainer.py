@@ -237,19 +237,25 @@ class Trainer:
         CUDA. A compile that fails (no compiler, an unsupported op) is reported once and the run
         goes on eagerly: the first call compiles the forward and the backward on this batch,
         leaving no trace (gradients and BatchNorm statistics restored), or falls back."""
-        if self._compiled is not None and not self._compile_ok:
-            try:
-                self._compile_both_ways(image)
-            except Exception as err:
-                warnings.warn(f"nbf train: torch.compile failed ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else ''}); training "
-                              "eagerly", RuntimeWarning, stacklevel=2)
-                self._compiled = None
-            else:
-                self._compile_ok = True
+        self._check_compile(image)
         if self._compiled is not None:
             return self._compiled(image)
         return self.model(image)
+
+    def _check_compile(self, image: torch.Tensor) -> None:
+        """While the compile is unchecked: compile both ways on ``image`` (no trace left), or
+        report the failure once and go on eagerly."""
+        if self._compiled is None or self._compile_ok:
+            return
+        try:
+            self._compile_both_ways(image)
+        except Exception as err:
+            warnings.warn(f"nbf train: torch.compile failed ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0] if str(err) else ''}); training "
+                          "eagerly", RuntimeWarning, stacklevel=3)
+            self._compiled = None
+        else:
+            self._compile_ok = True
 
     def _compile_both_ways(self, image: torch.Tensor) -> None:
         """One compiled forward and backward of ``image`` (the backward compiles lazily, at its
@@ -330,6 +336,10 @@ class Trainer:
         self.net.train()
         self._write_config()
         acc = c.optim.accumulation
+        # the network compiles on a blank batch before the data starts: the GPU engine's
+        # painting thread compiles its own functions, and the two never trace at once
+        S = c.data.crop_size
+        self._check_compile(torch.zeros(c.batch_size, 3, S, S, device=self.device))
         it = iter(self._loader())
         bar = self._progress(end)
         sums: Dict[str, torch.Tensor] = {}
@@ -457,7 +467,8 @@ class Trainer:
                * self.world, "lr": self.scheduler.get_last_lr()[0],
                **{k: float(v) / n for k, v in sums.items()}, "turn_deg": turn_deg,
                "images_per_s": images / max(elapsed, 1e-9),
-               "data_wait_share": wait / max(elapsed, 1e-9), "time": time.time()}
+               "data_wait_share": wait / max(elapsed, 1e-9),
+               "compiled": self._compiled is not None, "time": time.time()}
         self.history.append(rec)
         with open(self.out / "log.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
