@@ -125,7 +125,7 @@ class FitConfig:
     fill_loss_drop: float = 0.01
     keep_best: bool = True
     angle_limit_weight: float = 1.0
-    bend_weight: float = 1e-3
+    bend_weight: float = 0.0
     betas_weight: float = 0.0
     gmm_weight: float = 1e-4
     keypoint_weight: float = 0.1
@@ -167,9 +167,11 @@ class FitConfig:
         return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
 
 
-# the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the β prior
+# the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the β and bend
+# priors
 RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, bank_depth=False, flip_check=True,
-                        second_start="none", fill_view=False, betas_weight=1e-3)
+                        second_start="none", fill_view=False, betas_weight=1e-3,
+                        bend_weight=1e-3)
 
 
 def bank_depth_blindness(bank: torch.Tensor, blind_similarity: float = 0.8) -> float:
