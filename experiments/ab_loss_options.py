@@ -53,7 +53,7 @@ from nbf.train.config import load_config
 from nbf.train.trainer import train
 
 ARMS = ("base", "mirror", "foreground")
-METRICS = ("top1", "ring1", "mirror_share", "mpjpe", "pa_mpjpe")
+METRICS = ("top1", "top1_kernel", "ring1", "mirror_share", "mpjpe", "pa_mpjpe")
 
 
 def arm_config(args):
@@ -93,7 +93,8 @@ def score_network(path: Path, data, device, workers: int) -> dict:
     limb = nbv.kernel_limb
     flip = torch.as_tensor(LIMB_FLIP_PERMUTATION, device=device)
     per = {k: [] for k in METRICS}
-    pooled = {"pixels": 0, "top1": 0, "ring1": 0, "limb_pixels": 0, "mirror": 0}
+    pooled = {"pixels": 0, "top1": 0, "top1_kernel": 0, "ring1": 0, "limb_pixels": 0,
+              "mirror": 0}
     preds, truths = [], []
     for b in DataLoader(data, batch_size=16, num_workers=workers):
         b = {k: v.to(device) for k, v in b.items() if isinstance(v, torch.Tensor)}
@@ -109,12 +110,14 @@ def score_network(path: Path, data, device, workers: int) -> dict:
             tk, bk = t // O, best // O
             n = max(int(sel.sum()), 1)
             per["top1"].append(float((best == t).sum()) / n)
+            per["top1_kernel"].append(float((bk == tk).sum()) / n)
             per["ring1"].append(float(near[tk, bk].sum()) / n)
             sided = flip[limb[tk]] != limb[tk]
             mirrored = (limb[bk] == flip[limb[tk]]) & sided
             per["mirror_share"].append(float(mirrored.sum()) / max(int(sided.sum()), 1)
                                        if sided.any() else float("nan"))
             for k, v in (("pixels", sel.sum()), ("top1", (best == t).sum()),
+                         ("top1_kernel", (bk == tk).sum()),
                          ("ring1", near[tk, bk].sum()), ("limb_pixels", sided.sum()),
                          ("mirror", mirrored.sum())):
                 pooled[k] += int(v)
@@ -127,6 +130,7 @@ def score_network(path: Path, data, device, workers: int) -> dict:
     per["pa_mpjpe"] = m.per_sample_pa_mpjpe.tolist()
     per = {k: np.asarray(v, dtype=np.float64) for k, v in per.items()}
     shares = {"top1": pooled["top1"] / max(pooled["pixels"], 1),
+              "top1_kernel": pooled["top1_kernel"] / max(pooled["pixels"], 1),
               "ring1": pooled["ring1"] / max(pooled["pixels"], 1),
               "mirror_share": pooled["mirror"] / max(pooled["limb_pixels"], 1)}
     return {"mean": {k: float(np.nanmean(v)) for k, v in per.items()}, "per_image": per,

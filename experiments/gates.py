@@ -1,7 +1,9 @@
 """Issue 41's gates for one network file, on the report draw and the selection draw.
 
 On clean test people (``--draws``, default the 500-image report draw of seed 1000 and the
-256-image selection draw of seed 7000): kernel top-1 and 1-ring shares of the visible pixels,
+256-image selection draw of seed 7000): the top-1 share of the visible pixels (the best of the
+N·O bank rows is the pixel's own row, kernel and orientation bin; ``top1_kernel``, reported
+beside it and not gated: the best row's kernel is the pixel's kernel, any bin), the 1-ring share,
 the mirror-limb share (limb pixels whose best bank row's kernel lies on the opposite side's
 limb) and the regression head's MPJPE / PA-MPJPE, pooled over pixels and images
 (``ab_loss_options.score_network``), each against its gate. The AdvOcc@80 gate (MPJPE
@@ -52,7 +54,8 @@ def main() -> None:
                   for k, (b, kind) in GATES.items()}
         report["draws"][f"seed{seed}_n{num}"] = {**pooled, "passed": passed}
         print(f"seed {seed}, {num} images: " + ", ".join(
-            f"{k} {pooled[k]:.3f} ({'pass' if passed[k] else 'FAIL'})" for k in GATES), flush=True)
+            f"{k} {pooled[k]:.3f} ({'pass' if passed[k] else 'FAIL'})" for k in GATES)
+              + f", top1_kernel {pooled['top1_kernel']:.3f}", flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
 
