@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# One arm of a training A/B per GPU call, carry [".whl", ".prebuilt"]: `nbf train` of
+# experiments/configs/nbf_net_context_ab_nb_$NBF_ARM.toml (fixed steps, the same seeds and crops
+# in every arm) `--init` from the shipped network, exported (bf16) to /tmp/nbf_net.pt, then
+# experiments/device_eval_new.sh on it (issue 41's gates on both draws, the 500-image report).
+#   NBF_ARM=off bash experiments/device_train_ab.sh    # then, on the warm machine,
+#   NBF_ARM=on  bash experiments/device_train_ab.sh
+# NBF_CONFIG overrides the configuration file; NBF_TRAIN_SECONDS bounds the training (400).
+# $OUT: gates.json, eval.tar, train_record.tar (log.jsonl, config.json, stdout), the network in
+# parts of 15 MB (cat nbf_net.pt.part-* > nbf_net.pt).
+set -u -o pipefail
+export PYTHONUNBUFFERED=1 TORCH_CUDA_ARCH_LIST=9.0
+[ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
+export PYTHONPATH=$PWD:$PWD/python:/tmp/site
+. experiments/source_hash.sh
+if [ ! -f nbf_ext/_C.cpython-312-x86_64-linux-gnu.so ]; then
+  [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ] || echo "warning: the prebuilt module was built from other sources"
+  cp .prebuilt/new/_C*.so nbf_ext/
+fi
+ARM=${NBF_ARM:?NBF_ARM=off or on}
+CFG=${NBF_CONFIG:-experiments/configs/nbf_net_context_ab_nb_$ARM.toml}
+R=/root/runs/ab_$ARM; rm -rf $R; mkdir -p $R
+nvidia-smi -L; date
+timeout ${NBF_TRAIN_SECONDS:-400} python3 -m nbf train --config $CFG --out $R --quiet \
+  --init python/nbf/model/assets/nbf_net.pt > $R/stdout.log 2>&1
+echo "train rc=$?"; grep -i "compile\|error" $R/stdout.log | head -3; tail -1 $R/log.jsonl
+python3 -c "from nbf.train.checkpoint import export_pretrained; print(export_pretrained('$R/last.ckpt', '/tmp/nbf_net.pt'))" \
+  && split -b 15M -d /tmp/nbf_net.pt $OUT/nbf_net.pt.part-
+tar cf $OUT/train_record.tar -C $R log.jsonl config.json stdout.log
+NBF_WEIGHTS=/tmp/nbf_net.pt bash experiments/device_eval_new.sh
