@@ -172,3 +172,20 @@ def test_init_starts_from_a_pretrained_file(tmp_path):
     with pytest.raises(ValueError, match="exclusive"):
         cfg = tiny_config(init=str(f))
         dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, backbone_weights="w.pt"))
+
+
+def test_a_sampling_state_of_another_generator_reseeds(tmp_path):
+    """A checkpoint whose background-sampling state came from a generator of another device
+    (the sampler now draws on the training device) resumes with a new stream seeded from the
+    run's seed, rank and step, not an error."""
+    data = CachedSamples(32, 8)
+    cfg = tiny_config(steps=2, checkpoint_every=1)
+    tr = Trainer(cfg, tmp_path, dataset=data, show_progress=False)
+    tr.run(stop_at=1)
+    state = load_checkpoint(tmp_path / "last.ckpt")
+    state["rng"][0]["sample"] = torch.zeros(16, dtype=torch.uint8)  # not a CPU generator's state
+    save_checkpoint(tmp_path / "last.ckpt", state)
+    resumed = Trainer(cfg, tmp_path, resume=True, dataset=data, show_progress=False)
+    want = torch.Generator().manual_seed(cfg.seed * 7919 + 1 + 0 + 1)
+    assert torch.equal(torch.rand(5, generator=resumed.sample_gen), torch.rand(5, generator=want))
+    assert resumed.run() == 2
