@@ -34,6 +34,16 @@ def test_compile_is_ignored_on_the_cpu_and_a_failure_falls_back(tmp_path):
     tr._compiled, tr._compile_ok = broken, True
     with pytest.raises(RuntimeError, match="no compiler"):
         tr.forward(image)
+    # ... but a compiler's own failure on a later batch (a recompile) goes on eagerly
+    from torch._dynamo.exc import InternalTorchDynamoError
+
+    def recompile_fails(_):
+        raise InternalTorchDynamoError("a guard failed and the recompile broke")
+
+    tr._compiled, tr._compile_ok = recompile_fails, True
+    with pytest.warns(RuntimeWarning, match="torch.compile failed at step 0 .*recompile broke"):
+        got = tr.forward(image)
+    assert tr._compiled is None and torch.equal(got.features, want.features)
 
 
 def test_the_first_compiled_call_runs_both_ways_and_leaves_no_trace(tmp_path):

@@ -240,7 +240,16 @@ class Trainer:
         leaving no trace (gradients and BatchNorm statistics restored), or falls back."""
         self._check_compile(image)
         if self._compiled is not None:
-            return self._compiled(image)
+            try:
+                return self._compiled(image)
+            except torch._dynamo.exc.TorchDynamoException as err:
+                # a recompile that fails on a later batch (another input layout): eager from
+                # here on; an error of the step itself comes back from the eager call below
+                first = str(err).splitlines()[0] if str(err) else ""
+                warnings.warn(f"nbf train: torch.compile failed at step {self.step} "
+                              f"({type(err).__name__}: {first}); training eagerly",
+                              RuntimeWarning, stacklevel=2)
+                self._compiled = None
         return self.model(image)
 
     def _check_compile(self, image: torch.Tensor) -> None:
