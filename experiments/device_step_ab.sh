@@ -20,7 +20,7 @@ rm -rf /tmp/treeB && cp -r python /tmp/treeB && cp -r experiments/ab_tree/python
 nvidia-smi -L; date
 for arm in ${NBF_ARMS:-A B}; do
   root=$PWD/python; [ $arm = B ] && root=/tmp/treeB
-  PYTHONPATH=$PWD:$root:/tmp/site timeout ${NBF_ARM_SECONDS:-200} python3 bench/bench_train.py \
+  PYTHONPATH=$PWD:$root:/tmp/site timeout ${NBF_ARM_SECONDS:-260} python3 bench/bench_train.py \
     --device cuda --batch 256 --workers 15 --steps ${NBF_STEPS:-150} --segment 25 \
     --config python/nbf/model/assets/nbf_net_context_train.toml \
     --out $OUT/step_$arm.json --profile $OUT/profile_$arm.txt ${NBF_STEP_ARGS:-} 2>&1 | grep -v Warning | tail -5
