@@ -68,6 +68,24 @@ def test_queue_keeps_the_last_valid_samples_when_more_come_than_it_holds():
     assert int(bank.queue_ptr) == 1
 
 
+def test_update_takes_soft_counts_and_the_batch_sums_as_the_labels_do():
+    bank = FeatureBank(2, 1, 2, queue_size=4, generator=torch.Generator().manual_seed(2))
+    before = bank.features.clone()
+    # a soft count of 0.5: the mean is the sum over 0.5
+    bank.update(torch.tensor([[0.2, 0.1], [0.0, 0.0]]), torch.tensor([0.5, 0.0]))
+    v = 0.9 * before[0, 0] + 0.1 * torch.tensor([0.4, 0.2])
+    assert torch.allclose(bank.features[0, 0], v / v.norm(), atol=1e-6)  # float32, 2 terms
+    assert torch.equal(bank.features[1], before[1])
+    # update_from_sums on per-image sums is update_from_labels on the maps
+    feats, km, om, occ = _small_case()
+    ids = label_ids(km, om, occ, 2)
+    a = FeatureBank(3, 2, 2, queue_size=4, generator=torch.Generator().manual_seed(0))
+    b = FeatureBank(3, 2, 2, queue_size=4, generator=torch.Generator().manual_seed(0))
+    a.update_from_labels(feats, ids)
+    b.update_from_sums(*id_sums(feats, ids, 6))
+    assert torch.equal(a.features, b.features)
+
+
 def test_update_keeps_unseen_rows_bitwise():
     bank = FeatureBank(3, 1, 2, queue_size=4, generator=torch.Generator().manual_seed(1))
     before = bank.features.clone()

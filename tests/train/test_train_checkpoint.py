@@ -185,7 +185,10 @@ def test_a_sampling_state_of_another_generator_reseeds(tmp_path):
     state = load_checkpoint(tmp_path / "last.ckpt")
     state["rng"][0]["sample"] = torch.zeros(16, dtype=torch.uint8)  # not a CPU generator's state
     save_checkpoint(tmp_path / "last.ckpt", state)
-    resumed = Trainer(cfg, tmp_path, resume=True, dataset=data, show_progress=False)
-    want = torch.Generator().manual_seed(cfg.seed * 7919 + 1 + 0 + 1)
+    with pytest.warns(RuntimeWarning, match="another device's; sampling resumes at step 1"):
+        resumed = Trainer(cfg, tmp_path, resume=True, dataset=data, show_progress=False)
+    from nbf.train.trainer import RESEED_STRIDE
+
+    want = torch.Generator().manual_seed(cfg.seed * 7919 + 1 + 0 + RESEED_STRIDE * 1)
     assert torch.equal(torch.rand(5, generator=resumed.sample_gen), torch.rand(5, generator=want))
     assert resumed.run() == 2

@@ -58,8 +58,10 @@ def test_contrastive_with_weighted_neighbours_matches_the_formula():
             den += 0.005 * sum(math.exp(Q[i] @ B[m] / 0.07) for m in range(M))
             losses.append(-math.log(num / den))
         assert got.item() == pytest.approx(np.mean(losses), rel=1e-5)  # float32 logits
+    # a vanishing weight is the release's removal (the rows' share of the denominator ~1e-12)
     removed = contrastive_loss(q, target, rows, bg, adj, O)
-    assert contrastive_loss(q, target, rows, bg, adj, O, neighbour_weight=0.0) == removed
+    tiny = contrastive_loss(q, target, rows, bg, adj, O, neighbour_weight=1e-12)
+    assert tiny.item() == pytest.approx(removed.item(), rel=1e-6)
     with pytest.raises(ValueError, match="neighbour_negative_weight"):
         from nbf.train import LossSettings, TrainConfig
         TrainConfig(loss=LossSettings(neighbour_negative_weight=1.5))

@@ -66,7 +66,7 @@ class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
     with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
     (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, no painted views, the L2
-    prior on β); docs/fit.md gives the A/B.
+    prior on β and the bend prior); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's

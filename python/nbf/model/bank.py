@@ -114,7 +114,7 @@ class FeatureBank(nn.Module):
         Every row is computed and the unseen ones kept by ``where``: no boolean index, so a
         CUDA step never waits here for the device."""
         seen = counts > 0
-        mean = sums / counts.clamp(min=1)[:, None]
+        mean = sums / torch.where(seen, counts, torch.ones_like(counts))[:, None]
         rows = self.rows()
         new = F.normalize(self.momentum * rows + (1.0 - self.momentum) * mean, dim=-1)
         rows.copy_(torch.where(seen[:, None], new.to(rows.dtype), rows))

@@ -56,6 +56,11 @@ RESUMABLE_CHANGES = {"steps", "time_budget_s", "log_every", "checkpoint_every", 
 REGRESSION_TERMS = ("joints3d", "joints2d", "pose", "betas", "cam_scale")
 
 
+# a resumed run whose sampling state cannot be restored reseeds at seed · 7919 + 1 + rank +
+# RESEED_STRIDE · step: far from every rank's first seed
+RESEED_STRIDE = 1_000_003
+
+
 def setup_distributed(device_kind: str) -> tuple[int, int, int]:
     """(rank, world size, local rank); initialises the process group under torchrun."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -229,15 +234,17 @@ class Trainer:
             total = total + getattr(lc, name) * terms[name]
         terms["total"] = total
         terms["_ids"], terms["_features"], terms["_bg"] = ids, feats.detach(), (bg_x, bg_ok)
-        if lc.contrastive:  # the bank's update reuses the sums (one splat a step, not two)
-            terms["_sums"] = (sums.detach(), counts)
+        if lc.contrastive:  # the bank's update reuses the sums (one splat a step, not two),
+            # summed over the batch here so that the [B, N·O, D] tensor does not outlive the step
+            terms["_sums"] = (sums.detach().sum(0, keepdim=True), counts.sum(0, keepdim=True))
         return terms
 
     def forward(self, image: torch.Tensor):
         """The network's forward, compiled when ``config.compile`` is on and the device is
         CUDA. A compile that fails (no compiler, an unsupported op) is reported once and the run
         goes on eagerly: the first call compiles the forward and the backward on this batch,
-        leaving no trace (gradients and BatchNorm statistics restored), or falls back."""
+        leaving no trace (gradients and BatchNorm statistics restored), or falls back. A later
+        recompile that fails in the forward falls back too; one in the backward ends the run."""
         self._check_compile(image)
         if self._compiled is not None:
             try:
@@ -615,8 +622,13 @@ class Trainer:
         try:
             self.sample_gen.set_state(mine["sample"])
         except RuntimeError:  # a state of another device's generator: a new stream, seeded
+            step = int(state["step"])
             self.sample_gen.manual_seed(
-                self.config.seed * 7919 + 1 + self.rank + int(state["step"]))
+                self.config.seed * 7919 + 1 + self.rank + RESEED_STRIDE * step)
+            if self.rank == 0:
+                warnings.warn(f"nbf train: {path}'s background-sampling state is another "
+                              f"device's; sampling resumes at step {step} on a new stream",
+                              RuntimeWarning, stacklevel=2)
         self.step = int(state["step"])
         self.train_seconds = float(state.get("train_seconds", 0.0))
         # a run whose budget shrank its steps goes on with that schedule (the next rate probe
