@@ -1,9 +1,10 @@
 """Paired comparison of two ``nbf eval`` runs of the same draw (A, then B): per setting, the
 two arms' init and fit MPJPE / PA-MPJPE / PCKh, fit − init in each arm (mean, per cent of
-the init, paired 95 % bootstrap interval) and B's fit − A's fit. Checks first that both runs
-scored the same images with the same AdvOcc positions.
+the init, paired 95 % bootstrap interval), B's fit − A's fit and B's init − A's init. Checks
+first that both runs scored the same images with the same AdvOcc positions; with
+``--own-corners`` (two networks, each at its own adversarial positions) only the images.
 
-    python experiments/compare_evals.py RUN_A RUN_B [--out ab.json]
+    python experiments/compare_evals.py RUN_A RUN_B [--own-corners] [--out ab.json]
 """
 
 from __future__ import annotations
@@ -28,13 +29,13 @@ def line(name: str, d: dict, base: float | None = None) -> str:
             f"lower on {d['wins']} of {d['n']}")
 
 
-def compare(a_dir: Path, b_dir: Path) -> tuple[dict, list[str]]:
+def compare(a_dir: Path, b_dir: Path, own_corners: bool = False) -> tuple[dict, list[str]]:
     (ra, sa), (rb, sb) = load(a_dir), load(b_dir)
     out, text = {}, []
     for s in ra["settings"]:
         if s not in rb["settings"]:
             continue
-        for k in ("index", "corner"):
+        for k in ("index",) if own_corners else ("index", "corner"):
             if not np.array_equal(sa[f"{s}/{k}"], sb[f"{s}/{k}"]):
                 raise SystemExit(f"{s}: the runs differ in {k}: not the same draw")
         rec = {"A": ra["settings"][s], "B": rb["settings"][s]}
@@ -54,9 +55,10 @@ def compare(a_dir: Path, b_dir: Path) -> tuple[dict, list[str]]:
                 d = paired_difference(smp[f"{s}/init/{metric}"], smp[f"{s}/fit/{metric}"])
                 rec[f"{arm}_fit_minus_init_{metric}"] = d
                 text.append(line(f"{arm} fit − init {metric}", d, float(np.nanmean(ia))))
-            d = paired_difference(sa[f"{s}/fit/{metric}"], sb[f"{s}/fit/{metric}"])
-            rec[f"B_fit_minus_A_fit_{metric}"] = d
-            text.append(line(f"B fit − A fit {metric}", d))
+            for stage in ("init", "fit"):
+                d = paired_difference(sa[f"{s}/{stage}/{metric}"], sb[f"{s}/{stage}/{metric}"])
+                rec[f"B_{stage}_minus_A_{stage}_{metric}"] = d
+                text.append(line(f"B {stage} − A {stage} {metric}", d))
         moved = np.abs(sa[f"{s}/fit/joints3d"] - sb[f"{s}/fit/joints3d"]).max(axis=(1, 2))
         rec["fits_differ"] = int((moved > 1e-3).sum())
         text.append(f"  fits differ (> 1 mm at some joint) on {rec['fits_differ']} images")
@@ -68,9 +70,11 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("a", type=Path)
     p.add_argument("b", type=Path)
+    p.add_argument("--own-corners", action="store_true",
+                   help="two networks: each run's AdvOcc positions are its own")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
-    out, text = compare(args.a, args.b)
+    out, text = compare(args.a, args.b, args.own_corners)
     print("\n".join(text))
     if args.out:
         args.out.write_text(json.dumps(dict(a=str(args.a), b=str(args.b), settings=out),

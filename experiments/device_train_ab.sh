@@ -1,11 +1,10 @@
 #!/usr/bin/env bash
-# One arm of a training A/B per GPU call, carry [".whl", ".prebuilt"]: `nbf train` of
-# experiments/configs/nbf_net_context_ab_nb_$NBF_ARM.toml (fixed steps, the same seeds and crops
-# in every arm) `--init` from the shipped network, exported (bf16) to /tmp/nbf_net.pt, then
-# experiments/device_eval_new.sh on it (issue 41's gates on both draws, the 500-image report).
-#   NBF_ARM=off bash experiments/device_train_ab.sh    # then, on the warm machine,
-#   NBF_ARM=on  bash experiments/device_train_ab.sh
-# NBF_CONFIG overrides the configuration file; NBF_TRAIN_SECONDS bounds the training (400).
+# One training arm (or stage) per GPU call, carry [".whl", ".prebuilt"]: `nbf train` of
+# $NBF_CONFIG (default experiments/configs/nbf_net_context_ab_nb_$NBF_ARM.toml; fixed steps, the
+# same seeds and crops in every arm) `--init` from python/nbf/model/assets/nbf_net.pt, exported
+# (bf16) to /tmp/nbf_net.pt, then experiments/device_eval_new.sh on it (issue 41's gates on both
+# draws, the 500-image report). The neighbour-negative A/B ran NBF_ARM=off and NBF_ARM=on (its
+# record: experiments/results/ab_neighbour_h200/). NBF_TRAIN_SECONDS bounds the training (400).
 # $OUT: gates.json, eval.tar, train_record.tar (log.jsonl, config.json, stdout), the network in
 # parts of 15 MB (cat nbf_net.pt.part-* > nbf_net.pt).
 set -u -o pipefail
@@ -17,7 +16,7 @@ if [ ! -f nbf_ext/_C.cpython-312-x86_64-linux-gnu.so ]; then
   [ "$(cat .prebuilt/new/sources.sha256)" = "$(nbf_source_hash)" ] || echo "warning: the prebuilt module was built from other sources"
   cp .prebuilt/new/_C*.so nbf_ext/
 fi
-ARM=${NBF_ARM:?NBF_ARM=off or on}
+ARM=${NBF_ARM:?NBF_ARM names the arm}
 CFG=${NBF_CONFIG:-experiments/configs/nbf_net_context_ab_nb_$ARM.toml}
 R=/root/runs/ab_$ARM; rm -rf $R; mkdir -p $R
 nvidia-smi -L; date

@@ -35,38 +35,6 @@ def test_contrastive_matches_the_formula():
     assert got.item() == pytest.approx(np.mean(losses), rel=1e-5)  # float32 logits up to 1/0.07
 
 
-def test_contrastive_with_weighted_neighbours_matches_the_formula():
-    """neighbour_weight w: the 1-ring's rows stay in the denominator at w times their weight."""
-    g = torch.Generator().manual_seed(1)
-    N, O, D, M = 4, 2, 5, 3
-    rows = F.normalize(torch.randn(N * O, D, generator=g), dim=1)
-    bg = F.normalize(torch.randn(M, D, generator=g), dim=1)
-    q = F.normalize(torch.randn(3, D, generator=g), dim=1)
-    target = torch.tensor([1, 4, 7])
-    adj = torch.zeros(N, N, dtype=torch.bool)
-    adj[0, 1] = adj[1, 0] = adj[2, 3] = adj[3, 2] = True
-    Q, R, B = q.double().numpy(), rows.double().numpy(), bg.double().numpy()
-    for w in (0.2, 1.0):
-        got = contrastive_loss(q, target, rows, bg, adj, O, temperature=0.07,
-                               background_weight=0.005, neighbour_weight=w)
-        losses = []
-        for i, t in enumerate(target.tolist()):
-            k = t // O
-            num = math.exp(Q[i] @ R[t] / 0.07)
-            den = sum((w if adj[k, r // O] else 1.0) * math.exp(Q[i] @ R[r] / 0.07)
-                      for r in range(N * O))
-            den += 0.005 * sum(math.exp(Q[i] @ B[m] / 0.07) for m in range(M))
-            losses.append(-math.log(num / den))
-        assert got.item() == pytest.approx(np.mean(losses), rel=1e-5)  # float32 logits
-    # a vanishing weight is the release's removal (the rows' share of the denominator ~1e-12)
-    removed = contrastive_loss(q, target, rows, bg, adj, O)
-    tiny = contrastive_loss(q, target, rows, bg, adj, O, neighbour_weight=1e-12)
-    assert tiny.item() == pytest.approx(removed.item(), rel=1e-6)
-    with pytest.raises(ValueError, match="neighbour_negative_weight"):
-        from nbf.train import LossSettings, TrainConfig
-        TrainConfig(loss=LossSettings(neighbour_negative_weight=1.5))
-
-
 def test_repulsion_is_mean_cosine():
     x = torch.tensor([[1.0, 0.0], [0.0, 2.0], [9.0, 9.0]])
     rows = torch.tensor([[1.0, 0.0], [0.0, -1.0]])

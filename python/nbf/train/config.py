@@ -105,10 +105,6 @@ class LossSettings:
         person, where a stride-4 network smears the body (0: none, the release).
     mirror_negative_weight: w ≥ 1 weighs the rows of the query's mirror limb (left calf ↔
         right calf) w times in the contrastive softmax (1: off, the release).
-    neighbour_negative_weight: w in [0, 1]: the rows of the query's 1-ring neighbour kernels
-        count w times in the contrastive softmax (0: removed from the negatives, the release;
-        w > 0 asks the features to tell a kernel from its neighbours, which the top-1 share
-        measures and the release's loss never trains).
     foreground_weight: weight of the foreground / background term (``losses.
         foreground_background_loss``: the fitter's best-row-against-background decision as a
         binary cross-entropy; 0: off), on ``foreground_per_image`` body pixels and as many
@@ -132,7 +128,6 @@ class LossSettings:
     repulsion_halo_per_image: int = 0
     repulsion_halo_px: int = 2
     mirror_negative_weight: float = 1.0
-    neighbour_negative_weight: float = 0.0
     foreground_weight: float = 0.0
     foreground_per_image: int = 64
 
@@ -238,9 +233,6 @@ class TrainConfig:
         if self.loss.mirror_negative_weight < 1.0:
             raise ConfigError("loss.mirror_negative_weight must be >= 1 (1: off), got "
                               f"{self.loss.mirror_negative_weight}")
-        if not 0.0 <= self.loss.neighbour_negative_weight <= 1.0:
-            raise ConfigError("loss.neighbour_negative_weight must be in [0, 1] (0: the "
-                              f"release), got {self.loss.neighbour_negative_weight}")
         if self.loss.foreground_weight < 0 or self.loss.foreground_per_image < 1:
             raise ConfigError("loss.foreground_weight must be >= 0 and "
                               "loss.foreground_per_image >= 1")

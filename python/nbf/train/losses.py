@@ -43,17 +43,15 @@ PELVIS = 0
 def contrastive_loss(queries: torch.Tensor, target_rows: torch.Tensor, bank_rows: torch.Tensor,
                      background: torch.Tensor, adjacency: torch.Tensor, num_orientations: int,
                      temperature: float = 0.07, background_weight: float = 0.005,
-                     mirror: Optional[torch.Tensor] = None, mirror_weight: float = 1.0,
-                     neighbour_weight: float = 0.0) -> torch.Tensor:
+                     mirror: Optional[torch.Tensor] = None, mirror_weight: float = 1.0
+                     ) -> torch.Tensor:
     """queries [Q, D] (unit); target_rows [Q] int64 (kernel·O + orientation); bank_rows
     [N·O, D]; background [M, D]; adjacency [N, N] bool (1-ring, False on the diagonal) →
     mean cross-entropy (scalar; 0 when Q = 0).
 
     mirror [N, N] bool (``mirror_limb_mask``) with mirror_weight w: the rows of the kernels on
     the query's mirror limb count w times in the softmax's denominator (log w added to their
-    logits), hard negatives for the left/right confusion; w = 1 (or no mask) is the release.
-    neighbour_weight w_n: the 1-ring's rows are removed from the negatives at 0 (the release),
-    count w_n times (log w_n added to their logits) for 0 < w_n ≤ 1."""
+    logits), hard negatives for the left/right confusion; w = 1 (or no mask) is the release."""
     if queries.shape[0] == 0:
         return queries.sum() * 0.0
     O, NO = num_orientations, bank_rows.shape[0]
@@ -69,11 +67,7 @@ def contrastive_loss(queries: torch.Tensor, target_rows: torch.Tensor, bank_rows
     rows = logits[:, :NO].unflatten(1, (NO // O, O))  # Q x N x O, a view
     if mirror is not None and mirror_weight != 1.0:
         rows.add_(mirror[kernel][:, :, None].to(logits.dtype) * math.log(mirror_weight))
-    near = adjacency[kernel][:, :, None]
-    if neighbour_weight > 0:  # the 1-ring's rows as weighted negatives
-        rows.add_(near.to(logits.dtype) * math.log(neighbour_weight))
-    else:  # removed (the release)
-        rows.masked_fill_(near, float("-inf"))
+    rows.masked_fill_(adjacency[kernel][:, :, None], float("-inf"))
     return F.cross_entropy(logits, target_rows)
 
 

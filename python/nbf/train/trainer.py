@@ -190,8 +190,7 @@ class Trainer:
             q, rows = L.kernel_queries(sums, counts)
             terms["contrastive"] = L.contrastive_loss(
                 q, rows, self.bank.rows(), self.bank.background, self.adjacency, O,
-                lc.temperature, lc.background_weight, self.mirror, lc.mirror_negative_weight,
-                lc.neighbour_negative_weight)
+                lc.temperature, lc.background_weight, self.mirror, lc.mirror_negative_weight)
             rx, rok = bg_x, bg_ok
             if lc.repulsion_halo_per_image > 0:
                 # sample_background draws where its map is < 0: hand it the halo so
