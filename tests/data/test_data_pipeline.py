@@ -263,3 +263,26 @@ def test_random_patch_placement():
     with pytest.raises(ValueError, match="placement"):
         random_patch(np.random.default_rng(0), S, (50, 50), "joints")
 
+
+def test_torso_patch_placement_follows_the_crops_joints():
+    from nbf.data.occlusion import random_patch
+
+    S, n = 320, 4000
+    kp = np.zeros((14, 3))
+    kp[2, :2], kp[3, :2], kp[12, :2] = (150, 200), (170, 200), (160, 120)  # hips, neck
+    ps = [random_patch(np.random.default_rng(i), S, (50, 50), "torso", kp) for i in range(n)]
+    c = np.array([[p.x + 25, p.y + 25] for p in ps], float)
+    # pelvis (160, 200), torso 80 px up: along it t·80 with t uniform (sd 80 / sqrt(12) = 23.1)
+    # plus the jitter (sd 0.25 · 80 = 20): sd 30.5; across it the jitter alone, 20. Sample sds
+    # of 4,000 draws are within ~3 %; the means' standard errors are under 0.5 px
+    assert abs(c.mean(0) - (160, 160)).max() < 2
+    assert abs(c[:, 0].std() - 20.0) < 1.5 and abs(c[:, 1].std() - 30.5) < 1.5
+    # a turned crop turns the placement with it: the torso along x
+    kp2 = kp.copy()
+    kp2[2, :2], kp2[3, :2], kp2[12, :2] = (100, 150), (100, 170), (180, 160)
+    c2 = np.array([[p.x + 25, p.y + 25] for p in (
+        random_patch(np.random.default_rng(i), S, (50, 50), "torso", kp2) for i in range(n))])
+    assert abs(c2.mean(0) - (140, 160)).max() < 2 and abs(c2[:, 0].std() - 30.5) < 1.5
+    with pytest.raises(ValueError, match="keypoints"):
+        random_patch(np.random.default_rng(0), S, (50, 50), "torso")
+

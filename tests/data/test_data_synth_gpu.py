@@ -355,7 +355,7 @@ def test_the_engine_checks_the_compiled_rasterizer_once(monkeypatch):
     assert torch.equal(out["surface_map"], ref["surface_map"])
 
 
-@pytest.mark.parametrize("placement", ["uniform", "centre"])
+@pytest.mark.parametrize("placement", ["uniform", "centre", "torso"])
 def test_gpu_engine_pastes_the_occlusion_patches_as_the_cpu_engine(placement):
     # every crop gets a textured square (some cut by the border); the engine pastes them all
     # in one pass, each resized to its own side: the CPU engine's pipeline is the reference
@@ -374,6 +374,13 @@ def test_gpu_engine_pastes_the_occlusion_patches_as_the_cpu_engine(placement):
     assert (occ == ref_occ).float().mean() >= 0.99
     # the squares themselves, exactly: their pixels are texture copies in both engines
     x, y, side = (plan["patch"][:, k] for k in range(3))
+    if placement == "torso":  # placed on the crop's joints: the CPU engine's keypoints
+        from nbf.data.occlusion import torso_patch
+
+        sq = [torso_patch(int(side[b]), plan["patch_tuv"][b], ref["keypoints2d"][b].numpy(), S)
+              for b in range(len(idx))]
+        x, y = (np.array([getattr(q, a) for q in sq]) for a in ("x", "y"))
+        assert len(set(x.tolist())) > 1 and (np.abs(x + side / 2 - S / 2) < S / 3).all()
     for b in range(len(idx)):
         ys, xs = slice(max(y[b], 0), min(y[b] + side[b], S)), slice(max(x[b], 0), min(x[b] + side[b], S))
         assert occ[b, ys, xs].all()

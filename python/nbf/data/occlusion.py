@@ -111,23 +111,62 @@ class OcclusionConfig:
     patch of side uniform in ``size_range`` (crop pixels). ``placement`` says where its centre
     falls: "uniform", anywhere in the crop; "centre", normal about the crop's centre (where the
     person is) with a standard deviation of a sixth of the side, clipped to the crop, so most
-    patches cover the body as the AdvOcc search's worst positions do."""
+    patches cover the body as the AdvOcc search's worst positions do; "torso", on the
+    person's own torso (:func:`torso_patch`), wherever the crop puts it."""
 
     prob: float = 0.0
     size_range: Tuple[int, int] = (40, 120)
     placement: str = "uniform"
 
 
-PATCH_PLACEMENTS = ("uniform", "centre")
+PATCH_PLACEMENTS = ("uniform", "centre", "torso")
+
+# "torso": the centre's standard deviation about the torso's axis, in torso lengths
+TORSO_JITTER = 0.25
+# LSP-14 indices of the hips (their midpoint: the pelvis) and the neck (constants.LSP_JOINT_NAMES)
+LSP_HIPS, LSP_NECK = (2, 3), 12
+
+
+def draw_patch(rng: np.random.Generator, crop_size: int, size_range: Tuple[int, int],
+               placement: str = "uniform") -> Tuple[int, np.ndarray]:
+    """The random draws of one patch: its side and three numbers that place it. "uniform" and
+    "centre": the centre (x, y) in crop pixels, then 0; "torso": (t, u, v), t uniform in
+    [0, 1] along the pelvis → neck segment and (u, v) normal with sd ``TORSO_JITTER``, in
+    torso lengths along the crop's axes (:func:`torso_patch` turns them into a square once the
+    crop's joints are known)."""
+    size = int(rng.integers(size_range[0], size_range[1] + 1))
+    if placement == "uniform":
+        q = np.append(rng.uniform(0, crop_size, size=2), 0.0)
+    elif placement == "centre":
+        q = np.append(np.clip(rng.normal(crop_size / 2.0, crop_size / 6.0, size=2), 0,
+                              crop_size), 0.0)
+    elif placement == "torso":
+        q = np.append(rng.uniform(), rng.normal(0.0, TORSO_JITTER, size=2))
+    else:
+        raise ValueError(f"placement must be one of {PATCH_PLACEMENTS}, got {placement!r}")
+    return size, q
+
+
+def torso_patch(size: int, tuv: np.ndarray, keypoints: np.ndarray, crop_size: int) -> Patch:
+    """The "torso" square of side ``size`` for the draws ``tuv`` (:func:`draw_patch`) on a crop
+    whose LSP-14 keypoints [14, >=2] (crop pixels) are given: centred at pelvis + t·(neck −
+    pelvis) + (u, v)·|neck − pelvis|, clipped to the crop. float64, in the order the GPU
+    engine computes it (``synth_gpu._torso_corners``)."""
+    kp = np.asarray(keypoints, np.float64)
+    pelvis = (kp[LSP_HIPS[0], :2] + kp[LSP_HIPS[1], :2]) * 0.5
+    d = kp[LSP_NECK, :2] - pelvis
+    length = np.sqrt(d[0] * d[0] + d[1] * d[1])
+    c = np.clip(pelvis + tuv[0] * d + length * np.asarray(tuv[1:3], np.float64), 0, crop_size)
+    return Patch(int(np.round(c[0] - size / 2)), int(np.round(c[1] - size / 2)), size)
 
 
 def random_patch(rng: np.random.Generator, crop_size: int,
-                 size_range: Tuple[int, int], placement: str = "uniform") -> Patch:
-    size = int(rng.integers(size_range[0], size_range[1] + 1))
-    if placement == "uniform":
-        cx, cy = rng.uniform(0, crop_size, size=2)
-    elif placement == "centre":
-        cx, cy = np.clip(rng.normal(crop_size / 2.0, crop_size / 6.0, size=2), 0, crop_size)
-    else:
-        raise ValueError(f"placement must be one of {PATCH_PLACEMENTS}, got {placement!r}")
-    return Patch(int(round(cx - size / 2)), int(round(cy - size / 2)), size)
+                 size_range: Tuple[int, int], placement: str = "uniform",
+                 keypoints: Optional[np.ndarray] = None) -> Patch:
+    """One random patch (:func:`draw_patch`); "torso" needs the crop's LSP-14 ``keypoints``."""
+    size, q = draw_patch(rng, crop_size, size_range, placement)
+    if placement == "torso":
+        if keypoints is None:
+            raise ValueError("the torso placement needs the crop's keypoints")
+        return torso_patch(size, q, keypoints, crop_size)
+    return Patch(int(round(q[0] - size / 2)), int(round(q[1] - size / 2)), size)

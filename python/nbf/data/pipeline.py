@@ -262,8 +262,11 @@ def process(raw: Dict[str, np.ndarray], config: PipelineConfig,
 
     if patch is None and rng is not None and config.occlusion.prob > 0 \
             and rng.uniform() < config.occlusion.prob:
+        torso = None  # the crop's LSP-14 keypoints, where the patch goes on the torso
+        if config.occlusion.placement == "torso":
+            torso = _affine_points(m, raw["keypoints2d"])
         patch = random_patch(rng, S, config.occlusion.size_range,
-                             config.occlusion.placement)
+                             config.occlusion.placement, torso)
     occ = out["occlusion_mask"]
     if patch is not None:
         if textures is None:

@@ -45,7 +45,7 @@ from .appearance import (_ARM, _HEAD, _LEG, _TORSO, BOTTOM, HAIR, SHOES, SKIN, T
 from .geometry import axis_angle_to_matrix, euler_xyz_to_axis_angle, matrix_to_axis_angle
 from .pipeline import (_NORM_LUT, _rot3, crop_camera, crop_matrix, normalize_batch,
                        sample_crop_params)
-from .occlusion import random_patch
+from .occlusion import LSP_HIPS, LSP_NECK, draw_patch
 from .raster import rasterize_batch
 from .streams import Generator, stream_states
 from .skeleton import LSP_FLIP_PERM, SMPL_FLIP_PERM, SMPL_INDEX, flip_smpl_pose
@@ -62,6 +62,7 @@ _IDENTITY_TOL = 1e-8 + 1e-5 * np.abs(_IDENTITY)  # np.allclose's atol + rtol · 
 # a sample's steps that do not run (the planner's defaults, read only)
 _NO_TEX = (-1,) * _TEX_FIELDS
 _NO_PATCH = (0, 0, 0)
+_NO_TUV = (0.0, 0.0, 0.0)  # a "torso" patch's draws (occlusion.draw_patch); unused otherwise
 _UNIT_GAIN = (1.0, 1.0, 1.0)
 _NO_OUTLINE = np.zeros((MAX_OCCLUDERS, MAX_OUTLINE, 2), np.float32)
 _NO_OCCLUDER = np.zeros(MAX_OCCLUDERS, np.int64)
@@ -299,13 +300,18 @@ class SynthPeopleGPU:
             if aug.color_noise > 0:
                 gain = rng.uniform(1 - aug.color_noise, 1 + aug.color_noise, size=3)
         patch = _NO_PATCH
+        patch_tuv = _NO_TUV
         patch_tex = _NO_TEX
         if pc.occlusion.prob > 0 and rng.uniform() < pc.occlusion.prob:
-            p = random_patch(rng, S, pc.occlusion.size_range, pc.occlusion.placement)
-            patch = (p.x, p.y, p.size)
-            patch_tex = self._draws.window(rng, p.size, p.size)
+            side, q = draw_patch(rng, S, pc.occlusion.size_range, pc.occlusion.placement)
+            if pc.occlusion.placement == "torso":  # placed in paint, on the crop's joints
+                patch, patch_tuv = (0, 0, side), tuple(q)
+            else:
+                patch = (int(round(q[0] - side / 2)), int(round(q[1] - side / 2)), side)
+            patch_tex = self._draws.window(rng, side, side)
         # the affine's inverse, the crop camera and the 3D map: in plan(), per batch
-        return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tex=patch_tex,
+        return dict(m=m, lut_gain=gain, fill_tex=fill_tex, patch=patch, patch_tuv=patch_tuv,
+                    patch_tex=patch_tex,
                     rot_deg=params.rotation, flip=params.flip, box_size=params.box_size,
                     augmented=aug is not None)
 
@@ -363,7 +369,7 @@ class SynthPeopleGPU:
                    n_outline=col("n_outline", np.int64), occ_tex=col("occ_tex", np.int64),
                    m=col("m", np.float64), lut_gain=col("lut_gain", np.float64),
                    fill_tex=col("fill_tex", np.int64), patch=col("patch", np.int64),
-                   patch_tex=col("patch_tex", np.int64), rot_deg=col("rot_deg", np.float64),
+                   patch_tuv=col("patch_tuv", np.float64), patch_tex=col("patch_tex", np.int64), rot_deg=col("rot_deg", np.float64),
                    flip=col("flip", np.bool_), box_size=col("box_size", np.float32),
                    augmented=col("augmented", np.bool_))
         body_pose = euler_xyz_to_axis_angle(np.deg2rad(col("euler", np.float64)[:, 1:])) \
@@ -523,6 +529,9 @@ class SynthPeopleGPU:
             tex = self._textures(p["fill_tex"][fill], S, S)
             crop[fill] = torch.where(inside[..., None], crop[fill], tex)
         crop = self.ops.recolour(crop, p["lut_gain"].double(), p["augmented"])
+        if cfg.pipeline.occlusion.placement == "torso" and len(p["rows_patch"]):
+            p = dict(p, patch=_torso_corners(p["patch"], p["patch_tuv"],
+                                             labels["keypoints2d"], p["m"], S))
         out["occlusion_mask"] = self._patches(p, plan, crop, out["occlusion_mask"])
         for key, perm in (("keypoints2d", LSP_FLIP_PERM), ("smpl_joints2d", SMPL_FLIP_PERM)):
             out[key] = self.ops.crop_keypoints(labels[key], p["m"], flip,
@@ -596,6 +605,24 @@ def _to2d(pts: torch.Tensor, K: torch.Tensor, occ: torch.Tensor) -> torch.Tensor
     hit = occ[torch.arange(len(occ), device=occ.device)[:, None], ix[..., 1], ix[..., 0]]
     vis = (inside & ~hit).float()
     return torch.cat([xy, vis[..., None]], -1)
+
+
+def _torso_corners(patch: torch.Tensor, tuv: torch.Tensor, kp: torch.Tensor, m: torch.Tensor,
+                   S: int) -> torch.Tensor:
+    """occlusion.torso_patch for a batch: the "torso" squares' corners from their draws tuv
+    [B, 3] and the LSP-14 keypoints kp [B, 14, >=2] of the render, through the crop affines m
+    [B, 2, 3] (float32 crop keypoints, as the CPU pipeline's). patch [B, 3] (x, y, side) with
+    x, y replaced where a side is set. [B, 3] int64"""
+    md = m.double()
+    xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
+    xy = xy.double()
+    pelvis = (xy[:, LSP_HIPS[0]] + xy[:, LSP_HIPS[1]]) * 0.5
+    d = xy[:, LSP_NECK] - pelvis
+    length = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+    c = (pelvis + tuv[:, :1] * d + length[:, None] * tuv[:, 1:3]).clamp(0, S)
+    side = patch[:, 2]
+    corner = torch.round(c - side[:, None].double() / 2).long()
+    return torch.where((side > 0)[:, None], torch.cat([corner, side[:, None]], 1), patch)
 
 
 def _crop_keypoints(kp: torch.Tensor, m: torch.Tensor, flip: torch.Tensor, perm: torch.Tensor,

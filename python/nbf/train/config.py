@@ -54,8 +54,10 @@ class DataSettings:
     patch_prob, patch_size: probability of a textured square occluder pasted on the crop after
         augmentation (the AdvOcc protocol's kind of occluder) and the range of its side in
         crop pixels (synthetic source only; 0: none).
-    patch_placement: where the patch's centre falls: "uniform" (anywhere in the crop) or
-        "centre" (normal about the crop's centre, sd a sixth of the side: mostly on the body).
+    patch_placement: where the patch's centre falls: "uniform" (anywhere in the crop),
+        "centre" (normal about the crop's centre, sd a sixth of the side: mostly on the body)
+        or "torso" (on the segment from the pelvis to the neck, uniform along it, with a
+        normal jitter of a quarter of its length: on the chest, belly and shoulders).
     augment: flip / scale / rotation / colour augmentation.
     workers: DataLoader worker processes per rank (0: load in the training process).
     prefetch: batches each worker prepares ahead.
