@@ -214,6 +214,57 @@ def test_the_stream_paints_batches_together_and_hands_them_out_alone():
         next(device_batches(eng, lists, workers=0, paint_size=0))
 
 
+def test_a_painting_thread_runs_compiled_code_and_compiles_nothing():
+    # device_batches paints on a thread of its own, where a trace would turn FX tracing on for
+    # the process and fail the training thread's compiled network (PyTorch's "FX to
+    # symbolically trace a dynamo-optimized function"): there the engine's functions run the
+    # code compiled so far, and an input without code runs eagerly, nothing traced
+    import threading
+
+    from nbf.data.synth_gpu import _THREAD, _Kernels, _run_only
+
+    compiles, runs = [], []
+
+    def backend(gm, example_inputs):
+        compiles.append(1)
+
+        def run(*args):
+            runs.append(1)
+            return gm.forward(*args)
+        return run
+
+    f = torch.compile(lambda x: x * 2 + 1, backend=backend, dynamic=False)
+    m = torch.compile(torch.nn.Linear(3, 2), backend=backend, dynamic=False)
+    x, y = torch.ones(4, 3), torch.ones(6, 3)
+    f(x), m(x)
+    assert len(compiles) == 2 and len(runs) == 2
+    got = {}
+
+    def painter():
+        rf, rm = _run_only(f), _run_only(m)
+        got["x"] = (rf(x), rm(x))  # the compiled code
+        got["y"] = (rf(y), rm(y))  # no code for this shape: eager
+    t = threading.Thread(target=painter)
+    t.start()
+    t.join()
+    assert len(compiles) == 2 and len(runs) == 4
+    assert torch.equal(got["x"][0], x * 2 + 1) and torch.equal(got["y"][0], y * 2 + 1)
+    assert torch.equal(got["y"][1], m._orig_mod(y))
+    # the engine picks the run-only twin on a painting thread, the compiled one elsewhere
+    ops = _Kernels(False, torch.nn.Identity())
+    ops.enabled = True
+    ops._compiled, ops._run_only = {"recolour": lambda *a: "compiled"}, {"recolour": lambda *a: "run"}
+    seen = []
+
+    def paint():
+        _THREAD.painter = True
+        seen.append(ops.recolour(None))
+    t = threading.Thread(target=paint)
+    t.start()
+    t.join()
+    assert seen == ["run"] and ops.recolour(None) == "compiled"
+
+
 def test_a_function_whose_compile_fails_runs_eagerly_alone():
     # one compiled function that raises falls back to its eager twin with one warning; the
     # other functions stay compiled (stand-ins here: compiling for real takes minutes on CPU)

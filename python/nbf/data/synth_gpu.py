@@ -113,6 +113,17 @@ def _recolour(crop: torch.Tensor, gain: torch.Tensor, augmented: torch.Tensor) -
     return torch.where(augmented[:, None, None, None], lut[bidx, crop.long(), cidx], crop)
 
 
+_THREAD = threading.local()  # .painter: this thread is a painting thread (device_batches)
+
+
+def _run_only(compiled):
+    """``compiled`` (a ``torch.compile``'d function or module) that runs the code compiled so
+    far and never compiles: an input it has no code for runs eagerly."""
+    if isinstance(compiled, torch.nn.Module):  # its compiled forward holds the code
+        return torch._dynamo.run(compiled.forward)
+    return torch._dynamo.run(compiled)
+
+
 class _Kernels:
     """The engine's per-pixel functions, its posing and its keypoints, fused by
     ``torch.compile`` where it is on (CUDA): each image function becomes a few kernels that read
@@ -143,6 +154,12 @@ class _Kernels:
         self._compiled = {k: torch.compile(f, dynamic=k in ("resize_crops", "warp_inside",
                                                              "shade", "fill_convex"))
                           for k, f in self._eager.items()} if enabled else {}
+        # on a painting thread (device_batches) the compiled code is only run, never made:
+        # an input it was not compiled for runs eagerly. A trace there would turn FX tracing
+        # on for the whole process, and the training thread's compiled network (or any module
+        # call) would fail meanwhile ("Detected that you are using FX to symbolically trace a
+        # dynamo-optimized function"); the first paint, in the calling thread, compiles
+        self._run_only = {k: _run_only(f) for k, f in self._compiled.items()}
 
     def __getattr__(self, name):
         if name not in _Kernels._NAMES:
@@ -150,7 +167,8 @@ class _Kernels:
         eager = self._eager[name]
         if not self.enabled:
             return eager
-        compiled = self._compiled[name]
+        compiled = (self._run_only if getattr(_THREAD, "painter", False)
+                    else self._compiled)[name]
 
         def call(*args, **kwargs):
             if name in self.failed:
@@ -834,6 +852,7 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
         paint(first, groups[0])
 
     def produce():
+        _THREAD.painter = True  # runs the engine's compiled code, compiles nothing (_Kernels)
         try:
             for plan, group in zip(plans, groups[1:]):
                 paint(plan, group)
