@@ -387,7 +387,8 @@ class SynthPeopleGPU:
                    n_outline=col("n_outline", np.int64), occ_tex=col("occ_tex", np.int64),
                    m=col("m", np.float64), lut_gain=col("lut_gain", np.float64),
                    fill_tex=col("fill_tex", np.int64), patch=col("patch", np.int64),
-                   patch_tuv=col("patch_tuv", np.float64), patch_tex=col("patch_tex", np.int64), rot_deg=col("rot_deg", np.float64),
+                   patch_tuv=col("patch_tuv", np.float64), patch_tex=col("patch_tex", np.int64),
+                   rot_deg=col("rot_deg", np.float64),
                    flip=col("flip", np.bool_), box_size=col("box_size", np.float32),
                    augmented=col("augmented", np.bool_))
         body_pose = euler_xyz_to_axis_angle(np.deg2rad(col("euler", np.float64)[:, 1:])) \
