@@ -263,6 +263,22 @@ def test_a_painting_thread_runs_compiled_code_and_compiles_nothing():
     t.start()
     t.join()
     assert seen == ["run"] and ops.recolour(None) == "compiled"
+    # while another thread traces, a compiled call fails; that call runs eagerly and the
+    # function is not marked failed (the flag is PyTorch's process-wide one)
+    import torch.fx._symbolic_trace as fx_trace
+
+    def fails_while_tracing(*args):
+        raise RuntimeError("Detected that you are using FX to symbolically trace a "
+                           "dynamo-optimized function")
+    ops._compiled = {"recolour": fails_while_tracing}
+    crop = torch.zeros(1, 2, 2, 3, dtype=torch.uint8)
+    gain, aug = torch.ones(1, 3, dtype=torch.float64), torch.tensor([False])
+    fx_trace._is_fx_tracing_flag = True
+    try:
+        out = ops.recolour(crop, gain, aug)
+    finally:
+        fx_trace._is_fx_tracing_flag = False
+    assert torch.equal(out, crop) and not ops.failed
 
 
 def test_a_function_whose_compile_fails_runs_eagerly_alone():

@@ -176,6 +176,10 @@ class _Kernels:
             try:
                 return compiled(*args, **kwargs)
             except Exception as err:  # noqa: BLE001 - any compiler failure: this one eagerly
+                if getattr(torch.fx._symbolic_trace, "_is_fx_tracing_flag", False):
+                    # another thread is tracing (the training thread recompiling): not this
+                    # function's failure, so this call alone runs eagerly
+                    return eager(*args, **kwargs)
                 first = (str(err).splitlines() or [""])[0][:200]
                 self.failed[name] = f"{type(err).__name__}: {first}"
                 warnings.warn(f"nbf.data: torch.compile of the GPU engine's {name} failed "
@@ -340,7 +344,9 @@ class SynthPeopleGPU:
         engine applies to one sample, element by element (the same bits): the person's labels,
         the outfits, the background's colour matrix, the body pose to axis-angle as
         ``PoseSampler.sample`` does, the root rotation as ``SynthPeople`` does, and
-        ``pipeline.transform_body``'s pose through the crop."""
+        ``pipeline.transform_body``'s pose through the crop. With the "torso" placement
+        ``patch`` holds (0, 0, side) and ``patch_tuv`` the draws: paint places the square on
+        the crop's joints."""
         epoch = self.epoch if epoch is None else int(epoch)
         idx = np.array([int(i) for i in indices], np.int64)
         if not len(idx):
