@@ -26,6 +26,32 @@ OUTPUT_STRIDE = 4
 CLASSIFIER_KEYS = ("fc.weight", "fc.bias")
 
 
+def upsample_bilinear(x: torch.Tensor, size) -> torch.Tensor:
+    """``F.interpolate(x, size, mode="bilinear", align_corners=False)``. Under torch.compile an
+    exact ×2 is written out as shifted copies and weighted sums (each output is 3/4 of its
+    nearer input and 1/4 of the next, clamped at the edges), whose backward inductor fuses
+    into pointwise kernels; it decomposes the library op's backward into a scatter-add, the
+    compiled training step's largest kernel. Eagerly, and for any other size, the library op."""
+    h, w = x.shape[-2:]
+    if not torch.compiler.is_compiling() or tuple(size) != (2 * h, 2 * w):
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    out = _double(_double(x, -1), -2)
+    if x.is_contiguous(memory_format=torch.channels_last):  # the layout the next conv reads
+        out = out.contiguous(memory_format=torch.channels_last)
+    return out
+
+
+def _double(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Bilinear ×2 along ``dim`` (align_corners=False): out[2i] = x[i−1]/4 + 3x[i]/4,
+    out[2i+1] = 3x[i]/4 + x[i+1]/4, the indices clamped to the ends."""
+    n = x.shape[dim]
+    prev = torch.cat([x.narrow(dim, 0, 1), x.narrow(dim, 0, n - 1)], dim)
+    nxt = torch.cat([x.narrow(dim, 1, n - 1), x.narrow(dim, n - 1, 1)], dim)
+    even, odd = 0.25 * prev + 0.75 * x, 0.75 * x + 0.25 * nxt
+    d = dim % x.dim()
+    return torch.stack([even, odd], d + 1).flatten(d, d + 1)
+
+
 @dataclass(frozen=True)
 class UNetOutput:
     """features [B, D, H/4, W/4] (unit per pixel); decoder [the decoder stages' outputs,
@@ -130,7 +156,7 @@ class UNet(nn.Module):
         grid = x.shape[-2:]
         outs = []
         for i, (stage, skip) in enumerate(zip(self.decoder, reversed(skips[:-1]))):
-            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = upsample_bilinear(x, skip.shape[-2:])
             x = stage(torch.cat([x, skip], dim=1))
             if self.attend is not None:
                 x = self.attend[i](x, tokens, grid)
