@@ -1,20 +1,30 @@
 """Does the GPU engine's painting thread run compiled code, or eagerly?
 
-device_batches paints its first group in the calling thread (the engine's functions compile
-there) and the rest on a thread of its own, where they only run the code compiled so far
-(synth_gpu._run_only). If a guard that the first paint passed fails on the painting thread
-(thread-local state, or an input that differs batch to batch), that thread runs the function
-eagerly on every call, silently. This counts, per function and thread, the calls and the
-calls that ran compiled code (inductor, wrapped by a counting backend), and prints the engine's
-fallbacks. Expected: on the painting thread, compiled == calls for every function but the
-row-subset ones where a subset of one row appears (dynamic graphs specialise sizes 0 and 1).
+device_batches paints every group on a thread of its own: the first with compiling allowed
+(the engine's functions compile there, counted in the "caller" column), the rest only running
+the code compiled so far (synth_gpu._run_only; the "painter" column). If a guard that the
+first paint passed fails on later paints (thread-local state, or an input that differs batch
+to batch), they run the function eagerly on every call, silently. This counts, per function
+and column, the calls and the calls that ran compiled code (inductor, wrapped by a counting
+backend), and prints the engine's fallbacks. Expected: on the painting thread, compiled ==
+calls for every function but the row-subset ones where a subset of one row appears (dynamic
+graphs specialise sizes 0 and 1).
 
     python experiments/painter_compiled_runs.py --batches 24 --batch 256 --paint-size 512
 
-Add TORCH_LOGS=recompiles to see why the calling thread recompiles, if it does.
+Add TORCH_LOGS=recompiles to see why the first paint recompiles, if it does.
+
+Two diagnostics, for when the painter's column shows 0 compiled calls:
+  --painter-compiles   the painting thread calls the compiled functions themselves (it may
+                       trace: never in training), so TORCH_LOGS=recompiles names the guard
+                       that the first paint's code fails there;
+  --own-thread         no device_batches (no plan workers, no queue): one thread plans and
+                       paints every group, the first with compiling allowed, the rest
+                       run-only.
 """
 import argparse
 import collections
+import threading
 import time
 
 import torch
@@ -72,6 +82,10 @@ def main() -> None:
     p.add_argument("--placement", default="centre")
     p.add_argument("--device", default="cuda", help="cpu: a smoke test (no painting thread)")
     p.add_argument("--no-inductor", action="store_true", help="run the traced graphs as they are")
+    p.add_argument("--painter-compiles", action="store_true",
+                   help="the painting thread calls the compiled functions (may trace)")
+    p.add_argument("--own-thread", action="store_true",
+                   help="one thread paints all: the first group compiling, then run-only")
     a = p.parse_args()
     cfg = SynthConfig(num_samples=10**7, seed=0, population="train", occluder_prob=0.25,
                       pipeline=PipelineConfig(augment=AugmentConfig(), occlusion=OcclusionConfig(
@@ -83,10 +97,15 @@ def main() -> None:
     finally:
         sg.torch.compile = real
     _count_calls()
+    if a.painter_compiles:
+        engine.ops._run_only = engine.ops._compiled
     lists = ([j * a.batch + k for k in range(a.batch)] for j in range(a.batches))
     t0 = time.perf_counter()
-    n = sum(1 for _ in sg.device_batches(engine, lists, workers=a.workers, prefetch=2,
-                                         paint_size=a.paint_size))
+    if a.own_thread:
+        n = _own_thread(engine, list(lists), a.paint_size)
+    else:
+        n = sum(1 for _ in sg.device_batches(engine, lists, workers=a.workers, prefetch=2,
+                                             paint_size=a.paint_size))
     if engine.device.type == "cuda":
         torch.cuda.synchronize()
     print(f"{n} batches in {time.perf_counter() - t0:.1f} s; fallbacks: {engine.ops.failed}")
@@ -98,6 +117,33 @@ def main() -> None:
                                                         (COMPILES, _key(k))))
                  for w in ("caller", "painter")]
         print(f"{k:16s} {cells[0]:>32s} {cells[1]:>34s}")
+
+
+def _own_thread(engine, lists, paint_size: int) -> int:
+    """Every group painted on one thread (plans drawn there too, no workers): the first with
+    compiling allowed while this thread waits, the rest run-only (the painter flag set after
+    it). The counts then say whether code made on a thread holds on that thread."""
+    groups = [sum(g, []) for g in sg._group(lists, paint_size)]
+    stream = torch.cuda.Stream(engine.device) if engine.device.type == "cuda" else None
+
+    def work():
+        for j, idx in enumerate(groups):
+            if j == 1:
+                sg._THREAD.painter = True
+            with torch.cuda.stream(stream) if stream is not None else _null():
+                engine.paint(engine.plan(idx))
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    return len(lists)
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def _key(name: str) -> str:

@@ -158,7 +158,7 @@ class _Kernels:
         # an input it was not compiled for runs eagerly. A trace there would turn FX tracing
         # on for the whole process, and the training thread's compiled network (or any module
         # call) would fail meanwhile ("Detected that you are using FX to symbolically trace a
-        # dynamo-optimized function"); the first paint, in the calling thread, compiles
+        # dynamo-optimized function"); its first paint compiles (device_batches)
         self._run_only = {k: _run_only(f) for k, f in self._compiled.items()}
 
     def __getattr__(self, name):
@@ -842,7 +842,7 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
         return
     plans = iter(loader)  # workers start here, in the calling thread
     stream = torch.cuda.Stream(engine.device)
-    # ``prefetch`` paints ahead, each handing out its batches (the first one's in this thread)
+    # ``prefetch`` paints ahead, each handing out its batches
     q: "queue.Queue" = queue.Queue(maxsize=max(prefetch, 1) * max(map(len, groups), default=1))
     done = object()
 
@@ -854,14 +854,13 @@ def device_batches(engine: SynthPeopleGPU, batches: Iterator[List[int]], workers
         for batch in _split(painted, group):
             q.put((batch, event))
 
-    first = next(plans, None)
-    if first is not None:  # in this thread: the engine's compiled functions are traced here
-        paint(first, groups[0])
-
     def produce():
-        _THREAD.painter = True  # runs the engine's compiled code, compiles nothing (_Kernels)
         try:
-            for plan, group in zip(plans, groups[1:]):
+            for n, (plan, group) in enumerate(zip(plans, groups)):
+                # the first paint compiles the engine's functions on the thread that runs
+                # them from then on, while the consumer waits for its first batch and traces
+                # nothing; after it, this thread only runs the code compiled so far (_Kernels)
+                _THREAD.painter = n > 0
                 paint(plan, group)
         except BaseException as exc:  # handed to the consumer, which raises it
             q.put((exc, None))

@@ -353,8 +353,9 @@ class Trainer:
         self._write_config()
         acc = c.optim.accumulation
         # the network compiles on a blank batch before the data starts, the GPU engine's
-        # functions at its first paint, in this thread: the painting thread compiles nothing
-        # (synth_gpu._Kernels), so no trace there overlaps the network's calls
+        # functions at its first paint, while this thread waits for its first batch: after
+        # that the painting thread compiles nothing (synth_gpu._Kernels), so no trace there
+        # overlaps the network's calls
         S = c.data.crop_size
         self._check_compile(torch.zeros(c.batch_size, 3, S, S, device=self.device))
         it = iter(self._loader())
