@@ -24,6 +24,7 @@ Two diagnostics, for when the painter's column shows 0 compiled calls:
 """
 import argparse
 import collections
+import contextlib
 import threading
 import time
 
@@ -130,20 +131,13 @@ def _own_thread(engine, lists, paint_size: int) -> int:
         for j, idx in enumerate(groups):
             if j == 1:
                 sg._THREAD.painter = True
-            with torch.cuda.stream(stream) if stream is not None else _null():
+            ctx = torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext()
+            with ctx:
                 engine.paint(engine.plan(idx))
     t = threading.Thread(target=work)
     t.start()
     t.join()
     return len(lists)
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 def _key(name: str) -> str:

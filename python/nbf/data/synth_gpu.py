@@ -639,8 +639,8 @@ def _torso_corners(patch: torch.Tensor, tuv: torch.Tensor, kp: torch.Tensor, m: 
     [B, 2, 3] (float32 crop keypoints, as the CPU pipeline's). patch [B, 3] (x, y, side) with
     x, y replaced where a side is set. [B, 3] int64"""
     md = m.double()
-    xy = (kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]).float()
-    xy = xy.double()
+    xy = kp[..., :2].double() @ md[:, :, :2].transpose(1, 2) + md[:, None, :, 2]
+    xy = xy.float().double()  # rounded through float32, as the CPU pipeline's keypoints
     pelvis = (xy[:, LSP_HIPS[0]] + xy[:, LSP_HIPS[1]]) * 0.5
     d = xy[:, LSP_NECK] - pelvis
     length = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
