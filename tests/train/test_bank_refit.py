@@ -96,6 +96,11 @@ def test_refit_refuses_bad_input(network, tmp_path):
     torch.save({"weights": torch.zeros(2)}, other)
     with pytest.raises(InputError, match="not an nbf network file"):
         refit_bank(other, tmp_path / "r.pt", num_images=1)
+    (tmp_path / "text.pt").write_text("not a torch file")
+    with pytest.raises(InputError, match="not an nbf network file"):
+        refit_bank(tmp_path / "text.pt", tmp_path / "r.pt", num_images=1)
+    with pytest.raises(FileNotFoundError, match="no network file"):
+        refit_bank(tmp_path / "missing.pt", tmp_path / "r.pt", num_images=1)
     assert not (tmp_path / "r.pt").exists()
 
 

@@ -40,7 +40,7 @@ def add_parser(subparsers) -> None:
                     help="storage type of the floating tensors (default bfloat16)")
     ex.add_argument("--refit-bank", type=int, metavar="N",
                     help="then re-estimate the feature bank over N synthetic training images "
-                         "with the network fixed (4096 is what the shipped network had)")
+                         "with the network fixed (e.g. 4096)")
     ex.add_argument("--refit-seed", type=int,
                     help="data seed of those images (default: the training data seed + 900000)")
     ex.add_argument("--device", default=None,

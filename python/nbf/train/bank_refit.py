@@ -53,7 +53,7 @@ def refit_bank(network: str | os.PathLike, out: str | os.PathLike, num_images: i
     from ..body import load_template
     from ..errors import InputError, OutputError, check_device
     from ..model.bank import FeatureBank, id_sums, label_ids
-    from ..model.net import NBFNet, net_config_from_dict
+    from ..model.net import PRETRAINED_FORMAT, NBFNet, net_config_from_dict
     from ..nbv import NeuralBodyVolume
     from ..nbv.labels import feature_labels
 
@@ -65,8 +65,13 @@ def refit_bank(network: str | os.PathLike, out: str | os.PathLike, num_images: i
     check_device(device)
     if Path(out).is_dir():
         raise OutputError(f"out {out} is a folder: name the network file to write", arg="out")
-    blob = torch.load(network, map_location="cpu", weights_only=True)  # as stored
-    if not isinstance(blob, dict) or "bank" not in blob or "net_config" not in blob:
+    if not Path(network).is_file():
+        raise FileNotFoundError(f"no network file at {network}")
+    try:
+        blob = torch.load(network, map_location="cpu", weights_only=True)  # as stored
+    except Exception:  # not a torch file at all, or one that needs unpickling code
+        blob = None
+    if not isinstance(blob, dict) or blob.get("format") != PRETRAINED_FORMAT:
         raise InputError(f"{network} is not an nbf network file (nbf export writes them)",
                          arg="network")
     trained = (blob.get("train_config") or {}).get("data", {})
@@ -106,7 +111,8 @@ def refit_bank(network: str | os.PathLike, out: str | os.PathLike, num_images: i
     stored = blob["bank"]["features"].dtype
     record = {"num_images": num_images, "seed": seed, "population": "train", "crop_size": crop,
               "occluder_prob": 0.0, "rows_seen": int(seen.sum()), "rows": N * O,
-              "median_cosine_old_new": round(float((new * old).sum(1)[seen].median()), 4),
+              "median_cosine_old_new": (round(float((new * old).sum(1)[seen].median()), 4)
+                                        if seen.any() else None),
               "seconds": round(time.perf_counter() - t0, 1)}
     blob["bank"] = {**blob["bank"], "features": new.reshape(N, O, D).to(stored)}
     blob["bank_refit"] = record
