@@ -5,7 +5,8 @@
 # (bf16) to /tmp/nbf_net.pt, then experiments/device_eval_new.sh on it (issue 41's gates on both
 # draws, the 500-image report). NBF_REFIT_BANK=N re-estimates the bank over N training images
 # first (nbf.train.bank_refit; the trained bank goes to $OUT/bank_trained.pt). The
-# neighbour-negative A/B ran NBF_ARM=off and NBF_ARM=on (experiments/results/ab_neighbour_h200/). NBF_TRAIN_SECONDS bounds the training (400).
+# neighbour-negative A/B ran NBF_ARM=off and NBF_ARM=on (experiments/results/ab_neighbour_h200/).
+# NBF_TRAIN_SECONDS bounds the training (400).
 # $OUT: gates.json, eval.tar, train_record.tar (log.jsonl, config.json, stdout), the network in
 # parts of 15 MB (cat nbf_net.pt.part-* > nbf_net.pt).
 set -u -o pipefail
