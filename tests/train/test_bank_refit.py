@@ -115,3 +115,13 @@ def test_export_refit_flag(network, tmp_path, capsys):
                  "--device", "cpu", "--workers", "0"]) == 0
     assert "bank re-estimated over 2 training images" in capsys.readouterr().out
     assert torch.load(tmp_path / "n.pt", weights_only=True)["bank_refit"]["num_images"] == 2
+    # a network file in place of the checkpoint: its bank re-estimated, nothing else changed
+    assert main(["export", str(network), str(tmp_path / "m.pt"), "--refit-bank", "2",
+                 "--device", "cpu", "--workers", "0"]) == 0
+    a, b = (torch.load(p, weights_only=True) for p in (network, tmp_path / "m.pt"))
+    assert b["bank_refit"]["num_images"] == 2 and not torch.equal(a["bank"]["features"],
+                                                                  b["bank"]["features"])
+    assert all(torch.equal(v, b["net"][k]) for k, v in a["net"].items())
+    # without --refit-bank a network file is still refused, with what to do
+    assert main(["export", str(network), str(tmp_path / "k.pt")]) == 2
+    assert "not an nbf training checkpoint" in capsys.readouterr().err
