@@ -112,6 +112,9 @@ def test_export_refit_flag(network, tmp_path, capsys):
     assert "--refit-bank must be a positive number" in capsys.readouterr().err
     assert not (tmp_path / "n.pt").exists()
     assert main(["export", str(ckpt), str(tmp_path / "n.pt"), "--refit-bank", "2",
+                 "--device", "tpu"]) == 2  # refused before the export is written
+    assert "--device" in capsys.readouterr().err and not (tmp_path / "n.pt").exists()
+    assert main(["export", str(ckpt), str(tmp_path / "n.pt"), "--refit-bank", "2",
                  "--device", "cpu", "--workers", "0"]) == 0
     assert "bank re-estimated over 2 training images" in capsys.readouterr().out
     assert torch.load(tmp_path / "n.pt", weights_only=True)["bank_refit"]["num_images"] == 2

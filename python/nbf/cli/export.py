@@ -11,12 +11,15 @@ from pathlib import Path
 def _run(args: argparse.Namespace) -> int:
     import torch
 
-    from nbf.errors import InputError
+    from nbf.errors import InputError, check_device
     from nbf.train.checkpoint import export_pretrained
 
     if args.refit_bank is not None and args.refit_bank < 1:
         raise InputError(f"refit_bank must be a positive number of images, got {args.refit_bank}",
                          arg="refit_bank")
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.refit_bank:
+        check_device(device)  # before anything is written
     src = Path(args.checkpoint)
     network_in = False  # a torch zip (what export_pretrained writes), not a training checkpoint
     if args.refit_bank and src.is_file():
@@ -29,7 +32,6 @@ def _run(args: argparse.Namespace) -> int:
     if args.refit_bank:
         from nbf.train.bank_refit import refit_bank
 
-        device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
         rec = refit_bank(src if network_in else out, out, args.refit_bank, args.refit_seed,
                          device, workers=args.workers)
         print(f"bank re-estimated over {rec['num_images']} training images of data seed "
