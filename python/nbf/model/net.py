@@ -131,10 +131,15 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location="cpu"):
     ``path``: a file written by ``nbf.train.checkpoint.export_pretrained`` (default: the one
     inside the package). Raises FileNotFoundError when there is none.
     """
+    return pretrained_from_blob(read_pretrained(path, map_location))
+
+
+def pretrained_from_blob(blob: dict):
+    """``(NBFNet, FeatureBank)`` in eval mode, float32, from a network file's contents
+    (``read_pretrained``'s, or the file's ``torch.load`` with its tensors as stored)."""
     from .bank import FeatureBank
 
-    blob = read_pretrained(path, map_location)
     net = NBFNet(net_config_from_dict(blob["net_config"]))
-    net.load_state_dict(blob["net"], strict=True)
+    net.load_state_dict(blob["net"], strict=True)  # copies into the float32 parameters
     bank = FeatureBank.from_state_dict(blob["bank"])
     return net.eval(), bank.eval()

@@ -52,8 +52,8 @@ def refit_bank(network: str | os.PathLike, out: str | os.PathLike, num_images: i
 
     from ..body import load_template
     from ..errors import InputError, OutputError, check_device
-    from ..model.bank import FeatureBank, id_sums, label_ids
-    from ..model.net import PRETRAINED_FORMAT, NBFNet, net_config_from_dict
+    from ..model.bank import id_sums, label_ids
+    from ..model.net import PRETRAINED_FORMAT, pretrained_from_blob
     from ..nbv import NeuralBodyVolume
     from ..nbv.labels import feature_labels
 
@@ -79,11 +79,8 @@ def refit_bank(network: str | os.PathLike, out: str | os.PathLike, num_images: i
         seed = int(trained.get("seed", 0)) + REFIT_SEED_OFFSET
     crop = int(trained.get("crop_size", 320))  # the crops the network was trained on
     dev = torch.device(device)
-    net = NBFNet(net_config_from_dict(blob["net_config"]))
-    net.load_state_dict({k: v.float() if v.is_floating_point() else v
-                         for k, v in blob["net"].items()}, strict=True)
-    net = net.to(dev).eval()
-    bank = FeatureBank.from_state_dict(blob["bank"])
+    net, bank = pretrained_from_blob(blob)
+    net = net.to(dev)
     nbv = NeuralBodyVolume.from_settings(load_template(), blob["nbv"]).to(dev)
     N, O, D = bank.features.shape
     data = refit_images(num_images, seed, crop)
