@@ -80,6 +80,47 @@ def test_mirrored_regression_of_a_symmetric_crop_is_the_mirror_image(pipeline):
     assert not torch.allclose(mir.joints, reg.joints, atol=1e-3)  # not the identity
 
 
+def test_flip_regression_is_mirror_equivariant_and_between_the_two(pipeline):
+    flip = _with(pipeline, flip_regression=True)
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    one, _ = pipeline.regress(images, K)
+    mir = pipeline.mirrored_regression(images, K)
+    avg, feats = flip.regress(images, K)
+    torch.testing.assert_close(feats, pipeline.regress(images, K)[1])  # the crop's own
+    # the mean of the two: β and translation exactly; each rotation orthonormal, proper, and
+    # at the midpoint geodesic angle from both (the projection of (R1 + R2) / 2); float32
+    # SVD of matrices of norm ~1: 1e-5
+    torch.testing.assert_close(avg.betas, (one.betas + mir.betas) / 2)
+    torch.testing.assert_close(avg.transl, (one.transl + mir.transl) / 2)
+    R = torch.cat([avg.global_orient[:, None], avg.body_pose], 1)
+    eye = torch.eye(3).expand_as(R)
+    torch.testing.assert_close(R @ R.transpose(-1, -2), eye, atol=1e-5, rtol=0)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(()), atol=1e-5)
+
+    def angle(A, B):
+        c = ((A.transpose(-1, -2) @ B).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+        return torch.arccos(c.clamp(-1, 1))
+
+    Ra = torch.cat([one.global_orient[:, None], one.body_pose], 1)
+    Rb = torch.cat([mir.global_orient[:, None], mir.body_pose], 1)
+    torch.testing.assert_close(angle(R, Ra), angle(R, Rb), atol=1e-3, rtol=0)
+    torch.testing.assert_close(angle(R, Ra), angle(Ra, Rb) / 2, atol=1e-3, rtol=0)
+    # mirror equivariance: the mirrored crops' averaged estimate is this one reflected in x,
+    # left and right swapped (SMPL's partner list, independent of the package's; ~1e-6 m
+    # template asymmetry, float32 joints about 10 m away)
+    Km = K.clone()
+    Km[:, 2] = (S - 1) - K[:, 2]
+    back, _ = flip.regress(images.flip(-1), Km)
+    perm = [0, 2, 1, 3, 5, 4, 6, 8, 7, 9, 11, 10, 12, 14, 13, 15, 17, 16, 19, 18, 21, 20,
+            23, 22]
+    torch.testing.assert_close(back.joints[:, perm], avg.joints * torch.tensor([-1.0, 1.0, 1.0]),
+                               atol=1e-4, rtol=0)
+    # and the pipeline starts its fit from it
+    out = flip(images, K, fit=False)
+    torch.testing.assert_close(out.init.joints, avg.joints)
+
+
 def test_second_start_mirror_is_fitted(pipeline):
     from dataclasses import replace
 

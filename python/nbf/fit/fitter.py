@@ -100,6 +100,9 @@ class FitConfig:
     body the regression explains raises that loss, one over an occluder that misleads the
     network lowers it. Both on by default (drop 0.01), with ``betas_weight`` 0: the fit holds
     β fixed, so the prior on it only moves the choice between starts (docs/fit.md).
+    ``flip_regression``: the pipeline's regression (the fit's start, and what ``nbf eval``
+    reports as the init) is the mean of the crop's and the mirrored crop's regression
+    (``NBFPipeline.regress``); the painted views keep the single pass.
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -121,6 +124,7 @@ class FitConfig:
     two_hypotheses: bool = False
     second_start: str = "mirror"
     fill_view: bool = True
+    flip_regression: bool = False
     fill_margin: float = 0.008
     fill_loss_drop: float = 0.01
     keep_best: bool = True

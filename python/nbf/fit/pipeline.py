@@ -97,7 +97,17 @@ class NBFPipeline:
 
     @torch.no_grad()
     def regress(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
-        """(Regression, features [B, D, h, w]) of crops [B, 3, S, S] with cameras [B, 4]."""
+        """(Regression, features [B, D, h, w]) of crops [B, 3, S, S] with cameras [B, 4]. With
+        ``config.flip_regression`` the regression is the mean of the crops' own and their
+        mirrored regression (``mirrored_regression``; ``average_regressions``): the network
+        runs twice, and the features are the crops' own."""
+        reg, feats = self._regress(images, crop_intrinsics)
+        if self.config.flip_regression:
+            reg = self.average_regressions(reg, self.mirrored_regression(images, crop_intrinsics))
+        return reg, feats
+
+    def _regress(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
+        """``regress`` of the network alone, one pass."""
         _check_inputs(images, crop_intrinsics)
         out = self.net(images)
         R = rot6d_to_matrix(out.pose6d.float())
@@ -116,7 +126,11 @@ class NBFPipeline:
                  fit: bool = True) -> PipelineOutput:
         """Regression, then (``fit``) fitting from it. images [B, 3, S, S] (normalised like the
         training crops); crop_intrinsics [B, 4] (fx, fy, cx, cy in crop pixels)."""
-        reg, feats = self.regress(images, crop_intrinsics)
+        reg, feats = self._regress(images, crop_intrinsics)
+        mirrored = None
+        if self.config.flip_regression:
+            mirrored = self.mirrored_regression(images, crop_intrinsics)
+            reg = self.average_regressions(reg, mirrored)
         if not fit:
             return PipelineOutput(init=reg, fit=None, features=feats)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
@@ -127,7 +141,8 @@ class NBFPipeline:
         # two_hypotheses already fits a second row per sample (the init's flip): it replaces
         # the mirrored start
         if self.config.second_start == "mirror" and not self.config.two_hypotheses:
-            m = self.mirrored_regression(images, crop_intrinsics)
+            m = mirrored if mirrored is not None and view is None else \
+                self.mirrored_regression(images, crop_intrinsics)
             second = (m.global_orient, m.body_pose, m.betas, m.transl)
         res = self.fitter.fit(feats, K, start.global_orient, start.body_pose, start.betas,
                               start.transl, second=second)
@@ -154,7 +169,7 @@ class NBFPipeline:
         regression explained raises it (a clean crop's body), a misleading occluder's
         features lower it once painted over."""
         if features is None and math.isfinite(self.config.fill_loss_drop):
-            features = self.regress(images, crop_intrinsics)[1]
+            features = self._regress(images, crop_intrinsics)[1]
         out, view, _, _ = self._search_views(images, crop_intrinsics, reg, features)
         return out, view
 
@@ -182,7 +197,7 @@ class NBFPipeline:
         for v, (y, x) in enumerate((y, x) for y in corners for x in corners):
             painted = images.clone()
             painted[:, :, y:y + side, x:x + side] = 0.0
-            r, f = self.regress(painted, crop_intrinsics)
+            r, f = self._regress(painted, crop_intrinsics)
             held = self.fitter.start_loss(f, K, *pose)
             margin = held - self.fitter.start_loss(f, K, r.global_orient, r.body_pose, r.betas,
                                                    r.transl)
@@ -220,7 +235,7 @@ class NBFPipeline:
         S = images.shape[-1]
         Km = crop_intrinsics.clone()
         Km[:, 2] = (S - 1) - crop_intrinsics[:, 2]
-        r, _ = self.regress(images.flip(-1), Km)
+        r, _ = self._regress(images.flip(-1), Km)
         go = mirror_rotations(r.global_orient)
         bp = mirror_pose(r.body_pose)
         root = r.joints[:, 0]
@@ -229,6 +244,24 @@ class NBFPipeline:
         posed = self.body_model(betas=r.betas, global_orient=go[:, None], body_pose=bp,
                                 transl=transl)
         return Regression(global_orient=go, body_pose=bp, betas=r.betas, transl=transl,
+                          joints=posed.joints, joints_lsp=posed.joints_lsp)
+
+
+    def average_regressions(self, a: Regression, b: Regression) -> Regression:
+        """The mean of two regressions of the same crops: each joint's rotation the nearest
+        rotation to the mean of the two matrices (SVD), β and the translation averaged (the
+        root joint, translation plus the shape's linear root offset, is then the roots' mean)."""
+        R = torch.cat([a.global_orient[:, None], a.body_pose], 1) + \
+            torch.cat([b.global_orient[:, None], b.body_pose], 1)
+        U, _, Vh = torch.linalg.svd(R)
+        d = torch.linalg.det(U @ Vh)  # −1 where the nearest orthogonal matrix is a reflection
+        U = torch.cat([U[..., :2], U[..., 2:] * d[..., None, None]], -1)
+        R = U @ Vh
+        betas = (a.betas + b.betas) / 2
+        transl = (a.transl + b.transl) / 2
+        posed = self.body_model(betas=betas, global_orient=R[:, :1], body_pose=R[:, 1:],
+                                transl=transl)
+        return Regression(global_orient=R[:, 0], body_pose=R[:, 1:], betas=betas, transl=transl,
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
 
 
