@@ -116,7 +116,7 @@ def test_export_refit_flag(network, tmp_path, capsys):
     assert "--device" in capsys.readouterr().err and not (tmp_path / "n.pt").exists()
     assert main(["export", str(ckpt), str(tmp_path / "n.pt"), "--refit-bank", "2",
                  "--device", "cpu", "--workers", "0"]) == 0
-    assert "bank re-estimated over 2 training images" in capsys.readouterr().out
+    assert "bank re-estimated (mean) over 2 training images" in capsys.readouterr().out
     assert torch.load(tmp_path / "n.pt", weights_only=True)["bank_refit"]["num_images"] == 2
     # a network file in place of the checkpoint: its bank re-estimated, nothing else changed
     assert main(["export", str(network), str(tmp_path / "m.pt"), "--refit-bank", "2",
@@ -125,6 +125,107 @@ def test_export_refit_flag(network, tmp_path, capsys):
     assert b["bank_refit"]["num_images"] == 2 and not torch.equal(a["bank"]["features"],
                                                                   b["bank"]["features"])
     assert all(torch.equal(v, b["net"][k]) for k, v in a["net"].items())
+    assert main(["export", str(network), str(tmp_path / "s.pt"), "--refit-bank", "8",
+                 "--refit-method", "softmax", "--refit-steps", "3", "--device", "cpu",
+                 "--workers", "0"]) == 0
+    assert "held-out top-1: trained rows" in capsys.readouterr().out
+    assert torch.load(tmp_path / "s.pt", weights_only=True)["bank_refit"]["softmax"]["steps"] == 3
+    assert main(["export", str(ckpt), str(tmp_path / "t.pt"), "--refit-method",
+                 "softmax"]) == 2
+    assert "--refit-method needs --refit-bank N" in capsys.readouterr().err
+    assert main(["export", str(network), str(tmp_path / "t.pt"), "--refit-bank", "8",
+                 "--refit-method", "softmax", "--refit-steps", "0"]) == 2
+    assert "--refit-steps must be a positive integer" in capsys.readouterr().err
+    assert not (tmp_path / "t.pt").exists()
     # without --refit-bank a network file is still refused, with what to do
     assert main(["export", str(network), str(tmp_path / "k.pt")]) == 2
     assert "not an nbf training checkpoint" in capsys.readouterr().err
+
+
+def test_softmax_fit_moves_the_boundaries_mean_rows_get_wrong():
+    # Three rows in 2D with pixels spread uniformly in angle: class 0 over [0°, 60°), class 1
+    # over [60°, 70°), class 2 over [70°, 180°). The mean rows (30°, 65°, 125°) split at the
+    # bisectors 47.5° and 95°, so 37.5° of the 180° go to the wrong row (top-1 79 %); rows at
+    # 55°, 65° and 75° would get every pixel right. The fit must gain most of that.
+    from nbf.train.bank_refit import _fit_rows, _top1
+
+    def draw(n, seed):
+        g = torch.Generator().manual_seed(seed)
+        a = torch.rand(n, generator=g) * torch.pi
+        ids = (a >= torch.pi / 3).long() + (a >= 7 * torch.pi / 18).long()
+        return torch.stack([a.cos(), a.sin()], 1), ids
+
+    f, ids = draw(20000, 0)
+    fh, ih = draw(5000, 1)
+    sums = torch.zeros(3, 2).index_add_(0, ids, f)
+    mean = F.normalize(sums, dim=1)
+    seen = torch.ones(3, dtype=torch.bool)
+    rows, rec = _fit_rows(mean, mean.clone(), seen, f.half(), ids, fh.half(), ih, steps=300,
+                          lr=0.01, temperature=0.07, batch_pixels=4096, check_every=25,
+                          seed=0, progress=False)
+    m, k = _top1(fh, ih, mean), _top1(fh, ih, rows)
+    assert abs(m - (1 - 37.5 / 180)) < 0.02  # the analytic share of the mean rows
+    assert k > m + 0.10, (m, k)
+    assert rec["softmax"]["held_top1"]["kept"] == pytest.approx(k, abs=1e-4)
+    assert torch.allclose(rows.norm(dim=1), torch.ones(3), atol=1e-6)
+
+
+def test_softmax_refit_keeps_the_best_held_out_rows(network, tmp_path):
+    from nbf.model import load_pretrained
+    from nbf.train.bank_refit import _top1, refit_bank, refit_images
+
+    rec = refit_bank(network, tmp_path / "soft.pt", num_images=8, seed=5, workers=0,
+                     progress=False, method="softmax", steps=20, lr=0.01, held_share=0.25,
+                     check_every=5, batch_pixels=512)
+    s = rec["softmax"]
+    assert rec["method"] == "softmax" and s["kept_step"] in (0, 5, 10, 15, 20)
+    assert len(s["checks"]) == 4 and s["held_top1"]["kept"] >= s["held_top1"]["mean"]
+    # the mean rows of the first six images, and the held-out share of the kept rows on the
+    # last two, recomputed here image by image
+    old, sums, counts = _reference_rows(network, 6, 5)
+    seen = counts > 0
+    mean = torch.where(seen[:, None], F.normalize(sums / counts.clamp(min=1)[:, None],
+                                                  dim=1).float(), old)
+    from nbf.body import load_template
+    from nbf.model.bank import label_ids
+    from nbf.nbv import NeuralBodyVolume
+    from nbf.nbv.labels import feature_labels
+
+    net, bank = load_pretrained(network)
+    blob = torch.load(network, weights_only=True)
+    nbv = NeuralBodyVolume.from_settings(load_template(), blob["nbv"])
+    data = refit_images(8, 5, 32)
+    fs, ts = [], []
+    for i in (6, 7):
+        x = data[i]
+        with torch.no_grad():
+            f = net(x["image"][None].float()).features.float()
+        lab = feature_labels(nbv, x["surface_map"][None], x["occlusion_mask"][None],
+                             x["smpl_joints3d"][None, :, :3].float())
+        ids = label_ids(lab.kernel_map, lab.orientation_map, lab.occluded_map,
+                        bank.features.shape[1])
+        fs.append(f.permute(0, 2, 3, 1)[ids >= 0])
+        ts.append(ids[ids >= 0])
+    fh, th = torch.cat(fs), torch.cat(ts)
+    assert s["held_pixels"] == fh.shape[0] > 0
+    # the refit scores half-precision features: a pixel within ~1e-3 of a tie may flip
+    assert s["held_top1"]["mean"] == pytest.approx(_top1(fh, th, mean), abs=0.02)
+    kept = load_pretrained(tmp_path / "soft.pt")[1].rows()
+    assert s["held_top1"]["kept"] == pytest.approx(_top1(fh, th, kept), abs=0.02)
+    assert torch.allclose(kept.norm(dim=1), torch.ones(len(kept)), atol=1e-5)
+    assert torch.equal(kept[~seen], old[~seen])
+    if s["kept_step"] == 0:  # nothing beat the mean rows: they are what was written
+        assert torch.allclose(kept, mean, atol=1e-5)
+
+
+def test_softmax_refit_refuses_bad_settings(network, tmp_path):
+    from nbf.errors import InputError
+    from nbf.train.bank_refit import refit_bank
+
+    with pytest.raises(InputError, match="method must be one of"):
+        refit_bank(network, tmp_path / "r.pt", num_images=4, method="median")
+    with pytest.raises(InputError, match="needs some on both sides"):
+        refit_bank(network, tmp_path / "r.pt", num_images=2, method="softmax")
+    with pytest.raises(InputError, match="steps must be a positive integer"):
+        refit_bank(network, tmp_path / "r.pt", num_images=16, method="softmax", steps=0)
+    assert not (tmp_path / "r.pt").exists()
