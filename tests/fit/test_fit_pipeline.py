@@ -289,3 +289,12 @@ def test_a_painted_view_is_fitted_in_that_view(pipeline):
     torch.testing.assert_close(out.features, want, rtol=0, atol=0)
     torch.testing.assert_close(out.init.joints_lsp, pipeline.regress(images, K)[0].joints_lsp,
                                rtol=0, atol=0)
+
+
+def test_the_pipeline_records_no_graph(pipeline):
+    # nbf eval turns the outputs into numpy arrays: nothing may require grad
+    images = torch.randn(1, 3, S, S)
+    K = crop_intrinsics(1, focal=5000.0 * S / 320, crop_size=S)
+    for pipe in (pipeline, _with(pipeline, flip_regression=True)):
+        out = pipe(images, K, fit=False)
+        assert not out.init.joints.requires_grad and not out.features.requires_grad

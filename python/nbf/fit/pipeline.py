@@ -106,6 +106,7 @@ class NBFPipeline:
             reg = self.average_regressions(reg, self.mirrored_regression(images, crop_intrinsics))
         return reg, feats
 
+    @torch.no_grad()
     def _regress(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
         """``regress`` of the network alone, one pass."""
         _check_inputs(images, crop_intrinsics)
@@ -247,6 +248,7 @@ class NBFPipeline:
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
 
 
+    @torch.no_grad()
     def average_regressions(self, a: Regression, b: Regression) -> Regression:
         """The mean of two regressions of the same crops: each joint's rotation the nearest
         rotation to the mean of the two matrices (SVD), β and the translation averaged (the
