@@ -43,7 +43,8 @@ import _meta  # noqa: E402
 RELEASE_ARGS = ["--fit-option", "lr=0.02", "--fit-option", "depth_anchor_weight=0",
                 "--fit-option", "flip_check=true", "--fit-option", "second_start=none",
                 "--fit-option", "fill_view=false", "--fit-option", "betas_weight=0.001",
-                "--fit-option", "bank_depth=false", "--fit-option", "bend_weight=0.001"]
+                "--fit-option", "bank_depth=false", "--fit-option", "bend_weight=0.001",
+                "--fit-option", "flip_regression=false"]
 _CHANGES = {
     "anchor_0.1_0.01": ["--fit-option", "anchor_orient_weight=0.1",
                         "--fit-option", "anchor_pose_weight=0.01"],

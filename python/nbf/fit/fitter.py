@@ -65,8 +65,8 @@ SECOND_STARTS = ("none", "mirror")
 class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
     with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
-    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, no painted views, the L2
-    prior on β and the bend prior); docs/fit.md gives the A/B.
+    (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, no painted views, no
+    flip-averaged regression, the L2 prior on β and the bend prior); docs/fit.md gives the A/B.
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -102,7 +102,8 @@ class FitConfig:
     β fixed, so the prior on it only moves the choice between starts (docs/fit.md).
     ``flip_regression``: the pipeline's regression (the fit's start, and what ``nbf eval``
     reports as the init) is the mean of the crop's and the mirrored crop's regression
-    (``NBFPipeline.regress``); the painted views keep the single pass.
+    (``NBFPipeline.regress``; on by default, docs/fit.md); the painted views keep the single
+    pass.
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -124,7 +125,7 @@ class FitConfig:
     two_hypotheses: bool = False
     second_start: str = "mirror"
     fill_view: bool = True
-    flip_regression: bool = False
+    flip_regression: bool = True
     fill_margin: float = 0.008
     fill_loss_drop: float = 0.01
     keep_best: bool = True
@@ -174,8 +175,8 @@ class FitConfig:
 # the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the β and bend
 # priors
 RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, bank_depth=False, flip_check=True,
-                        second_start="none", fill_view=False, betas_weight=1e-3,
-                        bend_weight=1e-3)
+                        second_start="none", fill_view=False, flip_regression=False,
+                        betas_weight=1e-3, bend_weight=1e-3)
 
 
 def bank_depth_blindness(bank: torch.Tensor, blind_similarity: float = 0.8) -> float:
