@@ -125,8 +125,9 @@ class NBFPipeline:
 
     def __call__(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
                  fit: bool = True) -> PipelineOutput:
-        """Regression, then (``fit``) fitting from it. images [B, 3, S, S] (normalised like the
-        training crops); crop_intrinsics [B, 4] (fx, fy, cx, cy in crop pixels)."""
+        """Regression (flip-averaged with ``config.flip_regression``, as ``regress``), then
+        (``fit``) fitting from it. images [B, 3, S, S] (normalised like the training crops);
+        crop_intrinsics [B, 4] (fx, fy, cx, cy in crop pixels)."""
         reg, feats = self._regress(images, crop_intrinsics)
         mirrored = None
         if self.config.flip_regression:
@@ -246,7 +247,6 @@ class NBFPipeline:
                                 transl=transl)
         return Regression(global_orient=go, body_pose=bp, betas=r.betas, transl=transl,
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
-
 
     @torch.no_grad()
     def average_regressions(self, a: Regression, b: Regression) -> Regression:

@@ -15,7 +15,7 @@ of the first images, rows renormalised at every step. The images' last ``held_sh
 out: every ``check_every`` steps the rows' top-1 on their pixels is measured, and the rows that
 scored best are kept (the mean rows when no step beats them). A mean row sits at its pixels'
 centre; a fitted one is also pushed away from the rows its pixels are mistaken for, the
-orientation rows of its own kernel first (docs/training.md, "The bank after training").
+orientation rows of its own kernel first (docs/training.md, under ``nbf export``).
 
 The images are synthetic training people (``population="train"``) without occluders, of a data
 seed that training did not read: by default the network's own training data seed plus 900,000.
