@@ -208,10 +208,12 @@ def test_softmax_refit_keeps_the_best_held_out_rows(network, tmp_path):
         ts.append(ids[ids >= 0])
     fh, th = torch.cat(fs), torch.cat(ts)
     assert s["held_pixels"] == fh.shape[0] > 0
-    # the refit scores half-precision features: a pixel within ~1e-3 of a tie may flip
-    assert s["held_top1"]["mean"] == pytest.approx(_top1(fh, th, mean), abs=0.02)
+    # the refit scores half-precision features of batched forwards: a pixel within ~1e-3 of a
+    # tie may flip, so allow two pixels' share
+    tol = 2 / fh.shape[0]
+    assert s["held_top1"]["mean"] == pytest.approx(_top1(fh, th, mean), abs=tol)
     kept = load_pretrained(tmp_path / "soft.pt")[1].rows()
-    assert s["held_top1"]["kept"] == pytest.approx(_top1(fh, th, kept), abs=0.02)
+    assert s["held_top1"]["kept"] == pytest.approx(_top1(fh, th, kept), abs=tol)
     assert torch.allclose(kept.norm(dim=1), torch.ones(len(kept)), atol=1e-5)
     assert torch.equal(kept[~seen], old[~seen])
     if s["kept_step"] == 0:  # nothing beat the mean rows: they are what was written

@@ -101,10 +101,18 @@ class NBFPipeline:
         ``config.flip_regression`` the regression is the mean of the crops' own and their
         mirrored regression (``mirrored_regression``; ``average_regressions``): the network
         runs twice, and the features are the crops' own."""
+        return self._regression(images, crop_intrinsics)[:2]
+
+    @torch.no_grad()
+    def _regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
+        """``regress``'s (regression, features) and the mirrored regression it averaged in
+        (None without ``config.flip_regression``)."""
         reg, feats = self._regress(images, crop_intrinsics)
+        mirrored = None
         if self.config.flip_regression:
-            reg = self.average_regressions(reg, self.mirrored_regression(images, crop_intrinsics))
-        return reg, feats
+            mirrored = self.mirrored_regression(images, crop_intrinsics)
+            reg = self.average_regressions(reg, mirrored)
+        return reg, feats, mirrored
 
     @torch.no_grad()
     def _regress(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
@@ -128,11 +136,7 @@ class NBFPipeline:
         """Regression (flip-averaged with ``config.flip_regression``, as ``regress``), then
         (``fit``) fitting from it. images [B, 3, S, S] (normalised like the training crops);
         crop_intrinsics [B, 4] (fx, fy, cx, cy in crop pixels)."""
-        reg, feats = self._regress(images, crop_intrinsics)
-        mirrored = None
-        if self.config.flip_regression:
-            mirrored = self.mirrored_regression(images, crop_intrinsics)
-            reg = self.average_regressions(reg, mirrored)
+        reg, feats, mirrored = self._regression(images, crop_intrinsics)
         if not fit:
             return PipelineOutput(init=reg, fit=None, features=feats)
         K = feature_map_intrinsics(crop_intrinsics.float(), stride=OUTPUT_STRIDE)
