@@ -123,6 +123,93 @@ def test_flip_regression_is_mirror_equivariant_and_between_the_two(pipeline):
     torch.testing.assert_close(out.init.joints, avg.joints)
 
 
+def _blobs(pix, S, sigma=2.0):
+    """[n, 1, S, S] images, each a Gaussian blob of ``sigma`` px at one pixel (x, y)."""
+    ys, xs = torch.meshgrid(torch.arange(S, dtype=torch.float64),
+                            torch.arange(S, dtype=torch.float64), indexing="ij")
+    d2 = (xs - pix[:, None, None, 0]) ** 2 + (ys - pix[:, None, None, 1]) ** 2
+    return torch.exp(-d2 / (2 * sigma ** 2))[:, None]
+
+
+@pytest.mark.parametrize("roll,zoom", [(20.0, 1.0), (-35.0, 1.0), (0.0, 0.8), (15.0, 1.25)])
+def test_view_crops_is_the_camera_rolled_and_zoomed(roll, zoom):
+    from nbf.fit.pipeline import view_crops
+
+    # points in front of an off-centre camera; each drawn as a blob where it projects
+    S = 96
+    torch.manual_seed(1)
+    X = torch.cat([torch.rand(6, 2, dtype=torch.float64) * 0.6 - 0.3,
+                   torch.full((6, 1), 3.0, dtype=torch.float64)], 1)
+    K = torch.tensor([[110.0, 110.0, 41.0, 52.0]], dtype=torch.float64).expand(6, 4)
+
+    def project(P, K):
+        return P[:, :2] / P[:, 2:] * K[:, :2] + K[:, 2:]
+
+    view, Kv, R = view_crops(_blobs(project(X, K), S), K, roll, zoom)
+    # the camera-frame rotation, written out: a roll about the optical axis (z), turning x
+    # towards y (clockwise on a y-down screen)
+    a = math.radians(roll)
+    Rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0],
+                       [0, 0, 1]], dtype=torch.float64)
+    torch.testing.assert_close(R, Rz)
+    want = project(X @ Rz.T, Kv)
+    # each blob's centre of mass in the view; bilinear resampling of a 2 px Gaussian (zoom ≥
+    # 0.8) moves it by well under 0.05 px, and the blobs lie ≥ 8 px inside the border
+    ys, xs = torch.meshgrid(torch.arange(S, dtype=torch.float64),
+                            torch.arange(S, dtype=torch.float64), indexing="ij")
+    w = view[:, 0]
+    got = torch.stack([(w * xs).sum((1, 2)), (w * ys).sum((1, 2))], 1) / w.sum((1, 2))[:, None]
+    torch.testing.assert_close(got, want, atol=0.05, rtol=0)
+    torch.testing.assert_close(Kv[:, :2], K[:, :2] * zoom)
+
+
+def test_view_regression_turns_the_views_estimate_back(pipeline):
+    from nbf.fit.pipeline import Regression
+
+    # a network stand-in that reports the same body in whatever view it is shown: turned
+    # back by the roll, that body must be the original rotated by Rᵀ about the camera centre
+    torch.manual_seed(2)
+    body = pipeline.body_model
+    go = torch.linalg.matrix_exp(torch.randn(1, 3, 3) * 0.3 - (torch.randn(1, 3, 3) * 0.3).mT)
+    bp = torch.linalg.matrix_exp(0.2 * (lambda A: A - A.mT)(torch.randn(1, 23, 3, 3)))
+    betas, transl = torch.randn(1, 10) * 0.5, torch.tensor([[0.2, -0.1, 6.0]])
+    posed = body(betas=betas, global_orient=go[:, None], body_pose=bp, transl=transl)
+    fixed = Regression(global_orient=go, body_pose=bp, betas=betas, transl=transl,
+                       joints=posed.joints, joints_lsp=posed.joints_lsp)
+    stub = _with(pipeline)
+    stub._regress = lambda images, K: (fixed, None)
+    a = math.radians(25.0)
+    Rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0],
+                       [0.0, 0, 1]])
+    images = torch.randn(1, 3, S, S)
+    K = crop_intrinsics(1, focal=5000.0 * S / 320, crop_size=S)
+    back = stub.view_regression(images, K, roll=25.0)
+    # float32 joints about 6 m away: 1e-5 m
+    torch.testing.assert_close(back.joints, fixed.joints @ Rz, atol=1e-5, rtol=0)
+    torch.testing.assert_close(back.global_orient, Rz.T @ go, atol=1e-6, rtol=0)
+    torch.testing.assert_close(back.body_pose, bp)
+    # a zoom alone keeps the camera frame
+    assert stub.view_regression(images, K, zoom=0.8).joints.equal(fixed.joints)
+
+
+def test_roll_and_zoom_views_enter_the_mean(pipeline):
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    multi = _with(pipeline, flip_regression=True, regression_roll=10.0, regression_zoom=0.9)
+    reg, feats = multi.regress(images, K)
+    views = [pipeline.regress(images, K)[0], pipeline.mirrored_regression(images, K)] + [
+        pipeline.view_regression(images, K, r, z, mirror=m)
+        for r, z in ((10.0, 1.0), (-10.0, 1.0), (0.0, 0.9)) for m in (False, True)]
+    # β and translation the plain mean of the eight views (float32 sums of 8 terms)
+    torch.testing.assert_close(reg.betas, sum(v.betas for v in views) / 8)
+    torch.testing.assert_close(reg.transl, sum(v.transl for v in views) / 8)
+    torch.testing.assert_close(feats, pipeline.regress(images, K)[1])  # the crop's own
+    for bad in (dict(regression_roll=-1.0), dict(regression_roll=50.0),
+                dict(regression_zoom=0.3)):
+        with pytest.raises(ValueError, match="regression_"):
+            FitConfig(**bad)
+
+
 def test_second_start_mirror_is_fitted(pipeline):
     from dataclasses import replace
 

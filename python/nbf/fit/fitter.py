@@ -104,6 +104,12 @@ class FitConfig:
     reports as the init) is the mean of the crop's and the mirrored crop's regression
     (``NBFPipeline.regress``; on by default, docs/fit.md); the painted views keep the single
     pass.
+    ``regression_roll`` (degrees, 0: off): two more views enter that mean, the crop turned
+    in the image plane by ±roll about its centre (a roll of the camera about its optical axis,
+    ``NBFPipeline.view_regression``), each with its mirror under ``flip_regression``.
+    ``regression_zoom`` (1: off): one more view, the crop scaled by that factor about its
+    centre (a change of focal length), with its mirror under ``flip_regression``. Each view
+    costs one more pass of the network.
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -126,6 +132,8 @@ class FitConfig:
     second_start: str = "mirror"
     fill_view: bool = True
     flip_regression: bool = True
+    regression_roll: float = 0.0
+    regression_zoom: float = 1.0
     fill_margin: float = 0.008
     fill_loss_drop: float = 0.01
     keep_best: bool = True
@@ -159,6 +167,11 @@ class FitConfig:
             raise ValueError(f"blind_similarity must be in (0, 1], got {self.blind_similarity}")
         if math.isnan(self.fill_loss_drop) or self.fill_loss_drop == math.inf:
             raise ValueError(f"fill_loss_drop must be a number or -inf, got {self.fill_loss_drop}")
+        if not 0 <= self.regression_roll <= 45:
+            raise ValueError(f"regression_roll must be in [0, 45] degrees, got "
+                             f"{self.regression_roll}")
+        if not 0.5 <= self.regression_zoom <= 2:
+            raise ValueError(f"regression_zoom must be in [0.5, 2], got {self.regression_zoom}")
         if self.second_start not in SECOND_STARTS:
             raise ValueError(f"second_start must be one of {SECOND_STARTS}, "
                              f"got {self.second_start!r}")

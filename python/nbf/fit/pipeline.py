@@ -99,8 +99,10 @@ class NBFPipeline:
     def regress(self, images: torch.Tensor, crop_intrinsics: torch.Tensor):
         """(Regression, features [B, D, h, w]) of crops [B, 3, S, S] with cameras [B, 4]. With
         ``config.flip_regression`` the regression is the mean of the crops' own and their
-        mirrored regression (``mirrored_regression``; ``average_regressions``): the network
-        runs twice, and the features are the crops' own."""
+        mirrored regression (``mirrored_regression``; ``average_regressions``), and with
+        ``config.regression_roll`` / ``regression_zoom`` of the turned and scaled views'
+        (``view_regression``) too: the network runs once per view, and the features are the
+        crops' own."""
         return self._regression(images, crop_intrinsics)[:2]
 
     @torch.no_grad()
@@ -108,10 +110,20 @@ class NBFPipeline:
         """``regress``'s (regression, features) and the mirrored regression it averaged in
         (None without ``config.flip_regression``)."""
         reg, feats = self._regress(images, crop_intrinsics)
-        mirrored = None
-        if self.config.flip_regression:
-            mirrored = self.mirrored_regression(images, crop_intrinsics)
-            reg = self.average_regressions(reg, mirrored)
+        c = self.config
+        mirrored = self.mirrored_regression(images, crop_intrinsics) if c.flip_regression \
+            else None
+        views = [reg] + ([mirrored] if mirrored is not None else [])
+        extra = [(a, 1.0) for a in (c.regression_roll, -c.regression_roll)
+                 if c.regression_roll] + ([(0.0, c.regression_zoom)]
+                                          if c.regression_zoom != 1 else [])
+        for roll, zoom in extra:
+            views.append(self.view_regression(images, crop_intrinsics, roll, zoom))
+            if c.flip_regression:
+                views.append(self.view_regression(images, crop_intrinsics, roll, zoom,
+                                                  mirror=True))
+        if len(views) > 1:
+            reg = self.average_regressions(*views)
         return reg, feats, mirrored
 
     @torch.no_grad()
@@ -253,22 +265,74 @@ class NBFPipeline:
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
 
     @torch.no_grad()
-    def average_regressions(self, a: Regression, b: Regression) -> Regression:
-        """The mean of two regressions of the same crops: each joint's rotation the nearest
-        rotation to the mean of the two matrices (SVD), β and the translation averaged (the
+    def view_regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
+                        roll: float = 0.0, zoom: float = 1.0, mirror: bool = False
+                        ) -> Regression:
+        """The regression of the crops turned by ``roll`` degrees (clockwise on screen, y
+        down) and scaled by ``zoom`` about their centre c = ((S − 1)/2, (S − 1)/2), brought
+        back into the crops' camera; ``mirror``: of that view's mirror (``mirrored_regression``).
+
+        The view (``view_crops``; its uncovered border the normalised zero, the mean colour)
+        is the same camera rolled about its optical axis by R, with focal length zoom · f: the
+        view's estimate turned back by Rᵀ (global orientation Rᵀ G, root joint Rᵀ · root) is an
+        estimate in the crops' camera."""
+        view, Kv, R3 = view_crops(images, crop_intrinsics, roll, zoom)
+        r = self.mirrored_regression(view, Kv) if mirror else self._regress(view, Kv)[0]
+        if roll == 0:
+            return r
+        R3 = R3.to(r.global_orient)
+        go = R3.T @ r.global_orient
+        root = r.joints[:, 0]
+        transl = root @ R3 - (root - r.transl)  # Rᵀ·root, less the shape's root offset
+        posed = self.body_model(betas=r.betas, global_orient=go[:, None], body_pose=r.body_pose,
+                                transl=transl)
+        return Regression(global_orient=go, body_pose=r.body_pose, betas=r.betas, transl=transl,
+                          joints=posed.joints, joints_lsp=posed.joints_lsp)
+
+    @torch.no_grad()
+    def average_regressions(self, *regs: Regression) -> Regression:
+        """The mean of regressions of the same crops: each joint's rotation the nearest
+        rotation to the mean of the matrices (SVD), β and the translation averaged (the
         root joint, translation plus the shape's linear root offset, is then the roots' mean)."""
-        R = torch.cat([a.global_orient[:, None], a.body_pose], 1) + \
-            torch.cat([b.global_orient[:, None], b.body_pose], 1)
+        if not regs:
+            raise ValueError("average_regressions needs at least one regression")
+        R = sum(torch.cat([r.global_orient[:, None], r.body_pose], 1) for r in regs)
         U, _, Vh = torch.linalg.svd(R)
         d = torch.linalg.det(U @ Vh)  # −1 where the nearest orthogonal matrix is a reflection
         U = torch.cat([U[..., :2], U[..., 2:] * d[..., None, None]], -1)
         R = U @ Vh
-        betas = (a.betas + b.betas) / 2
-        transl = (a.transl + b.transl) / 2
+        betas = sum(r.betas for r in regs) / len(regs)
+        transl = sum(r.transl for r in regs) / len(regs)
         posed = self.body_model(betas=betas, global_orient=R[:, :1], body_pose=R[:, 1:],
                                 transl=transl)
         return Regression(global_orient=R[:, 0], body_pose=R[:, 1:], betas=betas, transl=transl,
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
+
+
+def view_crops(images: torch.Tensor, crop_intrinsics: torch.Tensor, roll: float = 0.0,
+               zoom: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(view [B, 3, S, S], its cameras [B, 4], R [3, 3]): crops [B, 3, S, S] turned by
+    ``roll`` degrees and scaled by ``zoom`` about their centre c = ((S − 1)/2, (S − 1)/2),
+    p' = zoom · R₂ (p − c) + c (bilinear, the uncovered border 0); R the camera-frame rotation
+    of the view, a camera-frame point X seen in the view as R X through the returned cameras
+    (focal zoom · f, principal point zoom · R₂ (p₀ − c) + c; exact for fx = fy)."""
+    B, _, S, _ = images.shape
+    a = math.radians(roll)
+    cos, sin = math.cos(a), math.sin(a)
+    # affine_grid maps output pixels to input ones, with align_corners −1 / +1 the corner
+    # pixels' centres (so c is 0): p = R₂ᵀ (p' − c) / zoom + c
+    theta = images.new_tensor([[cos, sin, 0.0], [-sin, cos, 0.0]]) / zoom
+    grid = torch.nn.functional.affine_grid(theta.expand(B, 2, 3), list(images.shape),
+                                           align_corners=True)
+    view = torch.nn.functional.grid_sample(images, grid, mode="bilinear", padding_mode="zeros",
+                                           align_corners=True)
+    R2 = crop_intrinsics.new_tensor([[cos, -sin], [sin, cos]])
+    c = (S - 1) / 2
+    Kv = torch.cat([crop_intrinsics[:, :2] * zoom,
+                    zoom * (crop_intrinsics[:, 2:] - c) @ R2.T + c], 1)
+    R = torch.eye(3, dtype=crop_intrinsics.dtype, device=crop_intrinsics.device)
+    R[:2, :2] = R2
+    return view, Kv, R
 
 
 def _fields(reg: Regression) -> dict:
