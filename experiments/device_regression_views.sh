@@ -4,7 +4,8 @@
 # AdvOcc@80, each arm searched against itself. First the regression alone on the selection draw
 # (seed 7000, 256 images, clean and AdvOcc@80) for every arm of NBF_SEL_ARMS (TAG:OPTIONS,
 # OPTIONS comma-separated --fit-option values or -), then the whole report (seed 1000, 500
-# images, fit and regression) for every arm of NBF_REPORT_ARMS. $OUT: sel_<tag>.tar,
+# images, fit and regression; NBF_REPORT_FLAGS="--ablation init" for the regression alone) for
+# every arm of NBF_REPORT_ARMS. $OUT: sel_<tag>.tar,
 # report_<tag>.tar, views.log.
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
@@ -24,7 +25,7 @@ done
 for a in ${NBF_REPORT_ARMS:-roll15:regression_roll=15}; do
   tag=${a%%:*}
   timeout ${NBF_REPORT_SECONDS:-260} python3 -m nbf eval --data synth:test --num 500 --seed 1000 \
-    --protocol clean advocc80 --baseline --batch-size 16 --search-chunk 128 --workers 12 \
+    --protocol clean advocc80 ${NBF_REPORT_FLAGS:---baseline} --batch-size 16 --search-chunk 128 --workers 12 \
     --device cuda --quiet $(opts "${a#*:}") --out /tmp/report_$tag 2>&1 | tail -3
   tar cf $OUT/report_$tag.tar -C /tmp report_$tag 2> /dev/null; echo "report $tag done"; date
 done
