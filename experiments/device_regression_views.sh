@@ -5,7 +5,7 @@
 # (seed 7000, 256 images, clean and AdvOcc@80) for every arm of NBF_SEL_ARMS (TAG:OPTIONS,
 # OPTIONS comma-separated --fit-option values or -), then the whole report (seed 1000, 500
 # images, fit and regression; NBF_REPORT_FLAGS="--ablation init" for the regression alone) for
-# every arm of NBF_REPORT_ARMS. $OUT: sel_<tag>.tar,
+# every arm of NBF_REPORT_ARMS (- for none). $OUT: sel_<tag>.tar,
 # report_<tag>.tar, views.log.
 set -u -o pipefail
 export PYTHONUNBUFFERED=1
@@ -23,6 +23,7 @@ for a in ${NBF_SEL_ARMS:-flip:- roll15:regression_roll=15 zoom085:regression_zoo
   tar cf $OUT/sel_$tag.tar -C /tmp sel_$tag 2> /dev/null; echo "selection $tag done"; date
 done
 for a in ${NBF_REPORT_ARMS:-roll15:regression_roll=15}; do
+  [ "$a" = - ] && continue
   tag=${a%%:*}
   timeout ${NBF_REPORT_SECONDS:-260} python3 -m nbf eval --data synth:test --num 500 --seed 1000 \
     --protocol clean advocc80 ${NBF_REPORT_FLAGS:---baseline} --batch-size 16 --search-chunk 128 --workers 12 \
