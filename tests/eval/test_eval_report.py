@@ -62,3 +62,12 @@ def test_an_image_missing_in_either_model_is_left_out():
     # the third image has no main-network gain: the mean gains are over the other three
     # (main -10, -20, -40: -23.3; o1 +5, +15, +10: +10.0)
     assert "3 images" in line and "+10.0 against -23.3 mm" in line
+
+
+def test_the_report_names_the_commit_it_is_told(monkeypatch):
+    from nbf.eval.evaluation import git_commit
+
+    monkeypatch.setenv("NBF_COMMIT", "0123abc")
+    assert git_commit() == "0123abc"
+    monkeypatch.delenv("NBF_COMMIT")
+    assert git_commit() != "0123abc"  # the checkout's own (or "unknown" without git)

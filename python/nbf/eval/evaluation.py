@@ -139,6 +139,12 @@ def check_options(opts: EvalOptions) -> None:
 
 
 def git_commit() -> str:
+    """The commit the report records: $NBF_COMMIT when set (for a copy of the tree whose git
+    metadata is missing or stale), else the checkout's HEAD with "-dirty" when a tracked file
+    differs from it, "unknown" without git."""
+    commit = os.environ.get("NBF_COMMIT")
+    if commit:
+        return commit
     root = Path(__file__).resolve().parents[3]
     try:
         head = subprocess.check_output(["git", "-C", str(root), "rev-parse", "HEAD"],
