@@ -10,7 +10,7 @@ set -u -o pipefail
 export PYTHONUNBUFFERED=1
 [ -d /tmp/site/trimesh ] || python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl
 cp .prebuilt/new/_C*.so nbf_ext/
-export PYTHONPATH=$PWD:$PWD/python:/tmp/site
+export PYTHONPATH=$PWD:$PWD/python:/tmp/site NBF_COMMIT=$(cat .prebuilt/engine_new.commit 2> /dev/null)
 nvidia-smi -L; date
 for r in ${NBF_REFITS:-softmax:300 softmax:50}; do
   [ "$r" = - ] && continue
