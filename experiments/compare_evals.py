@@ -43,25 +43,27 @@ def compare(a_dir: Path, b_dir: Path, own_corners: bool = False) -> tuple[dict, 
         rec["init_max_abs_difference_mm"] = init_gap
         text.append(f"{s}: n={rec['A']['init']['n']}, init A/B differ by at most "
                     f"{init_gap:.3f} mm")
+        fits = f"{s}/fit/mpjpe" in sa and f"{s}/fit/mpjpe" in sb  # not with --ablation init
         for arm, r, smp in (("A", ra, sa), ("B", rb, sb)):
             m = r["settings"][s]
+            fit = (f", fit {m['fit']['mpjpe']:.1f} / {m['fit']['pa_mpjpe']:.1f} / "
+                   f"{m['fit']['pckh']:.1f}") if fits else ""
             text.append(f"  {arm}: init {m['init']['mpjpe']:.1f} / {m['init']['pa_mpjpe']:.1f} / "
-                        f"{m['init']['pckh']:.1f}, fit {m['fit']['mpjpe']:.1f} / "
-                        f"{m['fit']['pa_mpjpe']:.1f} / {m['fit']['pckh']:.1f} "
-                        "(MPJPE / PA-MPJPE / PCKh)")
+                        f"{m['init']['pckh']:.1f}{fit} (MPJPE / PA-MPJPE / PCKh)")
         for metric in ("mpjpe", "pa_mpjpe"):
             ia = sa[f"{s}/init/{metric}"]
-            for arm, smp in (("A", sa), ("B", sb)):
+            for arm, smp in (("A", sa), ("B", sb)) if fits else ():
                 d = paired_difference(smp[f"{s}/init/{metric}"], smp[f"{s}/fit/{metric}"])
                 rec[f"{arm}_fit_minus_init_{metric}"] = d
                 text.append(line(f"{arm} fit − init {metric}", d, float(np.nanmean(ia))))
-            for stage in ("init", "fit"):
+            for stage in ("init", "fit") if fits else ("init",):
                 d = paired_difference(sa[f"{s}/{stage}/{metric}"], sb[f"{s}/{stage}/{metric}"])
                 rec[f"B_{stage}_minus_A_{stage}_{metric}"] = d
                 text.append(line(f"B {stage} − A {stage} {metric}", d))
-        moved = np.abs(sa[f"{s}/fit/joints3d"] - sb[f"{s}/fit/joints3d"]).max(axis=(1, 2))
-        rec["fits_differ"] = int((moved > 1e-3).sum())
-        text.append(f"  fits differ (> 1 mm at some joint) on {rec['fits_differ']} images")
+        if fits:
+            moved = np.abs(sa[f"{s}/fit/joints3d"] - sb[f"{s}/fit/joints3d"]).max(axis=(1, 2))
+            rec["fits_differ"] = int((moved > 1e-3).sum())
+            text.append(f"  fits differ (> 1 mm at some joint) on {rec['fits_differ']} images")
         out[s] = rec
     return out, text
 
