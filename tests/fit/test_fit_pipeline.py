@@ -22,10 +22,10 @@ def pipeline():
     nbv = NeuralBodyVolume.from_body_model(body, num_kernels=100)
     net = NBFNet(NetConfig(feature_dim=8, encoder_stages=3, head_hidden=64))
     bank = FeatureBank(100, nbv.num_orientations, 8, queue_size=16)
-    # the single-pass regression: the flip-averaged one has its own test
+    # the single-pass regression: the averaged ones have their own tests
     cfg = FitConfig(stages=(Stage(3, ("global_orient", "transl")),
                             Stage(3, ("global_orient", "body_pose"))), cuda_graph=False,
-                    flip_regression=False)
+                    flip_regression=False, regression_roll=0.0)
     return NBFPipeline(net, bank, nbv, body, cfg)
 
 

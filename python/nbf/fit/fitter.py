@@ -104,8 +104,8 @@ class FitConfig:
     reports as the init) is the mean of the crop's and the mirrored crop's regression
     (``NBFPipeline.regress``; on by default, docs/fit.md); the painted views keep the single
     pass.
-    ``regression_roll`` (degrees, 0: off): two more views enter that mean, the crop turned
-    in the image plane by ±roll about its centre (a roll of the camera about its optical axis,
+    ``regression_roll`` (degrees, 0: off; 15 by default): two more views enter that mean, the
+    crop turned in the image plane by ±roll about its centre (a roll of the camera about its optical axis,
     ``NBFPipeline.view_regression``), each with its mirror under ``flip_regression``.
     ``regression_zoom`` (1: off): one more view, the crop scaled by that factor about its
     centre (a change of focal length), with its mirror under ``flip_regression``. Each view
@@ -132,7 +132,7 @@ class FitConfig:
     second_start: str = "mirror"
     fill_view: bool = True
     flip_regression: bool = True
-    regression_roll: float = 0.0
+    regression_roll: float = 15.0
     regression_zoom: float = 1.0
     fill_margin: float = 0.008
     fill_loss_drop: float = 0.01
@@ -185,11 +185,11 @@ class FitConfig:
         return tuple(n for n in PARAM_NAMES if any(n in s.params for s in self.stages))
 
 
-# the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the β and bend
-# priors
+# the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the single-pass
+# regression, the β and bend priors
 RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, bank_depth=False, flip_check=True,
                         second_start="none", fill_view=False, flip_regression=False,
-                        betas_weight=1e-3, bend_weight=1e-3)
+                        regression_roll=0.0, betas_weight=1e-3, bend_weight=1e-3)
 
 
 def bank_depth_blindness(bank: torch.Tensor, blind_similarity: float = 0.8) -> float:
