@@ -1,4 +1,5 @@
-"""The whole inference: network once (feature map and regression init), then fitting.
+"""The whole inference: the network (feature map, and the regression init averaged over views
+of the crop), then fitting.
 
 ``NBFPipeline(net, bank, nbv, body_model)`` takes network-ready crops [B, 3, S, S] and their
 crop cameras [B, 4] and returns the regression init and the fitted result side by side, so

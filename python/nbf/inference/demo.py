@@ -2,7 +2,7 @@
 
 Samples: four synthetic ``test``-population people with ground truth, one under an AdvOcc@80
 patch (``nbf.data.demo_samples``). With a trained network (the shipped file or
-``--checkpoint``) the demo runs what ``nbf fit`` runs — the network once, the regression init,
+``--checkpoint``) the demo runs what ``nbf fit`` runs — the network, the regression init,
 the fitting — and prints MPJPE / PA-MPJPE (standard protocol, LSP-14) of init and fit, and
 beside them what predictions that ignore the image score on the same people (the mean
 training skeleton's MPJPE and the mean pose's PA-MPJPE, ``nbf.baseline``): the errors to
