@@ -44,7 +44,8 @@ RELEASE_ARGS = ["--fit-option", "lr=0.02", "--fit-option", "depth_anchor_weight=
                 "--fit-option", "flip_check=true", "--fit-option", "second_start=none",
                 "--fit-option", "fill_view=false", "--fit-option", "betas_weight=0.001",
                 "--fit-option", "bank_depth=false", "--fit-option", "bend_weight=0.001",
-                "--fit-option", "flip_regression=false", "--fit-option", "regression_roll=0"]
+                "--fit-option", "flip_regression=false", "--fit-option", "regression_roll=0",
+                "--fit-option", "temperature=0.1"]
 _CHANGES = {
     "anchor_0.1_0.01": ["--fit-option", "anchor_orient_weight=0.1",
                         "--fit-option", "anchor_pose_weight=0.01"],

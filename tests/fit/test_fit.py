@@ -18,7 +18,7 @@ from nbf.body.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_m
 from nbf.camera import flip_180
 from nbf.fit import RELEASE_FIT, TRANSL_STAGES, FitConfig, Fitter, Stage, load_gmm_prior
 from nbf.fit import priors as P
-from nbf.fit.likelihood import _NORM_EPS, scores_to_loss
+from nbf.fit.likelihood import _NORM_EPS, ROBUST_TEMPERATURE, scores_to_loss
 from nbf.nbv import NeuralBodyVolume, OrientationConfig
 
 S, D, B = 40, 16, 2
@@ -117,7 +117,11 @@ def test_robust_likelihood_beats_plain_under_clutter_and_maps_it(scene):
     bp0, tr0 = perturbed_init(scene)
     errs, occ = {}, None
     for robust in (False, True):
-        cfg = FitConfig(robust=robust, stages=TRANSL_STAGES)
+        # the release's temperature: the outlier process explains the band away only where the
+        # temperature is small against the gap between the body's and the background's scores,
+        # which this random bank keeps small (at the default 0.2, tuned on the trained network's
+        # features, a sample of this scene goes astray on each of 8 clutter draws; docs/fit.md)
+        cfg = FitConfig(robust=robust, stages=TRANSL_STAGES, temperature=ROBUST_TEMPERATURE)
         fitter = Fitter(scene["nbv"], scene["bank"], scene["bg"], cfg)
         res = fitter.fit(feats, scene["K"], scene["go"], bp0, None, tr0)
         errs[robust] = joint_error(res.joints, truth)

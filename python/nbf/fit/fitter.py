@@ -66,7 +66,9 @@ class FitConfig:
     """Everything the fitter does, in one place. Defaults: the release's stages and flip check
     with lr 0.002 (the release's on unoccluded images) and the depth anchor at 0.05
     (``RELEASE_FIT`` is the release's own: lr 0.02, no depth anchor, no painted views, no
-    flip-averaged regression, the L2 prior on β and the bend prior); docs/fit.md gives the A/B.
+    averaged regression, the robust temperature 0.1, the L2 prior on β and the bend prior);
+    docs/fit.md gives the A/B. ``temperature``: the robust loss's soft maximum between the body
+    and the background model (0.2; ``likelihood.ROBUST_TEMPERATURE``, the release's, is 0.1).
 
     Prior weights multiply terms added to the likelihood loss (which lies in [0, 2]):
     ``angle_limit_weight`` × Σ rad² beyond the joint limits, ``bend_weight`` × SMPLify's
@@ -125,7 +127,7 @@ class FitConfig:
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
     robust: bool = True
-    temperature: float = ROBUST_TEMPERATURE
+    temperature: float = 0.2
     max_kernels_per_pixel: int = 10
     flip_check: bool = True
     two_hypotheses: bool = False
@@ -186,10 +188,11 @@ class FitConfig:
 
 
 # the release's fit: lr 0.02, no depth anchor, the flip check, no painted view, the single-pass
-# regression, the β and bend priors
+# regression, the robust temperature 0.1, the β and bend priors
 RELEASE_FIT = FitConfig(lr=0.02, depth_anchor_weight=0.0, bank_depth=False, flip_check=True,
                         second_start="none", fill_view=False, flip_regression=False,
-                        regression_roll=0.0, betas_weight=1e-3, bend_weight=1e-3)
+                        regression_roll=0.0, temperature=ROBUST_TEMPERATURE,
+                        betas_weight=1e-3, bend_weight=1e-3)
 
 
 def bank_depth_blindness(bank: torch.Tensor, blind_similarity: float = 0.8) -> float:
