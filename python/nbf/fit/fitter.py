@@ -107,8 +107,9 @@ class FitConfig:
     (``NBFPipeline.regress``; on by default, docs/fit.md); the painted views keep the single
     pass.
     ``regression_roll`` (degrees, 0: off; 15 by default): two more views enter that mean, the
-    crop turned in the image plane by ±roll about its centre (a roll of the camera about its optical axis,
-    ``NBFPipeline.view_regression``), each with its mirror under ``flip_regression``.
+    crop turned in the image plane by ±roll about its centre (a roll of the camera about its
+    optical axis, ``NBFPipeline.view_regression``), each with its mirror under
+    ``flip_regression``.
     ``regression_zoom`` (1: off): one more view, the crop scaled by that factor about its
     centre (a change of focal length), with its mirror under ``flip_regression``. Each view
     costs one more pass of the network.
