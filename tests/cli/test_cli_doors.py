@@ -150,6 +150,8 @@ BAD = [  # (argv, command, what the line must say); OUT is the output the case m
     (["eval", "--device", "tpu", "--out", "OUT"], "eval", r"^--device must be cpu, cuda or cuda:N"),
     (["eval", "--fit-option", "lr=-1", "--num", "1", "--out", "OUT"], "eval",
      r"--fit-option: lr must be > 0"),
+    (["eval", "--fit-option", "temperature=0", "--num", "1", "--out", "OUT"], "eval",
+     r"--fit-option: temperature must be > 0"),
     # nbf demo: IndexError at 0, 4 silently at 9
     (["demo", "--num", "0", "--out", "OUT"], "demo", r"--num must be 1 to 4"),
     (["demo", "--num", "9", "--out", "OUT"], "demo", r"--num must be 1 to 4"),

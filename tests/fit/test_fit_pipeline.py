@@ -208,6 +208,9 @@ def test_roll_and_zoom_views_enter_the_mean(pipeline):
                 dict(regression_zoom=0.3)):
         with pytest.raises(ValueError, match="regression_"):
             FitConfig(**bad)
+    for t in (0.0, -0.2, float("nan")):  # the robust loss divides by it
+        with pytest.raises(ValueError, match="temperature must be > 0"):
+            FitConfig(temperature=t)
 
 
 def test_second_start_mirror_is_fitted(pipeline):

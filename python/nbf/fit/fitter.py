@@ -164,6 +164,8 @@ class FitConfig:
                 raise ValueError(f"bad stage {s}: params from {PARAM_NAMES}, steps >= 0")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not self.temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
         if not self.seeing_lr > 0:
             raise ValueError(f"seeing_lr must be > 0, got {self.seeing_lr}")
         if not 0 < self.blind_similarity <= 1:
