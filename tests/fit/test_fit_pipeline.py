@@ -213,6 +213,28 @@ def test_roll_and_zoom_views_enter_the_mean(pipeline):
             FitConfig(temperature=t)
 
 
+def test_the_median_of_views_is_the_majoritys_estimate(pipeline):
+    # three views that agree and two that do not: the geometric median of each part is the
+    # majority's point (three unit pulls outweigh any two), the mean is dragged off it
+    images = torch.randn(2, 3, S, S)
+    K = crop_intrinsics(2, focal=5000.0 * S / 320, crop_size=S)
+    a, _ = pipeline.regress(images, K)
+    x, y = pipeline.mirrored_regression(images, K), pipeline.view_regression(images, K, 30.0)
+    med = pipeline.average_regressions(a, a, x, a, y, median=True)
+    mean = pipeline.average_regressions(a, a, x, a, y)
+    # float32 Weiszfeld steps towards a data point: within 1e-4 of it in 20 steps
+    for f in ("global_orient", "body_pose", "betas", "transl"):
+        torch.testing.assert_close(getattr(med, f), getattr(a, f), atol=1e-4, rtol=0)
+    assert (mean.joints - a.joints).norm(dim=-1).max() > 1e-2  # the mean is not it
+    with pytest.raises(ValueError, match="regression_average"):
+        FitConfig(regression_average="mode")
+    # the pipeline passes the choice on: its median of 2 + 4 views differs from the mean's
+    views = dict(flip_regression=True, regression_roll=15.0)
+    r_mean = _with(pipeline, **views).regress(images, K)[0]
+    r_med = _with(pipeline, regression_average="median", **views).regress(images, K)[0]
+    assert not torch.allclose(r_med.joints, r_mean.joints, atol=1e-5)
+
+
 def test_second_start_mirror_is_fitted(pipeline):
     from dataclasses import replace
 

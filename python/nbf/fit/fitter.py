@@ -59,6 +59,8 @@ FIT_SCHEDULES = {"release": RELEASE_STAGES, "transl": TRANSL_STAGES}
 # FitConfig.second_start: "none", or "mirror": the regression of the horizontally mirrored
 # crop, mirrored back (built by nbf.fit.pipeline, which runs the network)
 SECOND_STARTS = ("none", "mirror")
+# FitConfig.regression_average: how the views' regressions combine (NBFPipeline.average_regressions)
+REGRESSION_AVERAGES = ("mean", "median")
 
 
 @dataclass(frozen=True)
@@ -112,7 +114,9 @@ class FitConfig:
     ``flip_regression``.
     ``regression_zoom`` (1: off): one more view, the crop scaled by that factor about its
     centre (a change of focal length), with its mirror under ``flip_regression``. Each view
-    costs one more pass of the network.
+    costs one more pass of the network. ``regression_average``: ``"mean"`` (the default) or
+    ``"median"``, the views' geometric median (each joint's rotation, β and the translation
+    apart), which a minority of views that the occluder misleads cannot drag.
     ``compile``: the step's objective (with its backward) and its Adam update go through
     ``torch.compile``, which fuses the step's several hundred small operations into a few
     kernels; each new batch shape compiles first (tens of seconds; inductor caches the result
@@ -137,6 +141,7 @@ class FitConfig:
     flip_regression: bool = True
     regression_roll: float = 15.0
     regression_zoom: float = 1.0
+    regression_average: str = "mean"
     fill_margin: float = 0.008
     fill_loss_drop: float = 0.01
     keep_best: bool = True
@@ -177,6 +182,9 @@ class FitConfig:
                              f"{self.regression_roll}")
         if not 0.5 <= self.regression_zoom <= 2:
             raise ValueError(f"regression_zoom must be in [0.5, 2], got {self.regression_zoom}")
+        if self.regression_average not in REGRESSION_AVERAGES:
+            raise ValueError(f"regression_average must be one of {REGRESSION_AVERAGES}, "
+                             f"got {self.regression_average!r}")
         if self.second_start not in SECOND_STARTS:
             raise ValueError(f"second_start must be one of {SECOND_STARTS}, "
                              f"got {self.second_start!r}")

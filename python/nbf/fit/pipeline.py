@@ -124,7 +124,7 @@ class NBFPipeline:
                 views.append(self.view_regression(images, crop_intrinsics, roll, zoom,
                                                   mirror=True))
         if len(views) > 1:
-            reg = self.average_regressions(*views)
+            reg = self.average_regressions(*views, median=c.regression_average == "median")
         return reg, feats, mirrored
 
     @torch.no_grad()
@@ -291,23 +291,43 @@ class NBFPipeline:
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
 
     @torch.no_grad()
-    def average_regressions(self, *regs: Regression) -> Regression:
+    def average_regressions(self, *regs: Regression, median: bool = False,
+                            iterations: int = 20) -> Regression:
         """The mean of regressions of the same crops: each joint's rotation the nearest
         rotation to the mean of the matrices (SVD), β and the translation averaged (the
-        root joint, translation plus the shape's linear root offset, is then the roots' mean)."""
+        root joint, translation plus the shape's linear root offset, is then the roots' mean).
+        ``median``: the geometric median instead (Weiszfeld's iteration, ``iterations`` steps
+        from the mean): of each joint's 3 × 3 matrices (then the nearest rotation), of the β
+        vectors and of the translations, each apart."""
         if not regs:
             raise ValueError("average_regressions needs at least one regression")
-        R = sum(torch.cat([r.global_orient[:, None], r.body_pose], 1) for r in regs)
-        U, _, Vh = torch.linalg.svd(R)
+        R = torch.stack([torch.cat([r.global_orient[:, None], r.body_pose], 1) for r in regs])
+        betas = torch.stack([r.betas for r in regs])
+        transl = torch.stack([r.transl for r in regs])
+        Rm, bm, tm = R.mean(0), betas.mean(0), transl.mean(0)
+        if median and len(regs) > 2:
+            Rm = _weiszfeld(R.flatten(-2), iterations).unflatten(-1, (3, 3))
+            bm, tm = _weiszfeld(betas, iterations), _weiszfeld(transl, iterations)
+        U, _, Vh = torch.linalg.svd(Rm)
         d = torch.linalg.det(U @ Vh)  # −1 where the nearest orthogonal matrix is a reflection
         U = torch.cat([U[..., :2], U[..., 2:] * d[..., None, None]], -1)
-        R = U @ Vh
-        betas = sum(r.betas for r in regs) / len(regs)
-        transl = sum(r.transl for r in regs) / len(regs)
-        posed = self.body_model(betas=betas, global_orient=R[:, :1], body_pose=R[:, 1:],
-                                transl=transl)
-        return Regression(global_orient=R[:, 0], body_pose=R[:, 1:], betas=betas, transl=transl,
+        Rm = U @ Vh
+        posed = self.body_model(betas=bm, global_orient=Rm[:, :1], body_pose=Rm[:, 1:],
+                                transl=tm)
+        return Regression(global_orient=Rm[:, 0], body_pose=Rm[:, 1:], betas=bm, transl=tm,
                           joints=posed.joints, joints_lsp=posed.joints_lsp)
+
+
+def _weiszfeld(x: torch.Tensor, iterations: int) -> torch.Tensor:
+    """Geometric median over the first axis of points x [V, ..., C] (C the coordinates):
+    Weiszfeld's iteration from the mean, each point weighted by 1 / its distance to the
+    estimate (floored at 1e-6 · the points' spread, so a point on the estimate stays finite)."""
+    m = x.mean(0)
+    floor = 1e-6 * (x - m).norm(dim=-1).amax(0, keepdim=True).clamp_min(1e-12)
+    for _ in range(iterations):
+        w = 1.0 / (x - m).norm(dim=-1, keepdim=True).clamp_min(floor[..., None])
+        m = (w * x).sum(0) / w.sum(0)
+    return m
 
 
 def view_crops(images: torch.Tensor, crop_intrinsics: torch.Tensor, roll: float = 0.0,
