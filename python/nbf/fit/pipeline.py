@@ -102,8 +102,8 @@ class NBFPipeline:
         ``config.flip_regression`` the regression is the mean of the crops' own and their
         mirrored regression (``mirrored_regression``; ``average_regressions``), and with
         ``config.regression_roll`` / ``regression_zoom`` of the turned and scaled views'
-        (``view_regression``) too: the network runs once per view, and the features are the
-        crops' own."""
+        (``view_regression``) too (their median with ``config.regression_average``): the
+        network runs once per view, and the features are the crops' own."""
         return self._regression(images, crop_intrinsics)[:2]
 
     @torch.no_grad()
