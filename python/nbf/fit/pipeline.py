@@ -115,9 +115,11 @@ class NBFPipeline:
         mirrored = self.mirrored_regression(images, crop_intrinsics) if c.flip_regression \
             else None
         views = [reg] + ([mirrored] if mirrored is not None else [])
-        extra = [(a, 1.0) for a in (c.regression_roll, -c.regression_roll)
-                 if c.regression_roll] + ([(0.0, c.regression_zoom)]
-                                          if c.regression_zoom != 1 else [])
+        extra = []  # (roll, zoom) of the turned and scaled views
+        if c.regression_roll:
+            extra += [(c.regression_roll, 1.0), (-c.regression_roll, 1.0)]
+        if c.regression_zoom != 1:
+            extra.append((0.0, c.regression_zoom))
         for roll, zoom in extra:
             views.append(self.view_regression(images, crop_intrinsics, roll, zoom))
             if c.flip_regression:
@@ -146,7 +148,7 @@ class NBFPipeline:
 
     def __call__(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
                  fit: bool = True) -> PipelineOutput:
-        """Regression (flip-averaged with ``config.flip_regression``, as ``regress``), then
+        """Regression (averaged over views as ``regress`` says), then
         (``fit``) fitting from it. images [B, 3, S, S] (normalised like the training crops);
         crop_intrinsics [B, 4] (fx, fy, cx, cy in crop pixels)."""
         reg, feats, mirrored = self._regression(images, crop_intrinsics)
@@ -255,15 +257,10 @@ class NBFPipeline:
         Km = crop_intrinsics.clone()
         Km[:, 2] = (S - 1) - crop_intrinsics[:, 2]
         r, _ = self._regress(images.flip(-1), Km)
-        go = mirror_rotations(r.global_orient)
-        bp = mirror_pose(r.body_pose)
         root = r.joints[:, 0]
         # M·root' as a sign flip of x (no constant copied to the device on every call)
-        transl = torch.cat([-root[:, :1], root[:, 1:]], 1) - (root - r.transl)
-        posed = self.body_model(betas=r.betas, global_orient=go[:, None], body_pose=bp,
-                                transl=transl)
-        return Regression(global_orient=go, body_pose=bp, betas=r.betas, transl=transl,
-                          joints=posed.joints, joints_lsp=posed.joints_lsp)
+        return self._moved(r, mirror_rotations(r.global_orient), mirror_pose(r.body_pose),
+                           torch.cat([-root[:, :1], root[:, 1:]], 1))
 
     @torch.no_grad()
     def view_regression(self, images: torch.Tensor, crop_intrinsics: torch.Tensor,
@@ -282,13 +279,18 @@ class NBFPipeline:
         if roll == 0:
             return r
         R3 = R3.to(r.global_orient)
-        go = R3.T @ r.global_orient
-        root = r.joints[:, 0]
-        transl = root @ R3 - (root - r.transl)  # Rᵀ·root, less the shape's root offset
-        posed = self.body_model(betas=r.betas, global_orient=go[:, None], body_pose=r.body_pose,
-                                transl=transl)
-        return Regression(global_orient=go, body_pose=r.body_pose, betas=r.betas, transl=transl,
-                          joints=posed.joints, joints_lsp=posed.joints_lsp)
+        return self._moved(r, R3.T @ r.global_orient, r.body_pose, r.joints[:, 0] @ R3)
+
+    def _moved(self, r: Regression, global_orient: torch.Tensor, body_pose: torch.Tensor,
+               root: torch.Tensor) -> Regression:
+        """``r``'s body (its β) posed by ``global_orient`` / ``body_pose`` with its root joint
+        at ``root`` [B, 3]: the translation is the root less the shape's root offset, which
+        the global orientation does not move (it turns the body about that joint)."""
+        transl = root - (r.joints[:, 0] - r.transl)
+        posed = self.body_model(betas=r.betas, global_orient=global_orient[:, None],
+                                body_pose=body_pose, transl=transl)
+        return Regression(global_orient=global_orient, body_pose=body_pose, betas=r.betas,
+                          transl=transl, joints=posed.joints, joints_lsp=posed.joints_lsp)
 
     @torch.no_grad()
     def average_regressions(self, *regs: Regression, median: bool = False,
